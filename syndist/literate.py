@@ -2,7 +2,8 @@
 
 Hand-written (one of the two modules that are not generated). It does three things:
 
-* **export**: read every ``book/NN_topic.py`` chapter (jupytext py:percent) and write the code cells marked
+* **export**: read every ``book/NN_topic.py`` chapter and ``book/x_topic.py`` appendix (jupytext py:percent)
+  and write the code cells marked
   ``#| export`` into ``syndist/<module>.py``, with a header naming the chapter to edit and a marker before
   each cell pointing back to it;
 * **exercise templates**: write each learner's ``exercises/NN_topic.py`` from its solution in
@@ -182,6 +183,17 @@ def _init_source(package: str, is_root: bool) -> str:
     return text
 
 
+def chapter_files(root: Path) -> list[Path]:
+    """The book's source files in reading order: chapters ``book/NN_topic.py``, then appendices ``book/x_topic.py``.
+
+    An appendix (one lower-case letter, ``a_synthetic_world.py``) exports like a chapter; its cells come after
+    the chapters' in a module they share, so a chapter that uses an appendix's names imports them from the
+    package rather than relying on the module's order.
+    """
+    book = root / "book"
+    return sorted(book.glob("[0-9][0-9]_*.py")) + sorted(book.glob("[a-z]_*.py"))
+
+
 def export_sources(root: Path) -> dict[Path, str]:
     """What the chapters and exercise solutions produce, file by file.
 
@@ -193,7 +205,7 @@ def export_sources(root: Path) -> dict[Path, str]:
     """
     package_dir = root / PACKAGE
     modules: dict[str, list[tuple[Path, Cell]]] = {}
-    for chapter_path in sorted((root / "book").glob("[0-9][0-9]_*.py")):
+    for chapter_path in chapter_files(root):
         chapter = read_chapter_file(chapter_path)
         for cell in chapter.cells:
             for name, arg in cell.directives:
@@ -370,7 +382,7 @@ def write_notebooks(root: Path, out: Path) -> list[Path]:
     import jupytext
 
     written = []
-    sources = [("book", p) for p in sorted((root / "book").glob("[0-9][0-9]_*.py"))]
+    sources = [("book", p) for p in chapter_files(root)]
     sources += [("exercises", p) for p in sorted((root / "exercises" / "solutions").glob("[0-9][0-9]_*.py"))]
     for folder, path in sources:
         notebook = jupytext.reads(path.read_text(encoding="utf-8"), fmt="py:percent")

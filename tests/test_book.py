@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from syndist.literate import chapter_files
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,7 +23,7 @@ def toc_files() -> list[str]:
 
 
 def test_every_chapter_is_in_the_toc():
-    chapters = {f"book/{p.stem}" for p in (ROOT / "book").glob("[0-9][0-9]_*.py")}
+    chapters = {f"book/{p.stem}" for p in chapter_files(ROOT)}
     assert chapters == set(toc_files())
 
 

@@ -134,6 +134,25 @@ def triple(x):
     assert toy.index("def double") < toy.index("def triple")
 
 
+def test_appendix_exports_after_the_chapters_and_becomes_a_notebook(tmp_path):
+    appendix = """
+# %%
+#| default_exp toy
+#| export
+def quadruple(x):
+    return 4 * x
+"""
+    # "a_" sorts before "01_" nowhere but here: appendices must follow every chapter whatever their names.
+    root = make_repo(tmp_path, {"a_machinery.py": appendix, "01_toy.py": CHAPTER})
+    assert [p.name for p in literate.chapter_files(root)] == ["01_toy.py", "a_machinery.py"]
+    literate.export(root)
+    toy = (root / "syndist" / "toy.py").read_text()
+    assert "from book/01_toy.py and book/a_machinery.py" in toy
+    assert toy.index("def double") < toy.index("def quadruple")
+    written = literate.write_notebooks(root, tmp_path / "nb")
+    assert sorted(p.name for p in written) == ["01_toy.ipynb", "a_machinery.ipynb"]
+
+
 @pytest.mark.parametrize(
     "body, message",
     [
