@@ -153,6 +153,15 @@ def quadruple(x):
     assert sorted(p.name for p in written) == ["01_toy.ipynb", "a_machinery.ipynb"]
 
 
+def test_header_of_a_module_from_many_chapters_stays_within_the_line_length(tmp_path):
+    more = {f"0{i}_chapter_with_a_long_name_{i}.py": f"\n# %%\n#| export toy\nX{i} = {i}\n" for i in range(2, 6)}
+    root = make_repo(tmp_path, {"01_toy.py": CHAPTER, **more})
+    literate.export(root)
+    header = [line for line in (root / "syndist" / "toy.py").read_text().splitlines() if line.startswith("# ")][:4]
+    assert all(len(line) <= 110 for line in header), header
+    assert "book/05_chapter_with_a_long_name_5.py" in " ".join(header)
+
+
 @pytest.mark.parametrize(
     "body, message",
     [
