@@ -32,7 +32,7 @@ FORMS = ("paper", "omnidet", "kendall")
 """The regularisers of the uncertainty weighting: ``log(1 + σ)``, ``log(1 + σ²)``, ``log σ``."""
 
 
-# %% book/08_multitask_weighting.py, cell 3
+# %% book/08_multitask_weighting.py, cell 7
 def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: torch.Tensor | None = None,
                   ignore_index: int | None = None) -> torch.Tensor:
     """The cross-entropy of SynDistNet's semantic segmentation (paper Eq. 4), averaged over counted pixels.
@@ -86,7 +86,7 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: tor
     return total / torch.where(count > 0, count, torch.ones_like(count))  # 0/1 = 0 when nothing counts
 
 
-# %% book/08_multitask_weighting.py, cell 4
+# %% book/08_multitask_weighting.py, cell 10
 def enet_class_weights(labels: torch.Tensor, num_classes: int, c: float = 1.02,
                        ignore_index: int | None = None) -> torch.Tensor:
     """ENet's class weights ``w_s = 1 / ln(c + p_s)``, ``p_s`` the fraction of pixels of class ``s``.
@@ -120,13 +120,91 @@ def enet_class_weights(labels: torch.Tensor, num_classes: int, c: float = 1.02,
     return (1.0 / torch.log(c + propensity)).to(torch.float32)
 
 
-# %% book/08_multitask_weighting.py, cell 5
+# %% book/08_multitask_weighting.py, cell 23
+def _check_tasks(tasks) -> tuple[str, ...]:
+    if isinstance(tasks, str) or not isinstance(tasks, Sequence) or not tasks:
+        raise ValueError(f"tasks: expected a non-empty sequence of task names, got {tasks!r}")
+    if not all(isinstance(t, str) and t for t in tasks):
+        raise ValueError(f"tasks: expected task names (non-empty strings), got {list(tasks)!r}")
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks: expected distinct names, got {list(tasks)!r}")
+    return tuple(tasks)
+
+
+def _check_losses(losses, tasks: tuple[str, ...]) -> list[torch.Tensor]:
+    """The losses of ``tasks``, in order, each checked to be a floating 0-dim tensor."""
+    if not isinstance(losses, Mapping):
+        raise ValueError(f"losses: expected a mapping task → scalar loss, got {type(losses).__name__}")
+    unknown = [name for name in losses if name not in tasks]
+    if unknown:
+        raise ValueError(f"losses: unknown task {unknown[0]!r}, expected the tasks {', '.join(map(repr, tasks))}")
+    missing = [name for name in tasks if name not in losses]
+    if missing:
+        raise ValueError(f"losses: missing task {missing[0]!r}, expected the tasks {', '.join(map(repr, tasks))}")
+    values = []
+    for name in tasks:
+        value = check_floating(f"losses[{name!r}]", losses[name])
+        if value.dim() != 0:
+            raise ValueError(f"losses[{name!r}]: expected a scalar (0-dim) loss, got {format_shape(value.shape)}")
+        values.append(value)
+    return values
+
+
+# %% book/08_multitask_weighting.py, cell 24
+class FixedWeighting(nn.Module):
+    """Fixed task weights, ``Σ_i w_i · L_i``: the "MTL baseline" of the paper's Table 1 (a plain sum).
+
+    The interface of :class:`UncertaintyWeighting`, so that a trainer swaps one for the other by
+    configuration; it has no parameters (the weights are a buffer, saved in the ``state_dict``). A weight of
+    0 switches a task off (the single-task baselines).
+
+    Args:
+        weights: task → weight ``w ≥ 0``; None for ``{"distance": 1.0, "semantic": 1.0}``.
+
+    Example:
+        >>> weighting = FixedWeighting()
+        >>> round(float(weighting({"distance": torch.tensor(0.1), "semantic": torch.tensor(2.3)})), 4)
+        2.4
+    """
+
+    def __init__(self, weights: Mapping[str, float] | None = None) -> None:
+        super().__init__()
+        weights = {"distance": 1.0, "semantic": 1.0} if weights is None else weights
+        if not isinstance(weights, Mapping):
+            raise ValueError(f"weights: expected a mapping task → weight, got {type(weights).__name__}")
+        self.tasks = _check_tasks(list(weights))
+        for task in self.tasks:
+            value = weights[task]
+            check_finite(f"weights[{task!r}]", value)
+            if not float(value) >= 0:
+                raise ValueError(f"weights[{task!r}]: expected ≥ 0, got {float(value):g}")
+        self.register_buffer("weight", torch.tensor([float(weights[t]) for t in self.tasks]))
+
+    def forward(self, losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The weighted sum ``Σ_i w_i · L_i`` of ``losses`` (task → 0-dim tensor), a 0-dim tensor."""
+        values = torch.stack(_check_losses(losses, self.tasks))  # T
+        return (self.weight.to(values) * values).sum()
+
+    def sigmas(self) -> dict[str, torch.Tensor]:
+        """The σ of an uncertainty weighting with the same weights, ``σ = 1/√(2w)`` (``inf`` for ``w = 0``)."""
+        sigma = torch.rsqrt(2 * self.weight)
+        return {task: sigma[i] for i, task in enumerate(self.tasks)}
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """The fixed weight of each task (0-dim tensors)."""
+        return {task: self.weight[i].clone() for i, task in enumerate(self.tasks)}
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{t}={float(w):g}" for t, w in zip(self.tasks, self.weight))
+
+
+# %% book/08_multitask_weighting.py, cell 29
 def regulariser(log_variance: torch.Tensor, form: str = "paper") -> torch.Tensor:
     """The uncertainty term ``r(σ)`` of a task, as a function of ``s = log σ²`` (elementwise).
 
     - ``"paper"``: ``log(1 + σ) = softplus(s/2)`` (SynDistNet, Eq. 8);
     - ``"omnidet"``: ``log(1 + σ²) = softplus(s)`` (the authors' public code, OmniDet's ``UncertaintyLoss``);
-    - ``"kendall"``: ``log σ = s/2`` (Kendall et al., CVPR 2018, Eq. 7, with ``s`` as they recommend).
+    - ``"kendall"``: ``log σ = s/2`` (Kendall et al., CVPR 2018, Sec. 3, with ``s`` as they recommend).
 
     Written with ``softplus`` of ``s``, each is exact for any ``s`` (no ``exp`` overflow, no ``log(1 + tiny)``
     loss of digits).
@@ -153,7 +231,7 @@ def check_form(form) -> str:
     return form
 
 
-# %% book/08_multitask_weighting.py, cell 6
+# %% book/08_multitask_weighting.py, cell 30
 def optimal_sigma(loss, form: str = "paper") -> torch.Tensor:
     """The σ that minimises ``L/(2σ²) + r(σ)`` for a constant task loss ``L > 0``: the σ a task converges to.
 
@@ -190,37 +268,7 @@ def optimal_sigma(loss, form: str = "paper") -> torch.Tensor:
     return torch.where(discriminant > 0, cardano, trigonometric)
 
 
-# %% book/08_multitask_weighting.py, cell 8
-def _check_tasks(tasks) -> tuple[str, ...]:
-    if isinstance(tasks, str) or not isinstance(tasks, Sequence) or not tasks:
-        raise ValueError(f"tasks: expected a non-empty sequence of task names, got {tasks!r}")
-    if not all(isinstance(t, str) and t for t in tasks):
-        raise ValueError(f"tasks: expected task names (non-empty strings), got {list(tasks)!r}")
-    if len(set(tasks)) != len(tasks):
-        raise ValueError(f"tasks: expected distinct names, got {list(tasks)!r}")
-    return tuple(tasks)
-
-
-def _check_losses(losses, tasks: tuple[str, ...]) -> list[torch.Tensor]:
-    """The losses of ``tasks``, in order, each checked to be a floating 0-dim tensor."""
-    if not isinstance(losses, Mapping):
-        raise ValueError(f"losses: expected a mapping task → scalar loss, got {type(losses).__name__}")
-    unknown = [name for name in losses if name not in tasks]
-    if unknown:
-        raise ValueError(f"losses: unknown task {unknown[0]!r}, expected the tasks {', '.join(map(repr, tasks))}")
-    missing = [name for name in tasks if name not in losses]
-    if missing:
-        raise ValueError(f"losses: missing task {missing[0]!r}, expected the tasks {', '.join(map(repr, tasks))}")
-    values = []
-    for name in tasks:
-        value = check_floating(f"losses[{name!r}]", losses[name])
-        if value.dim() != 0:
-            raise ValueError(f"losses[{name!r}]: expected a scalar (0-dim) loss, got {format_shape(value.shape)}")
-        values.append(value)
-    return values
-
-
-# %% book/08_multitask_weighting.py, cell 9
+# %% book/08_multitask_weighting.py, cell 41
 class UncertaintyWeighting(nn.Module):
     """Homoscedastic-uncertainty task weighting: ``Σ_i L_i / (2σ_i²) + r(σ_i)`` with a learnt σ per task.
 
@@ -288,51 +336,3 @@ class UncertaintyWeighting(nn.Module):
 
     def extra_repr(self) -> str:
         return f"tasks={self.tasks}, form={self.form!r}"
-
-
-# %% book/08_multitask_weighting.py, cell 10
-class FixedWeighting(nn.Module):
-    """Fixed task weights, ``Σ_i w_i · L_i``: the "MTL baseline" of the paper's Table 1 (a plain sum).
-
-    The interface of :class:`UncertaintyWeighting`, so that a trainer swaps one for the other by
-    configuration; it has no parameters (the weights are a buffer, saved in the ``state_dict``). A weight of
-    0 switches a task off (the single-task baselines).
-
-    Args:
-        weights: task → weight ``w ≥ 0``; None for ``{"distance": 1.0, "semantic": 1.0}``.
-
-    Example:
-        >>> weighting = FixedWeighting()
-        >>> round(float(weighting({"distance": torch.tensor(0.1), "semantic": torch.tensor(2.3)})), 4)
-        2.4
-    """
-
-    def __init__(self, weights: Mapping[str, float] | None = None) -> None:
-        super().__init__()
-        weights = {"distance": 1.0, "semantic": 1.0} if weights is None else weights
-        if not isinstance(weights, Mapping):
-            raise ValueError(f"weights: expected a mapping task → weight, got {type(weights).__name__}")
-        self.tasks = _check_tasks(list(weights))
-        for task in self.tasks:
-            value = weights[task]
-            check_finite(f"weights[{task!r}]", value)
-            if not float(value) >= 0:
-                raise ValueError(f"weights[{task!r}]: expected ≥ 0, got {float(value):g}")
-        self.register_buffer("weight", torch.tensor([float(weights[t]) for t in self.tasks]))
-
-    def forward(self, losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """The weighted sum ``Σ_i w_i · L_i`` of ``losses`` (task → 0-dim tensor), a 0-dim tensor."""
-        values = torch.stack(_check_losses(losses, self.tasks))  # T
-        return (self.weight.to(values) * values).sum()
-
-    def sigmas(self) -> dict[str, torch.Tensor]:
-        """The σ of an uncertainty weighting with the same weights, ``σ = 1/√(2w)`` (``inf`` for ``w = 0``)."""
-        sigma = torch.rsqrt(2 * self.weight)
-        return {task: sigma[i] for i, task in enumerate(self.tasks)}
-
-    def weights(self) -> dict[str, torch.Tensor]:
-        """The fixed weight of each task (0-dim tensors)."""
-        return {task: self.weight[i].clone() for i, task in enumerate(self.tasks)}
-
-    def extra_repr(self) -> str:
-        return ", ".join(f"{t}={float(w):g}" for t, w in zip(self.tasks, self.weight))

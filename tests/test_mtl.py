@@ -139,7 +139,7 @@ def test_semantic_loss_matches_cross_entropy(B):
     (g_ours,) = torch.autograd.grad(ours, logits)
     reference = F.cross_entropy(logits, labels)
     (g_ref,) = torch.autograd.grad(reference, logits)
-    assert float(ours) == pytest.approx(float(reference), rel=1e-12)
+    assert ours.item() == pytest.approx(reference.item(), rel=1e-12)
     torch.testing.assert_close(g_ours, g_ref, rtol=1e-10, atol=1e-14)
 
 
@@ -155,7 +155,7 @@ def test_semantic_loss_with_class_weights_and_ignore_index(ignore_index):
     reference = F.cross_entropy(logits, labels, weight=weights,
                                 ignore_index=-100 if ignore_index is None else ignore_index)
     (g_ref,) = torch.autograd.grad(reference, logits)
-    assert float(ours) == pytest.approx(float(reference), rel=1e-12)
+    assert ours.item() == pytest.approx(reference.item(), rel=1e-12)
     torch.testing.assert_close(g_ours, g_ref, rtol=1e-10, atol=1e-14)
 
 
