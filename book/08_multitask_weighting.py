@@ -386,8 +386,9 @@ def train_two_tasks(weighting: nn.Module, steps: int = 160, batch_size: int = 4,
 
 
 # %% [markdown]
-# First the MTL baseline of the paper's Table 1: the plain sum, both weights 1. The module's `FixedWeighting`
-# is that baseline, with the interface of the uncertainty weighting of section 6 (a dictionary task → scalar
+# First the baseline: the plain sum, both weights 1 (the paper does not say how the "MTL baseline" of its
+# Table 1 weighs the tasks; it differs from SynDistNet in the network, chapter 06). The module's
+# `FixedWeighting` is that baseline, with the interface of the uncertainty weighting of section 6 (a dictionary task → scalar
 # loss in, the total out; `sigmas()` and `weights()` for the log), and a clear error for a dictionary that
 # does not name exactly its tasks.
 
@@ -424,7 +425,7 @@ def _check_losses(losses, tasks: tuple[str, ...]) -> list[torch.Tensor]:
 # %%
 #| export
 class FixedWeighting(nn.Module):
-    """Fixed task weights, ``Σ_i w_i · L_i``: the "MTL baseline" of the paper's Table 1 (a plain sum).
+    """Fixed task weights, ``Σ_i w_i · L_i``: the baseline a learnt weighting is compared with (a plain sum).
 
     The interface of :class:`UncertaintyWeighting`, so that a trainer swaps one for the other by
     configuration; it has no parameters (the weights are a buffer, saved in the ``state_dict``). A weight of
@@ -503,7 +504,7 @@ check(np.mean(fixed_history["share"][3:]) < 0.5,
       f"{np.mean(fixed_history['share'][3:]):.2f}")
 
 # %% [markdown]
-# Both losses fall by an order of magnitude, but the cross-entropy stays an order of magnitude larger, and
+# Both losses fall by nearly an order of magnitude, but the cross-entropy stays about ten times larger, and
 # once the distance head has learnt the easy part (the mean distance, in the first few steps) segmentation
 # supplies most of the gradient that the shared layers receive. Scaling the distance loss by a hand-picked
 # factor would fix this run and not the next one (another resolution, another dataset, another loss); a
@@ -528,7 +529,8 @@ check(np.mean(fixed_history["share"][3:]) < 0.5,
 # The first term of each task is its loss divided by its noise: a task whose loss is large (a noisy task, or
 # one in large units) is turned down. The second term is the price of turning down: the normaliser of the
 # likelihood, without which every $\sigma$ would grow to infinity. SynDistNet writes $1/(2\sigma^2)$ for both
-# tasks (so does OmniDet; it only rescales $\sigma_2$) and replaces $\log \sigma$:
+# tasks, as OmniDet does (with $\log \sigma$ that only rescales $\sigma_2$ by $\sqrt 2$), and replaces
+# $\log \sigma$:
 #
 # | form | regulariser $r(\sigma)$ | where | why |
 # | --- | --- | --- | --- |
@@ -674,7 +676,7 @@ for ax, loss in zip(axes[:2], (1.0, 0.04)):
 loss_grid = torch.logspace(-3, 2, 200, dtype=torch.float64)
 for form in FORMS:
     axes[2].loglog(loss_grid, optimal_sigma(loss_grid, form), color=colours[form], label=form)
-axes[2].set(xlabel="constant task loss L", ylabel="σ*", title="where σ settles: slopes ½ (kendall), → ⅓, → ¼")
+axes[2].set(xlabel="constant task loss L", ylabel="σ*", title="σ*(L): slope ½ (kendall); for small L ⅓ (paper), ¼ (omnidet)")
 axes[2].legend(fontsize=8)
 fig.tight_layout()
 plt.show()
@@ -704,7 +706,7 @@ for loss in (0.01, 0.1, 1.0, 10.0):
 #
 # ## 5 · Learning log σ², not σ
 #
-# The paper learns $\sigma$ "as a learnable parameter" without saying how; OmniDet's code learns $\sigma$
+# The paper says "$\sigma$ is a learnable parameter", not how it is parametrised; OmniDet's code learns $\sigma$
 # itself (initialised to 1); Kendall et al. learn $s = \log \sigma^2$, for numerical stability.
 # Two reasons make the difference real. $\sigma = e^{s/2}$ is positive for every $s$, so no step can carry it
 # through zero, where $1/(2\sigma^2)$ explodes (and $\log(1 + \sigma)$ is undefined below $-1$). And the gradient
@@ -755,7 +757,7 @@ check(logvar.min() > 0.95 * target, "learning log σ², σ approaches σ* from a
 # `UncertaintyWeighting(tasks, form, init_sigma)` holds one $s = \log \sigma^2$ per task, initialised to
 # $2 \log \sigma_0$, and returns $\sum_i e^{-s_i} L_i / 2 + r(s_i)$. Its interface is `FixedWeighting`'s
 # (section 2): a `forward` from a dictionary task → scalar loss to the total, `sigmas()` and `weights()` for the
-# log. A trainer therefore swaps the MTL baseline for the uncertainty weighting by configuration, and adds
+# log. A trainer therefore swaps the fixed weights for the uncertainty weighting by configuration, and adds
 # the weighting's parameters (none for the fixed one) to its optimiser. Every task must be in the dictionary,
 # and nothing else: a misspelt key is an error, not a task silently left out.
 
@@ -897,10 +899,14 @@ for form in FORMS:
     check(r["loss_1"] < 0.9 * results["fixed (sum)"]["loss_1"],
           f"{form}: the distance loss ends {100 * (1 - r['loss_1'] / results['fixed (sum)']['loss_1']):.0f} % "
           f"below the plain sum's")
+ratio = {form: (results[form]["sigma_2"] / results[form]["sigma_1"]) ** 2 for form in FORMS}
+check(ratio["kendall"] > ratio["paper"] > ratio["omnidet"] > 1,
+      "the weight ratio w₁/w₂ grows most with Kendall's form, then the paper's, then OmniDet's")
 
 # %% [markdown]
 # **What the run shows.** Within a few dozen steps each $\sigma$ finds the value that section 4 predicts for
-# its task's current loss (the dotted lines), and then follows the loss down. The distance task's weight
+# its task's current loss (the dotted lines), and then follows the loss down: $\sigma_2$ first rises, because
+# the cross-entropy starts at $\ln 10 \approx 2.3$, then falls with it. The distance task's weight
 # grows: $w_1/w_2 = \sigma_2^2/\sigma_1^2$ starts at 1 and ends several times larger, in the order section 4
 # predicts — Kendall's form, which normalises completely, furthest, then the paper's, then OmniDet's — and the
 # distance task's share of the gradient on the shared layers rises above the plain sum's. (Adam's steps do not
@@ -911,8 +917,8 @@ for form in FORMS:
 # training run, not for 160 steps on 48 frames.
 #
 # **The paper's remark, explained.** "$\sigma_1$ tied to distance estimation is quite low compared to
-# $\sigma_2$": here too, with each form. But section 4 says why, and it is not that distance is the more
-# *certain* task. $\sigma^*$ is a function of the loss level alone, and the distance loss — an L1 on a sigmoid
+# $\sigma_2$": here too, with each form. Section 4 says why, and the reason is less about which task is the
+# more *certain* than about units. $\sigma^*$ is a function of the loss level alone, and the distance loss — an L1 on a sigmoid
 # that spans 100 m, or the paper's photometric error of intensities in $[0, 1]$ — is an order of magnitude
 # below a cross-entropy in nats. Measure the same distance error in metres and the order flips:
 
@@ -946,14 +952,15 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 # - Learn $s = \log\sigma^2$: positive $\sigma$ by construction, steps that are relative changes of $\sigma$.
 # - `UncertaintyWeighting(tasks, form, init_sigma)` and `FixedWeighting(weights)` share one interface; in a
 #   two-task run every form ends with $\sigma_1$ (distance) far below $\sigma_2$ (segmentation), as in the
-#   paper, because the distance loss is the smaller number, and gives a better distance than the plain sum.
+#   paper, because the distance loss is the smaller number, and ends with a lower distance loss than the plain
+#   sum (and a somewhat higher cross-entropy): the weighting moves the balance towards the smaller loss.
 #
 # ## References
 #
 # - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
 #   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
 #   Driving.* WACV 2021. Sec. 3.2 (Eq. 4, the cross-entropy), Sec. 3.5 (Eq. 8, the joint optimisation),
-#   Table 1 (the MTL baseline).
+#   Table 1 (the multi-task ablation).
 # - A. Kendall, Y. Gal, R. Cipolla. *Multi-Task Learning Using Uncertainty to Weigh Losses for Scene Geometry
 #   and Semantics.* CVPR 2018. Sec. 3 (the Gaussian and Boltzmann likelihoods, the joint loss, learning
 #   $\log\sigma^2$).

@@ -152,7 +152,7 @@ def _check_losses(losses, tasks: tuple[str, ...]) -> list[torch.Tensor]:
 
 # %% book/08_multitask_weighting.py, cell 24
 class FixedWeighting(nn.Module):
-    """Fixed task weights, ``Σ_i w_i · L_i``: the "MTL baseline" of the paper's Table 1 (a plain sum).
+    """Fixed task weights, ``Σ_i w_i · L_i``: the baseline a learnt weighting is compared with (a plain sum).
 
     The interface of :class:`UncertaintyWeighting`, so that a trainer swaps one for the other by
     configuration; it has no parameters (the weights are a buffer, saved in the ``state_dict``). A weight of

@@ -177,7 +177,7 @@ def test_semantic_loss_is_zero_not_nan_when_nothing_counts():
     logits.requires_grad_(True)
     loss = semantic_loss(logits, torch.full_like(labels, 255), ignore_index=255)
     loss.backward()
-    assert float(loss) == 0.0 and torch.isfinite(logits.grad).all() and float(logits.grad.abs().max()) == 0.0
+    assert loss.item() == 0.0 and torch.isfinite(logits.grad).all() and float(logits.grad.abs().max()) == 0.0
 
 
 def test_semantic_loss_rejects_bad_input():
@@ -223,7 +223,7 @@ def _train_steps(weighting, steps: int = 5) -> list[float]:
         optimiser.zero_grad()
         total.backward()
         optimiser.step()
-        totals.append(float(total))
+        totals.append(total.item())
         assert set(weighting.sigmas()) == set(weighting.weights()) == {"distance", "semantic"}
     return totals
 
@@ -236,8 +236,8 @@ def test_fixed_and_uncertainty_weightings_are_interchangeable():
     uncertain = UncertaintyWeighting(form="kendall", init_sigma={t: float(s) for t, s in fixed.sigmas().items()})
     losses = {"distance": torch.tensor(0.3), "semantic": torch.tensor(1.1)}
     regularisers = sum(math.log(float(s)) for s in uncertain.sigmas().values())
-    assert float(uncertain(losses)) - regularisers == pytest.approx(float(fixed(losses)), rel=1e-6)
-    assert float(fixed(losses)) == pytest.approx(2.0 * 0.3 + 0.125 * 1.1, rel=1e-6)
+    assert uncertain(losses).item() - regularisers == pytest.approx(fixed(losses).item(), rel=1e-6)
+    assert fixed(losses).item() == pytest.approx(2.0 * 0.3 + 0.125 * 1.1, rel=1e-6)
 
 
 def test_fixed_weighting_default_and_zero_weights():
@@ -259,7 +259,7 @@ def test_state_dict_round_trip(make):
     restored = make()
     restored.load_state_dict(torch.load(buffer, weights_only=True))
     losses = {"distance": torch.tensor(0.4), "semantic": torch.tensor(1.3)}
-    assert float(restored(losses)) == float(trained(losses))
+    assert restored(losses).item() == trained(losses).item()
     for task, sigma in trained.sigmas().items():
         assert float(restored.sigmas()[task]) == float(sigma)
 
