@@ -1,37 +1,244 @@
-"""Every exercise's learner template must fail its own check (the solutions run under nbval in `make test`).
+"""Every exercise is graded: its solution passes its check, its learner template and its typical wrong answers
+fail it.
 
-A template that passes its check means a solution leaked into it, or a check that cannot fail.
+* The solution (``exercises/solutions/NN_topic.py``) runs as a notebook without an error.
+* The learner's template (``exercises/NN_topic.py``) fails: a template that passes its check means a solution
+  leaked into it, or a check that cannot fail.
+* Each typical wrong answer in ``tests/wrong_answers/NN_topic.py`` fails with an ``AssertionError`` raised by
+  the check, at or after the cell it changed: a check that lets the mistake a learner really makes through is
+  a check that does not teach. Such a file holds ``WRONG_ANSWERS = {description: {block: code}}``, where
+  ``block`` counts the solution's ``### BEGIN SOLUTION`` … ``### END SOLUTION`` blocks from 1 in file order
+  and ``code`` replaces that block (dedented, then indented like the block's ``BEGIN`` marker); blocks not
+  named keep the solution.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import textwrap
 from pathlib import Path
 
 import jupytext
 import nbclient
+import nbformat
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+SOLUTIONS = sorted((ROOT / "exercises" / "solutions").glob("[0-9][0-9]_*.py"))
 TEMPLATES = sorted((ROOT / "exercises").glob("[0-9][0-9]_*.py"))
+WRONG_ANSWER_FOLDER = Path(__file__).resolve().parent / "wrong_answers"
+
+BEGIN_SOLUTION = "### BEGIN SOLUTION"
+END_SOLUTION = "### END SOLUTION"
+
+
+def load_wrong_answers(path: Path) -> dict[str, dict[int, str]]:
+    """The ``WRONG_ANSWERS`` dict of a wrong-answer file (``{}`` when it defines none)."""
+    spec = importlib.util.spec_from_file_location(f"wrong_answers_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return dict(getattr(module, "WRONG_ANSWERS", {}))
+
+
+def replace_blocks(text: str, replacements: dict[int, str]) -> tuple[str, int]:
+    """The solution ``text`` with the numbered solution blocks replaced (marker lines included).
+
+    Args:
+        text: a solution file in py:percent format.
+        replacements: block number (1 = the first ``### BEGIN SOLUTION`` in the file) to code.
+
+    Returns:
+        The new text, and the line number (from 1) of the first replaced block's ``BEGIN`` marker.
+
+    Raises:
+        ValueError: a block number that the file does not have, or no replacement at all.
+    """
+    if not replacements:
+        raise ValueError("a wrong answer must replace at least one block")
+    lines = text.splitlines()
+    out: list[str] = []
+    block, inside, replacing, first_line = 0, False, False, None
+    for number, line in enumerate(lines, start=1):
+        stripped = line.strip()
+        if stripped.startswith(BEGIN_SOLUTION):
+            block, inside = block + 1, True
+            replacing = block in replacements
+            if replacing:
+                indent = line[: len(line) - len(line.lstrip())]
+                code = textwrap.dedent(replacements[block]).strip("\n")
+                out += [indent + row if row.strip() else "" for row in code.splitlines()]
+                first_line = number if first_line is None else first_line
+                continue
+        elif stripped.startswith(END_SOLUTION):
+            inside = False
+            if replacing:
+                replacing = False
+                continue
+        if not (inside and replacing):
+            out.append(line)
+    unknown = sorted(set(replacements) - set(range(1, block + 1)))
+    if unknown:
+        raise ValueError(f"blocks {unknown} do not exist: the solution has {block} solution block(s)")
+    return "\n".join(out) + "\n", first_line
+
+
+def execute(notebook: nbformat.NotebookNode, folder: Path) -> None:
+    """Run every cell of ``notebook`` in a fresh kernel whose working directory is ``folder``."""
+    client = nbclient.NotebookClient(
+        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(folder)}}
+    )
+    client.execute()
+
+
+def failed_cell(notebook: nbformat.NotebookNode) -> int:
+    """Index among the code cells of the cell whose output holds the error."""
+    code_cells = [c for c in notebook.cells if c.cell_type == "code"]
+    return next(i for i, c in enumerate(code_cells) if any(o.get("output_type") == "error" for o in c.outputs))
+
+
+def code_cell_of_line(text: str, line: int) -> int:
+    """Index among the code cells of the cell holding ``line`` (from 1) of a py:percent ``text``."""
+    marker = "# %%"
+    before = text.splitlines()[: line - 1]
+    starts = [row for row in before if row.startswith(marker) and not row.startswith(f"{marker} [markdown]")]
+    return len(starts) - 1
+
+
+def assert_rejected(solution: Path, replacements: dict[int, str], folder: Path) -> None:
+    """Run ``solution`` with ``replacements`` in place of its blocks; it must fail its check.
+
+    Raises:
+        AssertionError: the notebook ran through (the check let the answer pass), failed with anything but
+            an ``AssertionError`` (a typo, not the check), or failed before the replaced block.
+    """
+    text, first_line = replace_blocks(solution.read_text(encoding="utf-8"), replacements)
+    notebook = jupytext.reads(text, fmt="py:percent")
+    try:
+        execute(notebook, folder)
+    except nbclient.exceptions.CellExecutionError as error:
+        assert error.ename == "AssertionError", f"failed with {error.ename}, not in the check: {error.evalue}"
+        replaced = code_cell_of_line(text, first_line)
+        assert failed_cell(notebook) >= replaced, "failed before the replaced block ran"
+    else:
+        raise AssertionError(f"{solution.name}: the check lets this wrong answer pass")
+
+
+def _wrong_answer_cases() -> list:
+    cases = []
+    for path in sorted(WRONG_ANSWER_FOLDER.glob("[0-9][0-9]_*.py")):
+        solution = ROOT / "exercises" / "solutions" / path.name
+        for description, replacements in load_wrong_answers(path).items():
+            cases.append(pytest.param(solution, replacements, id=f"{path.stem}: {description}"))
+    return cases
 
 
 def test_every_solution_has_a_template():
-    solutions = {p.name for p in (ROOT / "exercises" / "solutions").glob("[0-9][0-9]_*.py")}
-    assert solutions and solutions == {p.name for p in TEMPLATES}
+    assert SOLUTIONS and {p.name for p in SOLUTIONS} == {p.name for p in TEMPLATES}
+
+
+@pytest.mark.parametrize("solution", SOLUTIONS, ids=[p.stem for p in SOLUTIONS])
+def test_every_exercise_has_wrong_answers(solution: Path):
+    path = WRONG_ANSWER_FOLDER / solution.name
+    assert path.is_file(), f"{solution.name}: no typical wrong answers in {path.relative_to(ROOT)}"
+    answers = load_wrong_answers(path)
+    assert answers, f"{path.relative_to(ROOT)} defines no WRONG_ANSWERS"
+    for description, replacements in answers.items():
+        replace_blocks(solution.read_text(encoding="utf-8"), replacements)  # every block it names exists
+        assert description.strip(), "a wrong answer needs a description"
+
+
+def test_every_wrong_answer_file_has_an_exercise():
+    orphans = [p.name for p in WRONG_ANSWER_FOLDER.glob("[0-9][0-9]_*.py") if p.name not in {s.name for s in SOLUTIONS}]
+    assert not orphans, f"wrong answers for exercises that do not exist: {orphans}"
+
+
+@pytest.mark.parametrize("solution", SOLUTIONS, ids=[p.stem for p in SOLUTIONS])
+def test_solution_passes_its_check(solution: Path, tmp_path: Path):
+    execute(jupytext.read(solution), tmp_path)
 
 
 @pytest.mark.parametrize("template", TEMPLATES, ids=[p.stem for p in TEMPLATES])
 def test_template_fails_its_check(template: Path, tmp_path: Path):
     notebook = jupytext.read(template)
-    client = nbclient.NotebookClient(
-        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
-    )
     with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
-        client.execute()
+        execute(notebook, tmp_path)
     # It must fail for the right reason: the learner's missing code, or the check rejecting it; not an
     # import error or a typo in the exercise itself.
     assert failure.value.ename in {"NotImplementedError", "AssertionError"}, failure.value
     code_cells = [c for c in notebook.cells if c.cell_type == "code"]
-    failed = next(i for i, c in enumerate(code_cells) if any(o.get("output_type") == "error" for o in c.outputs))
     first_todo = next(i for i, c in enumerate(code_cells) if "raise NotImplementedError" in c.source)
-    assert failed >= first_todo, "the template failed before the learner's first task"
+    assert failed_cell(notebook) >= first_todo, "the template failed before the learner's first task"
+
+
+@pytest.mark.parametrize(("solution", "replacements"), _wrong_answer_cases())
+def test_check_rejects_wrong_answer(solution: Path, replacements: dict[int, str], tmp_path: Path):
+    assert_rejected(solution, replacements, tmp_path)
+
+
+# The machinery itself, on a toy exercise: a check that cannot fail must be caught.
+
+TOY = '''# %% [markdown]
+# # Toy · double a number
+
+# %%
+def double(x):
+    ### BEGIN SOLUTION
+    return 2 * x
+    ### END SOLUTION
+
+
+### BEGIN SOLUTION
+answer = 42
+### END SOLUTION
+
+# %%
+from syndist.grading import check
+
+check(double(3) == 6, "double(3)")
+check(double(0) == 0, "double(0)")
+'''
+
+
+@pytest.fixture
+def toy(tmp_path: Path) -> Path:
+    path = tmp_path / "00_toy.py"
+    path.write_text(TOY, encoding="utf-8")
+    return path
+
+
+def test_replace_blocks_indents_and_keeps_the_rest(toy: Path):
+    text, first_line = replace_blocks(toy.read_text(), {1: "if x:\n    return x\nreturn 0\n"})
+    assert "    if x:\n        return x\n    return 0\n" in text
+    assert "answer = 42" in text and text.count(BEGIN_SOLUTION) == 1
+    assert TOY.splitlines()[first_line - 1].strip() == BEGIN_SOLUTION
+    with pytest.raises(ValueError, match="do not exist"):
+        replace_blocks(toy.read_text(), {3: "pass"})
+    with pytest.raises(ValueError, match="at least one"):
+        replace_blocks(toy.read_text(), {})
+
+
+def test_machinery_accepts_a_rejected_answer(toy: Path, tmp_path: Path):
+    assert_rejected(toy, {1: "return x + x * x"}, tmp_path)  # 3 + 9 ≠ 6: the check rejects it
+
+
+def test_machinery_fails_on_an_answer_the_check_lets_pass(toy: Path, tmp_path: Path):
+    # x + x equals 2x: "wrong" in name only, and the check, rightly, lets it pass; so must the test fail.
+    with pytest.raises(AssertionError, match="lets this wrong answer pass"):
+        assert_rejected(toy, {1: "return x + x"}, tmp_path)
+    # A check that tests only 0 and 3 misses x * x - x (0 → 0, 3 → 6): the test must fail too.
+    with pytest.raises(AssertionError, match="lets this wrong answer pass"):
+        assert_rejected(toy, {1: "return x * x - x"}, tmp_path)
+
+
+def test_machinery_fails_on_an_error_that_is_not_the_check(toy: Path, tmp_path: Path):
+    with pytest.raises(AssertionError, match="SyntaxError|IndentationError"):
+        assert_rejected(toy, {1: "return 2 *"}, tmp_path)
+    with pytest.raises(AssertionError, match="NameError"):
+        assert_rejected(toy, {1: "return undefined_name"}, tmp_path)
+
+
+def test_machinery_fails_when_the_notebook_breaks_before_the_block(tmp_path: Path):
+    toy = tmp_path / "00_toy.py"
+    toy.write_text("# %%\nassert False, 'broken set-up'\n\n" + TOY, encoding="utf-8")
+    with pytest.raises(AssertionError, match="before the replaced block"):
+        assert_rejected(toy, {1: "return 3 * x"}, tmp_path)

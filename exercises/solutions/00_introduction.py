@@ -22,8 +22,6 @@
 # Set `depth_breaks_down_from_degrees` to the smallest such angle in degrees.
 
 # %%
-import math
-
 import torch
 
 from syndist.grading import check, compare
@@ -51,6 +49,12 @@ generator = torch.Generator().manual_seed(0)
 points = torch.randn(1000, 3, generator=generator) * 10
 distance = points.norm(dim=1)
 theta = torch.atan2(points[:, :2].norm(dim=1), points[:, 2])
-compare("depth from distance", depth_from_distance(distance, theta), points[:, 2], atol=1e-4)
-check(math.isclose(depth_breaks_down_from_degrees, 90.0), "depth is zero at 90° and negative beyond it")
+compare("depth from distance", depth_from_distance(distance, theta), points[:, 2], atol=1e-4, rtol=1e-5)
+# Unit rays every 0.01° from the optical axis to straight backwards: the first one not in front of the camera.
+degrees = torch.arange(0, 18001, dtype=torch.float64) / 100
+rays = torch.stack([torch.sin(torch.deg2rad(degrees)), torch.zeros_like(degrees), torch.cos(torch.deg2rad(degrees))])
+first = float(degrees[(rays[2] <= 1e-12).nonzero()[0, 0]])
+check(abs(depth_breaks_down_from_degrees - first) <= 0.01,
+      f"depth_breaks_down_from_degrees = {depth_breaks_down_from_degrees}: the first angle (in degrees) at which "
+      "the depth is no longer positive")
 print("Well done: this is why a 190° fisheye network predicts distance, not depth.")
