@@ -60,8 +60,9 @@ def displacement(previous: dict, current: dict) -> float:
 # ## Check
 #
 # Part 1 is compared with brute force: march along each ray in 0.5 mm steps and take the first sample
-# inside the sphere. Part 2 is compared with the ground-truth pose of a rendered drive: on straight
-# driving the camera moves exactly as far as the vehicle.
+# inside the sphere (some rays point away from their sphere, and the rays are not of unit length). Part 2 is
+# compared with the ground-truth pose of a rendered drive: on straight driving the camera moves exactly as
+# far as the vehicle.
 
 # %%
 generator = torch.Generator().manual_seed(0)
@@ -69,16 +70,19 @@ q = torch.randn(300, 3, generator=generator) * 4
 radius = torch.rand(300, generator=generator) + 0.5
 outside = q.norm(dim=1) > radius + 0.01
 q, radius = q[outside], radius[outside]
-d = -q + 2.0 * torch.randn(q.shape, generator=generator)  # roughly towards the sphere
-d = d / d.norm(dim=1, keepdim=True)  # unit rays: t in metres
-steps = torch.arange(0, 12.0, 5e-4)
-inside = (q[:, None] + steps[None, :, None] * d[:, None]).norm(dim=-1) <= radius[:, None]
-marched = torch.where(inside.any(1), steps[inside.float().argmax(1)], torch.tensor(MISS))
+direction = -q + 2.0 * torch.randn(q.shape, generator=generator)  # roughly towards the sphere ...
+direction[:40] = -direction[:40]  # ... but for the first 40, which point away from it
+direction = direction / direction.norm(dim=1, keepdim=True)
+length = 0.5 + 1.5 * torch.rand(len(q), 1, generator=generator)
+d = direction * length  # rays of length 0.5 to 2: t is in metres divided by the length
+metres = torch.arange(0, 12.0, 5e-4)
+inside = (q[:, None] + metres[None, :, None] * direction[:, None]).norm(dim=-1) <= radius[:, None]
+marched = torch.where(inside.any(1), metres[inside.float().argmax(1)], torch.tensor(MISS))  # metres, or MISS
 got = sphere_hits(q, d, radius)
 check(torch.equal(got < 1e6, marched < 1e6), f"hit or miss, like brute force, on all {len(q)} rays")
 hit = marched < 1e6
 check(hit.sum() > 20 and (~hit).sum() > 20, "the rays include both hits and misses")
-compare("first hit (m)", got[hit], marched[hit], atol=1e-3, rtol=0)
+compare("first hit, t × |d| (m)", got[hit] * length[hit, 0], marched[hit], atol=6e-4, rtol=0)  # one 0.5 mm step
 
 folder = Path(tempfile.mkdtemp())
 scenes.generate_dataset(scenes.GenerateConfig(out=folder, sequences=1, frames=3, width=48, height=32,

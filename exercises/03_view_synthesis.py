@@ -27,7 +27,7 @@
 # 5. sample the source bilinearly (`padding_mode="border"`).
 #
 # Shapes: `source` B×C×H×W, `depth` B×1×H×W (metres), `T` B×4×4 ($T_{t\to s}$), `K` B×3×3; return
-# B×C×H×W. The check compares your warp with `syndist.geometry.view_synthesis` wherever the latter is valid.
+# B×C×H×W.
 #
 # **Part 2.** A pose network sees the frames in temporal order and predicts the motion from the earlier
 # camera to the later one, $T_{\text{earlier}\to\text{later}}$, as a 6-vector. Write
@@ -36,11 +36,12 @@
 # `pose_from_axis_angle` and `invert_pose`.
 
 # %%
+import math
+
 import torch
 import torch.nn.functional as F
 
-from syndist.camera import PinholeCamera
-from syndist.geometry import invert_pose, pose_from_axis_angle, transform_points, view_synthesis
+from syndist.geometry import invert_pose, pose_from_axis_angle
 from syndist.grading import check, compare
 
 
@@ -59,25 +60,75 @@ def pose_for_previous_frame(axis_angle: torch.Tensor, translation: torch.Tensor)
 # ## Check
 #
 # Run this cell. Part 1 warps random images over random depths with random small motions through a batch
-# of two different cameras; part 2 drives a car one metre forward and looks where a point ends up.
+# of two different cameras, and compares with the five steps above done pixel by pixel in plain Python
+# (bilinear interpolation written out, coordinates clamped to the image as `padding_mode="border"` does).
+# Part 2 turns the car while it drives, and compares your pose with the inverse of a rigid motion written
+# out by hand, $[R\;\mathbf t]^{-1} = [R^\top\; -R^\top \mathbf t]$, with $R$ from Rodrigues' formula.
 
 # %%
+def rodrigues(axis_angle: list[float]) -> torch.Tensor:
+    """R = I + sin φ [k]× + (1 − cos φ) [k]×², for the rotation of φ = |ω| about k = ω/|ω| (float64)."""
+    angle = math.sqrt(sum(w * w for w in axis_angle))
+    kx, ky, kz = (w / angle for w in axis_angle)
+    cross = torch.tensor([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + math.sin(angle) * cross + (1 - math.cos(angle)) * cross @ cross
+
+
+def pose(axis_angle: list[float], translation: list[float]) -> torch.Tensor:
+    """The 4×4 matrix [R t; 0 1] (float64)."""
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = rodrigues(axis_angle), torch.tensor(translation, dtype=torch.float64)
+    return T
+
+
+def bilinear_border(image: list, u: float, v: float) -> list[float]:
+    """``image`` (C lists of H rows of W numbers) at (u, v), the coordinates first clamped into the image."""
+    H, W = len(image[0]), len(image[0][0])
+    u, v = min(max(u, 0.0), W - 1.0), min(max(v, 0.0), H - 1.0)
+    u0, v0 = min(int(u), W - 2), min(int(v), H - 2)
+    a, b = u - u0, v - v0
+    return [(1 - a) * (1 - b) * ch[v0][u0] + a * (1 - b) * ch[v0][u0 + 1] + (1 - a) * b * ch[v0 + 1][u0]
+            + a * b * ch[v0 + 1][u0 + 1] for ch in image]
+
+
 generator = torch.Generator().manual_seed(0)
-B, H, W = 2, 48, 64
-camera = PinholeCamera(fx=torch.tensor([50.0, 60.0]), fy=torch.tensor([50.0, 58.0]),
-                       cx=torch.tensor([31.5, 30.0]), cy=torch.tensor([23.5, 25.0]), width=W, height=H)
+B, H, W = 2, 24, 32
+K = torch.tensor([[[25.0, 0.0, 15.5], [0.0, 25.0, 11.5], [0.0, 0.0, 1.0]],
+                  [[30.0, 0.0, 15.0], [0.0, 29.0, 12.5], [0.0, 0.0, 1.0]]])
 source = torch.rand(B, 3, H, W, generator=generator)
 depth = 2.0 + 8.0 * torch.rand(B, 1, H, W, generator=generator)
-T = pose_from_axis_angle(0.05 * torch.randn(B, 3, generator=generator), 0.3 * torch.randn(B, 3, generator=generator))
-expected, valid = view_synthesis(source, depth, T, camera)
-got = pinhole_warp(source, depth, T, camera.K)
+motions = [(0.05 * torch.randn(3, generator=generator)).tolist() for _ in range(B)]
+shifts = [(0.3 * torch.randn(3, generator=generator)).tolist() for _ in range(B)]
+T = torch.stack([pose(w, t) for w, t in zip(motions, shifts)]).float()
+expected = torch.empty(B, 3, H, W)
+outside = 0
+for b in range(B):
+    (fx, _, cx), (_, fy, cy), _ = K[b].tolist()
+    R, t = T[b, :3, :3].tolist(), T[b, :3, 3].tolist()
+    image = source[b].tolist()
+    for v in range(H):
+        for u in range(W):
+            z = float(depth[b, 0, v, u])
+            X = [z * (u - cx) / fx, z * (v - cy) / fy, z]
+            Xs = [sum(R[r][c] * X[c] for c in range(3)) + t[r] for r in range(3)]
+            us, vs = fx * Xs[0] / Xs[2] + cx, fy * Xs[1] / Xs[2] + cy
+            outside += not (0 <= us <= W - 1 and 0 <= vs <= H - 1)
+            expected[b, :, v, u] = torch.tensor(bilinear_border(image, us, vs))
+got = pinhole_warp(source, depth, T, K)
 check(got.shape == source.shape, f"pinhole_warp returns B×C×H×W, {tuple(source.shape)}")
-mask = valid.expand_as(source)
-compare("pinhole_warp where valid", got[mask], expected[mask], atol=1e-4, rtol=0)
+check(outside > 20, f"{outside} target pixels land outside the source image: the border is checked too")
+compare("pinhole_warp, pixel by pixel", got, expected, atol=1e-4, rtol=0)
 
-# The car drives 1 m forward per frame, so the network predicts T_{t−1→t} = translation (0, 0, −1): a point
-# 5 m ahead of camera t is 6 m ahead of camera t−1.
-T_previous = pose_for_previous_frame(torch.zeros(1, 3), torch.tensor([[0.0, 0.0, -1.0]]))
-point = transform_points(T_previous, torch.tensor([[[0.0], [0.0], [5.0]]]))
-compare("the point in camera t−1", point.flatten(), torch.tensor([0.0, 0.0, 6.0]), atol=1e-5)
+# The car turns (0.1 rad about the camera's y axis) while it drives about 1 m forward, and a second pair moves
+# every way at once: the network outputs T_{t−1→t} for each.
+network_axis_angle = torch.tensor([[0.0, -0.1, 0.0], [0.2, -0.3, 0.1]])
+network_translation = torch.tensor([[0.05, 0.0, -1.0], [0.4, -0.2, -0.9]])
+expected_pose = torch.empty(2, 4, 4, dtype=torch.float64)
+for b in range(2):
+    T_earlier_to_later = pose(network_axis_angle[b].tolist(), network_translation[b].tolist())
+    R, t = T_earlier_to_later[:3, :3], T_earlier_to_later[:3, 3]
+    expected_pose[b] = torch.eye(4, dtype=torch.float64)
+    expected_pose[b, :3, :3], expected_pose[b, :3, 3] = R.T, -R.T @ t
+compare("T_t→t−1", pose_for_previous_frame(network_axis_angle, network_translation), expected_pose, atol=1e-6,
+        rtol=0)
 print("Well done: this is the warp that chapter 04's loss trains through.")
