@@ -28,14 +28,14 @@
 #
 # **2 · Charbonnier.** The Charbonnier (pseudo-Huber) loss at scale $c$ is $\sqrt{(x/c)^2 + 1} - 1$: quadratic
 # for $|x| \ll c$, linear beyond. Write `charbonnier(x, scale)`, then set `charbonnier_alpha` to the value of
-# $\alpha$ for which `syndist.losses.general_loss(x, alpha, scale)` is the Charbonnier loss.
+# $\alpha$ for which Barron's loss (`syndist.losses.general_loss(x, alpha, scale)` in the course) is the
+# Charbonnier loss.
 
 # %%
 import kornia
 import torch
 
 from syndist.grading import check, compare
-from syndist.losses import general_loss
 
 
 def rho_alpha_to_zero(x: torch.Tensor, scale: float) -> torch.Tensor:
@@ -50,7 +50,7 @@ def charbonnier(x: torch.Tensor, scale: float) -> torch.Tensor:
 
 # %% [markdown]
 # Which $\alpha$ makes Barron's loss the Charbonnier loss? (Compare the two formulas, or try a few values with
-# `general_loss` and your `charbonnier`.)
+# `syndist.losses.general_loss` and your `charbonnier`.)
 
 # %%
 raise NotImplementedError  # your code here
@@ -58,19 +58,27 @@ raise NotImplementedError  # your code here
 # %% [markdown]
 # ## Check
 #
-# Run this cell. It compares your limit with kornia's Cauchy loss and with Barron's loss at ever smaller
-# $\alpha$, and your Charbonnier loss with kornia's and with Barron's loss at your $\alpha$.
+# Run this cell. It compares your limit with kornia's Cauchy loss and with Barron's formula (written out
+# below, as in the equation above) at ever smaller $\alpha$, and your Charbonnier loss with kornia's and with
+# Barron's formula at your $\alpha$.
 
 # %%
+def barron(x: torch.Tensor, alpha: float, scale: float) -> torch.Tensor:
+    """ρ(x, α, c) of the equation above, for α ∉ {0, 2}; (·)^(α/2) − 1 as expm1 of a log1p, exact near α = 0."""
+    b = abs(alpha - 2)
+    return b / alpha * torch.expm1(alpha / 2 * torch.log1p((x / scale) ** 2 / b))
+
+
 x = torch.linspace(-0.2, 0.2, 401, dtype=torch.float64)
 scale = 0.03
 compare("your α → 0 limit vs kornia's Cauchy loss", rho_alpha_to_zero(x, scale),
-        kornia.losses.cauchy_loss(x / scale, torch.zeros_like(x)), atol=1e-10)
-gaps = [float((general_loss(x, torch.tensor(a, dtype=torch.float64), scale) - rho_alpha_to_zero(x, scale)).abs().max())
-        for a in (1e-2, 1e-4, 1e-6)]
+        kornia.losses.cauchy_loss(x / scale, torch.zeros_like(x)), atol=1e-10, rtol=1e-10)
+gaps = [float((barron(x, a, scale) - rho_alpha_to_zero(x, scale)).abs().max()) for a in (1e-2, 1e-4, 1e-6)]
 check(gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-4, f"ρ(x, α, c) approaches your limit as α → 0: {gaps}")
 compare("your Charbonnier vs kornia's", charbonnier(x, scale),
-        kornia.losses.charbonnier_loss(x / scale, torch.zeros_like(x)), atol=1e-10)
-compare("general_loss at your α vs your Charbonnier", general_loss(x, charbonnier_alpha, scale), charbonnier(x, scale),
-        atol=1e-10)
+        kornia.losses.charbonnier_loss(x / scale, torch.zeros_like(x)), atol=1e-10, rtol=1e-10)
+check(charbonnier_alpha not in (0, 2),
+      f"charbonnier_alpha = {charbonnier_alpha} is neither 0 nor 2 (the formula's 0/0)")
+compare("Barron's loss at your α vs Charbonnier", barron(x, charbonnier_alpha, scale),
+        kornia.losses.charbonnier_loss(x / scale, torch.zeros_like(x)), atol=1e-10, rtol=1e-10)
 print("Well done: α = 0 is the Cauchy loss, α = 1 Charbonnier; the adaptive loss moves between them (and up to L2).")
