@@ -23,8 +23,10 @@
 #   \operatorname{softmax}_{ab}\!\big(q_{h,ij}^\top (k_{h,ab} + r_{h,a-i,b-j})\big)\, v_{h,ab},$$
 #
 # with $q = W_Q x$, $k = W_K x$, $v = W_V x$ (the layer's 1×1 convolutions `query`, `key`, `value`, no
-# bias), $r_{a-i,b-j} = \operatorname{concat}(\texttt{rel\_rows}[:, a-i+k/\!/2],\ \texttt{rel\_cols}[:, b-j+k/\!/2])$,
-# channels split into `heads` equal groups, and the softmax taken **only over neighbours inside the image**.
+# bias), channels split into `heads` equal groups of $d$ = `out_channels // heads`, and the softmax taken
+# **only over neighbours inside the image**. Every head has its own half of each embedding table: head $h$
+# uses $r_{h,a-i,b-j} = \operatorname{concat}(\texttt{rel\_rows}[hd/2 : (h+1)d/2,\ a-i+k/\!/2],\
+# \texttt{rel\_cols}[hd/2 : (h+1)d/2,\ b-j+k/\!/2])$, a vector of $d$ numbers.
 #
 # 1. Write `attend_one_pixel(layer, x, i, j)`, which returns $z_{ij}$ (all heads, a vector of
 #    `layer.out_channels` numbers) for the first image of the batch `x`, using only the layer's weights and
@@ -36,7 +38,7 @@
 import torch
 
 from syndist.grading import check, compare
-from syndist.models.attention import LocalSelfAttention, neighbour_mask
+from syndist.models.attention import LocalSelfAttention
 
 
 def attend_one_pixel(layer: LocalSelfAttention, x: torch.Tensor, i: int, j: int) -> torch.Tensor:
@@ -49,18 +51,40 @@ raise NotImplementedError  # your code here
 # %% [markdown]
 # ## Check
 #
-# Run this cell. It compares your pixel with the layer's own output, at a pixel in the middle of the image
-# and at two pixels on its border, where half the window lies outside.
+# Run this cell. It compares your pixel with eq. 10 evaluated in double precision by a loop over every pixel
+# of the image (keeping those within the window), at a pixel in the middle of the image and at three on its
+# border, where part of the window lies outside.
 
 # %%
+def eq10_by_brute_force(layer: LocalSelfAttention, image: torch.Tensor, i: int, j: int) -> torch.Tensor:
+    """z_ij of eq. 10 for ``image`` (C_in×H×W), every head, from the layer's weights, in float64."""
+    p, d = layer.kernel_size // 2, layer.out_channels // layer.heads
+    W_q, W_k, W_v = (conv.weight[:, :, 0, 0].double() for conv in (layer.query, layer.key, layer.value))
+    rows, cols, image = layer.rel_rows.double(), layer.rel_cols.double(), image.double()
+    z = []
+    for h in range(layer.heads):
+        c, half = slice(h * d, (h + 1) * d), slice(h * d // 2, (h + 1) * d // 2)
+        q = W_q[c] @ image[:, i, j]
+        logits, values = [], []
+        for a in range(image.shape[1]):
+            for b in range(image.shape[2]):
+                if abs(a - i) <= p and abs(b - j) <= p:
+                    r = torch.cat([rows[half, a - i + p], cols[half, b - j + p]])
+                    logits.append(q @ (W_k[c] @ image[:, a, b] + r))
+                    values.append(W_v[c] @ image[:, a, b])
+        weights = torch.stack(logits).exp()
+        z.append((weights / weights.sum()) @ torch.stack(values))
+    return torch.cat(z)
+
+
 torch.manual_seed(0)
 layer = LocalSelfAttention(6, 8, kernel_size=5, heads=2)
 x = torch.randn(2, 6, 7, 9)
 with torch.no_grad():
-    expected = layer(x)
-    for i, j in [(3, 4), (0, 1), (6, 8)]:
-        compare(f"z at pixel ({i}, {j})", attend_one_pixel(layer, x, i, j), expected[0, :, i, j], atol=1e-5)
-inside_at_corner = int(neighbour_mask(7, 9, 5)[:, 0, 0].sum())  # the library's own count, for comparison
+    for i, j in [(3, 4), (0, 1), (6, 8), (0, 0)]:
+        compare(f"z at pixel ({i}, {j})", attend_one_pixel(layer, x, i, j), eq10_by_brute_force(layer, x[0], i, j),
+                atol=1e-5, rtol=1e-5)
+inside_at_corner = sum(1 for a in range(-2, 3) for b in range(-2, 3) if 0 <= a < 7 and 0 <= b < 9)
 check(corner_neighbours == inside_at_corner,
       f"corner_neighbours = {corner_neighbours}: the in-image neighbours of pixel (0, 0) in a 5×5 window")
 print("Well done: that is all a local self-attention layer computes, at every pixel at once.")
