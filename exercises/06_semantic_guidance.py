@@ -39,8 +39,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from syndist.grading import check, compare
-from syndist.models.pac import PixelAdaptiveConv2d, adaptive_kernel
+from syndist.grading import compare
 
 
 def kernel_at_offset(guide: torch.Tensor, sigma: float, dy: int, dx: int) -> torch.Tensor:
@@ -63,32 +62,60 @@ raise NotImplementedError  # your code here
 # %% [markdown]
 # ## Check
 #
-# Run this cell. It compares your kernels with `syndist.models.pac.adaptive_kernel`, your convolution with the
-# course's `PixelAdaptiveConv2d` on a random guide and with `F.conv2d` on a constant one, and measures $K$
-# across a class edge of a one-hot guide at your $\sigma$.
+# Run this cell. It compares your kernels and your convolution with the two formulas above evaluated pixel by
+# pixel, in double precision, on a random guide; your convolution with `F.conv2d` on a constant guide; and
+# the kernel across a class edge of a one-hot guide at your $\sigma$ with the 1 % it should let through.
 
 # %%
+def kernel_by_brute_force(guide: torch.Tensor, sigma: float) -> torch.Tensor:
+    """K(F_ij, F_(i+dy, j+dx)) for every pixel and offset, B×3×3×H×W (float64), 0 outside the image."""
+    B, _, H, W = guide.shape
+    guide = guide.double()
+    kernels = torch.zeros(B, 3, 3, H, W, dtype=torch.float64)
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                for dy in (-1, 0, 1):
+                    for dx in (-1, 0, 1):
+                        if 0 <= i + dy < H and 0 <= j + dx < W:
+                            distance2 = float(((guide[b, :, i, j] - guide[b, :, i + dy, j + dx]) ** 2).sum())
+                            kernels[b, 1 + dy, 1 + dx, i, j] = math.exp(-distance2 / (2 * sigma**2))
+    return kernels
+
+
+def pac_by_brute_force(x, guide, weight, bias, sigma):
+    """x'_ij = Σ_ab K(F_ij, F_ab) W[a − i, b − j] x_ab + B, pixel by pixel (float64)."""
+    B, C, H, W = x.shape
+    kernels, x, weight = kernel_by_brute_force(guide, sigma), x.double(), weight.double()
+    out = torch.zeros(B, weight.shape[0], H, W, dtype=torch.float64)
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                out[b, :, i, j] = bias.double()
+                for dy in (-1, 0, 1):
+                    for dx in (-1, 0, 1):
+                        if 0 <= i + dy < H and 0 <= j + dx < W:
+                            tap = weight[:, :, 1 + dy, 1 + dx] @ x[b, :, i + dy, j + dx]
+                            out[b, :, i, j] += kernels[b, 1 + dy, 1 + dx, i, j] * tap
+    return out
+
+
 torch.manual_seed(0)
 guide = torch.randn(2, 5, 7, 9)
-reference_kernels = adaptive_kernel(guide, 1.3, kernel_size=3)  # B×3×3×H×W
+reference_kernels = kernel_by_brute_force(guide, 1.3)  # B×3×3×H×W
 for dy in (-1, 0, 1):
     for dx in (-1, 0, 1):
         compare(f"K at offset ({dy:+d}, {dx:+d})", kernel_at_offset(guide, 1.3, dy, dx),
-                reference_kernels[:, 1 + dy, 1 + dx].unsqueeze(1), atol=1e-6)
+                reference_kernels[:, 1 + dy, 1 + dx].unsqueeze(1), atol=1e-6, rtol=1e-5)
 
-layer = PixelAdaptiveConv2d(4, 6, kernel_size=3, init_sigma=1.3)
 x = torch.randn(2, 4, 7, 9)
-with torch.no_grad():
-    expected = layer(x, guide)
-    compare("PAC, random guide", pac_by_offsets(x, guide, layer.weight, layer.bias, 1.3), expected, atol=1e-5)
-    constant = torch.ones(2, 5, 7, 9)
-    compare("PAC, constant guide = conv", pac_by_offsets(x, constant, layer.weight, layer.bias, 1.3),
-            F.conv2d(x, layer.weight, layer.bias, padding=1), atol=1e-5)
+weight, bias = torch.randn(6, 4, 3, 3), torch.randn(6)
+compare("PAC, random guide", pac_by_offsets(x, guide, weight, bias, 1.3),
+        pac_by_brute_force(x, guide, weight, bias, 1.3), atol=1e-5, rtol=1e-5)
+constant = torch.ones(2, 5, 7, 9)
+compare("PAC, constant guide = conv", pac_by_offsets(x, constant, weight, bias, 1.3),
+        F.conv2d(x, weight, bias, padding=1), atol=1e-5, rtol=1e-5)
 
-labels = torch.zeros(1, 4, 4, dtype=torch.long)
-labels[..., 2:] = 6  # road | vehicle, an edge between columns 1 and 2
-one_hot = F.one_hot(labels, 10).permute(0, 3, 1, 2).double()
-across = adaptive_kernel(one_hot, sigma_for_one_percent, kernel_size=3)[0, 1, 2, 1, 1]  # (1, 1) → (1, 2)
-compare("K across a class edge", across, torch.tensor(0.01, dtype=torch.float64), atol=1e-9)
-check(adaptive_kernel(one_hot, sigma_for_one_percent, 3)[0, 1, 0, 1, 1] == 1, "K within a class is 1")
+# Two one-hot vectors of different classes are √2 apart, two of the same class 0 apart.
+compare("K across a class edge", math.exp(-2 / (2 * sigma_for_one_percent**2)), 0.01, atol=1e-9, rtol=0)
 print("Well done: this is the loop that the course's fast PAC runs, forward.")
