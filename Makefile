@@ -42,7 +42,7 @@ notebooks: $(STAMP)
 	$(BIN)/python -m syndist.literate notebooks $(NB)
 
 test: check lint notebooks
-	$(BIN)/python -m pytest tests $(NB) --nbval-lax --nbval-current-env --nbval-cell-timeout=600 -p no:cacheprovider
+	$(BIN)/python -m pytest tests $(NB)/book --nbval-lax --nbval-current-env --nbval-cell-timeout=600 -p no:cacheprovider
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest tests -m "not slow" -p no:cacheprovider
