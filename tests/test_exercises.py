@@ -10,18 +10,24 @@ fail it.
   ``block`` counts the solution's ``### BEGIN SOLUTION`` … ``### END SOLUTION`` blocks from 1 in file order
   and ``code`` replaces that block (dedented, then indented like the block's ``BEGIN`` marker); blocks not
   named keep the solution.
+
+The notebooks of one exercise run one after another in one kernel, its namespace cleared (``%reset -f``)
+before each: every notebook defines all it uses, and a kernel start costs more than most exercises.
 """
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import jupytext
 import nbclient
 import nbformat
 import pytest
+from jupyter_core.utils import run_sync
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = sorted((ROOT / "exercises" / "solutions").glob("[0-9][0-9]_*.py"))
@@ -82,12 +88,42 @@ def replace_blocks(text: str, replacements: dict[int, str]) -> tuple[str, int]:
     return "\n".join(out) + "\n", first_line
 
 
-def execute(notebook: nbformat.NotebookNode, folder: Path) -> None:
-    """Run every cell of ``notebook`` in a fresh kernel whose working directory is ``folder``."""
-    client = nbclient.NotebookClient(
-        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(folder)}}
-    )
-    client.execute()
+class Kernels:
+    """One kernel at a time, kept for the notebooks of one exercise.
+
+    ``run(key, notebook)`` executes ``notebook`` (its cells get their outputs, as with nbclient) in the kernel
+    kept for ``key``, started in a folder of its own, after ``%reset -f``; a new key shuts the previous
+    kernel down.
+    """
+
+    def __init__(self, folders: pytest.TempPathFactory):
+        self.folders, self.key, self.client = folders, None, None
+
+    def run(self, key: str, notebook: nbformat.NotebookNode) -> None:
+        if key != self.key:
+            self.close()
+            folder = self.folders.mktemp(key.replace(" ", "_"))
+            self.key = key
+            self.client = nbclient.NotebookClient(
+                notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(folder)}}
+            )
+        run = copy.copy(notebook)  # the same cell objects: their outputs land in ``notebook``
+        run.cells = [nbformat.v4.new_code_cell("%reset -f"), *notebook.cells]
+        self.client.nb = run
+        self.client.execute(cleanup_kc=False)
+
+    def close(self) -> None:
+        if self.client is not None and self.client.kc is not None:
+            self.client.kc.stop_channels()
+            run_sync(self.client.km.shutdown_kernel)(now=True)
+        self.key, self.client = None, None
+
+
+@pytest.fixture(scope="module")
+def kernels(tmp_path_factory: pytest.TempPathFactory):
+    pool = Kernels(tmp_path_factory)
+    yield pool
+    pool.close()
 
 
 def failed_cell(notebook: nbformat.NotebookNode) -> int:
@@ -104,8 +140,8 @@ def code_cell_of_line(text: str, line: int) -> int:
     return len(starts) - 1
 
 
-def assert_rejected(solution: Path, replacements: dict[int, str], folder: Path) -> None:
-    """Run ``solution`` with ``replacements`` in place of its blocks; it must fail its check.
+def assert_rejected(solution: Path, replacements: dict[int, str], run: Callable[[nbformat.NotebookNode], None]) -> None:
+    """Run ``solution`` with ``replacements`` in place of its blocks (by ``run(notebook)``); it must fail its check.
 
     Raises:
         AssertionError: the notebook ran through (the check let the answer pass), failed with anything but
@@ -114,7 +150,7 @@ def assert_rejected(solution: Path, replacements: dict[int, str], folder: Path) 
     text, first_line = replace_blocks(solution.read_text(encoding="utf-8"), replacements)
     notebook = jupytext.reads(text, fmt="py:percent")
     try:
-        execute(notebook, folder)
+        run(notebook)
     except nbclient.exceptions.CellExecutionError as error:
         assert error.ename == "AssertionError", f"failed with {error.ename}, not in the check: {error.evalue}"
         replaced = code_cell_of_line(text, first_line)
@@ -123,12 +159,15 @@ def assert_rejected(solution: Path, replacements: dict[int, str], folder: Path) 
         raise AssertionError(f"{solution.name}: the check lets this wrong answer pass")
 
 
-def _wrong_answer_cases() -> list:
+def _cases() -> list:
+    """Every notebook to run, exercise by exercise: its solution, its template, its wrong answers."""
     cases = []
-    for path in sorted(WRONG_ANSWER_FOLDER.glob("[0-9][0-9]_*.py")):
-        solution = ROOT / "exercises" / "solutions" / path.name
-        for description, replacements in load_wrong_answers(path).items():
-            cases.append(pytest.param(solution, replacements, id=f"{path.stem}: {description}"))
+    for solution in SOLUTIONS:
+        cases.append(pytest.param(solution, "solution", None, id=f"{solution.stem}: solution"))
+        cases.append(pytest.param(solution, "template", None, id=f"{solution.stem}: template"))
+        wrong = WRONG_ANSWER_FOLDER / solution.name
+        for description, replacements in (load_wrong_answers(wrong) if wrong.is_file() else {}).items():
+            cases.append(pytest.param(solution, "wrong", replacements, id=f"{solution.stem}: {description}"))
     return cases
 
 
@@ -152,27 +191,27 @@ def test_every_wrong_answer_file_has_an_exercise():
     assert not orphans, f"wrong answers for exercises that do not exist: {orphans}"
 
 
-@pytest.mark.parametrize("solution", SOLUTIONS, ids=[p.stem for p in SOLUTIONS])
-def test_solution_passes_its_check(solution: Path, tmp_path: Path):
-    execute(jupytext.read(solution), tmp_path)
+@pytest.mark.parametrize(("solution", "kind", "replacements"), _cases())
+def test_exercise(solution: Path, kind: str, replacements: dict[int, str] | None, kernels: Kernels):
+    """The solution passes its check; the template and every wrong answer fail it."""
+    def run(notebook: nbformat.NotebookNode) -> None:
+        kernels.run(solution.stem, notebook)
 
-
-@pytest.mark.parametrize("template", TEMPLATES, ids=[p.stem for p in TEMPLATES])
-def test_template_fails_its_check(template: Path, tmp_path: Path):
-    notebook = jupytext.read(template)
-    with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
-        execute(notebook, tmp_path)
-    # It must fail for the right reason: the learner's missing code, or the check rejecting it; not an
-    # import error or a typo in the exercise itself.
-    assert failure.value.ename in {"NotImplementedError", "AssertionError"}, failure.value
-    code_cells = [c for c in notebook.cells if c.cell_type == "code"]
-    first_todo = next(i for i, c in enumerate(code_cells) if "raise NotImplementedError" in c.source)
-    assert failed_cell(notebook) >= first_todo, "the template failed before the learner's first task"
-
-
-@pytest.mark.parametrize(("solution", "replacements"), _wrong_answer_cases())
-def test_check_rejects_wrong_answer(solution: Path, replacements: dict[int, str], tmp_path: Path):
-    assert_rejected(solution, replacements, tmp_path)
+    if kind == "solution":
+        run(jupytext.read(solution))
+    elif kind == "template":
+        template = ROOT / "exercises" / solution.name
+        notebook = jupytext.read(template)
+        with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
+            run(notebook)
+        # It must fail for the right reason: the learner's missing code, or the check rejecting it; not an
+        # import error or a typo in the exercise itself.
+        assert failure.value.ename in {"NotImplementedError", "AssertionError"}, failure.value
+        code_cells = [c for c in notebook.cells if c.cell_type == "code"]
+        first_todo = next(i for i, c in enumerate(code_cells) if "raise NotImplementedError" in c.source)
+        assert failed_cell(notebook) >= first_todo, "the template failed before the learner's first task"
+    else:
+        assert_rejected(solution, replacements, run)
 
 
 # The machinery itself, on a toy exercise: a check that cannot fail must be caught.
@@ -217,28 +256,41 @@ def test_replace_blocks_indents_and_keeps_the_rest(toy: Path):
         replace_blocks(toy.read_text(), {})
 
 
-def test_machinery_accepts_a_rejected_answer(toy: Path, tmp_path: Path):
-    assert_rejected(toy, {1: "return x + x * x"}, tmp_path)  # 3 + 9 ≠ 6: the check rejects it
+@pytest.fixture
+def run_toy(kernels: Kernels) -> Callable[[nbformat.NotebookNode], None]:
+    return lambda notebook: kernels.run("toy", notebook)
 
 
-def test_machinery_fails_on_an_answer_the_check_lets_pass(toy: Path, tmp_path: Path):
+def test_machinery_accepts_a_rejected_answer(toy: Path, run_toy):
+    assert_rejected(toy, {1: "return x + x * x"}, run_toy)  # 3 + 9 ≠ 6: the check rejects it
+
+
+def test_machinery_fails_on_an_answer_the_check_lets_pass(toy: Path, run_toy):
     # x + x equals 2x: "wrong" in name only, and the check, rightly, lets it pass; so must the test fail.
     with pytest.raises(AssertionError, match="lets this wrong answer pass"):
-        assert_rejected(toy, {1: "return x + x"}, tmp_path)
+        assert_rejected(toy, {1: "return x + x"}, run_toy)
     # A check that tests only 0 and 3 misses x * x - x (0 → 0, 3 → 6): the test must fail too.
     with pytest.raises(AssertionError, match="lets this wrong answer pass"):
-        assert_rejected(toy, {1: "return x * x - x"}, tmp_path)
+        assert_rejected(toy, {1: "return x * x - x"}, run_toy)
 
 
-def test_machinery_fails_on_an_error_that_is_not_the_check(toy: Path, tmp_path: Path):
+def test_machinery_fails_on_an_error_that_is_not_the_check(toy: Path, run_toy):
     with pytest.raises(AssertionError, match="SyntaxError|IndentationError"):
-        assert_rejected(toy, {1: "return 2 *"}, tmp_path)
+        assert_rejected(toy, {1: "return 2 *"}, run_toy)
     with pytest.raises(AssertionError, match="NameError"):
-        assert_rejected(toy, {1: "return undefined_name"}, tmp_path)
+        assert_rejected(toy, {1: "return undefined_name"}, run_toy)
 
 
-def test_machinery_fails_when_the_notebook_breaks_before_the_block(tmp_path: Path):
+def test_machinery_fails_when_the_notebook_breaks_before_the_block(tmp_path: Path, run_toy):
     toy = tmp_path / "00_toy.py"
     toy.write_text("# %%\nassert False, 'broken set-up'\n\n" + TOY, encoding="utf-8")
     with pytest.raises(AssertionError, match="before the replaced block"):
-        assert_rejected(toy, {1: "return 3 * x"}, tmp_path)
+        assert_rejected(toy, {1: "return 3 * x"}, run_toy)
+
+
+def test_kernel_forgets_the_previous_notebook(toy: Path, run_toy):
+    run_toy(jupytext.read(toy))  # defines double and answer
+    leftover = jupytext.reads("# %%\nanswer\n", fmt="py:percent")
+    with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
+        run_toy(leftover)
+    assert failure.value.ename == "NameError"
