@@ -50,7 +50,7 @@ points = torch.randn(1000, 3, generator=generator) * 10
 distance = points.norm(dim=1)
 theta = torch.atan2(points[:, :2].norm(dim=1), points[:, 2])
 compare("depth from distance", depth_from_distance(distance, theta), points[:, 2], atol=1e-4, rtol=1e-5)
-# Unit rays every 0.01° from the optical axis to straight backwards: the first one not in front of the camera.
+# Unit rays every 0.01° from the optical axis to straight backwards: the first whose z is zero (to rounding) or less.
 degrees = torch.arange(0, 18001, dtype=torch.float64) / 100
 rays = torch.stack([torch.sin(torch.deg2rad(degrees)), torch.zeros_like(degrees), torch.cos(torch.deg2rad(degrees))])
 first = float(degrees[(rays[2] <= 1e-12).nonzero()[0, 0]])
