@@ -1135,7 +1135,7 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # %%
 #| export
 ROBUST_LOSSES = ("l1", "fixed", "adaptive")
-SCALE_RECOVERY = ("velocity", "rescale", "none")
+SCALE_RECOVERY = ("rescale", "velocity", "none")
 
 
 @dataclass(frozen=True)
@@ -1165,8 +1165,9 @@ class LossConfig:
     smoothness_decay: float = field(default=2.0, metadata={"help": "smoothness divided by this per scale (paper: 2)"})
     consistency_weight: float = field(default=1e-3, metadata={
         "help": "γ, weight of the cross-sequence distance consistency, in 1/m (not given in the paper; ours)"})
-    scale_recovery: str = field(default="velocity", metadata={
-        "help": "metric scale: 'velocity' loss |‖t‖ − v·Δt|, 'rescale' t to v·Δt, or 'none'"})
+    scale_recovery: str = field(default="rescale", metadata={
+        "help": "metric scale: 'rescale' t to v·Δt (FisheyeDistanceNet, the paper's), "
+                "'velocity' loss |‖t‖ − v·Δt| (PackNet-SfM's), or 'none'"})
     velocity_weight: float = field(default=0.05, metadata={
         "help": "weight of the velocity loss, in 1/m (not given in the paper; PackNet-SfM's 0.05)"})
 
@@ -1613,14 +1614,20 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
 # A monocular network and a pose network trained together are right only up to one common scale factor:
 # doubling every distance and every translation produces the same warps. The vehicle's odometry fixes it:
 # between frames the camera moves by about $v\,\Delta t$ (speed from the CAN bus, times the time between the
-# frames' timestamps). FisheyeDistanceNet and SynDistNet use it in one of two ways, both provided:
+# frames' timestamps). SynDistNet incorporates "the scale recovery technique from FisheyeDistanceNet"
+# (Sec. 3.1 and the supplement) and contrasts itself with PackNet-SfM, which estimates "scale-aware depths
+# with their velocity supervision loss using the ground truth poses": "We only rely on speed and time data"
+# (Sec. 5, KITTI evaluation). The authors' public code (OmniDet, in valeoai/WoodScape) shows what that technique is: the pose
+# network's translation is **rescaled** to the distance driven before the warp,
 #
-# - a **velocity loss**, $\big|\,\lVert\hat{\mathbf t}\rVert - v\,\Delta t\,\big|$, added to the objective (PackNet-SfM's
-#   "velocity supervision"), which the pose network learns to satisfy;
-# - a **hard rescale** of the predicted translation before the warp, $\hat{\mathbf t} \leftarrow \hat{\mathbf t}/\lVert\hat{\mathbf t}\rVert\cdot v\,\Delta t$,
-#   which leaves the pose network only the direction to learn.
+# $$\hat{\mathbf t} \;\leftarrow\; \frac{\hat{\mathbf t}}{\lVert\hat{\mathbf t}\rVert}\; v\,\Delta t,$$
 #
-# Either way the warp is metric, so the distance network is pushed to metric distances too.
+# which leaves the pose network only the direction to learn; the warp is then metric, and the distance network
+# is pushed to metric distances. This is the course's default (`LossConfig.scale_recovery="rescale"`). OmniDet
+# takes $v$ as the mean of the two frames' speeds; `displacement_from_speed` takes whatever speed it is
+# given. PackNet-SfM's **velocity loss**, $\big|\,\lVert\hat{\mathbf t}\rVert - v\,\Delta t\,\big|$ added to the objective, is
+# kept as an option (`scale_recovery="velocity"`), for comparison: it constrains the length softly and lets
+# the pose network learn it. `recover_scale` applies the configured choice to a predicted translation.
 
 # %%
 #| export
@@ -1670,6 +1677,32 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
     return speed_kmh / 3.6 * seconds
 
 
+def recover_scale(translation: torch.Tensor, displacement: torch.Tensor,
+                  config: LossConfig | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The translation the warp uses, and the velocity loss, as ``config.scale_recovery`` says.
+
+    - ``"rescale"`` (the default, FisheyeDistanceNet's and SynDistNet's): ``rescale_translation(t̂, v·Δt)``,
+      no loss term;
+    - ``"velocity"`` (PackNet-SfM's): ``t̂`` unchanged, and ``velocity_loss(t̂, v·Δt)`` for ``total_loss``;
+    - ``"none"``: ``t̂`` unchanged, no term (the scale stays unknown).
+
+    Args:
+        translation: ``B×3`` predicted translations (metres, up to scale).
+        displacement: ``B`` distances driven between the two frames, ``v·Δt`` (metres).
+        config: a ``LossConfig``; ``None`` takes the defaults.
+
+    Returns:
+        ``(translation, velocity)``: the ``B×3`` translation for the pose, and the scalar velocity loss or
+        ``None``.
+    """
+    c = config if config is not None else LossConfig()
+    if c.scale_recovery == "rescale":
+        return rescale_translation(translation, displacement), None
+    if c.scale_recovery == "velocity":
+        return translation, velocity_loss(translation, displacement)
+    return translation, None
+
+
 # %% [markdown]
 # The objective of Eq. 1 then reads, with the smoothness on the target's distance pyramid and the
 # consistency between the target and each source frame:
@@ -1703,13 +1736,17 @@ def total_loss(photometric: torch.Tensor, smoothness: torch.Tensor, consistency:
 # %%
 from syndist.camera import PinholeCamera
 from syndist.geometry import pose_from_axis_angle
-from syndist.losses import distance_consistency_loss, rescale_translation, velocity_loss
+from syndist.losses import distance_consistency_loss, recover_scale, rescale_translation, velocity_loss
 
 translation = torch.tensor([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0], [0.0, -1.2, 0.5]])
 displacement = torch.tensor([0.5, 0.0, 1.3])
 compare("velocity loss on exact translations", velocity_loss(translation, displacement), 0.0, atol=1e-7)
 compare("velocity loss of a 10 % longer prediction", velocity_loss(1.1 * translation, displacement), 0.06, atol=1e-6)
-compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6)
+compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6,
+        rtol=0)
+scaled, velocity_term = recover_scale(2.0 * translation, displacement)  # the default: rescale
+check(velocity_term is None and torch.allclose(scaled, translation, atol=1e-6, rtol=0),
+      "by default the translation is rescaled to v·Δt, with no velocity term")
 
 wall_camera = PinholeCamera(60.0, 60.0, 31.5, 23.5, 64, 48)
 T_s_from_t = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[-0.4, 0.0, -0.5]]))  # the camera moves +x, +z
@@ -1885,8 +1922,8 @@ check(consistency[1.0] < consistency[1.1] < consistency[1.25], "L_dc grows as th
 #   lets the unwarped sources compete (auto-masking), clips at $\mu + \lambda\sigma$, and returns every mask; on a
 #   rendered pair it is lowest at the true distance, with L1, fixed and adaptive robust terms alike.
 # - **Smoothness** on the mean-normalised inverse distance, decayed by 2 per scale; **cross-sequence
-#   consistency** both ways, zero on an exact scene; **scale** from speed × time, by a velocity loss or a
-#   hard rescale.
+#   consistency** both ways, zero on an exact scene; **scale** from speed × time, by rescaling the predicted
+#   translation to $v\,\Delta t$ (FisheyeDistanceNet's, the paper's); PackNet-SfM's velocity loss is an option.
 #
 # ## References
 #

@@ -620,7 +620,7 @@ class AdaptiveRobustLoss(nn.Module):
 
 # %% book/04_photometric_losses.py, cell 37
 ROBUST_LOSSES = ("l1", "fixed", "adaptive")
-SCALE_RECOVERY = ("velocity", "rescale", "none")
+SCALE_RECOVERY = ("rescale", "velocity", "none")
 
 
 @dataclass(frozen=True)
@@ -650,8 +650,9 @@ class LossConfig:
     smoothness_decay: float = field(default=2.0, metadata={"help": "smoothness divided by this per scale (paper: 2)"})
     consistency_weight: float = field(default=1e-3, metadata={
         "help": "γ, weight of the cross-sequence distance consistency, in 1/m (not given in the paper; ours)"})
-    scale_recovery: str = field(default="velocity", metadata={
-        "help": "metric scale: 'velocity' loss |‖t‖ − v·Δt|, 'rescale' t to v·Δt, or 'none'"})
+    scale_recovery: str = field(default="rescale", metadata={
+        "help": "metric scale: 'rescale' t to v·Δt (FisheyeDistanceNet, the paper's), "
+                "'velocity' loss |‖t‖ − v·Δt| (PackNet-SfM's), or 'none'"})
     velocity_weight: float = field(default=0.05, metadata={
         "help": "weight of the velocity loss, in 1/m (not given in the paper; PackNet-SfM's 0.05)"})
 
@@ -1039,6 +1040,32 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
         ``B`` distances driven, metres: ``speed_kmh / 3.6 · seconds``.
     """
     return speed_kmh / 3.6 * seconds
+
+
+def recover_scale(translation: torch.Tensor, displacement: torch.Tensor,
+                  config: LossConfig | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The translation the warp uses, and the velocity loss, as ``config.scale_recovery`` says.
+
+    - ``"rescale"`` (the default, FisheyeDistanceNet's and SynDistNet's): ``rescale_translation(t̂, v·Δt)``,
+      no loss term;
+    - ``"velocity"`` (PackNet-SfM's): ``t̂`` unchanged, and ``velocity_loss(t̂, v·Δt)`` for ``total_loss``;
+    - ``"none"``: ``t̂`` unchanged, no term (the scale stays unknown).
+
+    Args:
+        translation: ``B×3`` predicted translations (metres, up to scale).
+        displacement: ``B`` distances driven between the two frames, ``v·Δt`` (metres).
+        config: a ``LossConfig``; ``None`` takes the defaults.
+
+    Returns:
+        ``(translation, velocity)``: the ``B×3`` translation for the pose, and the scalar velocity loss or
+        ``None``.
+    """
+    c = config if config is not None else LossConfig()
+    if c.scale_recovery == "rescale":
+        return rescale_translation(translation, displacement), None
+    if c.scale_recovery == "velocity":
+        return translation, velocity_loss(translation, displacement)
+    return translation, None
 
 
 # %% book/04_photometric_losses.py, cell 52

@@ -549,11 +549,13 @@ def test_config_validation_and_help():
         LossConfig(alpha_init=2.0)
     help_texts = config_help()
     assert set(help_texts) >= {"ssim_weight", "robust", "clip_lambda", "scale"} and all(help_texts.values())
-    config = LossConfig()
+    config = LossConfig(scale_recovery="velocity")
     terms = [torch.tensor(v) for v in (1.0, 2.0, 3.0, 4.0)]
     expected = 1.0 + config.smoothness_weight * 2 + config.consistency_weight * 3 + config.velocity_weight * 4
     assert float(total_loss(*terms, config=config)) == pytest.approx(expected)
     assert float(total_loss(*terms, config=LossConfig(scale_recovery="rescale"))) == pytest.approx(expected - 0.2)
+    with pytest.raises(ValueError, match="scale_recovery: expected one of rescale, velocity, none, got 'lidar'"):
+        LossConfig(scale_recovery="lidar")
 
 
 # ------------------------------------------------------------------------------------------- smoothness
@@ -644,6 +646,29 @@ def test_velocity_loss_and_rescale():
     torch.testing.assert_close(rescaled[0] / rescaled[0].norm(), translation[0] / translation[0].norm())
     assert bool((rescaled[1] == 0).all())
     assert float(losses.displacement_from_speed(torch.tensor(36.0), torch.tensor(0.1))) == pytest.approx(1.0)
+
+
+def test_scale_recovery_rescales_by_default_and_keeps_the_velocity_loss_as_an_option():
+    """The paper's scale recovery (FisheyeDistanceNet's, as OmniDet implements it) is a rescale of t̂ to v·Δt."""
+    assert LossConfig().scale_recovery == "rescale"
+    translation = torch.tensor([[0.3, 0.0, 0.4], [1.0, 2.0, 2.0]], dtype=torch.float64)  # lengths 0.5 and 3
+    displacement = torch.tensor([1.0, 1.5], dtype=torch.float64)
+    scaled, velocity = losses.recover_scale(translation, displacement)  # the default configuration
+    assert velocity is None
+    expected = torch.tensor([[0.6, 0.0, 0.8], [0.5, 1.0, 1.0]], dtype=torch.float64)  # by hand: t̂/‖t̂‖·v·Δt
+    torch.testing.assert_close(scaled, expected, atol=1e-15, rtol=0)
+    kept, velocity = losses.recover_scale(translation, displacement, LossConfig(scale_recovery="velocity"))
+    assert kept is translation
+    assert float(velocity) == pytest.approx((0.5 + 1.5) / 2, rel=1e-12)  # mean |‖t̂‖ − v·Δt|
+    kept, velocity = losses.recover_scale(translation, displacement, LossConfig(scale_recovery="none"))
+    assert kept is translation and velocity is None
+    # The rescale keeps the gradient of the direction: a pose network still learns where the car went.
+    direction = translation.clone().requires_grad_(True)
+    (losses.recover_scale(direction, displacement)[0][:, 0].sum()).backward()
+    assert bool(direction.grad.abs().sum() > 0)
+    # With rescaling, total_loss adds no velocity term even when one is passed.
+    terms = [torch.tensor(v) for v in (1.0, 0.0, 0.0, 4.0)]
+    assert float(total_loss(*terms)) == pytest.approx(1.0)
 
 
 def test_rendered_pair_truth_minimises_the_loss_and_satisfies_odometry():
