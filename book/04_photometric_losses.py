@@ -1121,7 +1121,9 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # — a car driving at our speed, a static camera, a textureless wall — the pixel carries no information
 # about distance, or misleading information. The loss becomes
 # $\min\big(\min_{t'} \tilde{\mathcal L}_r(I_t, \hat I_{t'\to t}),\; \min_{t'} \tilde{\mathcal L}_r(I_t, I_{t'}) + \epsilon\big)$: where the
-# identity wins, the pixel contributes a constant, with no gradient. A tiny random $\epsilon$ (standard deviation
+# identity wins, the pixel contributes a constant, with no gradient. That holds only if the identity term is
+# computed *without* gradient: it passes through the same robust term, and with a learnt $\alpha$ (and $c$) the
+# adaptive NLL would otherwise fit $\alpha$ to residuals of frames that were never warped. A tiny random $\epsilon$ (standard deviation
 # $10^{-5}$) breaks exact ties, which occur on flat regions. Taking the minimum, rather than dropping the
 # pixels from the average, keeps the loss from being lowered by *making* a warp bad.
 #
@@ -1407,8 +1409,11 @@ class PhotometricLoss(nn.Module):
                 raise ValueError("sources: expected the unwarped source frames for auto-masking, got none")
             for i, image in enumerate(sources):
                 check_shape(f"sources[{i}]", image, "B×3×H×W", sizes)
-            identity, wins = automask(best.error, [self.error(target, image) for image in sources], c.tie_break,
-                                      generator)
+            # Without gradient: the unwarped frames say nothing about distance or pose, and the learnt α and c
+            # must not fit residuals of frames that were never warped. A pixel the identity wins is a constant.
+            with torch.no_grad():
+                identity_errors = [self.error(target, image) for image in sources]
+            identity, wins = automask(best.error, identity_errors, c.tie_break, generator)
             per_pixel = torch.minimum(best.error, identity)  # the identity's pixels: a constant, no gradient
             counted = torch.ones_like(best.valid)  # every pixel has a finite value now
         if mask is not None:

@@ -886,8 +886,11 @@ class PhotometricLoss(nn.Module):
                 raise ValueError("sources: expected the unwarped source frames for auto-masking, got none")
             for i, image in enumerate(sources):
                 check_shape(f"sources[{i}]", image, "B×3×H×W", sizes)
-            identity, wins = automask(best.error, [self.error(target, image) for image in sources], c.tie_break,
-                                      generator)
+            # Without gradient: the unwarped frames say nothing about distance or pose, and the learnt α and c
+            # must not fit residuals of frames that were never warped. A pixel the identity wins is a constant.
+            with torch.no_grad():
+                identity_errors = [self.error(target, image) for image in sources]
+            identity, wins = automask(best.error, identity_errors, c.tie_break, generator)
             per_pixel = torch.minimum(best.error, identity)  # the identity's pixels: a constant, no gradient
             counted = torch.ones_like(best.valid)  # every pixel has a finite value now
         if mask is not None:

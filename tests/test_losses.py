@@ -515,6 +515,32 @@ def test_full_photometric_loss_against_a_numpy_reference(robust, batch):
     np.testing.assert_allclose(result.per_pixel.detach().numpy(), np.where(counted, per_pixel, 0.0), atol=1e-10)
 
 
+@pytest.mark.parametrize("robust", ["l1", "fixed", "adaptive"])
+def test_pixels_won_by_the_identity_give_no_gradient_to_anything(robust):
+    """Where the unwarped source beats every warp, the pixel is a constant: no gradient to the network's
+    distance, nor to the learnt α and c (the identity frames were never warped, α must not fit them)."""
+    from syndist.geometry import view_synthesis
+
+    generator = torch.Generator().manual_seed(11)
+    camera = PinholeCamera(20.0, 20.0, 11.5, 7.5, 24, 16)
+    target = torch.rand(2, 3, 16, 24, generator=generator, dtype=torch.float64)
+    distance = (2.0 + torch.rand(2, 1, 16, 24, generator=generator, dtype=torch.float64)).requires_grad_(True)
+    T = pose_from_axis_angle(torch.zeros(2, 3, dtype=torch.float64),
+                             torch.tensor([[0.1, 0.0, 0.2]] * 2, dtype=torch.float64))
+    elsewhere = torch.rand(2, 3, 16, 24, generator=generator, dtype=torch.float64)  # another scene entirely
+    reconstructed, valid = view_synthesis(elsewhere, distance, T, camera.to(dtype=torch.float64))
+    module = PhotometricLoss(LossConfig(robust=robust, learn_scale=robust == "adaptive")).double()
+    # The source frame is the target itself: its unwarped error is (1 − ω)·c·(log c + log Z) everywhere.
+    result = module(target, [reconstructed], [torch.ones_like(valid)], sources=[target.clone()],
+                    generator=torch.Generator().manual_seed(0))
+    assert not bool(result.masks.reprojection_wins.any()), "the identity must win every pixel"
+    inputs = [distance, *module.parameters()]
+    assert len(inputs) == (3 if robust == "adaptive" else 1)  # the distance, and ℓ_α and ℓ_c when adaptive
+    gradients = torch.autograd.grad(result.loss, inputs, allow_unused=True)
+    for tensor, gradient in zip(inputs, gradients):
+        assert gradient is None or bool((gradient == 0).all()), f"gradient of a {tuple(tensor.shape)} tensor"
+
+
 def test_photometric_masks_must_be_bool():
     target = torch.rand(1, 3, 6, 7)
     with pytest.raises(ValueError, match="valid\\[0\\]: expected a bool tensor, got torch.float32"):
