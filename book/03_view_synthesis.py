@@ -734,8 +734,10 @@ plt.show()
 # pixels are then warped several pixels off, and beyond a pixel or two the photometric error of a textured
 # image is no longer convex: the gradient points to whatever wrong match is nearby. The good way goes
 # **coarse to fine**: a 3×4 grid first, whose cells average so many pixels that their error is smooth, then
-# 6×8 and 12×16, each started from the previous one. It is the reason every self-supervised depth network
-# computes its loss at several scales.
+# 6×8 and 12×16, each started from the previous one. The same difficulty is why monodepth2 and
+# FisheyeDistanceNet compute their loss on several scales of the predicted distance. SynDistNet does not: its
+# robust loss (chapter 04) let the authors train "a single-scale image depth prediction than the multi-scale
+# in FisheyeDistanceNet" (supplement, implementation details); chapter 04 says how the course reads that.
 
 
 # %%

@@ -21,7 +21,7 @@
 # $$\mathcal{L}_{tot} = \mathcal{L}_r(I_t,\hat{I}_{t'\to t}) + \beta\,\mathcal{L}_s(\hat{D}_t)
 #   + \gamma\,\mathcal{L}_{dc}(\hat{D}_t,\hat{D}_{t'}),$$
 #
-# "averaged per pixel, scale and image batch": a **reconstruction** term $\mathcal{L}_r$ (SSIM plus a robust
+# "averaged per pixel, scale and image batch" (the scales are discussed below): a **reconstruction** term $\mathcal{L}_r$ (SSIM plus a robust
 # per-pixel penalty, minimum over the source frames, auto-masked and clipped), an edge-aware **smoothness**
 # term $\mathcal{L}_s$ on the inverse distance, and a **cross-sequence distance consistency** term
 # $\mathcal{L}_{dc}$. Metric scale comes from the vehicle's odometry. The paper's one new ingredient here is
@@ -1488,6 +1488,16 @@ compare("fixed α = 1 term is √(x² + c²) − c", PhotometricLoss(LossConfig(
 # its own differences, as kornia's `inverse_depth_smoothness_loss` computes them, which therefore gives the same
 # number on an inverse distance whose mean is 1. "The loss is weighted for each of the image pyramid levels
 # and is decayed by a factor of 2 on each downsampling": $\sum_s \mathcal L_s^{(s)} / 2^s$.
+#
+# **One scale or several?** The paper is not consistent here. Eq. 1 is "averaged per pixel, scale and image
+# batch" (Sec. 3.1) and the supplement's smoothness is a pyramid, as above; but its implementation details say
+# that the robust loss let them train "a single-scale image depth prediction than the multi-scale in
+# FisheyeDistanceNet". The course takes the last, explicit statement as the paper's configuration: SynDistNet
+# predicts and computes its loss at **one scale** (`SynDistNetConfig.num_scales=1`, chapter 06), and
+# multi-scale training stays as the FisheyeDistanceNet baseline's setting, an ablation switch. The loss
+# functions serve both: `PhotometricLoss` is called once per scale (the mean over the calls is the average
+# per scale), and `multiscale_smoothness_loss` takes a list of maps, of which a single-scale model passes one,
+# so that the decay plays no role.
 
 # %%
 #| export
@@ -1522,7 +1532,8 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
 
     Args:
         distances: ``B×1×H_s×W_s`` maps, scale ``s = 0`` at the image's size; each is compared with the image
-            resized to its size (area averaging).
+            resized to its size (area averaging). One map for a single-scale model (SynDistNet's
+            configuration), several for multi-scale training (FisheyeDistanceNet's).
         image: ``B×C×H×W`` target image.
         decay: the factor per scale (the paper's 2).
 
@@ -1531,9 +1542,10 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
     """
     if len(distances) == 0:
         raise ValueError("distances: expected at least one scale, got 0")
+    sizes = check_shape("image", image, "B×C×H×W")
     total = image.new_zeros(())
     for s, distance in enumerate(distances):
-        check_shape(f"distances[{s}]", distance, "B×1×H×W")
+        check_shape(f"distances[{s}]", distance, "B×1×H×W", {"B": sizes["B"]})
         size = distance.shape[-2:]
         resized = image if size == image.shape[-2:] else F.interpolate(image, size=size, mode="area")
         total = total + smoothness_loss(distance, resized) / decay**s

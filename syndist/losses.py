@@ -940,7 +940,8 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
 
     Args:
         distances: ``B×1×H_s×W_s`` maps, scale ``s = 0`` at the image's size; each is compared with the image
-            resized to its size (area averaging).
+            resized to its size (area averaging). One map for a single-scale model (SynDistNet's
+            configuration), several for multi-scale training (FisheyeDistanceNet's).
         image: ``B×C×H×W`` target image.
         decay: the factor per scale (the paper's 2).
 
@@ -949,9 +950,10 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
     """
     if len(distances) == 0:
         raise ValueError("distances: expected at least one scale, got 0")
+    sizes = check_shape("image", image, "B×C×H×W")
     total = image.new_zeros(())
     for s, distance in enumerate(distances):
-        check_shape(f"distances[{s}]", distance, "B×1×H×W")
+        check_shape(f"distances[{s}]", distance, "B×1×H×W", {"B": sizes["B"]})
         size = distance.shape[-2:]
         resized = image if size == image.shape[-2:] else F.interpolate(image, size=size, mode="area")
         total = total + smoothness_loss(distance, resized) / decay**s

@@ -616,6 +616,22 @@ def test_multiscale_smoothness_decays_by_two_against_kornia():
                                atol=1e-12, rtol=0)
 
 
+def test_multiscale_smoothness_takes_one_scale_or_several_and_names_a_wrong_one():
+    generator = torch.Generator().manual_seed(8)
+    distance = 1 + torch.rand(3, 1, 16, 24, generator=generator, dtype=torch.float64)
+    image = torch.rand(3, 3, 16, 24, generator=generator, dtype=torch.float64)
+    single = multiscale_smoothness_loss([distance], image)  # SynDistNet: one scale, the decay plays no role
+    torch.testing.assert_close(single, smoothness_loss(distance, image), atol=0, rtol=0)
+    # Four maps, each upsampled to the image's size (as SynDistNet's multi-scale outputs are): Σ L_s / 2^s.
+    several = [distance * (1 + 0.1 * s) ** 0.5 + 0.01 * s for s in range(4)]
+    expected = sum(smoothness_loss(d, image) / 2**s for s, d in enumerate(several))
+    torch.testing.assert_close(multiscale_smoothness_loss(several, image), expected, atol=1e-15, rtol=1e-12)
+    with pytest.raises(ValueError, match=r"distances\[1\]: expected B×1×H×W with B=3, got 2×1×8×12"):
+        multiscale_smoothness_loss([distance, distance[:2, :, ::2, ::2]], image)
+    with pytest.raises(ValueError, match="distances: expected at least one scale, got 0"):
+        multiscale_smoothness_loss([], image)
+
+
 def test_gradcheck_of_the_image_terms_float64():
     generator = torch.Generator().manual_seed(8)
     x = torch.rand(1, 2, 4, 5, generator=generator, dtype=torch.float64, requires_grad=True)
