@@ -214,6 +214,11 @@ print(
 # - The pose network always sees the two frames **in temporal order**, $(I_{t-1}, I_t)$ or $(I_t, I_{t+1})$,
 #   and predicts the motion $T_{\text{earlier}\to\text{later}}$; it only ever learns "the car moved forward".
 #   Hence $T_{t\to t+1}$ is the prediction, and $T_{t\to t-1}$ is its inverse (monodepth2's rule).
+# - This departs from the paper's notation on purpose. SynDistNet writes the pose network as
+#   $g_T:(I_t, I_{t'}) \mapsto T_{t\to t'}$, the target frame first, for both $t' = t-1$ and $t' = t+1$. The
+#   course orders the two frames in time instead, as monodepth2 does and as the authors' own code (OmniDet)
+#   does; for $t' = t+1$ the two readings coincide, and for $t' = t-1$ the course's network sees
+#   $(I_{t-1}, I_t)$ and `pose_to_neighbour` inverts its output into the paper's $T_{t\to t-1}$.
 # - The synthetic data of chapter 02 stores the ground truth in the same terms: `T_prev_from_current` is
 #   $T_{t\to t-1}$, what `view_synthesis` takes with `image_prev` as the source.
 
@@ -226,7 +231,9 @@ def pose_to_neighbour(axis_angle: torch.Tensor, translation: torch.Tensor, offse
     The one convention of the course for neighbouring frames: the pose network always sees the two frames
     **in temporal order**, ``(I_{t−1}, I_t)`` for ``offset = −1`` and ``(I_t, I_{t+1})`` for ``offset = +1``,
     and its 6-vector ``(ω, t)`` is the motion from the earlier camera frame to the later one,
-    ``T_earlier→later``. Hence ``T_t→t+1`` is the prediction itself and ``T_t→t−1`` is its inverse.
+    ``T_earlier→later``. Hence ``T_t→t+1`` is the prediction itself and ``T_t→t−1`` is its inverse. (The
+    paper writes ``g_T: (I_t, I_t′) → T_t→t′``, the target first; the course orders the frames in time, as
+    monodepth2 does, and this function returns the paper's ``T_t→t′`` either way.)
 
     Args:
         axis_angle: ``B×3`` rotation vectors (radians) predicted for the ordered pair.

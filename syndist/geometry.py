@@ -102,7 +102,9 @@ def pose_to_neighbour(axis_angle: torch.Tensor, translation: torch.Tensor, offse
     The one convention of the course for neighbouring frames: the pose network always sees the two frames
     **in temporal order**, ``(I_{t−1}, I_t)`` for ``offset = −1`` and ``(I_t, I_{t+1})`` for ``offset = +1``,
     and its 6-vector ``(ω, t)`` is the motion from the earlier camera frame to the later one,
-    ``T_earlier→later``. Hence ``T_t→t+1`` is the prediction itself and ``T_t→t−1`` is its inverse.
+    ``T_earlier→later``. Hence ``T_t→t+1`` is the prediction itself and ``T_t→t−1`` is its inverse. (The
+    paper writes ``g_T: (I_t, I_t′) → T_t→t′``, the target first; the course orders the frames in time, as
+    monodepth2 does, and this function returns the paper's ``T_t→t′`` either way.)
 
     Args:
         axis_angle: ``B×3`` rotation vectors (radians) predicted for the ordered pair.
