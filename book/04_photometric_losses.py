@@ -97,6 +97,15 @@ clipping, edge-aware smoothness, cross-sequence distance consistency, and scale 
 
 Conventions (``shared/DESIGN.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps ``B×1×H×W`` metres;
 poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
+
+Bad values: the entry points that take data — images (``ssim``, ``dssim``, ``PhotometricLoss``), distance maps
+(``smoothness_loss``, ``multiscale_smoothness_loss``, ``distance_consistency_loss``), translations and odometry
+(``velocity_loss``, ``rescale_translation``, ``recover_scale``, ``displacement_from_speed``) — reject NaN and
+±∞ with an error naming the argument, so that a training step never returns a NaN loss without saying where
+it came from (one check per argument, a synchronisation on a GPU). ``log_partition`` rejects ``α`` outside
+``[0, 2]``, NaN included. The elementwise building blocks (``general_loss``, ``general_loss_derivative``,
+``AdaptiveRobustLoss``, the stages ``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let
+NaN propagate, as arithmetic does.
 """
 
 from __future__ import annotations
@@ -110,7 +119,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from syndist.geometry import back_project, invert_pose, range_in_camera, transform_points, view_synthesis
-from syndist.validation import check_floating, check_positive, check_shape, check_size, check_tensor
+from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, check_tensor
 
 
 def _check_mask(name: str, mask) -> torch.Tensor:
@@ -164,11 +173,16 @@ def ssim(x: torch.Tensor, y: torch.Tensor, window: str = "box", window_size: int
 
     Returns:
         ``B×C×H×W`` SSIM, 1 where the windows are identical.
+
+    Raises:
+        ValueError: a wrong shape or dtype, NaN or ±∞ in ``x`` or ``y``, a bad window.
     """
     sizes = check_shape("x", x, "B×C×H×W")
     check_shape("y", y, "B×C×H×W", sizes)
     check_floating("x", x)
     check_floating("y", y)
+    check_finite("x", x)
+    check_finite("y", y)
     if window not in ("box", "gaussian"):
         raise ValueError(f"window: expected 'box' or 'gaussian', got {window!r}")
     window_size = check_size("window_size", window_size)
@@ -217,10 +231,10 @@ b = (a + 0.1 * torch.randn(2, 3, 24, 32, generator=generator)).clamp(0, 1)
 
 from syndist.losses import dssim, ssim
 
-compare("SSIM: windows vs moments", ssim(a, b), ssim_by_windows(a, b), atol=1e-5)
-compare("Gaussian SSIM vs kornia", ssim(a, b, "gaussian", 11), kornia.metrics.ssim(a, b, 11, eps=0.0), atol=1e-5)
+compare("SSIM: windows vs moments", ssim(a, b), ssim_by_windows(a, b), atol=1e-5, rtol=0)
+compare("Gaussian SSIM vs kornia", ssim(a, b, "gaussian", 11), kornia.metrics.ssim(a, b, 11, eps=0.0), atol=1e-5, rtol=0)
 black, white = torch.zeros(1, 3, 8, 8), torch.ones(1, 3, 8, 8)
-compare("DSSIM(black, white)", dssim(black, white), torch.full((1, 3, 8, 8), (1 - 1e-4 / 1.0001) / 2), atol=1e-6)
+compare("DSSIM(black, white)", dssim(black, white), torch.full((1, 3, 8, 8), (1 - 1e-4 / 1.0001) / 2), atol=1e-6, rtol=0)
 check(bool((dssim(a, a) < 1e-5).all()), "DSSIM of an image with itself is 0")
 
 a_big, b_big = torch.rand(4, 3, 128, 256), torch.rand(4, 3, 128, 256)
@@ -382,7 +396,8 @@ def general_loss(x: torch.Tensor, alpha, scale) -> torch.Tensor:
 
     Returns:
         ``ρ`` with the broadcast shape of ``x``, ``alpha`` and ``scale``, in ``x``'s dtype; ``≥ 0``, 0 at
-        ``x = 0``. NaN where ``alpha`` is NaN.
+        ``x = 0``. NaN propagates: NaN where ``x``, ``alpha`` or a tensor ``scale`` is NaN (an elementwise
+        building block; the losses that call it reject non-finite images).
     """
     check_floating("x", x)
     if not isinstance(scale, torch.Tensor):
@@ -454,11 +469,11 @@ from syndist.losses import general_loss, general_loss_derivative
 
 r = torch.linspace(-6, 6, 241, dtype=torch.float64)
 zeros = torch.zeros_like(r)
-compare("α = 1 vs kornia Charbonnier", general_loss(r, 1.0, 1.0), kornia.losses.charbonnier_loss(r, zeros), atol=1e-12)
-compare("α = 0 vs kornia Cauchy", general_loss(r, 0.0, 1.0), kornia.losses.cauchy_loss(r, zeros), atol=1e-12)
-compare("α = −2 vs kornia Geman-McClure", general_loss(r, -2.0, 1.0), kornia.losses.geman_mcclure_loss(r, zeros), atol=1e-12)
-compare("α = −∞ vs kornia Welsch", general_loss(r, -math.inf, 1.0), kornia.losses.welsch_loss(r, zeros), atol=1e-12)
-compare("α = 2 is L2", general_loss(r, 2.0, 1.0), 0.5 * r**2, atol=0)
+compare("α = 1 vs kornia Charbonnier", general_loss(r, 1.0, 1.0), kornia.losses.charbonnier_loss(r, zeros), atol=1e-12, rtol=0)
+compare("α = 0 vs kornia Cauchy", general_loss(r, 0.0, 1.0), kornia.losses.cauchy_loss(r, zeros), atol=1e-12, rtol=0)
+compare("α = −2 vs kornia Geman-McClure", general_loss(r, -2.0, 1.0), kornia.losses.geman_mcclure_loss(r, zeros), atol=1e-12, rtol=0)
+compare("α = −∞ vs kornia Welsch", general_loss(r, -math.inf, 1.0), kornia.losses.welsch_loss(r, zeros), atol=1e-12, rtol=0)
+compare("α = 2 is L2", general_loss(r, 2.0, 1.0), 0.5 * r**2, atol=0, rtol=0)
 
 r32 = r.float()
 for near in [0.0, 2.0]:
@@ -478,7 +493,7 @@ compare("∂ρ/∂α at α = 1e-6, float32 vs float64", alpha_grad.grad, referen
 xs = r.clone().requires_grad_(True)
 for alpha in [-math.inf, -2.0, 0.0, 0.5, 1.0, 1.999, 2.0, 3.0]:
     (grad,) = torch.autograd.grad(general_loss(xs, alpha, 0.7).sum(), xs)
-    compare(f"ψ closed form vs autograd, α = {alpha:g}", general_loss_derivative(r, alpha, 0.7), grad, atol=1e-10)
+    compare(f"ψ closed form vs autograd, α = {alpha:g}", general_loss_derivative(r, alpha, 0.7), grad, atol=1e-10, rtol=0)
 
 # %% [markdown]
 # The loss and its influence function for the five values of $\alpha$ the course uses. Below $\alpha = 2$ the
@@ -521,7 +536,7 @@ slopes = {gap: slope_in_alpha(2 - gap) for gap in [1e-2, 1e-4, 1e-6, 1e-8]}
 for gap, slope in slopes.items():
     print(f"|α − 2| = {gap:.0e}:  ∂ρ/∂α at x = 1 ≈ {slope:.4f}")
 per_decade = [(slopes[g2] - slopes[g1]) / 2 for g1, g2 in [(1e-4, 1e-6), (1e-6, 1e-8)]]
-compare("growth per decade vs ln(10)/4", torch.tensor(per_decade), torch.full((2,), math.log(10) / 4), atol=2e-3)
+compare("growth per decade vs ln(10)/4", torch.tensor(per_decade), torch.full((2,), math.log(10) / 4), atol=2e-3, rtol=0)
 
 # %% [markdown]
 # ## 3 · Why ρ alone cannot be used to learn α
@@ -916,7 +931,7 @@ BESSEL_K1_OF_1 = 0.60190723019723457474  # mpmath.besselk(1, 1), 20 digits
 closed_forms = torch.tensor([math.log(math.pi * math.sqrt(2)), math.log(2 * math.e * BESSEL_K1_OF_1),
                              0.5 * math.log(2 * math.pi)], dtype=torch.float64)
 compare("log Z at α = 0, 1, 2 (closed forms)", losses.log_partition(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)),
-        closed_forms, atol=1e-12)
+        closed_forms, atol=1e-10, rtol=0)
 
 between = torch.cat([torch.linspace(0.0005, 1.9995, 97, dtype=torch.float64),
                      2 - torch.logspace(-8, -2, 7, dtype=torch.float64)])
@@ -924,8 +939,8 @@ direct, direct_slope = losses.integrate_log_partition(between)
 alpha_probe = between.clone().requires_grad_(True)
 spline = losses.log_partition(alpha_probe)
 (spline_slope,) = torch.autograd.grad(spline.sum(), alpha_probe)
-compare("log Z: spline vs quadrature", spline.detach(), direct, atol=1e-7)
-compare("d log Z/dα: spline vs quadrature", spline_slope, direct_slope, atol=2e-3)
+compare("log Z: spline vs quadrature", spline.detach(), direct, atol=1e-7, rtol=0)
+compare("d log Z/dα: spline vs quadrature", spline_slope, direct_slope, atol=2e-3, rtol=0)
 
 
 def density_mass(alpha: float, scale: float) -> float:
@@ -939,7 +954,7 @@ def density_mass(alpha: float, scale: float) -> float:
 
 
 for alpha, scale in [(0.001, 0.01), (0.5, 1.0), (1.0, 2.0), (1.7, 0.1), (1.999, 0.01)]:
-    compare(f"∫ exp(−NLL) dx, α = {alpha}, c = {scale}", density_mass(alpha, scale), 1.0, atol=2e-6)
+    compare(f"∫ exp(−NLL) dx, α = {alpha}, c = {scale}", density_mass(alpha, scale), 1.0, atol=2e-6, rtol=0)
 
 # %% [markdown]
 # Now the figure promised in section 3: three samples of 20 000 residuals drawn from the adaptive
@@ -1396,11 +1411,17 @@ class PhotometricLoss(nn.Module):
 
         Returns:
             A ``PhotometricResult``.
+
+        Raises:
+            ValueError: a wrong shape, a mask that is not bool, NaN or ±∞ in an image (named, e.g.
+                ``"reconstructions[1]: expected finite values, got nan at index (0, 2, 5, 7)"``).
         """
         c = self.config
         sizes = check_shape("target", target, "B×3×H×W")
+        check_finite("target", target)
         for i, image in enumerate(reconstructions):
             check_shape(f"reconstructions[{i}]", image, "B×3×H×W", sizes)
+            check_finite(f"reconstructions[{i}]", image)
         best = minimum_reprojection([self.error(target, image) for image in reconstructions], valid)
         per_pixel, counted, identity = best.error, best.valid, None
         wins = torch.ones_like(best.valid)
@@ -1409,6 +1430,7 @@ class PhotometricLoss(nn.Module):
                 raise ValueError("sources: expected the unwarped source frames for auto-masking, got none")
             for i, image in enumerate(sources):
                 check_shape(f"sources[{i}]", image, "B×3×H×W", sizes)
+                check_finite(f"sources[{i}]", image)
             # Without gradient: the unwarped frames say nothing about distance or pose, and the learnt α and c
             # must not fit residuals of frames that were never warped. A pixel the identity wins is a constant.
             with torch.no_grad():
@@ -1455,7 +1477,7 @@ check(float(result.masks.reprojection_wins.float().mean()) < 0.01,
 ramp = torch.linspace(0, 1, 100).view(1, 1, 10, 10)
 clipped, threshold, removed = clip_loss(ramp, torch.ones_like(ramp, dtype=torch.bool), 0.5)
 expected_threshold = ramp.mean() + 0.5 * ramp.std(unbiased=False)
-compare("clipping threshold μ + λσ", threshold, expected_threshold.view(1), atol=1e-6)
+compare("clipping threshold μ + λσ", threshold, expected_threshold.view(1), atol=1e-6, rtol=0)
 check(bool(torch.equal(removed, ramp > expected_threshold)) and float(clipped.max()) <= float(expected_threshold) + 1e-7,
       "clipping removes exactly the pixels above the threshold")
 
@@ -1465,7 +1487,7 @@ for robust in ("l1", "fixed", "adaptive"):
     terms = PhotometricLoss(LossConfig(robust=robust)).double().robust(residual).detach()
     print(f"{robust:8s} term:  {[round(v, 4) for v in terms.tolist()]}")
 compare("fixed α = 1 term is √(x² + c²) − c", PhotometricLoss(LossConfig(robust="fixed")).robust(residual),
-        torch.sqrt(residual**2 + 0.01**2) - 0.01, atol=1e-12)
+        torch.sqrt(residual**2 + 0.01**2) - 0.01, atol=1e-12, rtol=0)
 
 # %% [markdown]
 # The adaptive term is the fixed one shifted by $c\,(\log c + \log Z(\alpha)) \approx -0.034$ at $\alpha = 1$, a constant
@@ -1508,15 +1530,22 @@ def smoothness_loss(distance: torch.Tensor, image: torch.Tensor) -> torch.Tensor
     forward differences, ``|∂I|`` averaged over channels, each mean over its own differences.
 
     Args:
-        distance: ``B×1×H×W`` predicted distance (or depth), metres, ``> 0`` (not checked: a GPU sync).
-        image: ``B×C×H×W`` the target image in [0, 1], same ``H×W``.
+        distance: ``B×1×H×W`` predicted distance (or depth), metres, finite and ``> 0``.
+        image: ``B×C×H×W`` the target image in [0, 1], same ``H×W``, finite.
 
     Returns:
         A scalar; equal to ``kornia.losses.inverse_depth_smoothness_loss(1 / distance, image)`` when the
         inverse distance has mean 1.
+
+    Raises:
+        ValueError: a wrong shape; a distance that is not finite or not ``> 0`` (its inverse would be ∞ or
+            NaN); a non-finite image.
     """
     sizes = check_shape("distance", distance, "B×1×H×W")
     check_shape("image", image, "B×C×H×W", {"B": sizes["B"], "H": sizes["H"], "W": sizes["W"]})
+    check_finite("distance", distance)
+    check_positive("distance", distance)
+    check_finite("image", image)
     inverse = 1.0 / distance
     normalised = inverse / inverse.mean(dim=(2, 3), keepdim=True)  # D*, B×1×H×W
     d_u = (normalised[..., :, :-1] - normalised[..., :, 1:]).abs()  # B×1×H×(W−1)
@@ -1546,6 +1575,8 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
     total = image.new_zeros(())
     for s, distance in enumerate(distances):
         check_shape(f"distances[{s}]", distance, "B×1×H×W", {"B": sizes["B"]})
+        check_finite(f"distances[{s}]", distance)
+        check_positive(f"distances[{s}]", distance)
         size = distance.shape[-2:]
         resized = image if size == image.shape[-2:] else F.interpolate(image, size=size, mode="area")
         total = total + smoothness_loss(distance, resized) / decay**s
@@ -1560,12 +1591,12 @@ inverse = 0.5 + torch.rand(3, 1, 20, 30, generator=generator, dtype=torch.float6
 inverse = inverse / inverse.mean(dim=(2, 3), keepdim=True)  # mean 1 per image
 image = torch.rand(3, 3, 20, 30, generator=generator, dtype=torch.float64)
 compare("smoothness vs kornia (mean-1 inverse distance)", smoothness_loss(1 / inverse, image),
-        kornia.losses.inverse_depth_smoothness_loss(inverse, image), atol=1e-12)
-compare("invariant to the scale of the distance", smoothness_loss(7.0 / inverse, image), smoothness_loss(1 / inverse, image), atol=1e-12)
+        kornia.losses.inverse_depth_smoothness_loss(inverse, image), atol=1e-12, rtol=0)
+compare("invariant to the scale of the distance", smoothness_loss(7.0 / inverse, image), smoothness_loss(1 / inverse, image), atol=1e-12, rtol=0)
 pyramid = [1 / inverse, F.interpolate(1 / inverse, scale_factor=0.5, mode="area")]
 compare("two scales, the second halved", multiscale_smoothness_loss(pyramid, image),
         smoothness_loss(pyramid[0], image) + smoothness_loss(pyramid[1], F.interpolate(image, size=(10, 15), mode="area")) / 2,
-        atol=1e-12)
+        atol=1e-12, rtol=0)
 
 # %% [markdown]
 # ## 8 · Cross-sequence distance consistency
@@ -1616,10 +1647,15 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
 
     Returns:
         A scalar (metres), 0 for exact ranges of a static, unoccluded scene.
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in ``range_t``, ``range_s`` or ``T_s_from_t``.
     """
     sizes = check_shape("range_t", range_t, "B×1×H×W", {"H": camera.height, "W": camera.width})
     check_shape("range_s", range_s, "B×1×H×W", sizes)
     check_shape("T_s_from_t", T_s_from_t, "B×4×4", sizes)
+    for name, value in (("range_t", range_t), ("range_s", range_s), ("T_s_from_t", T_s_from_t)):
+        check_finite(name, value)  # 0 is allowed (no value); NaN and ±∞ are not
     forward = _one_way_consistency(range_t, range_s, T_s_from_t, camera)
     backward = _one_way_consistency(range_s, range_t, invert_pose(T_s_from_t), camera)
     return forward + backward
@@ -1657,9 +1693,14 @@ def velocity_loss(translation: torch.Tensor, displacement: torch.Tensor) -> torc
 
     Returns:
         A scalar (metres).
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in either argument.
     """
     sizes = check_shape("translation", translation, "B×3")
     check_shape("displacement", displacement, "B", sizes)
+    check_finite("translation", translation)
+    check_finite("displacement", displacement)
     return (translation.norm(dim=1) - displacement.to(translation.dtype)).abs().mean()
 
 
@@ -1673,9 +1714,14 @@ def rescale_translation(translation: torch.Tensor, displacement: torch.Tensor, e
 
     Returns:
         ``B×3`` translations of length ``displacement`` (differentiable in the direction).
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in either argument.
     """
     sizes = check_shape("translation", translation, "B×3")
     check_shape("displacement", displacement, "B", sizes)
+    check_finite("translation", translation)
+    check_finite("displacement", displacement)
     length = translation.norm(dim=1, keepdim=True).clamp_min(eps)
     return translation / length * displacement.to(translation.dtype).unsqueeze(1)
 
@@ -1690,7 +1736,12 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
 
     Returns:
         ``B`` distances driven, metres: ``speed_kmh / 3.6 · seconds``.
+
+    Raises:
+        ValueError: NaN or ±∞ in either argument (a vehicle file with a missing speed, for instance).
     """
+    check_finite("speed_kmh", speed_kmh)
+    check_finite("seconds", seconds)
     return speed_kmh / 3.6 * seconds
 
 
@@ -1757,8 +1808,8 @@ from syndist.losses import distance_consistency_loss, recover_scale, rescale_tra
 
 translation = torch.tensor([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0], [0.0, -1.2, 0.5]])
 displacement = torch.tensor([0.5, 0.0, 1.3])
-compare("velocity loss on exact translations", velocity_loss(translation, displacement), 0.0, atol=1e-7)
-compare("velocity loss of a 10 % longer prediction", velocity_loss(1.1 * translation, displacement), 0.06, atol=1e-6)
+compare("velocity loss on exact translations", velocity_loss(translation, displacement), 0.0, atol=1e-7, rtol=0)
+compare("velocity loss of a 10 % longer prediction", velocity_loss(1.1 * translation, displacement), 0.06, atol=1e-6, rtol=0)
 compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6,
         rtol=0)
 scaled, velocity_term = recover_scale(2.0 * translation, displacement)  # the default: rescale
@@ -1769,9 +1820,9 @@ wall_camera = PinholeCamera(60.0, 60.0, 31.5, 23.5, 64, 48)
 T_s_from_t = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[-0.4, 0.0, -0.5]]))  # the camera moves +x, +z
 depth_t = torch.full((1, 1, 48, 64), 10.0)  # a wall 10 m ahead, parallel to the image plane
 depth_s = torch.full((1, 1, 48, 64), 9.5)  # 0.5 m closer after the move
-compare("L_dc on an exact wall", distance_consistency_loss(depth_t, depth_s, T_s_from_t, wall_camera), 0.0, atol=1e-5)
+compare("L_dc on an exact wall", distance_consistency_loss(depth_t, depth_s, T_s_from_t, wall_camera), 0.0, atol=1e-5, rtol=0)
 compare("L_dc with frame s 10 % too far", distance_consistency_loss(depth_t, 1.1 * depth_s, T_s_from_t, wall_camera),
-        2 * 0.95, atol=1e-4)
+        2 * 0.95, atol=1e-4, rtol=0)
 
 # %% [markdown]
 # ## 10 · The whole loss on a synthetic pair

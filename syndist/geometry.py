@@ -11,13 +11,20 @@ camera ``t``'s frame into camera ``s``'s frame (``X_s = R X_t + t``); range maps
 (distance for a fisheye camera, depth for a pinhole one), matched by the camera's rays so that
 ``points = rays * range``; pixel ``(0, 0)`` is the centre of the top-left pixel and sampling uses
 ``align_corners=True`` with ``2u/(W−1) − 1``.
+
+Bad values: the functions that take data — range maps, images, the pose of a warp (``back_project``,
+``reproject``, ``view_synthesis``, ``visible_in_source``) — reject NaN and ±∞ with an error naming the argument,
+since a non-finite range would otherwise become an invalid pixel without a word (one check per argument, a
+synchronisation on a GPU). The pose algebra (``pose_from_axis_angle``, ``invert_pose``, ``compose``,
+``transform_points``, ``range_in_camera``, ``pixels_to_grid``) is elementwise and lets NaN propagate; a
+non-finite pose is then rejected by the warp that uses it.
 """
 
 import torch
 import torch.nn.functional as F
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from syndist.validation import check_floating, check_shape
+from syndist.validation import check_finite, check_floating, check_shape
 
 
 # %% book/03_view_synthesis.py, cell 5
@@ -134,8 +141,13 @@ def back_project(range_map: torch.Tensor, camera) -> torch.Tensor:
 
     Returns:
         ``B×3×H×W`` points in the camera's frame (metres).
+
+    Raises:
+        ValueError: a wrong shape, or a NaN or infinite range (``"range_map: expected finite values, got nan
+            at index (0, 0, 3, 5)"``).
     """
     check_shape("range_map", range_map, "B×1×H×W", {"H": camera.height, "W": camera.width})
+    check_finite("range_map", range_map)
     if camera.batch_size not in (1, range_map.shape[0]):
         raise ValueError(f"camera: expected a batch of {range_map.shape[0]} (or 1), got {camera.batch_size}")
     return camera.rays() * range_map
@@ -151,6 +163,7 @@ def _source_points(range_map: torch.Tensor, T: torch.Tensor, camera) -> torch.Te
     points = back_project(range_map, camera)  # B×3×H×W
     B = points.shape[0]
     check_shape("T", T, "B×4×4", {"B": B})
+    check_finite("T", T)
     return transform_points(T, points.reshape(B, 3, camera.height * camera.width))  # B×3×N
 
 
@@ -241,6 +254,10 @@ def view_synthesis(
         ``valid``: ``B×1×H×W`` bool, false where the point projects outside the source image, outside the
         lens's field of view, or behind a pinhole camera.
 
+    Raises:
+        ValueError: a shape that does not match the camera's, or NaN or ±∞ in ``source``, ``range_map`` or
+            ``T`` (the message names the argument).
+
     Example:
         ``view_synthesis(pair.image_prev, pair.range_map, pair.T_prev_from_current, camera)`` reconstructs
         frame t from frame t−1 (chapter 02's ``sample_pair``).
@@ -250,6 +267,7 @@ def view_synthesis(
     sizes = check_shape("source", source, "B×C×H×W", {"H": camera.height, "W": camera.width})
     check_shape("range_map", range_map, "B×1×H×W", sizes)
     check_floating("source", source)  # labels: warp labels.float() with mode="nearest"
+    check_finite("source", source)
     pixels, valid = reproject(range_map, T, camera)
     grid = pixels_to_grid(pixels, camera.width, camera.height).to(source.dtype)  # B×H×W×2
     reconstructed = F.grid_sample(source, grid, mode=mode, padding_mode="border", align_corners=True)
@@ -295,6 +313,7 @@ def visible_in_source(
     """
     sizes = check_shape("range_map", range_map, "B×1×H×W", {"H": camera.height, "W": camera.width})
     check_shape("source_range", source_range, "B×1×H×W", sizes)
+    check_finite("source_range", source_range)
     seen_range, valid = view_synthesis(source_range, range_map, T, camera, mode="nearest")
     B = range_map.shape[0]
     own_range = range_in_camera(_source_points(range_map, T, camera), camera)

@@ -9,6 +9,15 @@ clipping, edge-aware smoothness, cross-sequence distance consistency, and scale 
 
 Conventions (``shared/DESIGN.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps ``B×1×H×W`` metres;
 poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
+
+Bad values: the entry points that take data — images (``ssim``, ``dssim``, ``PhotometricLoss``), distance maps
+(``smoothness_loss``, ``multiscale_smoothness_loss``, ``distance_consistency_loss``), translations and odometry
+(``velocity_loss``, ``rescale_translation``, ``recover_scale``, ``displacement_from_speed``) — reject NaN and
+±∞ with an error naming the argument, so that a training step never returns a NaN loss without saying where
+it came from (one check per argument, a synchronisation on a GPU). ``log_partition`` rejects ``α`` outside
+``[0, 2]``, NaN included. The elementwise building blocks (``general_loss``, ``general_loss_derivative``,
+``AdaptiveRobustLoss``, the stages ``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let
+NaN propagate, as arithmetic does.
 """
 
 from __future__ import annotations
@@ -22,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from syndist.geometry import back_project, invert_pose, range_in_camera, transform_points, view_synthesis
-from syndist.validation import check_floating, check_positive, check_shape, check_size, check_tensor
+from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, check_tensor
 
 
 def _check_mask(name: str, mask) -> torch.Tensor:
@@ -76,11 +85,16 @@ def ssim(x: torch.Tensor, y: torch.Tensor, window: str = "box", window_size: int
 
     Returns:
         ``B×C×H×W`` SSIM, 1 where the windows are identical.
+
+    Raises:
+        ValueError: a wrong shape or dtype, NaN or ±∞ in ``x`` or ``y``, a bad window.
     """
     sizes = check_shape("x", x, "B×C×H×W")
     check_shape("y", y, "B×C×H×W", sizes)
     check_floating("x", x)
     check_floating("y", y)
+    check_finite("x", x)
+    check_finite("y", y)
     if window not in ("box", "gaussian"):
         raise ValueError(f"window: expected 'box' or 'gaussian', got {window!r}")
     window_size = check_size("window_size", window_size)
@@ -196,7 +210,8 @@ def general_loss(x: torch.Tensor, alpha, scale) -> torch.Tensor:
 
     Returns:
         ``ρ`` with the broadcast shape of ``x``, ``alpha`` and ``scale``, in ``x``'s dtype; ``≥ 0``, 0 at
-        ``x = 0``. NaN where ``alpha`` is NaN.
+        ``x = 0``. NaN propagates: NaN where ``x``, ``alpha`` or a tensor ``scale`` is NaN (an elementwise
+        building block; the losses that call it reject non-finite images).
     """
     check_floating("x", x)
     if not isinstance(scale, torch.Tensor):
@@ -873,11 +888,17 @@ class PhotometricLoss(nn.Module):
 
         Returns:
             A ``PhotometricResult``.
+
+        Raises:
+            ValueError: a wrong shape, a mask that is not bool, NaN or ±∞ in an image (named, e.g.
+                ``"reconstructions[1]: expected finite values, got nan at index (0, 2, 5, 7)"``).
         """
         c = self.config
         sizes = check_shape("target", target, "B×3×H×W")
+        check_finite("target", target)
         for i, image in enumerate(reconstructions):
             check_shape(f"reconstructions[{i}]", image, "B×3×H×W", sizes)
+            check_finite(f"reconstructions[{i}]", image)
         best = minimum_reprojection([self.error(target, image) for image in reconstructions], valid)
         per_pixel, counted, identity = best.error, best.valid, None
         wins = torch.ones_like(best.valid)
@@ -886,6 +907,7 @@ class PhotometricLoss(nn.Module):
                 raise ValueError("sources: expected the unwarped source frames for auto-masking, got none")
             for i, image in enumerate(sources):
                 check_shape(f"sources[{i}]", image, "B×3×H×W", sizes)
+                check_finite(f"sources[{i}]", image)
             # Without gradient: the unwarped frames say nothing about distance or pose, and the learnt α and c
             # must not fit residuals of frames that were never warped. A pixel the identity wins is a constant.
             with torch.no_grad():
@@ -916,15 +938,22 @@ def smoothness_loss(distance: torch.Tensor, image: torch.Tensor) -> torch.Tensor
     forward differences, ``|∂I|`` averaged over channels, each mean over its own differences.
 
     Args:
-        distance: ``B×1×H×W`` predicted distance (or depth), metres, ``> 0`` (not checked: a GPU sync).
-        image: ``B×C×H×W`` the target image in [0, 1], same ``H×W``.
+        distance: ``B×1×H×W`` predicted distance (or depth), metres, finite and ``> 0``.
+        image: ``B×C×H×W`` the target image in [0, 1], same ``H×W``, finite.
 
     Returns:
         A scalar; equal to ``kornia.losses.inverse_depth_smoothness_loss(1 / distance, image)`` when the
         inverse distance has mean 1.
+
+    Raises:
+        ValueError: a wrong shape; a distance that is not finite or not ``> 0`` (its inverse would be ∞ or
+            NaN); a non-finite image.
     """
     sizes = check_shape("distance", distance, "B×1×H×W")
     check_shape("image", image, "B×C×H×W", {"B": sizes["B"], "H": sizes["H"], "W": sizes["W"]})
+    check_finite("distance", distance)
+    check_positive("distance", distance)
+    check_finite("image", image)
     inverse = 1.0 / distance
     normalised = inverse / inverse.mean(dim=(2, 3), keepdim=True)  # D*, B×1×H×W
     d_u = (normalised[..., :, :-1] - normalised[..., :, 1:]).abs()  # B×1×H×(W−1)
@@ -954,6 +983,8 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
     total = image.new_zeros(())
     for s, distance in enumerate(distances):
         check_shape(f"distances[{s}]", distance, "B×1×H×W", {"B": sizes["B"]})
+        check_finite(f"distances[{s}]", distance)
+        check_positive(f"distances[{s}]", distance)
         size = distance.shape[-2:]
         resized = image if size == image.shape[-2:] else F.interpolate(image, size=size, mode="area")
         total = total + smoothness_loss(distance, resized) / decay**s
@@ -991,10 +1022,15 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
 
     Returns:
         A scalar (metres), 0 for exact ranges of a static, unoccluded scene.
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in ``range_t``, ``range_s`` or ``T_s_from_t``.
     """
     sizes = check_shape("range_t", range_t, "B×1×H×W", {"H": camera.height, "W": camera.width})
     check_shape("range_s", range_s, "B×1×H×W", sizes)
     check_shape("T_s_from_t", T_s_from_t, "B×4×4", sizes)
+    for name, value in (("range_t", range_t), ("range_s", range_s), ("T_s_from_t", T_s_from_t)):
+        check_finite(name, value)  # 0 is allowed (no value); NaN and ±∞ are not
     forward = _one_way_consistency(range_t, range_s, T_s_from_t, camera)
     backward = _one_way_consistency(range_s, range_t, invert_pose(T_s_from_t), camera)
     return forward + backward
@@ -1010,9 +1046,14 @@ def velocity_loss(translation: torch.Tensor, displacement: torch.Tensor) -> torc
 
     Returns:
         A scalar (metres).
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in either argument.
     """
     sizes = check_shape("translation", translation, "B×3")
     check_shape("displacement", displacement, "B", sizes)
+    check_finite("translation", translation)
+    check_finite("displacement", displacement)
     return (translation.norm(dim=1) - displacement.to(translation.dtype)).abs().mean()
 
 
@@ -1026,9 +1067,14 @@ def rescale_translation(translation: torch.Tensor, displacement: torch.Tensor, e
 
     Returns:
         ``B×3`` translations of length ``displacement`` (differentiable in the direction).
+
+    Raises:
+        ValueError: a wrong shape, or NaN or ±∞ in either argument.
     """
     sizes = check_shape("translation", translation, "B×3")
     check_shape("displacement", displacement, "B", sizes)
+    check_finite("translation", translation)
+    check_finite("displacement", displacement)
     length = translation.norm(dim=1, keepdim=True).clamp_min(eps)
     return translation / length * displacement.to(translation.dtype).unsqueeze(1)
 
@@ -1043,7 +1089,12 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
 
     Returns:
         ``B`` distances driven, metres: ``speed_kmh / 3.6 · seconds``.
+
+    Raises:
+        ValueError: NaN or ±∞ in either argument (a vehicle file with a missing speed, for instance).
     """
+    check_finite("speed_kmh", speed_kmh)
+    check_finite("seconds", seconds)
     return speed_kmh / 3.6 * seconds
 
 

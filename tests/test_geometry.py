@@ -9,6 +9,7 @@ and chapter 02's rendered street (``sample_pair``) with its own ground truth.
 from __future__ import annotations
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -24,6 +25,7 @@ from syndist.geometry import (
     invert_pose,
     pose_from_axis_angle,
     pose_to_neighbour,
+    range_in_camera,
     reproject,
     transform_points,
     view_synthesis,
@@ -114,7 +116,7 @@ def test_pose_from_axis_angle_matches_opencv_rodrigues(batch):
     T = pose_from_axis_angle(axis_angle, translation)
     for i in range(batch):
         R_opencv, _ = cv2.Rodrigues(axis_angle[i].numpy())
-        np.testing.assert_allclose(T[i, :3, :3].numpy(), R_opencv, atol=1e-12)
+        np.testing.assert_allclose(T[i, :3, :3].numpy(), R_opencv, atol=1e-12, rtol=0)
     torch.testing.assert_close(T[:, :3, 3], translation)
     torch.testing.assert_close(T[:, 3], torch.tensor([0.0, 0, 0, 1], dtype=torch.float64).expand(batch, 4))
 
@@ -153,6 +155,80 @@ def test_shape_errors_name_the_argument():
         ValueError, match=f"range_map: expected B×1×H×W with B=1, H={H}, W={W}, got 1×1×{H}×{W + 1}"
     ):
         view_synthesis(torch.zeros(1, 3, H, W), torch.ones(1, 1, H, W + 1), torch.eye(4)[None], camera)
+
+
+# Every shape check of syndist.geometry, each with the message it must give (argument, expected, actual).
+_IDENTITY = torch.eye(4)[None]
+_SHAPE_ERRORS = {
+    "axis_angle": (lambda: pose_from_axis_angle(torch.zeros(2, 4), torch.zeros(2, 3)),
+                   "axis_angle: expected B×3, got 2×4"),
+    "translation": (lambda: pose_from_axis_angle(torch.zeros(2, 3), torch.zeros(3, 3)),
+                    "translation: expected B×3 with B=2, got 3×3"),
+    "invert_pose": (lambda: invert_pose(torch.eye(3)[None]), "T: expected B×4×4, got 1×3×3"),
+    "compose first": (lambda: compose(torch.eye(4), _IDENTITY), "T_a_from_b: expected B×4×4, got 4×4"),
+    "compose second": (lambda: compose(_IDENTITY, torch.eye(4).expand(2, 4, 4)),
+                       "T_b_from_c: expected B×4×4 with B=1, got 2×4×4"),
+    "transform T": (lambda: transform_points(torch.eye(4), torch.zeros(1, 3, 5)), "T: expected B×4×4, got 4×4"),
+    "back_project": (lambda: back_project(torch.ones(1, 2, H, W), pinhole()),
+                     f"range_map: expected B×1×H×W with H={H}, W={W}, got 1×2×{H}×{W}"),
+    "back_project camera batch": (lambda: back_project(torch.ones(3, 1, H, W), pinhole(2)),
+                                  "camera: expected a batch of 3 \\(or 1\\), got 2"),
+    "reproject T batch": (lambda: reproject(torch.ones(2, 1, H, W), _IDENTITY, pinhole()),
+                          "T: expected B×4×4 with B=2, got 1×4×4"),
+    "view_synthesis source": (lambda: view_synthesis(torch.zeros(1, 3, H, W + 2), torch.ones(1, 1, H, W),
+                                                     _IDENTITY, pinhole()),
+                              f"source: expected B×C×H×W with H={H}, W={W}, got 1×3×{H}×{W + 2}"),
+    "view_synthesis dtype": (lambda: view_synthesis(torch.zeros(1, 1, H, W, dtype=torch.int64),
+                                                    torch.ones(1, 1, H, W), _IDENTITY, pinhole()),
+                             "source: expected a floating-point tensor, got torch.int64"),
+    "view_synthesis mode": (lambda: view_synthesis(torch.zeros(1, 3, H, W), torch.ones(1, 1, H, W), _IDENTITY,
+                                                   pinhole(), mode="bicubic"),
+                            "mode: expected 'bilinear' or 'nearest', got 'bicubic'"),
+    "range_in_camera": (lambda: range_in_camera(torch.zeros(1, 2, 5), pinhole()),
+                        "points: expected B×3×N, got 1×2×5"),
+    "visible_in_source": (lambda: visible_in_source(torch.ones(1, 1, H, W), torch.ones(2, 1, H, W), _IDENTITY,
+                                                    pinhole()),
+                          f"source_range: expected B×1×H×W with B=1, H={H}, W={W}, got 2×1×{H}×{W}"),
+}
+
+
+@pytest.mark.parametrize("case", list(_SHAPE_ERRORS))
+def test_every_shape_check_names_the_argument_and_the_shapes(case):
+    call, message = _SHAPE_ERRORS[case]
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        call()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("argument", ["range_map", "source", "T", "source_range"])
+def test_non_finite_data_is_rejected_with_the_argument_named(argument, bad):
+    """A NaN range would otherwise project nowhere, be marked invalid and vanish from the loss unnoticed."""
+    camera = pinhole()
+    values = {"range_map": torch.ones(1, 1, H, W), "source": torch.rand(1, 3, H, W), "T": torch.eye(4)[None].clone(),
+              "source_range": torch.ones(1, 1, H, W)}
+    index = (0, 0, 2, 3) if argument != "T" else (0, 1, 3)
+    values[argument][index] = bad
+    expected = f"{argument}: expected finite values, got {bad:g} at index {index}"
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        if argument == "source_range":
+            visible_in_source(values["range_map"], values["source_range"], values["T"], camera)
+        else:
+            view_synthesis(values["source"], values["range_map"], values["T"], camera)
+    if argument == "range_map":
+        with pytest.raises(ValueError, match="^range_map: expected finite values"):
+            back_project(values["range_map"], camera)
+        with pytest.raises(ValueError, match="^range_map: expected finite values"):
+            reproject(values["range_map"], values["T"], camera)
+
+
+def test_nan_propagates_through_the_pose_algebra():
+    """The elementwise pose functions do not check (documented): NaN in, NaN out, and the warp refuses it."""
+    axis_angle = torch.tensor([[0.1, math.nan, 0.0]])
+    T = pose_from_axis_angle(axis_angle, torch.zeros(1, 3))
+    assert bool(torch.isnan(T[0, :3, :3]).all()) and bool(torch.isnan(invert_pose(T)[0, :3]).any())
+    assert bool(torch.isnan(transform_points(T, torch.ones(1, 3, 4))).all())
+    with pytest.raises(ValueError, match="^T: expected finite values, got nan at index"):
+        view_synthesis(torch.rand(1, 3, H, W), torch.ones(1, 1, H, W), T, pinhole())
 
 
 @pytest.mark.parametrize("batch", [1, 2, 3])
@@ -307,7 +383,7 @@ def test_gradcheck_in_range_and_pose(make_camera):
         return view_synthesis(source, range_map, pose_from_axis_angle(pose[:, :3], pose[:, 3:]), camera)[0]
 
     inputs = (range_map.requires_grad_(True), pose.requires_grad_(True))
-    assert torch.autograd.gradcheck(warp, inputs, eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(warp, inputs, eps=1e-6, atol=1e-6, rtol=1e-3)
 
 
 def test_gradcheck_of_the_reprojection_on_the_optical_axis_and_at_the_edge_of_the_field_of_view():
@@ -456,8 +532,8 @@ def test_moving_objects_are_what_the_static_warp_gets_wrong(street_pairs):
     )
     error = colour_error(reconstructed, pair.image)
     moving = pair.moving.unsqueeze(1) & valid & (pair.range_map > 0)
-    if moving.sum() < 50:
-        pytest.skip("too few moving pixels in this pair")
+    # The precondition is asserted, not skipped on: a skip would silently turn this test off.
+    assert moving.sum() >= 50, f"the seeded pair must show moving objects, got {int(moving.sum())} pixels"
     assert error[moving].mean() > error[static_and_visible(pair) & valid].mean()
 
 

@@ -2,6 +2,7 @@
 closed forms, Barron's printed formula where it is well conditioned, a second quadrature, exact scenes."""
 
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -512,7 +513,7 @@ def test_full_photometric_loss_against_a_numpy_reference(robust, batch):
     both = np.isfinite(errors).all(axis=1, keepdims=True)
     np.testing.assert_array_equal(result.masks.choice.numpy()[both], errors.argmin(axis=1)[:, None][both])
     np.testing.assert_array_equal(result.masks.counted.numpy(), counted)
-    np.testing.assert_allclose(result.per_pixel.detach().numpy(), np.where(counted, per_pixel, 0.0), atol=1e-10)
+    np.testing.assert_allclose(result.per_pixel.detach().numpy(), np.where(counted, per_pixel, 0.0), atol=1e-10, rtol=0)
 
 
 @pytest.mark.parametrize("robust", ["l1", "fixed", "adaptive"])
@@ -727,3 +728,109 @@ def test_rendered_pair_truth_minimises_the_loss_and_satisfies_odometry():
         values[k] = float(module(pair.image, [image], [valid & inside], sources=[pair.image_prev], mask=inside,
                                  generator=torch.Generator().manual_seed(0)).loss)
     assert values[1.0] < values[0.7] and values[1.0] < values[1.4]
+
+
+# ------------------------------------------------------------------------------------------- bad input
+_WALL = PinholeCamera(60.0, 60.0, 31.5, 23.5, 64, 48)
+_LOSS_SHAPE_ERRORS = {
+    "velocity translation": (lambda: velocity_loss(torch.zeros(2, 2), torch.zeros(2)),
+                             "translation: expected B×3, got 2×2"),
+    "velocity displacement": (lambda: velocity_loss(torch.zeros(2, 3), torch.zeros(3)),
+                              "displacement: expected B with B=2, got 3"),
+    "rescale displacement": (lambda: rescale_translation(torch.zeros(2, 3), torch.zeros(2, 1)),
+                             "displacement: expected B with B=2, got 2×1"),
+    "consistency range_t": (lambda: distance_consistency_loss(torch.ones(1, 1, 48, 60), torch.ones(1, 1, 48, 64),
+                                                              torch.eye(4)[None], _WALL),
+                            "range_t: expected B×1×H×W with H=48, W=64, got 1×1×48×60"),
+    "consistency range_s": (lambda: distance_consistency_loss(torch.ones(2, 1, 48, 64), torch.ones(1, 1, 48, 64),
+                                                              torch.eye(4).expand(2, 4, 4), _WALL),
+                            "range_s: expected B×1×H×W with B=2, H=48, W=64, got 1×1×48×64"),
+    "consistency pose": (lambda: distance_consistency_loss(torch.ones(1, 1, 48, 64), torch.ones(1, 1, 48, 64),
+                                                           torch.eye(4), _WALL),
+                         "T_s_from_t: expected B×4×4 with B=1, got 4×4"),
+    "smoothness distance": (lambda: smoothness_loss(torch.ones(1, 2, 8, 8), torch.rand(1, 3, 8, 8)),
+                            "distance: expected B×1×H×W, got 1×2×8×8"),
+    "smoothness image": (lambda: smoothness_loss(torch.ones(2, 1, 8, 8), torch.rand(2, 3, 8, 9)),
+                         "image: expected B×C×H×W with B=2, H=8, W=8, got 2×3×8×9"),
+}
+
+
+@pytest.mark.parametrize("case", list(_LOSS_SHAPE_ERRORS))
+def test_loss_shape_errors_name_the_argument_and_the_shapes(case):
+    call, message = _LOSS_SHAPE_ERRORS[case]
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        call()
+
+
+def _with_bad_value(tensor: torch.Tensor, bad: float, index: tuple[int, ...]) -> torch.Tensor:
+    tensor = tensor.clone()
+    tensor[index] = bad
+    return tensor
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+def test_non_finite_data_is_rejected_by_every_loss_that_takes_data(bad):
+    """A NaN image, distance or speed raises an error that names it, instead of turning the loss into NaN."""
+    generator = torch.Generator().manual_seed(12)
+    image = torch.rand(1, 3, 8, 10, generator=generator)
+    distance = 1 + torch.rand(1, 1, 8, 10, generator=generator)
+    index4, where = (0, 1, 2, 3), f"{bad:g} at index (0, 1, 2, 3)"
+    cases = {
+        "x": lambda: ssim(_with_bad_value(image, bad, index4), image),
+        "y": lambda: dssim(image, _with_bad_value(image, bad, index4)),
+        "target": lambda: PhotometricLoss()(_with_bad_value(image, bad, index4), [image], sources=[image]),
+        "reconstructions[1]": lambda: PhotometricLoss()(image, [image, _with_bad_value(image, bad, index4)],
+                                                        sources=[image, image]),
+        "sources[0]": lambda: PhotometricLoss()(image, [image], sources=[_with_bad_value(image, bad, index4)]),
+        "image": lambda: smoothness_loss(distance, _with_bad_value(image, bad, index4)),
+    }
+    index_distance, where_distance = (0, 0, 2, 3), f"{bad:g} at index (0, 0, 2, 3)"
+    distance_cases = {
+        "distance": lambda: smoothness_loss(_with_bad_value(distance, bad, index_distance), image),
+        "distances[1]": lambda: multiscale_smoothness_loss(
+            [distance, _with_bad_value(distance, bad, index_distance)], image),
+    }
+    for name, call in cases.items():
+        with pytest.raises(ValueError, match=f"^{re.escape(f'{name}: expected finite values, got {where}')}$"):
+            call()
+    for name, call in distance_cases.items():
+        with pytest.raises(ValueError, match=f"^{re.escape(f'{name}: expected finite values, got {where_distance}')}$"):
+            call()
+    wall = torch.full((1, 1, 48, 64), 10.0)
+    for name in ("range_t", "range_s"):
+        ranges = {"range_t": wall, "range_s": wall, name: _with_bad_value(wall, bad, (0, 0, 5, 6))}
+        message = f"^{name}: expected finite values, got {bad:g} at index \\(0, 0, 5, 6\\)$"
+        with pytest.raises(ValueError, match=message):
+            distance_consistency_loss(ranges["range_t"], ranges["range_s"], torch.eye(4)[None], _WALL)
+    with pytest.raises(ValueError, match="^T_s_from_t: expected finite values"):
+        distance_consistency_loss(wall, wall, _with_bad_value(torch.eye(4)[None], bad, (0, 0, 3)), _WALL)
+    translation, displacement = torch.tensor([[0.3, 0.0, 0.4]]), torch.tensor([0.5])
+    for call, name in [(lambda: velocity_loss(_with_bad_value(translation, bad, (0, 2)), displacement), "translation"),
+                       (lambda: velocity_loss(translation, _with_bad_value(displacement, bad, (0,))), "displacement"),
+                       (lambda: rescale_translation(_with_bad_value(translation, bad, (0, 2)), displacement),
+                        "translation"),
+                       (lambda: losses.recover_scale(translation, _with_bad_value(displacement, bad, (0,))),
+                        "displacement"),
+                       (lambda: losses.displacement_from_speed(torch.tensor([bad]), torch.tensor([0.1])), "speed_kmh"),
+                       (lambda: losses.displacement_from_speed(torch.tensor([30.0]), torch.tensor([bad])), "seconds")]:
+        with pytest.raises(ValueError, match=f"^{name}: expected finite values, got {bad:g}"):
+            call()
+
+
+def test_smoothness_rejects_a_distance_that_is_not_positive():
+    distance = torch.ones(1, 1, 8, 8)
+    distance[0, 0, 1, 2] = 0.0  # its inverse would be ∞, and the loss NaN
+    with pytest.raises(ValueError, match=r"^distance: expected > 0, got 0 at index \(0, 0, 1, 2\)$"):
+        smoothness_loss(distance, torch.rand(1, 3, 8, 8))
+
+
+def test_log_partition_rejects_nan_and_general_loss_propagates_it():
+    with pytest.raises(ValueError, match="^alpha: expected values in \\[0, 2\\], got nan$"):
+        log_partition(torch.tensor([1.0, math.nan]))
+    # general_loss is an elementwise building block: NaN in, NaN out, only where it came in (documented).
+    x = torch.tensor([0.5, math.nan, 2.0], dtype=torch.float64)
+    for alpha in (1.0, torch.tensor(1.0, dtype=torch.float64), torch.tensor(0.3, dtype=torch.float64)):
+        rho = general_loss(x, alpha, 1.0)
+        assert torch.isnan(rho).tolist() == [False, True, False]
+    torch.testing.assert_close(general_loss(x, 1.0, 1.0)[[0, 2]], torch.sqrt(x[[0, 2]] ** 2 + 1) - 1,
+                               atol=1e-15, rtol=1e-12)
