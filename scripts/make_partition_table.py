@@ -1,12 +1,12 @@
-"""Regenerate the spline table of log Z(α) that chapter 04 stores in ``syndist.losses``.
+"""Regenerate the spline table of log Z(α) that appendix D stores in ``syndist.losses``.
 
     python scripts/make_partition_table.py           # print the table (the Python literal)
     python scripts/make_partition_table.py --check   # exit 1 if the stored table differs from a fresh one
-    python scripts/make_partition_table.py --write   # rewrite the table in book/04_photometric_losses.py
+    python scripts/make_partition_table.py --write   # rewrite the table in book/d_log_partition.py
 
 After ``--write``, run ``syndist export`` so that the package sees the new table. The numbers come from
-``syndist.losses.make_partition_table`` (trapezoidal quadrature of exp(−ρ) after x = sinh s); see the chapter's
-section 4 for the method.
+``syndist.losses.make_partition_table`` (trapezoidal quadrature of exp(−ρ) after x = sinh s); see appendix D
+(``book/d_log_partition.py``), section 2, for the method.
 """
 
 import argparse
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from syndist import losses
 
-CHAPTER = Path(__file__).resolve().parents[1] / "book" / "04_photometric_losses.py"
+CHAPTER = Path(__file__).resolve().parents[1] / "book" / "d_log_partition.py"
 BLOCK = re.compile(r"(# <partition-table>[^\n]*\n)(.*?)(# </partition-table>)", re.DOTALL)
 
 
@@ -24,7 +24,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     action = parser.add_mutually_exclusive_group()
     action.add_argument("--check", action="store_true", help="compare the stored table with a fresh one")
-    action.add_argument("--write", action="store_true", help="write a fresh table into chapter 04")
+    action.add_argument("--write", action="store_true", help="write a fresh table into appendix D")
     args = parser.parse_args()
     table = losses.make_partition_table()
     if args.check:
