@@ -1,8 +1,8 @@
 """The photometric loss of chapter 04 on the CPU: forward + backward, adaptive ρ against the L1 baseline, and
 ``dssim`` against ``kornia.metrics.ssim``.
 
-Three groups, each timed round-robin (one run of every variant per round, so that a change in the machine's
-load hits all of them alike) and reported as the median over the rounds, with ratios against the group's
+Three groups, each timed round-robin (one run of every variant per round, so that a change in the CPU's other
+work hits all of them alike) and reported as the median over the rounds, with ratios against the group's
 baseline measured in the same run:
 
 1. **the full photometric loss** ``PhotometricLoss`` (ω·DSSIM + (1 − ω)·robust term, minimum over 2 sources,
@@ -15,14 +15,13 @@ baseline measured in the same run:
 3. **ρ alone** on the same number of residuals: ``|x|``, ``general_loss`` with α a Python number (the direct
    formula) and with α a tensor (the cancellation-free two-branch form that α's gradient needs).
 
-Run: ``.venv/bin/python bench/losses.py`` (``--help`` for the options). Timings on a shared machine vary
-from run to run; the ratios, measured side by side, vary less.
+Run: ``.venv/bin/python bench/losses.py`` (``--help`` for the options). Timings vary from run to run; the
+ratios, measured side by side, vary less.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from collections.abc import Callable
@@ -97,13 +96,12 @@ def image_step(function: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=9, help="timed rounds (the median is reported)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: steadiest on a busy machine)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: the steadiest timings)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     generator = torch.Generator().manual_seed(0)
     print(f"chapter 04 losses, forward + backward, batch {BATCH}, 3×{HEIGHT}×{WIDTH} (H×W), float32, "
-          f"{args.threads} thread(s), torch {torch.__version__}, kornia {kornia.__version__}, "
-          f"load average {os.getloadavg()[0]:.1f} before")
+          f"{args.threads} thread(s), torch {torch.__version__}, kornia {kornia.__version__}")
 
     # 1 · the full photometric loss
     inputs = photometric_inputs(generator)
@@ -154,7 +152,6 @@ def main() -> None:
     }, args.rounds)
     report(f"3 · the robust term alone on {BATCH * 3 * HEIGHT * WIDTH:,} residuals (median of {args.rounds}):",
            medians, "|x| (baseline)")
-    print(f"load average {os.getloadavg()[0]:.1f} after")
 
 
 if __name__ == "__main__":

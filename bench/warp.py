@@ -5,8 +5,8 @@ The baseline is the least a warp can do: depth times precomputed ``K⁻¹`` rays
 ``BackprojectDepth``/``Project3D`` do it. The figure is the ratio of medians, measured in the same run on the
 same inputs: how much the generic camera interface (and the fisheye lens) costs over that. Aim: ≤ 1.5×.
 
-The steps are interleaved (one run of each in turn, repeated), so that a slow moment of a shared machine hits
-them alike; the load average is printed before and after. Further lines say where the fisheye warp's time
+The steps are interleaved (one run of each in turn, repeated), so that a change in the CPU's other work hits
+them alike. Further lines say where the fisheye warp's time
 goes, and what chapter 01's fused projection saves: the warp with the autograd projection
 (``fisheye_project_autograd``), and ``FisheyeCamera.project`` and ``grid_sample`` alone.
 
@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from syndist.camera import FisheyeCamera, PinholeCamera, fisheye_project_autograd
 from syndist.geometry import pose_from_axis_angle, view_synthesis
 
-WOODSCAPE_K = (339.749, -31.988, 48.275, -7.201)  # the front camera of shared/DESIGN.md, for 1280 px
+WOODSCAPE_K = (339.749, -31.988, 48.275, -7.201)  # WoodScape's front camera (chapter 01), for 1280 px
 
 
 class AutogradFisheyeCamera(FisheyeCamera):
@@ -139,13 +139,8 @@ def main() -> None:
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
         steps = build_steps(B, H, W, device)
-        load_before = os.getloadavg()[0]
         medians = interleaved_medians(steps, args.runs, device)
-        load_after = os.getloadavg()[0]
-        print(
-            f"forward + backward, batch {B}, {W}×{H}, {threads} thread(s), "
-            f"median of {args.runs} interleaved runs, load average {load_before:.2f} → {load_after:.2f}"
-        )
+        print(f"forward + backward, batch {B}, {W}×{H}, {threads} thread(s), median of {args.runs} interleaved runs")
         baseline = medians["plain pinhole warp"]
         for name, seconds in medians.items():
             print(

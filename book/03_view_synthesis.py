@@ -45,6 +45,7 @@
 # mask, then the experiments.
 
 # %%
+#| hide
 import math
 
 import cv2
@@ -56,12 +57,11 @@ from kornia.geometry import warp_frame_depth
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from syndist.camera import FisheyeCamera
+from syndist.grading import check, compare
 from syndist.scenes import kitti_camera, sample_pair, woodscape_camera
 
 torch.manual_seed(0)
-# The chapter's tensors are small (≤ 150 k elements) and its loops run thousands of them: one thread per op is
-# as fast as two on an idle machine, and several times faster on a busy one (measured: 10 s against 14–90 s).
-torch.set_num_threads(1)
+torch.set_num_threads(1)  # small tensors (≤ 150 k elements) in long loops: a second thread only adds overhead
 
 # %% [markdown]
 # ## 1 · Rigid motion from six numbers
@@ -93,10 +93,10 @@ torch.set_num_threads(1)
 """Rigid motion and view synthesis: poses from axis-angle, back-projection along a camera's rays,
 reprojection into a neighbouring frame and sampling it there (chapter 03).
 
-Conventions (``shared/DESIGN.md``): OpenCV camera axes; a pose ``T_t→s`` is ``B×4×4`` and takes points in
-camera ``t``'s frame into camera ``s``'s frame (``X_s = R X_t + t``); range maps are ``B×1×H×W`` metres
-(distance for a fisheye camera, depth for a pinhole one), matched by the camera's rays so that
-``points = rays * range``; pixel ``(0, 0)`` is the centre of the top-left pixel and sampling uses
+Conventions (the repository's ``CONTRIBUTING.md``): OpenCV camera axes; a pose ``T_t→s`` is ``B×4×4`` and
+takes points in camera ``t``'s frame into camera ``s``'s frame (``X_s = R X_t + t``); range maps are
+``B×1×H×W`` metres (distance for a fisheye camera, depth for a pinhole one), matched by the camera's rays so
+that ``points = rays * range``; pixel ``(0, 0)`` is the centre of the top-left pixel and sampling uses
 ``align_corners=True`` with ``2u/(W−1) − 1``.
 
 Bad values: the functions that take data — range maps, images, the pose of a warp (``back_project``,
@@ -199,18 +199,12 @@ generator = torch.Generator().manual_seed(0)
 axis_angle = (torch.rand(3, 3, generator=generator, dtype=torch.float64) * 2 - 1) * 2.0
 translation = torch.randn(3, 3, generator=generator, dtype=torch.float64)
 T = pose_from_axis_angle(axis_angle, translation)
-for i in range(3):
-    R_opencv, _ = cv2.Rodrigues(axis_angle[i].numpy())
-    assert np.allclose(T[i, :3, :3].numpy(), R_opencv, atol=1e-12, rtol=0)
-assert torch.allclose(
-    compose(T, invert_pose(T)), torch.eye(4, dtype=torch.float64).expand(3, 4, 4), atol=1e-12, rtol=0
-)
+R_opencv = np.stack([cv2.Rodrigues(axis_angle[i].numpy())[0] for i in range(3)])
+compare("R vs OpenCV's Rodrigues", T[:, :3, :3], R_opencv, atol=1e-12, rtol=0)
+compare("T · T⁻¹ = I", compose(T, invert_pose(T)), torch.eye(4, dtype=torch.float64).expand(3, 4, 4), atol=1e-12, rtol=0)
 quarter_turn = pose_from_axis_angle(torch.tensor([[0.0, math.pi / 2, 0.0]]), torch.tensor([[0.0, 0.0, 1.0]]))
 moved = transform_points(quarter_turn, torch.tensor([[[0.0], [0.0], [1.0]]]))
-assert torch.allclose(moved.flatten(), torch.tensor([1.0, 0.0, 1.0]), atol=1e-6, rtol=0)
-print(
-    "Rodrigues agrees with OpenCV; T · T⁻¹ = I; the quarter turn maps (0, 0, 1) to", moved.flatten().tolist()
-)
+compare("quarter turn of (0, 0, 1)", moved.flatten(), torch.tensor([1.0, 0.0, 1.0]), atol=1e-6, rtol=0)
 
 # %% [markdown]
 # ## 2 · Which way the pose points: the convention for $t-1$ and $t+1$
@@ -270,8 +264,7 @@ for offset, expected_z in [(-1, 6.0), (+1, 4.0)]:
     z = transform_points(pose_to_neighbour(torch.zeros(1, 3), forward_one_metre, offset), point_ahead)[
         0, 2, 0
     ]
-    assert abs(z.item() - expected_z) < 1e-6
-    print(f"frame t{offset:+d}: the point is {z.item():.1f} m ahead")
+    compare(f"frame t{offset:+d}: metres ahead", z, expected_z, atol=1e-6, rtol=0)
 
 # %% [markdown]
 # ## 3 · Back-projection along the camera's rays
@@ -368,8 +361,8 @@ def reproject(range_map: torch.Tensor, T: torch.Tensor, camera) -> tuple[torch.T
 # %% [markdown]
 # The first check a warp must pass: with the identity pose every pixel lands on itself, **whatever** the
 # range, because scaling a ray does not move its projection. Here with a batch of two different lenses,
-# WoodScape's front and left-mirror cameras (chapter 02's `woodscape_camera`, from the calibrations of
-# `shared/DESIGN.md`), resized to the chapter's working size, and random ranges over $[0.1, 100]$ m.
+# WoodScape's front and left-mirror cameras (chapter 02's `woodscape_camera`), resized to the chapter's
+# working size, and random ranges over $[0.1, 100]$ m.
 
 # %%
 WIDTH, HEIGHT = 256, 192  # the size of the chapter's experiments (WoodScape's 1280×966 is 5× larger)
@@ -382,11 +375,9 @@ v, u = torch.meshgrid(
     torch.arange(HEIGHT, dtype=torch.float32), torch.arange(WIDTH, dtype=torch.float32), indexing="ij"
 )
 round_trip_error = (pixels - torch.stack([u, v])[None]).norm(dim=1, keepdim=True)
-assert round_trip_error[valid].max() < 1e-2 and valid.float().mean() > 0.9
-print(
-    f"identity pose: {valid.float().mean():.1%} of the pixels valid, largest round-trip error "
-    f"{round_trip_error[valid].max():.1e} px"
-)
+check(round_trip_error[valid].max() < 1e-2 and valid.float().mean() > 0.9,
+      f"identity pose: {valid.float().mean():.1%} of the pixels valid, largest round-trip error "
+      f"{round_trip_error[valid].max():.1e} px")
 
 # %% [markdown]
 # ## 4 · Sampling: the obvious way, and the one that learns
@@ -403,8 +394,7 @@ image = torch.rand(1, 3, HEIGHT, WIDTH, generator=torch.Generator().manual_seed(
 u_index = pixels[:, 0].round().long().clamp(0, WIDTH - 1)  # B×H×W
 v_index = pixels[:, 1].round().long().clamp(0, HEIGHT - 1)
 rounded = image[0][:, v_index[0], u_index[0]][None]  # 1×3×H×W
-print("the rounded warp depends on the pose:", rounded.requires_grad)
-assert not rounded.requires_grad
+check(not rounded.requires_grad, "the rounded warp does not depend on the pose: nothing to learn from")
 
 # %% [markdown]
 # Bilinear interpolation is piecewise linear in $p'$: its derivative is the local image gradient, exactly
@@ -450,9 +440,9 @@ def pixels_to_grid(pixels: torch.Tensor, width: int, height: int) -> torch.Tenso
 identity_grid = pixels_to_grid(torch.stack([u, v])[None], WIDTH, HEIGHT)
 right = F.grid_sample(image, identity_grid, align_corners=True)
 wrong = F.grid_sample(image, identity_grid, align_corners=False)
-print(f"identity warp, align_corners=True:  max error {(right - image).abs().max():.1e}")
-print(f"identity warp, align_corners=False: max error {(wrong - image).abs().max():.2f}")
-assert (right - image).abs().max() < 1e-4 and (wrong - image).abs().max() > 0.1
+compare("identity warp, align_corners=True", right, image, atol=1e-4, rtol=0)
+check((wrong - image).abs().max() > 0.1,
+      f"identity warp, align_corners=False: off by up to {(wrong - image).abs().max():.2f} in colour")
 
 # %% [markdown]
 # ## 5 · View synthesis, and where it is valid
@@ -674,11 +664,9 @@ plt.show()
 # moves every pixel twice as far from where it belongs.
 
 # %%
-assert errors["true distance, true pose"][3] < 0.03
-for name in cases:
-    if name != "true distance, true pose":
-        assert errors[name][3] > 1.2 * errors["true distance, true pose"][3], name
-print("the true distance and pose reconstruct best, and under 0.03 mean colour error")
+check(errors["true distance, true pose"][3] < 0.03, "the true distance and pose: under 0.03 mean colour error")
+check(all(errors[name][3] > 1.2 * errors["true distance, true pose"][3] for name in cases
+          if name != "true distance, true pose"), "every wrong distance or pose reconstructs worse")
 
 # %% [markdown]
 # ## 7 · The point of the course: motion from pixels alone
@@ -725,8 +713,8 @@ print(
     f"true motion {static_pair.displacement.item():.3f} m and {true_rotation_deg:.2f}°; "
     f"recovered to {translation_cm:.2f} cm and {rotation_deg:.3f}°"
 )
-assert true_rotation_deg > 1.0, "the pair should be in a turn"
-assert translation_cm < 1.0 and rotation_deg < 0.1
+check(true_rotation_deg > 1.0, "the pair is in a turn: a rotation to find")
+check(translation_cm < 1.0 and rotation_deg < 0.1, "the motion is recovered to a centimetre and a tenth of a degree")
 
 # %%
 #| echo: false
@@ -809,7 +797,7 @@ print(
     f"{fine_error:.3f} with the 12×16 grid alone, "
     f"{recovered_error:.3f} coarse to fine ({within:.0%} of the pixels within 25 %)"
 )
-assert recovered_error < 0.05 and recovered_error < fine_error
+check(recovered_error < 0.05 and recovered_error < fine_error, "coarse to fine: under 5 % median error, and better")
 
 
 # %%
@@ -878,7 +866,7 @@ pinhole_judged = (
 )
 pinhole_error = photometric_error(ours, pinhole_pair.image)[valid & pinhole_judged].mean()
 print(f"pinhole: max difference to kornia {difference:.1e}; mean colour error {pinhole_error:.4f}")
-assert difference < 1e-4 and pinhole_error < 0.03
+check(difference < 1e-4 and pinhole_error < 0.03, "the pinhole warp agrees with kornia and reconstructs the frame")
 
 # %% [markdown]
 # ## 10 · What the warp costs
@@ -887,9 +875,9 @@ assert difference < 1e-4 and pinhole_error < 0.03
 # its cost is worth a benchmark: `bench/warp.py` times `view_synthesis` on a batch of eight 512×256 images
 # beside the least a pinhole warp can do (monodepth2's back-projection and projection: `K⁻¹` rays times depth,
 # `baddbmm`, a division by $z$, `grid_sample`). Most of either is `grid_sample`, whose backward scatters
-# gradients into the source image. What a fisheye camera adds is its projection, and with chapter 01's
-# autograd version the fisheye warp cost 1.6–2.7× the plain one on the course's shared 2-core machine
-# (medians, one or two threads, depending on the load); with chapter 01's hand-written Jacobian it costs
+# gradients into the source image. What a fisheye camera adds is its projection. `python bench/warp.py`
+# prints the ratios; on a 2-core Intel Xeon CPU (medians over repeated runs, one or two threads) the fisheye
+# warp with chapter 01's autograd projection cost 1.6–2.7× the plain one, and with its hand-written Jacobian
 # 1.0–1.2×. Two details of this chapter's code help as well, and both say something general:
 #
 # - `transform_points` computes $R\mathbf{X}$ with `bmm` and adds $\mathbf{t}$ in place. `baddbmm(t, R, X)`

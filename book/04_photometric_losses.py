@@ -21,20 +21,20 @@
 # $$\mathcal{L}_{tot} = \mathcal{L}_r(I_t,\hat{I}_{t'\to t}) + \beta\,\mathcal{L}_s(\hat{D}_t)
 #   + \gamma\,\mathcal{L}_{dc}(\hat{D}_t,\hat{D}_{t'}),$$
 #
-# "averaged per pixel, scale and image batch" (the scales are discussed below): a **reconstruction** term $\mathcal{L}_r$ (SSIM plus a robust
-# per-pixel penalty, minimum over the source frames, auto-masked and clipped), an edge-aware **smoothness**
-# term $\mathcal{L}_s$ on the inverse distance, and a **cross-sequence distance consistency** term
-# $\mathcal{L}_{dc}$. Metric scale comes from the vehicle's odometry. The paper's one new ingredient here is
-# the robust penalty: it replaces the L1 norm of monodepth2 and FisheyeDistanceNet by Barron's general and
-# adaptive loss, whose shape parameter $\alpha$ is *learnt* — and learning it needs a partition function, which
-# is most of the mathematics of this chapter.
+# "averaged per pixel, scale and image batch" (on scales, see section 7): a **reconstruction** term
+# $\mathcal{L}_r$ (SSIM plus a robust per-pixel penalty, minimum over the source frames, auto-masked and
+# clipped), an edge-aware **smoothness** term $\mathcal{L}_s$ on the inverse distance, and a **cross-sequence
+# distance consistency** term $\mathcal{L}_{dc}$. Metric scale comes from the vehicle's odometry. The paper's
+# one new ingredient here is the robust penalty: it replaces the L1 norm of monodepth2 and FisheyeDistanceNet
+# by Barron's general and adaptive loss, whose shape parameter $\alpha$ is *learnt* — and learning it needs a
+# partition function, whose numerics are in [appendix D](d_log_partition).
 #
-# The sections: 1 SSIM · 2 Barron's general loss · 3 why $\rho$ alone cannot learn $\alpha$ · 4 the partition
-# function · 5 the adaptive loss · 6 the photometric term, minimum reprojection, auto-masking and clipping ·
-# 7 smoothness · 8 cross-sequence consistency · 9 scale from speed × time · 10 the whole loss on a synthetic
-# pair.
+# Sections: 1 SSIM · 2 Barron's general loss · 3 why $\rho$ alone cannot learn $\alpha$ · 4 the partition
+# function · 5 the adaptive loss · 6 the photometric term · 7 smoothness · 8 cross-sequence consistency ·
+# 9 scale from speed × time · 10 the whole loss on a synthetic pair.
 
 # %%
+#| hide
 import math
 import time
 
@@ -47,9 +47,7 @@ import torch.nn.functional as F
 from syndist.grading import check, compare
 
 torch.manual_seed(0)
-# One thread: this chapter's tensors are small, and on a busy two-core machine a second thread makes every
-# exp or log wait for a scheduler slice (measured: 15 ms instead of 10 µs for 3 000 elements).
-torch.set_num_threads(1)
+torch.set_num_threads(1)  # small tensors: a second thread only adds overhead
 
 # %% [markdown]
 # ## 1 · SSIM, and its dissimilarity
@@ -95,17 +93,14 @@ def ssim_by_windows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 with its partition function, the photometric term with per-pixel minimum reprojection, auto-masking and
 clipping, edge-aware smoothness, cross-sequence distance consistency, and scale recovery from odometry.
 
-Conventions (``shared/DESIGN.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps ``B×1×H×W`` metres;
-poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
+Conventions (the repository's ``CONTRIBUTING.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps
+``B×1×H×W`` metres; poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
 
-Bad values: the entry points that take data — images (``ssim``, ``dssim``, ``PhotometricLoss``), distance maps
-(``smoothness_loss``, ``multiscale_smoothness_loss``, ``distance_consistency_loss``), translations and odometry
-(``velocity_loss``, ``rescale_translation``, ``recover_scale``, ``displacement_from_speed``) — reject NaN and
-±∞ with an error naming the argument, so that a training step never returns a NaN loss without saying where
-it came from (one check per argument, a synchronisation on a GPU). ``log_partition`` rejects ``α`` outside
-``[0, 2]``, NaN included. The elementwise building blocks (``general_loss``, ``general_loss_derivative``,
-``AdaptiveRobustLoss``, the stages ``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let
-NaN propagate, as arithmetic does.
+Bad values: the functions that take data (images, distance maps, translations, odometry) reject NaN and ±∞
+with an error naming the argument, so that a training step never returns a NaN loss without saying where it
+came from (one check per argument: a synchronisation on a GPU); ``log_partition`` rejects ``α`` outside
+``[0, 2]``. The elementwise building blocks (``general_loss``, ``AdaptiveRobustLoss``, the stages
+``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let NaN propagate, as arithmetic does.
 """
 
 from __future__ import annotations
@@ -398,9 +393,9 @@ check(alpha_from_rho < 0.05, "minimising ρ alone drives α to its lower bound, 
 # course. `log_partition(alpha)` reads a table of 129 knots stored in the package, so that importing
 # `syndist.losses` integrates nothing; [appendix D](d_log_partition) computes the integral (after
 # $x = \sinh s$), builds the spline (with the $(\alpha - 2)\log|\alpha - 2|$ term that a cubic cannot follow
-# subtracted exactly) and checks it against direct quadrature: below $5 \cdot 10^{-8}$ in $\log Z$. Two checks
-# here, against numbers computed another way: the closed forms (with $K_1(1)$ from `mpmath`, frozen), and the
-# density $e^{-\mathrm{NLL}}$ integrating to 1 for a few $(\alpha, c)$.
+# subtracted exactly) and checks it against direct quadrature (below $5 \cdot 10^{-8}$ in $\log Z$), and the
+# density $e^{-\mathrm{NLL}}$ integrating to 1. The check here: the closed forms, with $K_1(1)$ from `mpmath`,
+# frozen.
 
 # %%
 BESSEL_K1_OF_1 = 0.60190723019723457474  # mpmath.besselk(1, 1), 20 digits
@@ -409,19 +404,6 @@ closed_forms = torch.tensor([math.log(math.pi * math.sqrt(2)), math.log(2 * math
 compare("log Z at α = 0, 1, 2 (closed forms)", log_partition(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)),
         closed_forms, atol=1e-10, rtol=0)
 
-
-def density_mass(alpha: float, scale: float) -> float:
-    """∫ exp(−NLL) dx by trapezoids on [0, c] in x, then in u = log(x/c) (not the table's quadrature)."""
-    log_z = float(log_partition(torch.tensor(alpha, dtype=torch.float64)))
-    density = lambda x: torch.exp(-(general_loss(x, alpha, scale) + math.log(scale) + log_z))
-    inner = torch.linspace(0.0, scale, 20001, dtype=torch.float64)
-    u = torch.linspace(0.0, 40.0, 40001, dtype=torch.float64)
-    outer = scale * torch.exp(u)
-    return 2 * float(torch.trapezoid(density(inner), inner) + torch.trapezoid(density(outer) * outer, u))
-
-
-for alpha, scale in [(0.001, 0.01), (0.5, 1.0), (1.7, 0.1), (1.999, 0.01)]:
-    compare(f"∫ exp(−NLL) dx, α = {alpha}, c = {scale}", density_mass(alpha, scale), 1.0, atol=2e-6, rtol=0)
 
 # %% [markdown]
 # Now the figure promised in section 3: three samples of 20 000 residuals drawn from the adaptive
@@ -584,11 +566,11 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # the shape of its L1 loss" becomes true in magnitude as well. For a learnt $c$ the factor is detached, a
 # constant weight that does not change what the NLL learns.
 #
-# What the choice costs: `bench/losses.py` times forward + backward of the whole loss below (two sources,
-# auto-masking, clipping) at batch 4, 256×128. On this course's shared 2-core CPU, one thread, the fixed-$\alpha$
-# term costs about 1.1 times the L1 one and the adaptive term about 3 times (2.8–3.6× over runs at different
-# loads): $\rho$ with a tensor $\alpha$ evaluates both forms of appendix D on all four error maps (two warps, two
-# identities), some forty elementwise operations each, where $|x|$ is one.
+# What the choice costs: `python bench/losses.py` times forward + backward of the whole loss below (two
+# sources, auto-masking, clipping) at batch 4, 256×128. On a 2-core Intel Xeon CPU, one thread (torch 2.13),
+# the fixed-$\alpha$ loss cost 1.04 times the L1 one and the adaptive loss 1.8 times: $\rho$ with a tensor
+# $\alpha$ evaluates both forms of appendix D, some forty elementwise operations, where $|x|$ is one (alone,
+# forward and backward, it costs about 16 times $|x|$; the SSIM term and the warp dilute that).
 #
 # **The minimum over source frames** (monodepth2; paper Eq. 3): with the previous and the next frame as
 # sources, a pixel occluded in one of them is usually visible in the other, and the minimum picks it:
@@ -605,8 +587,8 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # $\min\big(\min_{t'} \tilde{\mathcal L}_r(I_t, \hat I_{t'\to t}),\; \min_{t'} \tilde{\mathcal L}_r(I_t, I_{t'}) + \epsilon\big)$: where the
 # identity wins, the pixel contributes a constant, with no gradient. That holds only if the identity term is
 # computed *without* gradient: it passes through the same robust term, and with a learnt $\alpha$ (and $c$) the
-# adaptive NLL would otherwise fit $\alpha$ to residuals of frames that were never warped. A tiny random $\epsilon$ (standard deviation
-# $10^{-5}$) breaks exact ties, which occur on flat regions. Taking the minimum, rather than dropping the
+# adaptive NLL would otherwise fit $\alpha$ to residuals of frames that were never warped. A tiny random
+# $\epsilon$ (standard deviation $10^{-5}$) breaks exact ties, which occur on flat regions. Taking the minimum, rather than dropping the
 # pixels from the average, keeps the loss from being lowered by *making* a warp bad.
 #
 # **Clipping** (FisheyeDistanceNet clips at the 95th percentile; we clip at the mean plus $\lambda$ standard
@@ -949,12 +931,16 @@ check(bool(torch.equal(removed, ramp > expected_threshold)) and float(clipped.ma
       "clipping removes exactly the pixels above the threshold")
 
 residual = torch.tensor([0.001, 0.01, 0.05, 0.2], dtype=torch.float64)
-print(f"residual         {residual.tolist()}")
 for robust in ("l1", "fixed", "adaptive"):
     terms = PhotometricLoss(LossConfig(robust=robust)).double().robust(residual).detach()
-    print(f"{robust:8s} term:  {[round(v, 4) for v in terms.tolist()]}")
+    print(f"{robust:8s} term of {residual.tolist()}: {[round(v, 4) for v in terms.tolist()]}")
 compare("fixed α = 1 term is √(x² + c²) − c", PhotometricLoss(LossConfig(robust="fixed")).robust(residual),
         torch.sqrt(residual**2 + 0.01**2) - 0.01, atol=1e-12, rtol=0)
+
+adaptive = PhotometricLoss(LossConfig(learn_scale=True))  # the identity (the target itself) wins every pixel
+never_warped = adaptive(texture, [1 - texture], sources=[texture], generator=torch.Generator().manual_seed(0))
+gradients = torch.autograd.grad(never_warped.loss, list(adaptive.parameters()), allow_unused=True)
+check(all(g is None or bool((g == 0).all()) for g in gradients), "pixels won by the identity teach α and c nothing")
 
 # %% [markdown]
 # The adaptive term is the fixed one shifted by $c\,(\log c + \log Z(\alpha)) \approx -0.034$ at $\alpha = 1$, a constant
@@ -1322,7 +1308,7 @@ reconstructions, valids = warps(pair.range_map)
 print(f"camera moved {float(pair.T_prev_from_current[0, :3, 3].norm()):.3f} m between t−1 and t; "
       f"odometry says {float(pair.displacement[0]):.3f} m")
 check(float(velocity_loss(pair.T_prev_from_current[:, :3, 3], pair.displacement)) < 2e-3,
-      "the ground-truth pose satisfies the velocity constraint (to 2 mm)")
+      "the true translation is as long as speed × time says (to 2 mm): rescaling to v·Δt is exact here")
 
 # %% [markdown]
 # **SSIM of a warped pair.** Warped with the true distance and pose, the previous frame matches the current

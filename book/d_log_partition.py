@@ -155,7 +155,7 @@ def general_loss(x: torch.Tensor, alpha, scale) -> torch.Tensor:
         x: residuals, any shape, floating point.
         alpha: shape ``α`` in ``[−∞, +∞]``: a number (a fixed shape: the cheap direct formula is used, no
             gradient in ``α``) or a tensor broadcastable with ``x`` (the two-form evaluation, differentiable
-            in ``α``; forward + backward about eight times the cost of a number ``α``, ``bench/losses.py``).
+            in ``α``; forward + backward about ten times the cost of a number ``α``, ``bench/losses.py``).
         scale: scale ``c > 0`` (same units as ``x``): a number or a tensor broadcastable with ``x``. A tensor
             is not checked for positivity (that would synchronise with the GPU on every call).
 
@@ -614,8 +614,8 @@ def log_partition(alpha) -> torch.Tensor:
 # ## 4 · Checks, and the error of the spline
 #
 # The stored table is what the code computes; the closed forms at 0, 1, 2 (with $K_1(1)$ from `mpmath`, frozen
-# here); the spline against direct quadrature between the knots, including very close to 2. (Chapter 04
-# checks that the density $e^{-\mathrm{NLL}}$ integrates to 1, by yet another quadrature.)
+# here); the spline against direct quadrature between the knots, including very close to 2; and the density
+# $e^{-\mathrm{NLL}}$ it defines integrates to 1, by another quadrature than the table's.
 
 # %%
 from syndist import losses
@@ -639,6 +639,20 @@ spline = losses.log_partition(alpha_probe)
 (spline_slope,) = torch.autograd.grad(spline.sum(), alpha_probe)
 compare("log Z: spline vs quadrature", spline.detach(), direct, atol=1e-7, rtol=0)
 compare("d log Z/dα: spline vs quadrature", spline_slope, direct_slope, atol=2e-3, rtol=0)
+
+
+def density_mass(alpha: float, scale: float) -> float:
+    """∫ exp(−NLL) dx by trapezoids on [0, c] in x, then in u = log(x/c) (not the table's quadrature)."""
+    log_z = float(log_partition(torch.tensor(alpha, dtype=torch.float64)))
+    density = lambda x: torch.exp(-(general_loss(x, alpha, scale) + math.log(scale) + log_z))
+    inner = torch.linspace(0.0, scale, 20001, dtype=torch.float64)
+    u = torch.linspace(0.0, 40.0, 40001, dtype=torch.float64)
+    outer = scale * torch.exp(u)
+    return 2 * float(torch.trapezoid(density(inner), inner) + torch.trapezoid(density(outer) * outer, u))
+
+
+for alpha, scale in [(0.001, 0.01), (0.5, 1.0), (1.7, 0.1), (1.999, 0.01)]:
+    compare(f"∫ exp(−NLL) dx, α = {alpha}, c = {scale}", density_mass(alpha, scale), 1.0, atol=2e-6, rtol=0)
 
 # %% [markdown]
 # The spline's error along $\alpha$, against direct quadrature at 2,000 points between the knots (the knots

@@ -6,10 +6,10 @@
 """Rigid motion and view synthesis: poses from axis-angle, back-projection along a camera's rays,
 reprojection into a neighbouring frame and sampling it there (chapter 03).
 
-Conventions (``shared/DESIGN.md``): OpenCV camera axes; a pose ``T_t→s`` is ``B×4×4`` and takes points in
-camera ``t``'s frame into camera ``s``'s frame (``X_s = R X_t + t``); range maps are ``B×1×H×W`` metres
-(distance for a fisheye camera, depth for a pinhole one), matched by the camera's rays so that
-``points = rays * range``; pixel ``(0, 0)`` is the centre of the top-left pixel and sampling uses
+Conventions (the repository's ``CONTRIBUTING.md``): OpenCV camera axes; a pose ``T_t→s`` is ``B×4×4`` and
+takes points in camera ``t``'s frame into camera ``s``'s frame (``X_s = R X_t + t``); range maps are
+``B×1×H×W`` metres (distance for a fisheye camera, depth for a pinhole one), matched by the camera's rays so
+that ``points = rays * range``; pixel ``(0, 0)`` is the centre of the top-left pixel and sampling uses
 ``align_corners=True`` with ``2u/(W−1) − 1``.
 
 Bad values: the functions that take data — range maps, images, the pose of a warp (``back_project``,

@@ -7,17 +7,14 @@
 with its partition function, the photometric term with per-pixel minimum reprojection, auto-masking and
 clipping, edge-aware smoothness, cross-sequence distance consistency, and scale recovery from odometry.
 
-Conventions (``shared/DESIGN.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps ``B×1×H×W`` metres;
-poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
+Conventions (the repository's ``CONTRIBUTING.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps
+``B×1×H×W`` metres; poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
 
-Bad values: the entry points that take data — images (``ssim``, ``dssim``, ``PhotometricLoss``), distance maps
-(``smoothness_loss``, ``multiscale_smoothness_loss``, ``distance_consistency_loss``), translations and odometry
-(``velocity_loss``, ``rescale_translation``, ``recover_scale``, ``displacement_from_speed``) — reject NaN and
-±∞ with an error naming the argument, so that a training step never returns a NaN loss without saying where
-it came from (one check per argument, a synchronisation on a GPU). ``log_partition`` rejects ``α`` outside
-``[0, 2]``, NaN included. The elementwise building blocks (``general_loss``, ``general_loss_derivative``,
-``AdaptiveRobustLoss``, the stages ``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let
-NaN propagate, as arithmetic does.
+Bad values: the functions that take data (images, distance maps, translations, odometry) reject NaN and ±∞
+with an error naming the argument, so that a training step never returns a NaN loss without saying where it
+came from (one check per argument: a synchronisation on a GPU); ``log_partition`` rejects ``α`` outside
+``[0, 2]``. The elementwise building blocks (``general_loss``, ``AdaptiveRobustLoss``, the stages
+``minimum_reprojection``, ``automask``, ``clip_loss``, ``total_loss``) let NaN propagate, as arithmetic does.
 """
 
 from __future__ import annotations
@@ -782,7 +779,7 @@ def general_loss(x: torch.Tensor, alpha, scale) -> torch.Tensor:
         x: residuals, any shape, floating point.
         alpha: shape ``α`` in ``[−∞, +∞]``: a number (a fixed shape: the cheap direct formula is used, no
             gradient in ``α``) or a tensor broadcastable with ``x`` (the two-form evaluation, differentiable
-            in ``α``; forward + backward about eight times the cost of a number ``α``, ``bench/losses.py``).
+            in ``α``; forward + backward about ten times the cost of a number ``α``, ``bench/losses.py``).
         scale: scale ``c > 0`` (same units as ``x``): a number or a tensor broadcastable with ``x``. A tensor
             is not checked for positivity (that would synchronise with the GPU on every call).
 

@@ -33,7 +33,7 @@ from syndist.geometry import (
 )
 from syndist.scenes import FramePair, kitti_camera, sample_pair, woodscape_camera
 
-# WoodScape's front camera (shared/DESIGN.md), its intrinsics scaled to a small image.
+# WoodScape's front camera (chapter 01), its intrinsics scaled to a small image.
 WOODSCAPE_K = (339.749, -31.988, 48.275, -7.201)
 W, H = 96, 64
 

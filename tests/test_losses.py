@@ -42,7 +42,7 @@ BESSEL_K1_OF_1 = 0.60190723019723457474
 LOG_Z_CLOSED = {0.0: math.log(math.pi * math.sqrt(2)), 1.0: math.log(2 * math.e * BESSEL_K1_OF_1),
                 2.0: 0.5 * math.log(2 * math.pi)}
 
-FV_CALIBRATION = {  # WoodScape's real front camera (shared/DESIGN.md)
+FV_CALIBRATION = {  # WoodScape's real front camera (chapter 01)
     "extrinsic": {"quaternion": [0.5941767906169857, -0.5878843193897473, 0.3873184109007999, -0.3890121040340926],
                   "translation": [3.7484, 0.0, 0.66017]},
     "intrinsic": {"aspect_ratio": 1.0, "cx_offset": 3.942, "cy_offset": -3.093, "height": 966.0, "width": 1280.0,
