@@ -411,24 +411,27 @@ compare("log Z at α = 0, 1, 2 (closed forms)", log_partition(torch.tensor([0.0,
 # with scale $\sqrt2$, i.e. $\alpha = 0$), scored at $c = 1$.
 
 # %%
+#| hide
 sampler = torch.Generator().manual_seed(2)
 normal_sample = torch.randn(20000, generator=sampler, dtype=torch.float64)
 cauchy_sample = math.sqrt(2) * torch.tan(math.pi * (torch.rand(20000, generator=sampler, dtype=torch.float64) - 0.5))
 # The α = 1 density exp(−(√(x²+1) − 1)) is below e·exp(−|x|): rejection from a Laplace proposal.
 laplace = -torch.log(torch.rand(80000, generator=sampler, dtype=torch.float64)) * torch.sign(torch.rand(80000, generator=sampler) - 0.5)
 accept = torch.rand(80000, generator=sampler, dtype=torch.float64) < torch.exp(-(torch.sqrt(laplace**2 + 1) - 1) + laplace.abs() - 1)
-charbonnier_sample = laplace[accept][:20000]
+samples = {"normal (α = 2)": normal_sample, "α = 1 density": laplace[accept][:20000], "Cauchy (α = 0)": cauchy_sample}
 
+# %%
 alphas = torch.linspace(0.0, 2.0, 81, dtype=torch.float64)
-samples = {"normal (α = 2)": normal_sample, "α = 1 density": charbonnier_sample, "Cauchy (α = 0)": cauchy_sample}
+mean_rho = {name: torch.stack([general_loss(x, float(a), 1.0).mean() for a in alphas]) for name, x in samples.items()}
+mean_nll = {name: rho + log_partition(alphas) for name, rho in mean_rho.items()}
+best = {name: float(alphas[nll.argmin()]) for name, nll in mean_nll.items()}
+
+# %%
+#| echo: false
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-best = {}
-for (name, sample), colour in zip(samples.items(), ["C0", "C1", "C2"]):
-    mean_rho = torch.stack([general_loss(sample, float(a), 1.0).mean() for a in alphas])
-    mean_nll = mean_rho + log_partition(alphas)
-    best[name] = float(alphas[mean_nll.argmin()])
-    axes[0].plot(alphas, mean_rho - mean_rho[0], color=colour, label=name)
-    axes[1].plot(alphas, mean_nll - mean_nll.min(), color=colour, label=f"{name}: lowest at α = {best[name]:.2f}")
+for name, colour in zip(samples, ["C0", "C1", "C2"]):
+    axes[0].plot(alphas, mean_rho[name] - mean_rho[name][0], color=colour, label=name)
+    axes[1].plot(alphas, mean_nll[name] - mean_nll[name].min(), color=colour, label=f"{name}: lowest at α = {best[name]:.2f}")
     axes[1].plot(best[name], 0.0, "o", color=colour)
 axes[0].set(title="mean ρ(x, α, 1) − its value at α = 0: lowest at 0", xlabel="α", ylim=(-0.05, 2.0))
 axes[1].set(title="mean NLL − its minimum: lowest at the data's α", xlabel="α", ylim=(-0.02, 0.4))
@@ -437,6 +440,8 @@ for ax in axes:
     ax.legend(fontsize=8)
 plt.tight_layout()
 plt.show()
+
+# %%
 check(best["normal (α = 2)"] >= 1.9 and 0.8 <= best["α = 1 density"] <= 1.2 and best["Cauchy (α = 0)"] <= 0.1,
       f"the NLL recovers each sample's α: {best}")
 

@@ -128,7 +128,7 @@ def dssim(x: torch.Tensor, y: torch.Tensor, window: str = "box", window_size: in
     return ((1 - ssim(x, y, window, window_size)) / 2).clamp(0, 1)
 
 
-# %% book/04_photometric_losses.py, cell 25
+# %% book/04_photometric_losses.py, cell 28
 def _inverse_softplus(y: float) -> float:
     """``softplus⁻¹(y) = log(e^y − 1)`` for ``y > 0``, written ``y + log(−expm1(−y))`` to avoid overflow."""
     return y + math.log(-math.expm1(-y))
@@ -194,7 +194,7 @@ class AdaptiveRobustLoss(nn.Module):
         return f"alpha ∈ ({self.alpha_lo}, {self.alpha_hi}), learn_scale={self.learn_scale}"
 
 
-# %% book/04_photometric_losses.py, cell 29
+# %% book/04_photometric_losses.py, cell 32
 ROBUST_LOSSES = ("l1", "fixed", "adaptive")
 SCALE_RECOVERY = ("rescale", "velocity", "none")
 
@@ -255,7 +255,7 @@ def config_help(config_class=LossConfig) -> dict[str, str]:
     return {f.name: f.metadata.get("help", "") for f in fields(config_class)}
 
 
-# %% book/04_photometric_losses.py, cell 31
+# %% book/04_photometric_losses.py, cell 34
 @dataclass(frozen=True)
 class ReprojectionChoice:
     """The per-pixel minimum over source frames.
@@ -358,7 +358,7 @@ def clip_loss(loss: torch.Tensor, counted: torch.Tensor,
     return torch.minimum(loss, threshold.view(-1, 1, 1, 1)), threshold, removed
 
 
-# %% book/04_photometric_losses.py, cell 32
+# %% book/04_photometric_losses.py, cell 35
 @dataclass(frozen=True)
 class PhotometricMasks:
     """Every mask of the photometric loss, ``B×1×H×W`` each, for training and for plots.
@@ -491,7 +491,7 @@ class PhotometricLoss(nn.Module):
         return PhotometricResult(loss, per_pixel, best.error, identity, threshold, masks)
 
 
-# %% book/04_photometric_losses.py, cell 37
+# %% book/04_photometric_losses.py, cell 40
 def smoothness_loss(distance: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     """Edge-aware smoothness of the mean-normalised inverse distance (SynDistNet supplement; monodepth2).
 
@@ -552,7 +552,7 @@ def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.T
     return total
 
 
-# %% book/04_photometric_losses.py, cell 40
+# %% book/04_photometric_losses.py, cell 43
 def _one_way_consistency(range_a: torch.Tensor, range_b: torch.Tensor, T_b_from_a: torch.Tensor,
                          camera) -> torch.Tensor:
     """Mean ``|range of T·D_a(p)r(p) in camera b − D_b⟨π(T·D_a(p)r(p))⟩|`` over the usable pixels of frame a."""
@@ -597,7 +597,7 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
     return forward + backward
 
 
-# %% book/04_photometric_losses.py, cell 42
+# %% book/04_photometric_losses.py, cell 45
 def velocity_loss(translation: torch.Tensor, displacement: torch.Tensor) -> torch.Tensor:
     """``mean_b |‖t̂_b‖ − v_b·Δt_b|``: the predicted translation's length against the odometry's distance.
 
@@ -685,7 +685,7 @@ def recover_scale(translation: torch.Tensor, displacement: torch.Tensor,
     return translation, None
 
 
-# %% book/04_photometric_losses.py, cell 44
+# %% book/04_photometric_losses.py, cell 47
 def total_loss(photometric: torch.Tensor, smoothness: torch.Tensor, consistency: torch.Tensor | None = None,
                velocity: torch.Tensor | None = None, config: LossConfig | None = None) -> torch.Tensor:
     """``L_tot = L_r + β·L_s + γ·L_dc`` (paper Eq. 1), plus the velocity loss when scale recovery uses it.
