@@ -210,7 +210,8 @@ compare("quarter turn of (0, 0, 1)", moved.flatten(), torch.tensor([1.0, 0.0, 1.
 # ## 2 · Which way the pose points: the convention for $t-1$ and $t+1$
 #
 # Every self-supervised depth code has had a bug where the pose was applied the wrong way round, so the
-# course writes the convention down **once**, here, and everything else calls this function.
+# course writes the convention down **once**, here, and everything else calls this function (the repository's
+# `CONTRIBUTING.md` lists it with the other conventions: frames, units, pixel centres).
 #
 # - View synthesis reconstructs the **target** frame $t$ from a **source** frame $t' = t\pm1$ and needs
 #   $T_{t\to t'}$: points of camera $t$ into camera $t'$.

@@ -656,8 +656,8 @@ for alpha, scale in [(0.001, 0.01), (0.5, 1.0), (1.7, 0.1), (1.999, 0.01)]:
 
 # %% [markdown]
 # The spline's error along $\alpha$, against direct quadrature at 2,000 points between the knots (the knots
-# themselves are marked on $\log Z$): below $5 \cdot 10^{-8}$ everywhere, next to $\alpha = 2$ too, where the
-# derivative diverges.
+# themselves are marked on $\log Z$): below $5 \cdot 10^{-8}$ everywhere, largest at the two ends, where the
+# knots are crowded for a reason: near 0 $\log Z$ changes fastest, near 2 its derivative diverges.
 
 # %%
 #| echo: false
