@@ -1128,8 +1128,8 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
 # frames' timestamps). SynDistNet incorporates "the scale recovery technique from FisheyeDistanceNet"
 # (Sec. 3.1 and the supplement) and contrasts itself with PackNet-SfM, which estimates "scale-aware depths
 # with their velocity supervision loss using the ground truth poses": "We only rely on speed and time data"
-# (Sec. 5, KITTI evaluation). The authors' public code (OmniDet, in valeoai/WoodScape) shows what that technique is: the pose
-# network's translation is **rescaled** to the distance driven before the warp,
+# (Sec. 5, KITTI evaluation). The authors' public code (OmniDet, in valeoai/WoodScape) shows what that
+# technique is: the pose network's translation is **rescaled** to the distance driven before the warp,
 #
 # $$\hat{\mathbf t} \;\leftarrow\; \frac{\hat{\mathbf t}}{\lVert\hat{\mathbf t}\rVert}\; v\,\Delta t,$$
 #
@@ -1436,17 +1436,17 @@ check(consistency[1.0] < consistency[1.1] < consistency[1.25], "L_dc grows as th
 #
 # - **DSSIM** per pixel and channel with a 3×3 box window on reflection-padded images: five local means in one
 #   depthwise convolution; a Gaussian window agrees with kornia.
-# - **Barron's ρ** holds L2, Charbonnier, Cauchy, Geman-McClure and Welsch; written as
-#   $\tfrac b2 L\,\varphi(\tfrac\alpha2 L)$ for $\alpha \le 1$ and $(z e^v + b\,(e^v - 1))/\alpha$ above, it has accurate values and
-#   gradients in $x$ and $\alpha$ everywhere, including arbitrarily close to 0 and 2, in float32. It has a vertical
-#   tangent in $\alpha$ at 2.
+# - **Barron's ρ** holds L2, Charbonnier, Cauchy, Geman-McClure and Welsch; rewritten so that nothing cancels
+#   (appendix D), it has accurate values and gradients in $x$ and $\alpha$ arbitrarily close to 0 and 2.
 # - **ρ alone cannot learn α** ($\partial\rho/\partial\alpha \ge 0$: the optimiser takes the smallest $\alpha$). The negative
-#   log-likelihood $\rho + \log c + \log Z(\alpha)$ can; $\log Z$ is a cubic Hermite spline through 129 knots computed
-#   by the chapter's own quadrature, with the $(\alpha - 2)\log|\alpha - 2|$ singularity subtracted exactly; it
-#   matches the closed forms at 0, 1, 2 and the density integrates to 1.
+#   log-likelihood $\rho + \log c + \log Z(\alpha)$ can; $\log Z$ is a spline through 129 knots computed by
+#   quadrature (appendix D); it matches the closed forms at 0, 1, 2.
 # - **The photometric loss** $\omega\,\mathrm{DSSIM} + (1 - \omega)\,c\rho$ takes the per-pixel minimum over the sources,
-#   lets the unwarped sources compete (auto-masking), clips at $\mu + \lambda\sigma$, and returns every mask; on a
-#   rendered pair it is lowest at the true distance, with L1, fixed and adaptive robust terms alike.
+#   lets the unwarped sources compete (auto-masking, their term without gradient, so that $\alpha$ never fits
+#   frames that were not warped), clips at $\mu + \lambda\sigma$, and returns every mask; on a rendered pair it is
+#   lowest at the true distance, with L1, fixed and adaptive robust terms alike.
+# - **One scale**: the course reads the paper as single-scale (its implementation details), multi-scale being
+#   FisheyeDistanceNet's; the losses take either.
 # - **Smoothness** on the mean-normalised inverse distance, decayed by 2 per scale; **cross-sequence
 #   consistency** both ways, zero on an exact scene; **scale** from speed × time, by rescaling the predicted
 #   translation to $v\,\Delta t$ (FisheyeDistanceNet's, the paper's); PackNet-SfM's velocity loss is an option.
@@ -1465,6 +1465,9 @@ check(consistency[1.0] < consistency[1.1] < consistency[1.25], "L_dc grows as th
 #   Structural Similarity.* IEEE TIP 2004.
 # - V. Guizilini, R. Ambrus, S. Pillai, A. Raventos, A. Gaidon. *3D Packing for Self-Supervised Monocular
 #   Depth Estimation* (PackNet-SfM, velocity supervision). CVPR 2020.
+# - V. Ravi Kumar et al. *OmniDet: Surround View Cameras based Multi-task Visual Perception Network for
+#   Autonomous Driving.* IEEE RA-L 2021; code in github.com/valeoai/WoodScape (`omnidet/`: the translation
+#   rescaled to speed × time, frames given to the pose network in temporal order).
 #
 # ## Exercise
 #
