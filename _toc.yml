@@ -16,4 +16,8 @@ parts:
       - file: book/06_semantic_guidance
   - caption: Learning from video
     chapters:
+      - file: book/07_dynamic_objects
       - file: book/08_multitask_weighting
+  - caption: Appendices
+    chapters:
+      - file: book/d_log_partition
