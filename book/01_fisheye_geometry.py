@@ -65,6 +65,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from syndist.grading import check, compare
+
 torch.manual_seed(0)
 np.random.seed(0)
 
@@ -1956,46 +1958,75 @@ plt.show()
 #
 # WoodScape's car carries four fisheye cameras: front (FV, in the grille), mirror left and right (MVL,
 # MVR, under the wing mirrors, looking sideways and steeply down) and rear (RV). The FV calibration is the
-# real one from DESIGN.md; **the MVL, MVR and RV mountings below are synthetic** (plausible positions and
-# angles, built with the FV lens, not WoodScape's published values). The top view shows, for each camera,
-# the ground within 12 m that each camera sees (`valid`, inside the image): the outline of each camera's
-# coverage, and, shaded, the camera that sees a spot of road closest to its optical axis (where a
-# surround-view system would take its pixels from). The fan of rays through each image's centre row shows
-# the 190° horizontal field of view.
+# real one; **the MVL, MVR and RV mounts are synthetic** (plausible positions and angles, not WoodScape's
+# published values). They are defined once, here, as `SYNTHETIC_MOUNTS` in `syndist.camera`: a yaw (the
+# azimuth of the optical axis, 0 = forward, 90° = left), a downward pitch and a position in the vehicle
+# frame. Chapter 02 mounts its synthetic cameras with the very same numbers (it also perturbs their lenses
+# a little); here all four carry the FV lens. The top view shows, for each camera, the ground within 12 m
+# that it sees (`valid`, inside the image): the outline of each camera's coverage, and, shaded, the camera
+# that sees a spot of road closest to its optical axis (where a surround-view system would take its pixels
+# from). The fan of rays through each image's centre row shows the 190° horizontal field of view.
+
 
 # %%
-from syndist.camera import pose_from_quaternion, quaternion_from_rotation
+#| export
+def mount_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> torch.Tensor:
+    """Camera → vehicle rotation, 3×3 float64, of a camera whose optical axis has azimuth ``yaw_deg``
+    (0 = forward, 90 = left) and looks ``pitch_deg`` below the horizon, its x axis level, then rolled by
+    ``roll_deg`` about the optical axis.
 
+    The columns are the camera's axes in the ISO 8855 vehicle frame: z = (cos p·cos y, cos p·sin y, −sin p),
+    x = z × up / ‖z × up‖ (level, to the camera's right), y = z × x (down in the image).
 
-def mounting(yaw_degrees, pitch_down_degrees, position):
-    """Camera → vehicle extrinsic, 4×4, of a camera looking at ``yaw`` (from +x, to the left) tilted down."""
-    yaw, pitch = math.radians(yaw_degrees), math.radians(pitch_down_degrees)
-    forward = torch.tensor(
-        [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)]
+    Example:
+        >>> mount_rotation(90.0, 0.0)[:, 2]   # a camera looking left: its z axis is the vehicle's +y
+        tensor([6.1232e-17, 1.0000e+00, -0.0000e+00], dtype=torch.float64)
+    """
+    yaw, pitch, roll = (math.radians(a) for a in (yaw_deg, pitch_deg, roll_deg))
+    z = torch.tensor(
+        [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)], dtype=torch.float64
     )
-    right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0])
-    down = torch.linalg.cross(forward, right)
-    extrinsic = torch.eye(4)
-    extrinsic[:3, :3] = torch.stack([right, down, forward], dim=1)  # columns: camera x, y, z in the vehicle
-    extrinsic[:3, 3] = torch.tensor(position)
+    x = torch.linalg.cross(z, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    x, y = math.cos(roll) * x + math.sin(roll) * y, -math.sin(roll) * x + math.cos(roll) * y
+    return torch.stack([x, y, z], dim=1)
+
+
+def mount_extrinsic(yaw_deg: float, pitch_deg: float, position: Sequence[float]) -> torch.Tensor:
+    """Camera → vehicle transform, 4×4 float64: :func:`mount_rotation` and ``position`` (metres, ISO 8855)."""
+    extrinsic = torch.eye(4, dtype=torch.float64)
+    extrinsic[:3, :3] = mount_rotation(yaw_deg, pitch_deg)
+    extrinsic[:3, 3] = torch.tensor([float(p) for p in position], dtype=torch.float64)
     return extrinsic
 
 
+SYNTHETIC_MOUNTS: dict[str, tuple[float, float, tuple[float, float, float]]] = {
+    "MVL": (90.0, 40.0, (2.1, 1.02, 1.03)),  # under the left mirror, looking left and steeply down
+    "MVR": (-90.0, 40.0, (2.1, -1.02, 1.03)),  # the mirror image on the right
+    "RV": (180.0, 22.0, (-1.05, 0.0, 0.93)),  # above the rear number plate, looking back
+}
+"""The synthetic mounts of WoodScape's MVL, MVR and RV cameras: (yaw°, pitch° below the horizon, position
+(x, y, z) in metres in the vehicle frame). Not WoodScape's published values; the FV mount is the real one.
+Used by ``syndist.scenes.WOODSCAPE_CALIBRATIONS``, so that every synthetic rig is this one."""
+
+
+# %%
+from syndist.camera import SYNTHETIC_MOUNTS, mount_rotation, quaternion_from_rotation
+
 rig = {"FV": fv}
-for name, yaw, pitch, position in (
-    ("MVL", 90, 40, (2.05, 0.95, 1.02)),
-    ("MVR", -90, 40, (2.05, -0.95, 1.02)),
-    ("RV", 180, 25, (-1.03, 0.0, 0.92)),
-):
+for name, (yaw, pitch, position) in SYNTHETIC_MOUNTS.items():
     calib = fv.to_woodscape(name=name)
-    extrinsic = mounting(yaw, pitch, position).double()
     calib["extrinsic"] = {
-        "quaternion": quaternion_from_rotation(extrinsic[:3, :3]).tolist(),
+        "quaternion": quaternion_from_rotation(mount_rotation(yaw, pitch)).tolist(),
         "translation": list(position),
     }
     rig[name] = FisheyeCamera.from_woodscape(calib)
-# Our mounting() reproduces the real FV orientation with yaw 0 and a 23.4° downward tilt:
-assert torch.allclose(mounting(0, 23.4, (3.7484, 0.0, 0.66017))[:3, :3], fv.extrinsic[0, :3, :3], atol=0.01)
+# mount_rotation reproduces the real FV orientation with yaw 0 and a 23.4° downward tilt, to 0.01:
+check(
+    torch.allclose(mount_rotation(0, 23.4).float(), fv.extrinsic[0, :3, :3], atol=0.01, rtol=0),
+    "the real FV mount is yaw 0, pitch 23.4°",
+)
 
 cameras = FisheyeCamera.cat(list(rig.values()))  # one batch of four: B = 4
 xs, ys = torch.meshgrid(torch.linspace(-10, 14, 241), torch.linspace(-12, 12, 241), indexing="xy")

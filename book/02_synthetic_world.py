@@ -86,7 +86,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from syndist.camera import FisheyeCamera, PinholeCamera, pose_from_quaternion, quaternion_from_rotation
+from syndist.camera import (
+    SYNTHETIC_MOUNTS,
+    FisheyeCamera,
+    PinholeCamera,
+    mount_rotation,
+    pose_from_quaternion,
+    quaternion_from_rotation,
+)
 
 CLASS_NAMES = ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle", "motorcycle",
                "traffic_sign")
@@ -1348,23 +1355,10 @@ def _spawn_agents(rng: np.random.Generator, route: Route, arc_length, times: np.
 
 # %%
 #| export
-def mount_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
-    """Camera → vehicle rotation (3×3) of a camera whose optical axis has azimuth ``yaw_deg`` (0 = forward,
-    90 = left) and looks ``pitch_deg`` below the horizon, its x axis level (then rolled by ``roll_deg``)."""
-    yaw, pitch, roll = np.radians([yaw_deg, pitch_deg, roll_deg])
-    z = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll), np.sin(roll)
-    x, y = c * x + s * y, -s * x + c * y
-    return np.stack([x, y, z], axis=1)
-
-
-def _calibration(name: str, k: Sequence[float], offset: Sequence[float], rotation: np.ndarray | None,
+def _calibration(name: str, k: Sequence[float], offset: Sequence[float], rotation: torch.Tensor | None,
                  quaternion: Sequence[float] | None, translation: Sequence[float]) -> dict:
     if quaternion is None:
-        quaternion = quaternion_from_rotation(torch.from_numpy(rotation)).tolist()
+        quaternion = quaternion_from_rotation(rotation).tolist()
     return {
         "extrinsic": {"quaternion": [float(q) for q in quaternion], "translation": [float(t) for t in translation]},
         "intrinsic": {"aspect_ratio": 1.0, "cx_offset": float(offset[0]), "cy_offset": float(offset[1]),
@@ -1380,14 +1374,14 @@ WOODSCAPE_CALIBRATIONS = {
     "FV": _calibration("FV", (339.749, -31.988, 48.275, -7.201), (3.942, -3.093), None,
                        (0.5941767906169857, -0.5878843193897473, 0.3873184109007999, -0.3890121040340926),
                        (3.7484, 0.0, 0.66017)),
-    # MVL, MVR, RV: SYNTHETIC. Plausible lenses (FV's polynomial, perturbed) and mounts like WoodScape's
-    # (mirror cameras looking sideways and down, the rear camera above the number plate); not real values.
-    "MVL": _calibration("MVL", (338.10, -29.47, 46.90, -6.95), (-2.13, 1.87), mount_rotation(90.0, 40.0),
-                        None, (2.1, 1.02, 1.03)),
-    "MVR": _calibration("MVR", (341.20, -33.05, 49.62, -7.48), (1.55, -2.41), mount_rotation(-90.0, 40.0),
-                        None, (2.1, -1.02, 1.03)),
-    "RV": _calibration("RV", (337.35, -30.62, 47.11, -7.03), (-3.05, 2.66), mount_rotation(180.0, 22.0),
-                       None, (-1.05, 0.0, 0.93)),
+    # MVL, MVR, RV: SYNTHETIC. Plausible lenses (FV's polynomial, perturbed) on the synthetic mounts of
+    # syndist.camera.SYNTHETIC_MOUNTS (chapter 01): one rig for the whole course; not real values.
+    "MVL": _calibration("MVL", (338.10, -29.47, 46.90, -6.95), (-2.13, 1.87),
+                        mount_rotation(*SYNTHETIC_MOUNTS["MVL"][:2]), None, SYNTHETIC_MOUNTS["MVL"][2]),
+    "MVR": _calibration("MVR", (341.20, -33.05, 49.62, -7.48), (1.55, -2.41),
+                        mount_rotation(*SYNTHETIC_MOUNTS["MVR"][:2]), None, SYNTHETIC_MOUNTS["MVR"][2]),
+    "RV": _calibration("RV", (337.35, -30.62, 47.11, -7.03), (-3.05, 2.66),
+                       mount_rotation(*SYNTHETIC_MOUNTS["RV"][:2]), None, SYNTHETIC_MOUNTS["RV"][2]),
 }
 """WoodScape calibration dicts (at 1280×966) of the four cameras, FV real, the others synthetic."""
 
@@ -1422,7 +1416,7 @@ def _mount(calibration: dict) -> torch.Tensor:
 
 _DEFAULT_FISHEYE_MOUNT = _mount(WOODSCAPE_CALIBRATIONS["FV"])
 _DEFAULT_PINHOLE_MOUNT = torch.eye(4, dtype=torch.float64)
-_DEFAULT_PINHOLE_MOUNT[:3, :3] = torch.from_numpy(mount_rotation(0.0, 0.0))
+_DEFAULT_PINHOLE_MOUNT[:3, :3] = mount_rotation(0.0, 0.0)
 _DEFAULT_PINHOLE_MOUNT[:3, 3] = torch.tensor(KITTI_MOUNT, dtype=torch.float64)
 
 

@@ -1066,3 +1066,45 @@ def _numbers(data: Mapping, key: str, count: int, source: str) -> list[float]:
             raise ValueError(f"{source}: {key}[{i}]: expected a number, got {v!r}")
         check_finite(f"{source}: {key}[{i}]", float(v))
     return [float(v) for v in value]
+
+
+# %% book/01_fisheye_geometry.py, cell 44
+def mount_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> torch.Tensor:
+    """Camera → vehicle rotation, 3×3 float64, of a camera whose optical axis has azimuth ``yaw_deg``
+    (0 = forward, 90 = left) and looks ``pitch_deg`` below the horizon, its x axis level, then rolled by
+    ``roll_deg`` about the optical axis.
+
+    The columns are the camera's axes in the ISO 8855 vehicle frame: z = (cos p·cos y, cos p·sin y, −sin p),
+    x = z × up / ‖z × up‖ (level, to the camera's right), y = z × x (down in the image).
+
+    Example:
+        >>> mount_rotation(90.0, 0.0)[:, 2]   # a camera looking left: its z axis is the vehicle's +y
+        tensor([6.1232e-17, 1.0000e+00, -0.0000e+00], dtype=torch.float64)
+    """
+    yaw, pitch, roll = (math.radians(a) for a in (yaw_deg, pitch_deg, roll_deg))
+    z = torch.tensor(
+        [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), -math.sin(pitch)], dtype=torch.float64
+    )
+    x = torch.linalg.cross(z, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    x, y = math.cos(roll) * x + math.sin(roll) * y, -math.sin(roll) * x + math.cos(roll) * y
+    return torch.stack([x, y, z], dim=1)
+
+
+def mount_extrinsic(yaw_deg: float, pitch_deg: float, position: Sequence[float]) -> torch.Tensor:
+    """Camera → vehicle transform, 4×4 float64: :func:`mount_rotation` and ``position`` (metres, ISO 8855)."""
+    extrinsic = torch.eye(4, dtype=torch.float64)
+    extrinsic[:3, :3] = mount_rotation(yaw_deg, pitch_deg)
+    extrinsic[:3, 3] = torch.tensor([float(p) for p in position], dtype=torch.float64)
+    return extrinsic
+
+
+SYNTHETIC_MOUNTS: dict[str, tuple[float, float, tuple[float, float, float]]] = {
+    "MVL": (90.0, 40.0, (2.1, 1.02, 1.03)),  # under the left mirror, looking left and steeply down
+    "MVR": (-90.0, 40.0, (2.1, -1.02, 1.03)),  # the mirror image on the right
+    "RV": (180.0, 22.0, (-1.05, 0.0, 0.93)),  # above the rear number plate, looking back
+}
+"""The synthetic mounts of WoodScape's MVL, MVR and RV cameras: (yaw°, pitch° below the horizon, position
+(x, y, z) in metres in the vehicle frame). Not WoodScape's published values; the FV mount is the real one.
+Used by ``syndist.scenes.WOODSCAPE_CALIBRATIONS``, so that every synthetic rig is this one."""

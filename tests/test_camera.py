@@ -736,3 +736,38 @@ def test_on_cuda_matches_cpu():
     torch.testing.assert_close(
         gpu.project(points.cuda())[0].cpu(), camera.project(points)[0], atol=1e-3, rtol=0
     )
+
+
+# -- the synthetic rig -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw, pitch", [(0.0, 0.0), (90.0, 40.0), (-90.0, 40.0), (180.0, 22.0), (33.0, -10.0)])
+def test_mount_rotation_points_the_optical_axis_where_yaw_and_pitch_say(yaw, pitch):
+    R = camera_module.mount_rotation(yaw, pitch)
+    # independent: the optical axis from spherical angles, the x axis level (no vehicle-z component)
+    a, p = math.radians(yaw), math.radians(pitch)
+    axis = torch.tensor([math.cos(p) * math.cos(a), math.cos(p) * math.sin(a), -math.sin(p)], dtype=torch.float64)
+    assert torch.allclose(R[:, 2], axis, atol=1e-12, rtol=0)
+    assert abs(float(R[2, 0])) < 1e-12  # camera x is level
+    assert float(R[2, 1]) <= 1e-12  # camera y (image down) points down, never up
+    assert torch.allclose(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert math.isclose(float(torch.linalg.det(R)), 1.0, abs_tol=1e-12)
+
+
+def test_mount_rotation_reproduces_the_real_front_camera():
+    """The real FV mount, from WoodScape's quaternion, is yaw ≈ 0 and 23.4° down (to 0.6°)."""
+    real = rotation_from_quaternion(torch.tensor(FV["extrinsic"]["quaternion"], dtype=torch.float64))
+    angle = torch.acos(((real.T @ camera_module.mount_rotation(0.0, 23.4)).trace() - 1) / 2)
+    assert math.degrees(float(angle)) < 0.6
+
+
+def test_every_synthetic_rig_is_the_one_of_the_camera_module():
+    """The scenes' calibrations mount MVL, MVR and RV exactly where ``SYNTHETIC_MOUNTS`` says (one rig)."""
+    from syndist.scenes import WOODSCAPE_CALIBRATIONS, woodscape_camera
+
+    assert set(camera_module.SYNTHETIC_MOUNTS) == set(WOODSCAPE_CALIBRATIONS) - {"FV"}
+    for name, (yaw, pitch, position) in camera_module.SYNTHETIC_MOUNTS.items():
+        extrinsic = woodscape_camera(name).extrinsic[0].double()
+        a, p = math.radians(yaw), math.radians(pitch)
+        axis = torch.tensor([math.cos(p) * math.cos(a), math.cos(p) * math.sin(a), -math.sin(p)], dtype=torch.float64)
+        assert torch.allclose(extrinsic[:3, 2], axis, atol=1e-6, rtol=0), name
+        assert torch.allclose(extrinsic[:3, 3], torch.tensor(position, dtype=torch.float64), atol=1e-6, rtol=0), name
+        assert WOODSCAPE_CALIBRATIONS[name]["extrinsic"]["translation"] == list(position), name
