@@ -1798,9 +1798,18 @@ assert torch.all(pinhole.rays()[:, 2] == 1.0)
 # %% [markdown]
 # ## Crop and resize
 #
-# Training rarely uses the full 1280×966 image: SynDistNet's experiments run at 512×256 (Table 1 of the
-# paper), and cropping away the car's own bodywork at the bottom of the image is common. Both operations
-# change the intrinsics, and an off-by-half-a-pixel mistake here shifts every reprojection. With pixel centres at integer coordinates, the pixel whose centre is at $u$ covers
+# SynDistNet does not train on the full image. Its implementation details say: *"The original input
+# resolution of the fisheye image is 1280×800 pixels; we crop it to 1024×512 to remove the vehicle's
+# bumper, shadow, and other artifacts of the vehicle. Finally, the cropped image is downscaled to 512×256
+# before feeding to the network."* WoodScape's images are 1280×**966**, not 1280×800, and the paper gives
+# no crop offsets, so the course makes the two choices the paper leaves open: the 1024×512 window is
+# **centred on the principal point** (so the optical axis stays at the centre of the network's input, and
+# the crop is symmetric left and right), which keeps columns 132 to 1155 and rows 224 to 735, inside the top 800 rows and well
+# above the bumper at the bottom of the FV image; and the downscale halves both sides, so the camera's
+# aspect ratio $a$ stays 1 and the input has the paper's **2:1 image aspect** (512/256).
+#
+# Both operations change the intrinsics, and an off-by-half-a-pixel mistake here shifts every
+# reprojection. With pixel centres at integer coordinates, the pixel whose centre is at $u$ covers
 # $[u - 0.5, u + 0.5]$. Cropping at `left` shifts coordinates by `left`; scaling the image by
 # $s_x = W'/W$ scales *pixel edges*, not centres, so the centre maps as
 #
@@ -1809,26 +1818,33 @@ assert torch.all(pinhole.rays()[:, 2] == 1.0)
 # the mapping of `torch.nn.functional.interpolate(..., align_corners=False)` and OpenCV's `resize`.
 # For the fisheye, $u' - c_x' = s_x(u - c_x)$, so $c_x$ maps like a pixel and $k$ scales by $s_x$; in $v$ the
 # image radius is scaled by $s_y$, which the model writes as $s_x\rho$ times the aspect ratio $a\,s_y/s_x$:
-# an **anisotropic resize goes into the aspect ratio**.
+# an **anisotropic resize goes into the aspect ratio**. The paper's 1024×512 → 512×256 is isotropic
+# ($s_x = s_y = 1/2$); resizing the whole 1280×966 image to 512×256 instead would squash it vertically,
+# $a = 1 \cdot (256/966)/(512/1280) = 0.66$.
 
 # %%
-left, top, crop_w, crop_h = 0, 0, 1280, 800  # cut away the bodywork at the bottom of the FV image
-small = fv.crop(left, top, crop_w, crop_h).resize(512, 256)
-sx, sy = 512 / crop_w, 256 / crop_h
+crop_w, crop_h, net_w, net_h = 1024, 512, 512, 256  # the paper's crop and network input
+left = round(fv.cx.item() - (crop_w - 1) / 2)  # centred on the principal point: 132
+top = round(fv.cy.item() - (crop_h - 1) / 2)  # 224
+small = fv.crop(left, top, crop_w, crop_h).resize(net_w, net_h)
+sx, sy = net_w / crop_w, net_h / crop_h
+print(f"crop window: columns {left}..{left + crop_w - 1}, rows {top}..{top + crop_h - 1} of 1280×966")
 print(f"k: {fv.k[0].tolist()} → {[round(x, 3) for x in small.k[0].tolist()]}")
 print(
-    f"aspect ratio: {fv.aspect_ratio.item():.3f} → {small.aspect_ratio.item():.3f}; "
-    f"cx, cy: ({fv.cx.item():.2f}, {fv.cy.item():.2f}) → ({small.cx.item():.2f}, {small.cy.item():.2f})"
+    f"image aspect {net_w / net_h:.1f}:1; camera aspect ratio {fv.aspect_ratio.item():.3f} → "
+    f"{small.aspect_ratio.item():.3f}; cx, cy: ({fv.cx.item():.2f}, {fv.cy.item():.2f}) → "
+    f"({small.cx.item():.2f}, {small.cy.item():.2f})"
 )
+squashed = fv.resize(512, 256)
+print(f"for comparison, the whole 1280×966 image resized to 512×256: aspect ratio {squashed.aspect_ratio.item():.3f}")
 generator = torch.Generator().manual_seed(0)
 cloud = torch.randn(1, 3, 1000, generator=generator) * 4 + torch.tensor([0.0, 0.0, 2.0])[None, :, None]
 original, _ = fv.project(cloud)
-mapped = (original - torch.tensor([left, top])[None, :, None] + 0.5) * torch.tensor([sx, sy])[
-    None, :, None
-] - 0.5
-moved = (small.project(cloud)[0] - mapped).abs().max().item()
-print(f"max |Δ| between the small camera and the mapped pixels of the big one: {moved:.1e} px")
-assert moved < 1e-2
+offset, scale = torch.tensor([left, top])[None, :, None], torch.tensor([sx, sy])[None, :, None]
+mapped = (original - offset + 0.5) * scale - 0.5  # the pixel-centre mapping, written out
+compare("small camera against the mapped pixels of the big one (px)", small.project(cloud)[0], mapped, atol=1e-2, rtol=0)
+check(small.aspect_ratio.item() == 1.0 and (small.width, small.height) == (512, 256), "512×256, aspect ratio 1")
+check(abs(small.cx.item() - 255.5) < 1 and abs(small.cy.item() - 127.5) < 1, "the principal point near the centre")
 
 # %% [markdown]
 # ## The FV lens, seen through its own model
