@@ -1802,11 +1802,14 @@ assert torch.all(pinhole.rays()[:, 2] == 1.0)
 # resolution of the fisheye image is 1280×800 pixels; we crop it to 1024×512 to remove the vehicle's
 # bumper, shadow, and other artifacts of the vehicle. Finally, the cropped image is downscaled to 512×256
 # before feeding to the network."* WoodScape's images are 1280×**966**, not 1280×800, and the paper gives
-# no crop offsets, so the course makes the two choices the paper leaves open: the 1024×512 window is
-# **centred on the principal point** (so the optical axis stays at the centre of the network's input, and
-# the crop is symmetric left and right), which keeps columns 132 to 1155 and rows 224 to 735, inside the top 800 rows and well
-# above the bumper at the bottom of the FV image; and the downscale halves both sides, so the camera's
-# aspect ratio $a$ stays 1 and the input has the paper's **2:1 image aspect** (512/256).
+# no crop offsets, so the course makes the choices the paper leaves open. The 1024×512 window is centred
+# where WoodScape's own loader (OmniDet's) centres its FV crop box, (114, 110)–(1176, 610): at column 645,
+# which is the principal point to two pixels, and at row 360, above the principal point, because the
+# camera looks 23° down and the lower rows show the bumper. That keeps columns 133 to 1156 and rows 104 to
+# 615, inside the top 800 rows. The downscale halves both sides, so the camera's aspect ratio $a$ stays 1
+# and the network sees the paper's **2:1 image aspect** (512/256). (`syndist.data.WoodScapeDataset` crops
+# OmniDet's box itself by default, 1062×500, and resizes it to 512×256: an aspect ratio of
+# $(256/500)/(512/1062) = 1.06$, printed below.)
 #
 # Both operations change the intrinsics, and an off-by-half-a-pixel mistake here shifts every
 # reprojection. With pixel centres at integer coordinates, the pixel whose centre is at $u$ covers
@@ -1824,8 +1827,7 @@ assert torch.all(pinhole.rays()[:, 2] == 1.0)
 
 # %%
 crop_w, crop_h, net_w, net_h = 1024, 512, 512, 256  # the paper's crop and network input
-left = round(fv.cx.item() - (crop_w - 1) / 2)  # centred on the principal point: 132
-top = round(fv.cy.item() - (crop_h - 1) / 2)  # 224
+left, top = 645 - crop_w // 2, 360 - crop_h // 2  # centred on OmniDet's FV box: (133, 104)
 small = fv.crop(left, top, crop_w, crop_h).resize(net_w, net_h)
 sx, sy = net_w / crop_w, net_h / crop_h
 print(f"crop window: columns {left}..{left + crop_w - 1}, rows {top}..{top + crop_h - 1} of 1280×966")
@@ -1835,8 +1837,12 @@ print(
     f"{small.aspect_ratio.item():.3f}; cx, cy: ({fv.cx.item():.2f}, {fv.cy.item():.2f}) → "
     f"({small.cx.item():.2f}, {small.cy.item():.2f})"
 )
+omnidet = fv.crop(114, 110, 1062, 500).resize(512, 256)  # what syndist.data does by default
 squashed = fv.resize(512, 256)
-print(f"for comparison, the whole 1280×966 image resized to 512×256: aspect ratio {squashed.aspect_ratio.item():.3f}")
+print(
+    f"aspect ratio of other choices at 512×256: OmniDet's 1062×500 box {omnidet.aspect_ratio.item():.3f}, "
+    f"the whole 1280×966 image {squashed.aspect_ratio.item():.3f}"
+)
 generator = torch.Generator().manual_seed(0)
 cloud = torch.randn(1, 3, 1000, generator=generator) * 4 + torch.tensor([0.0, 0.0, 2.0])[None, :, None]
 original, _ = fv.project(cloud)
@@ -1844,7 +1850,7 @@ offset, scale = torch.tensor([left, top])[None, :, None], torch.tensor([sx, sy])
 mapped = (original - offset + 0.5) * scale - 0.5  # the pixel-centre mapping, written out
 compare("small camera against the mapped pixels of the big one (px)", small.project(cloud)[0], mapped, atol=1e-2, rtol=0)
 check(small.aspect_ratio.item() == 1.0 and (small.width, small.height) == (512, 256), "512×256, aspect ratio 1")
-check(abs(small.cx.item() - 255.5) < 1 and abs(small.cy.item() - 127.5) < 1, "the principal point near the centre")
+check(top + crop_h <= 800 and abs(small.cx.item() - 255.5) < 2, "inside the top 800 rows, the axis centred left-right")
 
 # %% [markdown]
 # ## The FV lens, seen through its own model
