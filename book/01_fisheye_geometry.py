@@ -460,9 +460,11 @@ def fisheye_project_autograd(
         k: B×4; cx, cy, aspect_ratio, theta_max: (B,).
 
     Returns:
-        pixels B×2×N, and valid B×N bool: θ ≤ θ_max and not the origin.
+        pixels B×2×N, and valid B×N bool: θ ≤ θ_max, not the origin, every coordinate finite (a NaN or
+        infinite coordinate is not rejected: its pixel may be NaN, and valid is False).
     """
     x, y, z = points.unbind(dim=1)  # each B×N
+    finite = torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
     chi2 = x * x + y * y
     off_axis = chi2 > 0
     chi_safe = torch.sqrt(torch.where(off_axis, chi2, torch.ones_like(chi2)))  # never sqrt(0): finite grads
@@ -475,7 +477,7 @@ def fisheye_project_autograd(
     scale = torch.where(off_axis, rho(theta, k) / chi_safe, k[:, :1] / z_axis)  # ρ/χ, its limit k1/z at χ=0
     u = scale * x + cx[:, None]
     v = scale * y * aspect_ratio[:, None] + cy[:, None]
-    return torch.stack([u, v], dim=1), (theta <= theta_max[:, None]) & not_origin
+    return torch.stack([u, v], dim=1), (theta <= theta_max[:, None]) & not_origin & finite
 
 
 # %% [markdown]
@@ -553,9 +555,9 @@ class FisheyeProjection(torch.autograd.Function):
     """The fisheye projection with its closed-form Jacobian: forward and backward in a few fused passes.
 
     Forward: χ = max(√(x² + y²), ε) with ε = tiny^(1/4), θ = atan2(χ, z), s = ρ(θ)/χ, u = s·x + cx,
-    v = a·s·y + cy; valid = θ ≤ θ_max and not the origin. On the axis in front (χ = 0) the floor gives
-    s = k1/z, the limit, to rounding; at the origin and on the axis behind, where there is no limit, values
-    and gradients stay finite and the point is invalid.
+    v = a·s·y + cy; valid = θ ≤ θ_max, not the origin and every coordinate finite. On the axis in front
+    (χ = 0) the floor gives s = k1/z, the limit, to rounding; at the origin and on the axis behind, where
+    there is no limit, values and gradients stay finite and the point is invalid.
 
     Backward, with w = g_u·x + a·g_v·y, R² = χ² + z², q = (ρ'(θ)·z/R² − s)/χ²:
     ∂L/∂x = g_u·s + q·w·x, ∂L/∂y = a·g_v·s + q·w·y, ∂L/∂z = −ρ'(θ)·w/R²; ∂L/∂k_i = Σ θ^i·w/χ,
@@ -571,6 +573,8 @@ class FisheyeProjection(torch.autograd.Function):
         x, y, z = points.unbind(dim=1)  # each B×N
         chi = torch.hypot(x, y)  # no underflow of x² + y² for tiny x, y
         not_origin = (chi > 0).logical_or_(z != 0)
+        # NaN or ±inf in x or y makes χ NaN or inf: with z, the two scans of non-finite input
+        finite = torch.isfinite(chi).logical_and_(torch.isfinite(z))
         chi.clamp_min_(_chi_floor(points.dtype))
         theta = torch.atan2(chi, z)
         k1, k2, k3, k4 = k[:, 0:1], k[:, 1:2], k[:, 2:3], k[:, 3:4]  # each B×1
@@ -578,7 +582,7 @@ class FisheyeProjection(torch.autograd.Function):
         pixels = points.new_empty(points.shape[0], 2, points.shape[2])
         torch.addcmul(cx[:, None], scale, x, out=pixels[:, 0])
         torch.mul(scale, aspect_ratio[:, None], out=pixels[:, 1]).mul_(y).add_(cy[:, None])
-        valid = (theta <= theta_max[:, None]).logical_and_(not_origin)
+        valid = (theta <= theta_max[:, None]).logical_and_(not_origin).logical_and_(finite)
         ctx.save_for_backward(points, k, aspect_ratio, chi, theta, scale)
         ctx.mark_non_differentiable(valid)
         return pixels, valid
@@ -636,7 +640,8 @@ def fisheye_project(
         k: B×4; cx, cy, aspect_ratio, theta_max: (B,), all in the points' dtype and device.
 
     Returns:
-        pixels B×2×N, and valid B×N bool: θ ≤ θ_max and not the origin.
+        pixels B×2×N, and valid B×N bool: θ ≤ θ_max, not the origin, every coordinate finite (NaN
+        propagates into the pixels of a point with a NaN coordinate; valid is False there).
     """
     return FisheyeProjection.apply(points, k, cx, cy, aspect_ratio, theta_max)
 
@@ -933,7 +938,8 @@ def _fast_inverse(r: torch.Tensor, k: torch.Tensor, table: InverseRhoTable, newt
     ``newton``, one Newton step clamped to the cell [θ_j, θ_j + δ_j]. Returns θ, θ_j, δ_j and j, B×N each."""
     size = table.theta.shape[1] - 1
     position = (r * (1 / table.step.to(r.dtype))[:, None]).clamp_(0, size)  # B×N, in table steps
-    cell = position.long()  # floor, as position ≥ 0
+    # floor, as position ≥ 0; a NaN radius looks up cell 0 and stays NaN through the fraction
+    cell = torch.nan_to_num(position, nan=0.0).long()
     fraction = position.sub_(cell)
     lo = table.theta.to(r.dtype).gather(1, cell)
     delta = table.delta.to(r.dtype).gather(1, cell)
@@ -1467,6 +1473,9 @@ class FisheyeCamera(_Camera):
             pixels: B×2×N, in the points' dtype (differentiable in the points and the intrinsics).
             valid: B×N bool, θ ≤ θ_max and not the origin. It says nothing about the image bounds: a valid
                 pixel may lie outside the W×H image.
+
+        Points with a NaN or infinite coordinate are not rejected (that would cost a scan of the points
+        and, on a GPU, a synchronisation): they get ``valid = False``, and their pixels may be NaN.
         """
         points, batch = _broadcast_batch("points", points, "B×3×N", self.batch_size)
         k, cx, cy, aspect, theta_max = self._params(batch, points.dtype, points.device)
@@ -1476,7 +1485,8 @@ class FisheyeCamera(_Camera):
         """Unit-norm rays of pixels, B×3×N: ``points = rays * distance``.
 
         Pixels beyond the image radius ρ(θ_max) get the ray at θ_max in their direction (see
-        :meth:`fov_mask`).
+        :meth:`fov_mask`). NaN propagates: a pixel with a NaN or infinite coordinate gets a ray with a NaN
+        component (no error, no effect on the other pixels).
 
         Args:
             pixels: B×2×N (pixels, (0, 0) the centre of the top-left pixel), B as in :meth:`project`.
@@ -1582,20 +1592,22 @@ class PinholeCamera(_Camera):
             points: B×3×N, B equal to the camera batch or 1 on either side.
 
         Returns:
-            pixels B×2×N (finite everywhere: z ≤ min_depth is replaced by min_depth in the division, so
-            invalid pixels are meaningless but never NaN) and valid B×N bool.
+            pixels B×2×N (finite for finite points: z ≤ min_depth is replaced by min_depth in the division,
+            so invalid pixels are meaningless but never NaN) and valid B×N bool. A point with a NaN or
+            infinite coordinate is not rejected: valid is False there and its pixel may be NaN or infinite.
         """
         points, batch = _broadcast_batch("points", points, "B×3×N", self.batch_size)
         fx, fy, cx, cy = self._params(batch, points.dtype, points.device)
         x, y, z = points.unbind(dim=1)  # each B×N
-        valid = z > self.min_depth
+        valid = (z > self.min_depth) & torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
         z_safe = torch.where(valid, z, torch.full_like(z, self.min_depth))
         u = fx[:, None] * x / z_safe + cx[:, None]
         v = fy[:, None] * y / z_safe + cy[:, None]
         return torch.stack([u, v], dim=1), valid
 
     def unproject(self, pixels: torch.Tensor) -> torch.Tensor:
-        """Rays with z = 1 of pixels B×2×N, B×3×N: ``points = rays * depth``."""
+        """Rays with z = 1 of pixels B×2×N, B×3×N: ``points = rays * depth``. NaN or infinite pixels
+        propagate into their rays (no error)."""
         pixels, batch = _broadcast_batch("pixels", pixels, "B×2×N", self.batch_size)
         fx, fy, cx, cy = self._params(batch, pixels.dtype, pixels.device)
         x = (pixels[:, 0] - cx[:, None]) / fx[:, None]

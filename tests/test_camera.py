@@ -771,3 +771,45 @@ def test_every_synthetic_rig_is_the_one_of_the_camera_module():
         assert torch.allclose(extrinsic[:3, 2], axis, atol=1e-6, rtol=0), name
         assert torch.allclose(extrinsic[:3, 3], torch.tensor(position, dtype=torch.float64), atol=1e-6, rtol=0), name
         assert WOODSCAPE_CALIBRATIONS[name]["extrinsic"]["translation"] == list(position), name
+
+
+# -- non-finite input: not rejected, masked (project) or propagated (unproject) --------------------------------
+NAN, INF = float("nan"), float("inf")
+NON_FINITE_POINTS = [(NAN, 0.0, 1.0), (1.0, NAN, 1.0), (0.0, 0.0, NAN), (INF, 0.0, 1.0), (0.0, 0.0, INF),
+                     (INF, 0.0, INF), (-INF, 0.0, 1.0), (1.0, 1.0, -INF)]
+
+
+def _with_finite_points(dtype):
+    g = torch.Generator().manual_seed(3)
+    finite = torch.randn(1, 3, 6, generator=g, dtype=dtype) + torch.tensor([0.0, 0.0, 2.0], dtype=dtype)[None, :, None]
+    bad = torch.tensor(NON_FINITE_POINTS, dtype=dtype).T[None]
+    return finite, torch.cat([finite, bad], dim=2)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("model", ["fisheye", "fisheye autograd", "pinhole"])
+def test_points_with_nan_or_inf_are_invalid_and_leave_the_others_alone(model, dtype):
+    fisheye = FisheyeCamera.from_woodscape(FV, dtype=dtype)
+    pinhole = PinholeCamera(300.0, 300.0, 320.0, 240.0, 640, 480).to(dtype=dtype)
+    if model == "fisheye autograd":
+        def project(points):
+            return fisheye_project_autograd(points, *fisheye._params(1, dtype, points.device))
+    else:
+        project = (fisheye if model == "fisheye" else pinhole).project
+    finite, mixed = _with_finite_points(dtype)
+    pixels_alone, valid_alone = project(finite)
+    pixels, valid = project(mixed)
+    assert not valid[0, 6:].any()  # every point with a NaN or infinite coordinate is reported invalid
+    assert torch.equal(valid[0, :6], valid_alone[0]) and valid_alone.all()
+    assert torch.equal(pixels[..., :6], pixels_alone)  # no effect on the finite points
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pixels_with_nan_or_inf_give_nan_rays_without_an_error(dtype):
+    pixels = torch.tensor([[[NAN, 10.0, INF, -INF, 400.0], [5.0, NAN, 5.0, 5.0, 300.0]]], dtype=dtype)
+    for camera in (FisheyeCamera.from_woodscape(FV, dtype=dtype),
+                   PinholeCamera(300.0, 300.0, 320.0, 240.0, 640, 480).to(dtype=dtype)):
+        rays = camera.unproject(pixels)
+        assert torch.isnan(rays[0, :, 0]).any() and torch.isnan(rays[0, :, 1]).any()
+        assert (~torch.isfinite(rays[0, :, 2:4])).any(dim=0).all()
+        assert torch.equal(rays[..., 4:], camera.unproject(pixels[..., 4:]))  # the finite pixel is untouched

@@ -48,3 +48,49 @@ def test_dataclass_options_round_trip(tmp_path):
     with pytest.raises(SystemExit):
         parser.parse_args([])  # --out is required: the field has no default
     assert "where to write" in parser.format_help()
+
+
+def _generate(out: Path, *options: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "syndist.cli", "generate", "--out", str(out), *options],
+                          capture_output=True, text=True)
+
+
+def test_generate_writes_a_woodscape_dataset_that_the_reader_loads(tmp_path):
+    """``syndist generate`` through the command line, at a tiny size: the files the layout promises, readable."""
+    from syndist.data import WoodScapeDataset
+
+    out = tmp_path / "ws"
+    result = _generate(out, "--sequences", "1", "--frames", "1", "--width", "32", "--height", "24",
+                       "--cameras", "FV", "RV", "--supersample", "1", "--seed", "4")
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {out}" in result.stdout
+    for name in ("00000_FV", "00000_RV"):
+        for path in (f"rgb_images/{name}.png", f"previous_images/{name}_prev.png", f"distance_gt/{name}.png",
+                     f"semantic_annotations/gtLabels/{name}.png", f"calibration_data/calibration/{name}.json",
+                     f"vehicle_data/rgb_images/{name}.json", f"pose_gt/{name}.json"):
+            assert (out / path).is_file(), path
+    dataset = WoodScapeDataset(out, size=None, crop=False)
+    assert sorted(dataset.names) == ["00000_FV", "00000_RV"]
+    assert dataset[0]["image"].shape == (3, 24, 32)
+
+
+def test_generate_writes_a_kitti_dataset(tmp_path):
+    from syndist.data import KittiRawDataset
+
+    out = tmp_path / "kitti"
+    result = _generate(out, "--layout", "kitti", "--sequences", "1", "--frames", "1", "--width", "32",
+                       "--height", "16", "--supersample", "1")
+    assert result.returncode == 0, result.stderr
+    item = KittiRawDataset(out)[0]
+    assert item["image"].shape == (3, 16, 32) and item["depth_gt"].shape == (1, 16, 32)
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--width", "4"], "width"),
+    (["--cameras", "XV"], "cameras"),
+    (["--layout", "nuscenes"], "invalid choice"),
+])
+def test_generate_rejects_bad_options_with_a_message_and_a_nonzero_status(tmp_path, options, message):
+    result = _generate(tmp_path / "bad", *options)
+    assert result.returncode != 0
+    assert message in result.stderr  # the configuration's ValueError, or argparse's usage error

@@ -5,6 +5,8 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -255,3 +257,185 @@ def test_kitti_displacement_agrees_with_pose_gt(tmp_path):
         travelled = float(item["pose_gt"][:3, 3].norm())
         assert abs(float(item["displacement"]) - travelled) < 0.01 * travelled
         assert (item["depth_gt"] > 0).float().mean() > 0.3  # sky and > 256 m are 0
+
+
+# -- bad input: the branches above leave out ---------------------------------------------------------------------
+def _item(root: Path, name: str) -> dict:
+    dataset = data.WoodScapeDataset(root)
+    return dataset[dataset.names.index(name)]
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", r"calibration file is not valid JSON"),
+    ("[1, 2, 3]", r"calibration file: expected a JSON object, got list"),
+    (b"\xff\xfe\x00", r"calibration file is not valid JSON"),
+])
+def test_calibration_that_is_not_a_json_object_is_named(copy, content, message):
+    name = _first(copy)
+    path = copy / "calibration_data" / "calibration" / f"{name}.json"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(data.DatasetError, match=rf"{path}: {message}"):
+        _item(copy, name)
+
+
+def test_calibration_with_a_bad_value_is_named_with_file_and_key(copy):
+    name = _first(copy)
+    path = copy / "calibration_data" / "calibration" / f"{name}.json"
+    calibration = json.loads(path.read_text())
+    calibration["intrinsic"]["k1"] = float("nan")  # json writes NaN, which Python's json reads back
+    path.write_text(json.dumps(calibration))
+    with pytest.raises(data.DatasetError, match=rf"{path}.*intrinsic.k1: expected finite values, got nan"):
+        _item(copy, name)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("ego_speed", "fast", r"field 'ego_speed' is not a number: 'fast'"),
+    ("ego_speed", None, r"field 'ego_speed' is not a number: None"),
+    ("ego_speed", "nan", r"field 'ego_speed' is not finite: 'nan'"),
+    ("timestamp", "inf", r"field 'timestamp' is not finite: 'inf'"),
+])
+def test_vehicle_fields_that_are_not_finite_numbers_are_named(copy, field, value, message):
+    name = _first(copy)
+    path = copy / "vehicle_data" / "previous_images" / f"{name}.json"
+    vehicle = json.loads(path.read_text())
+    vehicle[field] = value
+    path.write_text(json.dumps(vehicle))
+    with pytest.raises(data.DatasetError, match=rf"{path}: vehicle data: {message}"):
+        _item(copy, name)
+
+
+def test_vehicle_file_that_is_not_an_object_is_named(copy):
+    name = _first(copy)
+    path = copy / "vehicle_data" / "rgb_images" / f"{name}.json"
+    path.write_text('"1600000000000000"')
+    with pytest.raises(data.DatasetError, match=rf"{path}: vehicle data file: expected a JSON object, got str"):
+        _item(copy, name)
+
+
+def test_label_image_with_colour_channels_is_named(copy):
+    name = _first(copy)
+    path = copy / "semantic_annotations" / "gtLabels" / f"{name}.png"
+    labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(path), np.stack([labels] * 3, axis=-1))
+    with pytest.raises(data.DatasetError, match=rf"{path}: expected a single-channel label image, got 3 channels"):
+        _item(copy, name)
+
+
+@pytest.mark.parametrize("folder", ["distance_gt", "motion_annotations/gtLabels"])
+def test_optional_maps_of_the_wrong_size_are_named(copy, folder):
+    name = _first(copy)
+    path = copy / folder / f"{name}.png"
+    cv2.imwrite(str(path), np.zeros((10, 12), np.uint16 if folder == "distance_gt" else np.uint8))
+    with pytest.raises(data.DatasetError, match=rf"{path}: expected a 64×48 single-channel image, got 12×10"):
+        _item(copy, name)
+
+
+@pytest.mark.parametrize("pose", [
+    {"T_prev_from_current": [[1.0, 0.0], [0.0, 1.0]]},  # 2×2
+    {"T_prev_from_current": [[1.0, 0.0, 0.0, float("nan")]] + [[0.0, 1.0, 0.0, 0.0]] * 3},  # NaN
+    {"T_prev_from_current": "identity"},
+    {"T_prev_from_current": [[1, 2, 3], [4, 5]]},  # ragged
+    {"pose": [[1.0] * 4] * 4},  # the key is missing
+])
+def test_malformed_pose_gt_is_named(copy, pose):
+    name = _first(copy)
+    path = copy / "pose_gt" / f"{name}.json"
+    path.write_text(json.dumps(pose))
+    with pytest.raises(data.DatasetError, match=rf"{path}: T_prev_from_current: expected a 4×4 list of numbers"):
+        _item(copy, name)
+
+
+def test_collate_rejects_an_empty_list_and_mixed_shapes(tiny):
+    with pytest.raises(ValueError, match=r"^items: expected at least one item, got an empty list$"):
+        data.collate([])
+    small = data.WoodScapeDataset(tiny, size=(32, 16))[0]
+    large = data.WoodScapeDataset(tiny, size=(64, 32))[0]
+    shapes = r"\[\(3, 16, 32\), \(3, 32, 64\)\]"
+    with pytest.raises(ValueError, match=rf"^image: expected one shape in the batch, got {shapes}$"):
+        data.collate([small, large])
+    items = [small, data.WoodScapeDataset(tiny, size=(32, 16))[1]]
+    del items[1]["distance_gt"]  # a key missing from one item is dropped, not an error
+    assert "distance_gt" not in data.collate(items) and data.collate(items)["image"].shape == (2, 3, 16, 32)
+
+
+@pytest.fixture()
+def kitti(tmp_path) -> tuple[Path, data.KittiRawDataset, str, int]:
+    root = tmp_path / "kitti"
+    shutil.copytree(SAMPLES / "kitti", root)
+    dataset = data.KittiRawDataset(root)
+    drive, frame = dataset.samples[0]
+    return root, dataset, drive, frame
+
+
+def test_kitti_calibration_without_a_size_is_named(kitti):
+    root, dataset, drive, _ = kitti
+    calib = root / drive.split("/")[0] / "calib_cam_to_cam.txt"
+    calib.write_text("\n".join(line for line in calib.read_text().splitlines() if not line.startswith("S_rect_02")))
+    with pytest.raises(data.DatasetError, match=rf"{calib}: missing or malformed S_rect_02"):
+        dataset[0]
+
+
+def test_kitti_image_of_the_wrong_size_is_named(kitti):
+    root, dataset, drive, frame = kitti
+    path = root / drive / "image_02" / "data" / f"{frame:010d}.png"
+    cv2.imwrite(str(path), np.zeros((20, 30, 3), np.uint8))
+    with pytest.raises(data.DatasetError, match=rf"{path}: image is 30×20, but .*calib_cam_to_cam.txt"):
+        dataset[0]
+
+
+def test_kitti_depth_of_the_wrong_size_is_named(kitti):
+    root, dataset, drive, frame = kitti
+    path = root / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png"
+    cv2.imwrite(str(path), np.zeros((20, 30), np.uint16))
+    with pytest.raises(data.DatasetError, match=rf"{path}: expected a 416×128 depth map, got 30×20"):
+        dataset[0]
+
+
+def test_kitti_oxts_problems_are_named(kitti):
+    root, dataset, drive, frame = kitti
+    oxts = root / drive / "oxts" / "data" / f"{frame:010d}.txt"
+    values = oxts.read_text().split()
+    values[8] = "fast"
+    oxts.write_text(" ".join(values) + "\n")
+    with pytest.raises(data.DatasetError, match=rf"{oxts}: field 'vf' is not a number: 'fast'"):
+        dataset[0]
+    oxts.unlink()
+    with pytest.raises(data.DatasetError, match=rf"{oxts}: missing OXTS \(vehicle\) file"):
+        dataset[0]
+
+
+def test_kitti_timestamp_problems_are_named(kitti):
+    root, dataset, drive, frame = kitti
+    stamps = root / drive / "oxts" / "timestamps.txt"
+    lines = stamps.read_text().splitlines()
+    stamps.write_text("\n".join(lines[:frame]) + "\n")  # too short for frame + 1
+    with pytest.raises(data.DatasetError, match=rf"{stamps}: {frame} timestamps, frame {frame + 1} needs one"):
+        dataset[0]
+    lines[frame] = "yesterday"
+    stamps.write_text("\n".join(lines) + "\n")
+    with pytest.raises(data.DatasetError, match=rf"{stamps}:{frame + 1}: expected a timestamp like"):
+        dataset[0]
+    stamps.unlink()
+    with pytest.raises(data.DatasetError, match=rf"{stamps}: missing OXTS timestamps file"):
+        dataset[0]
+
+
+def test_kitti_split_problems_are_named(kitti, tmp_path):
+    root, _, drive, _ = kitti
+    (root / "bad.txt").write_text(f"{drive} 1 l\n{drive} one l\n")
+    with pytest.raises(data.DatasetError, match=r"bad.txt:2: expected 'DATE/DRIVE FRAME \[l\|r\]'"):
+        data.KittiRawDataset(root, split="bad")
+    with pytest.raises(data.DatasetError, match="no such split file"):
+        data.KittiRawDataset(root, split="nonexistent")
+    with pytest.raises(data.DatasetError, match="no such dataset folder"):
+        data.KittiRawDataset(tmp_path / "nowhere")
+    (root / "missing.txt").write_text(f"{drive} 1 l\n{drive} 99 l\n")
+    assert data.KittiRawDataset(root, split="missing", skip_missing=True).samples == [(drive, 1)]
+
+
+def test_kitti_pose_gt_is_validated(kitti):
+    root, dataset, drive, frame = kitti
+    path = root / drive / "pose_gt" / f"{frame:010d}.json"
+    path.write_text(json.dumps({"T_prev_from_current": [[0.0] * 3] * 4}))
+    with pytest.raises(data.DatasetError, match=rf"{path}: T_prev_from_current: expected a 4×4 list"):
+        dataset[0]

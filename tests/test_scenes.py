@@ -372,12 +372,30 @@ def test_generate_is_deterministic(tmp_path):
     second = scenes.generate_dataset(scenes.GenerateConfig(out=tmp_path / "b", **config))
     files = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
     assert len(files) == 2 * 9 + 2  # nine files per sample and camera, the split and the summary
-    match, mismatch, errors = filecmp.cmpfiles(first, second, [str(f) for f in files], shallow=False)
-    assert not mismatch and not errors
+    _assert_same_files(first, second, [str(f) for f in files])
     kitti = scenes.generate_dataset(scenes.GenerateConfig(out=tmp_path / "k", layout="kitti", **config))
     again = scenes.generate_dataset(scenes.GenerateConfig(out=tmp_path / "k2", layout="kitti", **config))
     files = sorted(str(p.relative_to(kitti)) for p in kitti.rglob("*") if p.is_file())
-    assert not filecmp.cmpfiles(kitti, again, files, shallow=False)[1]
+    assert files  # a comparison of no files would pass whatever was written
+    _assert_same_files(kitti, again, files)
+
+
+def _assert_same_files(first, second, files: list[str]) -> None:
+    """Every file of ``files`` exists under both folders with the same bytes: ``filecmp.cmpfiles`` puts a
+    file missing from either side (or unreadable) in ``errors``, not in ``mismatch``, so both are checked."""
+    match, mismatch, errors = filecmp.cmpfiles(first, second, files, shallow=False)
+    assert not mismatch, f"different bytes: {mismatch}"
+    assert not errors, f"missing or unreadable in one of the two folders: {errors}"
+    assert sorted(match) == sorted(files)
+
+
+def test_file_comparison_reports_a_missing_file(tmp_path):
+    """The helper above fails when the second folder lacks a file (which cmpfiles reports as an error)."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a" / "x.txt").write_text("x")
+    with pytest.raises(AssertionError, match="missing or unreadable"):
+        _assert_same_files(tmp_path / "a", tmp_path / "b", ["x.txt"])
 
 
 @pytest.mark.parametrize("field, value", [("sequences", 0), ("frames", -1), ("width", 8), ("cameras", ("XV",)),
