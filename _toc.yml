@@ -14,3 +14,8 @@ parts:
     chapters:
       - file: book/05_self_attention_encoder
       - file: book/06_semantic_guidance
+  - caption: Appendices
+    chapters:
+      - file: book/a_synthetic_world
+      - file: book/b_dataset_formats
+      - file: book/c_fast_camera

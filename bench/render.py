@@ -1,4 +1,4 @@
-"""Benchmark of the ray caster (syndist.scenes, chapter 02).
+"""Benchmark of the ray caster (syndist.scenes, appendix A).
 
 Prints the median (and min) over several renders of the WoodScape FV camera:
 
@@ -7,8 +7,8 @@ Prints the median (and min) over several renders of the WoodScape FV camera:
 - for the baseline measured in the same run: supersampling every pixel (``adaptive=False``), and the
   obvious vectorised ray caster without culling (every ray against every primitive) at 64×48.
 
-The machine may be shared: medians over several runs, and the thread count, are printed. Run with
-``.venv/bin/python bench/render.py``.
+Timings vary with the load of the computer: medians over several runs, and the thread count, are printed.
+Run with ``.venv/bin/python bench/render.py``.
 """
 
 

@@ -1,4 +1,4 @@
-"""syndist.camera and syndist.validation (chapter 01), against independent references.
+"""syndist.camera and syndist.validation (chapter 01, appendices B and C), against independent references.
 
 References: closed forms (the equidistant lens, a cubic's root), OpenCV's Kannala-Brandt fisheye model
 (``cv2.fisheye``), kornia's pinhole projection, ``numpy.roots``, ``cv2.Rodrigues``, image resampling by
@@ -33,7 +33,7 @@ from syndist.camera import (
 )
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size
 
-PIXEL_ATOL = 1e-2  # the issue's bar: the camera matches the formulas to 1e-2 px
+PIXEL_ATOL = 1e-2  # the course's bar: the camera matches the formulas to 1e-2 px
 
 FV = {
     "extrinsic": {
@@ -146,7 +146,7 @@ def test_projection_matches_the_woodscape_formula():
     chi = np.hypot(x, y)
     theta = np.arctan2(chi, z)
     radius = sum(K_FV[i] * theta ** (i + 1) for i in range(4))
-    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093  # DESIGN.md: pixel (0, 0) is a pixel centre
+    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093  # CONTRIBUTING.md: pixel (0, 0) is a pixel centre
     np.testing.assert_allclose(pixels[0, 0].numpy(), radius * x / chi + cx, atol=PIXEL_ATOL, rtol=0)
     np.testing.assert_allclose(pixels[0, 1].numpy(), radius * y / chi + cy, atol=PIXEL_ATOL, rtol=0)
 
@@ -246,7 +246,7 @@ def test_round_trip_over_the_whole_field_of_view(k):
     assert valid.all()
     back = camera.unproject(pixels)
     torch.testing.assert_close(back.norm(dim=1), torch.ones_like(distance)[None], atol=1e-12, rtol=0)
-    assert (back - rays).norm(dim=1).max() < 1e-6  # radians, the issue's accuracy
+    assert (back - rays).norm(dim=1).max() < 1e-6  # radians, the accuracy the course asks of rays()
     # pixels → rays → pixels over the whole image, in float32 as used in training
     camera32 = camera.to(dtype=torch.float32)
     grid = camera32.pixel_grid()[:, :, ::97]

@@ -1,4 +1,4 @@
-"""Tests of syndist.data (chapter 02): both readers on data_samples/, every bad input named by its path, the
+"""Tests of syndist.data (appendix B): both readers on data_samples/, every bad input named by its path, the
 collate for mixed intrinsics, and odometry against the ground-truth poses."""
 
 import json
@@ -51,7 +51,7 @@ def test_woodscape_reader_loads_data_samples_with_its_defaults():
 
 
 def test_data_samples_calibration_is_woodscape_fv_scaled_to_the_written_size():
-    """FV's calibration JSON describes the 320×240 image: DESIGN.md's 1280×966 values scaled, k and the x
+    """FV's calibration JSON describes the 320×240 image: the real 1280×966 values scaled, k and the x
     offset by sx = 320/1280, the y offset by sy = 240/966, the aspect ratio by sy/sx."""
     root = SAMPLES / "woodscape"
     calibration = json.loads((root / "calibration_data" / "calibration" / "00000_FV.json").read_text())

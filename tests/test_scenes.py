@@ -1,4 +1,4 @@
-"""Tests of syndist.scenes (chapter 02): the ray caster against brute force, the ground truth against itself
+"""Tests of syndist.scenes (chapter 02, appendices A and B): the ray caster against brute force, the ground truth
 through independent geometry (camera.project / unproject and rays cast from the other camera), towards frame
 t−1 and t+1, on straights and in turns, the motion against the route (a turn's rotation against the speed ×
 the curvature of the driven positions × Δt), and the dataset writer's determinism."""

@@ -1,0 +1,1015 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # B · Dataset formats on disk
+#
+# The course's data lives in two published layouts, so that the same code trains on the real datasets and
+# on the synthetic one: **WoodScape**'s, four fisheye cameras with calibration and vehicle files, and
+# **KITTI raw**'s, one pinhole camera with OXTS odometry. This appendix has
+#
+# 1. the WoodScape calibration file, read into a `FisheyeCamera` (`syndist.camera`);
+# 2. the writers behind `syndist generate` (`syndist.scenes`), which add what the public WoodScape release
+#    lacks: distance ground truth, poses and motion masks;
+# 3. the readers (`syndist.data`), strict about every file, which crop the images and the cameras together
+#    and batch cameras with different intrinsics.
+
+# %%
+#| hide
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.patches import Rectangle
+
+from syndist.camera import FisheyeCamera, PinholeCamera
+from syndist.grading import check, compare
+from syndist.scenes import (  # chapter 02 and appendix A
+    CLASS_NAMES, FRAME_INTERVAL, FRAME_INTERVAL_US, KITTI_MOUNT, KITTI_P_RECT_02, KITTI_SIZE, WOODSCAPE_CAMERAS, View, World,
+    kitti_camera, relative_pose, render, sample_pair, vehicle_from_camera, woodscape_camera,
+)
+from syndist.validation import check_finite
+
+torch.manual_seed(0)
+
+
+# %% [markdown]
+# ## B.1 · The WoodScape calibration file
+#
+# A WoodScape calibration JSON holds the intrinsics and the **extrinsic** pose of the camera on the car: a
+# unit quaternion $(q_x, q_y, q_z, q_w)$ and a translation in metres, mapping camera coordinates into the
+# vehicle frame (ISO 8855: x forward, y left, z up, origin on the ground below the rear axle):
+# $\mathbf{X}_\text{vehicle} = R(q)\,\mathbf{X}_\text{camera} + \mathbf{t}$. The rotation of a unit
+# quaternion is the standard
+#
+# $$R(q) = \begin{pmatrix}
+# 1 - 2(q_y^2 + q_z^2) & 2(q_xq_y - q_zq_w) & 2(q_xq_z + q_yq_w) \\
+# 2(q_xq_y + q_zq_w) & 1 - 2(q_x^2 + q_z^2) & 2(q_yq_z - q_xq_w) \\
+# 2(q_xq_z - q_yq_w) & 2(q_yq_z + q_xq_w) & 1 - 2(q_x^2 + q_y^2)
+# \end{pmatrix}.$$
+#
+# Errors in these files should be caught when they are read, with the file and the key in the message,
+# not three chapters later as a NaN in a loss.
+
+
+# %%
+#| export camera
+def rotation_from_quaternion(quaternion: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of quaternions in WoodScape's (x, y, z, w) order, …×4 → …×3×3 (normalised first)."""
+    q = quaternion / quaternion.norm(dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - z * w),
+        2 * (x * z + y * w),
+        2 * (x * y + z * w),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - x * w),
+        2 * (x * z - y * w),
+        2 * (y * z + x * w),
+        1 - 2 * (x * x + y * y),
+    ]
+    return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
+
+
+def quaternion_from_rotation(rotation: torch.Tensor) -> torch.Tensor:
+    """The unit quaternion (x, y, z, w), w ≥ 0, of a rotation matrix 3×3 (Shepperd's method: the largest of
+    w, x, y, z is computed first, so no division by a small number)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    diagonal = torch.stack([trace, m[0, 0], m[1, 1], m[2, 2]])
+    i = int(torch.argmax(diagonal))
+    if i == 0:
+        w = torch.sqrt(1 + trace) / 2
+        q = torch.stack(
+            [(m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w), w]
+        )
+    elif i == 1:
+        x = torch.sqrt(1 + m[0, 0] - m[1, 1] - m[2, 2]) / 2
+        q = torch.stack(
+            [x, (m[0, 1] + m[1, 0]) / (4 * x), (m[0, 2] + m[2, 0]) / (4 * x), (m[2, 1] - m[1, 2]) / (4 * x)]
+        )
+    elif i == 2:
+        y = torch.sqrt(1 - m[0, 0] + m[1, 1] - m[2, 2]) / 2
+        q = torch.stack(
+            [(m[0, 1] + m[1, 0]) / (4 * y), y, (m[1, 2] + m[2, 1]) / (4 * y), (m[0, 2] - m[2, 0]) / (4 * y)]
+        )
+    else:
+        z = torch.sqrt(1 - m[0, 0] - m[1, 1] + m[2, 2]) / 2
+        q = torch.stack(
+            [(m[0, 2] + m[2, 0]) / (4 * z), (m[1, 2] + m[2, 1]) / (4 * z), z, (m[1, 0] - m[0, 1]) / (4 * z)]
+        )
+    return q if q[3] >= 0 else -q
+
+
+def pose_from_quaternion(quaternion: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """4×4 transform [R(q) t; 0 1] from a quaternion (x, y, z, w), …×4, and a translation, …×3."""
+    pose = torch.zeros(*quaternion.shape[:-1], 4, 4, dtype=quaternion.dtype, device=quaternion.device)
+    pose[..., :3, :3] = rotation_from_quaternion(quaternion)
+    pose[..., :3, 3] = translation
+    pose[..., 3, 3] = 1.0
+    return pose
+
+
+def _read_calibration(calib) -> tuple[Mapping, str]:
+    """The calibration as a mapping, and how messages name it (the file's path, or 'calibration dict')."""
+    if isinstance(calib, Mapping):
+        return calib, "calibration dict"
+    if isinstance(calib, (str, Path)):
+        path = Path(calib)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such calibration file")
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not valid JSON ({error})") from None
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+        return data, str(path)
+    raise ValueError(
+        f"calib: expected a dict or the path of a WoodScape JSON file, got {type(calib).__name__}"
+    )
+
+
+def _lookup(data: Mapping, key: str, source: str):
+    """``data["a"]["b"]`` for key ``"a.b"``, or a ValueError naming the source and the missing key."""
+    value = data
+    for part in key.split("."):
+        if not isinstance(value, Mapping) or part not in value:
+            raise ValueError(f"{source}: missing key '{key}'")
+        value = value[part]
+    return value
+
+
+def _number(data: Mapping, key: str, source: str) -> float:
+    value = _lookup(data, key, source)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{source}: {key}: expected a number, got {value!r}")
+    check_finite(f"{source}: {key}", float(value))
+    return float(value)
+
+
+def _numbers(data: Mapping, key: str, count: int, source: str) -> list[float]:
+    value = _lookup(data, key, source)
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != count:
+        raise ValueError(f"{source}: {key}: expected a list of {count} numbers, got {value!r}")
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise ValueError(f"{source}: {key}[{i}]: expected a number, got {v!r}")
+        check_finite(f"{source}: {key}[{i}]", float(v))
+    return [float(v) for v in value]
+
+
+# %% [markdown]
+# Read back, a calibration is the camera it came from: the FV dict of chapter 01 through
+# `FisheyeCamera.from_woodscape` and `to_woodscape`, and a broken file named with its key:
+
+# %%
+FV = {
+    "name": "FV",
+    "intrinsic": {"model": "radial_poly", "poly_order": 4, "k1": 339.749, "k2": -31.988, "k3": 48.275,
+                  "k4": -7.201, "cx_offset": 3.942, "cy_offset": -3.093, "aspect_ratio": 1.0, "width": 1280,
+                  "height": 966},
+    "extrinsic": {"quaternion": [0.5941767906169857, -0.5878843193897473, 0.3873184109007999, -0.3890121040340926],
+                  "translation": [3.7484, 0.0, 0.66017]},
+}
+from syndist.camera import FisheyeCamera, rotation_from_quaternion
+
+fv = FisheyeCamera.from_woodscape(FV)
+again = fv.to_woodscape()
+for key in ("k1", "k2", "k3", "k4", "cx_offset", "cy_offset"):
+    compare(f"intrinsic.{key} read back", again["intrinsic"][key], FV["intrinsic"][key], atol=1e-4, rtol=1e-6)
+q_read, q_file = (torch.tensor(q["extrinsic"]["quaternion"], dtype=torch.float64) for q in (again, FV))
+compare("|q_read · q_file| (q and −q are one rotation)", (q_read @ q_file).abs(), torch.tensor(1.0, dtype=torch.float64), atol=1e-6, rtol=0)
+R = rotation_from_quaternion(torch.tensor(FV["extrinsic"]["quaternion"], dtype=torch.float64))
+compare("R(q)ᵀR(q)", R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+broken = {**FV, "intrinsic": {**FV["intrinsic"], "k1": float("nan")}}
+try:
+    FisheyeCamera.from_woodscape(broken)
+except ValueError as error:
+    message = str(error)
+print(message)
+check(message == "calibration dict: intrinsic.k1: expected finite values, got nan", "a NaN coefficient is named")
+
+
+# %% [markdown]
+# ## B.2 · Writing: WoodScape and KITTI layouts
+#
+# `syndist generate` writes drives in **WoodScape's layout** (described in `CONTRIBUTING.md`): per sample and camera
+# `rgb_images/{N}_{CAM}.png`, `previous_images/{N}_{CAM}_prev.png`, `semantic_annotations/gtLabels/`,
+# `calibration_data/calibration/{N}_{CAM}.json` (at the size written: intrinsics scaled from 1280×966),
+# `vehicle_data/{rgb_images,previous_images}/{N}_{CAM}.json` (strings: `timestamp` in µs, `ego_speed` in
+# km/h), and what the public release lacks: `distance_gt/` (uint16 PNG, metres × 256, 0 = none, KITTI's
+# depth encoding), `pose_gt/{N}_{CAM}.json` (`T_prev_from_current`), `motion_annotations/gtLabels/`
+# (1 = moving), and split files `train.txt`, `val.txt`, `test.txt` (whole drives, never frames of one
+# drive in two splits). The same arguments write the same bytes. Drives start on a straight stretch; to
+# put frames in a turn, as a pose network must also learn, pass `--first-turn 10 --start-time 1.3` (at
+# 30 km/h the turn's arc begins 1.2 s in).
+
+# %%
+#| export scenes
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What ``syndist generate`` renders; every field is a command-line option (``--kebab-case``)."""
+
+    out: Path = field(metadata={"help": "output folder (created; existing files of the same names are replaced)"})
+    layout: Literal["woodscape", "kitti"] = field(
+        default="woodscape",
+        metadata={"help": "on-disk layout: WoodScape (fisheye cameras) or KITTI raw (one pinhole camera)"})
+    sequences: int = field(default=2, metadata={"help": "drives, each in its own world (seed + i)"})
+    frames: int = field(default=3, metadata={"help": "samples per drive and camera, each with its previous frame "
+                                                      "(KITTI: also its next one)"})
+    width: int = field(default=320, metadata={"help": "image width (pixels)"})
+    height: int = field(default=240, metadata={"help": "image height (pixels)"})
+    seed: int = field(default=0, metadata={"help": "seed of the first drive's world"})
+    cameras: tuple[str, ...] = field(default=WOODSCAPE_CAMERAS, metadata={"help": "WoodScape cameras to render"})
+    speed_kmh: float = field(default=30.0, metadata={"help": "mean ego speed (km/h)"})
+    speed_variation: float = field(default=0.1, metadata={"help": "relative amplitude of the speed's variation"})
+    start_time: float = field(default=0.5, metadata={"help": "seconds into each drive of its first frame"})
+    supersample: int = field(default=2, metadata={"help": "sub-pixel rays per pixel side (anti-aliasing)"})
+    moving_objects: bool = field(default=True, metadata={"help": "place moving cars, pedestrians and riders"})
+    first_turn: float | None = field(default=None, metadata={
+        "help": "metres (10 to 30): every drive turns at its first crossing, its arc beginning this far in; "
+                "at 30 km/h --first-turn 10 --start-time 1.3 puts the frames in the turn"})
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field that is out of range."""
+        if self.layout not in ("woodscape", "kitti"):
+            raise ValueError(f"layout: expected 'woodscape' or 'kitti', got {self.layout!r}")
+        for name in ("sequences", "frames", "supersample"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an integer ≥ 1, got {value!r}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 16:
+                raise ValueError(f"{name}: expected an integer ≥ 16 (pixels), got {value!r}")
+        unknown = [c for c in self.cameras if c not in WOODSCAPE_CAMERAS]
+        if unknown or not self.cameras:
+            raise ValueError(f"cameras: expected some of {', '.join(WOODSCAPE_CAMERAS)}, got {list(self.cameras)}")
+        if not self.speed_kmh > 0:
+            raise ValueError(f"speed_kmh: expected > 0, got {self.speed_kmh}")
+        if not 0 <= self.speed_variation < 1:
+            raise ValueError(f"speed_variation: expected 0 ≤ value < 1, got {self.speed_variation}")
+        if not self.start_time > 0:
+            raise ValueError(f"start_time: expected > 0 seconds, got {self.start_time}")
+        if self.first_turn is not None and not 10.0 <= self.first_turn <= 30.0:
+            raise ValueError(f"first_turn: expected 10 ≤ metres ≤ 30 or None, got {self.first_turn}")
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    """Write a PNG (uint8 H×W×3 RGB → BGR on disk, or uint8/uint16 H×W) with fixed settings: same bytes."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if array.ndim == 3:
+        array = np.ascontiguousarray(array[..., ::-1])
+    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
+        raise OSError(f"{path}: could not write the image")
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def to_uint8(image: torch.Tensor) -> np.ndarray:
+    """3×H×W float in [0, 1] → H×W×3 uint8 (round to nearest)."""
+    return (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(1, 2, 0).numpy()
+
+
+def encode_range(range_map: torch.Tensor) -> np.ndarray:
+    """1×H×W metres → H×W uint16 metres × 256 (KITTI's depth encoding); 0 = no value, and values that do
+    not fit (≥ 256 m) become 0 too."""
+    code = torch.round(range_map[0].double() * 256)
+    code = torch.where((code > 0) & (code < 65536), code, 0)
+    return code.to(torch.int32).numpy().astype(np.uint16)
+
+
+def _splits(sequences: int) -> dict[str, list[int]]:
+    """Sequences of each split: the last is test, the one before val, the rest train (as many as exist)."""
+    order = list(range(sequences))
+    if sequences >= 3:
+        return {"train": order[:-2], "val": [order[-2]], "test": [order[-1]]}
+    if sequences == 2:
+        return {"train": [0], "val": [1]}
+    return {"train": [0]}
+
+
+def _frame_times(config: GenerateConfig, count: int) -> tuple[list[int], list[float]]:
+    """Microsecond offsets (integers, as written) and the matching times (s) of ``count`` frames."""
+    offsets = [round(config.start_time * 1e6) + k * FRAME_INTERVAL_US for k in range(count)]
+    return offsets, [o * 1e-6 for o in offsets]
+
+
+def generate_dataset(config: GenerateConfig) -> Path:
+    """Render ``config.sequences`` drives and write them in the WoodScape or the KITTI raw layout.
+
+    Deterministic: the same configuration writes the same bytes (seeded worlds, fixed PNG settings, JSON
+    with sorted keys). See the chapter for the layouts; ``README`` files are not written.
+
+    Returns:
+        The output folder.
+    """
+    from tqdm.auto import tqdm
+
+    config.validate()
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    per_sequence = (config.frames + 1) * len(config.cameras) if config.layout == "woodscape" else config.frames + 2
+    with tqdm(total=config.sequences * per_sequence, desc=f"syndist generate ({config.layout})", unit="image") as bar:
+        writer = _write_woodscape_sequence if config.layout == "woodscape" else _write_kitti_sequence
+        records = [writer(config, out, sequence, bar) for sequence in range(config.sequences)]
+    for split, sequences in _splits(config.sequences).items():
+        lines = [line for s in sequences for line in records[s]]
+        (out / f"{split}.txt").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    summary = {"config": {k: (list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Path) else v)
+                          for k, v in dataclasses.asdict(config).items() if k != "out"},
+               "generator": "syndist.scenes.generate_dataset", "frame_interval_us": FRAME_INTERVAL_US,
+               "splits": _splits(config.sequences),
+               "cameras": "FV is WoodScape's real front calibration; MVL, MVR and RV are synthetic",
+               "classes": list(CLASS_NAMES)}
+    _write_json(out / "synthetic.json", summary)
+    return out
+
+
+def _write_woodscape_sequence(config: GenerateConfig, out: Path, sequence: int, bar) -> list[str]:
+    """One drive in the WoodScape layout; returns its split-file lines ``NNNNN_CAM.png``."""
+    offsets, times = _frame_times(config, config.frames + 1)
+    world = World.generate(config.seed + sequence, duration=times[-1] + 0.5, speed_kmh=config.speed_kmh,
+                           speed_variation=config.speed_variation, moving_objects=config.moving_objects,
+                           agents=18, first_turn=config.first_turn)
+    base_us = 1_600_000_000_000_000 + sequence * 3_600_000_000  # an hour apart, in µs since the epoch
+    lines = []
+    for name in config.cameras:
+        camera = woodscape_camera(name, config.width, config.height)
+        view = View.of(camera, config.supersample)
+        calibration = camera.to_woodscape(name=name)
+        previous = None
+        for k, (offset, instant) in enumerate(zip(offsets, times)):
+            frame = render(world, view, instant)
+            vehicle = {"timestamp": str(base_us + offset), "ego_speed": f"{float(world.ego_speed(instant)) * 3.6:.6f}"}
+            if previous is not None:
+                stem = f"{sequence * config.frames + k - 1:05d}_{name}"
+                _write_png(out / "rgb_images" / f"{stem}.png", to_uint8(frame.image[0]))
+                _write_png(out / "previous_images" / f"{stem}_prev.png", to_uint8(previous[0].image[0]))
+                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png",
+                           frame.semantic[0].to(torch.uint8).numpy())
+                _write_png(out / "motion_annotations" / "gtLabels" / f"{stem}.png",
+                           frame.moving[0].to(torch.uint8).numpy())
+                _write_png(out / "distance_gt" / f"{stem}.png", encode_range(frame.range_map[0]))
+                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration)
+                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                pose = relative_pose(world, camera, instant, previous[2])[0]
+                _write_json(out / "pose_gt" / f"{stem}.json", {"T_prev_from_current": pose.tolist()})
+                lines.append(f"{stem}.png")
+            previous = (frame, vehicle, instant)
+            bar.update(1)
+    return sorted(lines)
+
+# %% [markdown]
+# The pinhole path writes **KITTI raw**: `DATE/DATE_drive_NNNN_sync/image_02/data/*.png`, `oxts/data/*.txt`
+# (the 30 OXTS values, forward speed `vf` in m/s, position as latitude/longitude through KITTI's Mercator
+# projection), `oxts/timestamps.txt`, `DATE/calib_cam_to_cam.txt` with `P_rect_02` and `S_rect_02`, and
+# depth in the KITTI depth-annotation encoding under `proj_depth/groundtruth/image_02/`. Split lines read
+# `DATE/DRIVE FRAME l`, as in the Eigen split files.
+
+# %%
+#| export scenes
+KITTI_DATE = "2011_09_26"
+"""The date folder of synthetic KITTI drives (KITTI's own first recording day)."""
+KITTI_ORIGIN = (49.011, 8.4236)
+"""Latitude and longitude (degrees) of the world origin in the OXTS files (Karlsruhe)."""
+_EARTH_RADIUS = 6378137.0
+
+
+def latlon_of(x: float, y: float) -> tuple[float, float]:
+    """OXTS latitude, longitude (degrees) of world point (x east, y north), the inverse of KITTI's
+    ``latlonToMercator`` with scale s = cos(lat₀): mx = s·R·lon·π/180, my = s·R·log tan(π(90 + lat)/360)."""
+    lat0, lon0 = KITTI_ORIGIN
+    scale = math.cos(math.radians(lat0))
+    mx = scale * _EARTH_RADIUS * math.radians(lon0) + x
+    my = scale * _EARTH_RADIUS * math.log(math.tan(math.pi * (90 + lat0) / 360)) + y
+    lon = math.degrees(mx / (scale * _EARTH_RADIUS))
+    lat = 360 / math.pi * math.atan(math.exp(my / (scale * _EARTH_RADIUS))) - 90
+    return lat, lon
+
+
+def _kitti_timestamp(nanoseconds: int) -> str:
+    """``2011-09-26 HH:MM:SS.nnnnnnnnn`` for nanoseconds since that day's midnight."""
+    seconds, fraction = divmod(nanoseconds, 1_000_000_000)
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{KITTI_DATE.replace('_', '-')} {hours:02d}:{minutes:02d}:{secs:02d}.{fraction:09d}"
+
+
+def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar) -> list[str]:
+    """One drive in the KITTI raw layout; returns its split-file lines ``DATE/DRIVE NNNNNNNNNN l``."""
+    count = config.frames + 2  # every sample has a previous and a next frame
+    offsets, times = _frame_times(config, count)
+    world = World.generate(config.seed + sequence, duration=times[-1] + 0.5, speed_kmh=config.speed_kmh,
+                           speed_variation=config.speed_variation, moving_objects=config.moving_objects,
+                           agents=18, first_turn=config.first_turn)
+    camera = kitti_camera(config.width, config.height)
+    view = View.of(camera, config.supersample)
+    drive = f"{KITTI_DATE}_drive_{sequence + 1:04d}_sync"
+    root = out / KITTI_DATE / drive
+    P = camera.K[0].double()
+    P_rect = [float(P[0, 0]), 0.0, float(P[0, 2]), 0.0, 0.0, float(P[1, 1]), float(P[1, 2]), 0.0, 0.0, 0.0, 1.0, 0.0]
+    calib = [
+        "calib_time: 01-Jan-2026 00:00:00 (synthetic: syndist.scenes.kitti_camera)",
+        "corner_dist: 9.950000e-02",
+        f"S_rect_02: {config.width:.6e} {config.height:.6e}",
+        "R_rect_02: " + " ".join(f"{v:.6e}" for v in (1, 0, 0, 0, 1, 0, 0, 0, 1)),
+        "P_rect_02: " + " ".join(f"{v:.6e}" for v in P_rect),
+    ]
+    (out / KITTI_DATE).mkdir(parents=True, exist_ok=True)
+    (out / KITTI_DATE / "calib_cam_to_cam.txt").write_text("\n".join(calib) + "\n", encoding="utf-8")
+    base_ns = (12 * 3600 + sequence * 600) * 1_000_000_000  # noon, drives ten minutes apart
+    stamps = []
+    for k, (offset, instant) in enumerate(zip(offsets, times)):
+        frame = render(world, view, instant)
+        _write_png(root / "image_02" / "data" / f"{k:010d}.png", to_uint8(frame.image[0]))
+        _write_png(root / "proj_depth" / "groundtruth" / "image_02" / f"{k:010d}.png", encode_range(frame.range_map[0]))
+        s = float(world.arc_length(instant))
+        x, y, psi = (float(v) for v in world.route.pose(s))
+        speed = float(world.ego_speed(instant))
+        yaw_rate = speed * float(world.route.kappa[world.route.piece(np.array([s]))[0]])
+        acceleration = float(world.ego_speed(instant + 1e-3) - world.ego_speed(instant - 1e-3)) / 2e-3
+        lat, lon = latlon_of(x, y)
+        oxts = [lat, lon, 115.0, 0.0, 0.0, psi, speed * math.sin(psi), speed * math.cos(psi), speed, 0.0, 0.0,
+                acceleration, speed * yaw_rate, 9.81, acceleration, speed * yaw_rate, 9.81, 0.0, 0.0, yaw_rate,
+                0.0, 0.0, yaw_rate, 0.05, 0.02]
+        line = " ".join(repr(float(v)) for v in oxts) + " 4 10 5 5 6"
+        (root / "oxts" / "data").mkdir(parents=True, exist_ok=True)
+        (root / "oxts" / "data" / f"{k:010d}.txt").write_text(line + "\n", encoding="utf-8")
+        if k > 0:
+            pose = relative_pose(world, camera, instant, times[k - 1])[0]
+            _write_json(root / "pose_gt" / f"{k:010d}.json", {"T_prev_from_current": pose.tolist()})
+        stamps.append(_kitti_timestamp(base_ns + offset * 1000))
+        bar.update(1)
+    for folder in ("oxts", "image_02"):
+        (root / folder / "timestamps.txt").write_text("".join(s + "\n" for s in stamps), encoding="utf-8")
+    return [f"{KITTI_DATE}/{drive} {k:010d} l" for k in range(1, count - 1)]
+
+# %% [markdown]
+# ## B.3 · Reading: `syndist.data`
+#
+# The readers work on the real datasets and on ours alike. They are strict: a missing calibration or
+# vehicle file, a truncated PNG, an image whose size disagrees with its calibration, a vehicle file without
+# `ego_speed`, an empty split, each raises an error that names the file. Skipping is only on request.
+#
+# WoodScape images are cropped before use to remove the ego vehicle's bumper and body (the paper, Sec. 5:
+# *"we crop it to 1024×512 to remove the vehicle's bumper, shadow, and other artifacts"*). We use the
+# per-camera boxes of WoodScape's own OmniDet loader (defined on 1280×966, scaled to the image), and crop
+# the *camera* with the image (`FisheyeCamera.crop`, then `.resize`), so intrinsics and pixels stay
+# together. Odometry is the speed times the time between the frames, as the paper's scale recovery uses.
+
+# %%
+#| default_exp data
+#| export data
+"""Readers for the WoodScape and KITTI raw layouts (real or synthetic), and a collate for mixed cameras
+(chapter 02).
+
+Every problem with the files raises an error that names the path: a missing calibration or vehicle file,
+an unreadable or truncated PNG, an image whose size disagrees with its calibration, a vehicle JSON with a
+missing field, an empty split. Nothing is skipped unless ``skip_missing=True`` is asked for.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from syndist.camera import FisheyeCamera, PinholeCamera
+
+WOODSCAPE_CAMERAS = ("FV", "MVL", "MVR", "RV")
+WOODSCAPE_SIZE = (1280, 966)
+WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
+                   "RV": (186, 203, 1105, 630)}
+"""Per-camera crop boxes (left, top, right, bottom) on the 1280×966 originals that remove the ego
+vehicle's bumper and body: OmniDet's values for WoodScape's first car (``woodscape_loader.py`` in
+github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size."""
+NUM_CLASSES = 10
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, unreadable or inconsistent; the message names the path."""
+
+
+def read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """A PNG as a numpy array (H×W×3 RGB, or H×W), or a :class:`DatasetError` naming the path when it is
+    missing, unreadable or truncated (OpenCV returns None and prints a warning: both are caught)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such image")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, flags) if data.size else None
+    if image is None or data.size < 8 or not data[-12:].tobytes().endswith(b"IEND\xaeB`\x82"):
+        raise DatasetError(f"{path}: unreadable or truncated PNG")
+    if image.ndim == 3:
+        image = np.ascontiguousarray(image[..., ::-1])  # BGR on disk → RGB
+    return image
+
+
+def read_json(path: Path, kind: str) -> dict:
+    """A JSON object, or a :class:`DatasetError` naming the path (``kind``: what the file is for)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing {kind} file")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{path}: {kind} file is not valid JSON ({error})") from None
+    if not isinstance(data, Mapping):
+        raise DatasetError(f"{path}: {kind} file: expected a JSON object, got {type(data).__name__}")
+    return dict(data)
+
+
+def _field(data: Mapping, key: str, path: Path) -> float:
+    if key not in data:
+        raise DatasetError(f"{path}: vehicle data: missing field {key!r}")
+    try:
+        value = float(data[key])
+    except (TypeError, ValueError):
+        raise DatasetError(f"{path}: vehicle data: field {key!r} is not a number: {data[key]!r}") from None
+    if not math.isfinite(value):
+        raise DatasetError(f"{path}: vehicle data: field {key!r} is not finite: {data[key]!r}")
+    return value
+
+
+def image_tensor(array: np.ndarray) -> torch.Tensor:
+    """H×W×3 uint8 → 3×H×W float32 in [0, 1]."""
+    return torch.from_numpy(array).permute(2, 0, 1).float() / 255.0
+
+
+def decode_range(array: np.ndarray) -> torch.Tensor:
+    """H×W uint16 metres × 256 → 1×H×W float32 metres (0 stays 0: no value)."""
+    return torch.from_numpy(array.astype(np.float32) / 256.0)[None]
+
+
+def crop_box(box: tuple[int, int, int, int], width: int, height: int) -> tuple[int, int, int, int]:
+    """A crop ``box`` = (left, top, right, bottom) on a 1280×966 original, scaled to a width×height image
+    and rounded to whole pixels: (left, top, width, height), as ``FisheyeCamera.crop`` takes it."""
+    left, top, right, bottom = box
+    sx, sy = width / WOODSCAPE_SIZE[0], height / WOODSCAPE_SIZE[1]
+    l, t = round(left * sx), round(top * sy)
+    return l, t, round(right * sx) - l, round(bottom * sy) - t
+
+
+def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarray:
+    if (array.shape[1], array.shape[0]) == tuple(size):
+        return array
+    return cv2.resize(array, tuple(size), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+# %%
+#| export data
+_WOODSCAPE_NAME = re.compile(r"^(\d+)_(FV|MVL|MVR|RV)(?:\.png)?$")
+
+
+class WoodScapeDataset(torch.utils.data.Dataset):
+    """Samples of a WoodScape-layout folder (the real dataset, or ``syndist generate --layout woodscape``).
+
+    Reads ``rgb_images/{N}_{CAM}.png``, ``previous_images/{N}_{CAM}_prev.png``,
+    ``semantic_annotations/gtLabels/{N}_{CAM}.png``, ``calibration_data/calibration/{N}_{CAM}.json``,
+    ``vehicle_data/{rgb_images,previous_images}/{N}_{CAM}.json``, and when present ``distance_gt/``
+    (uint16, metres × 256), ``pose_gt/`` (``T_prev_from_current``) and ``motion_annotations/gtLabels/``.
+
+    Each item is a dict: ``image``, ``image_prev`` (3×H×W float in [0, 1]), ``semantic`` (H×W int64, labels
+    above 9 become 0 = void), ``camera`` (a :class:`FisheyeCamera` batch of one, cropped and resized like the
+    images), ``displacement`` (metres, ½(v_prev + v)·Δt from the two vehicle files, speeds in km/h and
+    timestamps in µs), ``name`` (``"00012_FV"``), and ``distance_gt`` (1×H×W metres, 0 = none), ``pose_gt``
+    (4×4) and ``moving`` (H×W bool) when their files exist. Batch items with :func:`collate`.
+
+    Args:
+        root: the dataset folder.
+        split: None (every image in ``rgb_images``), a split name (``root/{split}.txt``) or a path to a
+            split file with lines like ``00012_FV.png``.
+        cameras: which cameras to keep.
+        size: (W, H) to resize to after cropping, or None to keep the cropped size.
+        crop: True for WoodScape's per-camera boxes (:data:`WOODSCAPE_CROPS`, scaled to the image), False for
+            none, or a dict camera → (left, top, right, bottom) on the 1280×966 originals.
+        skip_missing: drop, at construction, samples whose required files are missing (otherwise an error).
+    """
+
+    def __init__(self, root, split: str | Path | None = None, cameras: Sequence[str] = WOODSCAPE_CAMERAS,
+                 size: tuple[int, int] | None = (512, 256), crop: bool | Mapping = True,
+                 skip_missing: bool = False) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"{self.root}: no such dataset folder")
+        unknown = [c for c in cameras if c not in WOODSCAPE_CAMERAS]
+        if unknown:
+            raise ValueError(f"cameras: expected some of {', '.join(WOODSCAPE_CAMERAS)}, got {list(cameras)}")
+        if size is not None and (len(size) != 2 or any(int(s) <= 0 for s in size)):
+            raise ValueError(f"size: expected (width, height) > 0, got {size!r}")
+        self.size = None if size is None else (int(size[0]), int(size[1]))
+        self.crops = dict(WOODSCAPE_CROPS) if crop is True else {} if crop is False else dict(crop)
+        names = self._names(split)
+        names = [n for n in names if n.split("_")[1] in cameras]
+        if skip_missing:
+            names = [n for n in names if all(p.is_file() for p in self._required(n))]
+        if not names:
+            where = self.root / "rgb_images" if split is None else self._split_path(split)
+            raise DatasetError(f"{where}: no samples (cameras {', '.join(cameras)})")
+        self.names = names
+
+    def _split_path(self, split) -> Path:
+        path = Path(split)
+        return path if path.suffix == ".txt" or path.is_file() else self.root / f"{split}.txt"
+
+    def _names(self, split) -> list[str]:
+        if split is None:
+            folder = self.root / "rgb_images"
+            if not folder.is_dir():
+                raise DatasetError(f"{folder}: no such folder")
+            stems = sorted(p.stem for p in folder.glob("*.png"))
+            return [s for s in stems if _WOODSCAPE_NAME.match(s)]
+        path = self._split_path(split)
+        if not path.is_file():
+            raise DatasetError(f"{path}: no such split file")
+        names = []
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+            line = line.strip()
+            if not line:
+                continue
+            match = _WOODSCAPE_NAME.match(line)
+            if match is None:
+                raise DatasetError(f"{path}:{number}: expected a name like 00012_FV.png, got {line!r}")
+            names.append(f"{match[1]}_{match[2]}")
+        return names
+
+    def _required(self, name: str) -> list[Path]:
+        r = self.root
+        return [r / "rgb_images" / f"{name}.png", r / "previous_images" / f"{name}_prev.png",
+                r / "semantic_annotations" / "gtLabels" / f"{name}.png",
+                r / "calibration_data" / "calibration" / f"{name}.json",
+                r / "vehicle_data" / "rgb_images" / f"{name}.json",
+                r / "vehicle_data" / "previous_images" / f"{name}.json"]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def displacement(self, name: str) -> float:
+        """Metres driven between the previous and the current frame of ``name``: ½(v₀ + v₁)·(t₁ − t₀)."""
+        current_path = self.root / "vehicle_data" / "rgb_images" / f"{name}.json"
+        previous_path = self.root / "vehicle_data" / "previous_images" / f"{name}.json"
+        current, previous = read_json(current_path, "vehicle data"), read_json(previous_path, "vehicle data")
+        t1, t0 = _field(current, "timestamp", current_path), _field(previous, "timestamp", previous_path)
+        v1, v0 = _field(current, "ego_speed", current_path), _field(previous, "ego_speed", previous_path)
+        return 0.5 * (v0 + v1) / 3.6 * (t1 - t0) * 1e-6
+
+    def __getitem__(self, index: int) -> dict:
+        name = self.names[index]
+        camera_name = name.split("_")[1]
+        image_path, prev_path, label_path, calib_path = self._required(name)[:4]
+        calibration_file = read_json(calib_path, "calibration")
+        try:
+            camera = FisheyeCamera.from_woodscape(calibration_file)
+        except ValueError as error:
+            raise DatasetError(f"{calib_path}: {error}") from None
+        image, image_prev = read_png(image_path, cv2.IMREAD_COLOR), read_png(prev_path, cv2.IMREAD_COLOR)
+        semantic = read_png(label_path, cv2.IMREAD_UNCHANGED)
+        expected = (camera.height, camera.width)
+        for path, array in ((image_path, image), (prev_path, image_prev), (label_path, semantic)):
+            if array.shape[:2] != expected:
+                raise DatasetError(f"{path}: image is {array.shape[1]}×{array.shape[0]}, but its calibration "
+                                   f"{calib_path} says {camera.width}×{camera.height}")
+        if semantic.ndim != 2:
+            raise DatasetError(f"{label_path}: expected a single-channel label image, got {semantic.shape[2]} channels")
+        extras = {}
+        distance_path = self.root / "distance_gt" / f"{name}.png"
+        if distance_path.is_file():
+            extras["distance_gt"] = read_png(distance_path)
+        motion_path = self.root / "motion_annotations" / "gtLabels" / f"{name}.png"
+        if motion_path.is_file():
+            extras["moving"] = read_png(motion_path)
+        for key, array in extras.items():
+            path = distance_path if key == "distance_gt" else motion_path
+            if array.shape[:2] != expected or array.ndim != 2:
+                raise DatasetError(f"{path}: expected a {camera.width}×{camera.height} single-channel image, "
+                                   f"got {array.shape[1]}×{array.shape[0]}")
+        if camera_name in self.crops:
+            l, t, w, h = crop_box(self.crops[camera_name], camera.width, camera.height)
+            camera = camera.crop(l, t, w, h)
+            image, image_prev, semantic = (a[t:t + h, l:l + w] for a in (image, image_prev, semantic))
+            extras = {k: a[t:t + h, l:l + w] for k, a in extras.items()}
+        if self.size is not None:
+            camera = camera.resize(*self.size)
+            image, image_prev = _resize(image, self.size, False), _resize(image_prev, self.size, False)
+            semantic = _resize(semantic, self.size, True)
+            extras = {k: _resize(a, self.size, True) for k, a in extras.items()}
+        semantic = torch.from_numpy(semantic.astype(np.int64))
+        item = {
+            "image": image_tensor(image), "image_prev": image_tensor(image_prev),
+            "semantic": torch.where(semantic < NUM_CLASSES, semantic, 0), "camera": camera,
+            "displacement": torch.tensor(self.displacement(name), dtype=torch.float32), "name": name,
+        }
+        if "distance_gt" in extras:
+            item["distance_gt"] = decode_range(extras["distance_gt"])
+        if "moving" in extras:
+            item["moving"] = torch.from_numpy(extras["moving"] > 0)
+        pose_path = self.root / "pose_gt" / f"{name}.json"
+        if pose_path.is_file():
+            item["pose_gt"] = _pose(pose_path)
+        return item
+
+
+def _pose(path: Path) -> torch.Tensor:
+    data = read_json(path, "pose")
+    value = data.get("T_prev_from_current")
+    try:
+        pose = torch.tensor(value, dtype=torch.float32)
+    except (TypeError, ValueError):
+        pose = None
+    if pose is None or pose.shape != (4, 4) or not bool(torch.isfinite(pose).all()):
+        raise DatasetError(f"{path}: T_prev_from_current: expected a 4×4 list of numbers, got {value!r}")
+    return pose
+
+
+def collate(items: Sequence[dict]) -> dict:
+    """Batch dataset items: tensors are stacked, cameras joined with ``FisheyeCamera.cat`` /
+    ``PinholeCamera.cat`` (a batch may mix intrinsics, not image sizes), other values listed.
+
+    Keys missing from some items (``distance_gt`` of a real sample) are dropped from the batch.
+    """
+    if not items:
+        raise ValueError("items: expected at least one item, got an empty list")
+    keys = [k for k in items[0] if all(k in item for item in items)]
+    batch = {}
+    for key in keys:
+        values = [item[key] for item in items]
+        if isinstance(values[0], torch.Tensor):
+            shapes = {tuple(v.shape) for v in values}
+            if len(shapes) > 1:
+                raise ValueError(f"{key}: expected one shape in the batch, got {sorted(shapes)}")
+            batch[key] = torch.stack(values)
+        elif isinstance(values[0], (FisheyeCamera, PinholeCamera)):
+            batch[key] = type(values[0]).cat(values)
+        else:
+            batch[key] = values
+    return batch
+
+# %%
+#| export data
+_OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af",
+                "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat",
+                "numsats", "posmode", "velmode", "orimode")
+"""The 30 values of a KITTI OXTS line, in order (``vf``: forward velocity, m/s)."""
+
+
+def read_kitti_calibration(path: Path) -> dict[str, list[float]]:
+    """``key: v1 v2 …`` lines of a KITTI calibration file as lists of floats (non-numeric lines skipped)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing calibration file")
+    values = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        key, _, rest = line.partition(":")
+        try:
+            values[key.strip()] = [float(v) for v in rest.split()]
+        except ValueError:
+            continue
+    return values
+
+
+def _kitti_time(stamp: str, path: Path, number: int) -> float:
+    """Seconds since midnight of ``HH:MM:SS.fffffffff`` in a KITTI timestamp line."""
+    try:
+        clock = stamp.split()[1]
+        hours, minutes, seconds = clock.split(":")
+        return int(hours) * 3600 + int(minutes) * 60 + float(seconds)
+    except (IndexError, ValueError):
+        raise DatasetError(f"{path}:{number}: expected a timestamp like '2011-09-26 13:02:25.964389445', "
+                           f"got {stamp!r}") from None
+
+
+class KittiRawDataset(torch.utils.data.Dataset):
+    """Samples of a KITTI raw folder (the real one, or ``syndist generate --layout kitti``): camera 2.
+
+    Reads ``DATE/calib_cam_to_cam.txt`` (``P_rect_02``, ``S_rect_02``), ``DATE/DRIVE/image_02/data/*.png``,
+    ``DATE/DRIVE/oxts/data/*.txt`` (forward speed ``vf``, m/s) and ``oxts/timestamps.txt``, and when present
+    the depth annotation ``DATE/DRIVE/proj_depth/groundtruth/image_02/*.png`` (uint16, metres × 256) and
+    ``DATE/DRIVE/pose_gt/*.json``.
+
+    Each item: ``image``, ``image_prev``, ``image_next`` (3×H×W float), ``camera`` (a :class:`PinholeCamera`
+    batch of one, resized like the images), ``displacement`` and ``displacement_next`` (metres driven from
+    the previous frame and to the next one, ½(v₀ + v₁)·Δt), ``name`` (``"DATE/DRIVE 0000000005"``), and
+    ``depth_gt`` (1×H×W metres, 0 = none) and ``pose_gt`` (4×4, previous ← current) when present.
+
+    Args:
+        root: the folder holding the date folders.
+        split: None (every frame that has both neighbours) or a split file (name ``root/{split}.txt`` or a
+            path) with lines ``DATE/DRIVE FRAME [l|r]``.
+        size: (W, H) to resize to, or None.
+        skip_missing: drop samples whose files are missing instead of raising.
+    """
+
+    def __init__(self, root, split: str | Path | None = None, size: tuple[int, int] | None = None,
+                 skip_missing: bool = False) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"{self.root}: no such dataset folder")
+        self.size = None if size is None else (int(size[0]), int(size[1]))
+        if split is None:
+            samples = []
+            for image_folder in sorted(self.root.glob("*/*_sync/image_02/data")):
+                drive = image_folder.parent.parent
+                frames = sorted(int(p.stem) for p in image_folder.glob("*.png") if p.stem.isdigit())
+                present = set(frames)
+                samples += [(f"{drive.parent.name}/{drive.name}", f) for f in frames
+                            if f - 1 in present and f + 1 in present]
+            where = self.root
+        else:
+            path = Path(split)
+            path = path if path.suffix == ".txt" or path.is_file() else self.root / f"{split}.txt"
+            if not path.is_file():
+                raise DatasetError(f"{path}: no such split file")
+            samples = []
+            for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+                parts = line.split()
+                if not parts:
+                    continue
+                if len(parts) < 2 or not parts[1].isdigit():
+                    raise DatasetError(f"{path}:{number}: expected 'DATE/DRIVE FRAME [l|r]', got {line!r}")
+                samples.append((parts[0], int(parts[1])))
+            where = path
+        if skip_missing:
+            samples = [s for s in samples if all(p.is_file() for p in self._required(*s))]
+        if not samples:
+            raise DatasetError(f"{where}: no samples (frames with a previous and a next image)")
+        self.samples = samples
+
+    def _required(self, drive: str, frame: int) -> list[Path]:
+        folder = self.root / drive
+        paths = [folder / "image_02" / "data" / f"{f:010d}.png" for f in (frame - 1, frame, frame + 1)]
+        paths += [folder / "oxts" / "data" / f"{f:010d}.txt" for f in (frame - 1, frame, frame + 1)]
+        return paths + [folder / "oxts" / "timestamps.txt", folder.parent / "calib_cam_to_cam.txt"]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _speed(self, drive: str, frame: int) -> float:
+        path = self.root / drive / "oxts" / "data" / f"{frame:010d}.txt"
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing OXTS (vehicle) file")
+        values = path.read_text(encoding="utf-8").split()
+        if len(values) < len(_OXTS_FIELDS):
+            raise DatasetError(f"{path}: expected {len(_OXTS_FIELDS)} OXTS values, got {len(values)} "
+                               f"(missing field {_OXTS_FIELDS[len(values)]!r})")
+        try:
+            return float(values[_OXTS_FIELDS.index("vf")])
+        except ValueError:
+            raise DatasetError(f"{path}: field 'vf' is not a number: {values[8]!r}") from None
+
+    def _times(self, drive: str) -> list[str]:
+        path = self.root / drive / "oxts" / "timestamps.txt"
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing OXTS timestamps file")
+        return path.read_text(encoding="utf-8").splitlines()
+
+    def camera(self, drive: str) -> PinholeCamera:
+        """Camera 2 of ``drive`` from ``P_rect_02`` (at the size ``S_rect_02`` says)."""
+        path = self.root / drive.split("/")[0] / "calib_cam_to_cam.txt"
+        calib = read_kitti_calibration(path)
+        if len(calib.get("P_rect_02", [])) != 12:
+            raise DatasetError(f"{path}: missing or malformed P_rect_02 (expected 12 numbers)")
+        if len(calib.get("S_rect_02", [])) != 2:
+            raise DatasetError(f"{path}: missing or malformed S_rect_02 (expected width and height)")
+        P = calib["P_rect_02"]
+        width, height = (int(round(v)) for v in calib["S_rect_02"])
+        return PinholeCamera(P[0], P[5], P[2], P[6], width, height)
+
+    def __getitem__(self, index: int) -> dict:
+        drive, frame = self.samples[index]
+        camera = self.camera(drive)
+        calib_path = self.root / drive.split("/")[0] / "calib_cam_to_cam.txt"
+        images = []
+        for f in (frame - 1, frame, frame + 1):
+            path = self.root / drive / "image_02" / "data" / f"{f:010d}.png"
+            array = read_png(path, cv2.IMREAD_COLOR)
+            if array.shape[:2] != (camera.height, camera.width):
+                raise DatasetError(f"{path}: image is {array.shape[1]}×{array.shape[0]}, but {calib_path} "
+                                   f"(S_rect_02) says {camera.width}×{camera.height}")
+            images.append(array)
+        stamps = self._times(drive)
+        stamps_path = self.root / drive / "oxts" / "timestamps.txt"
+        if len(stamps) <= frame + 1:
+            raise DatasetError(f"{stamps_path}: {len(stamps)} timestamps, frame {frame + 1} needs one")
+        times = [_kitti_time(stamps[f], stamps_path, f + 1) for f in (frame - 1, frame, frame + 1)]
+        speeds = [self._speed(drive, f) for f in (frame - 1, frame, frame + 1)]
+        extras = {}
+        depth_path = self.root / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png"
+        if depth_path.is_file():
+            depth = read_png(depth_path)
+            if depth.shape != (camera.height, camera.width):
+                raise DatasetError(f"{depth_path}: expected a {camera.width}×{camera.height} depth map, "
+                                   f"got {depth.shape[1]}×{depth.shape[0]}")
+            extras["depth_gt"] = depth
+        if self.size is not None:
+            camera = camera.resize(*self.size)
+            images = [_resize(a, self.size, False) for a in images]
+            extras = {k: _resize(a, self.size, True) for k, a in extras.items()}
+        item = {
+            "image_prev": image_tensor(images[0]), "image": image_tensor(images[1]),
+            "image_next": image_tensor(images[2]),
+            "camera": camera, "name": f"{drive} {frame:010d}",
+            "displacement": torch.tensor(0.5 * (speeds[0] + speeds[1]) * (times[1] - times[0])),
+            "displacement_next": torch.tensor(0.5 * (speeds[1] + speeds[2]) * (times[2] - times[1])),
+        }
+        if "depth_gt" in extras:
+            item["depth_gt"] = decode_range(extras["depth_gt"])
+        pose_path = self.root / drive / "pose_gt" / f"{frame:010d}.json"
+        if pose_path.is_file():
+            item["pose_gt"] = _pose(pose_path)
+        return item
+
+# %% [markdown]
+# Write a tiny dataset in both layouts to a temporary folder, read it back, and batch two cameras with
+# different intrinsics:
+
+# %%
+from syndist.data import WOODSCAPE_CROPS, KittiRawDataset, WoodScapeDataset, collate, crop_box
+from syndist.scenes import GenerateConfig, generate_dataset
+
+scratch = Path(tempfile.mkdtemp(prefix="syndist_02_"))
+woodscape_root = generate_dataset(GenerateConfig(out=scratch / "woodscape", sequences=2, frames=1, width=320,
+                                                 height=240, cameras=("FV", "MVL"), seed=3))
+kitti_root = generate_dataset(GenerateConfig(out=scratch / "kitti", layout="kitti", sequences=1, frames=1,
+                                             width=416, height=128, seed=3))
+for root in (woodscape_root, kitti_root):
+    files = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    print(f"{root.name}: {len(files)} files, e.g.", *[str(f) for f in files[::max(1, len(files) // 6)]], sep="\n  ")
+
+# %%
+dataset = WoodScapeDataset(woodscape_root)  # defaults: every camera, WoodScape's crops, resized to 512×256
+item = dataset[0]
+batch = collate([dataset[i] for i in range(len(dataset))])
+print(len(dataset), "samples:", dataset.names)
+print("batched camera:", batch["camera"], "k1 per sample:", batch["camera"].k[:, 0].tolist())
+print("displacement from speed × Δt:", [f"{d:.4f}" for d in batch["displacement"].tolist()])
+print("|translation| of pose_gt:     ", [f"{d:.4f}" for d in batch["pose_gt"][:, :3, 3].norm(dim=1).tolist()])
+kitti = KittiRawDataset(kitti_root)
+print("KITTI:", len(kitti), "samples;", kitti[0]["camera"], f"displacement {float(kitti[0]['displacement']):.4f} m")
+compare("displacement from speed × Δt against |pose_gt translation| (m)", batch["displacement"],
+        batch["pose_gt"][:, :3, 3].norm(dim=1), atol=0, rtol=0.01)
+
+# %%
+#| echo: false
+full = WoodScapeDataset(woodscape_root, crop=False, size=None)[0]
+left, top, width, height = crop_box(WOODSCAPE_CROPS["FV"], full["camera"].width, full["camera"].height)
+fig, axes = plt.subplots(1, 3, figsize=(15, 3.6))
+axes[0].imshow(full["image"].permute(1, 2, 0).numpy())
+axes[0].add_patch(Rectangle((left - 0.5, top - 0.5), width, height, fill=False, ec="yellow", lw=2))
+axes[0].set_title("FV as written, with WoodScape's crop box")
+axes[1].imshow(item["image"].permute(1, 2, 0).numpy())
+axes[1].set_title("as read: cropped, resized to 512×256")
+distance = item["distance_gt"][0].numpy()
+axes[2].imshow(np.where(distance > 0, distance, np.nan), cmap="turbo", vmin=0, vmax=40)
+axes[2].set_title("its distance_gt (m)")
+for ax in axes:
+    ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# ## Summary
+#
+# - A WoodScape calibration file is a JSON object; `FisheyeCamera.from_woodscape` reads it, checks every key
+#   and names the file and the key when one is wrong, and `to_woodscape` writes it back.
+# - `syndist generate` writes WoodScape and KITTI layouts byte-for-byte reproducibly, with distance (or depth)
+#   ground truth, poses and motion masks beside what the real datasets have.
+# - `syndist.data` reads them and the real datasets, crops WoodScape's body-free boxes together with the
+#   cameras, recovers the displacement from speed × time, and batches mixed intrinsics.
+#
+# ## References
+#
+# - S. Yogamani et al. *WoodScape*, ICCV 2019; the OmniDet loader's crop boxes, github.com/valeoai/WoodScape.
+# - A. Geiger, P. Lenz, C. Stiller, R. Urtasun. *Vision meets robotics: the KITTI dataset.* IJRR 2013.
