@@ -369,11 +369,11 @@ def theta_max_of(
 #
 # unit-norm by construction (and $\sin\theta / r \to 1/k_1$ on the axis). Solving a quartic per pixel in
 # closed form is possible but numerically poor; the obvious robust method is **bisection** on
-# $[0, \theta_{\max}]$, one bit per iteration, 40 iterations for $10^{-12}$ rad:
+# $[0, \theta_{\max}]$, one bit per iteration, 41 iterations for $10^{-12}$ rad ($\theta_{\max}/2^{42}$):
 
 
 # %%
-def invert_rho_bisection(r, k, theta_max, iterations=48):
+def invert_rho_bisection(r, k, theta_max, iterations=41):
     """θ with ρ(θ) = r on [0, θ_max] by bisection (teaching code and test reference). r: B×N, float64."""
     lo = torch.zeros_like(r)
     hi = theta_max[:, None].expand_as(r).clone()

@@ -603,9 +603,9 @@ for name, t in closed.items():
     smaller, larger = first_inside(name, -0.005), first_inside(name, 0.005)  # the solid 5 mm smaller, larger
     hit = t < 1e6
     bracketed = ((larger <= t + 1e-3) & (t <= smaller + 1e-3))[hit].all() and (smaller[~hit] >= 1e6).all()
-    print(f"{name:8s}: {int(hit.sum())} hits, {int((~hit).sum())} misses; every hit between the 5 mm smaller "
-          f"and larger solids' and no miss through the smaller one: {bool(bracketed)}")
-    assert bracketed and (larger[hit] < 1e6).all()
+    print(f"{name:8s}: {int(hit.sum())} hits, {int((~hit).sum())} misses")
+    check(bracketed and (larger[hit] < 1e6).all(),
+          f"{name}: every hit between the 5 mm smaller and larger solids', no miss through the smaller one")
 
 
 # %% [markdown]
@@ -1784,16 +1784,6 @@ start = time.perf_counter()
 frame = render(world, view, 2.0)
 print(f"four 320×240 cameras rendered in {time.perf_counter() - start:.2f} s")
 check(frame.image.shape == (4, 3, 240, 320) and bool((frame.range_map > 0).any()), "four images with distances")
-
-# %%
-#| echo: false
-fig, axes = plt.subplots(2, 2, figsize=(11, 8.4))
-for ax, name, image in zip(axes.flat, WOODSCAPE_CAMERAS, frame.image):
-    ax.imshow(image.permute(1, 2, 0).numpy())
-    ax.set_title(f"{name}{' (real calibration)' if name == 'FV' else ' (synthetic calibration)'}")
-    ax.axis("off")
-plt.tight_layout()
-plt.show()
 
 # %% [markdown]
 # **The obvious way, and the good one.** The obvious vectorised ray caster tests every ray against every

@@ -53,6 +53,14 @@ from syndist.scenes import (  # chapter 02 and appendix A
 from syndist.validation import check_finite
 
 torch.manual_seed(0)
+FV = {
+    "name": "FV",
+    "intrinsic": {"model": "radial_poly", "poly_order": 4, "k1": 339.749, "k2": -31.988, "k3": 48.275,
+                  "k4": -7.201, "cx_offset": 3.942, "cy_offset": -3.093, "aspect_ratio": 1.0, "width": 1280,
+                  "height": 966},
+    "extrinsic": {"quaternion": [0.5941767906169857, -0.5878843193897473, 0.3873184109007999, -0.3890121040340926],
+                  "translation": [3.7484, 0.0, 0.66017]},
+}
 
 
 # %% [markdown]
@@ -187,14 +195,6 @@ def _numbers(data: Mapping, key: str, count: int, source: str) -> list[float]:
 # `FisheyeCamera.from_woodscape` and `to_woodscape`, and a broken file named with its key:
 
 # %%
-FV = {
-    "name": "FV",
-    "intrinsic": {"model": "radial_poly", "poly_order": 4, "k1": 339.749, "k2": -31.988, "k3": 48.275,
-                  "k4": -7.201, "cx_offset": 3.942, "cy_offset": -3.093, "aspect_ratio": 1.0, "width": 1280,
-                  "height": 966},
-    "extrinsic": {"quaternion": [0.5941767906169857, -0.5878843193897473, 0.3873184109007999, -0.3890121040340926],
-                  "translation": [3.7484, 0.0, 0.66017]},
-}
 from syndist.camera import FisheyeCamera, rotation_from_quaternion
 
 fv = FisheyeCamera.from_woodscape(FV)
@@ -203,8 +203,19 @@ for key in ("k1", "k2", "k3", "k4", "cx_offset", "cy_offset"):
     compare(f"intrinsic.{key} read back", again["intrinsic"][key], FV["intrinsic"][key], atol=1e-4, rtol=1e-6)
 q_read, q_file = (torch.tensor(q["extrinsic"]["quaternion"], dtype=torch.float64) for q in (again, FV))
 compare("|q_read · q_file| (q and −q are one rotation)", (q_read @ q_file).abs(), torch.tensor(1.0, dtype=torch.float64), atol=1e-6, rtol=0)
+
+
+def hamilton(p, q):  # quaternion product, (x, y, z, w) order: an independent way to rotate a vector
+    (x1, y1, z1, w1), (x2, y2, z2, w2) = p, q
+    return (w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2)
+
+
+q = FV["extrinsic"]["quaternion"]
+q = [c / math.sqrt(sum(c * c for c in q)) for c in q]
+axes_rotated = [hamilton(hamilton(q, (*e, 0.0)), (-q[0], -q[1], -q[2], q[3]))[:3] for e in torch.eye(3).tolist()]
 R = rotation_from_quaternion(torch.tensor(FV["extrinsic"]["quaternion"], dtype=torch.float64))
-compare("R(q)ᵀR(q)", R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+compare("R(q) against q·v·q̄", R, torch.tensor(axes_rotated, dtype=torch.float64).T, atol=1e-12, rtol=0)
 broken = {**FV, "intrinsic": {**FV["intrinsic"], "k1": float("nan")}}
 try:
     FisheyeCamera.from_woodscape(broken)
@@ -484,17 +495,23 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
 # *"we crop it to 1024×512 to remove the vehicle's bumper, shadow, and other artifacts"*). We use the
 # per-camera boxes of WoodScape's own OmniDet loader (defined on 1280×966, scaled to the image), and crop
 # the *camera* with the image (`FisheyeCamera.crop`, then `.resize`), so intrinsics and pixels stay
-# together. Odometry is the speed times the time between the frames, as the paper's scale recovery uses.
+# together (chapter 01 compares these boxes with the paper's 1024×512 crop). Odometry is the speed times the
+# time between the frames, as the paper's scale recovery uses.
 
 # %%
 #| default_exp data
 #| export data
 """Readers for the WoodScape and KITTI raw layouts (real or synthetic), and a collate for mixed cameras
-(chapter 02).
+(appendix B of the book).
 
 Every problem with the files raises an error that names the path: a missing calibration or vehicle file,
 an unreadable or truncated PNG, an image whose size disagrees with its calibration, a vehicle JSON with a
 missing field, an empty split. Nothing is skipped unless ``skip_missing=True`` is asked for.
+
+Non-finite values are rejected where they can enter: a NaN or infinite calibration value, vehicle field
+(``timestamp``, ``ego_speed``) or ``pose_gt`` entry raises :class:`DatasetError` naming the file. Images,
+labels and range maps are decoded from integer PNGs and are finite by construction (a range of 0 means
+"no value", never NaN).
 """
 
 from __future__ import annotations

@@ -116,9 +116,11 @@ def invert_rho_bisection(r, k, theta_max, iterations):
 # $R^2 = \chi^2 + z^2$. From $\theta = \operatorname{atan2}(\chi, z)$,
 # $\partial\theta/\partial\chi = z/R^2$ and $\partial\theta/\partial z = -\chi/R^2$, hence
 #
-# $$\frac{\partial s}{\partial x} = q\,x, \quad \frac{\partial s}{\partial y} = q\,y, \quad
-# \frac{\partial s}{\partial z} = -\frac{\rho'(\theta)}{R^2}, \qquad
-# q = \frac{1}{\chi^2}\Big(\rho'(\theta)\,\frac{z}{R^2} - s\Big),$$
+# $$\begin{aligned}
+# \frac{\partial s}{\partial x} &= q\,x, \quad \frac{\partial s}{\partial y} = q\,y, \quad
+# \frac{\partial s}{\partial z} = -\frac{\rho'(\theta)}{R^2}, \\
+# q &= \frac{1}{\chi^2}\Big(\rho'(\theta)\,\frac{z}{R^2} - s\Big),
+# \end{aligned}$$
 #
 # and the Jacobian of the pixel with respect to the point is
 #
@@ -130,9 +132,11 @@ def invert_rho_bisection(r, k, theta_max, iterations):
 # The backward pass never builds $J$: it receives the gradient $(g_u, g_v)$ of the loss with respect to
 # the pixel and returns $J^\top g$. With $w = g_u x + a g_v y$ that is
 #
-# $$\frac{\partial L}{\partial x} = g_u s + q\,w\,x, \qquad
-# \frac{\partial L}{\partial y} = a g_v s + q\,w\,y, \qquad
-# \frac{\partial L}{\partial z} = -\rho'(\theta)\,\frac{w}{R^2},$$
+# $$\begin{aligned}
+# \frac{\partial L}{\partial x} &= g_u s + q\,w\,x, \\
+# \frac{\partial L}{\partial y} &= a g_v s + q\,w\,y, \\
+# \frac{\partial L}{\partial z} &= -\rho'(\theta)\,\frac{w}{R^2}.
+# \end{aligned}$$
 #
 # The intrinsics get theirs from the same quantities: $\partial L/\partial k_i = \sum \theta^i w/\chi$,
 # $\partial L/\partial c_x = \sum g_u$, $\partial L/\partial c_y = \sum g_v$,

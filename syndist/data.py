@@ -4,11 +4,16 @@
 
 # %% book/b_dataset_formats.py, cell 12
 """Readers for the WoodScape and KITTI raw layouts (real or synthetic), and a collate for mixed cameras
-(chapter 02).
+(appendix B of the book).
 
 Every problem with the files raises an error that names the path: a missing calibration or vehicle file,
 an unreadable or truncated PNG, an image whose size disagrees with its calibration, a vehicle JSON with a
 missing field, an empty split. Nothing is skipped unless ``skip_missing=True`` is asked for.
+
+Non-finite values are rejected where they can enter: a NaN or infinite calibration value, vehicle field
+(``timestamp``, ``ego_speed``) or ``pose_gt`` entry raises :class:`DatasetError` naming the file. Images,
+labels and range maps are decoded from integer PNGs and are finite by construction (a range of 0 means
+"no value", never NaN).
 """
 
 from __future__ import annotations
