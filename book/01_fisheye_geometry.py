@@ -289,7 +289,7 @@ def fisheye_project_autograd(
         infinite coordinate is not rejected: its pixel may be NaN, and valid is False).
     """
     x, y, z = points.unbind(dim=1)  # each B×N
-    finite = torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
+    finite = (x + y + z) * 0 == 0  # NaN where a coordinate is NaN or ±inf, 0 elsewhere
     chi2 = x * x + y * y
     off_axis = chi2 > 0
     chi_safe = torch.sqrt(torch.where(off_axis, chi2, torch.ones_like(chi2)))  # never sqrt(0): finite grads

@@ -103,7 +103,7 @@ def fisheye_project_autograd(
         infinite coordinate is not rejected: its pixel may be NaN, and valid is False).
     """
     x, y, z = points.unbind(dim=1)  # each B×N
-    finite = torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
+    finite = (x + y + z) * 0 == 0  # NaN where a coordinate is NaN or ±inf, 0 elsewhere
     chi2 = x * x + y * y
     off_axis = chi2 > 0
     chi_safe = torch.sqrt(torch.where(off_axis, chi2, torch.ones_like(chi2)))  # never sqrt(0): finite grads
@@ -376,9 +376,10 @@ class FisheyeProjection(torch.autograd.Function):
     def forward(ctx, points, k, cx, cy, aspect_ratio, theta_max):
         x, y, z = points.unbind(dim=1)  # each B×N
         chi = torch.hypot(x, y)  # no underflow of x² + y² for tiny x, y
-        not_origin = (chi > 0).logical_or_(z != 0)
-        # NaN or ±inf in x or y makes χ NaN or inf: with z, the two scans of non-finite input
-        finite = torch.isfinite(chi).logical_and_(torch.isfinite(z))
+        # m = χ + |z| is 0 at the origin only, and NaN or inf as soon as a coordinate is: one test for both
+        # (two passes more than the origin alone; torch.isfinite would cost several times that on a CPU)
+        m = torch.abs(z).add_(chi)
+        usable = (m > 0).logical_and_(m < math.inf)  # not the origin, every coordinate finite
         chi.clamp_min_(_chi_floor(points.dtype))
         theta = torch.atan2(chi, z)
         k1, k2, k3, k4 = k[:, 0:1], k[:, 1:2], k[:, 2:3], k[:, 3:4]  # each B×1
@@ -386,7 +387,7 @@ class FisheyeProjection(torch.autograd.Function):
         pixels = points.new_empty(points.shape[0], 2, points.shape[2])
         torch.addcmul(cx[:, None], scale, x, out=pixels[:, 0])
         torch.mul(scale, aspect_ratio[:, None], out=pixels[:, 1]).mul_(y).add_(cy[:, None])
-        valid = (theta <= theta_max[:, None]).logical_and_(not_origin).logical_and_(finite)
+        valid = (theta <= theta_max[:, None]).logical_and_(usable)
         ctx.save_for_backward(points, k, aspect_ratio, chi, theta, scale)
         ctx.mark_non_differentiable(valid)
         return pixels, valid
@@ -485,8 +486,9 @@ def _fast_inverse(r: torch.Tensor, k: torch.Tensor, table: InverseRhoTable, newt
     ``newton``, one Newton step clamped to the cell [θ_j, θ_j + δ_j]. Returns θ, θ_j, δ_j and j, B×N each."""
     size = table.theta.shape[1] - 1
     position = (r * (1 / table.step.to(r.dtype))[:, None]).clamp_(0, size)  # B×N, in table steps
-    # floor, as position ≥ 0; a NaN radius looks up cell 0 and stays NaN through the fraction
-    cell = torch.nan_to_num(position, nan=0.0).long()
+    # floor, as position ≥ 0; a NaN radius casts to an arbitrary integer, clamped to a real cell, and stays
+    # NaN through the fraction
+    cell = position.long().clamp_(0, size)
     fraction = position.sub_(cell)
     lo = table.theta.to(r.dtype).gather(1, cell)
     delta = table.delta.to(r.dtype).gather(1, cell)
@@ -1092,7 +1094,7 @@ class PinholeCamera(_Camera):
         points, batch = _broadcast_batch("points", points, "B×3×N", self.batch_size)
         fx, fy, cx, cy = self._params(batch, points.dtype, points.device)
         x, y, z = points.unbind(dim=1)  # each B×N
-        valid = (z > self.min_depth) & torch.isfinite(x) & torch.isfinite(y) & torch.isfinite(z)
+        valid = (z > self.min_depth) & ((x + y + z) * 0 == 0)  # (x + y + z)·0 is NaN for NaN or ±inf
         z_safe = torch.where(valid, z, torch.full_like(z, self.min_depth))
         u = fx[:, None] * x / z_safe + cx[:, None]
         v = fy[:, None] * y / z_safe + cy[:, None]
