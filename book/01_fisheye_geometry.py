@@ -715,14 +715,6 @@ def mount_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> t
     return torch.stack([x, y, z], dim=1)
 
 
-def mount_extrinsic(yaw_deg: float, pitch_deg: float, position: Sequence[float]) -> torch.Tensor:
-    """Camera → vehicle transform, 4×4 float64: :func:`mount_rotation` and ``position`` (metres, ISO 8855)."""
-    extrinsic = torch.eye(4, dtype=torch.float64)
-    extrinsic[:3, :3] = mount_rotation(yaw_deg, pitch_deg)
-    extrinsic[:3, 3] = torch.tensor([float(p) for p in position], dtype=torch.float64)
-    return extrinsic
-
-
 SYNTHETIC_MOUNTS: dict[str, tuple[float, float, tuple[float, float, float]]] = {
     "MVL": (90.0, 40.0, (2.1, 1.02, 1.03)),  # under the left mirror, looking left and steeply down
     "MVR": (-90.0, 40.0, (2.1, -1.02, 1.03)),  # the mirror image on the right

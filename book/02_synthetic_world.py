@@ -124,12 +124,12 @@ torch.manual_seed(0)
 # %% [markdown]
 # ## The cameras
 #
-# WoodScape's car carries four fisheye cameras: front (FV, in the bumper), mirror left and right (MVL,
-# MVR, looking sideways and down) and rear (RV). **FV is the real calibration** (WoodScape's
-# `front.json`, the camera of chapter 01). WoodScape's other calibrations are not in this repository, so
-# **MVL, MVR and RV are synthetic**: FV's polynomial perturbed by about 1 %, principal-point offsets of a
-# few pixels, and the mounts of chapter 01's `SYNTHETIC_MOUNTS` (the one synthetic rig of the course). Any other camera works too: a camera built without an extrinsic is
-# mounted like FV (fisheye) or like KITTI's camera 2 (pinhole).
+# WoodScape's car carries four fisheye cameras: front (FV, in the bumper), mirror left and right (MVL, MVR,
+# looking sideways and down) and rear (RV). **FV is the real calibration** (WoodScape's `front.json`, the
+# camera of chapter 01). WoodScape's other calibrations are not in this repository, so **MVL, MVR and RV are
+# synthetic**: FV's polynomial perturbed by about 1 %, principal-point offsets of a few pixels, and the
+# mounts of chapter 01's `SYNTHETIC_MOUNTS` (the one synthetic rig of the course). Any other camera works
+# too: a camera built without an extrinsic is mounted like FV (fisheye) or like KITTI's camera 2 (pinhole).
 
 # %%
 #| export

@@ -145,21 +145,21 @@ def invert_rho_bisection(r, k, theta_max, iterations):
 # of them in place (no new tensor), against 88 for the autograd version: every pass is a trip through
 # memory, and every new tensor also costs the page faults of freshly zeroed memory.
 #
-# The optical axis needs no `torch.where` any more. $\chi$ is floored at
-# $\varepsilon = \text{tiny}^{1/4}$ ($3\cdot10^{-10}$ in float32, $10^{-77}$ in float64; tiny is the
-# smallest normal number), and *the floored χ is used everywhere*, in $\operatorname{atan2}$ too. On the
-# axis in front of the camera that gives $\theta = \varepsilon/z$ and $s = \rho(\varepsilon/z)/\varepsilon$,
-# which is the limit $k_1/z$ to rounding (for $z$ above a millimetre), while $u = s \cdot 0 + c_x$ is exact;
-# for points closer to the axis than $\varepsilon$ the floored function differs from the true one by at most
-# $k_2\varepsilon^2/z^2$ pixels. The value of $\varepsilon$ keeps every intermediate finite: $1/\chi^2$ and $1/R^2$ stay below
+# The optical axis needs no `torch.where` any more. $\chi$ is floored at $\varepsilon = \text{tiny}^{1/4}$
+# ($3\cdot10^{-10}$ in float32, $10^{-77}$ in float64; tiny is the smallest normal number), and *the floored
+# χ is used everywhere*, in $\operatorname{atan2}$ too. On the axis in front of the camera that gives
+# $\theta = \varepsilon/z$ and $s = \rho(\varepsilon/z)/\varepsilon$, which is the limit $k_1/z$ to rounding
+# (for $z$ above a millimetre), while $u = s \cdot 0 + c_x$ is exact; for points closer to the axis than
+# $\varepsilon$ the floored function differs from the true one by at most $k_2\varepsilon^2/z^2$ pixels. The
+# value of $\varepsilon$ keeps every intermediate finite: $1/\chi^2$ and $1/R^2$ stay below
 # $\varepsilon^{-2} = \text{tiny}^{-1/2}$ ($10^{19}$ in float32), and the backward's largest term,
 # $q\,w \approx s\,w/\chi^2$ with $s \le \rho/\varepsilon$ and $|w| \lesssim |g|\,\chi$, stays below
-# $|g|\,\rho/\varepsilon^2$, far from overflow (with $\varepsilon = \sqrt{\text{tiny}}$ it would not). At the
-# two places where the projection has no limit at all, the origin and the axis *behind* the camera
+# $|g|\,\rho/\varepsilon^2$, far from overflow (with $\varepsilon = \sqrt{\text{tiny}}$ it would not). At
+# the two places where the projection has no limit at all, the origin and the axis *behind* the camera
 # ($\theta = 180°$, which the polynomial would image as a whole circle of radius $\rho(180°)$), the values
 # and gradients are large but finite, and the point is reported invalid. And the mask of unusable points
-# reuses $\chi$ and $z$, which are at hand: $m = \chi + |z|$ is 0 at the origin only, and NaN or infinite
-# as soon as one coordinate is, so `0 < m < inf` rejects the origin and every non-finite point in two passes,
+# reuses $\chi$ and $z$, which are at hand: $m = \chi + |z|$ is 0 at the origin only, and NaN or infinite as
+# soon as one coordinate is, so `0 < m < inf` rejects the origin and every non-finite point in two passes,
 # with no scan of the three coordinates (`torch.isfinite` would cost several times more on a CPU).
 
 
@@ -362,11 +362,12 @@ print(
 # %% [markdown]
 # ## C.2 · Unprojection at training speed: one table per camera
 #
-# Chapter 01 inverts $\rho$ per pixel by safeguarded Newton (`solve_rho`). Newton per pixel still costs a few passes over 1.2 million pixels, each a dozen tensor operations, and
-# the number of passes depends on the worst pixel. The image radius is a single number, though, and all
-# pixels of one camera share one function $\theta(r) = \rho^{-1}(r)$. So we solve it **once per camera**, on
-# a table of 16385 evenly spaced radii from 0 to $\rho(\theta_{\max})$ (a few milliseconds), and per pixel
-# only **interpolate linearly**, plus, in float64, **one Newton step**:
+# Chapter 01 inverts $\rho$ per pixel by safeguarded Newton (`solve_rho`). Newton per pixel still costs a
+# few passes over 1.2 million pixels, each a dozen tensor operations, and the number of passes depends on
+# the worst pixel. The image radius is a single number, though, and all pixels of one camera share one
+# function $\theta(r) = \rho^{-1}(r)$. So we solve it **once per camera**, on a table of 16385 evenly spaced
+# radii from 0 to $\rho(\theta_{\max})$ (a few milliseconds), and per pixel only **interpolate linearly**,
+# plus, in float64, **one Newton step**:
 #
 # - interpolation with table step $h$ is accurate to $\tfrac{h^2}{8}\max|\theta''(r)|$; for the FV camera
 #   ($h = 0.063$ px, $\theta'' = -\rho''/\rho'^3 \approx 3\cdot10^{-6}$ rad/px²) that is $2\cdot10^{-9}$ rad,
@@ -596,11 +597,11 @@ compare("float32 table (rad)", theta_table32.double(), reference, atol=1e-6, rto
 # %% [markdown]
 # ## C.3 · The camera classes: batches of cameras
 #
-# The functions of chapter 01 and of this appendix work on raw tensors. The classes hold a **batch** of cameras: `k` is B×4 and
-# `cx`, `cy`, `aspect_ratio` are (B,), because WoodScape has about twenty distinct calibrations and a batch
-# mixes them. The image size is a pair of Python ints shared by the batch (the images are stacked into one
-# tensor). A camera never stores a batch of *points*, nor a device of its own choosing: it lives where its
-# tensors live, and `to(device, dtype)` returns a moved copy.
+# The functions of chapter 01 and of this appendix work on raw tensors. The classes hold a **batch** of
+# cameras: `k` is B×4 and `cx`, `cy`, `aspect_ratio` are (B,), because WoodScape has about twenty distinct
+# calibrations and a batch mixes them. The image size is a pair of Python ints shared by the batch (the
+# images are stacked into one tensor). A camera never stores a batch of *points*, nor a device of its own
+# choosing: it lives where its tensors live, and `to(device, dtype)` returns a moved copy.
 #
 # Each method validates its input with the helpers of C.5, broadcasts a batch of one against a batch of B
 # (one camera for many point clouds, or one point cloud for many cameras), and hands over to the raw
