@@ -813,3 +813,19 @@ def test_pixels_with_nan_or_inf_give_nan_rays_without_an_error(dtype):
         assert torch.isnan(rays[0, :, 0]).any() and torch.isnan(rays[0, :, 1]).any()
         assert (~torch.isfinite(rays[0, :, 2:4])).any(dim=0).all()
         assert torch.equal(rays[..., 4:], camera.unproject(pixels[..., 4:]))  # the finite pixel is untouched
+
+
+def test_the_papers_crop_and_downscale_keep_the_aspect_ratio():
+    """1024×512 cut from WoodScape's 1280×966, then halved to 512×256 (the paper's input): an isotropic scale,
+    so a = 1 stays, k halves, and the principal point maps by the pixel-centre rule, written out here."""
+    fv = FisheyeCamera.from_woodscape(FV, dtype=torch.float64)
+    left, top = 133, 104
+    small = fv.crop(left, top, 1024, 512).resize(512, 256)
+    assert (small.width, small.height) == (512, 256)
+    assert float(small.aspect_ratio) == 1.0
+    assert torch.allclose(small.k, fv.k / 2, atol=0, rtol=1e-15)
+    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093
+    assert math.isclose(float(small.cx), (cx - left + 0.5) / 2 - 0.5, abs_tol=1e-12)
+    assert math.isclose(float(small.cy), (cy - top + 0.5) / 2 - 0.5, abs_tol=1e-12)
+    squashed = fv.resize(512, 256)  # the whole image instead: anisotropic, into the aspect ratio
+    assert math.isclose(float(squashed.aspect_ratio), (256 / 966) / (512 / 1280), rel_tol=1e-12)
