@@ -1922,7 +1922,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
     """Render ``config.sequences`` drives and write them in the WoodScape or the KITTI raw layout.
 
     Deterministic: the same configuration writes the same bytes (seeded worlds, fixed PNG settings, JSON
-    with sorted keys). See the chapter for the layouts; ``README`` files are not written.
+    with sorted keys). Appendix B of the book describes the layouts; ``README`` files are not written.
 
     Returns:
         The output folder.
