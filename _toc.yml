@@ -20,4 +20,7 @@ parts:
       - file: book/08_multitask_weighting
   - caption: Appendices
     chapters:
+      - file: book/a_synthetic_world
+      - file: book/b_dataset_formats
+      - file: book/c_fast_camera
       - file: book/d_log_partition

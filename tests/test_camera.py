@@ -1,4 +1,4 @@
-"""syndist.camera and syndist.validation (chapter 01), against independent references.
+"""syndist.camera and syndist.validation (chapter 01, appendices B and C), against independent references.
 
 References: closed forms (the equidistant lens, a cubic's root), OpenCV's Kannala-Brandt fisheye model
 (``cv2.fisheye``), kornia's pinhole projection, ``numpy.roots``, ``cv2.Rodrigues``, image resampling by
@@ -33,7 +33,7 @@ from syndist.camera import (
 )
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size
 
-PIXEL_ATOL = 1e-2  # the issue's bar: the camera matches the formulas to 1e-2 px
+PIXEL_ATOL = 1e-2  # the course's bar: the camera matches the formulas to 1e-2 px
 
 FV = {
     "extrinsic": {
@@ -146,7 +146,7 @@ def test_projection_matches_the_woodscape_formula():
     chi = np.hypot(x, y)
     theta = np.arctan2(chi, z)
     radius = sum(K_FV[i] * theta ** (i + 1) for i in range(4))
-    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093  # DESIGN.md: pixel (0, 0) is a pixel centre
+    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093  # CONTRIBUTING.md: pixel (0, 0) is a pixel centre
     np.testing.assert_allclose(pixels[0, 0].numpy(), radius * x / chi + cx, atol=PIXEL_ATOL, rtol=0)
     np.testing.assert_allclose(pixels[0, 1].numpy(), radius * y / chi + cy, atol=PIXEL_ATOL, rtol=0)
 
@@ -246,7 +246,7 @@ def test_round_trip_over_the_whole_field_of_view(k):
     assert valid.all()
     back = camera.unproject(pixels)
     torch.testing.assert_close(back.norm(dim=1), torch.ones_like(distance)[None], atol=1e-12, rtol=0)
-    assert (back - rays).norm(dim=1).max() < 1e-6  # radians, the issue's accuracy
+    assert (back - rays).norm(dim=1).max() < 1e-6  # radians, the accuracy the course asks of rays()
     # pixels → rays → pixels over the whole image, in float32 as used in training
     camera32 = camera.to(dtype=torch.float32)
     grid = camera32.pixel_grid()[:, :, ::97]
@@ -736,3 +736,96 @@ def test_on_cuda_matches_cpu():
     torch.testing.assert_close(
         gpu.project(points.cuda())[0].cpu(), camera.project(points)[0], atol=1e-3, rtol=0
     )
+
+
+# -- the synthetic rig -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw, pitch", [(0.0, 0.0), (90.0, 40.0), (-90.0, 40.0), (180.0, 22.0), (33.0, -10.0)])
+def test_mount_rotation_points_the_optical_axis_where_yaw_and_pitch_say(yaw, pitch):
+    R = camera_module.mount_rotation(yaw, pitch)
+    # independent: the optical axis from spherical angles, the x axis level (no vehicle-z component)
+    a, p = math.radians(yaw), math.radians(pitch)
+    axis = torch.tensor([math.cos(p) * math.cos(a), math.cos(p) * math.sin(a), -math.sin(p)], dtype=torch.float64)
+    assert torch.allclose(R[:, 2], axis, atol=1e-12, rtol=0)
+    assert abs(float(R[2, 0])) < 1e-12  # camera x is level
+    assert float(R[2, 1]) <= 1e-12  # camera y (image down) points down, never up
+    assert torch.allclose(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert math.isclose(float(torch.linalg.det(R)), 1.0, abs_tol=1e-12)
+
+
+def test_mount_rotation_reproduces_the_real_front_camera():
+    """The real FV mount, from WoodScape's quaternion, is yaw ≈ 0 and 23.4° down (to 0.6°)."""
+    real = rotation_from_quaternion(torch.tensor(FV["extrinsic"]["quaternion"], dtype=torch.float64))
+    angle = torch.acos(((real.T @ camera_module.mount_rotation(0.0, 23.4)).trace() - 1) / 2)
+    assert math.degrees(float(angle)) < 0.6
+
+
+def test_every_synthetic_rig_is_the_one_of_the_camera_module():
+    """The scenes' calibrations mount MVL, MVR and RV exactly where ``SYNTHETIC_MOUNTS`` says (one rig)."""
+    from syndist.scenes import WOODSCAPE_CALIBRATIONS, woodscape_camera
+
+    assert set(camera_module.SYNTHETIC_MOUNTS) == set(WOODSCAPE_CALIBRATIONS) - {"FV"}
+    for name, (yaw, pitch, position) in camera_module.SYNTHETIC_MOUNTS.items():
+        extrinsic = woodscape_camera(name).extrinsic[0].double()
+        a, p = math.radians(yaw), math.radians(pitch)
+        axis = torch.tensor([math.cos(p) * math.cos(a), math.cos(p) * math.sin(a), -math.sin(p)], dtype=torch.float64)
+        assert torch.allclose(extrinsic[:3, 2], axis, atol=1e-6, rtol=0), name
+        assert torch.allclose(extrinsic[:3, 3], torch.tensor(position, dtype=torch.float64), atol=1e-6, rtol=0), name
+        assert WOODSCAPE_CALIBRATIONS[name]["extrinsic"]["translation"] == list(position), name
+
+
+# -- non-finite input: not rejected, masked (project) or propagated (unproject) --------------------------------
+NAN, INF = float("nan"), float("inf")
+NON_FINITE_POINTS = [(NAN, 0.0, 1.0), (1.0, NAN, 1.0), (0.0, 0.0, NAN), (INF, 0.0, 1.0), (0.0, 0.0, INF),
+                     (INF, 0.0, INF), (-INF, 0.0, 1.0), (1.0, 1.0, -INF)]
+
+
+def _with_finite_points(dtype):
+    g = torch.Generator().manual_seed(3)
+    finite = torch.randn(1, 3, 6, generator=g, dtype=dtype) + torch.tensor([0.0, 0.0, 2.0], dtype=dtype)[None, :, None]
+    bad = torch.tensor(NON_FINITE_POINTS, dtype=dtype).T[None]
+    return finite, torch.cat([finite, bad], dim=2)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("model", ["fisheye", "fisheye autograd", "pinhole"])
+def test_points_with_nan_or_inf_are_invalid_and_leave_the_others_alone(model, dtype):
+    fisheye = FisheyeCamera.from_woodscape(FV, dtype=dtype)
+    pinhole = PinholeCamera(300.0, 300.0, 320.0, 240.0, 640, 480).to(dtype=dtype)
+    if model == "fisheye autograd":
+        def project(points):
+            return fisheye_project_autograd(points, *fisheye._params(1, dtype, points.device))
+    else:
+        project = (fisheye if model == "fisheye" else pinhole).project
+    finite, mixed = _with_finite_points(dtype)
+    pixels_alone, valid_alone = project(finite)
+    pixels, valid = project(mixed)
+    assert not valid[0, 6:].any()  # every point with a NaN or infinite coordinate is reported invalid
+    assert torch.equal(valid[0, :6], valid_alone[0]) and valid_alone.all()
+    assert torch.equal(pixels[..., :6], pixels_alone)  # no effect on the finite points
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pixels_with_nan_or_inf_give_nan_rays_without_an_error(dtype):
+    pixels = torch.tensor([[[NAN, 10.0, INF, -INF, 400.0], [5.0, NAN, 5.0, 5.0, 300.0]]], dtype=dtype)
+    for camera in (FisheyeCamera.from_woodscape(FV, dtype=dtype),
+                   PinholeCamera(300.0, 300.0, 320.0, 240.0, 640, 480).to(dtype=dtype)):
+        rays = camera.unproject(pixels)
+        assert torch.isnan(rays[0, :, 0]).any() and torch.isnan(rays[0, :, 1]).any()
+        assert (~torch.isfinite(rays[0, :, 2:4])).any(dim=0).all()
+        assert torch.equal(rays[..., 4:], camera.unproject(pixels[..., 4:]))  # the finite pixel is untouched
+
+
+def test_the_papers_crop_and_downscale_keep_the_aspect_ratio():
+    """1024×512 cut from WoodScape's 1280×966, then halved to 512×256 (the paper's input): an isotropic scale,
+    so a = 1 stays, k halves, and the principal point maps by the pixel-centre rule, written out here."""
+    fv = FisheyeCamera.from_woodscape(FV, dtype=torch.float64)
+    left, top = 133, 104
+    small = fv.crop(left, top, 1024, 512).resize(512, 256)
+    assert (small.width, small.height) == (512, 256)
+    assert float(small.aspect_ratio) == 1.0
+    assert torch.allclose(small.k, fv.k / 2, atol=0, rtol=1e-15)
+    cx, cy = 1280 / 2 - 0.5 + 3.942, 966 / 2 - 0.5 - 3.093
+    assert math.isclose(float(small.cx), (cx - left + 0.5) / 2 - 0.5, abs_tol=1e-12)
+    assert math.isclose(float(small.cy), (cy - top + 0.5) / 2 - 0.5, abs_tol=1e-12)
+    squashed = fv.resize(512, 256)  # the whole image instead: anisotropic, into the aspect ratio
+    assert math.isclose(float(squashed.aspect_ratio), (256 / 966) / (512 / 1280), rel_tol=1e-12)
