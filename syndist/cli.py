@@ -128,7 +128,12 @@ def _generate_parser(sub: argparse._SubParsersAction, with_options: bool) -> Non
 def _cmd_generate(args: argparse.Namespace) -> int:
     from syndist.scenes import generate_dataset
 
-    config = dataclass_from_args(args.config_type, args)
+    try:
+        config = dataclass_from_args(args.config_type, args)
+        config.validate()
+    except ValueError as error:  # a bad option value: say which, as argparse would, without a traceback
+        print(f"syndist generate: {error}", file=sys.stderr)
+        return 2
     out = generate_dataset(config)
     print(f"syndist generate: wrote {out}")
     return 0

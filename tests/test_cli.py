@@ -92,5 +92,6 @@ def test_generate_writes_a_kitti_dataset(tmp_path):
 ])
 def test_generate_rejects_bad_options_with_a_message_and_a_nonzero_status(tmp_path, options, message):
     result = _generate(tmp_path / "bad", *options)
-    assert result.returncode != 0
+    assert result.returncode == 2
     assert message in result.stderr  # the configuration's ValueError, or argparse's usage error
+    assert "Traceback" not in result.stderr
