@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/07_dynamic_objects.py, cell 2
+# %% book/07_dynamic_objects.py, cell 12
 """Dynamic objects in the photometric loss (chapter 07): segmentation warped between frames, SynDistNet's
 dynamic-object mask ``μ`` (Eq. 8), and the detection of *moving* dynamic objects by the IoU of warped and
 target segmentation (Klingner et al., ECCV 2020), applied to the fraction ``ε`` of images that move most.
@@ -65,7 +65,7 @@ def _class_table(classes, device) -> torch.Tensor:
     return table
 
 
-# %% book/07_dynamic_objects.py, cell 3
+# %% book/07_dynamic_objects.py, cell 13
 def warp_labels(labels: torch.Tensor, range_map: torch.Tensor, T: torch.Tensor,
                 camera) -> tuple[torch.Tensor, torch.Tensor]:
     """A source frame's segmentation seen from the target: ``M_{s→t}(p) = M_s⟨π(T_t→s · D_t(p) · r(p))⟩``.
@@ -98,7 +98,7 @@ def warp_labels(labels: torch.Tensor, range_map: torch.Tensor, T: torch.Tensor,
     return warped.squeeze(1).round().long(), valid  # round(): exact already, but never truncate 5.9999 to 5
 
 
-# %% book/07_dynamic_objects.py, cell 4
+# %% book/07_dynamic_objects.py, cell 17
 def _as_sequence(name: str, value) -> list:
     """One tensor or a sequence of tensors, as a list (``None`` stays ``None``)."""
     if value is None:
@@ -167,8 +167,8 @@ def moving_iou(target_labels: torch.Tensor, warped_labels, valid=None,
     ``IoU = Σ_t' |A ∩ B_t'| / Σ_t' |A ∪ B_t'|`` with ``A`` the dynamic pixels of ``M_t`` and ``B_t'`` those of
     ``M_{t'→t}``, counted where the warp of ``t'`` is valid. The counts are summed over the sources before
     the division (Klingner et al.'s implementation accumulates one confusion matrix over the warped frames).
-    The warp assumes a static world, so a dynamic object that stands still lands on itself (IoU near 1) and a
-    moving one lands beside itself (low IoU).
+    The warp assumes a static world, so a dynamic object that stands still lands on itself (a high IoU, less
+    the pixels lost at its edges) and a moving one lands beside itself (a low IoU).
 
     Args:
         target_labels, warped_labels, valid, classes: as for ``dynamic_mask``.
@@ -193,7 +193,7 @@ def moving_iou(target_labels: torch.Tensor, warped_labels, valid=None,
     return torch.where(union > 0, intersection / union.clamp_min(1), torch.nan)
 
 
-# %% book/07_dynamic_objects.py, cell 5
+# %% book/07_dynamic_objects.py, cell 25
 def segmentation_labels(logits: torch.Tensor) -> torch.Tensor:
     """The predicted segmentation ``M = argmax_s Y_s`` of the semantic head, without gradient (paper, Sec. 3.2).
 
@@ -224,7 +224,7 @@ def moving_object_mask(mu: torch.Tensor, selected: torch.Tensor) -> torch.Tensor
     return mu | ~selected.view(-1, 1, 1, 1)
 
 
-# %% book/07_dynamic_objects.py, cell 6
+# %% book/07_dynamic_objects.py, cell 26
 @dataclass(frozen=True)
 class MaskingConfig:
     """How training masks dynamic objects; never mutated (chapter 07)."""
@@ -255,7 +255,7 @@ def _check_epoch(name: str, value) -> int:
     return int(value)
 
 
-# %% book/07_dynamic_objects.py, cell 7
+# %% book/07_dynamic_objects.py, cell 27
 class MovingObjectMasking:
     """Which images have moving dynamic objects: IoU below the ``ε``-quantile of the previous epoch's IoUs.
 
@@ -277,8 +277,9 @@ class MovingObjectMasking:
     Args:
         epsilon: ``ε`` in [0, 1], the fraction of images masked (0.1 as Klingner et al.).
         start_epoch: the first epoch (counted from 0) that masks; the IoUs are needed from the epoch before,
-            ``start_epoch − 1`` (see ``collecting``). The papers say neither; Klingner et al.'s code starts
-            at epoch 15 of 20, the course at 12 of SynDistNet's 17, when its learning rate drops.
+            ``start_epoch − 1`` (see ``collecting``). The papers do not say; Klingner et al.'s code logs from
+            epoch 15 and masks from 16, the course masks from 12 of SynDistNet's 17 epochs (its learning rate
+            drops there).
 
     Example:
         >>> masking = MovingObjectMasking(epsilon=0.5, start_epoch=1)

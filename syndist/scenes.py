@@ -2068,7 +2068,7 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
     return [f"{KITTI_DATE}/{drive} {k:010d} l" for k in range(1, count - 1)]
 
 
-# %% book/07_dynamic_objects.py, cell 9
+# %% book/07_dynamic_objects.py, cell 5
 def with_lead_vehicle(world: World, time: float, ahead: float = 12.0, speed_ratio: float = 1.0,
                       clearance: float = 6.0, seed: int = 0) -> World:
     """The world with one more car in the ego lane, ``ahead`` metres in front of the ego vehicle at ``time``,
