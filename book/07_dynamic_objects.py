@@ -626,6 +626,13 @@ ax.legend()
 plt.tight_layout()
 plt.show()
 
+
+# %% [markdown]
+# With μ the car still drifts, slowly: the smoothness term's gradient on its pixels is tiny, but Adam divides
+# every parameter's step by the size of its own gradients, so a free value per pixel moves at the learning
+# rate whatever pulls it. A network shares its weights across pixels and images, and fills the masked car
+# from what it learned elsewhere, parked cars included.
+
 # %% [markdown]
 # The paper's Fig. 3, panels (a)–(h), for this pair at the end of the masked run: the dynamic objects of
 # the target segmentation (b) and of the warped source segmentation (d) are accumulated into the mask (f),
