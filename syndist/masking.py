@@ -193,7 +193,7 @@ def moving_iou(target_labels: torch.Tensor, warped_labels, valid=None,
     return torch.where(union > 0, intersection / union.clamp_min(1), torch.nan)
 
 
-# %% book/07_dynamic_objects.py, cell 25
+# %% book/07_dynamic_objects.py, cell 26
 def segmentation_labels(logits: torch.Tensor) -> torch.Tensor:
     """The predicted segmentation ``M = argmax_s Y_s`` of the semantic head, without gradient (paper, Sec. 3.2).
 
@@ -224,7 +224,7 @@ def moving_object_mask(mu: torch.Tensor, selected: torch.Tensor) -> torch.Tensor
     return mu | ~selected.view(-1, 1, 1, 1)
 
 
-# %% book/07_dynamic_objects.py, cell 26
+# %% book/07_dynamic_objects.py, cell 27
 @dataclass(frozen=True)
 class MaskingConfig:
     """How training masks dynamic objects; never mutated (chapter 07)."""
@@ -255,7 +255,7 @@ def _check_epoch(name: str, value) -> int:
     return int(value)
 
 
-# %% book/07_dynamic_objects.py, cell 27
+# %% book/07_dynamic_objects.py, cell 28
 class MovingObjectMasking:
     """Which images have moving dynamic objects: IoU below the ``ε``-quantile of the previous epoch's IoUs.
 
