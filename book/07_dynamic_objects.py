@@ -52,7 +52,7 @@ from matplotlib.patches import Patch
 from syndist.geometry import view_synthesis, visible_in_source
 from syndist.grading import check, compare
 from syndist.losses import LossConfig, PhotometricLoss, smoothness_loss
-from syndist.scenes import CLASS_NAMES, World, sample_pair, woodscape_camera
+from syndist.scenes import World, sample_pair, woodscape_camera
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small tensors: a second thread only waits for the scheduler
@@ -230,15 +230,17 @@ plt.show()
 # the network.
 #
 # To see the loss do it, take the true pose and optimise the distance map itself, one value per pixel, on
-# chapter 04's photometric loss (frames $t-1$ and $t+1$, per-pixel minimum, DSSIM and L1) plus its
-# smoothness term. We start **at the true distance** (the sky at the maximum range, 100 m): a loss whose
+# chapter 04's photometric loss (frames $t-1$ and $t+1$, per-pixel minimum, DSSIM and the adaptive robust
+# term, clipping) plus its smoothness term. We start **at the true distance** (the sky at the maximum range, 100 m): a loss whose
 # minimum is the truth leaves it there, so whatever moves away from it is the loss's own bias. The distance
-# is $D = 100\,\mathrm{m} \cdot \sigma(s)$, as a network's sigmoid output (chapter 06). Auto-masking is switched
-# off here: it lets the *unwarped* source frame compete, and a car that keeps its place in the image matches
-# the unwarped frame perfectly, so auto-masking alone already drops an object at exactly our speed (at
-# least most of its pixels; the cell below counts). It does nothing for a car at 70 % of our speed, which
-# moves in the image too, and the mask μ is for every moving object. Abs Rel is computed with both
-# distances capped at 40 m, the paper's protocol on WoodScape.
+# is $D = 100\,\mathrm{m} \cdot \sigma(s)$, as a network's sigmoid output (chapter 06). Abs Rel is computed
+# with both distances capped at 40 m, the paper's protocol on WoodScape.
+#
+# Auto-masking is switched off here, to see the bias itself. It lets the *unwarped* source frames compete,
+# and an object that moves little in the image matches them better than the static-world warp does:
+# monodepth2 introduced it for objects that move with the camera. It drops a pixel only where the unwarped
+# frame happens to be the better match, which depends on the object's texture and motion (the cell after the
+# fit counts it for cars at three speeds); μ removes every dynamic object's pixels, whatever they look like.
 
 # %%
 MAX_RANGE, CAP = 100.0, 40.0
@@ -294,12 +296,20 @@ print(f"{seconds:.1f} s; Abs Rel on the car {abs_rel(unmasked, moving):.2f} (sta
       f"{unmasked[moving].median():.1f} m instead of {pair.range_map[moving].median():.1f} m")
 
 # %%
-with torch.no_grad():
-    auto = PhotometricLoss(LossConfig())(pair.image, [view_synthesis(i, pair.range_map.clamp_min(0.1), T, camera)[0]
-                                                       for i, _, T in sources],
-                                         sources=[pair.image_prev, pair.image_next])
-dropped = (~auto.masks.reprojection_wins & moving).sum() / moving.sum()
-print(f"at the true distance, auto-masking would drop {dropped:.0%} of the car's pixels")
+def dropped_by_automask(p) -> float:
+    """The share of the moving pixels where the unwarped frames beat the warp at the true distance."""
+    with torch.no_grad():
+        warps = [view_synthesis(image, p.range_map.clamp_min(0.1), T, p.camera)[0]
+                 for image, T in ((p.image_prev, p.T_prev_from_current), (p.image_next, p.T_next_from_current))]
+        result = PhotometricLoss(LossConfig())(p.image, warps, sources=[p.image_prev, p.image_next])
+    return float((~result.masks.reprojection_wins & p.moving.unsqueeze(1)).sum() / p.moving.sum())
+
+
+shares = {ratio: dropped_by_automask(render_pair(with_lead_vehicle(street, TIME, ahead=9.0, speed_ratio=ratio),
+                                                 camera, TIME)) for ratio in (0.5, 0.7)}
+shares[1.0] = dropped_by_automask(pair)
+print("at the true distance, auto-masking drops " + ", ".join(
+    f"{shares[ratio]:.0%} of the car's pixels at {ratio:.0%} of our speed" for ratio in (1.0, 0.7, 0.5)))
 
 
 # %% [markdown]
@@ -944,11 +954,10 @@ plt.show()
 # wide, and nearest sampling at its edges and the points of frame $t$ hidden in $t-1$ (occlusion edges) cost
 # it a large share of them. But they stay well above the streets with a moving car: a car at 60 % of our
 # speed, 3 m ahead, lands beside itself. The streets with
-# traffic vary: an oncoming car far away moves little in the image, a crossing one a lot. The blind spot is
-# the car of section 1: at exactly our speed and near the focus of expansion, its displacement between two
-# frames at 30 Hz is small, and its IoU depends on the distance the network currently believes (at an
-# infinite distance the static warp leaves it in place, IoU near 1). Auto-masking (chapter 04) covers that
-# case; μ covers the rest.
+# traffic vary: an oncoming car far away moves little in the image, a crossing one a lot. The weak spot is
+# the car of section 1 once the damage is done: the IoU is computed at the distance the network currently
+# believes, and at a distance that has run off towards infinity the static warp leaves a car at our speed in
+# place, with a high IoU. Auto-masking (chapter 04) catches most of its pixels then (section 1).
 
 
 # %% [markdown]

@@ -195,6 +195,20 @@ def test_a_lead_vehicle_at_the_ego_speed_keeps_its_place_and_distance():
     assert not bool(parked.agents.prims.moving[parked.agents.prims.instance == len(parked.agents) - 1].any())
 
 
+def test_a_lead_vehicle_clears_the_agents_in_its_way():
+    """Every agent kept stays more than ``clearance`` from the new car's centre within a second (brute force)."""
+    world = World.generate(3, duration=3.0, focus_time=2.0)  # with moving traffic, some of it in our lane
+    lead = with_lead_vehicle(world, 2.0, ahead=12.0, clearance=6.0)
+    agents = lead.agents
+    assert len(agents) < len(world.agents) and agents.kind[-1] == "lead"  # some were in the way
+    for time in np.linspace(1.0, 3.0, 81):
+        centres = (agents.origin + agents.velocity * float(time))[:, :2].double()
+        gaps = (centres[:-1] - centres[-1]).norm(dim=1)
+        assert bool((gaps > 6.0 - 1e-3).all()), (time, gaps.min())
+    # the primitives still belong to the agents they came with: instance ids 0 … A−1, each agent present
+    assert set(agents.prims.instance.tolist()) == set(range(len(agents)))
+
+
 # -- selecting the images to mask ------------------------------------------------------------------------------
 def test_select_against_numpy_quantile():
     g = torch.Generator().manual_seed(3)
