@@ -353,3 +353,19 @@ def test_bad_input_names_the_argument():
         MovingObjectMasking().select(torch.zeros(3, dtype=torch.long))
     with pytest.raises(ValueError, match="selected: expected B with B=2, got 3"):
         moving_object_mask(torch.ones(2, 1, 6, 8, dtype=torch.bool), torch.ones(3, dtype=torch.bool))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_on_the_gpu_everything_stays_on_the_device():
+    g = torch.Generator().manual_seed(6)
+    target, warped = random_labels(g).cuda(), random_labels(g).cuda()
+    valid = torch.ones(2, 1, 7, 9, dtype=torch.bool, device="cuda")
+    mu, ious = dynamic_mask(target, warped, valid), moving_iou(target, warped, valid)
+    assert mu.is_cuda and ious.is_cuda
+    assert torch.equal(mu.cpu(), dynamic_mask(target.cpu(), warped.cpu(), valid.cpu()))
+    masking = MovingObjectMasking(epsilon=0.5, start_epoch=0)
+    masking.select(ious)
+    masking.end_epoch()
+    selected = masking.select(ious)
+    assert selected.is_cuda and moving_object_mask(mu, selected).is_cuda
+    assert isinstance(masking.state_dict()["log"], torch.Tensor) and not masking.state_dict()["log"].is_cuda
