@@ -315,8 +315,8 @@ print("at the true distance, auto-masking drops " + ", ".join(
 # %% [markdown]
 # The car's distance runs away from the truth, and keeps growing with every step (the curve in section 4),
 # while the static world stays close to the truth it started from (its small drift is the price of a free
-# value per pixel, chapter 03's point). The rest of
-# this chapter builds the remedy in the module `syndist.masking`.
+# value per pixel, chapter 03's point). The rest of this chapter builds the remedy in the module
+# `syndist.masking`.
 #
 # ## 2 · Warping the segmentation
 #
@@ -684,10 +684,11 @@ plt.show()
 # epoch, an image masked when its IoU is below it). What neither paper states, and the course chose:
 #
 # - **When to start.** Klingner et al.'s code logs IoUs from epoch 15 by default (`--masking-from-epoch`)
-#   and masks from the epoch after; SynDistNet does not say. The course logs IoUs from epoch `start_epoch − 1` and masks from `start_epoch`, 12 by default (of
-#   SynDistNet's 17 epochs, where its learning rate drops); `MaskingConfig` holds it.
-# - **ε.** Klingner et al.'s default 0.1; their published training script instead lets the fraction fall
-#   linearly from 100 % to 0 over the masked epochs (`--masking-linear-increase`). The course keeps a fixed ε.
+#   and masks from the epoch after; SynDistNet does not say. The course logs IoUs from epoch
+#   `start_epoch − 1` and masks from `start_epoch`, 12 by default (of SynDistNet's 17 epochs, where its
+#   learning rate drops); `MaskingConfig` holds it.
+# - **ε.** Klingner et al.'s default 0.1; their published training command instead lets the fraction fall
+#   linearly to 0 over the masked epochs (`--masking-linear-increase`). The course keeps a fixed ε.
 # - **Invalid warps** count in neither the IoU nor μ (section 3).
 #
 # `MovingObjectMasking` holds that state: `select(ious)` logs a batch's IoUs and returns the images to mask,
@@ -953,11 +954,11 @@ plt.show()
 # The parked streets do not reach an IoU of 1: at 160×120 pixels a pedestrian 20 m away is a few pixels
 # wide, and nearest sampling at its edges and the points of frame $t$ hidden in $t-1$ (occlusion edges) cost
 # it a large share of them. But they stay well above the streets with a moving car: a car at 60 % of our
-# speed, 3 m ahead, lands beside itself. The streets with
-# traffic vary: an oncoming car far away moves little in the image, a crossing one a lot. The weak spot is
-# the car of section 1 once the damage is done: the IoU is computed at the distance the network currently
-# believes, and at a distance that has run off towards infinity the static warp leaves a car at our speed in
-# place, with a high IoU. Auto-masking (chapter 04) catches most of its pixels then (section 1).
+# speed, 3 m ahead, lands beside itself. The streets with traffic vary: an oncoming car far away moves
+# little in the image, a crossing one a lot. The weak spot is the car of section 1 once the damage is done:
+# the IoU is computed at the distance the network currently believes, and at a distance that has run off
+# towards infinity the static warp leaves a car at our speed in place, with a high IoU. Auto-masking
+# (chapter 04) catches most of its pixels then (section 1).
 
 
 # %% [markdown]
