@@ -231,10 +231,10 @@ plt.show()
 #
 # To see the loss do it, take the true pose and optimise the distance map itself, one value per pixel, on
 # chapter 04's photometric loss (frames $t-1$ and $t+1$, per-pixel minimum, DSSIM and the adaptive robust
-# term, clipping) plus its smoothness term. We start **at the true distance** (the sky at the maximum range, 100 m): a loss whose
-# minimum is the truth leaves it there, so whatever moves away from it is the loss's own bias. The distance
-# is $D = 100\,\mathrm{m} \cdot \sigma(s)$, as a network's sigmoid output (chapter 06). Abs Rel is computed
-# with both distances capped at 40 m, the paper's protocol on WoodScape.
+# term, clipping) plus its smoothness term. We start **at the true distance** (the sky at the maximum range,
+# 100 m): a loss whose minimum is the truth leaves it there, so whatever moves away from it is the loss's own
+# bias. The distance is $D = 100\,\mathrm{m} \cdot \sigma(s)$, as a network's sigmoid output (chapter 06).
+# Abs Rel is computed with both distances capped at 40 m, the paper's protocol on WoodScape.
 #
 # Auto-masking is switched off here, to see the bias itself. It lets the *unwarped* source frames compete,
 # and an object that moves little in the image matches them better than the static-world warp does:
