@@ -693,9 +693,9 @@ plt.show()
 #
 # `MovingObjectMasking` holds that state: `select(ious)` logs a batch's IoUs and returns the images to mask,
 # `end_epoch()` turns the log into the next threshold; `moving_object_mask(μ, selected)` gives the loss μ for
-# the selected images and all ones for the others. Below, twelve pairs: four streets with parked cars only,
-# the same four with a car ahead at 60 % of our speed, and four of chapter 02's streets with their
-# oncoming, crossing and leading traffic. The distance is the true one, as a well-trained network's would be.
+# the selected images and all ones for the others. Below, thirteen pairs: four streets with parked cars only,
+# the same four with a car ahead at 60 % of our speed, four of chapter 02's streets with their oncoming,
+# crossing and leading traffic, and the pair of section 1. The distance is the true one, as a well-trained network's would be.
 
 
 # %%
@@ -900,9 +900,10 @@ class MovingObjectMasking:
 
 
 # %%
-def scene_ious(pair) -> float:
-    """The IoU of an image from its two neighbours, ground-truth labels warped at the true distance."""
-    warped = [warp_labels(labels, pair.range_map, T, pair.camera)
+def scene_ious(pair, distance: torch.Tensor | None = None) -> torch.Tensor:
+    """The IoU of an image from its two neighbours, ground-truth labels warped at ``distance`` (the truth)."""
+    distance = pair.range_map if distance is None else distance
+    warped = [warp_labels(labels, distance, T, pair.camera)
               for labels, T in ((pair.semantic_prev, pair.T_prev_from_current),
                                 (pair.semantic_next, pair.T_next_from_current))]
     return moving_iou(pair.semantic, [w for w, _ in warped], [v for _, v in warped])
@@ -915,7 +916,8 @@ for seed in range(4):
     scenes[f"slower car {seed}"] = render_pair(with_lead_vehicle(parked_street, TIME, ahead=9.0, speed_ratio=0.6),
                                                camera, TIME)
     scenes[f"traffic {seed}"] = sample_pair(camera, seed=seed + 10, with_next=True)
-ious = torch.cat([scene_ious(p) for p in scenes.values()])  # (12,)
+scenes["our speed"] = pair  # section 1's car
+ious = torch.cat([scene_ious(p) for p in scenes.values()])  # (13,)
 truly_moving = torch.tensor([bool(p.moving.any()) for p in scenes.values()])
 
 masking = MovingObjectMasking(epsilon=0.25, start_epoch=1)
@@ -926,8 +928,10 @@ compare("threshold = np.quantile(log, ε)", threshold, np.quantile(ious[~ious.is
         atol=1e-12, rtol=0)
 for name, iou, chosen in zip(scenes, ious.tolist(), selected.tolist()):
     print(f"{name:<14s} IoU {iou:.3f}{'  masked' if chosen else ''}")
+far_car = scene_ious(pair, torch.where(moving, MAX_RANGE, pair.range_map)).item()
+print(f"section 1's car believed at 100 m instead of 3 m: IoU {far_car:.3f} instead of {ious[-1]:.3f}")
 check(bool(truly_moving[selected].all()) and int(selected.sum()) == 3,
-      "the three images masked (ε = 1/4 of 12) all contain moving objects")
+      "the three images masked (ε = 1/4 of 13) all contain moving objects")
 check(bool((ious[~truly_moving] > threshold).all()), "no image with only parked cars and standing people is masked")
 
 # %%
@@ -938,15 +942,14 @@ colours = ["C3" if truly_moving[i] else "C0" for i in order]
 ax.bar(range(len(order)), ious[order].numpy(), color=colours,
        edgecolor=["k" if selected[i] else "none" for i in order], linewidth=1.5)
 ax.axhline(threshold, color="k", ls="--", lw=1)
-ax.text(len(order) - 0.5, threshold - 0.03, f"ε-quantile, ε = 0.25: {threshold:.2f}", ha="right", va="top",
-        fontsize=8)
+ax.text(-0.4, threshold + 0.02, f"ε-quantile, ε = 0.25: {threshold:.2f}", ha="left", va="bottom", fontsize=8)
 ax.set_xticks(range(len(order)), [list(scenes)[i] for i in order], rotation=35, ha="right", fontsize=8)
 ax.set_ylabel("IoU of dynamic pixels")
 ax.set_ylim(0, 1.02)
 ax.legend(handles=[Patch(color="C3", label="has moving objects (ground truth)"),
                    Patch(color="C0", label="parked and standing only"),
-                   Patch(fc="w", ec="k", label="masked (below the threshold)")], fontsize=8, loc="lower right")
-ax.set_title("Parked cars land on themselves; driving ones do not", fontsize=10)
+                   Patch(fc="w", ec="k", label="masked (below the threshold)")], fontsize=8, loc="upper left")
+ax.set_title("Parked cars land on themselves; most driving ones do not", fontsize=10)
 plt.tight_layout()
 plt.show()
 
@@ -955,15 +958,39 @@ plt.show()
 # wide, and nearest sampling at its edges and the points of frame $t$ hidden in $t-1$ (occlusion edges) cost
 # it a large share of them. But they stay well above the streets with a moving car: a car at 60 % of our
 # speed, 3 m ahead, lands beside itself. The streets with traffic vary: an oncoming car far away moves
-# little in the image, a crossing one a lot. The weak spot is the car of section 1 once the damage is done:
-# the IoU is computed at the distance the network currently believes, and at a distance that has run off
-# towards infinity the static warp leaves a car at our speed in place, with a high IoU. Auto-masking
-# (chapter 04) catches most of its pixels then (section 1).
+# little in the image, a crossing one a lot. The weak spot is the car of section 1, at our speed: 3 m ahead
+# and near the focus of expansion, it is where the static warp moves pixels least, so between two frames at
+# 30 Hz it lands nearly on itself, and its IoU stays near the parked scenes', far above the threshold. (It
+# hardly depends on the distance believed: near the focus of expansion a static point moves little whatever
+# its distance.) That car is the case auto-masking catches (section 1); with ε = 0.1 over the many images
+# of an epoch, μ takes the objects that clearly move.
 
 
 # %% [markdown]
-# ## 6 · In training: checkpoints and several processes
+# ## 6 · In training: one step, checkpoints and several processes
 #
+# In a training step the pieces come together in this order: the segmentations of $t-1$, $t$ and $t+1$
+# (`segmentation_labels` of the semantic head's logits, or the ground truth), the sources' warped at the
+# predicted distance, μ and the IoU per image, the selection, and the mask the photometric loss takes. Here
+# with the pair of section 1, its ground-truth labels and its true distance, and a made-up log of a previous
+# epoch.
+
+# %%
+step_masking = MovingObjectMasking(epsilon=0.1, start_epoch=0)
+step_masking.select(torch.tensor([0.9, 0.8, 0.95, 0.7, 0.85]))  # the previous epoch's IoUs, made up
+step_masking.end_epoch()
+distance = pair.range_map.clamp_min(0.1)  # what the network predicts, in training
+warped = [warp_labels(labels, distance, T, camera) for _, labels, T in sources]  # no gradient
+mu = dynamic_mask(pair.semantic, [w for w, _ in warped], [ok for _, ok in warped])
+selected_now = step_masking.select(moving_iou(pair.semantic, [w for w, _ in warped], [ok for _, ok in warped]))
+with torch.no_grad():
+    reconstructions = [view_synthesis(image, distance, T, camera) for image, _, T in sources]
+    step = loss_function(pair.image, [r for r, _ in reconstructions], [ok for _, ok in reconstructions],
+                         mask=moving_object_mask(mu, selected_now))
+check(bool(selected_now.all()) and not bool(step.masks.counted[moving].any()),
+      f"the pair is selected (IoU {step_masking.log[-1]:.2f} < {step_masking.threshold:.2f}) and its car is out")
+
+# %% [markdown]
 # The threshold and the running log are training state: `state_dict()` holds plain numbers and one float64
 # tensor, so a checkpoint read with `torch.load(weights_only=True)` restores them, in the middle of an epoch
 # too. With DistributedDataParallel each process sees its own shard of the images and logs its own IoUs; the
@@ -1006,7 +1033,8 @@ print(masking.state_dict())
 #   it agrees with a loop over pixels and with one comparison per class. With μ, the car's pixels leave the
 #   loss and keep their distance.
 # - `moving_iou` per image, `MovingObjectMasking` for the ε-quantile of the previous epoch (Klingner et al.):
-#   parked cars keep high IoUs and stay in the loss, driving ones fall below the threshold. Its state goes
+#   parked cars keep high IoUs and stay in the loss, cars that clearly move fall below the threshold (a car
+#   at our speed right ahead does not: auto-masking catches it). Its state goes
 #   into checkpoints, and its log is gathered across processes before the quantile.
 #
 # ## References
