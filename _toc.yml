@@ -24,3 +24,4 @@ parts:
       - file: book/b_dataset_formats
       - file: book/c_fast_camera
       - file: book/d_log_partition
+      - file: book/g_loss_machinery

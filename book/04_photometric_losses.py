@@ -27,7 +27,9 @@
 # distance consistency** term $\mathcal{L}_{dc}$. Metric scale comes from the vehicle's odometry. The paper's
 # one new ingredient here is the robust penalty: it replaces the L1 norm of monodepth2 and FisheyeDistanceNet
 # by Barron's general and adaptive loss, whose shape parameter $\alpha$ is *learnt* — and learning it needs a
-# partition function, whose numerics are in [appendix D](d_log_partition).
+# partition function, whose numerics are in [appendix D](d_log_partition). The configuration, the module that
+# assembles the photometric term, input validation and the options the paper does not use are in
+# [appendix G](g_loss_machinery).
 #
 # Sections: 1 SSIM · 2 Barron's general loss · 3 why $\rho$ alone cannot learn $\alpha$ · 4 the partition
 # function · 5 the adaptive loss · 6 the photometric term · 7 smoothness · 8 cross-sequence consistency ·
@@ -45,6 +47,10 @@ import torch
 import torch.nn.functional as F
 
 from syndist.grading import check, compare
+from syndist.losses import (  # appendix G: validation, the Gaussian window, the configuration, the containers
+    LossConfig, ReprojectionChoice, _check_identity_errors, _check_mask, _check_source_errors, _check_ssim_arguments,
+    _gaussian_kernel,
+)
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small tensors: a second thread only adds overhead
@@ -116,28 +122,10 @@ from torch import nn
 from syndist.geometry import back_project, invert_pose, range_in_camera, transform_points, view_synthesis
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, check_tensor
 
-
-def _check_mask(name: str, mask) -> torch.Tensor:
-    """Require a bool tensor: ``"valid[0]: expected a bool tensor, got torch.float32"`` (syndist.validation style)."""
-    check_tensor(name, mask)
-    if mask.dtype != torch.bool:
-        raise ValueError(f"{name}: expected a bool tensor, got {mask.dtype}")
-    return mask
-
-
 SSIM_C1 = 0.01**2
 """SSIM's stabilising constant of the means, ``(0.01 L)²`` for images of range ``L = 1``."""
 SSIM_C2 = 0.03**2
 """SSIM's stabilising constant of the variances, ``(0.03 L)²``."""
-GAUSSIAN_SIGMA = 1.5
-"""Standard deviation (pixels) of the Gaussian SSIM window: Wang et al. 2004, and kornia's choice."""
-
-
-def _gaussian_kernel(window_size: int, dtype: torch.dtype, device) -> torch.Tensor:
-    """The normalised 1-D Gaussian window of ``window_size`` taps, ``σ = 1.5`` pixels."""
-    offsets = torch.arange(window_size, dtype=dtype, device=device) - (window_size - 1) / 2
-    weights = torch.exp(-(offsets**2) / (2 * GAUSSIAN_SIGMA**2))
-    return weights / weights.sum()
 
 
 def _local_mean(x: torch.Tensor, window: str, window_size: int) -> torch.Tensor:
@@ -172,17 +160,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor, window: str = "box", window_size: int
     Raises:
         ValueError: a wrong shape or dtype, NaN or ±∞ in ``x`` or ``y``, a bad window.
     """
-    sizes = check_shape("x", x, "B×C×H×W")
-    check_shape("y", y, "B×C×H×W", sizes)
-    check_floating("x", x)
-    check_floating("y", y)
-    check_finite("x", x)
-    check_finite("y", y)
-    if window not in ("box", "gaussian"):
-        raise ValueError(f"window: expected 'box' or 'gaussian', got {window!r}")
-    window_size = check_size("window_size", window_size)
-    if window_size % 2 == 0:
-        raise ValueError(f"window_size: expected an odd integer, got {window_size}")
+    window_size = _check_ssim_arguments(x, y, window, window_size)  # appendix G
     C = x.shape[1]
     # One call for the five moments: B×5C×H×W in, B×5C×H×W out.
     moments = _local_mean(torch.cat([x, y, x * x, y * y, x * y], dim=1), window, window_size)
@@ -299,14 +277,7 @@ print(f"L2 (α → 2):            {(0.5 * x**2).tolist()}")
 
 # %%
 #| hide
-from syndist.losses import (  # appendix D: the numerics of ρ and log Z(α)
-    PARTITION_ALPHA_MAX,
-    _log_partition,
-    general_loss,
-    general_loss_derivative,
-    log_partition,
-    partition_table,
-)
+from syndist.losses import general_loss, general_loss_derivative, log_partition  # appendix D: ρ and log Z(α)
 
 # %% [markdown]
 # The special values against kornia's robust losses, which are Barron's at $c = 1$ (kornia 0.9 documents
@@ -453,75 +424,10 @@ check(best["normal (α = 2)"] >= 1.9 and 0.8 <= best["α = 1 density"] <= 1.2 an
 # parametrisation, which we keep, is a sigmoid, $\alpha = \alpha_{lo} + (\alpha_{hi} - \alpha_{lo})\,\sigma(\ell)$ with the
 # defaults $(0.001, 1.999)$ and $\alpha$ initialised in the middle. SynDistNet fixes the scale at $c = 0.01$ ("which
 # also roughly matches the shape of its L1 loss"); a learnt scale goes through a softplus,
-# $c = c_{lo} + \mathrm{softplus}(\ell_c)$, to stay positive. Only the module holds parameters; the loss is the
-# pure function `general_loss` plus `log_partition`.
-
-# %%
-#| export
-def _inverse_softplus(y: float) -> float:
-    """``softplus⁻¹(y) = log(e^y − 1)`` for ``y > 0``, written ``y + log(−expm1(−y))`` to avoid overflow."""
-    return y + math.log(-math.expm1(-y))
-
-
-class AdaptiveRobustLoss(nn.Module):
-    """Barron's adaptive loss: the negative log-likelihood ``ρ(x, α, c) + log c + log Z(α)``, ``α`` learnt.
-
-    ``α = α_lo + (α_hi − α_lo)·sigmoid(ℓ)`` (a parameter ``ℓ``); the scale is fixed (a buffer, SynDistNet's
-    ``c = 0.01``) or learnt as ``c = c_lo + softplus(ℓ_c)``. One ``α`` and one ``c`` are shared by every
-    element. Minimising ``ρ`` alone would drive ``α`` to ``α_lo`` (``∂ρ/∂α ≥ 0``); ``log Z(α)`` is what
-    makes ``α`` learnable (chapter 04, section 3).
-
-    Args:
-        alpha_lo, alpha_hi: the open range of ``α``, ``0 ≤ α_lo < α_hi ≤ 2``.
-        alpha_init: initial ``α``, strictly inside the range; the middle by default.
-        scale_init: initial (or fixed) ``c > 0``, in the residual's units.
-        learn_scale: learn ``c`` through a softplus instead of keeping it fixed.
-        scale_lo: the lower bound of a learnt ``c``, ``0 ≤ scale_lo < scale_init``.
-
-    Example:
-        ``loss = AdaptiveRobustLoss()(residual).mean()``; ``loss.alpha()`` is the current ``α``.
-    """
-
-    def __init__(self, alpha_lo: float = 0.001, alpha_hi: float = 1.999, alpha_init: float | None = None,
-                 scale_init: float = 0.01, learn_scale: bool = False, scale_lo: float = 1e-5) -> None:
-        super().__init__()
-        if not 0 <= alpha_lo < alpha_hi <= PARTITION_ALPHA_MAX:
-            raise ValueError(f"alpha_lo, alpha_hi: expected 0 ≤ alpha_lo < alpha_hi ≤ 2, got {alpha_lo}, {alpha_hi}")
-        alpha_init = (alpha_lo + alpha_hi) / 2 if alpha_init is None else alpha_init
-        if not alpha_lo < alpha_init < alpha_hi:
-            raise ValueError(f"alpha_init: expected in ({alpha_lo}, {alpha_hi}), got {alpha_init}")
-        if not 0 <= scale_lo < scale_init:
-            raise ValueError(f"scale_init: expected > scale_lo = {scale_lo} ≥ 0, got {scale_init}")
-        self.alpha_lo, self.alpha_hi, self.scale_lo, self.learn_scale = alpha_lo, alpha_hi, scale_lo, learn_scale
-        fraction = (alpha_init - alpha_lo) / (alpha_hi - alpha_lo)
-        self.alpha_logit = nn.Parameter(torch.tensor(math.log(fraction / (1 - fraction))))
-        if learn_scale:
-            self.scale_logit = nn.Parameter(torch.tensor(_inverse_softplus(scale_init - scale_lo)))
-        else:
-            # float64, like the table: a float64 loss then uses c exactly (a float32 0.01 is 0.0099999998).
-            self.register_buffer("fixed_scale", torch.tensor(float(scale_init), dtype=torch.float64))
-        # The spline of log Z travels with the module (.to(device)); a constant, so not in the state dict.
-        self.register_buffer("partition_table", partition_table(torch.float64), persistent=False)
-
-    def alpha(self) -> torch.Tensor:
-        """The current shape ``α`` (a 0-d tensor, differentiable)."""
-        return self.alpha_lo + (self.alpha_hi - self.alpha_lo) * torch.sigmoid(self.alpha_logit)
-
-    def scale(self) -> torch.Tensor:
-        """The current scale ``c`` (a 0-d tensor; differentiable when learnt)."""
-        if self.learn_scale:
-            return self.scale_lo + F.softplus(self.scale_logit)
-        return self.fixed_scale
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Negative log-likelihood of every element of ``x`` (any shape): ``ρ(x, α, c) + log c + log Z(α)``."""
-        alpha, scale = self.alpha(), self.scale()
-        log_z = _log_partition(alpha, self.partition_table)
-        return general_loss(x, alpha, scale) + torch.log(scale).to(x.dtype) + log_z.to(x.dtype)
-
-    def extra_repr(self) -> str:
-        return f"alpha ∈ ({self.alpha_lo}, {self.alpha_hi}), learn_scale={self.learn_scale}"
-
+# $c = c_{lo} + \mathrm{softplus}(\ell_c)$, to stay positive. The module `AdaptiveRobustLoss` holds $\ell$ (and $\ell_c$)
+# and returns $\rho(x, \alpha, c) + \log c + \log Z(\alpha)$ per element, the loss itself being the pure functions
+# `general_loss` and `log_partition`; its code, with the spline table kept as a buffer that follows the module to
+# its device, is in [appendix D](d_log_partition), section 5.
 
 # %% [markdown]
 # Fitting the module to 3 000 residuals of each sample of section 4 (scaled by 0.01, the size of photometric
@@ -569,13 +475,8 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # times the L1 norm it replaces, which would bury the SSIM term that $\omega = 0.85$ was tuned against. With
 # it, $c\,\rho(x, 1, c) = \sqrt{x^2 + c^2} - c \to |x| - c$: the paper's remark that $c = 0.01$ "roughly matches
 # the shape of its L1 loss" becomes true in magnitude as well. For a learnt $c$ the factor is detached, a
-# constant weight that does not change what the NLL learns.
-#
-# What the choice costs: `python bench/losses.py` times forward + backward of the whole loss below (two
-# sources, auto-masking, clipping) at batch 4, 256×128. On a 2-core Intel Xeon CPU, one thread (torch 2.13),
-# the fixed-$\alpha$ loss cost 1.04 times the L1 one and the adaptive loss 1.8 times: $\rho$ with a tensor
-# $\alpha$ evaluates both forms of appendix D, some forty elementwise operations, where $|x|$ is one (alone,
-# forward and backward, it costs about 16 times $|x|$; the SSIM term and the warp dilute that).
+# constant weight that does not change what the NLL learns. What each choice costs in time is measured in
+# [appendix G](g_loss_machinery), section 4.
 #
 # **The minimum over source frames** (monodepth2; paper Eq. 3): with the previous and the next frame as
 # sources, a pixel occluded in one of them is usually visible in the other, and the minimum picks it:
@@ -600,92 +501,17 @@ check(fitted["normal (α = 2)"][0] > 1.8 and abs(fitted["α = 1 density"][0] - 1
 # deviations of each image's loss, $\lambda = 0.5$, which needs no sort): the loss is replaced by
 # $\min(\mathcal L_r, \mu + \lambda\sigma)$, so that the worst pixels — occlusions both sources share, moving
 # objects, specular highlights — keep a bounded value and have zero gradient.
-#
-# Every intermediate mask is returned, in small named containers rather than a dictionary keyed by tuples.
-
-# %%
-#| export
-ROBUST_LOSSES = ("l1", "fixed", "adaptive")
-SCALE_RECOVERY = ("rescale", "velocity", "none")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    """Weights and switches of SynDistNet's self-supervised objective (chapter 04); never mutated.
-
-    Every field carries its reason in ``metadata["help"]`` (the command line is built from them).
-    """
-
-    ssim_weight: float = field(default=0.85, metadata={
-        "help": "ω: weight of DSSIM against the robust term (paper Eq. 2)"})
-    robust: str = field(default="adaptive", metadata={
-        "help": "per-pixel penalty: 'l1' (monodepth2), 'fixed' (Barron's ρ at --alpha) or 'adaptive' (α learnt)"})
-    alpha: float = field(default=1.0, metadata={"help": "shape α of the fixed robust loss (robust='fixed')"})
-    alpha_lo: float = field(default=0.001, metadata={"help": "lower bound of the adaptive α (Barron's default)"})
-    alpha_hi: float = field(default=1.999, metadata={
-        "help": "upper bound of the adaptive α (below 2: ∂ρ/∂α = ∞ there)"})
-    alpha_init: float = field(default=1.0, metadata={"help": "initial adaptive α (the middle of the range)"})
-    scale: float = field(default=0.01, metadata={"help": "scale c of the robust loss (the paper fixes 0.01)"})
-    learn_scale: bool = field(default=False, metadata={"help": "learn c through a softplus (the paper keeps it fixed)"})
-    automask: bool = field(default=True, metadata={"help": "let unwarped sources compete (monodepth2's auto-masking)"})
-    tie_break: float = field(default=1e-5, metadata={"help": "std of the noise added to the identity errors (ties)"})
-    clip: bool = field(default=True, metadata={"help": "clip the photometric loss at mean + λ·std per image"})
-    clip_lambda: float = field(default=0.5, metadata={"help": "λ of the clipping threshold mean + λ·std"})
-    smoothness_weight: float = field(default=1e-3, metadata={
-        "help": "β, weight of the edge-aware smoothness (not given in the paper; monodepth2's 1e-3)"})
-    smoothness_decay: float = field(default=2.0, metadata={"help": "smoothness divided by this per scale (paper: 2)"})
-    consistency_weight: float = field(default=1e-3, metadata={
-        "help": "γ, weight of the cross-sequence distance consistency, in 1/m (not given in the paper; ours)"})
-    scale_recovery: str = field(default="rescale", metadata={
-        "help": "metric scale: 'rescale' t to v·Δt (FisheyeDistanceNet, the paper's), "
-                "'velocity' loss |‖t‖ − v·Δt| (PackNet-SfM's), or 'none'"})
-    velocity_weight: float = field(default=0.05, metadata={
-        "help": "weight of the velocity loss, in 1/m (not given in the paper; PackNet-SfM's 0.05)"})
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.ssim_weight <= 1:
-            raise ValueError(f"ssim_weight: expected in [0, 1], got {self.ssim_weight}")
-        if self.robust not in ROBUST_LOSSES:
-            raise ValueError(f"robust: expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
-        if self.scale_recovery not in SCALE_RECOVERY:
-            raise ValueError(f"scale_recovery: expected one of {', '.join(SCALE_RECOVERY)}, "
-                             f"got {self.scale_recovery!r}")
-        check_positive("scale", self.scale)
-        if not 0 <= self.alpha_lo < self.alpha_init < self.alpha_hi <= PARTITION_ALPHA_MAX:
-            raise ValueError("alpha_lo, alpha_init, alpha_hi: expected 0 ≤ alpha_lo < alpha_init < alpha_hi ≤ 2, "
-                             f"got {self.alpha_lo}, {self.alpha_init}, {self.alpha_hi}")
-        for name in ("tie_break", "clip_lambda", "smoothness_weight", "consistency_weight", "velocity_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}: expected ≥ 0, got {getattr(self, name)}")
-        check_positive("smoothness_decay", self.smoothness_decay)
-
-
-def config_help(config_class=LossConfig) -> dict[str, str]:
-    """``{field name: help text}`` of a configuration dataclass (for the command line and the docs)."""
-    return {f.name: f.metadata.get("help", "") for f in fields(config_class)}
-
 
 # %% [markdown]
-# Each stage is a small pure function; the module `PhotometricLoss` only owns the adaptive loss's parameters
-# and chains the stages.
+# The weights and switches ($\omega$, the robust term, $\alpha$, $c$, auto-masking, clipping, $\beta$, $\gamma$, the scale
+# recovery) are one frozen `LossConfig` with the paper's defaults; the module `PhotometricLoss` owns the adaptive
+# loss's parameters and chains the stages below: error of each reconstruction → `minimum_reprojection` →
+# `automask` (the identity errors without gradient) → the caller's mask → `clip_loss` → the mean over the
+# counted pixels, returning every mask in named containers. Both, with the validation helpers, are in
+# [appendix G](g_loss_machinery), sections 2 and 3. Each stage is a small pure function:
 
 # %%
 #| export
-@dataclass(frozen=True)
-class ReprojectionChoice:
-    """The per-pixel minimum over source frames.
-
-    Attributes:
-        error: ``B×1×H×W`` the lowest reprojection error (``+∞`` where no source is valid).
-        choice: ``B×1×H×W`` int64, the index of the source that gave it.
-        valid: ``B×1×H×W`` bool, at least one source's warp lands inside its image.
-    """
-
-    error: torch.Tensor
-    choice: torch.Tensor
-    valid: torch.Tensor
-
-
 def minimum_reprojection(errors: Sequence[torch.Tensor],
                          valid: Sequence[torch.Tensor] | None = None) -> ReprojectionChoice:
     """``min_t' L̃_r(I_t, Î_t'→t)`` per pixel, ignoring each source where its warp is not valid (monodepth2).
@@ -697,18 +523,9 @@ def minimum_reprojection(errors: Sequence[torch.Tensor],
     Returns:
         A ``ReprojectionChoice``.
     """
-    if len(errors) == 0:
-        raise ValueError("errors: expected at least one source, got 0")
-    sizes = check_shape("errors[0]", errors[0], "B×1×H×W")
-    for i, error in enumerate(errors):
-        check_shape(f"errors[{i}]", error, "B×1×H×W", sizes)
+    _check_source_errors(errors, valid)  # appendix G
     stacked = torch.cat(list(errors), dim=1)  # B×S×H×W
     if valid is not None:
-        if len(valid) != len(errors):
-            raise ValueError(f"valid: expected {len(errors)} masks, one per source, got {len(valid)}")
-        for i, mask in enumerate(valid):
-            check_shape(f"valid[{i}]", mask, "B×1×H×W", sizes)
-            _check_mask(f"valid[{i}]", mask)
         valid_stacked = torch.cat(list(valid), dim=1)
         stacked = torch.where(valid_stacked, stacked, torch.full_like(stacked, math.inf))
         any_valid = valid_stacked.any(dim=1, keepdim=True)
@@ -735,11 +552,7 @@ def automask(reprojection: torch.Tensor, identity_errors: Sequence[torch.Tensor]
         ``(identity, reprojection_wins)``: the ``B×1×H×W`` lowest identity error (noise included) and the
         ``B×1×H×W`` bool mask, true where the warp is strictly better.
     """
-    sizes = check_shape("reprojection", reprojection, "B×1×H×W")
-    if len(identity_errors) == 0:
-        raise ValueError("identity_errors: expected at least one source, got 0")
-    for i, error in enumerate(identity_errors):
-        check_shape(f"identity_errors[{i}]", error, "B×1×H×W", sizes)
+    _check_identity_errors(reprojection, identity_errors)  # appendix G
     identity = torch.cat(list(identity_errors), dim=1).min(dim=1, keepdim=True).values  # B×1×H×W
     noise = torch.randn(identity.shape, generator=generator, dtype=identity.dtype, device=identity.device)
     identity = identity + tie_break * noise
@@ -771,140 +584,6 @@ def clip_loss(loss: torch.Tensor, counted: torch.Tensor,
     threshold = torch.where(count > 0, mean + clip_lambda * std, torch.full_like(mean, math.inf))
     removed = counted & (loss.detach() > threshold.view(-1, 1, 1, 1))
     return torch.minimum(loss, threshold.view(-1, 1, 1, 1)), threshold, removed
-
-
-# %%
-#| export
-@dataclass(frozen=True)
-class PhotometricMasks:
-    """Every mask of the photometric loss, ``B×1×H×W`` each, for training and for plots.
-
-    Attributes:
-        valid: bool, at least one source's warp lands inside its image.
-        choice: int64, the source that gave the lowest reprojection error.
-        reprojection_wins: bool, the warp beats every unwarped source (all true without auto-masking).
-        clipped: bool, counted pixels whose loss was clipped.
-        counted: bool, the pixels averaged: valid (or won by the identity) and inside the caller's mask.
-    """
-
-    valid: torch.Tensor
-    choice: torch.Tensor
-    reprojection_wins: torch.Tensor
-    clipped: torch.Tensor
-    counted: torch.Tensor
-
-
-@dataclass(frozen=True)
-class PhotometricResult:
-    """What ``PhotometricLoss`` returns.
-
-    Attributes:
-        loss: the scalar ``L_r``, averaged over the counted pixels of the batch.
-        per_pixel: ``B×1×H×W`` the loss per pixel before clipping (reprojection or identity, whichever won).
-        reprojection: ``B×1×H×W`` the lowest reprojection error alone (``+∞`` where no source is valid).
-        identity: ``B×1×H×W`` the lowest identity error, or ``None`` without auto-masking.
-        threshold: ``B`` clipping thresholds (``+∞`` without clipping).
-        masks: the ``PhotometricMasks``.
-    """
-
-    loss: torch.Tensor
-    per_pixel: torch.Tensor
-    reprojection: torch.Tensor
-    identity: torch.Tensor | None
-    threshold: torch.Tensor
-    masks: PhotometricMasks
-
-
-class PhotometricLoss(nn.Module):
-    """SynDistNet's reconstruction loss ``L_r``: ``ω·DSSIM + (1−ω)·ρ``, minimum over sources, auto-masking,
-    clipping (chapter 04, section 6).
-
-    The robust term ``ρ`` is ``|x|`` (``robust="l1"``), ``c·ρ(x, α, c)`` (``"fixed"``) or ``c·NLL(x)`` with a
-    learnt ``α`` (``"adaptive"``: this module then owns an ``AdaptiveRobustLoss``, whose parameters the
-    optimiser must see). The factor ``c`` (detached when learnt) keeps the term in the residual's units, so
-    that ``ω`` weighs DSSIM against something the size of an L1 norm.
-
-    Args:
-        config: a ``LossConfig``.
-    """
-
-    def __init__(self, config: LossConfig | None = None) -> None:
-        super().__init__()
-        self.config = config if config is not None else LossConfig()
-        c = self.config
-        self.adaptive = (AdaptiveRobustLoss(c.alpha_lo, c.alpha_hi, c.alpha_init, c.scale, c.learn_scale)
-                         if c.robust == "adaptive" else None)
-
-    def robust(self, residual: torch.Tensor) -> torch.Tensor:
-        """The per-element robust term of a residual (any shape), in the residual's units."""
-        c = self.config
-        if c.robust == "l1":
-            return residual.abs()
-        if c.robust == "fixed":
-            return c.scale * general_loss(residual, c.alpha, c.scale)
-        return self.adaptive.scale().detach().to(residual.dtype) * self.adaptive(residual)
-
-    def error(self, target: torch.Tensor, reconstructed: torch.Tensor) -> torch.Tensor:
-        """``L̃_r = ω·DSSIM + (1−ω)·ρ(Î − I)`` averaged over channels: ``B×3×H×W`` images → ``B×1×H×W``."""
-        omega = self.config.ssim_weight
-        per_channel = omega * dssim(target, reconstructed) + (1 - omega) * self.robust(reconstructed - target)
-        return per_channel.mean(dim=1, keepdim=True)
-
-    def forward(self, target: torch.Tensor, reconstructions: Sequence[torch.Tensor],
-                valid: Sequence[torch.Tensor] | None = None, sources: Sequence[torch.Tensor] | None = None,
-                mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> PhotometricResult:
-        """The photometric loss of a target frame against its reconstructions from ``S`` source frames.
-
-        Args:
-            target: ``B×3×H×W`` frame ``I_t``.
-            reconstructions: ``S`` tensors ``B×3×H×W``, ``Î_t'→t`` from ``view_synthesis``.
-            valid: ``S`` bool ``B×1×H×W`` masks from ``view_synthesis`` (``None``: all valid).
-            sources: ``S`` tensors ``B×3×H×W``, the unwarped source frames ``I_t'``; required with auto-masking.
-            mask: optional ``B×1×H×W`` bool, pixels allowed in the loss (e.g. chapter 07's dynamic mask μ).
-            generator: for the tie-break noise.
-
-        Returns:
-            A ``PhotometricResult``.
-
-        Raises:
-            ValueError: a wrong shape, a mask that is not bool, NaN or ±∞ in an image (named, e.g.
-                ``"reconstructions[1]: expected finite values, got nan at index (0, 2, 5, 7)"``).
-        """
-        c = self.config
-        sizes = check_shape("target", target, "B×3×H×W")
-        check_finite("target", target)
-        for i, image in enumerate(reconstructions):
-            check_shape(f"reconstructions[{i}]", image, "B×3×H×W", sizes)
-            check_finite(f"reconstructions[{i}]", image)
-        best = minimum_reprojection([self.error(target, image) for image in reconstructions], valid)
-        per_pixel, counted, identity = best.error, best.valid, None
-        wins = torch.ones_like(best.valid)
-        if c.automask:
-            if sources is None or len(sources) == 0:
-                raise ValueError("sources: expected the unwarped source frames for auto-masking, got none")
-            for i, image in enumerate(sources):
-                check_shape(f"sources[{i}]", image, "B×3×H×W", sizes)
-                check_finite(f"sources[{i}]", image)
-            # Without gradient: the unwarped frames say nothing about distance or pose, and the learnt α and c
-            # must not fit residuals of frames that were never warped. A pixel the identity wins is a constant.
-            with torch.no_grad():
-                identity_errors = [self.error(target, image) for image in sources]
-            identity, wins = automask(best.error, identity_errors, c.tie_break, generator)
-            per_pixel = torch.minimum(best.error, identity)  # the identity's pixels: a constant, no gradient
-            counted = torch.ones_like(best.valid)  # every pixel has a finite value now
-        if mask is not None:
-            check_shape("mask", mask, "B×1×H×W", sizes)
-            _check_mask("mask", mask)
-            counted = counted & mask
-        per_pixel = torch.where(counted, per_pixel, torch.zeros_like(per_pixel))  # no +∞ left
-        if c.clip:
-            clipped, threshold, removed = clip_loss(per_pixel, counted, c.clip_lambda)
-        else:
-            clipped, removed = per_pixel, torch.zeros_like(counted)
-            threshold = torch.full((target.shape[0],), math.inf, dtype=per_pixel.dtype, device=per_pixel.device)
-        loss = (clipped * counted).sum() / counted.sum().clamp_min(1)
-        masks = PhotometricMasks(best.valid, best.choice, wins, removed, counted)
-        return PhotometricResult(loss, per_pixel, best.error, identity, threshold, masks)
 
 
 # %% [markdown]
@@ -969,15 +648,10 @@ check(all(g is None or bool((g == 0).all()) for g in gradients), "pixels won by 
 # number on an inverse distance whose mean is 1. "The loss is weighted for each of the image pyramid levels
 # and is decayed by a factor of 2 on each downsampling": $\sum_s \mathcal L_s^{(s)} / 2^s$.
 #
-# **One scale or several?** The paper is not consistent here. Eq. 1 is "averaged per pixel, scale and image
-# batch" (Sec. 3.1) and the supplement's smoothness is a pyramid, as above; but its implementation details say
-# that the robust loss let them train "a single-scale image depth prediction than the multi-scale in
-# FisheyeDistanceNet". The course takes the last, explicit statement as the paper's configuration: SynDistNet
-# predicts and computes its loss at **one scale** (`SynDistNetConfig.num_scales=1`, chapter 06), and
-# multi-scale training stays as the FisheyeDistanceNet baseline's setting, an ablation switch. The loss
-# functions serve both: `PhotometricLoss` is called once per scale (the mean over the calls is the average
-# per scale), and `multiscale_smoothness_loss` takes a list of maps, of which a single-scale model passes one,
-# so that the decay plays no role.
+# **One scale.** SynDistNet trains "a single-scale image depth prediction than the multi-scale in
+# FisheyeDistanceNet" (its implementation details), so the decay plays no role in its configuration; how the
+# paper's text reads both ways, and `multiscale_smoothness_loss` for the multi-scale baseline, are in
+# [appendix G](g_loss_machinery), section 5.
 
 # %%
 #| export
@@ -1013,36 +687,8 @@ def smoothness_loss(distance: torch.Tensor, image: torch.Tensor) -> torch.Tensor
     return (d_u * weight_u).mean() + (d_v * weight_v).mean()
 
 
-def multiscale_smoothness_loss(distances: Sequence[torch.Tensor], image: torch.Tensor,
-                               decay: float = 2.0) -> torch.Tensor:
-    """``Σ_s L_s(D_s, I_s) / decay^s`` over a pyramid of distance maps, finest first.
-
-    Args:
-        distances: ``B×1×H_s×W_s`` maps, scale ``s = 0`` at the image's size; each is compared with the image
-            resized to its size (area averaging). One map for a single-scale model (SynDistNet's
-            configuration), several for multi-scale training (FisheyeDistanceNet's).
-        image: ``B×C×H×W`` target image.
-        decay: the factor per scale (the paper's 2).
-
-    Returns:
-        A scalar.
-    """
-    if len(distances) == 0:
-        raise ValueError("distances: expected at least one scale, got 0")
-    sizes = check_shape("image", image, "B×C×H×W")
-    total = image.new_zeros(())
-    for s, distance in enumerate(distances):
-        check_shape(f"distances[{s}]", distance, "B×1×H×W", {"B": sizes["B"]})
-        check_finite(f"distances[{s}]", distance)
-        check_positive(f"distances[{s}]", distance)
-        size = distance.shape[-2:]
-        resized = image if size == image.shape[-2:] else F.interpolate(image, size=size, mode="area")
-        total = total + smoothness_loss(distance, resized) / decay**s
-    return total
-
-
 # %%
-from syndist.losses import multiscale_smoothness_loss, smoothness_loss
+from syndist.losses import smoothness_loss
 
 generator = torch.Generator().manual_seed(4)
 inverse = 0.5 + torch.rand(3, 1, 20, 30, generator=generator, dtype=torch.float64)
@@ -1051,10 +697,6 @@ image = torch.rand(3, 3, 20, 30, generator=generator, dtype=torch.float64)
 compare("smoothness vs kornia (mean-1 inverse distance)", smoothness_loss(1 / inverse, image),
         kornia.losses.inverse_depth_smoothness_loss(inverse, image), atol=1e-12, rtol=0)
 compare("invariant to the scale of the distance", smoothness_loss(7.0 / inverse, image), smoothness_loss(1 / inverse, image), atol=1e-12, rtol=0)
-pyramid = [1 / inverse, F.interpolate(1 / inverse, scale_factor=0.5, mode="area")]
-compare("two scales, the second halved", multiscale_smoothness_loss(pyramid, image),
-        smoothness_loss(pyramid[0], image) + smoothness_loss(pyramid[1], F.interpolate(image, size=(10, 15), mode="area")) / 2,
-        atol=1e-12, rtol=0)
 
 # %% [markdown]
 # ## 8 · Cross-sequence distance consistency
@@ -1089,35 +731,24 @@ def _one_way_consistency(range_a: torch.Tensor, range_b: torch.Tensor, T_b_from_
     return difference.sum() / usable.sum().clamp_min(1)
 
 
-def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_from_t: torch.Tensor,
-                              camera) -> torch.Tensor:
-    """Cross-sequence distance consistency ``L_dc`` between two frames, both ways (FisheyeDistanceNet).
+# %% [markdown]
+# `distance_consistency_loss(range_t, range_s, T_s_from_t, camera)` validates its inputs and adds the two
+# directions, the second with $T_{s \leftarrow t}^{-1}$ ([appendix G](g_loss_machinery), section 6). On an exact scene
+# without occlusions — a pinhole camera facing a wall, moving sideways and forwards — it must vanish, and must
+# not when one distance map is wrong:
 
-    Forward: each pixel of frame t is back-projected with ``range_t``, moved into camera s by ``T_s_from_t``;
-    its range there (``‖X‖`` fisheye, ``z`` pinhole) is compared with ``range_s`` sampled bilinearly at its
-    projection. Backward: the same from s to t with ``T_s_from_t⁻¹``. Each direction is a mean of absolute
-    differences (metres) over the pixels whose warp is valid and whose ranges are known (``> 0``).
+# %%
+from syndist.camera import PinholeCamera
+from syndist.geometry import pose_from_axis_angle
+from syndist.losses import distance_consistency_loss
 
-    Args:
-        range_t, range_s: ``B×1×H×W`` range maps of frames t and s (metres; distance or depth as the camera).
-        T_s_from_t: ``B×4×4`` pose taking points in camera t's frame into camera s's.
-        camera: the camera of both frames (batch ``B`` or 1).
-
-    Returns:
-        A scalar (metres), 0 for exact ranges of a static, unoccluded scene.
-
-    Raises:
-        ValueError: a wrong shape, or NaN or ±∞ in ``range_t``, ``range_s`` or ``T_s_from_t``.
-    """
-    sizes = check_shape("range_t", range_t, "B×1×H×W", {"H": camera.height, "W": camera.width})
-    check_shape("range_s", range_s, "B×1×H×W", sizes)
-    check_shape("T_s_from_t", T_s_from_t, "B×4×4", sizes)
-    for name, value in (("range_t", range_t), ("range_s", range_s), ("T_s_from_t", T_s_from_t)):
-        check_finite(name, value)  # 0 is allowed (no value); NaN and ±∞ are not
-    forward = _one_way_consistency(range_t, range_s, T_s_from_t, camera)
-    backward = _one_way_consistency(range_s, range_t, invert_pose(T_s_from_t), camera)
-    return forward + backward
-
+wall_camera = PinholeCamera(60.0, 60.0, 31.5, 23.5, 64, 48)
+T_s_from_t = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[-0.4, 0.0, -0.5]]))  # the camera moves +x, +z
+depth_t = torch.full((1, 1, 48, 64), 10.0)  # a wall 10 m ahead, parallel to the image plane
+depth_s = torch.full((1, 1, 48, 64), 9.5)  # 0.5 m closer after the move
+compare("L_dc on an exact wall", distance_consistency_loss(depth_t, depth_s, T_s_from_t, wall_camera), 0.0, atol=1e-5, rtol=0)
+compare("L_dc with frame s 10 % too far", distance_consistency_loss(depth_t, 1.1 * depth_s, T_s_from_t, wall_camera),
+        2 * 0.95, atol=1e-4, rtol=0)
 
 # %% [markdown]
 # ## 9 · Metric scale from speed × time
@@ -1136,32 +767,11 @@ def distance_consistency_loss(range_t: torch.Tensor, range_s: torch.Tensor, T_s_
 # which leaves the pose network only the direction to learn; the warp is then metric, and the distance network
 # is pushed to metric distances. This is the course's default (`LossConfig.scale_recovery="rescale"`). OmniDet
 # takes $v$ as the mean of the two frames' speeds; `displacement_from_speed` takes whatever speed it is
-# given. PackNet-SfM's **velocity loss**, $\big|\,\lVert\hat{\mathbf t}\rVert - v\,\Delta t\,\big|$ added to the objective, is
-# kept as an option (`scale_recovery="velocity"`), for comparison: it constrains the length softly and lets
-# the pose network learn it. `recover_scale` applies the configured choice to a predicted translation.
+# given. PackNet-SfM's velocity loss $\big|\,\lVert\hat{\mathbf t}\rVert - v\,\Delta t\,\big|$, an option, and the switch
+# `recover_scale` between the two are in [appendix G](g_loss_machinery), section 7.
 
 # %%
 #| export
-def velocity_loss(translation: torch.Tensor, displacement: torch.Tensor) -> torch.Tensor:
-    """``mean_b |‖t̂_b‖ − v_b·Δt_b|``: the predicted translation's length against the odometry's distance.
-
-    Args:
-        translation: ``B×3`` predicted translations (metres).
-        displacement: ``B`` distances driven between the two frames, ``v·Δt`` (metres).
-
-    Returns:
-        A scalar (metres).
-
-    Raises:
-        ValueError: a wrong shape, or NaN or ±∞ in either argument.
-    """
-    sizes = check_shape("translation", translation, "B×3")
-    check_shape("displacement", displacement, "B", sizes)
-    check_finite("translation", translation)
-    check_finite("displacement", displacement)
-    return (translation.norm(dim=1) - displacement.to(translation.dtype)).abs().mean()
-
-
 def rescale_translation(translation: torch.Tensor, displacement: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """``t̂ / ‖t̂‖ · v·Δt``: keep the predicted direction, impose the odometry's length.
 
@@ -1203,32 +813,6 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
     return speed_kmh / 3.6 * seconds
 
 
-def recover_scale(translation: torch.Tensor, displacement: torch.Tensor,
-                  config: LossConfig | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The translation the warp uses, and the velocity loss, as ``config.scale_recovery`` says.
-
-    - ``"rescale"`` (the default, FisheyeDistanceNet's and SynDistNet's): ``rescale_translation(t̂, v·Δt)``,
-      no loss term;
-    - ``"velocity"`` (PackNet-SfM's): ``t̂`` unchanged, and ``velocity_loss(t̂, v·Δt)`` for ``total_loss``;
-    - ``"none"``: ``t̂`` unchanged, no term (the scale stays unknown).
-
-    Args:
-        translation: ``B×3`` predicted translations (metres, up to scale).
-        displacement: ``B`` distances driven between the two frames, ``v·Δt`` (metres).
-        config: a ``LossConfig``; ``None`` takes the defaults.
-
-    Returns:
-        ``(translation, velocity)``: the ``B×3`` translation for the pose, and the scalar velocity loss or
-        ``None``.
-    """
-    c = config if config is not None else LossConfig()
-    if c.scale_recovery == "rescale":
-        return rescale_translation(translation, displacement), None
-    if c.scale_recovery == "velocity":
-        return translation, velocity_loss(translation, displacement)
-    return translation, None
-
-
 # %% [markdown]
 # The objective of Eq. 1 then reads, with the smoothness on the target's distance pyramid and the
 # consistency between the target and each source frame:
@@ -1255,32 +839,16 @@ def total_loss(photometric: torch.Tensor, smoothness: torch.Tensor, consistency:
     return total
 
 # %% [markdown]
-# Checks: the velocity loss and the rescale on exact numbers, and the consistency loss on an exact scene
-# without occlusions — a pinhole camera facing a wall, moving sideways and forwards — where it must vanish,
-# and must not when one distance map is wrong.
+# Checks: speed × time and the rescale on exact numbers.
 
 # %%
-from syndist.camera import PinholeCamera
-from syndist.geometry import pose_from_axis_angle
-from syndist.losses import distance_consistency_loss, recover_scale, rescale_translation, velocity_loss
+from syndist.losses import displacement_from_speed, rescale_translation
 
 translation = torch.tensor([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0], [0.0, -1.2, 0.5]])
-displacement = torch.tensor([0.5, 0.0, 1.3])
-compare("velocity loss on exact translations", velocity_loss(translation, displacement), 0.0, atol=1e-7, rtol=0)
-compare("velocity loss of a 10 % longer prediction", velocity_loss(1.1 * translation, displacement), 0.06, atol=1e-6, rtol=0)
-compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6,
-        rtol=0)
-scaled, velocity_term = recover_scale(2.0 * translation, displacement)  # the default: rescale
-check(velocity_term is None and torch.allclose(scaled, translation, atol=1e-6, rtol=0),
-      "by default the translation is rescaled to v·Δt, with no velocity term")
-
-wall_camera = PinholeCamera(60.0, 60.0, 31.5, 23.5, 64, 48)
-T_s_from_t = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[-0.4, 0.0, -0.5]]))  # the camera moves +x, +z
-depth_t = torch.full((1, 1, 48, 64), 10.0)  # a wall 10 m ahead, parallel to the image plane
-depth_s = torch.full((1, 1, 48, 64), 9.5)  # 0.5 m closer after the move
-compare("L_dc on an exact wall", distance_consistency_loss(depth_t, depth_s, T_s_from_t, wall_camera), 0.0, atol=1e-5, rtol=0)
-compare("L_dc with frame s 10 % too far", distance_consistency_loss(depth_t, 1.1 * depth_s, T_s_from_t, wall_camera),
-        2 * 0.95, atol=1e-4, rtol=0)
+displacement = displacement_from_speed(torch.tensor([36.0, 0.0, 46.8]), torch.tensor([0.05, 0.05, 0.1]))
+compare("v·Δt from km/h and s", displacement, torch.tensor([0.5, 0.0, 1.3]), atol=1e-6, rtol=0)
+compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6, rtol=0)
+compare("rescaled direction", rescale_translation(2.0 * translation, displacement), translation, atol=1e-6, rtol=0)
 
 # %% [markdown]
 # ## 10 · The whole loss on a synthetic pair
@@ -1291,6 +859,7 @@ compare("L_dc with frame s 10 % too far", distance_consistency_loss(depth_t, 1.1
 
 # %%
 from syndist.geometry import view_synthesis
+from syndist.losses import velocity_loss
 from syndist.scenes import sample_pair, woodscape_camera
 
 camera = woodscape_camera("FV", 256, 192)

@@ -12,7 +12,7 @@
 # ---
 
 # %% [markdown]
-# # D · Computing log Z(α)
+# # D · Computing log Z(α), and the adaptive loss as a module
 #
 # Chapter 04 turns Barron's general robust loss $\rho(x, \alpha, c)$ into a negative log-likelihood,
 #
@@ -23,10 +23,11 @@
 # functions whose numerics this appendix holds: `general_loss`, $\rho$ itself, which must be accurate in value
 # *and* in its gradient in $\alpha$ everywhere, including arbitrarily close to the special values $\alpha = 0$
 # and $\alpha = 2$ where the printed formula is $0/0$; and `log_partition`, $\log Z(\alpha)$, which has no closed
-# form and is read from a table computed here, once, by quadrature and stored in the package.
+# form and is read from a table computed here, once, by quadrature and stored in the package. The last
+# section is the module `AdaptiveRobustLoss` that puts the two together with a learnt $\alpha$.
 #
 # Sections: 1 $\rho$ without cancellation · 2 the integral and the spline · 3 the stored table and its
-# evaluation · 4 checks and the error of the spline.
+# evaluation · 4 checks and the error of the spline · 5 the adaptive loss as a module.
 
 # %%
 #| hide
@@ -36,6 +37,8 @@ from collections.abc import Sequence
 
 import matplotlib.pyplot as plt
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from syndist.grading import check, compare
 from syndist.validation import check_floating, check_positive, check_shape
@@ -681,6 +684,102 @@ check(float(dense_error[worst]) < 5e-8,
       f"the spline is within 5e-8 of the quadrature on [0, 2]: at most {float(dense_error[worst]):.1e}, at α = {float(dense[worst]):.3f}")
 
 # %% [markdown]
+# ## 5 · The adaptive loss as a module
+#
+# Chapter 04, section 5, makes $\alpha$ (and optionally $c$) a parameter: $\alpha = \alpha_{lo} + (\alpha_{hi} - \alpha_{lo})\,\sigma(\ell)$,
+# $c = c_{lo} + \mathrm{softplus}(\ell_c)$. The module holds $\ell$ and $\ell_c$ and nothing else that learns. Two details
+# are numerical: the learnt scale starts from $c_0$ through the inverse softplus, written
+# $y + \log(-\mathrm{expm1}(-y))$ so that it neither overflows for a large $c_0$ nor cancels for a small one; and the
+# spline table of section 3 is a non-persistent buffer, so that it follows the module to its device (no
+# host-to-device copy per call) without entering the state dict. A fixed $c$ is a float64 buffer: a float64 loss
+# then uses $c = 0.01$ exactly.
+
+# %%
+#| export
+def _inverse_softplus(y: float) -> float:
+    """``softplus⁻¹(y) = log(e^y − 1)`` for ``y > 0``, written ``y + log(−expm1(−y))`` to avoid overflow."""
+    return y + math.log(-math.expm1(-y))
+
+
+class AdaptiveRobustLoss(nn.Module):
+    """Barron's adaptive loss: the negative log-likelihood ``ρ(x, α, c) + log c + log Z(α)``, ``α`` learnt.
+
+    ``α = α_lo + (α_hi − α_lo)·sigmoid(ℓ)`` (a parameter ``ℓ``); the scale is fixed (a buffer, SynDistNet's
+    ``c = 0.01``) or learnt as ``c = c_lo + softplus(ℓ_c)``. One ``α`` and one ``c`` are shared by every
+    element. Minimising ``ρ`` alone would drive ``α`` to ``α_lo`` (``∂ρ/∂α ≥ 0``); ``log Z(α)`` is what
+    makes ``α`` learnable (chapter 04, section 3).
+
+    Args:
+        alpha_lo, alpha_hi: the open range of ``α``, ``0 ≤ α_lo < α_hi ≤ 2``.
+        alpha_init: initial ``α``, strictly inside the range; the middle by default.
+        scale_init: initial (or fixed) ``c > 0``, in the residual's units.
+        learn_scale: learn ``c`` through a softplus instead of keeping it fixed.
+        scale_lo: the lower bound of a learnt ``c``, ``0 ≤ scale_lo < scale_init``.
+
+    Example:
+        ``loss = AdaptiveRobustLoss()(residual).mean()``; ``loss.alpha()`` is the current ``α``.
+    """
+
+    def __init__(self, alpha_lo: float = 0.001, alpha_hi: float = 1.999, alpha_init: float | None = None,
+                 scale_init: float = 0.01, learn_scale: bool = False, scale_lo: float = 1e-5) -> None:
+        super().__init__()
+        if not 0 <= alpha_lo < alpha_hi <= PARTITION_ALPHA_MAX:
+            raise ValueError(f"alpha_lo, alpha_hi: expected 0 ≤ alpha_lo < alpha_hi ≤ 2, got {alpha_lo}, {alpha_hi}")
+        alpha_init = (alpha_lo + alpha_hi) / 2 if alpha_init is None else alpha_init
+        if not alpha_lo < alpha_init < alpha_hi:
+            raise ValueError(f"alpha_init: expected in ({alpha_lo}, {alpha_hi}), got {alpha_init}")
+        if not 0 <= scale_lo < scale_init:
+            raise ValueError(f"scale_init: expected > scale_lo = {scale_lo} ≥ 0, got {scale_init}")
+        self.alpha_lo, self.alpha_hi, self.scale_lo, self.learn_scale = alpha_lo, alpha_hi, scale_lo, learn_scale
+        fraction = (alpha_init - alpha_lo) / (alpha_hi - alpha_lo)
+        self.alpha_logit = nn.Parameter(torch.tensor(math.log(fraction / (1 - fraction))))
+        if learn_scale:
+            self.scale_logit = nn.Parameter(torch.tensor(_inverse_softplus(scale_init - scale_lo)))
+        else:
+            # float64, like the table: a float64 loss then uses c exactly (a float32 0.01 is 0.0099999998).
+            self.register_buffer("fixed_scale", torch.tensor(float(scale_init), dtype=torch.float64))
+        # The spline of log Z travels with the module (.to(device)); a constant, so not in the state dict.
+        self.register_buffer("partition_table", partition_table(torch.float64), persistent=False)
+
+    def alpha(self) -> torch.Tensor:
+        """The current shape ``α`` (a 0-d tensor, differentiable)."""
+        return self.alpha_lo + (self.alpha_hi - self.alpha_lo) * torch.sigmoid(self.alpha_logit)
+
+    def scale(self) -> torch.Tensor:
+        """The current scale ``c`` (a 0-d tensor; differentiable when learnt)."""
+        if self.learn_scale:
+            return self.scale_lo + F.softplus(self.scale_logit)
+        return self.fixed_scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Negative log-likelihood of every element of ``x`` (any shape): ``ρ(x, α, c) + log c + log Z(α)``."""
+        alpha, scale = self.alpha(), self.scale()
+        log_z = _log_partition(alpha, self.partition_table)
+        return general_loss(x, alpha, scale) + torch.log(scale).to(x.dtype) + log_z.to(x.dtype)
+
+    def extra_repr(self) -> str:
+        return f"alpha ∈ ({self.alpha_lo}, {self.alpha_hi}), learn_scale={self.learn_scale}"
+
+
+# %% [markdown]
+# Checks: the module at its initial $\alpha = 1$ against the closed form of the Charbonnier NLL,
+# $\sqrt{(x/c)^2 + 1} - 1 + \log c + \log(2e\,K_1(1))$; the inverse softplus against torch's softplus; what the
+# state dict holds.
+
+# %%
+from syndist.losses import AdaptiveRobustLoss, _inverse_softplus
+
+residual = torch.linspace(-0.05, 0.05, 11, dtype=torch.float64)
+charbonnier_nll = torch.sqrt((residual / 0.01) ** 2 + 1) - 1 + math.log(0.01) + math.log(2 * math.e * BESSEL_K1_OF_1)
+compare("NLL at α = 1, c = 0.01 vs closed form", AdaptiveRobustLoss().double()(residual), charbonnier_nll, atol=1e-7, rtol=0)
+for y in [1e-4, 0.01, 1.0, 30.0, 800.0]:
+    compare(f"softplus(softplus⁻¹({y:g}))", F.softplus(torch.tensor(_inverse_softplus(y), dtype=torch.float64)),
+            torch.tensor(y, dtype=torch.float64), atol=0, rtol=1e-12)
+check(set(AdaptiveRobustLoss().state_dict()) == {"alpha_logit", "fixed_scale"}
+      and set(AdaptiveRobustLoss(learn_scale=True).state_dict()) == {"alpha_logit", "scale_logit"},
+      "the state dict holds the learnt logits (and a fixed scale), not the spline table")
+
+# %% [markdown]
 # ## Summary
 #
 # - $\rho$ is evaluated as $\tfrac b2 L\,\varphi(\tfrac\alpha2 L)$ for $\alpha \le 1$ and $(z e^v + b\,(e^v - 1))/\alpha$ above, with
@@ -690,6 +789,8 @@ check(float(dense_error[worst]) < 5e-8,
 # - $\log Z(\alpha)$ is a trapezoidal quadrature after $x = \sinh s$, tabulated once at 129 knots uniform in
 #   $t(\alpha)$, interpolated by a cubic Hermite spline after subtracting $((\alpha-2)/4)\log|\alpha-2|$ exactly;
 #   the table is regenerated and checked by `scripts/make_partition_table.py`.
+# - `AdaptiveRobustLoss` learns $\alpha$ through a sigmoid (and $c$ through a softplus) and carries the table as a
+#   buffer; at $\alpha = 1$ it is the Charbonnier NLL in closed form.
 #
 # ## References
 #
