@@ -361,12 +361,9 @@ check(alpha_from_rho < 0.05, "minimising ρ alone drives α to its lower bound, 
 # $\log Z(\alpha)$ has no closed form but at a few points: $Z(0) = \pi\sqrt2$ (the Cauchy integral
 # $\int (1 + x^2/2)^{-1} dx$), $Z(1) = 2e\,K_1(1)$ (a modified Bessel function) and $Z(2) = \sqrt{2\pi}$. Barron
 # tabulates it once, by numerical integration, and interpolates with a cubic spline at run time; so does the
-# course. `log_partition(alpha)` reads a table of 129 knots stored in the package, so that importing
-# `syndist.losses` integrates nothing; [appendix D](d_log_partition) computes the integral (after
-# $x = \sinh s$), builds the spline (with the $(\alpha - 2)\log|\alpha - 2|$ term that a cubic cannot follow
-# subtracted exactly) and checks it against direct quadrature (below $5 \cdot 10^{-8}$ in $\log Z$), and the
-# density $e^{-\mathrm{NLL}}$ integrating to 1. The check here: the closed forms, with $K_1(1)$ from `mpmath`,
-# frozen.
+# course: `log_partition(alpha)` reads a table of 129 knots stored in the package. [Appendix D](d_log_partition)
+# computes the integral, builds the spline and checks it (below $5 \cdot 10^{-8}$ in $\log Z$; the density
+# $e^{-\mathrm{NLL}}$ integrates to 1). The check here: the closed forms, with $K_1(1)$ from `mpmath`, frozen.
 
 # %%
 BESSEL_K1_OF_1 = 0.60190723019723457474  # mpmath.besselk(1, 1), 20 digits
@@ -814,8 +811,8 @@ def displacement_from_speed(speed_kmh: torch.Tensor, seconds: torch.Tensor) -> t
 
 
 # %% [markdown]
-# The objective of Eq. 1 then reads, with the smoothness on the target's distance pyramid and the
-# consistency between the target and each source frame:
+# The objective of Eq. 1 then reads, with the smoothness on the target's distance map and the consistency
+# between the target and each source frame:
 
 # %%
 #| export
@@ -838,17 +835,20 @@ def total_loss(photometric: torch.Tensor, smoothness: torch.Tensor, consistency:
         total = total + c.velocity_weight * velocity
     return total
 
+
 # %% [markdown]
-# Checks: speed × time and the rescale on exact numbers.
+# Checks: speed × time, the rescale and the weighted sum of Eq. 1 on exact numbers.
 
 # %%
-from syndist.losses import displacement_from_speed, rescale_translation
+from syndist.losses import displacement_from_speed, rescale_translation, total_loss
 
 translation = torch.tensor([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0], [0.0, -1.2, 0.5]])
 displacement = displacement_from_speed(torch.tensor([36.0, 0.0, 46.8]), torch.tensor([0.05, 0.05, 0.1]))
 compare("v·Δt from km/h and s", displacement, torch.tensor([0.5, 0.0, 1.3]), atol=1e-6, rtol=0)
 compare("rescaled length", rescale_translation(2.0 * translation, displacement).norm(dim=1), displacement, atol=1e-6, rtol=0)
 compare("rescaled direction", rescale_translation(2.0 * translation, displacement), translation, atol=1e-6, rtol=0)
+terms = torch.tensor(0.2), torch.tensor(3.0), torch.tensor(0.5)  # L_r, L_s, L_dc
+compare("L_tot = L_r + β·L_s + γ·L_dc", total_loss(*terms), 0.2 + 1e-3 * 3.0 + 1e-3 * 0.5, atol=1e-7, rtol=0)
 
 # %% [markdown]
 # ## 10 · The whole loss on a synthetic pair
@@ -1015,10 +1015,13 @@ check(consistency[1.0] < consistency[1.1] < consistency[1.25], "L_dc grows as th
 #   frames that were not warped), clips at $\mu + \lambda\sigma$, and returns every mask; on a rendered pair it is
 #   lowest at the true distance, with L1, fixed and adaptive robust terms alike.
 # - **One scale**: the course reads the paper as single-scale (its implementation details), multi-scale being
-#   FisheyeDistanceNet's; the losses take either.
+#   FisheyeDistanceNet's; the losses take either ([appendix G](g_loss_machinery)).
 # - **Smoothness** on the mean-normalised inverse distance, decayed by 2 per scale; **cross-sequence
 #   consistency** both ways, zero on an exact scene; **scale** from speed × time, by rescaling the predicted
 #   translation to $v\,\Delta t$ (FisheyeDistanceNet's, the paper's); PackNet-SfM's velocity loss is an option.
+# - **The machinery**: `AdaptiveRobustLoss` with the numerics of $\rho$ and $\log Z$ in [appendix D](d_log_partition);
+#   `LossConfig`, the module `PhotometricLoss` and what it returns, input validation, several scales and the
+#   velocity loss in [appendix G](g_loss_machinery).
 #
 # ## References
 #

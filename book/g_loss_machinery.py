@@ -14,18 +14,19 @@
 # %% [markdown]
 # # G · The objective's machinery
 #
-# Chapter 04 builds SynDistNet's self-supervised objective idea by idea: SSIM, Barron's adaptive robust loss,
-# the per-pixel minimum over the source frames, auto-masking, clipping, smoothness, consistency and the
-# metric scale from speed × time. What turns those ideas into a module a training loop can call lives here,
-# in the same module `syndist.losses`: the validation helpers and the Gaussian SSIM window, the frozen
-# configuration `LossConfig`, the containers the loss returns and the module `PhotometricLoss` that chains
-# the stages, what the choice of robust term costs, several scales (the FisheyeDistanceNet baseline's
-# setting), the consistency term's two directions, and PackNet-SfM's velocity loss with the switch between the ways of recovering scale. The
-# numerics of $\rho$ and $\log Z(\alpha)$ are in [appendix D](d_log_partition).
+# [Chapter 04](04_photometric_losses) builds SynDistNet's self-supervised objective idea by idea: SSIM,
+# Barron's adaptive robust loss, the per-pixel minimum over the source frames, auto-masking, clipping,
+# smoothness, consistency and the metric scale from speed × time. What turns those ideas into a module a
+# training loop can call lives here, in the same module `syndist.losses`: the validation helpers and the
+# Gaussian SSIM window, the frozen configuration `LossConfig`, the module `PhotometricLoss` that chains the
+# stages and the containers it returns, what the choice of robust term costs, several scales (the
+# FisheyeDistanceNet baseline's setting), the consistency term's two directions, and PackNet-SfM's velocity
+# loss with the switch between the ways of recovering scale. The numerics of $\rho$ and $\log Z(\alpha)$, and
+# the module `AdaptiveRobustLoss`, are in [appendix D](d_log_partition).
 #
-# Sections: 1 validation and the Gaussian window · 2 the configuration · 3 the photometric module and
-# what it returns · 4 what the robust term costs · 5 several scales · 6 the consistency
-# term, both ways · 7 the velocity loss and the scale switch.
+# Sections: 1 validation and the Gaussian window · 2 the configuration · 3 the photometric module and what it
+# returns · 4 what the robust term costs · 5 several scales · 6 the consistency term, both ways · 7 the
+# velocity loss and the scale switch.
 
 # %%
 #| hide
