@@ -154,8 +154,8 @@ compare("Gaussian kernel vs kornia", _gaussian_kernel(11, torch.float64, "cpu"),
 # The weights and switches of the objective are one frozen dataclass, never mutated during a run, saved
 # beside a checkpoint; every field carries its reason in `metadata["help"]`, from which the command line is
 # built. Names are positive (`automask: bool = True`, not `no_automask`); the defaults are the paper's
-# where it gives them ($\omega = 0.85$, $c = 0.01$, adaptive $\alpha$, single scale) and monodepth2's or
-# PackNet-SfM's where it does not, each marked as such.
+# where it gives them ($\omega = 0.85$, $c = 0.01$, an adaptive $\alpha$, scale by rescaling) and monodepth2's,
+# PackNet-SfM's or our own where it does not, each marked as such in its help text.
 
 # %%
 #| export
@@ -655,7 +655,7 @@ compare("its value", velocity_term, 0.6, atol=1e-6, rtol=0)
 # %% [markdown]
 # ## Summary
 #
-# - Inputs are validated at the public boundary, one helper style; a mask must be bool.
+# - Inputs are validated at the public boundary, in one style; a mask must be bool.
 # - `LossConfig` is frozen, positively named, with a help text per field; the paper's defaults.
 # - `PhotometricLoss` chains chapter 04's stages and returns every mask in named containers; without
 #   auto-masking and clipping it is the mean of the per-pixel minimum, as computed by hand.
