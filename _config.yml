@@ -35,12 +35,20 @@ parse:
     - deflist
 
 sphinx:
+  # MathJax 3 ships with the book, so the equations render with no network (offline, behind a firewall,
+  # from a file:// URL): book/_ext/offline_mathjax.py loads sphinx-mathjax-offline (pinned in
+  # constraints.txt), which copies MathJax into _build/html/_static/mathjax, and selects its SVG output.
+  local_extensions:
+    offline_mathjax: book/_ext
   config:
     # The chapters are jupytext py:percent files, read through the exporter's own reader, which strips
     # the `#|` directive lines and hides `#| hide` cells.
     nb_custom_formats:
       .py: syndist.literate.read_chapter
     nb_execution_show_tb: true
+    # Markdown that a cell displays (IPython.display.Markdown: chapter 00's map) is read as MyST, tables
+    # included; the default, CommonMark, prints a table's pipes as text.
+    nb_render_markdown_format: myst
     html_show_copyright: false
     suppress_warnings: ["mystnb.unknown_mime_type"]
 
