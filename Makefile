@@ -8,11 +8,13 @@ NB := _build/nbval
 export OMP_NUM_THREADS ?= 2
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
-.PHONY: help install test unit notebooks book lab export check lint bench clean
+.PHONY: help install test unit notebooks book browser lab export check lint bench clean
 
 help:
-	@echo "make test   export check, ruff, pytest (package, exercises, chapters under nbval, the book build)"
+	@echo "make test   export check, ruff, pytest (package, exercises, chapters under nbval, the book build and"
+	@echo "            its pages in headless Chromium, screenshots in _build/screenshots)"
 	@echo "make book   the rendered Jupyter Book in _build/html"
+	@echo "make browser  the pages of the book that make book built, checked in headless Chromium"
 	@echo "make lab    JupyterLab on the repository (book/*.py open as notebooks)"
 	@echo "make export write syndist/ and exercises/ from the chapters"
 	@echo "make bench  run the benchmarks in bench/"
@@ -50,6 +52,10 @@ unit: $(STAMP)
 book: $(STAMP)
 	$(BIN)/jupyter-book build --all .
 	@echo "open _build/html/index.html"
+
+# tests/test_browser.py alone, on the book just built (make test builds it inside pytest instead).
+browser: book
+	SYNDIST_BOOK_HTML=_build/html $(BIN)/python -m pytest tests/test_browser.py -p no:cacheprovider
 
 lab: $(STAMP)
 	$(BIN)/jupyter lab --notebook-dir=.

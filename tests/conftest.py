@@ -2,18 +2,54 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def one_thread():
     """Run a module's tests on one intra-op thread.
 
-    Their tensors are small: on a busy 2-core machine a second thread makes every operator wait for a
-    scheduler time slice (an `exp` on a few thousand numbers went from microseconds to milliseconds).
+    Their tensors are small: when every core is busy, a second thread makes every operator wait for a
+    scheduler time slice (an `exp` on a few thousand numbers goes from microseconds to milliseconds).
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def book_html() -> Path:
+    """The rendered book, built once per test session and shared by every test that reads it.
+
+    The build executes every chapter (what `make book` does, into the same `_build/html`), failing on any
+    failing cell; it takes minutes, so tests/test_book.py and tests/test_browser.py read one build.
+    `SYNDIST_BOOK_HTML=path/to/html` reads a book built beforehand instead (to rerun the page checks
+    without executing the chapters again).
+
+    Returns:
+        The folder holding `index.html`.
+    """
+    prebuilt = os.environ.get("SYNDIST_BOOK_HTML")
+    if prebuilt:
+        html = Path(prebuilt).resolve()
+        assert (html / "index.html").is_file(), f"SYNDIST_BOOK_HTML={prebuilt}: no index.html there"
+        return html
+    jupyter_book = Path(sys.executable).with_name("jupyter-book")
+    # A kernel started with MPLBACKEND=Agg (as scripts and nbval runs often set it) shows no figure at all.
+    env = {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
+    result = subprocess.run(
+        [str(jupyter_book), "build", "--all", str(ROOT), "--path-output", str(ROOT)],
+        capture_output=True, text=True, timeout=1800, env=env,
+    )
+    if result.returncode != 0:
+        pytest.fail("the book does not build:\n" + result.stdout[-4000:] + result.stderr[-4000:], pytrace=False)
+    return ROOT / "_build" / "html"

@@ -1,0 +1,399 @@
+"""The book as a reader sees it: every page opened in headless Chromium with the network unplugged.
+
+Each page of `_toc.yml` is loaded from `file://` with every connection refused (a dead proxy, and no
+host name resolves), and the DOM is read after the page's scripts have run. On every page: the maths is
+rendered by the bundled MathJax (no raw `\\(`, `\\[` or TeX commands left in the text, no MathJax error),
+every `<img>`, script and stylesheet resolves to a file of the build, and no traceback or error is shown.
+Across the book: every page is reachable from `index.html` by links, and the appendices form their own
+part. A screenshot of each page (its top 8,000 pixels, at half scale) goes to `_build/screenshots/` for a person
+to look at.
+
+The book is built once per session (the `book_html` fixture of tests/conftest.py). Without Chromium
+(Debian: `apt-get install chromium`) the page checks are skipped, except under `CI=true`, where a missing
+browser fails.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import unquote, urlsplit
+
+import pytest
+import websocket
+import yaml
+from bs4 import BeautifulSoup
+
+ROOT = Path(__file__).resolve().parents[1]
+SCREENSHOTS = ROOT / "_build" / "screenshots"
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+WINDOW = (1280, 900)  # a laptop's browser window: the layout (and what overflows) is measured at this width
+SCREENSHOT_HEIGHT = 8_000  # CSS pixels from the top of each page, saved at half scale
+NO_NETWORK = [
+    "--proxy-server=127.0.0.1:9",  # every request goes to a port nothing listens on
+    "--host-resolver-rules=MAP * ~NOTFOUND",  # and no host name resolves
+]
+# Known defects of a chapter, by (check, page): that check is expected to fail on that page until the
+# chapter is fixed; an XPASS in the summary says the entry can go.
+TO_FIX = {
+    ("tex as text", "book/01_fisheye_geometry"): "\\text{cx\\_offset} and \\text{cy\\_offset} show their backslash",
+    ("equation width", "book/01_fisheye_geometry"): "the (χ, θ, u, v) projection display",
+    ("equation width", "book/02_synthetic_world"): "the frame-pair display (X, p′, I_{t−1}(p′), D_{t−1}(p′))",
+    ("equation width", "book/03_view_synthesis"): "the photometric error with its minimum; R = exp([ω]×) with T and X′",
+    ("equation width", "book/04_photometric_losses"): "SSIM with C1, C2 and '(images in [0, 1])'",
+    ("equation width", "book/05_self_attention_encoder"): "the gradients of ℓ_δ; the q·k + q·r identity",
+    ("equation width", "book/06_semantic_guidance"): "equation (12), the PAC kernel K with Σ",
+    ("errors", "book/02_synthetic_world"):
+        "tqdm.auto prints a TqdmWarning (no ipywidgets in the kernel); the book wants plain tqdm",
+}
+TEX_COMMAND = re.compile(
+    r"\\(?:frac|theta|alpha|rho|mathbf|mathrm|begin|end|sum|sqrt|text|operatorname|hat|left|right)\b"
+)
+
+
+def toc() -> dict:
+    return yaml.safe_load((ROOT / "_toc.yml").read_text(encoding="utf-8"))
+
+
+def toc_pages() -> list[str]:
+    """Every page of the book, the root first, in reading order."""
+    pages = [toc()["root"]]
+    for part in toc().get("parts", []):
+        pages += [entry["file"] for entry in part["chapters"]]
+    return pages
+
+
+PAGES = toc_pages()
+
+
+def pages_for(check: str) -> list:
+    """The pages as test parameters, those with a known defect for `check` marked as expected to fail."""
+    return [
+        pytest.param(p, marks=pytest.mark.xfail(strict=False, reason=TO_FIX[check, p])) if (check, p) in TO_FIX else p
+        for p in PAGES
+    ]
+
+
+def find_browser() -> str | None:
+    """Chromium's path: `$CHROMIUM` if set, else the first of the usual names on `PATH`."""
+    if os.environ.get("CHROMIUM"):
+        return os.environ["CHROMIUM"]
+    return next((path for name in BROWSERS if (path := shutil.which(name))), None)
+
+
+@dataclass(frozen=True)
+class RenderedPage:
+    """One page after its scripts ran, as the browser holds it, and what happened while it loaded."""
+
+    page: str
+    file: Path
+    dom: BeautifulSoup  # the DOM as Chromium serialises it, MathJax's output included
+    overflowing: tuple[str, ...]  # display equations wider than their column, by their TeX
+    broken_images: tuple[str, ...]  # <img> the browser could not decode (src)
+    failed_requests: tuple[str, ...]  # URLs the page asked for and did not get
+    remote_requests: tuple[str, ...]  # http(s) URLs the page asked for (an offline reader has none)
+    exceptions: tuple[str, ...]  # uncaught script errors
+
+
+# Run in the page once it has loaded and MathJax has typeset: what only a laid-out page can tell.
+MEASURE = """(async () => {
+  if (window.MathJax && MathJax.startup && MathJax.startup.promise) { await MathJax.startup.promise; }
+  await document.fonts.ready;
+  const tex = (e) => (e.querySelector('mjx-assistive-mml') || e).textContent.slice(0, 120);
+  return JSON.stringify({
+    // The display's own box scrolls (MathJax sets overflow: auto on it) inside a column that clips.
+    overflowing: [...document.querySelectorAll('div.math')]
+      .filter((m) => [m, ...m.querySelectorAll('mjx-container')].some((e) => e.scrollWidth > e.clientWidth + 1))
+      .map(tex),
+    broken_images: [...document.images]
+      .filter((i) => !i.complete || i.naturalWidth === 0).map((i) => i.getAttribute('src')),
+    height: document.documentElement.scrollHeight,
+    html: document.documentElement.outerHTML,
+  });
+})()"""
+
+
+class Chromium:
+    """Headless Chromium driven over the DevTools protocol (one browser, one tab, page after page).
+
+    Started with every connection refused (`NO_NETWORK`); this process talks to it on the loopback port
+    Chromium writes to `DevToolsActivePort`, which the browser's proxy setting does not touch.
+    """
+
+    def __init__(self, path: str):
+        self.profile = tempfile.TemporaryDirectory(prefix="syndist-chromium-")
+        self.process = subprocess.Popen(
+            [
+                path, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars",
+                "--no-first-run", "--no-default-browser-check", f"--user-data-dir={self.profile.name}",
+                "--remote-debugging-port=0", "--remote-allow-origins=*", *NO_NETWORK,
+                f"--window-size={WINDOW[0]},{WINDOW[1]}", "about:blank",
+            ],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        port_file = Path(self.profile.name) / "DevToolsActivePort"
+        deadline = time.monotonic() + 60
+        while not (port_file.is_file() and port_file.read_text().strip()):
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"Chromium ({path}) did not start its DevTools endpoint")
+            time.sleep(0.1)
+        port = port_file.read_text().split()[0]
+        no_proxy = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        targets = json.loads(no_proxy.open(f"http://127.0.0.1:{port}/json/list", timeout=30).read())
+        page = next(t for t in targets if t["type"] == "page")
+        self.socket = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=120, suppress_origin=True)
+        self.next_id = 0
+        self.events: list[dict] = []
+        for domain in ("Page", "Runtime", "Network"):
+            self.call(f"{domain}.enable")
+
+    def call(self, method: str, **params) -> dict:
+        """Send one DevTools command and return its result; events that arrive meanwhile are kept."""
+        self.next_id += 1
+        self.socket.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            message = json.loads(self.socket.recv())
+            if message.get("id") == self.next_id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message["result"]
+            self.events.append(message)
+
+    def wait_for(self, event: str, timeout: float = 120) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(e.get("method") == event for e in self.events):
+            if time.monotonic() > deadline:
+                raise TimeoutError(event)
+            self.events.append(json.loads(self.socket.recv()))
+
+    def render(self, page: str, file: Path, screenshot: Path) -> RenderedPage:
+        """Load `file`, wait for its images and MathJax, measure it and save a screenshot."""
+        self.events.clear()
+        self.call("Page.navigate", url=file.as_uri())
+        self.wait_for("Page.loadEventFired")
+        measured = json.loads(self.call("Runtime.evaluate", expression=MEASURE, awaitPromise=True,
+                                        returnByValue=True)["result"]["value"])
+        # The top of the page at half scale (a whole chapter is tens of thousands of pixels tall).
+        height = min(measured["height"], SCREENSHOT_HEIGHT)
+        shot = self.call("Page.captureScreenshot", format="png", captureBeyondViewport=True,
+                         clip={"x": 0, "y": 0, "width": WINDOW[0], "height": height, "scale": 0.5})
+        screenshot.write_bytes(base64.b64decode(shot["data"]))
+        requested = {e["params"]["requestId"]: e["params"]["request"]["url"]
+                     for e in self.events if e.get("method") == "Network.requestWillBeSent"}
+        failed = [requested.get(e["params"]["requestId"], "?") for e in self.events
+                  if e.get("method") == "Network.loadingFailed"]
+        exceptions = [e["params"]["exceptionDetails"].get("exception", {}).get("description")
+                      or e["params"]["exceptionDetails"].get("text", "") for e in self.events
+                      if e.get("method") == "Runtime.exceptionThrown"]
+        return RenderedPage(
+            page=page, file=file,
+            dom=BeautifulSoup(measured["html"], "html.parser"),
+            overflowing=tuple(measured["overflowing"]),
+            broken_images=tuple(measured["broken_images"]),
+            failed_requests=tuple(failed),
+            remote_requests=tuple(u for u in requested.values() if urlsplit(u).scheme in {"http", "https"}),
+            exceptions=tuple(exceptions),
+        )
+
+    def close(self) -> None:
+        if getattr(self, "socket", None) is not None:
+            self.socket.close()
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+        self.profile.cleanup()
+
+
+@pytest.fixture(scope="module")
+def browser() -> str:
+    path = find_browser()
+    if path is None:
+        reason = "no Chromium found (Debian: apt-get install chromium), so the book is not checked in a browser"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{reason}; CI must run this test (.ci/run installs Chromium)", pytrace=False)
+        pytest.skip(reason)
+    return path
+
+
+@pytest.fixture(scope="module")
+def rendered(browser: str, book_html: Path) -> dict[str, RenderedPage]:
+    """Every toc page rendered once, keyed by its toc name (`book/01_fisheye_geometry`)."""
+    shutil.rmtree(SCREENSHOTS, ignore_errors=True)
+    SCREENSHOTS.mkdir(parents=True)
+    chromium = Chromium(browser)
+    try:
+        return {
+            page: chromium.render(page, book_html / f"{page}.html", SCREENSHOTS / f"{page.replace('/', '_')}.png")
+            for page in PAGES
+        }
+    finally:
+        chromium.close()
+
+
+def reader_text(dom: BeautifulSoup) -> str:
+    """The page's text as a reader reads it: without scripts, styles, code, outputs and typeset maths."""
+    dom = BeautifulSoup(str(dom.find(class_="bd-article") or dom.body), "html.parser")
+    for tag in dom.find_all(["script", "style", "pre", "code", "mjx-container", "textarea", "svg"]):
+        tag.decompose()
+    return dom.get_text(" ")
+
+
+def local_target(page_file: Path, url: str) -> Path | None:
+    """The file a relative URL of `page_file` names, or None for a data: URL or an in-page anchor."""
+    parts = urlsplit(url)
+    if parts.scheme == "data" or (not parts.scheme and not parts.path):
+        return None
+    if parts.scheme == "file":
+        return Path(unquote(parts.path))
+    return (page_file.parent / unquote(parts.path)).resolve()
+
+
+# --------------------------------------------------------------------------------------------------------
+# Page by page
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", PAGES)
+def test_maths_is_rendered(page: str, rendered: dict[str, RenderedPage]):
+    dom = rendered[page].dom
+    maths = dom.select(".math")
+    untypeset = [m.get_text()[:80] for m in maths if not m.find("mjx-container")]
+    assert not untypeset, f"{page}: {len(untypeset)} of {len(maths)} formulas left as TeX, e.g. {untypeset[:3]}"
+    errors = dom.select('mjx-merror, [data-mml-node="merror"], [data-mjx-error]')
+    failed = [e.get("data-mjx-error") or e.get_text()[:80] for e in errors]
+    assert not errors, f"{page}: MathJax could not typeset {failed}"
+    text = reader_text(dom)
+    for raw in (r"\(", r"\[", "$$"):
+        at = text.find(raw)
+        assert at < 0, f"{page}: raw TeX {raw!r} in the text: …{text[max(0, at - 60):at + 60]}…"
+    left = TEX_COMMAND.search(text)
+    assert not left, f"{page}: a TeX command outside maths: …{text[max(0, left.start() - 60):left.end() + 60]}…"
+    if maths:
+        scripts = [s.get("src", "") for s in dom.find_all("script")]
+        assert any("_static/mathjax/" in s for s in scripts), f"{page}: MathJax is not the bundled copy: {scripts}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", pages_for("tex as text"))
+def test_no_tex_is_printed_as_text_in_a_formula(page: str, rendered: dict[str, RenderedPage]):
+    """`\\text{cx\\_offset}` prints its backslash: text mode does not read `\\_`."""
+    literal = [t.get_text() for t in rendered[page].dom.find_all("mtext") if "\\" in t.get_text()]
+    assert not literal, f"{page}: TeX shown as text inside formulas: {literal} (in \\text{{}}, write _ rather than \\_)"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", pages_for("equation width"))
+def test_display_equations_fit_the_column(page: str, rendered: dict[str, RenderedPage]):
+    """A display wider than the text column is cut at its right edge (it scrolls, behind a scroll bar)."""
+    overflowing = rendered[page].overflowing
+    assert not overflowing, (
+        f"{page}: display equations wider than the text column of a {WINDOW[0]}-pixel window (split them into "
+        f"lines or displays): {list(overflowing)}"
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", PAGES)
+def test_every_image_and_asset_resolves(page: str, rendered: dict[str, RenderedPage]):
+    result = rendered[page]
+    missing = []
+    urls = [img.get("src", "") for img in result.dom.find_all("img")]
+    urls += [s["src"] for s in result.dom.find_all("script", src=True)]
+    urls += [link["href"] for link in result.dom.find_all("link", href=True) if "stylesheet" in link.get("rel", [])]
+    for url in urls:
+        target = local_target(result.file, url)
+        local = urlsplit(url).scheme in {"", "file"} and target is not None
+        if local and not (target.is_file() and target.stat().st_size):
+            missing.append(url)
+    assert result.dom.find_all("img"), f"{page}: no image on the page"
+    assert not missing, f"{page}: files the page names that are not in the build: {missing}"
+    assert not result.broken_images, f"{page}: images the browser could not show: {list(result.broken_images)}"
+    assert not result.remote_requests, (
+        f"{page}: asks the network, which an offline reader does not have, for {list(result.remote_requests)}"
+    )
+    assert not result.failed_requests, f"{page}: requests that failed: {list(result.failed_requests)}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", pages_for("errors"))
+def test_no_error_is_shown(page: str, rendered: dict[str, RenderedPage]):
+    result = rendered[page]
+    article = result.dom.find(class_="bd-article") or result.dom.body
+    text = article.get_text(" ")
+    assert "Traceback (most recent call last)" not in text, f"{page}: a traceback is shown"
+    errors = article.select(".output.traceback, .output.error, .system-message, .problematic")
+    assert not errors, f"{page}: error output on the page: {[e.get_text()[:200] for e in errors]}"
+    warned = [e.get_text()[:200] for e in article.select(".output.stderr") if re.search(r"Error|Warning", e.get_text())]
+    assert not warned, f"{page}: a warning or error printed to stderr is shown: {warned}"
+    # jupyter-book 1.0 declares sphinx-thebe's settings twice in every page (a harmless defect of the
+    # theme: the second `const` is a SyntaxError that nothing depends on); any other uncaught error counts.
+    uncaught = [e for e in result.exceptions if "THEBE_JS_URL" not in e]
+    assert not uncaught, f"{page}: the page's scripts failed: {uncaught}"
+
+
+# --------------------------------------------------------------------------------------------------------
+# The book as a whole
+
+
+def links(html_file: Path) -> set[Path]:
+    """The local HTML files `html_file` links to (anchors and a meta refresh, as a reader can follow them)."""
+    dom = BeautifulSoup(html_file.read_text(encoding="utf-8"), "html.parser")
+    urls = [a["href"] for a in dom.find_all("a", href=True)]
+    for meta in dom.find_all("meta", attrs={"http-equiv": re.compile("refresh", re.I)}):
+        if match := re.search(r"url=(\S+)", meta.get("content", ""), flags=re.I):
+            urls.append(match.group(1).strip("'\""))
+    targets = set()
+    for url in urls:
+        if urlsplit(url).scheme not in {"", "file"}:
+            continue
+        target = local_target(html_file, url)
+        if target is not None and target.suffix == ".html" and target.is_file():
+            targets.add(target)
+    return targets
+
+
+@pytest.mark.slow
+def test_every_page_is_reachable_from_the_index(book_html: Path):
+    start = (book_html / "index.html").resolve()
+    seen, frontier = {start}, [start]
+    while frontier:
+        for target in links(frontier.pop()):
+            if target not in seen:
+                seen.add(target)
+                frontier.append(target)
+    unreachable = [p for p in PAGES if (book_html / f"{p}.html").resolve() not in seen]
+    assert not unreachable, f"pages no link leads to from index.html: {unreachable}"
+
+
+def appendix_files() -> list[str]:
+    return sorted(f"book/{p.stem}" for p in (ROOT / "book").glob("[a-z]_*.py"))
+
+
+@pytest.mark.slow
+def test_the_appendices_are_a_part_of_their_own(book_html: Path):
+    appendices = appendix_files()
+    if not appendices:
+        pytest.skip("no appendix chapter (book/<letter>_topic.py) yet")
+    parts = {part.get("caption"): [e["file"] for e in part["chapters"]] for part in toc().get("parts", [])}
+    assert "Appendices" in parts, f"_toc.yml has no part '- caption: Appendices' (parts: {list(parts)})"
+    assert parts["Appendices"] == appendices, "the Appendices part lists exactly the appendices, in letter order"
+    assert list(parts)[-1] == "Appendices", "the Appendices part comes after the main chapters"
+    # The navigation a reader sees: the caption, then a link to every appendix.
+    dom = BeautifulSoup((book_html / f"{toc()['root']}.html").read_text(encoding="utf-8"), "html.parser")
+    nav = dom.find(class_="bd-sidebar-primary") or dom
+    captions = [c.get_text(strip=True) for c in nav.select(".caption-text")]
+    assert "Appendices" in captions, f"the sidebar shows no 'Appendices' part: {captions}"
+    hrefs = " ".join(a["href"] for a in nav.find_all("a", href=True))
+    assert all(Path(a).name + ".html" in hrefs for a in appendices), "the sidebar links every appendix"
