@@ -32,7 +32,7 @@
 # the optical axis still reach the sensor: there, $z \le 0$ and "depth" stops making sense. The quantity that
 # stays meaningful over the whole field of view is the **distance** along the ray, $\lVert \mathbf{X} \rVert$.
 # SynDistNet predicts distance, and back-projects a pixel as $\mathbf{X} = D(p)\, \mathbf{r}(p)$ with a
-# unit-norm ray $\mathbf{r}(p)$ from the lens model (chapter 01).
+# unit-norm ray $\mathbf{r}(p)$ from the lens model ([chapter 01](01_fisheye_geometry.py)).
 #
 # ## Why self-supervised
 #
@@ -43,17 +43,19 @@
 #
 # $$\hat I_{t'\to t}(p) = I_{t'}\big(\pi(T_{t\to t'}\, D_t(p)\, \mathbf{r}(p))\big),$$
 #
-# and the photometric difference between $I_t$ and $\hat I_{t'\to t}$ is a training signal (chapters 03 and
-# 04). Metric scale comes from the vehicle's speed times the time between frames.
+# and the photometric difference between $I_t$ and $\hat I_{t'\to t}$ is a training signal (chapters
+# [03](03_view_synthesis.py) and [04](04_photometric_losses.py)). Metric scale comes from the vehicle's
+# speed times the time between frames.
 #
 # ## What SynDistNet adds
 #
 # The paper's contributions, each a chapter of this course:
 #
 # 1. a **general, adaptive robust loss** (Barron, CVPR 2019) in place of L1 for the photometric error
-#    (chapter 04);
-# 2. a ResNet encoder with **local self-attention** layers (chapter 05);
-# 3. **semantic guidance** of the distance decoder through **pixel-adaptive convolutions** (chapter 06);
+#    ([chapter 04](04_photometric_losses.py));
+# 2. a ResNet encoder with **local self-attention** layers ([chapter 05](05_self_attention_encoder.py));
+# 3. **semantic guidance** of the distance decoder through **pixel-adaptive convolutions**
+#    ([chapter 06](06_semantic_guidance.py));
 # 4. **masking of moving objects** out of the photometric loss using segmentation warped between frames
 #    (chapter 07);
 # 5. one-stage multi-task training balanced by **homoscedastic uncertainty** (chapter 08).
@@ -108,22 +110,60 @@ plt.show()
 # %% [markdown]
 # ## The map of the course
 #
-# | chapter | teaches | exports |
-# | --- | --- | --- |
-# | 00 introduction | the problem, this map, how to run the course | `syndist.grading` |
-# | 01 fisheye geometry | WoodScape's radial-polynomial lens, projection, unprojection, pinhole, crop and resize | `syndist.camera` |
-# | 02 a synthetic fisheye world | ray-cast streets with exact distance, semantics, odometry, moving cars; dataset writers and readers | `syndist.scenes`, `syndist.data` |
-# | 03 view synthesis | SE(3), back-projection along rays, reprojection, sampling | `syndist.geometry` |
-# | 04 photometric losses | SSIM, Barron's adaptive robust loss, minimum reprojection, auto-masking, smoothness, scale | `syndist.losses` |
-# | 05 self-attention encoder | ResNet-18/50, local self-attention, the pose network | `syndist.models.resnet`, `.attention`, `.pose` |
-# | 06 semantic guidance | pixel-adaptive convolution, the decoders, SynDistNet assembled | `syndist.models.pac`, `.decoders`, `.syndistnet` |
-# | 07 dynamic objects | warping labels, the dynamic mask μ | `syndist.masking` |
-# | 08 multi-task weighting | homoscedastic uncertainty | `syndist.mtl` |
-# | 09 training | Ranger, the training step, metrics, checkpoints, commands, multi-GPU | `syndist.optim`, `.metrics`, `.train` |
-# | 10 results | the paper's ablations on the synthetic benchmark | — |
-#
-# Chapters 07 to 10 are still being written; the table shows where the course is going.
-#
+# The **main chapters** tell the paper's story, one step each: what the step is for, the paper's equation,
+# the obvious implementation and the good one, a check, figures, an exercise. The **appendices** hold the
+# machinery behind a step (how the synthetic world is rendered, the dataset formats, the hand-written
+# backward passes, the numerics of the robust loss); a main chapter links to its appendix where it uses
+# the results, and you can skip the appendices on a first reading. Both export into the package. A row
+# marked *to come* is a chapter not yet in this edition.
+
+# %%
+#| echo: false
+from IPython.display import Markdown, display
+
+from syndist.literate import chapter_files, find_root
+
+# (file prefix, chapter, what it teaches, what it exports into the package)
+COURSE = [
+    ("00", "00 · introduction", "the problem, this map, how to run the course", "`syndist.grading`"),
+    ("01", "01 · fisheye geometry", "WoodScape's radial-polynomial lens, projection, unprojection, pinhole, crop and resize",
+     "`syndist.camera`"),
+    ("02", "02 · a synthetic fisheye world", "frame pairs with exact distance, semantics and poses; where moving objects break the method",
+     "`syndist.scenes`, `syndist.data`"),
+    ("03", "03 · view synthesis", "SE(3), back-projection along rays, reprojection, sampling", "`syndist.geometry`"),
+    ("04", "04 · photometric losses", "SSIM, Barron's adaptive robust loss, minimum reprojection, auto-masking, smoothness, scale",
+     "`syndist.losses`"),
+    ("05", "05 · self-attention encoder", "ResNet-18/50, local self-attention, the pose network",
+     "`syndist.models.resnet`, `.attention`, `.pose`"),
+    ("06", "06 · semantic guidance", "pixel-adaptive convolution, the decoders, SynDistNet assembled",
+     "`syndist.models.pac`, `.decoders`, `.syndistnet`"),
+    ("07", "07 · dynamic objects", "warping labels, the dynamic mask μ, moving-object detection", "`syndist.masking`"),
+    ("08", "08 · multi-task weighting", "the semantic loss, homoscedastic uncertainty", "`syndist.mtl`"),
+    ("09", "09 · training", "Ranger, the training step, metrics, checkpoints, the commands, several GPUs",
+     "`syndist.optim`, `.metrics`, `.train`"),
+    ("10", "10 · results", "the paper's ablations re-run on the synthetic benchmark", "—"),
+    ("a", "A · building the synthetic world", "ray casting, textures, agents, supersampling", "`syndist.scenes`"),
+    ("b", "B · dataset formats on disk", "WoodScape and KITTI layouts, writers and readers", "`syndist.data`"),
+    ("c", "C · a fast camera", "the backward pass by hand, inverse tables, batching", "`syndist.camera`"),
+    ("d", "D · computing log Z(α)", "the adaptive loss's partition function and its numerics", "`syndist.losses`"),
+    ("e", "E · fast layers", "self-attention and pixel-adaptive convolution at training speed",
+     "`syndist.models.attention`, `.pac`"),
+]
+written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
+rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]
+for prefix, title, teaches, exports in COURSE:
+    if prefix == "a":
+        rows.append("| **appendices** | | |")
+    rows.append(f"| {title} | {teaches if prefix in written else '*to come*: ' + teaches} | {exports} |")
+display(Markdown("\n".join(rows)))
+
+# %%
+#| hide
+from syndist.grading import check
+
+check(written <= {prefix for prefix, *_ in COURSE}, "every chapter and appendix of the book is on the map")
+
+# %% [markdown]
 # ## How to run the course
 #
 # ```bash
@@ -141,6 +181,10 @@ plt.show()
 # Each chapter has an exercise in `exercises/NN_topic.py`. Fill in the cells marked `raise
 # NotImplementedError`, then run the last cell: it tells you whether your answer is right, and how far off
 # it is. Solutions are in `exercises/solutions/`.
+#
+# The repository's `CONTRIBUTING.md` sets out the conventions every chapter follows (tensor shapes and
+# units, pixel centres, camera and vehicle frames, the direction of a pose), how chapters export into the
+# package, and how to add a chapter, an appendix or an exercise.
 #
 # ## Notation
 #

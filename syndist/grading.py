@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/00_introduction.py, cell 5
+# %% book/00_introduction.py, cell 8
 """Self-grading for the exercises: compare a learner's answer with a reference and say so plainly."""
 
 import math
@@ -17,7 +17,7 @@ def _as_array(value) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
-# %% book/00_introduction.py, cell 6
+# %% book/00_introduction.py, cell 9
 def compare(name: str, got, expected, atol: float = 1e-6, rtol: float = 1e-5) -> bool:
     """Print whether ``got`` equals ``expected``: exact, close (``|got − expected| ≤ atol + rtol·|expected|``)
     or wrong, with the largest absolute difference; raise ``AssertionError`` when wrong.
@@ -52,7 +52,7 @@ def compare(name: str, got, expected, atol: float = 1e-6, rtol: float = 1e-5) ->
     return True
 
 
-# %% book/00_introduction.py, cell 7
+# %% book/00_introduction.py, cell 10
 def check(condition: bool, message: str) -> None:
     """Print ``✓ message`` when ``condition`` holds; raise ``AssertionError("✗ message")`` when it does not."""
     if not bool(condition):
