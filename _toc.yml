@@ -14,3 +14,8 @@ parts:
     chapters:
       - file: book/05_self_attention_encoder
       - file: book/06_semantic_guidance
+# The main chapters tell the paper's story; the machinery behind them comes last, in one part (an empty
+# part is not valid: it appears with its first appendix, book/<letter>_topic.py, in letter order):
+#  - caption: Appendices
+#    chapters:
+#      - file: book/a_synthetic_world
