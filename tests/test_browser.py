@@ -1,14 +1,16 @@
 """The book as a reader sees it: every page opened in headless Chromium with the network unplugged.
 
-Each page of `_toc.yml` is loaded from `file://` with every connection refused (a dead proxy, and no
-host name resolves), and the DOM is read after the page's scripts have run. On every page: the maths is
-rendered by the bundled MathJax (no raw `\\(`, `\\[` or TeX commands left in the text, no MathJax error),
-every `<img>`, script and stylesheet resolves to a file of the build, and no traceback or error is shown.
-Across the book: every page is reachable from `index.html` by links, and the appendices form their own
-part. A screenshot of each page (its top 8,000 pixels, at half scale) goes to `_build/screenshots/` for a person
-to look at.
+One Chromium, driven over the DevTools protocol, loads each page of `_toc.yml` from `file://` with every
+connection refused (a dead proxy, and no host name resolves), waits for its images and for MathJax, then
+reads the DOM and measures the laid-out page. On every page: every formula is typeset by the bundled
+MathJax (no raw `\\(`, `\\[` or TeX command left in the text, no MathJax error, no TeX printed as text,
+no display wider than the text column); every `<img>`, script and stylesheet resolves to a file of the
+build, the browser can show every image and nothing is asked of the network; no traceback, error output
+or uncaught script error is shown. Across the book: every page is reachable from `index.html` by links,
+and the appendices form the last part. A screenshot of each page (its top 8,000 pixels, at half scale)
+goes to `_build/screenshots/` for a person to look at.
 
-The book is built once per session (the `book_html` fixture of tests/conftest.py). Without Chromium
+The book is built once per test run (the `book_html` fixture of tests/conftest.py). Without Chromium
 (Debian: `apt-get install chromium`) the page checks are skipped, except under `CI=true`, where a missing
 browser fails.
 """
@@ -97,7 +99,7 @@ class RenderedPage:
     page: str
     file: Path
     dom: BeautifulSoup  # the DOM as Chromium serialises it, MathJax's output included
-    overflowing: tuple[str, ...]  # display equations wider than their column, by their TeX
+    overflowing: tuple[str, ...]  # display equations wider than their column, by their text
     broken_images: tuple[str, ...]  # <img> the browser could not decode (src)
     failed_requests: tuple[str, ...]  # URLs the page asked for and did not get
     remote_requests: tuple[str, ...]  # http(s) URLs the page asked for (an offline reader has none)
