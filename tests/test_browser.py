@@ -87,9 +87,8 @@ def pages_for(check: str) -> list:
 
 def find_browser() -> str | None:
     """Chromium's path: `$CHROMIUM` if set, else the first of the usual names on `PATH`."""
-    if os.environ.get("CHROMIUM"):
-        return os.environ["CHROMIUM"]
-    return next((path for name in BROWSERS if (path := shutil.which(name))), None)
+    names = [os.environ["CHROMIUM"]] if os.environ.get("CHROMIUM") else BROWSERS
+    return next((path for name in names if (path := shutil.which(name))), None)
 
 
 @dataclass(frozen=True)
