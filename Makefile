@@ -8,7 +8,7 @@ NB := _build/nbval
 export OMP_NUM_THREADS ?= 2
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
-.PHONY: help install test unit notebooks book browser lab export check lint bench clean
+.PHONY: help install test unit notebooks book lab export check lint bench clean
 
 help:
 	@echo "make test   export check, ruff, pytest (package, exercises, chapters under nbval, the book build and"
@@ -54,6 +54,7 @@ book: $(STAMP)
 	@echo "open _build/html/index.html"
 
 # tests/test_browser.py alone, on the book just built (make test builds it inside pytest instead).
+.PHONY: browser
 browser: book
 	SYNDIST_BOOK_HTML=_build/html $(BIN)/python -m pytest tests/test_browser.py -p no:cacheprovider
 

@@ -14,8 +14,13 @@ parts:
     chapters:
       - file: book/05_self_attention_encoder
       - file: book/06_semantic_guidance
-# The main chapters tell the paper's story; the machinery behind them comes last, in one part (an empty
-# part is not valid: it appears with its first appendix, book/<letter>_topic.py, in letter order):
-#  - caption: Appendices
-#    chapters:
-#      - file: book/a_synthetic_world
+  - caption: Learning from video
+    chapters:
+      - file: book/07_dynamic_objects
+      - file: book/08_multitask_weighting
+  - caption: Appendices
+    chapters:
+      - file: book/a_synthetic_world
+      - file: book/b_dataset_formats
+      - file: book/c_fast_camera
+      - file: book/d_log_partition
