@@ -45,8 +45,14 @@ NO_NETWORK = [
     "--host-resolver-rules=MAP * ~NOTFOUND",  # and no host name resolves
 ]
 # Known defects of a chapter, by (check, page): that check is expected to fail on that page until the
-# chapter is fixed; an XPASS in the summary says the entry can go.
+# chapter is fixed; an XPASS in the summary says the entry can go. An entry for a page the toc does not
+# list has no effect.
 TO_FIX = {
+    ("maths", "book/07_dynamic_objects"): "MathJax: \\tag not allowed in split environment (two displays)",
+    ("tex as text", "book/07_dynamic_objects"): "MathJax prints its error about \\tag inside split as the formula",
+    ("equation width", "book/d_log_partition"): "NLL(x, α, c) with Z(α) on one line",
+    ("errors", "book/b_dataset_formats"):
+        "tqdm.auto prints a TqdmWarning (no ipywidgets in the kernel); the book wants plain tqdm",
     ("tex as text", "book/01_fisheye_geometry"): "\\text{cx\\_offset} and \\text{cy\\_offset} show their backslash",
     ("equation width", "book/01_fisheye_geometry"): "the (χ, θ, u, v) projection display",
     ("equation width", "book/02_synthetic_world"): "the frame-pair display (X, p′, I_{t−1}(p′), D_{t−1}(p′))",
@@ -266,7 +272,7 @@ def local_target(page_file: Path, url: str) -> Path | None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", PAGES)
+@pytest.mark.parametrize("page", pages_for("maths"))
 def test_maths_is_rendered(page: str, rendered: dict[str, RenderedPage]):
     dom = rendered[page].dom
     maths = dom.select(".math")
