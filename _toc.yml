@@ -14,13 +14,3 @@ parts:
     chapters:
       - file: book/05_self_attention_encoder
       - file: book/06_semantic_guidance
-  - caption: Learning from video
-    chapters:
-      - file: book/07_dynamic_objects
-      - file: book/08_multitask_weighting
-  - caption: Appendices
-    chapters:
-      - file: book/a_synthetic_world
-      - file: book/b_dataset_formats
-      - file: book/c_fast_camera
-      - file: book/d_log_partition
