@@ -148,6 +148,8 @@ COURSE = [
     ("d", "D · computing log Z(α)", "the adaptive loss's partition function and its numerics", "`syndist.losses`"),
     ("e", "E · fast layers", "self-attention and pixel-adaptive convolution at training speed",
      "`syndist.models.attention`, `.pac`"),
+    ("f", "F · the training machinery", "configuration files, processes and threads, checkpoints that resume exactly, "
+     "the loop, evaluation and prediction", "`syndist.train`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]
