@@ -142,6 +142,8 @@ COURSE = [
     ("09", "09 · training", "Ranger, the training step, metrics, checkpoints, the commands, several GPUs",
      "`syndist.optim`, `.metrics`, `.train`"),
     ("10", "10 · results", "the paper's ablations re-run on the synthetic benchmark", "—"),
+    ("11", "11 · your own camera", "an OpenCV calibration, a recording imported, ONNX export, point clouds",
+     "`syndist.camera`, `syndist.data`, `syndist.deploy`"),
     ("a", "A · building the synthetic world", "ray casting, textures, agents, supersampling", "`syndist.scenes`"),
     ("b", "B · dataset formats on disk", "WoodScape and KITTI layouts, writers and readers", "`syndist.data`"),
     ("c", "C · a fast camera", "the backward pass by hand, inverse tables, batching", "`syndist.camera`"),
@@ -150,6 +152,8 @@ COURSE = [
      "`syndist.models.attention`, `.pac`"),
     ("f", "F · the training machinery", "configuration files, processes and threads, checkpoints that resume exactly, "
      "the loop, evaluation and prediction", "`syndist.train`"),
+    ("g", "G · the objective's machinery", "the loss's configuration, containers and validation; several scales; "
+     "the velocity alternative", "`syndist.losses`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]
