@@ -51,6 +51,20 @@ The OpenCV calibration itself is handled by ``syndist.camera`` (``FisheyeCamera.
 
 from __future__ import annotations
 
+import csv
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from syndist.camera import FisheyeCamera
+from syndist.validation import check_positive, check_size
+
 # %%
 #| hide
 import math
@@ -542,6 +556,7 @@ check(camera.fit_report.max_error < 0.5, "and within 0.5 px everywhere in the im
 
 # %%
 from syndist.scenes import woodscape_camera
+from syndist.camera import write_opencv_fisheye
 
 fv = woodscape_camera("FV")
 K_fv, D_fv, report_fv = fv.to_opencv_fisheye(step=2)
@@ -578,3 +593,319 @@ axes[1].set_ylim(-3, 3)
 axes[1].legend(fontsize=8)
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# ## 2 · Importing a recording
+#
+# `syndist.data.WoodScapeDataset` (chapter 02) reads a folder of a fixed layout: for sample `00012_FV`, the
+# image `rgb_images/00012_FV.png`, the frame before it `previous_images/00012_FV_prev.png`, the calibration
+# `calibration_data/calibration/00012_FV.json` and the vehicle data of both frames,
+# `vehicle_data/{rgb_images,previous_images}/00012_FV.json` with the `timestamp` in µs and the `ego_speed` in
+# km/h, both as strings. From the two it computes the distance driven between the frames,
+# $\tfrac12(v_0 + v_1)\,\Delta t$, the number that fixes the metric scale of the self-supervised distance
+# (the paper's Sec. 3.3). `import_recording` writes exactly that from a video:
+#
+# - frames are decoded with OpenCV's `VideoCapture` (or read from a folder of images, at a stated frame rate);
+#   each kept frame becomes a sample whose previous image is the frame just before it; `every=N` keeps every
+#   N-th frame;
+# - the speed log is a CSV with a header, `time_s` (seconds from the first frame) and `speed_kmh` (or
+#   `speed_mps`), increasing in time and without gaps longer than `max_gap` seconds; it is interpolated
+#   linearly at each frame's time;
+# - frames where the car stands still (speed below `min_speed_kmh`) have no parallax to learn from, and are
+#   skipped and counted;
+# - **without a speed log** the scale is unknown. The import says so (a warning, and `"metric_scale": false`
+#   in `import.json`), writes a nominal constant speed, marked `"ego_speed_source": "nominal"` in each vehicle
+#   file, so that the layout stays readable, and cannot skip standing frames. A network trained on it gives
+#   distances up to an unknown factor: evaluate it with **median scaling** (multiply each prediction by
+#   median(ground truth) / median(prediction)).
+#
+# The recording has no semantic labels: `semantic_annotations/gtLabels/` gets all-void (0) images, so that
+# the reader's layout is complete. Every error names the file, and where it helps the line or the frame.
+
+# %%
+#| export
+NOMINAL_SPEED_KMH = 36.0
+"""The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
+
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+class RecordingError(ValueError):
+    """A recording, calibration or speed file that cannot be imported; the message names the file."""
+
+
+@dataclass(frozen=True)
+class SpeedLog:
+    """A speed log: times (s, from the first frame) and speeds (km/h), increasing in time."""
+
+    time: np.ndarray
+    speed_kmh: np.ndarray
+
+    def at(self, time: np.ndarray, path: Path) -> np.ndarray:
+        """Speeds (km/h) at ``time`` (s) by linear interpolation; times outside the log are an error."""
+        time = np.asarray(time, dtype=np.float64)
+        outside = (time < self.time[0] - 1e-6) | (time > self.time[-1] + 1e-6)
+        if outside.any():
+            first = float(time[outside][0])
+            raise RecordingError(f"{path}: the log covers {self.time[0]:.3f} s to {self.time[-1]:.3f} s, "
+                                 f"but a frame is at {first:.3f} s")
+        return np.interp(time, self.time, self.speed_kmh)
+
+
+def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
+    """A speed CSV: a header with ``time_s`` and ``speed_kmh`` (or ``speed_mps``), one row per reading.
+
+    Raises:
+        RecordingError: naming the file and the line: a missing column, a value that is not a finite number,
+            a negative speed, a time not after the previous one, a gap longer than ``max_gap`` seconds, fewer
+            than two rows.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such speed file")
+    with path.open(newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = columns
+        speed_column = next((c for c in ("speed_kmh", "speed_mps") if c in columns), None)
+        if "time_s" not in columns or speed_column is None:
+            raise RecordingError(f"{path}:1: expected a header with time_s and speed_kmh (or speed_mps), "
+                                 f"got {','.join(columns) or 'nothing'}")
+        factor = 3.6 if speed_column == "speed_mps" else 1.0
+        times, speeds = [], []
+        for line, row in enumerate(reader, start=2):
+            try:
+                t, v = float(row["time_s"]), float(row[speed_column]) * factor
+            except (TypeError, ValueError):
+                raise RecordingError(f"{path}:{line}: expected numbers in time_s and {speed_column}, "
+                                     f"got {row.get('time_s')!r}, {row.get(speed_column)!r}") from None
+            if not (math.isfinite(t) and math.isfinite(v)) or v < 0:
+                raise RecordingError(f"{path}:{line}: expected a finite time and a speed ≥ 0, got {t}, {v}")
+            if times and t <= times[-1]:
+                raise RecordingError(f"{path}:{line}: time_s {t} is not after the previous row's {times[-1]} "
+                                     "(timestamps must increase)")
+            if times and t - times[-1] > max_gap:
+                raise RecordingError(f"{path}:{line}: a gap of {t - times[-1]:.3f} s since the previous row "
+                                     f"(at most {max_gap} s)")
+            times.append(t)
+            speeds.append(v)
+    if len(times) < 2:
+        raise RecordingError(f"{path}: expected at least two rows of readings, got {len(times)}")
+    return SpeedLog(np.array(times), np.array(speeds))
+
+
+def _video_frames(path: Path):
+    """(count or None, fps, iterator of BGR frames) of a video, decoded by OpenCV's VideoCapture."""
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such video file")
+    capture = cv2.VideoCapture(str(path))
+    first = capture.read() if capture.isOpened() else (False, None)
+    if not first[0]:
+        capture.release()
+        raise RecordingError(f"{path}: unreadable video (OpenCV's VideoCapture could not decode a frame)")
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+
+    def frames():
+        try:
+            yield first[1]
+            while True:
+                ok, frame = capture.read()
+                if not ok:
+                    return
+                yield frame
+        finally:
+            capture.release()
+
+    if not (fps and math.isfinite(fps) and fps > 0):
+        raise RecordingError(f"{path}: the video states no frame rate; pass fps")
+    return count, float(fps), frames()
+
+
+def _folder_frames(folder: Path):
+    """(count, iterator of (path, BGR frame)) of the images in a folder, in name order."""
+    if not folder.is_dir():
+        raise RecordingError(f"{folder}: no such folder of frames")
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
+    if not paths:
+        raise RecordingError(f"{folder}: no image files ({', '.join(FRAME_SUFFIXES)})")
+
+    def frames():
+        for path in paths:
+            frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if frame is None:
+                raise RecordingError(f"{path}: unreadable image")
+            yield path, frame
+
+    return len(paths), frames()
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    """What :func:`import_recording` wrote: ``samples`` samples from ``frames`` decoded frames,
+    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it."""
+
+    out: Path
+    frames: int
+    samples: int
+    standing: int
+    metric_scale: bool
+    fit_error: float
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    """Write a PNG (BGR or single-channel, as OpenCV holds it), or an OSError naming the path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
+        raise OSError(f"{path}: could not write the image")
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
+                     fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
+                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True) -> ImportSummary:
+    """Write a recording as a WoodScape-layout dataset that :class:`syndist.data.WoodScapeDataset` reads.
+
+    Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
+    ``{n:05d}_{camera_name}``, its previous image frame ``i − 1``; the vehicle files hold both frames'
+    timestamps (µs, from the first frame) and speeds (km/h). Pairs whose mean speed is below
+    ``min_speed_kmh`` are skipped (the car stands: no parallax). Also written: the calibration JSON per
+    sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and ``import.json``.
+
+    Args:
+        out: the output folder (created).
+        calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
+        video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
+        speed: a speed CSV (:func:`read_speed_log`), or None: scale-ambiguous (a warning, a nominal speed).
+        every: keep every ``every``-th frame as a sample.
+        fps: frames per second; required for a folder of frames, and overrides the video's own.
+        camera_name: one of WoodScape's FV, MVL, MVR, RV (the name the reader selects cameras by).
+        min_speed_kmh: pairs slower than this are skipped (with a speed log).
+        max_gap: the longest gap (s) accepted between two rows of the speed log.
+        max_error: the largest reprojection difference (pixels) accepted for the lens fit.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        An :class:`ImportSummary`.
+
+    Raises:
+        RecordingError: naming the file: an unreadable video or image, frames of a size other than the
+            calibration's, a bad speed log (with its line), no frame to write.
+        LensFitError, ValueError: the calibration file (naming it; see ``FisheyeCamera.from_opencv_file``).
+    """
+    from tqdm.auto import tqdm
+
+    from syndist.data import WOODSCAPE_CAMERAS
+
+    if (video is None) == (frames is None):
+        raise ValueError("video, frames: expected exactly one of a video file and a folder of frames")
+    check_size("every", every)
+    if camera_name not in WOODSCAPE_CAMERAS:
+        raise ValueError(f"camera_name: expected one of {', '.join(WOODSCAPE_CAMERAS)}, got {camera_name!r}")
+    calibration_path = Path(calibration)
+    camera = FisheyeCamera.from_opencv_file(calibration_path, max_error=max_error, dtype=torch.float64)
+    calibration_json = camera.to_woodscape(name=camera_name)
+    log = None if speed is None else read_speed_log(speed, max_gap)
+    if video is not None:
+        source = Path(video)
+        count, video_fps, decoded = _video_frames(source)
+        stream = ((f"{source} (frame {i})", frame) for i, frame in enumerate(decoded))
+        fps = video_fps if fps is None else fps
+    else:
+        source = Path(frames)
+        if fps is None:
+            raise ValueError("fps: expected the frame rate of the folder of frames, got None")
+        count, named = _folder_frames(source)
+        stream = ((str(path), frame) for path, frame in named)
+    check_positive("fps", fps)
+    if log is None:
+        warnings.warn("no speed log: the imported dataset has no metric scale (a nominal "
+                      f"{NOMINAL_SPEED_KMH:g} km/h is written); distances learnt from it are right up to a factor, "
+                      "so evaluate with median scaling", stacklevel=2)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    labels = np.zeros((camera.height, camera.width), dtype=np.uint8)
+    names, standing, previous, decoded_frames = [], 0, None, 0
+    bar = tqdm(stream, total=count, desc="syndist import", unit="frame", disable=not progress)
+    for i, (where, frame) in enumerate(bar):
+        decoded_frames += 1
+        if frame.shape[:2] != (camera.height, camera.width):
+            raise RecordingError(f"{where}: frame is {frame.shape[1]}×{frame.shape[0]}, but the calibration "
+                                 f"{calibration_path} is for {camera.width}×{camera.height}")
+        time_us = round(i * 1e6 / fps)
+        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), Path(speed))[0])
+        vehicle = {"timestamp": str(time_us), "ego_speed": f"{speed_kmh:.6f}",
+                   "ego_speed_source": "nominal" if log is None else "measured"}
+        if previous is not None and i % every == 0:
+            if log is not None and 0.5 * (speed_kmh + float(previous[1]["ego_speed"])) < min_speed_kmh:
+                standing += 1
+            else:
+                stem = f"{len(names):05d}_{camera_name}"
+                _write_png(out / "rgb_images" / f"{stem}.png", frame)
+                _write_png(out / "previous_images" / f"{stem}_prev.png", previous[0])
+                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels)
+                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
+                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                names.append(stem)
+        previous = (frame, vehicle)
+    if not names:
+        raise RecordingError(f"{source}: no sample written ({decoded_frames} frames, {standing} standing pairs "
+                             f"skipped, every={every})")
+    (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
+    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
+    _write_json(out / "import.json", {
+        "source": str(source), "calibration": str(calibration_path), "speed": None if speed is None else str(speed),
+        "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
+        "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
+                                                      "rms_error_px": camera.fit_report.rms_error},
+        "semantic_labels": "none (all void)"})
+    return summary
+
+# %% [markdown]
+# A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it
+# sees as an mp4 (OpenCV's `mp4v` codec: lossy, like a real camera's), its calibration in OpenCV's format
+# (converted from the synthetic camera with `to_opencv_fisheye`) and a speed log. The car stands for the first
+# four frames (the world is rendered at one instant), then drives at 30 km/h.
+
+# %%
+from syndist.data import WoodScapeDataset
+from syndist.scenes import FRAME_INTERVAL, World, render
+
+import tempfile
+
+recording = Path(tempfile.mkdtemp(prefix="syndist_chapter11_"))  # the reader's recording would be here
+synthetic = woodscape_camera("FV", 256, 192)
+K_syn, D_syn, report_syn = synthetic.to_opencv_fisheye()
+print("synthetic camera → OpenCV:", report_syn)
+write_opencv_fisheye(recording / "calibration.yaml", K_syn, D_syn, 256, 192)
+
+world = World.generate(seed=3, duration=2.0, speed_kmh=30.0)
+still = 4
+world_times = [0.5 + max(0, i - still + 1) * FRAME_INTERVAL for i in range(10)]  # frames 0–3 at one instant
+writer = cv2.VideoWriter(str(recording / "drive.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (256, 192))
+renders = []
+for t in world_times:
+    renders.append(render(world, synthetic, t, supersample=1))
+    image = (renders[-1].image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    writer.write(np.ascontiguousarray(image[..., ::-1]))  # OpenCV writes BGR
+writer.release()
+rows = [f"{i / 30:.6f},{0.0 if i < still else 30.0}" for i in range(10)]
+(recording / "speed.csv").write_text("time_s,speed_kmh\n" + "\n".join(rows) + "\n", encoding="utf-8")
+
+summary = import_recording(recording / "imported", recording / "calibration.yaml", video=recording / "drive.mp4",
+                           speed=recording / "speed.csv", progress=False)
+print(summary)
+dataset = WoodScapeDataset(recording / "imported", split="train", cameras=("FV",), size=None, crop=False)
+item = dataset[-1]
+true_step = float(world.arc_length(world_times[-1]) - world.arc_length(world_times[-2]))
+print(f"{len(dataset)} samples read back; the last: image {tuple(item['image'].shape)}, displacement "
+      f"{float(item['displacement']):.4f} m (the world drove {true_step:.4f} m)")
+check(summary.standing == still - 1, "the pairs of standing frames are skipped")
+compare("displacement from speed × time", item["displacement"], torch.tensor(true_step), atol=1e-4, rtol=0)
+compare("image read back (mp4 is lossy)", (item["image"] - renders[-1].image[0]).abs().mean(),
+        torch.tensor(0.0), atol=0.03, rtol=0)

@@ -144,6 +144,50 @@ def _later_parser(sub: argparse._SubParsersAction, name: str, summary: str) -> N
     parser.set_defaults(func=run)
 
 
+def _import_parser(sub: argparse._SubParsersAction) -> None:
+    """The ``import`` command: a recording to a WoodScape-layout dataset (syndist.deploy, chapter 11)."""
+    parser = sub.add_parser(
+        "import",
+        help="import a fisheye video (or frames), an OpenCV calibration and a speed log as a WoodScape dataset",
+        description="Write a recording as a WoodScape-layout folder that WoodScapeDataset (and syndist train) "
+        "reads: images, previous images, calibration JSON per frame, vehicle data (timestamps in µs, speed in "
+        "km/h). Without --speed the scale is unknown: a warning, a nominal speed, evaluate with median scaling.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--video", type=Path, help="a video file, decoded by OpenCV's VideoCapture")
+    source.add_argument("--frames", type=Path, help="a folder of images (read in name order; needs --fps)")
+    parser.add_argument("--calibration", type=Path, required=True,
+                        help="OpenCV fisheye calibration (cv2.FileStorage YAML, XML or JSON with K and D)")
+    parser.add_argument("--speed", type=Path, default=None,
+                        help="CSV with a header time_s,speed_kmh (or speed_mps); seconds from the first frame")
+    parser.add_argument("--every", type=int, default=1, help="keep every N-th frame as a sample (default: 1)")
+    parser.add_argument("--fps", type=float, default=None, help="frame rate (default: the video's own)")
+    parser.add_argument("--camera-name", default="FV", choices=["FV", "MVL", "MVR", "RV"],
+                        help="WoodScape camera name of the samples (default: FV)")
+    parser.add_argument("--min-speed-kmh", type=float, default=1.0,
+                        help="skip pairs slower than this: the car stands still (default: 1.0)")
+    parser.add_argument("--max-error", type=float, default=1.0,
+                        help="largest reprojection difference (px) accepted for the lens fit (default: 1.0)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    parser.set_defaults(func=_cmd_import)
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from syndist.deploy import RecordingError, import_recording
+
+    try:
+        summary = import_recording(args.out, args.calibration, video=args.video, frames=args.frames,
+                                   speed=args.speed, every=args.every, fps=args.fps, camera_name=args.camera_name,
+                                   min_speed_kmh=args.min_speed_kmh, max_error=args.max_error)
+    except (RecordingError, ValueError, FileNotFoundError) as error:
+        print(f"syndist import: {error}", file=sys.stderr)
+        return 2
+    print(f"syndist import: wrote {summary.samples} samples from {summary.frames} frames to {summary.out} "
+          f"({summary.standing} standing pairs skipped; lens fit within {summary.fit_error:.3f} px"
+          f"{'' if summary.metric_scale else '; no speed: scale-ambiguous'})")
+    return 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; ``command`` (the first argument) says which command's options to load."""
     parser = argparse.ArgumentParser(
@@ -164,6 +208,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _later_parser(sub, "train", "train SynDistNet on WoodScape, KITTI or the synthetic world")
     _later_parser(sub, "evaluate", "evaluate a checkpoint: distance metrics and mIoU")
     _later_parser(sub, "predict", "predict distance and semantics for images")
+    _import_parser(sub)
     return parser
 
 

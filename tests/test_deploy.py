@@ -1,0 +1,152 @@
+"""syndist.deploy: a synthetic recording imported and read back, point clouds against the world's geometry, ONNX."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from syndist.camera import write_opencv_fisheye
+from syndist.data import WoodScapeDataset
+from syndist.deploy import RecordingError, import_recording, read_speed_log
+from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
+
+SIZE = (128, 96)
+FRAMES = 7
+STILL = 3  # frames 0..2 rendered at one instant: the car stands
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A synthetic drive written as an mp4, an OpenCV calibration (converted from the synthetic camera) and a
+    speed log; the world and the renders are kept for comparison."""
+    root = tmp_path_factory.mktemp("recording")
+    camera = woodscape_camera("FV", *SIZE)
+    K, D, report = camera.to_opencv_fisheye()
+    assert report.ok
+    write_opencv_fisheye(root / "calibration.yaml", K, D, *SIZE)
+    world = World.generate(seed=1, duration=1.5, speed_kmh=25.0)
+    times = [0.4 + max(0, i - STILL + 1) * FRAME_INTERVAL for i in range(FRAMES)]
+    writer = cv2.VideoWriter(str(root / "drive.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, SIZE)
+    assert writer.isOpened(), "OpenCV has no mp4v encoder"
+    renders = [render(world, camera, t, supersample=1) for t in times]
+    frames = []
+    for r in renders:
+        rgb = (r.image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+        frames.append(np.ascontiguousarray(rgb[..., ::-1]))
+        writer.write(frames[-1])
+    writer.release()
+    rows = [f"{i / 30:.6f},{0.0 if i < STILL else 25.0}" for i in range(FRAMES)]
+    (root / "speed.csv").write_text("time_s,speed_kmh\n" + "\n".join(rows) + "\n", encoding="utf-8")
+    return {"root": root, "world": world, "times": times, "renders": renders, "frames": frames, "camera": camera}
+
+
+def test_import_video_reads_back_with_woodscape_dataset(recording, tmp_path):
+    root = recording["root"]
+    summary = import_recording(tmp_path / "out", root / "calibration.yaml", video=root / "drive.mp4",
+                               speed=root / "speed.csv", progress=False)
+    assert (summary.frames, summary.standing, summary.samples) == (FRAMES, STILL - 1, FRAMES - STILL)
+    dataset = WoodScapeDataset(tmp_path / "out", split="train", cameras=("FV",), size=None, crop=False)
+    assert len(dataset) == FRAMES - STILL
+    world, times = recording["world"], recording["times"]
+    for n, item in enumerate(dataset):
+        frame = STILL + n
+        assert item["image"].shape == (3, SIZE[1], SIZE[0])
+        # mp4v is lossy: the decoded frame is close to the rendered one, not equal
+        assert float((item["image"] - recording["renders"][frame].image[0]).abs().mean()) < 0.03
+        assert float((item["image_prev"] - recording["renders"][frame - 1].image[0]).abs().mean()) < 0.03
+        if frame > STILL:  # both speeds measured at 25 km/h: the displacement is the world's
+            driven = float(world.arc_length(times[frame]) - world.arc_length(times[frame - 1]))
+            assert float(item["displacement"]) == pytest.approx(driven, abs=1e-5)
+        # the camera read back is the synthetic one, to the lens fit
+        pixels = recording["camera"].pixel_grid()
+        rays = recording["camera"].unproject(pixels)
+        again, _ = item["camera"].project(rays)
+        assert float((again - pixels).norm(dim=1).max()) < 0.5
+
+
+def test_import_frames_folder_without_speed_warns_and_keeps_every_nth(recording, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(recording["frames"]):
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), frame)
+    with pytest.warns(UserWarning, match="median scaling"):
+        summary = import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", frames=folder,
+                                   every=2, fps=30.0, progress=False)
+    assert summary.samples == len(range(2, FRAMES, 2)) and not summary.metric_scale
+    item = WoodScapeDataset(tmp_path / "out", cameras=("FV",), size=None, crop=False)[0]
+    assert torch.equal((item["image"] * 255).round().to(torch.uint8),
+                       torch.from_numpy(recording["frames"][2][..., ::-1].copy()).permute(2, 0, 1))
+
+
+def test_cli_import(recording, tmp_path):
+    root = recording["root"]
+    result = subprocess.run([sys.executable, "-m", "syndist.cli", "import", "--video", str(root / "drive.mp4"),
+                             "--calibration", str(root / "calibration.yaml"), "--speed", str(root / "speed.csv"),
+                             "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {FRAMES - STILL} samples" in result.stdout
+    assert (tmp_path / "out" / "rgb_images" / "00000_FV.png").is_file()
+
+
+def test_unreadable_video_is_named(recording, tmp_path):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"not a video" * 50)
+    with pytest.raises(RecordingError, match=r"broken.mp4: unreadable video"):
+        import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", video=bad, progress=False)
+
+
+def test_calibration_with_wrong_coefficient_count_is_named(recording, tmp_path):
+    path = tmp_path / "five.yaml"
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("image_width", SIZE[0])
+    storage.write("image_height", SIZE[1])
+    storage.write("K", np.array([[40.0, 0, 63.5], [0, 40.0, 47.5], [0, 0, 1]]))
+    storage.write("D", np.zeros((1, 5)))
+    storage.release()
+    with pytest.raises(ValueError, match=r"five.yaml: D: expected the 4 coefficients .* got 5"):
+        import_recording(tmp_path / "out", path, video=recording["root"] / "drive.mp4", progress=False)
+
+
+@pytest.mark.parametrize("rows, message", [
+    (["0.0,10", "0.1,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after"),
+    (["0.0,10", "0.1,10", "2.0,10"], r"speed.csv:4: a gap of 1.900 s"),
+    (["0.0,10", "0.1,fast"], r"speed.csv:3: expected numbers"),
+])
+def test_bad_speed_files_name_file_and_line(tmp_path, rows, message):
+    path = tmp_path / "speed.csv"
+    path.write_text("time_s,speed_kmh\n" + "\n".join(rows) + "\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match=message):
+        read_speed_log(path)
+
+
+def test_speed_log_too_short_for_the_video(recording, tmp_path):
+    path = tmp_path / "short.csv"
+    path.write_text("time_s,speed_mps\n0.0,7\n0.05,7\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match=r"short.csv: the log covers 0.000 s to 0.050 s"):
+        import_recording(tmp_path / "out", recording["root"] / "calibration.yaml",
+                         video=recording["root"] / "drive.mp4", speed=path, progress=False)
+
+
+def test_frames_of_different_sizes_are_named(recording, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), recording["frames"][0])
+    cv2.imwrite(str(folder / "b.png"), cv2.resize(recording["frames"][1], (64, 48)))
+    with pytest.raises(RecordingError, match=r"b.png: frame is 64×48, but the calibration .* is for 128×96"):
+        with pytest.warns(UserWarning, match="no speed log"):
+            import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", frames=folder, fps=30.0,
+                             progress=False)
+
+
+def test_speed_log_interpolates(tmp_path):
+    path = tmp_path / "speed.csv"
+    path.write_text("time_s, speed_mps\n0.0,1.0\n0.2,3.0\n", encoding="utf-8")
+    log = read_speed_log(path)
+    np.testing.assert_allclose(log.at(np.array([0.1]), path), [2.0 * 3.6], rtol=1e-12, atol=0)
+    assert math.isclose(float(log.speed_kmh[0]), 3.6)
