@@ -65,6 +65,11 @@ import torch
 from syndist.camera import FisheyeCamera
 from syndist.validation import check_positive, check_size
 
+NOMINAL_SPEED_KMH = 36.0
+"""The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
+
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
 # %%
 #| hide
 import math
@@ -624,12 +629,6 @@ plt.show()
 
 # %%
 #| export
-NOMINAL_SPEED_KMH = 36.0
-"""The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
-
-FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
 class RecordingError(ValueError):
     """A recording, calibration or speed file that cannot be imported; the message names the file."""
 

@@ -31,14 +31,13 @@ import torch
 from syndist.camera import FisheyeCamera
 from syndist.validation import check_positive, check_size
 
-
-# %% book/11_your_own_camera.py, cell 14
 NOMINAL_SPEED_KMH = 36.0
 """The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
 
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
+# %% book/11_your_own_camera.py, cell 14
 class RecordingError(ValueError):
     """A recording, calibration or speed file that cannot be imported; the message names the file."""
 
