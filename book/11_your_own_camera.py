@@ -63,7 +63,7 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera
-from syndist.validation import check_positive, check_size
+from syndist.validation import check_positive, check_shape, check_size
 
 NOMINAL_SPEED_KMH = 36.0
 """The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
@@ -908,3 +908,134 @@ check(summary.standing == still - 1, "the pairs of standing frames are skipped")
 compare("displacement from speed × time", item["displacement"], torch.tensor(true_step), atol=1e-4, rtol=0)
 compare("image read back (mp4 is lossy)", (item["image"] - renders[-1].image[0]).abs().mean(),
         torch.tensor(0.0), atol=0.03, rtol=0)
+
+# %% [markdown]
+# The import works for any fisheye that OpenCV calibrated. Two things to know when training on it: the
+# reader's default crop boxes (`crop=True`) are WoodScape's, cut for the bumper of WoodScape's car; for your
+# own camera pass `crop=False` or your own boxes. And the labels are all void: train the distance alone (the
+# `distance_only` row of chapter 06's ablations) or bring labels of your own.
+#
+# ## 3 · Point clouds
+#
+# A distance map is a point cloud: each pixel's unit ray times its distance is the point the pixel sees,
+# $\mathbf{X}_p = D_p\,\mathbf{r}_p$, in the camera frame (chapter 01's convention makes the same line work for
+# a pinhole camera, whose rays have $z = 1$ and whose range is depth). Through the extrinsic
+# $T_{v \leftarrow c} = [R \mid t]$, the camera → vehicle transform of the calibration, the points move to the
+# car's frame (ISO 8855: x forward, y left, z up, the origin on the ground under the rear axle):
+# $\mathbf{X}^v = R\,\mathbf{X} + t$. `write_ply` writes them, coloured, in the PLY format that MeshLab,
+# CloudCompare or Open3D open.
+
+# %%
+#| export
+FRAMES = ("camera", "vehicle")
+
+
+def point_cloud(distance: torch.Tensor, camera, image: torch.Tensor | None = None, frame: str = "camera"):
+    """The points a range map sees: ``X = rays × range`` (unit rays and distance for a fisheye camera, z = 1
+    rays and depth for a pinhole one), in the camera frame or, through ``camera.extrinsic`` (camera →
+    vehicle), the vehicle frame.
+
+    Args:
+        distance: B×1×H×W metres (0 or less: no value), at the camera's image size.
+        camera: a ``FisheyeCamera`` or ``PinholeCamera`` batch of B (or 1).
+        image: optional B×3×H×W colours in [0, 1].
+        frame: ``"camera"`` (OpenCV axes) or ``"vehicle"`` (ISO 8855).
+
+    Returns:
+        (points B×3×N, colours B×3×N or None, valid B×N bool) with N = H·W in row-major pixel order; valid:
+        a positive, finite range inside the lens's field of view.
+
+    Example:
+        >>> points, colours, valid = point_cloud(render.range_map, camera, render.image, frame="vehicle")
+        >>> write_ply("frame.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
+    sizes = check_shape("distance", distance, "B×1×H×W", {"H": camera.height, "W": camera.width})
+    if image is not None:
+        check_shape("image", image, "B×3×H×W", sizes)
+    B, N = sizes["B"], camera.height * camera.width
+    rays = camera.rays().to(distance.dtype).reshape(camera.batch_size, 3, N)  # B×3×N
+    points = rays * distance.reshape(B, 1, N)
+    valid = (distance.reshape(B, N) > 0) & torch.isfinite(distance.reshape(B, N))
+    if hasattr(camera, "fov_mask"):
+        valid &= camera.fov_mask().reshape(camera.batch_size, N).to(valid.device)
+    if frame == "vehicle":
+        extrinsic = camera.extrinsic.to(distance.dtype)  # B×4×4
+        points = extrinsic[:, :3, :3] @ points + extrinsic[:, :3, 3:]
+    colours = None if image is None else image.reshape(B, 3, N)
+    return points, colours, valid
+
+
+def write_ply(path, points: torch.Tensor, colours: torch.Tensor | None = None) -> Path:
+    """Write points (3×N, metres) and optional colours (3×N in [0, 1]) as a binary little-endian PLY file
+    (vertices ``x, y, z`` float32 and ``red, green, blue`` uint8)."""
+    check_shape("points", points, "3×N")
+    n = points.shape[1]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colours is not None:
+        check_shape("colours", colours, "3×N", {"N": n})
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(n, dtype=fields)
+    xyz = points.detach().cpu().double().numpy()
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = xyz[i]
+    if colours is not None:
+        rgb = (colours.detach().cpu().double().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        for i, channel in enumerate(("red", "green", "blue")):
+            vertices[channel] = rgb[i]
+    header = ["ply", "format binary_little_endian 1.0", "comment syndist point cloud (metres)",
+              f"element vertex {n}"] + [f"property {'float' if t == '<f4' else 'uchar'} {name}" for name, t in fields]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(("\n".join(header + ["end_header"]) + "\n").encode("ascii") + vertices.tobytes())
+    return path
+
+# %% [markdown]
+# The check uses the world's own geometry: the road and its markings are the plane $z = 0$ of the vehicle
+# frame (the car drives on a flat street), so the ground-truth distance of the frame we imported, turned
+# into points, must put every road pixel on it.
+
+# %%
+from syndist.scenes import LANEMARKS, ROAD
+
+frame_render = renders[-1]
+points, colours, valid = point_cloud(frame_render.range_map, synthetic, frame_render.image, frame="vehicle")
+on_road = valid[0] & ((frame_render.semantic[0] == ROAD) | (frame_render.semantic[0] == LANEMARKS)).reshape(-1)
+height = points[0, 2, on_road]
+print(f"{int(valid.sum())} points, {int(on_road.sum())} on the road: height above the road "
+      f"{float(height.abs().max()) * 1000:.2f} mm at most")
+compare("road points' height in the vehicle frame (m)", height.abs().max(), torch.tensor(0.0), atol=1e-3, rtol=0)
+ply = write_ply(recording / "frame.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+print(f"wrote {ply.name}: {ply.stat().st_size / 1e6:.2f} MB")
+
+# %% [markdown]
+# A bird's-eye view of the frame: the ground truth (grey) and, in colour, a prediction. Until you have trained
+# a network (chapter 09), the prediction on this page is a stand-in: the ground truth scaled by 1.08 and
+# multiplied by a smooth random field of ±5 %, the kind of error a self-supervised network makes (a global
+# scale error and a blotchy relative one). Points within 25 m and above the road, seen from above.
+
+# %%
+generator = torch.Generator().manual_seed(0)
+field = torch.nn.functional.interpolate(torch.randn(1, 1, 6, 8, generator=generator), size=(192, 256),
+                                        mode="bicubic", align_corners=False)
+stand_in = frame_render.range_map * 1.08 * (1 + 0.05 * field.clamp(-2, 2) / 2)
+predicted, _, predicted_valid = point_cloud(stand_in, synthetic, frame="vehicle")
+
+
+def birds_eye(ax, points, keep, **style):
+    """Scatter x (forward) against y (left, drawn to the left) of the points where ``keep``."""
+    x, y = points[0, 0, keep].numpy(), points[0, 1, keep].numpy()
+    ax.scatter(-y, x, s=1, **style)
+
+
+near = valid[0] & (points[0].norm(dim=0) < 25) & (points[0, 2] > 0.05)
+fig, ax = plt.subplots(figsize=(6.5, 6))
+birds_eye(ax, points, near, color="0.6", label="ground truth")
+birds_eye(ax, predicted, near & predicted_valid[0], c=frame_render.image[0].reshape(3, -1)[:, near].T.numpy(),
+          label="stand-in prediction (×1.08, ±5 %)")
+ax.plot([0], [0], "k^", ms=10, label="rear axle")
+ax.set(xlabel="← left   y (m)   right →", ylabel="x forward (m)", aspect="equal",
+       title="Bird's-eye view of one frame's points (vehicle frame)")
+ax.legend(loc="lower right", fontsize=8, markerscale=8)
+plt.show()

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera
-from syndist.validation import check_positive, check_size
+from syndist.validation import check_positive, check_shape, check_size
 
 NOMINAL_SPEED_KMH = 36.0
 """The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
@@ -273,3 +273,69 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                                                       "rms_error_px": camera.fit_report.rms_error},
         "semantic_labels": "none (all void)"})
     return summary
+
+
+# %% book/11_your_own_camera.py, cell 18
+FRAMES = ("camera", "vehicle")
+
+
+def point_cloud(distance: torch.Tensor, camera, image: torch.Tensor | None = None, frame: str = "camera"):
+    """The points a range map sees: ``X = rays × range`` (unit rays and distance for a fisheye camera, z = 1
+    rays and depth for a pinhole one), in the camera frame or, through ``camera.extrinsic`` (camera →
+    vehicle), the vehicle frame.
+
+    Args:
+        distance: B×1×H×W metres (0 or less: no value), at the camera's image size.
+        camera: a ``FisheyeCamera`` or ``PinholeCamera`` batch of B (or 1).
+        image: optional B×3×H×W colours in [0, 1].
+        frame: ``"camera"`` (OpenCV axes) or ``"vehicle"`` (ISO 8855).
+
+    Returns:
+        (points B×3×N, colours B×3×N or None, valid B×N bool) with N = H·W in row-major pixel order; valid:
+        a positive, finite range inside the lens's field of view.
+
+    Example:
+        >>> points, colours, valid = point_cloud(render.range_map, camera, render.image, frame="vehicle")
+        >>> write_ply("frame.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
+    sizes = check_shape("distance", distance, "B×1×H×W", {"H": camera.height, "W": camera.width})
+    if image is not None:
+        check_shape("image", image, "B×3×H×W", sizes)
+    B, N = sizes["B"], camera.height * camera.width
+    rays = camera.rays().to(distance.dtype).reshape(camera.batch_size, 3, N)  # B×3×N
+    points = rays * distance.reshape(B, 1, N)
+    valid = (distance.reshape(B, N) > 0) & torch.isfinite(distance.reshape(B, N))
+    if hasattr(camera, "fov_mask"):
+        valid &= camera.fov_mask().reshape(camera.batch_size, N).to(valid.device)
+    if frame == "vehicle":
+        extrinsic = camera.extrinsic.to(distance.dtype)  # B×4×4
+        points = extrinsic[:, :3, :3] @ points + extrinsic[:, :3, 3:]
+    colours = None if image is None else image.reshape(B, 3, N)
+    return points, colours, valid
+
+
+def write_ply(path, points: torch.Tensor, colours: torch.Tensor | None = None) -> Path:
+    """Write points (3×N, metres) and optional colours (3×N in [0, 1]) as a binary little-endian PLY file
+    (vertices ``x, y, z`` float32 and ``red, green, blue`` uint8)."""
+    check_shape("points", points, "3×N")
+    n = points.shape[1]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colours is not None:
+        check_shape("colours", colours, "3×N", {"N": n})
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(n, dtype=fields)
+    xyz = points.detach().cpu().double().numpy()
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = xyz[i]
+    if colours is not None:
+        rgb = (colours.detach().cpu().double().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        for i, channel in enumerate(("red", "green", "blue")):
+            vertices[channel] = rgb[i]
+    header = ["ply", "format binary_little_endian 1.0", "comment syndist point cloud (metres)",
+              f"element vertex {n}"] + [f"property {'float' if t == '<f4' else 'uchar'} {name}" for name, t in fields]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(("\n".join(header + ["end_header"]) + "\n").encode("ascii") + vertices.tobytes())
+    return path

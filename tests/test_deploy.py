@@ -150,3 +150,57 @@ def test_speed_log_interpolates(tmp_path):
     log = read_speed_log(path)
     np.testing.assert_allclose(log.at(np.array([0.1]), path), [2.0 * 3.6], rtol=1e-12, atol=0)
     assert math.isclose(float(log.speed_kmh[0]), 3.6)
+
+
+# -- point clouds ---------------------------------------------------------------------------------------------
+def test_ground_truth_point_cloud_matches_the_world(recording):
+    """Road points lie on the vehicle frame's ground plane z = 0 (the street is flat), and every point, taken
+    to the world frame, is where the ray cast from the camera's world position hit (its distance)."""
+    from syndist.deploy import point_cloud
+    from syndist.scenes import LANEMARKS, ROAD
+
+    camera, frame, t = recording["camera"], recording["renders"][-1], recording["times"][-1]
+    points, colours, valid = point_cloud(frame.range_map, camera, frame.image, frame="vehicle")
+    road = valid[0] & ((frame.semantic[0] == ROAD) | (frame.semantic[0] == LANEMARKS)).reshape(-1)
+    assert int(road.sum()) > 1000
+    assert float(points[0, 2, road].abs().max()) < 1e-3  # metres
+    # the camera frame and the vehicle frame differ by the extrinsic only: same distances from the camera centre
+    in_camera, _, _ = point_cloud(frame.range_map, camera, frame="camera")
+    centre = camera.extrinsic[0, :3, 3:]
+    torch.testing.assert_close((points[0] - centre).norm(dim=0)[valid[0]], in_camera[0].norm(dim=0)[valid[0]],
+                               atol=1e-4, rtol=1e-5)
+    # through the world: the vehicle's pose at t puts road points on the world's ground plane too
+    world = recording["world"].world_from_vehicle(t).float()
+    in_world = world[:3, :3] @ points[0] + world[:3, 3:]
+    assert float(in_world[2, road].abs().max()) < 1e-3
+    assert torch.equal(colours[0], frame.image[0].reshape(3, -1))
+
+
+def test_point_cloud_of_a_pinhole_camera_uses_depth():
+    from syndist.camera import PinholeCamera
+    from syndist.deploy import point_cloud
+
+    camera = PinholeCamera(50.0, 50.0, 15.5, 11.5, 32, 24)
+    depth = torch.full((1, 1, 24, 32), 4.0)
+    points, _, valid = point_cloud(depth, camera)
+    assert bool(valid.all())
+    torch.testing.assert_close(points[0, 2], torch.full((32 * 24,), 4.0), atol=0, rtol=0)
+    u = torch.arange(32.0).repeat(24)
+    torch.testing.assert_close(points[0, 0], (u - 15.5) / 50.0 * 4.0, atol=1e-6, rtol=0)
+
+
+def test_write_ply_reads_back(tmp_path):
+    from syndist.deploy import write_ply
+
+    generator = torch.Generator().manual_seed(0)
+    points = torch.randn(3, 50, generator=generator)
+    colours = torch.rand(3, 50, generator=generator)
+    path = write_ply(tmp_path / "cloud.ply", points, colours)
+    data = path.read_bytes()
+    header, body = data.split(b"end_header\n", 1)
+    lines = header.decode("ascii").splitlines()
+    assert lines[0] == "ply" and "format binary_little_endian 1.0" in lines and "element vertex 50" in lines
+    vertices = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
+                                          ("b", "u1")])
+    np.testing.assert_allclose(np.stack([vertices["x"], vertices["y"], vertices["z"]]), points.numpy(), rtol=0, atol=0)
+    np.testing.assert_array_equal(vertices["g"], np.round(colours[1].numpy() * 255).astype(np.uint8))
