@@ -1039,3 +1039,146 @@ ax.set(xlabel="← left   y (m)   right →", ylabel="x forward (m)", aspect="eq
        title="Bird's-eye view of one frame's points (vehicle frame)")
 ax.legend(loc="lower right", fontsize=8, markerscale=8)
 plt.show()
+
+# %% [markdown]
+# ## 4 · The network in ONNX
+#
+# The paper closes on deployment: SynDistNet is meant to run "real-time on low-power embedded systems"
+# (Sec. 5). Those run ONNX models, through `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The
+# inference network is the encoder and the two decoders, image in, distance and semantic logits out: the pose
+# network and the losses only train it.
+#
+# Two of its layers are this course's own: the local self-attention of chapter 05 and the pixel-adaptive
+# convolution of chapter 06. Their fast forms are `torch.autograd.Function`s that loop over the $k^2$
+# offsets and write into slices of preallocated buffers, which is what makes them frugal in memory on a
+# training step; traced for ONNX, every offset's slice becomes nodes of its own, and the export does not finish
+# in ten minutes. Their **reference forms** (`LocalSelfAttention.forward_unfold`,
+# `pixel_adaptive_conv2d_reference`) are `unfold`, multiply, `softmax` or `exp`, sum and `matmul`: standard
+# operators that every ONNX runtime has, with the same values. So the export runs the network with those forms
+# swapped in (`reference_layers`), and the inference graph pays their memory, which at inference (no
+# activations kept for a backward pass) is affordable. The exporter is PyTorch's own, `torch.onnx.export` with
+# `dynamo=True` (it needs the `onnx` and `onnxscript` packages: the `onnx` extra); the model is exported for
+# one input size.
+
+# %%
+#| export
+import contextlib
+import io
+import logging
+from contextlib import contextmanager
+from functools import partial
+
+
+def _pac_reference_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    from syndist.models.pac import pixel_adaptive_conv2d_reference
+
+    return pixel_adaptive_conv2d_reference(x, guide, module.weight, module.bias, module.sigma)
+
+
+@contextmanager
+def reference_layers(model: torch.nn.Module):
+    """Run every ``LocalSelfAttention`` and ``PixelAdaptiveConv2d`` of ``model`` through its reference
+    (``unfold``) form inside the ``with`` block: the same values, in standard operators only."""
+    from syndist.models.attention import LocalSelfAttention
+    from syndist.models.pac import PixelAdaptiveConv2d
+
+    swapped = []
+    for module in model.modules():
+        if isinstance(module, LocalSelfAttention):
+            module.forward = module.forward_unfold
+        elif isinstance(module, PixelAdaptiveConv2d):
+            module.forward = partial(_pac_reference_forward, module)
+        else:
+            continue
+        swapped.append(module)
+    try:
+        yield model
+    finally:
+        for module in swapped:
+            del module.forward  # the instance attribute: the class's fast forward is back
+
+
+class InferenceNetwork(torch.nn.Module):
+    """SynDistNet for deployment: ``image`` B×3×H×W in [0, 1] → (``distance`` B×1×H×W metres, ``semantic``
+    B×S×H×W logits), or the distance alone for a network without a semantic head."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor):
+        out = self.model(image)
+        if "semantic" in out:
+            return out["distance"], out["semantic"]
+        return (out["distance"],)
+
+
+def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 256, opset: int = 18) -> Path:
+    """Export SynDistNet's inference network (distance and semantics) to ONNX for ``width``×``height`` images.
+
+    The attention and pixel-adaptive layers run in their reference forms (:func:`reference_layers`); the model
+    is put in eval mode for the export and given back in the mode it had. Inputs: ``image`` 1×3×H×W float32 in
+    [0, 1]; outputs: ``distance`` 1×1×H×W metres and ``semantic`` 1×S×H×W logits.
+
+    Args:
+        model: a ``syndist.models.syndistnet.SynDistNet`` (with a distance head).
+        path: the ``.onnx`` file to write.
+        width, height: the input size, multiples of 32 (the encoder's stride).
+        opset: the ONNX operator set.
+
+    Raises:
+        ImportError: ``onnx`` or ``onnxscript`` is missing (``pip install 'syndist[onnx]'``).
+    """
+    for name, value in (("width", width), ("height", height)):
+        if check_size(name, value) % 32:
+            raise ValueError(f"{name}: expected a multiple of 32 (the encoder's stride), got {value}")
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ModuleNotFoundError as error:
+        raise ImportError(f"export_onnx needs the {error.name} package: pip install 'syndist[onnx]'") from None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    network = InferenceNetwork(model)
+    outputs = ["distance", "semantic"] if getattr(model, "semantic_decoder", None) is not None else ["distance"]
+    image = torch.rand(1, 3 * model.config.in_frames, height, width, generator=torch.Generator().manual_seed(0))
+    training = model.training
+    model.eval()
+    try:
+        # the exporter prints its progress and logs notes on optional packages it does not need here
+        registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+        level = registration.level
+        registration.setLevel(logging.ERROR)
+        with reference_layers(model), torch.no_grad(), warnings.catch_warnings(), \
+                contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(network, (image,), dynamo=True, input_names=["image"],
+                                        output_names=outputs, opset_version=opset, verbose=False)
+        registration.setLevel(level)
+        program.save(str(path))
+    finally:
+        model.train(training)
+    return path
+
+
+def load_state_dict_file(path, config=None) -> torch.nn.Module:
+    """A ``SynDistNet(config)`` with the weights of a file saved by ``torch.save(model.state_dict(), path)``
+    (a dict holding that state dict under ``"model"`` is accepted too).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file: not a state dict of this configuration.
+    """
+    from syndist.models.syndistnet import SynDistNet
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such weights file")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and isinstance(state.get("model"), dict):
+        state = state["model"]
+    model = SynDistNet(config)
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as error:
+        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
+    return model

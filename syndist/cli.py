@@ -188,6 +188,57 @@ def _cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> None:
+    """The ``export-onnx`` command (syndist.deploy, chapter 11); the network's options come from
+    ``SynDistNetConfig``, loaded only when this is the command."""
+    parser = sub.add_parser(
+        "export-onnx",
+        help="export the inference network (distance and semantics) to ONNX",
+        description="Export SynDistNet's inference network to ONNX for one input size, the attention and "
+        "pixel-adaptive layers in standard operators. --checkpoint takes a file saved with "
+        "torch.save(model.state_dict(), path) (or a dict holding it under 'model'); the network options must "
+        "match the ones it was trained with. Without --checkpoint the weights are random (a test of the "
+        "export).",
+    )
+    parser.add_argument("--checkpoint", type=Path, default=None, help="state_dict file of the trained network")
+    parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    parser.add_argument("--size", default="512x256", help="input WIDTHxHEIGHT, multiples of 32 (default: 512x256)")
+    parser.add_argument("--opset", type=int, default=18, help="ONNX operator set (default: 18)")
+    if not with_options:
+        return
+    config_type = _optional("syndist.models.syndistnet", "chapter 06").SynDistNetConfig
+    group = parser.add_argument_group("network (SynDistNetConfig)")
+    add_dataclass_arguments(group, config_type)
+    parser.set_defaults(func=_cmd_export_onnx, config_type=config_type)
+
+
+def _cmd_export_onnx(args: argparse.Namespace) -> int:
+    import torch
+
+    from syndist.deploy import export_onnx, load_state_dict_file
+    from syndist.models.syndistnet import SynDistNet
+
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        print(f"syndist export-onnx: --size: expected WIDTHxHEIGHT like 512x256, got {args.size!r}", file=sys.stderr)
+        return 2
+    try:
+        config = dataclass_from_args(args.config_type, args)
+        if args.checkpoint is None:
+            torch.manual_seed(0)
+            model = SynDistNet(config)
+        else:
+            model = load_state_dict_file(args.checkpoint, config)
+        path = export_onnx(model, args.out, width, height, args.opset)
+    except (ValueError, FileNotFoundError, ImportError) as error:
+        print(f"syndist export-onnx: {error}", file=sys.stderr)
+        return 2
+    print(f"syndist export-onnx: wrote {path} ({width}×{height}"
+          f"{'' if args.checkpoint else ', random weights: no --checkpoint'})")
+    return 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; ``command`` (the first argument) says which command's options to load."""
     parser = argparse.ArgumentParser(
@@ -209,6 +260,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _later_parser(sub, "evaluate", "evaluate a checkpoint: distance metrics and mIoU")
     _later_parser(sub, "predict", "predict distance and semantics for images")
     _import_parser(sub)
+    _export_onnx_parser(sub, with_options=command == "export-onnx")
     return parser
 
 

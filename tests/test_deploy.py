@@ -204,3 +204,59 @@ def test_write_ply_reads_back(tmp_path):
                                           ("b", "u1")])
     np.testing.assert_allclose(np.stack([vertices["x"], vertices["y"], vertices["z"]]), points.numpy(), rtol=0, atol=0)
     np.testing.assert_array_equal(vertices["g"], np.round(colours[1].numpy() * 255).astype(np.uint8))
+
+
+# -- ONNX -----------------------------------------------------------------------------------------------------
+def test_reference_layers_give_the_same_values_and_are_undone():
+    from syndist.deploy import reference_layers
+    from syndist.models.attention import LocalSelfAttention
+    from syndist.models.syndistnet import SynDistNet
+
+    torch.manual_seed(0)
+    model = SynDistNet().eval()
+    image = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        fast = model(image)
+        with reference_layers(model):
+            attention = next(m for m in model.modules() if isinstance(m, LocalSelfAttention))
+            assert attention.forward == attention.forward_unfold
+            reference = model(image)
+        assert "forward" not in vars(attention)
+    torch.testing.assert_close(reference["distance"], fast["distance"], atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(reference["semantic"], fast["semantic"], atol=1e-4, rtol=1e-5)
+
+
+def test_onnx_export_runs_in_onnxruntime_to_the_same_outputs(tmp_path):
+    pytest.importorskip("onnxscript", reason="the ONNX exporter needs onnxscript (pip install 'syndist[onnx]')")
+    ort = pytest.importorskip("onnxruntime", reason="needs onnxruntime (pip install 'syndist[onnx]')")
+    from syndist.deploy import export_onnx
+    from syndist.models.syndistnet import SynDistNet
+
+    torch.manual_seed(0)
+    model = SynDistNet()
+    torch.save(model.state_dict(), tmp_path / "weights.pt")
+    result = subprocess.run([sys.executable, "-m", "syndist.cli", "export-onnx", "--checkpoint",
+                             str(tmp_path / "weights.pt"), "--out", str(tmp_path / "cli.onnx"), "--size", "96x64"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    path = export_onnx(model, tmp_path / "model.onnx", width=96, height=64)
+    assert model.training  # the mode it had
+    model.eval()
+    image = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        expected = model(image[:1])
+    for onnx_file in (path, tmp_path / "cli.onnx"):
+        session = ort.InferenceSession(str(onnx_file), providers=["CPUExecutionProvider"])
+        assert [o.name for o in session.get_outputs()] == ["distance", "semantic"]
+        distance, semantic = session.run(None, {"image": image[:1].numpy()})
+        # float32 rounding through another runtime's kernels: micrometres on distances of up to 100 m
+        np.testing.assert_allclose(distance, expected["distance"].numpy(), atol=1e-4, rtol=1e-5)
+        np.testing.assert_allclose(semantic, expected["semantic"].numpy(), atol=1e-4, rtol=1e-5)
+
+
+def test_export_onnx_rejects_sizes_off_the_stride(tmp_path):
+    from syndist.deploy import export_onnx
+    from syndist.models.syndistnet import SynDistNet
+
+    with pytest.raises(ValueError, match="width: expected a multiple of 32"):
+        export_onnx(SynDistNet(), tmp_path / "m.onnx", width=100, height=64)
