@@ -17,3 +17,6 @@ parts:
   - caption: Learning from video
     chapters:
       - file: book/08_multitask_weighting
+  - caption: Your own data
+    chapters:
+      - file: book/11_your_own_camera
