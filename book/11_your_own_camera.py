@@ -1182,3 +1182,99 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     except (RuntimeError, TypeError, AttributeError) as error:
         raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
     return model
+
+# %% [markdown]
+# The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives
+# the same distance and semantics on an image of the synthetic street. A network with random weights would
+# do for the check; we use an untrained one here and the same function exports a trained one
+# (`syndist export-onnx --checkpoint weights.pt`, a file saved with `torch.save(model.state_dict(), path)`).
+# The latency of each, on this page's CPU, is measured in the same cell, a few interleaved runs each.
+
+# %%
+import statistics
+import tempfile
+
+import onnxruntime
+
+from syndist.models.syndistnet import SynDistNet
+
+torch.manual_seed(0)
+network = SynDistNet().eval()
+onnx_path = export_onnx(network, Path(tempfile.mkdtemp()) / "syndistnet.onnx", width=256, height=128)
+session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+street = torch.nn.functional.interpolate(frame_render.image, size=(128, 256), mode="area")
+with torch.no_grad():
+    expected = network(street)
+distance_onnx, semantic_onnx = session.run(None, {"image": street.numpy()})
+max_distance = float(np.abs(distance_onnx - expected["distance"].numpy()).max())
+max_logit = float(np.abs(semantic_onnx - expected["semantic"].numpy()).max())
+print(f"{onnx_path.name}: {onnx_path.stat().st_size / 1e6:.1f} MB; onnxruntime − PyTorch: distance "
+      f"{max_distance:.1e} m, logits {max_logit:.1e}")
+compare("ONNX distance (m)", torch.from_numpy(distance_onnx), expected["distance"], atol=1e-4, rtol=1e-5)
+compare("ONNX semantic logits", torch.from_numpy(semantic_onnx), expected["semantic"], atol=1e-4, rtol=1e-5)
+
+timings = {"PyTorch eager": [], "onnxruntime": []}
+for _ in range(3):
+    for name, run in (("PyTorch eager", lambda: network(street)),
+                      ("onnxruntime", lambda: session.run(None, {"image": street.numpy()}))):
+        with torch.no_grad():
+            start = time.perf_counter()
+            run()
+            timings[name].append(time.perf_counter() - start)
+eager_ms, onnx_ms = (statistics.median(timings[n]) * 1000 for n in timings)
+print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {eager_ms:.0f} ms, onnxruntime "
+      f"{onnx_ms:.0f} ms (median of 3): ratio {eager_ms / onnx_ms:.2f}")
+
+# %% [markdown]
+# `bench/onnx.py` measures the same at the paper's 512×256, with the reference layers in PyTorch as a third
+# variant (the graph that is exported, run eagerly), and prints the ratios measured in one run:
+# `python bench/onnx.py --size 512x256 --threads 1`.
+#
+# What is left to the reader's own recording: train on the imported folder (chapter 09's `syndist train`),
+# then predict and write one point cloud per frame.
+
+# %%
+#| hide
+print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
+
+# %% [markdown]
+# ## Summary
+#
+# - OpenCV's fisheye model (Kannala–Brandt, $r = f\theta(1 + d_1\theta^2 + \cdots + d_4\theta^8)$) and
+#   WoodScape's ($\rho = k_1\theta + \cdots + k_4\theta^4$) are both radial; $a = f_y/f_x$ and the principal
+#   point carry over exactly, and the radius is a weighted linear least-squares fit over the image's pixels,
+#   the weights $\cos^2\varphi + a^2\sin^2\varphi$ making it the sum of squared reprojection differences.
+#   `FisheyeCamera.from_opencv_fisheye` reports the largest difference in pixels (under 0.5 px for a
+#   typical lens, checked against `cv2.fisheye.projectPoints`) and refuses a lens beyond the bound (1 px by
+#   default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage` files.
+# - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
+#   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
+#   times, pairs where the car stands skipped; without a speed log, a warning: the scale is unknown, evaluate
+#   with median scaling.
+# - `point_cloud(distance, camera, image, frame)` is rays × range, in the camera frame or, through the
+#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ to
+#   micrometres.
+# - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
+#   their `unfold` forms, standard operators that the fast loops are not; `onnxruntime` gives the same outputs
+#   to float32 rounding.
+#
+# ## References
+#
+# - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
+#   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
+#   Driving.* WACV 2021. Sec. 3.1 (view synthesis through the fisheye projection), Sec. 3.3 (scale from the
+#   vehicle's speed), Sec. 5 (real-time on low-power embedded systems).
+# - J. Kannala, S. S. Brandt. *A Generic Camera Model and Calibration Method for Conventional, Wide-Angle, and
+#   Fish-Eye Lenses.* IEEE TPAMI 28(8), 2006 (the odd polynomial in θ).
+# - OpenCV, `cv2.fisheye` module documentation: the projection $\theta_d = \theta(1 + k_1\theta^2 + k_2\theta^4
+#   + k_3\theta^6 + k_4\theta^8)$, `projectPoints`, `calibrate`; `cv2.FileStorage` for YAML, XML and JSON.
+# - S. Yogamani et al. *WoodScape: A Multi-Task, Multi-Camera Fisheye Dataset for Autonomous Driving.* ICCV
+#   2019 (the fourth-order radial polynomial and the dataset layout).
+# - P. Bourke, *PLY — Polygon File Format* (the vertex format written by `write_ply`).
+# - ONNX and ONNX Runtime documentation (onnx.ai, onnxruntime.ai); PyTorch's `torch.onnx.export` with
+#   `dynamo=True`.
+#
+# ## Exercise
+#
+# `exercises/11_your_own_camera.py`: invert OpenCV's distorted angle by Newton's method and fit WoodScape's
+# polynomial to it by weighted least squares, graded against the conditions a solution must meet.
