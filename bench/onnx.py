@@ -20,11 +20,18 @@ Run: ``.venv/bin/python bench/onnx.py [--size 512x256] [--threads 1] [--repeats 
 
 from __future__ import annotations
 
-import argparse
 import statistics
+import sys
+from pathlib import Path
+
+from _timing import wall_times  # bench/ is on the path when this file runs as a script
+
+# This file's own name would shadow the onnx package that the exporter imports: take bench/ off the path.
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import argparse
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -69,11 +76,9 @@ def main() -> None:
     times = {name: [] for name in variants}
     for function in variants.values():  # warm-up
         function()
-    for _ in range(args.repeats):
+    for _ in range(args.repeats):  # interleaved: one timed call of each variant per round
         for name, function in variants.items():
-            start = time.perf_counter()
-            function()
-            times[name].append(time.perf_counter() - start)
+            times[name] += wall_times(function, 1, warm_up=False)
     expected = eager()
     distance, semantic = session.run(None, feed)
     print(f"SynDistNet (ResNet-18, attention, PAC) at {width}×{height}, batch 1, {args.threads} thread(s), "
