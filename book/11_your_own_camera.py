@@ -555,8 +555,8 @@ check(camera.fit_report.max_error < 0.5, "and within 0.5 px everywhere in the im
 # %% [markdown]
 # Where does the fit miss? The residual $\rho(\theta) - f_x\theta_d(\theta)$ over the angles the image sees:
 # the least squares spends its four coefficients where the pixels are (most of them at middle angles) and
-# misses most at the corners, where few pixels are. Beside it, a WoodScape lens taken to OpenCV
-# (`to_opencv_fisheye`: the real FV camera) and a made-up lens with a strong $\theta^9$ term, which no
+# misses most at the corners, where few pixels are. Beside it, WoodScape's real FV camera taken to OpenCV
+# (`to_opencv_fisheye`) and fitted back, and a made-up lens with a strong $\theta^9$ term, which no
 # fourth-order polynomial follows: `from_opencv_fisheye` refuses it.
 
 # %%
@@ -577,25 +577,25 @@ check(refused is not None and refused.max_error > 5, "a lens with a strong θ⁹
 
 
 def radial_residual(K, D, width, height):
-    """θ (degrees) and ρ(θ) − fx·θ_d(θ) (pixels) over the angles the image sees, for the figure."""
-    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=math.inf, step=4)
+    """θ (degrees) and ρ(θ) − fx·θ_d(θ) (pixels) over the angles the image sees, for the figure (the large
+    images fitted on every second pixel row and column, to save time)."""
+    step = 1 if width * height < 5e5 else 2
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=math.inf, step=step)
     theta = np.linspace(0, report.theta_image, 400)
     rho_fit = sum(k[i] * theta ** (i + 1) for i in range(4))
     return np.degrees(theta), rho_fit - K[0, 0] * kannala_brandt_radius(theta, D), report
 
 
-fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-for (name, K, D, w, h), ax in zip([("typical 512×512 lens", K_TYPICAL, D_TYPICAL, 512, 512),
-                                    ("WoodScape FV, via OpenCV", K_fv, D_fv, 1280, 966)], axes):
+fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+lenses = [("typical 512×512 lens", K_TYPICAL, D_TYPICAL, 512, 512),
+          ("WoodScape FV, via OpenCV", K_fv, D_fv, 1280, 966),
+          ("a strong θ⁹ term: refused", K_fv, D_wild, 1280, 966)]
+for (name, K, D, w, h), ax in zip(lenses, axes):
     theta_deg, residual, report = radial_residual(K, D, w, h)
-    ax.plot(theta_deg, residual, lw=2)
+    ax.plot(theta_deg, residual, lw=2, color="tab:red" if report.max_error > 1 else "tab:blue")
     ax.axhline(0, color="0.6", lw=0.8)
     ax.set(xlabel="angle of incidence θ (degrees)", ylabel="ρ(θ) − fx·θ_d(θ) (pixels)",
            title=f"{name}: largest {report.max_error:.2f} px")
-theta_deg, residual, report = radial_residual(K_fv, D_wild, 1280, 966)
-axes[1].plot(theta_deg, residual, "--", label=f"strong θ⁹ term (refused, {report.max_error:.0f} px)")
-axes[1].set_ylim(-3, 3)
-axes[1].legend(fontsize=8)
 fig.tight_layout()
 plt.show()
 
@@ -1030,14 +1030,16 @@ def birds_eye(ax, points, keep, **style):
 
 
 near = valid[0] & (points[0].norm(dim=0) < 25) & (points[0, 2] > 0.05)
-fig, ax = plt.subplots(figsize=(6.5, 6))
-birds_eye(ax, points, near, color="0.6", label="ground truth")
-birds_eye(ax, predicted, near & predicted_valid[0], c=frame_render.image[0].reshape(3, -1)[:, near].T.numpy(),
-          label="stand-in prediction (×1.08, ±5 %)")
-ax.plot([0], [0], "k^", ms=10, label="rear axle")
+fig, ax = plt.subplots(figsize=(7, 6))
+birds_eye(ax, points, near, color="0.55")
+birds_eye(ax, predicted, near & predicted_valid[0], color="tab:orange")
+ax.plot([0], [0], "k^", ms=8)
+handles = [plt.Line2D([], [], ls="", marker="o", color="0.55", label="ground truth"),
+           plt.Line2D([], [], ls="", marker="o", color="tab:orange", label="stand-in prediction (×1.08, ±5 %)"),
+           plt.Line2D([], [], ls="", marker="^", color="k", label="rear axle (vehicle origin)")]
 ax.set(xlabel="← left   y (m)   right →", ylabel="x forward (m)", aspect="equal",
-       title="Bird's-eye view of one frame's points (vehicle frame)")
-ax.legend(loc="lower right", fontsize=8, markerscale=8)
+       title="Bird's-eye view of one frame's points above the road (vehicle frame)")
+ax.legend(handles=handles, loc="upper center", fontsize=8)
 plt.show()
 
 # %% [markdown]
