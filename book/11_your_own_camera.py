@@ -898,7 +898,8 @@ rows = [f"{i / 30:.6f},{0.0 if i < still else 30.0}" for i in range(10)]
 
 summary = import_recording(recording / "imported", recording / "calibration.yaml", video=recording / "drive.mp4",
                            speed=recording / "speed.csv", progress=False)
-print(summary)
+print(f"imported {summary.samples} samples from {summary.frames} frames; {summary.standing} pairs of standing "
+      f"frames skipped; metric scale: {summary.metric_scale}; lens fit within {summary.fit_error:.3f} px")
 dataset = WoodScapeDataset(recording / "imported", split="train", cameras=("FV",), size=None, crop=False)
 item = dataset[-1]
 true_step = float(world.arc_length(world_times[-1]) - world.arc_length(world_times[-2]))
@@ -1228,9 +1229,14 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
       f"{onnx_ms:.0f} ms (median of 3): ratio {eager_ms / onnx_ms:.2f}")
 
 # %% [markdown]
-# `bench/onnx.py` measures the same at the paper's 512×256, with the reference layers in PyTorch as a third
-# variant (the graph that is exported, run eagerly), and prints the ratios measured in one run:
-# `python bench/onnx.py --size 512x256 --threads 1`.
+# Read the ratio before celebrating. On a CPU the exported graph can be *slower* than PyTorch: what it runs
+# is not the network PyTorch runs, but the one with the reference layers, whose `unfold` materialises $k^2 = 49$
+# copies of every attention layer's keys and values and 9 of every PAC layer's input. `bench/onnx.py` separates
+# the two effects by timing a third variant, PyTorch running the reference layers (the exported graph, run
+# eagerly), at the paper's 512×256, and prints the ratios measured in one run:
+# `python bench/onnx.py --size 512x256 --threads 1`. The runtime is not the bottleneck; an exportable form of
+# the two layers without the copies (the $k^2$ shifted slices of chapter 05's fast attention, as plain
+# operators instead of writes into a buffer) would be the next step towards the paper's embedded target.
 #
 # What is left to the reader's own recording: train on the imported folder (chapter 09's `syndist train`),
 # then predict and write one point cloud per frame.

@@ -260,3 +260,10 @@ def test_export_onnx_rejects_sizes_off_the_stride(tmp_path):
 
     with pytest.raises(ValueError, match="width: expected a multiple of 32"):
         export_onnx(SynDistNet(), tmp_path / "m.onnx", width=100, height=64)
+
+
+@pytest.mark.parametrize("command", ["import", "export-onnx"])
+def test_new_commands_have_help(command):
+    result = subprocess.run([sys.executable, "-m", "syndist.cli", command, "--help"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"usage: syndist {command}")
