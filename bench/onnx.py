@@ -6,7 +6,7 @@ paper's WoodScape input), float32. Three variants, each timed as the median of `
 after a warm-up, the variants alternating so that load from other processes hits them alike:
 
 * **PyTorch eager, fast layers**: the network as it trains (``torch.no_grad``, eval mode);
-* **PyTorch eager, reference layers**: the same with attention and PAC in their unfold forms, the graph
+* **PyTorch eager, exportable layers**: the same with attention and PAC in their unfold forms, the graph
   that is exported;
 * **onnxruntime**: the exported ONNX model (``syndist.deploy.export_onnx``), CPU execution provider, all
   graph optimisations.
@@ -36,7 +36,7 @@ import time
 import numpy as np
 import torch
 
-from syndist.deploy import export_onnx, reference_layers
+from syndist.deploy import export_onnx, exportable_layers
 from syndist.models.syndistnet import SynDistNet
 
 
@@ -67,11 +67,11 @@ def main() -> None:
         with torch.no_grad():
             return model(image)
 
-    def eager_reference():
-        with torch.no_grad(), reference_layers(model):
+    def eager_exportable():
+        with torch.no_grad(), exportable_layers(model):
             return model(image)
 
-    variants = {"PyTorch eager, fast layers": eager, "PyTorch eager, reference layers": eager_reference,
+    variants = {"PyTorch eager, fast layers": eager, "PyTorch eager, exportable layers": eager_exportable,
                 "onnxruntime": lambda: session.run(None, feed)}
     times = {name: [] for name in variants}
     for function in variants.values():  # warm-up

@@ -1054,14 +1054,19 @@ plt.show()
 # Two of its layers are this course's own: the local self-attention of chapter 05 and the pixel-adaptive
 # convolution of chapter 06. Their fast forms are `torch.autograd.Function`s that loop over the $k^2$
 # offsets and write into slices of preallocated buffers, which is what makes them frugal in memory on a
-# training step; traced for ONNX, every offset's slice becomes nodes of its own, and the export does not finish
-# in ten minutes. Their **reference forms** (`LocalSelfAttention.forward_unfold`,
-# `pixel_adaptive_conv2d_reference`) are `unfold`, multiply, `softmax` or `exp`, sum and `matmul`: standard
-# operators that every ONNX runtime has, with the same values. So the export runs the network with those forms
-# swapped in (`reference_layers`), and the inference graph pays their memory, which at inference (no
-# activations kept for a backward pass) is affordable. The exporter is PyTorch's own, `torch.onnx.export` with
-# `dynamo=True` (it needs the `onnx` and `onnxscript` packages: the `onnx` extra); the model is exported for
-# one input size.
+# training step; traced for ONNX, every write becomes nodes of its own, and the export does not finish in ten
+# minutes. So the export swaps in forms made of standard operators only (`exportable_layers`), with the same
+# values:
+#
+# - attention: its **reference form** `LocalSelfAttention.forward_unfold` (`unfold`, multiply, `softmax`,
+#   sum). It sits at strides 16 and 32, where its $k^2 = 49$ copies of keys and values are small;
+# - PAC: not its reference form, whose `unfold` makes 9 copies of the input and of the guide at up to full
+#   resolution (it triples the network's time in PyTorch), but **$k^2$ shifted 1×1 convolutions**,
+#   $x'_{ij} = B + \sum_r K(F_{ij}, F_{ij+r})\,(W_r x)_{ij+r}$, each offset $r$ a slice of the zero-padded
+#   input, one output-sized term at a time.
+#
+# The exporter is PyTorch's own, `torch.onnx.export` with `dynamo=True` (it needs the `onnx` and
+# `onnxscript` packages: the `onnx` extra); the model is exported for one input size.
 
 # %%
 #| export
@@ -1072,16 +1077,52 @@ from contextlib import contextmanager
 from functools import partial
 
 
-def _pac_reference_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
-    from syndist.models.pac import pixel_adaptive_conv2d_reference
+def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
+                                  bias: torch.Tensor | None, sigma) -> torch.Tensor:
+    """Pixel-adaptive convolution as k² shifted 1×1 convolutions: the form that exports to ONNX.
 
-    return pixel_adaptive_conv2d_reference(x, guide, module.weight, module.bias, module.sigma)
+    ``x'_ij = B + Σ_r K(F_ij, F_{ij+r}) · (W_r x)_{ij+r}`` with ``K = exp(−½ ‖F_ij − F_{ij+r}‖² / σ²)``, each
+    offset ``r`` a slice of the zero-padded input and guide (zero padding: a neighbour outside the image
+    contributes nothing), ``W_r x`` a 1×1 convolution; the centre tap has K = 1. The same values as
+    ``syndist.models.pac.pixel_adaptive_conv2d_reference`` without its k² copies of ``x`` and of the guide:
+    only standard operators (Pad, Slice, Conv, Sub, Mul, ReduceSum, Exp, Add), one ``B×O×H×W`` term at a time.
+
+    Args:
+        x: B×C×H×W; guide: B×D×H×W; weight: O×C×k×k (k odd); bias: O or None; sigma: σ > 0.
+
+    Returns:
+        B×O×H×W.
+    """
+    from syndist.models.pac import _check_pac_inputs
+
+    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    H, W = x.shape[-2:]
+    k = weight.shape[-1]
+    p = k // 2
+    x_padded = torch.nn.functional.pad(x, (p, p, p, p))
+    guide_padded = torch.nn.functional.pad(guide, (p, p, p, p))
+    scale = -0.5 / sigma**2
+    out = torch.nn.functional.conv2d(x, weight[:, :, p : p + 1, p : p + 1], bias)  # the centre tap, K = 1
+    for dy in range(k):
+        for dx in range(k):
+            if (dy, dx) == (p, p):
+                continue
+            shifted = torch.nn.functional.conv2d(x_padded[:, :, dy : dy + H, dx : dx + W],
+                                                 weight[:, :, dy : dy + 1, dx : dx + 1])  # (W_r x) at ij + r
+            distance = (guide_padded[:, :, dy : dy + H, dx : dx + W] - guide).pow(2).sum(1, keepdim=True)
+            out = out + shifted * torch.exp(scale * distance)  # B×O×H×W += K^r ⊙ W_r x^r
+    return out
+
+
+def _pac_shifted_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    return pixel_adaptive_conv2d_shifted(x, guide, module.weight, module.bias, module.sigma)
 
 
 @contextmanager
-def reference_layers(model: torch.nn.Module):
-    """Run every ``LocalSelfAttention`` and ``PixelAdaptiveConv2d`` of ``model`` through its reference
-    (``unfold``) form inside the ``with`` block: the same values, in standard operators only."""
+def exportable_layers(model: torch.nn.Module):
+    """Inside the ``with`` block, run every ``LocalSelfAttention`` of ``model`` through its reference
+    (``unfold``) form and every ``PixelAdaptiveConv2d`` through :func:`pixel_adaptive_conv2d_shifted`: the
+    same values, in standard operators only."""
     from syndist.models.attention import LocalSelfAttention
     from syndist.models.pac import PixelAdaptiveConv2d
 
@@ -1090,7 +1131,7 @@ def reference_layers(model: torch.nn.Module):
         if isinstance(module, LocalSelfAttention):
             module.forward = module.forward_unfold
         elif isinstance(module, PixelAdaptiveConv2d):
-            module.forward = partial(_pac_reference_forward, module)
+            module.forward = partial(_pac_shifted_forward, module)
         else:
             continue
         swapped.append(module)
@@ -1119,7 +1160,7 @@ class InferenceNetwork(torch.nn.Module):
 def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 256, opset: int = 18) -> Path:
     """Export SynDistNet's inference network (distance and semantics) to ONNX for ``width``×``height`` images.
 
-    The attention and pixel-adaptive layers run in their reference forms (:func:`reference_layers`); the model
+    The attention and pixel-adaptive layers run in exportable forms (:func:`exportable_layers`); the model
     is put in eval mode for the export and given back in the mode it had. Inputs: ``image`` 1×3×H×W float32 in
     [0, 1]; outputs: ``distance`` 1×1×H×W metres and ``semantic`` 1×S×H×W logits.
 
@@ -1152,7 +1193,7 @@ def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 25
         registration = logging.getLogger("torch.onnx._internal.exporter._registration")
         level = registration.level
         registration.setLevel(logging.ERROR)
-        with reference_layers(model), torch.no_grad(), warnings.catch_warnings(), \
+        with exportable_layers(model), torch.no_grad(), warnings.catch_warnings(), \
                 contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             program = torch.onnx.export(network, (image,), dynamo=True, input_names=["image"],
@@ -1229,14 +1270,10 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
       f"{onnx_ms:.0f} ms (median of 3): ratio {eager_ms / onnx_ms:.2f}")
 
 # %% [markdown]
-# Read the ratio before celebrating. On a CPU the exported graph can be *slower* than PyTorch: what it runs
-# is not the network PyTorch runs, but the one with the reference layers, whose `unfold` materialises $k^2 = 49$
-# copies of every attention layer's keys and values and 9 of every PAC layer's input. `bench/onnx.py` separates
-# the two effects by timing a third variant, PyTorch running the reference layers (the exported graph, run
-# eagerly), at the paper's 512×256, and prints the ratios measured in one run:
-# `python bench/onnx.py --size 512x256 --threads 1`. The runtime is not the bottleneck; an exportable form of
-# the two layers without the copies (the $k^2$ shifted slices of chapter 05's fast attention, as plain
-# operators instead of writes into a buffer) would be the next step towards the paper's embedded target.
+# Read the ratio before celebrating: what onnxruntime runs is not quite the network PyTorch runs, but the one
+# with the exportable layers. `bench/onnx.py` separates the two effects by timing a third variant, PyTorch
+# running the exportable layers (the exported graph, run eagerly), at the paper's 512×256, and prints the
+# ratios measured in one run: `python bench/onnx.py --size 512x256 --threads 1`.
 #
 # What is left to the reader's own recording: train on the imported folder (chapter 09's `syndist train`),
 # then predict and write one point cloud per frame.
@@ -1263,8 +1300,8 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ to
 #   micrometres.
 # - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
-#   their `unfold` forms, standard operators that the fast loops are not; `onnxruntime` gives the same outputs
-#   to float32 rounding.
+#   standard operators (attention by `unfold`, PAC as $k^2$ shifted 1×1 convolutions), which the fast loops are
+#   not; `onnxruntime` gives the same outputs to float32 rounding.
 #
 # ## References
 #

@@ -349,16 +349,52 @@ from contextlib import contextmanager
 from functools import partial
 
 
-def _pac_reference_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
-    from syndist.models.pac import pixel_adaptive_conv2d_reference
+def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
+                                  bias: torch.Tensor | None, sigma) -> torch.Tensor:
+    """Pixel-adaptive convolution as k² shifted 1×1 convolutions: the form that exports to ONNX.
 
-    return pixel_adaptive_conv2d_reference(x, guide, module.weight, module.bias, module.sigma)
+    ``x'_ij = B + Σ_r K(F_ij, F_{ij+r}) · (W_r x)_{ij+r}`` with ``K = exp(−½ ‖F_ij − F_{ij+r}‖² / σ²)``, each
+    offset ``r`` a slice of the zero-padded input and guide (zero padding: a neighbour outside the image
+    contributes nothing), ``W_r x`` a 1×1 convolution; the centre tap has K = 1. The same values as
+    ``syndist.models.pac.pixel_adaptive_conv2d_reference`` without its k² copies of ``x`` and of the guide:
+    only standard operators (Pad, Slice, Conv, Sub, Mul, ReduceSum, Exp, Add), one ``B×O×H×W`` term at a time.
+
+    Args:
+        x: B×C×H×W; guide: B×D×H×W; weight: O×C×k×k (k odd); bias: O or None; sigma: σ > 0.
+
+    Returns:
+        B×O×H×W.
+    """
+    from syndist.models.pac import _check_pac_inputs
+
+    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    H, W = x.shape[-2:]
+    k = weight.shape[-1]
+    p = k // 2
+    x_padded = torch.nn.functional.pad(x, (p, p, p, p))
+    guide_padded = torch.nn.functional.pad(guide, (p, p, p, p))
+    scale = -0.5 / sigma**2
+    out = torch.nn.functional.conv2d(x, weight[:, :, p : p + 1, p : p + 1], bias)  # the centre tap, K = 1
+    for dy in range(k):
+        for dx in range(k):
+            if (dy, dx) == (p, p):
+                continue
+            shifted = torch.nn.functional.conv2d(x_padded[:, :, dy : dy + H, dx : dx + W],
+                                                 weight[:, :, dy : dy + 1, dx : dx + 1])  # (W_r x) at ij + r
+            distance = (guide_padded[:, :, dy : dy + H, dx : dx + W] - guide).pow(2).sum(1, keepdim=True)
+            out = out + shifted * torch.exp(scale * distance)  # B×O×H×W += K^r ⊙ W_r x^r
+    return out
+
+
+def _pac_shifted_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    return pixel_adaptive_conv2d_shifted(x, guide, module.weight, module.bias, module.sigma)
 
 
 @contextmanager
-def reference_layers(model: torch.nn.Module):
-    """Run every ``LocalSelfAttention`` and ``PixelAdaptiveConv2d`` of ``model`` through its reference
-    (``unfold``) form inside the ``with`` block: the same values, in standard operators only."""
+def exportable_layers(model: torch.nn.Module):
+    """Inside the ``with`` block, run every ``LocalSelfAttention`` of ``model`` through its reference
+    (``unfold``) form and every ``PixelAdaptiveConv2d`` through :func:`pixel_adaptive_conv2d_shifted`: the
+    same values, in standard operators only."""
     from syndist.models.attention import LocalSelfAttention
     from syndist.models.pac import PixelAdaptiveConv2d
 
@@ -367,7 +403,7 @@ def reference_layers(model: torch.nn.Module):
         if isinstance(module, LocalSelfAttention):
             module.forward = module.forward_unfold
         elif isinstance(module, PixelAdaptiveConv2d):
-            module.forward = partial(_pac_reference_forward, module)
+            module.forward = partial(_pac_shifted_forward, module)
         else:
             continue
         swapped.append(module)
@@ -396,7 +432,7 @@ class InferenceNetwork(torch.nn.Module):
 def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 256, opset: int = 18) -> Path:
     """Export SynDistNet's inference network (distance and semantics) to ONNX for ``width``×``height`` images.
 
-    The attention and pixel-adaptive layers run in their reference forms (:func:`reference_layers`); the model
+    The attention and pixel-adaptive layers run in exportable forms (:func:`exportable_layers`); the model
     is put in eval mode for the export and given back in the mode it had. Inputs: ``image`` 1×3×H×W float32 in
     [0, 1]; outputs: ``distance`` 1×1×H×W metres and ``semantic`` 1×S×H×W logits.
 
@@ -429,7 +465,7 @@ def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 25
         registration = logging.getLogger("torch.onnx._internal.exporter._registration")
         level = registration.level
         registration.setLevel(logging.ERROR)
-        with reference_layers(model), torch.no_grad(), warnings.catch_warnings(), \
+        with exportable_layers(model), torch.no_grad(), warnings.catch_warnings(), \
                 contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             program = torch.onnx.export(network, (image,), dynamo=True, input_names=["image"],

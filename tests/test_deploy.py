@@ -207,8 +207,22 @@ def test_write_ply_reads_back(tmp_path):
 
 
 # -- ONNX -----------------------------------------------------------------------------------------------------
-def test_reference_layers_give_the_same_values_and_are_undone():
-    from syndist.deploy import reference_layers
+def test_shifted_pac_matches_the_unfold_reference():
+    from syndist.deploy import pixel_adaptive_conv2d_shifted
+    from syndist.models.pac import pixel_adaptive_conv2d_reference
+
+    generator = torch.Generator().manual_seed(0)
+    x, guide = torch.randn(2, 5, 9, 11, generator=generator), torch.randn(2, 4, 9, 11, generator=generator)
+    for k in (1, 3, 5):
+        weight, bias = torch.randn(6, 5, k, k, generator=generator), torch.randn(6, generator=generator)
+        for b in (bias, None):
+            torch.testing.assert_close(pixel_adaptive_conv2d_shifted(x, guide, weight, b, 0.7),
+                                       pixel_adaptive_conv2d_reference(x, guide, weight, b, 0.7),
+                                       atol=1e-5, rtol=1e-5)
+
+
+def test_exportable_layers_give_the_same_values_and_are_undone():
+    from syndist.deploy import exportable_layers
     from syndist.models.attention import LocalSelfAttention
     from syndist.models.syndistnet import SynDistNet
 
@@ -217,7 +231,7 @@ def test_reference_layers_give_the_same_values_and_are_undone():
     image = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         fast = model(image)
-        with reference_layers(model):
+        with exportable_layers(model):
             attention = next(m for m in model.modules() if isinstance(m, LocalSelfAttention))
             assert attention.forward == attention.forward_unfold
             reference = model(image)
