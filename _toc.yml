@@ -18,6 +18,9 @@ parts:
     chapters:
       - file: book/07_dynamic_objects
       - file: book/08_multitask_weighting
+  - caption: Your own data
+    chapters:
+      - file: book/11_your_own_camera
   - caption: Appendices
     chapters:
       - file: book/a_synthetic_world

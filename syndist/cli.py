@@ -149,6 +149,101 @@ def _later_parser(sub: argparse._SubParsersAction, name: str, summary: str) -> N
     parser.set_defaults(func=run)
 
 
+def _import_parser(sub: argparse._SubParsersAction) -> None:
+    """The ``import`` command: a recording to a WoodScape-layout dataset (syndist.deploy, chapter 11)."""
+    parser = sub.add_parser(
+        "import",
+        help="import a fisheye video (or frames), an OpenCV calibration and a speed log as a WoodScape dataset",
+        description="Write a recording as a WoodScape-layout folder that WoodScapeDataset (and syndist train) "
+        "reads: images, previous images, calibration JSON per frame, vehicle data (timestamps in µs, speed in "
+        "km/h). Without --speed the scale is unknown: a warning, a nominal speed, evaluate with median scaling.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--video", type=Path, help="a video file, decoded by OpenCV's VideoCapture")
+    source.add_argument("--frames", type=Path, help="a folder of images (read in name order; needs --fps)")
+    parser.add_argument("--calibration", type=Path, required=True,
+                        help="OpenCV fisheye calibration (cv2.FileStorage YAML, XML or JSON with K and D)")
+    parser.add_argument("--speed", type=Path, default=None,
+                        help="CSV with a header time_s,speed_kmh (or speed_mps); seconds from the first frame")
+    parser.add_argument("--every", type=int, default=1, help="keep every N-th frame as a sample (default: 1)")
+    parser.add_argument("--fps", type=float, default=None, help="frame rate (default: the video's own)")
+    parser.add_argument("--camera-name", default="FV", choices=["FV", "MVL", "MVR", "RV"],
+                        help="WoodScape camera name of the samples (default: FV)")
+    parser.add_argument("--min-speed-kmh", type=float, default=1.0,
+                        help="skip pairs slower than this: the car stands still (default: 1.0)")
+    parser.add_argument("--max-error", type=float, default=1.0,
+                        help="largest reprojection difference (px) accepted for the lens fit (default: 1.0)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    parser.set_defaults(func=_cmd_import)
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from syndist.deploy import RecordingError, import_recording
+
+    try:
+        summary = import_recording(args.out, args.calibration, video=args.video, frames=args.frames,
+                                   speed=args.speed, every=args.every, fps=args.fps, camera_name=args.camera_name,
+                                   min_speed_kmh=args.min_speed_kmh, max_error=args.max_error)
+    except (RecordingError, ValueError, FileNotFoundError) as error:
+        print(f"syndist import: {error}", file=sys.stderr)
+        return 2
+    print(f"syndist import: wrote {summary.samples} samples from {summary.frames} frames to {summary.out} "
+          f"({summary.standing} standing pairs skipped; lens fit within {summary.fit_error:.3f} px"
+          f"{'' if summary.metric_scale else '; no speed: scale-ambiguous'})")
+    return 0
+
+
+def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> None:
+    """The ``export-onnx`` command (syndist.deploy, chapter 11); the network's options come from
+    ``SynDistNetConfig``, loaded only when this is the command."""
+    parser = sub.add_parser(
+        "export-onnx",
+        help="export the inference network (distance and semantics) to ONNX",
+        description="Export SynDistNet's inference network to ONNX for one input size, the attention and "
+        "pixel-adaptive layers in standard operators. --checkpoint takes a file saved with "
+        "torch.save(model.state_dict(), path) (or a dict holding it under 'model'); the network options must "
+        "match the ones it was trained with. Without --checkpoint the weights are random (a test of the "
+        "export).",
+    )
+    parser.add_argument("--checkpoint", type=Path, default=None, help="state_dict file of the trained network")
+    parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    parser.add_argument("--size", default="512x256", help="input WIDTHxHEIGHT, multiples of 32 (default: 512x256)")
+    parser.add_argument("--opset", type=int, default=18, help="ONNX operator set (default: 18)")
+    if not with_options:
+        return
+    config_type = _optional("syndist.models.syndistnet", "chapter 06").SynDistNetConfig
+    group = parser.add_argument_group("network (SynDistNetConfig)")
+    add_dataclass_arguments(group, config_type)
+    parser.set_defaults(func=_cmd_export_onnx, config_type=config_type)
+
+
+def _cmd_export_onnx(args: argparse.Namespace) -> int:
+    import torch
+
+    from syndist.deploy import export_onnx, load_state_dict_file
+    from syndist.models.syndistnet import SynDistNet
+
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        print(f"syndist export-onnx: --size: expected WIDTHxHEIGHT like 512x256, got {args.size!r}", file=sys.stderr)
+        return 2
+    try:
+        config = dataclass_from_args(args.config_type, args)
+        if args.checkpoint is None:
+            torch.manual_seed(0)
+            model = SynDistNet(config)
+        else:
+            model = load_state_dict_file(args.checkpoint, config)
+        path = export_onnx(model, args.out, width, height, args.opset)
+    except (ValueError, FileNotFoundError, ImportError) as error:
+        print(f"syndist export-onnx: {error}", file=sys.stderr)
+        return 2
+    print(f"syndist export-onnx: wrote {path} ({width}×{height}"
+          f"{'' if args.checkpoint else ', random weights: no --checkpoint'})")
+    return 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; ``command`` (the first argument) says which command's options to load."""
     parser = argparse.ArgumentParser(
@@ -169,6 +264,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _later_parser(sub, "train", "train SynDistNet on WoodScape, KITTI or the synthetic world")
     _later_parser(sub, "evaluate", "evaluate a checkpoint: distance metrics and mIoU")
     _later_parser(sub, "predict", "predict distance and semantics for images")
+    _import_parser(sub)
+    _export_onnx_parser(sub, with_options=command == "export-onnx")
     return parser
 
 

@@ -1,0 +1,1317 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 11 · Your own camera: an OpenCV calibration, a recording, point clouds and ONNX
+#
+# SynDistNet learns distance from nothing but a video, the camera's calibration and the car's speed
+# (Ravi Kumar et al., WACV 2021, Sec. 3.1: the view synthesis uses "the projection functions from
+# FisheyeDistanceNet", and the scale comes from the vehicle's speed, Sec. 3.3). Nothing in it is tied to
+# WoodScape's cameras — but everything in this course so far has been: the lens model of chapter 01 is
+# WoodScape's fourth-order polynomial, and the readers of chapter 02 read WoodScape's folders. Whoever brings
+# a fisheye camera of their own brings something else: an **OpenCV calibration** (`cv2.fisheye.calibrate`,
+# the Kannala–Brandt model), an **mp4** and, if they are lucky, a log of the car's speed.
+#
+# This chapter closes that gap and opens the other end, the use of the distance the network predicts:
+#
+# 1. **The lens.** OpenCV's model has no exact WoodScape form; we fit one by least squares over the pixels
+#    of the image, say how far it misses in pixels, and refuse a lens it cannot follow.
+# 2. **The recording.** `syndist import` turns a video (or a folder of frames), a calibration file and a speed
+#    log into a WoodScape-layout dataset that `syndist.data.WoodScapeDataset` reads unchanged.
+# 3. **Point clouds.** Distance × ray is a point; through the extrinsic, a point in the car's frame.
+# 4. **ONNX.** The network exported in standard operators and run by `onnxruntime`.
+#
+# A synthetic street (chapter 02) stands in for the reader's recording throughout, because it comes with the
+# ground truth that lets every step be checked.
+
+# %%
+#| default_exp deploy
+#| export
+"""Your own camera (chapter 11): a recording imported into the WoodScape layout, point clouds, ONNX export.
+
+* :func:`import_recording` (``syndist import``): a video or a folder of frames, an OpenCV fisheye calibration
+  file and an optional speed log → a WoodScape-layout folder that :class:`syndist.data.WoodScapeDataset`
+  reads.
+* :func:`point_cloud` and :func:`write_ply`: distance maps as 3D points, in the camera or the vehicle frame.
+* :func:`export_onnx` (``syndist export-onnx``): the inference network in standard ONNX operators.
+
+The OpenCV calibration itself is handled by ``syndist.camera`` (``FisheyeCamera.from_opencv_fisheye``,
+``FisheyeCamera.to_opencv_fisheye``, ``read_opencv_fisheye``), exported from the same chapter.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from syndist.camera import FisheyeCamera
+from syndist.validation import check_positive, check_shape, check_size
+
+NOMINAL_SPEED_KMH = 36.0
+"""The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
+
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+# %%
+#| hide
+import math
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from syndist.grading import check, compare
+
+chapter_start = time.perf_counter()
+torch.manual_seed(0)
+np.random.seed(0)
+
+# %% [markdown]
+# ## 1 · An OpenCV fisheye calibration
+#
+# `cv2.fisheye` (Kannala and Brandt, PAMI 2006, in the form OpenCV implements) projects a point
+# $\mathbf{X} = (x, y, z)$ by its angle of incidence $\theta = \operatorname{atan}(\chi / z)$,
+# $\chi = \sqrt{x^2 + y^2}$, and its azimuth $\varphi$:
+#
+# $$\theta_d = \theta\,(1 + d_1\theta^2 + d_2\theta^4 + d_3\theta^6 + d_4\theta^8), \qquad
+#   u = c_x + f_x\,\theta_d \cos\varphi, \qquad v = c_y + f_y\,\theta_d \sin\varphi.$$
+#
+# WoodScape's model (chapter 01) is
+#
+# $$\rho(\theta) = k_1\theta + k_2\theta^2 + k_3\theta^3 + k_4\theta^4, \qquad
+#   u = c_x + \rho(\theta)\cos\varphi, \qquad v = c_y + a\,\rho(\theta)\sin\varphi.$$
+#
+# Both are radial: the same azimuth, a radius that depends on $\theta$ alone. Matching them term by term
+# gives the aspect ratio $a = f_y / f_x$, the same principal point (both put pixel $(0, 0)$ at the centre of
+# the top-left pixel), and a radius to match, $\rho(\theta) \approx f_x\,\theta_d(\theta)$. That last one has
+# no exact solution: $f_x\theta_d$ has the odd powers $\theta, \theta^3, \ldots, \theta^9$, $\rho$ every
+# power up to $\theta^4$. But $\rho$ is *linear* in $k$, so the best $k$ over the image is a least-squares
+# problem. Over which angles, weighted how? We care about pixels, so: every pixel centre $p$ of the image
+# gives its angle $\theta_p$ (inverting $\theta_d$, which increases over the lens's field of view), and a
+# radial miss $\Delta\rho$ moves the pixel by $\Delta\rho\sqrt{\cos^2\varphi + a^2\sin^2\varphi}$. Hence
+#
+# $$k^\star = \arg\min_k \sum_{p \in \text{image}} w_p \left(\sum_{i=1}^4 k_i\theta_p^i - f_x\theta_d(\theta_p)\right)^2,
+#   \qquad w_p = \cos^2\varphi_p + a^2\sin^2\varphi_p,$$
+#
+# the smallest sum of squared reprojection differences over the image, and the report gives the largest
+# one, $\max_p \sqrt{w_p}\,|\rho(\theta_p) - f_x\theta_d(\theta_p)|$ in pixels. A camera whose largest
+# difference exceeds a bound (1 px by default) is refused with an error that says where and by how much.
+# The reverse, $f(\theta + d_1\theta^3 + \cdots + d_4\theta^9) \approx \rho(\theta)$, is linear in
+# $(f, f d_1, \ldots, f d_4)$: the same least squares, for readers who take a WoodScape camera back to
+# OpenCV.
+#
+# These functions extend `syndist.camera`: they are exported into that module from this chapter, and
+# `FisheyeCamera` (appendix C) calls them from its methods `from_opencv_fisheye`, `from_opencv_file` and
+# `to_opencv_fisheye`, so the class stays defined in one place and its conversions are explained here,
+# where they are needed.
+# %%
+#| hide
+# what the exported cells below use from syndist.camera (in the package they live in that module)
+from dataclasses import dataclass
+from pathlib import Path
+
+from syndist.camera import THETA_CAP, FisheyeCamera, rho, theta_max_of
+from syndist.validation import check_finite, check_size, format_shape
+
+# %%
+#| export camera
+# OpenCV's fisheye calibrations (chapter 11): Kannala–Brandt, fitted by the WoodScape polynomial and back.
+from typing import NamedTuple
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LensFitReport:
+    """How well one radial lens model follows another over the pixels of an image (see
+    :func:`fisheye_from_opencv`, :meth:`FisheyeCamera.to_opencv_fisheye`).
+
+    Attributes:
+        max_error: the largest reprojection difference over the image's pixel centres (pixels): a pixel's ray
+            through the source model, projected by the fitted one, lands this far from the pixel at most.
+        rms_error: the root mean square of that difference over the same pixels (pixels).
+        worst_pixel: (u, v) of the pixel where ``max_error`` is reached.
+        theta_image: the largest angle of incidence that a pixel of the image sees (rad).
+        pixels: pixel centres the fit used; outside: pixels beyond the source lens's field of view
+            (past the turning point of its radius, or past ``THETA_CAP``), left out.
+        monotonic: the fitted radius increases over [0, theta_image] (a lens model that turns back inside
+            the image would give two angles one radius).
+        bound: the largest ``max_error`` accepted (pixels).
+    """
+
+    max_error: float
+    rms_error: float
+    worst_pixel: tuple[float, float]
+    theta_image: float
+    pixels: int
+    outside: int
+    monotonic: bool
+    bound: float
+
+    @property
+    def ok(self) -> bool:
+        """The fit is within ``bound`` everywhere in the image and monotonic."""
+        return self.monotonic and self.max_error <= self.bound
+
+    def __str__(self) -> str:
+        u, v = self.worst_pixel
+        return (f"largest reprojection difference {self.max_error:.3f} px at pixel ({u:.0f}, {v:.0f}) "
+                f"(RMS {self.rms_error:.3f} px, bound {self.bound:g} px) over {self.pixels} pixels up to "
+                f"θ = {math.degrees(self.theta_image):.1f}°"
+                + ("" if self.monotonic else "; the fitted radius turns back inside the image")
+                + (f"; {self.outside} pixels beyond the lens's field of view left out" if self.outside else ""))
+
+
+class LensFitError(ValueError):
+    """A calibration that the other lens model cannot follow within the bound; ``report`` says by how much."""
+
+    def __init__(self, message: str, report: LensFitReport):
+        super().__init__(message)
+        self.report = report
+
+
+def kannala_brandt_radius(theta: np.ndarray, D) -> np.ndarray:
+    """OpenCV's fisheye (Kannala–Brandt) distorted angle θ_d = θ(1 + d1·θ² + d2·θ⁴ + d3·θ⁶ + d4·θ⁸).
+
+    The image radius is r = f·θ_d (pixels), as in ``cv2.fisheye.projectPoints``.
+
+    Args:
+        theta: angles of incidence (rad), any shape; D: the four coefficients d1..d4.
+    """
+    d1, d2, d3, d4 = (float(d) for d in D)
+    t2 = theta * theta
+    return theta * (1 + t2 * (d1 + t2 * (d2 + t2 * (d3 + t2 * d4))))
+
+
+def _kannala_brandt_slope(theta: np.ndarray, D) -> np.ndarray:
+    d1, d2, d3, d4 = (float(d) for d in D)
+    t2 = theta * theta
+    return 1 + t2 * (3 * d1 + t2 * (5 * d2 + t2 * (7 * d3 + t2 * 9 * d4)))
+
+
+def _first_turn(slope, cap: float, samples: int = 4096) -> float:
+    """The first angle in (0, cap] where ``slope`` (a function of θ) is ≤ 0, else ``cap`` (to 1e-6 rad)."""
+    grid = np.linspace(0.0, cap, samples + 1)
+    down = np.nonzero(slope(grid) <= 0)[0]
+    if not len(down):
+        return cap
+    lo, hi = grid[down[0] - 1], grid[down[0]]
+    while hi - lo > 1e-9:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if slope(np.array(mid)) > 0 else (lo, mid)
+    return float(lo)
+
+
+def _invert_increasing(radius, slope, r: np.ndarray, top: float) -> np.ndarray:
+    """θ in [0, top] with radius(θ) = r for an increasing ``radius`` (a table, then three Newton steps)."""
+    grid = np.linspace(0.0, top, 8193)
+    theta = np.interp(r, radius(grid), grid)
+    for _ in range(3):
+        theta = np.clip(theta - (radius(theta) - r) / np.maximum(slope(theta), 1e-12), 0.0, top)
+    return theta
+
+
+def _image_offsets(width: int, height: int, cx: float, cy: float, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """u − cx and v − cy of every ``step``-th pixel centre (and the last row and column: the corners)."""
+    u = np.unique(np.r_[np.arange(0, width, step), width - 1]).astype(np.float64)
+    v = np.unique(np.r_[np.arange(0, height, step), height - 1]).astype(np.float64)
+    du, dv = np.meshgrid(u - cx, v - cy)
+    return du.ravel(), dv.ravel()
+
+
+def _fit_report(residual: np.ndarray, gain: np.ndarray, du, dv, cx, cy, theta, outside: int, monotonic: bool,
+                bound: float) -> LensFitReport:
+    """The report of a radial fit whose radius misses by ``residual`` (pixels along the radius); ``gain`` is
+    √(cos²φ + a²·sin²φ), the pixel length of a unit radial step in direction φ."""
+    error = np.abs(residual) * gain
+    worst = int(np.argmax(error))
+    return LensFitReport(float(error[worst]), float(np.sqrt(np.mean(error**2))),
+                         (float(du[worst] + cx), float(dv[worst] + cy)), float(theta.max()), int(error.size),
+                         outside, monotonic, float(bound))
+
+
+def _opencv_matrices(K, D) -> tuple[np.ndarray, np.ndarray]:
+    K = np.asarray(K, dtype=np.float64)
+    D = np.asarray(D, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K: expected a 3×3 camera matrix, got shape {format_shape(K.shape)}")
+    if D.size != 4:
+        hint = " (5, 8 or more are cv2's pinhole distortion model, not cv2.fisheye)" if D.size >= 5 else ""
+        raise ValueError(f"D: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}{hint}")
+    D = D.reshape(4)
+    check_finite("K", torch.from_numpy(K))
+    check_finite("D", torch.from_numpy(D))
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"K: expected positive focal lengths fx = K[0][0], fy = K[1][1], got {K[0, 0]}, {K[1, 1]}")
+    if K[0, 1] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise ValueError(f"K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew: WoodScape's model has "
+                         f"none), got {K.tolist()}")
+    return K, D
+
+
+def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, step: int = 1):
+    """WoodScape's ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ fitted to an OpenCV fisheye calibration over an image.
+
+    OpenCV maps a ray at angle θ, azimuth φ to u = cx + fx·θ_d(θ)·cos φ, v = cy + fy·θ_d(θ)·sin φ with
+    θ_d = θ(1 + d1·θ² + d2·θ⁴ + d3·θ⁶ + d4·θ⁸); WoodScape to u = cx + ρ(θ)·cos φ, v = cy + a·ρ(θ)·sin φ.
+    So a = fy/fx and ρ(θ) ≈ fx·θ_d(θ): no exact match (odd powers to θ⁹ against all powers to θ⁴), but a
+    linear least-squares problem in k. Each pixel centre of the image contributes its θ (from inverting θ_d)
+    with weight cos²φ + a²·sin²φ, so that the fit minimises the sum of squared reprojection differences in
+    pixels over the image. Pixel (0, 0) is the centre of the top-left pixel in both conventions, so cx, cy
+    carry over unchanged.
+
+    Args:
+        K: 3×3 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew); D: 4 coefficients d1..d4.
+        width, height: the image size the calibration is for (pixels).
+        bound: the largest reprojection difference (pixels) the report calls acceptable.
+        step: use every ``step``-th pixel row and column (and the image's last ones).
+
+    Returns:
+        (k, aspect_ratio, cx, cy, report): k a tuple of four floats (pixels), and a :class:`LensFitReport`.
+    """
+    K, D = _opencv_matrices(K, D)
+    width, height = check_size("width", width), check_size("height", height)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    aspect = fy / fx
+    du, dv = _image_offsets(width, height, cx, cy, step)
+    mx, my = du / fx, dv / fy  # the normalised plane: r_n = θ_d(θ)
+    r_n = np.hypot(mx, my)
+    slope = lambda t: _kannala_brandt_slope(t, D)
+    top = min(_first_turn(slope, math.pi), THETA_CAP)
+    inside = r_n <= kannala_brandt_radius(np.array(top), D)
+    du, dv, r_n, mx, my = du[inside], dv[inside], r_n[inside], mx[inside], my[inside]
+    theta = _invert_increasing(lambda t: kannala_brandt_radius(t, D), slope, r_n, top)
+    safe = np.maximum(r_n, 1e-300)
+    cos_phi, sin_phi = np.where(r_n > 0, mx / safe, 1.0), np.where(r_n > 0, my / safe, 0.0)
+    gain = np.sqrt(cos_phi**2 + (aspect * sin_phi) ** 2)
+    target = fx * kannala_brandt_radius(theta, D)  # pixels along the radius, in u's scale
+    A = np.stack([theta**i for i in range(1, 5)], axis=1)  # N×4
+    k, *_ = np.linalg.lstsq(A * gain[:, None], target * gain, rcond=None)
+    theta_max = float(theta_max_of(torch.tensor(k[None], dtype=torch.float64))[0])
+    report = _fit_report(A @ k - target, gain, du, dv, cx, cy, theta, int((~inside).sum()),
+                         theta_max >= float(theta.max()) and k[0] > 0, bound)
+    return tuple(float(c) for c in k), float(aspect), float(cx), float(cy), report
+
+
+def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
+                        dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+    """A batch of one WoodScape camera fitted to an OpenCV fisheye (Kannala–Brandt) calibration.
+
+    ``FisheyeCamera.from_opencv_fisheye(K, D, width, height)``: see :func:`fit_woodscape_to_opencv` for the
+    fit. The camera's ``fit_report`` attribute holds the :class:`LensFitReport`.
+
+    Args:
+        K: 3×3 camera matrix (no skew); D: cv2.fisheye's four coefficients k1..k4 (any shape of 4 numbers).
+        width, height: the calibrated image size (pixels).
+        extrinsic: 4×4 camera → vehicle transform (ISO 8855 vehicle frame), or None for the identity.
+        max_error: the largest reprojection difference (pixels, over the image) accepted; ``math.inf``
+            accepts any fit (then read ``camera.fit_report``).
+
+    Raises:
+        LensFitError: the polynomial misses OpenCV's projection by more than ``max_error`` somewhere in the
+            image, or turns back inside it (the message and ``error.report`` say where and by how much).
+        ValueError: K not 3×3 without skew, D not four numbers, a non-positive size.
+
+    Example:
+        >>> K = [[190.98, 0, 254.93], [0, 190.97, 256.90], [0, 0, 1]]
+        >>> camera = FisheyeCamera.from_opencv_fisheye(K, [0.0035, 0.0007, -0.0021, 0.0002], 512, 512)
+        >>> camera.fit_report.max_error < 0.5   # pixels
+        True
+    """
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=max_error)
+    if not report.ok:
+        raise LensFitError(f"K, D: WoodScape's 4th-order polynomial cannot follow this calibration: {report}. "
+                           "Pass max_error=math.inf to accept it anyway.", report)
+    camera = cls(torch.tensor(k, dtype=dtype, device=device), cx, cy, aspect, width, height,
+                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device))
+    camera.fit_report = report
+    return camera
+
+
+class OpenCVFisheye(NamedTuple):
+    """An OpenCV fisheye calibration: ``K`` 3×3 and ``D`` (4,) float64 arrays as ``cv2.fisheye`` takes them,
+    and the :class:`LensFitReport` of the conversion that produced it (None when read from a file)."""
+
+    K: np.ndarray
+    D: np.ndarray
+    report: LensFitReport | None = None
+
+
+def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -> OpenCVFisheye:
+    """Camera ``index`` as an OpenCV fisheye calibration, ``K, D, report = camera.to_opencv_fisheye()``.
+
+    The reverse fit: f·(θ + d1·θ³ + d2·θ⁵ + d3·θ⁷ + d4·θ⁹) ≈ ρ(θ) by linear least squares in
+    (f, f·d1, …, f·d4) over the pixel centres inside the lens (weights as in
+    :func:`fit_woodscape_to_opencv`), then fx = f, fy = a·f, cx and cy unchanged. Nothing is raised: read
+    ``report`` (``report.ok`` against ``bound`` pixels). ``cv2.fisheye.projectPoints`` computes θ with
+    atan(χ/z), so it cannot project points at or behind the image plane (θ ≥ 90°) even when the lens sees them.
+    """
+    one = self.select(index).to(dtype=torch.float64)
+    k = one.k[0].numpy()
+    cx, cy, aspect = float(one.cx[0]), float(one.cy[0]), float(one.aspect_ratio[0])
+    du, dv = _image_offsets(self.width, self.height, cx, cy, step)
+    mx, my = du, dv / aspect
+    r = np.hypot(mx, my)
+    top = float(one.theta_max[0])
+    inside = r <= float(rho(one.theta_max[:, None], one.k)[0, 0])
+    du, dv, r, mx, my = du[inside], dv[inside], r[inside], mx[inside], my[inside]
+    radius = lambda t: ((k[3] * t + k[2]) * t + k[1]) * t * t + k[0] * t
+    slope_ws = lambda t: ((4 * k[3] * t + 3 * k[2]) * t + 2 * k[1]) * t + k[0]
+    theta = _invert_increasing(radius, slope_ws, r, top)
+    safe = np.maximum(r, 1e-300)
+    cos_phi, sin_phi = np.where(r > 0, mx / safe, 1.0), np.where(r > 0, my / safe, 0.0)
+    gain = np.sqrt(cos_phi**2 + (aspect * sin_phi) ** 2)
+    A = np.stack([theta ** (2 * i + 1) for i in range(5)], axis=1)  # θ, θ³, …, θ⁹
+    c, *_ = np.linalg.lstsq(A * gain[:, None], radius(theta) * gain, rcond=None)
+    f, D = float(c[0]), c[1:] / c[0]
+    monotonic = f > 0 and _first_turn(lambda t: _kannala_brandt_slope(t, D), float(theta.max())) >= theta.max()
+    report = _fit_report(A @ c - radius(theta), gain, du, dv, cx, cy, theta, int((~inside).sum()), monotonic,
+                         bound)
+    K = np.array([[f, 0.0, cx], [0.0, aspect * f, cy], [0.0, 0.0, 1.0]])
+    return OpenCVFisheye(K, D.astype(np.float64), report)
+
+
+
+# %% [markdown]
+# Calibration files. `cv2.fisheye.calibrate` gives `K` and `D`; they are usually saved with
+# `cv2.FileStorage` as YAML, XML or JSON. `read_opencv_fisheye` reads those (and ROS's `camera_matrix` /
+# `distortion_coefficients` names), `write_opencv_fisheye` writes them, and `FisheyeCamera.from_opencv_file`
+# does both steps; every error names the file and the key.
+
+
+# %%
+#| export camera
+import cv2
+
+_OPENCV_KEYS = {"K": ("K", "camera_matrix", "cameraMatrix"), "D": ("D", "distortion_coefficients", "dist_coeffs"),
+                "width": ("image_width", "width"), "height": ("image_height", "height")}
+
+
+def _file_node(storage, names: tuple[str, ...]):
+    for name in names:
+        node = storage.getNode(name)
+        if not node.empty():
+            return name, node
+    return None, None
+
+
+def _node_numbers(node, path: Path, key: str) -> np.ndarray:
+    """A FileStorage node as float64 numbers: a matrix (``!!opencv-matrix``), a sequence, a ``data`` map
+    (ROS's camera_info), or one number."""
+    if node.isMap() and not node.getNode("data").empty():
+        node = node.getNode("data")
+    if node.isSeq():
+        values = [node.at(i) for i in range(node.size())]
+        if not all(v.isReal() or v.isInt() for v in values):
+            raise ValueError(f"{path}: {key}: expected numbers, got a sequence of something else")
+        return np.array([v.real() for v in values], dtype=np.float64)
+    if node.isReal() or node.isInt():
+        return np.array([node.real()], dtype=np.float64)
+    matrix = node.mat()
+    if matrix is None:
+        raise ValueError(f"{path}: {key}: expected a matrix or a list of numbers")
+    return np.asarray(matrix, dtype=np.float64)
+
+
+def read_opencv_fisheye(path) -> dict:
+    """An OpenCV fisheye calibration file (``cv2.FileStorage``: YAML, XML or JSON) as a dict.
+
+    Reads ``K`` (or ``camera_matrix``, 3×3: a matrix or 9 numbers), ``D`` (or ``distortion_coefficients``,
+    four numbers), ``image_width`` / ``image_height`` (or ``width`` / ``height``) and, optionally,
+    ``extrinsic`` (a 4×4 camera → vehicle transform, ISO 8855 vehicle frame). This is what
+    ``cv2.FileStorage.write`` produces after ``cv2.fisheye.calibrate`` (see :func:`write_opencv_fisheye`).
+
+    Returns:
+        ``{"K": 3×3, "D": (4,), "width": int, "height": int, "extrinsic": 4×4 or None}`` (numpy float64).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file and the key: unreadable, a key missing,
+            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such calibration file")
+    try:
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        opened = storage.isOpened()
+    except cv2.error as error:
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {error.msg.strip()}") from None
+    if not opened:
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)")
+    try:
+        found = {}
+        for field, names in _OPENCV_KEYS.items():
+            key, node = _file_node(storage, names)
+            if node is None:
+                raise ValueError(f"{path}: missing key '{names[0]}' (or {', '.join(repr(n) for n in names[1:])})")
+            found[field] = (key, _node_numbers(node, path, key))
+        key, K = found["K"]
+        if K.size != 9:
+            raise ValueError(f"{path}: {key}: expected a 3×3 camera matrix (9 numbers), got {K.size} numbers")
+        key, D = found["D"]
+        if D.size != 4:
+            raise ValueError(f"{path}: {key}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}"
+                             + (" (that is cv2's pinhole distortion model)" if D.size >= 5 else ""))
+        size = {}
+        for field in ("width", "height"):
+            key, value = found[field]
+            if value.size != 1 or value[0] != round(value[0]) or value[0] < 1:
+                raise ValueError(f"{path}: {key}: expected a positive whole number of pixels, got {value.tolist()}")
+            size[field] = int(value[0])
+        extrinsic = None
+        node = storage.getNode("extrinsic")
+        if not node.empty():
+            extrinsic = _node_numbers(node, path, "extrinsic")
+            if extrinsic.size != 16:
+                raise ValueError(f"{path}: extrinsic: expected a 4×4 matrix, got {extrinsic.size} numbers")
+            extrinsic = extrinsic.reshape(4, 4)
+    finally:
+        storage.release()
+    return {"K": K.reshape(3, 3), "D": D.reshape(4), **size, "extrinsic": extrinsic}
+
+
+def write_opencv_fisheye(path, K, D, width: int, height: int, extrinsic=None) -> Path:
+    """Write an OpenCV fisheye calibration with ``cv2.FileStorage`` (format from the suffix: .yaml/.yml,
+    .xml or .json), in the keys :func:`read_opencv_fisheye` reads first."""
+    K, D = _opencv_matrices(K, D)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("image_width", int(width))
+    storage.write("image_height", int(height))
+    storage.write("K", K)
+    storage.write("D", D.reshape(1, 4))
+    if extrinsic is not None:
+        storage.write("extrinsic", np.asarray(extrinsic, dtype=np.float64).reshape(4, 4))
+    storage.release()
+    return path
+
+
+def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
+                             device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+    """``FisheyeCamera.from_opencv_file(path)``: :func:`read_opencv_fisheye`, then
+    :meth:`FisheyeCamera.from_opencv_fisheye` (errors name the file)."""
+    calibration = read_opencv_fisheye(path)
+    try:
+        return cls.from_opencv_fisheye(calibration["K"], calibration["D"], calibration["width"],
+                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device)
+    except LensFitError as error:
+        raise LensFitError(f"{path}: {error}", error.report) from None
+
+
+# %% [markdown]
+# A typical calibration: a 512×512 fisheye with a field of view near 195° and mild distortion, the kind of
+# numbers `cv2.fisheye.calibrate` returns for such a lens. The check projects every pixel's ray (of those in
+# front of the camera: `cv2.fisheye.projectPoints` computes $\theta = \operatorname{atan}(\chi/z)$ and so
+# cannot project points at or behind the image plane) with **OpenCV's own projection** and compares it with
+# the pixel the ray came from.
+
+# %%
+import cv2
+
+K_TYPICAL = np.array([[190.978, 0.0, 254.932], [0.0, 190.973, 256.897], [0.0, 0.0, 1.0]])
+D_TYPICAL = np.array([0.0034824, 0.00071503, -0.0020532, 0.00020294])
+camera = FisheyeCamera.from_opencv_fisheye(K_TYPICAL, D_TYPICAL, 512, 512)
+print(camera.fit_report)
+
+camera64 = camera.to(dtype=torch.float64)
+rays = camera64.rays().reshape(3, -1).T.numpy()  # (H·W)×3, unit rays of the fitted camera
+pixels = camera64.pixel_grid()[0].T.numpy()  # (H·W)×2
+front = rays[:, 2] > 0.02
+projected, _ = cv2.fisheye.projectPoints(rays[front][None], np.zeros(3), np.zeros(3), K_TYPICAL, D_TYPICAL)
+difference = np.linalg.norm(projected[0] - pixels[front], axis=1)
+print(f"OpenCV's projection of the fitted rays: largest difference {difference.max():.3f} px over "
+      f"{front.sum()} pixels ({front.mean():.0%} of the image; the rest look at or behind the image plane)")
+check(difference.max() < 0.5, "the fitted camera is within 0.5 px of OpenCV's projection in front of the lens")
+check(camera.fit_report.max_error < 0.5, "and within 0.5 px everywhere in the image, by the report")
+
+# %% [markdown]
+# Where does the fit miss? The residual $\rho(\theta) - f_x\theta_d(\theta)$ over the angles the image sees:
+# the least squares spends its four coefficients where the pixels are (most of them at middle angles) and
+# misses most at the corners, where few pixels are. Beside it, WoodScape's real FV camera taken to OpenCV
+# (`to_opencv_fisheye`) and fitted back, and a made-up lens with a strong $\theta^9$ term, which no
+# fourth-order polynomial follows: `from_opencv_fisheye` refuses it.
+
+# %%
+from syndist.scenes import woodscape_camera
+from syndist.camera import write_opencv_fisheye
+
+fv = woodscape_camera("FV")
+K_fv, D_fv, report_fv = fv.to_opencv_fisheye(step=2)
+print("WoodScape FV → OpenCV:", report_fv)
+D_wild = np.array([0.0, 0.0, 0.0, 0.03])
+try:
+    FisheyeCamera.from_opencv_fisheye(K_fv, D_wild, 1280, 966)
+    refused = None
+except LensFitError as error:
+    refused = error.report
+    print("refused:", error)
+check(refused is not None and refused.max_error > 5, "a lens with a strong θ⁹ term is refused, by several pixels")
+
+
+def radial_residual(K, D, width, height):
+    """θ (degrees) and ρ(θ) − fx·θ_d(θ) (pixels) over the angles the image sees, for the figure (the large
+    images fitted on every second pixel row and column, to save time)."""
+    step = 1 if width * height < 5e5 else 2
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=math.inf, step=step)
+    theta = np.linspace(0, report.theta_image, 400)
+    rho_fit = sum(k[i] * theta ** (i + 1) for i in range(4))
+    return np.degrees(theta), rho_fit - K[0, 0] * kannala_brandt_radius(theta, D), report
+
+
+fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+lenses = [("typical 512×512 lens", K_TYPICAL, D_TYPICAL, 512, 512),
+          ("WoodScape FV, via OpenCV", K_fv, D_fv, 1280, 966),
+          ("a strong θ⁹ term: refused", K_fv, D_wild, 1280, 966)]
+for (name, K, D, w, h), ax in zip(lenses, axes):
+    theta_deg, residual, report = radial_residual(K, D, w, h)
+    ax.plot(theta_deg, residual, lw=2, color="tab:red" if report.max_error > 1 else "tab:blue")
+    ax.axhline(0, color="0.6", lw=0.8)
+    ax.set(xlabel="angle of incidence θ (degrees)", ylabel="ρ(θ) − fx·θ_d(θ) (pixels)",
+           title=f"{name}: largest {report.max_error:.2f} px")
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 2 · Importing a recording
+#
+# `syndist.data.WoodScapeDataset` (chapter 02) reads a folder of a fixed layout: for sample `00012_FV`, the
+# image `rgb_images/00012_FV.png`, the frame before it `previous_images/00012_FV_prev.png`, the calibration
+# `calibration_data/calibration/00012_FV.json` and the vehicle data of both frames,
+# `vehicle_data/{rgb_images,previous_images}/00012_FV.json` with the `timestamp` in µs and the `ego_speed` in
+# km/h, both as strings. From the two it computes the distance driven between the frames,
+# $\tfrac12(v_0 + v_1)\,\Delta t$, the number that fixes the metric scale of the self-supervised distance
+# (the paper's Sec. 3.3). `import_recording` writes exactly that from a video:
+#
+# - frames are decoded with OpenCV's `VideoCapture` (or read from a folder of images, at a stated frame rate);
+#   each kept frame becomes a sample whose previous image is the frame just before it; `every=N` keeps every
+#   N-th frame;
+# - the speed log is a CSV with a header, `time_s` (seconds from the first frame) and `speed_kmh` (or
+#   `speed_mps`), increasing in time and without gaps longer than `max_gap` seconds; it is interpolated
+#   linearly at each frame's time;
+# - frames where the car stands still (speed below `min_speed_kmh`) have no parallax to learn from, and are
+#   skipped and counted;
+# - **without a speed log** the scale is unknown. The import says so (a warning, and `"metric_scale": false`
+#   in `import.json`), writes a nominal constant speed, marked `"ego_speed_source": "nominal"` in each vehicle
+#   file, so that the layout stays readable, and cannot skip standing frames. A network trained on it gives
+#   distances up to an unknown factor: evaluate it with **median scaling** (multiply each prediction by
+#   median(ground truth) / median(prediction)).
+#
+# The recording has no semantic labels: `semantic_annotations/gtLabels/` gets all-void (0) images, so that
+# the reader's layout is complete. Every error names the file, and where it helps the line or the frame.
+
+# %%
+#| export
+class RecordingError(ValueError):
+    """A recording, calibration or speed file that cannot be imported; the message names the file."""
+
+
+@dataclass(frozen=True)
+class SpeedLog:
+    """A speed log: times (s, from the first frame) and speeds (km/h), increasing in time."""
+
+    time: np.ndarray
+    speed_kmh: np.ndarray
+
+    def at(self, time: np.ndarray, path: Path) -> np.ndarray:
+        """Speeds (km/h) at ``time`` (s) by linear interpolation; times outside the log are an error."""
+        time = np.asarray(time, dtype=np.float64)
+        outside = (time < self.time[0] - 1e-6) | (time > self.time[-1] + 1e-6)
+        if outside.any():
+            first = float(time[outside][0])
+            raise RecordingError(f"{path}: the log covers {self.time[0]:.3f} s to {self.time[-1]:.3f} s, "
+                                 f"but a frame is at {first:.3f} s")
+        return np.interp(time, self.time, self.speed_kmh)
+
+
+def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
+    """A speed CSV: a header with ``time_s`` and ``speed_kmh`` (or ``speed_mps``), one row per reading.
+
+    Raises:
+        RecordingError: naming the file and the line: a missing column, a value that is not a finite number,
+            a negative speed, a time not after the previous one, a gap longer than ``max_gap`` seconds, fewer
+            than two rows.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such speed file")
+    with path.open(newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = columns
+        speed_column = next((c for c in ("speed_kmh", "speed_mps") if c in columns), None)
+        if "time_s" not in columns or speed_column is None:
+            raise RecordingError(f"{path}:1: expected a header with time_s and speed_kmh (or speed_mps), "
+                                 f"got {','.join(columns) or 'nothing'}")
+        factor = 3.6 if speed_column == "speed_mps" else 1.0
+        times, speeds = [], []
+        for line, row in enumerate(reader, start=2):
+            try:
+                t, v = float(row["time_s"]), float(row[speed_column]) * factor
+            except (TypeError, ValueError):
+                raise RecordingError(f"{path}:{line}: expected numbers in time_s and {speed_column}, "
+                                     f"got {row.get('time_s')!r}, {row.get(speed_column)!r}") from None
+            if not (math.isfinite(t) and math.isfinite(v)) or v < 0:
+                raise RecordingError(f"{path}:{line}: expected a finite time and a speed ≥ 0, got {t}, {v}")
+            if times and t <= times[-1]:
+                raise RecordingError(f"{path}:{line}: time_s {t} is not after the previous row's {times[-1]} "
+                                     "(timestamps must increase)")
+            if times and t - times[-1] > max_gap:
+                raise RecordingError(f"{path}:{line}: a gap of {t - times[-1]:.3f} s since the previous row "
+                                     f"(at most {max_gap} s)")
+            times.append(t)
+            speeds.append(v)
+    if len(times) < 2:
+        raise RecordingError(f"{path}: expected at least two rows of readings, got {len(times)}")
+    return SpeedLog(np.array(times), np.array(speeds))
+
+
+def _video_frames(path: Path):
+    """(count or None, fps, iterator of BGR frames) of a video, decoded by OpenCV's VideoCapture."""
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such video file")
+    capture = cv2.VideoCapture(str(path))
+    first = capture.read() if capture.isOpened() else (False, None)
+    if not first[0]:
+        capture.release()
+        raise RecordingError(f"{path}: unreadable video (OpenCV's VideoCapture could not decode a frame)")
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+
+    def frames():
+        try:
+            yield first[1]
+            while True:
+                ok, frame = capture.read()
+                if not ok:
+                    return
+                yield frame
+        finally:
+            capture.release()
+
+    if not (fps and math.isfinite(fps) and fps > 0):
+        raise RecordingError(f"{path}: the video states no frame rate; pass fps")
+    return count, float(fps), frames()
+
+
+def _folder_frames(folder: Path):
+    """(count, iterator of (path, BGR frame)) of the images in a folder, in name order."""
+    if not folder.is_dir():
+        raise RecordingError(f"{folder}: no such folder of frames")
+    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
+    if not paths:
+        raise RecordingError(f"{folder}: no image files ({', '.join(FRAME_SUFFIXES)})")
+
+    def frames():
+        for path in paths:
+            frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if frame is None:
+                raise RecordingError(f"{path}: unreadable image")
+            yield path, frame
+
+    return len(paths), frames()
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    """What :func:`import_recording` wrote: ``samples`` samples from ``frames`` decoded frames,
+    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it."""
+
+    out: Path
+    frames: int
+    samples: int
+    standing: int
+    metric_scale: bool
+    fit_error: float
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    """Write a PNG (BGR or single-channel, as OpenCV holds it), or an OSError naming the path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
+        raise OSError(f"{path}: could not write the image")
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
+                     fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
+                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True) -> ImportSummary:
+    """Write a recording as a WoodScape-layout dataset that :class:`syndist.data.WoodScapeDataset` reads.
+
+    Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
+    ``{n:05d}_{camera_name}``, its previous image frame ``i − 1``; the vehicle files hold both frames'
+    timestamps (µs, from the first frame) and speeds (km/h). Pairs whose mean speed is below
+    ``min_speed_kmh`` are skipped (the car stands: no parallax). Also written: the calibration JSON per
+    sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and ``import.json``.
+
+    Args:
+        out: the output folder (created).
+        calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
+        video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
+        speed: a speed CSV (:func:`read_speed_log`), or None: scale-ambiguous (a warning, a nominal speed).
+        every: keep every ``every``-th frame as a sample.
+        fps: frames per second; required for a folder of frames, and overrides the video's own.
+        camera_name: one of WoodScape's FV, MVL, MVR, RV (the name the reader selects cameras by).
+        min_speed_kmh: pairs slower than this are skipped (with a speed log).
+        max_gap: the longest gap (s) accepted between two rows of the speed log.
+        max_error: the largest reprojection difference (pixels) accepted for the lens fit.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        An :class:`ImportSummary`.
+
+    Raises:
+        RecordingError: naming the file: an unreadable video or image, frames of a size other than the
+            calibration's, a bad speed log (with its line), no frame to write.
+        LensFitError, ValueError: the calibration file (naming it; see ``FisheyeCamera.from_opencv_file``).
+    """
+    from tqdm.auto import tqdm
+
+    from syndist.data import WOODSCAPE_CAMERAS
+
+    if (video is None) == (frames is None):
+        raise ValueError("video, frames: expected exactly one of a video file and a folder of frames")
+    check_size("every", every)
+    if camera_name not in WOODSCAPE_CAMERAS:
+        raise ValueError(f"camera_name: expected one of {', '.join(WOODSCAPE_CAMERAS)}, got {camera_name!r}")
+    calibration_path = Path(calibration)
+    camera = FisheyeCamera.from_opencv_file(calibration_path, max_error=max_error, dtype=torch.float64)
+    calibration_json = camera.to_woodscape(name=camera_name)
+    log = None if speed is None else read_speed_log(speed, max_gap)
+    if video is not None:
+        source = Path(video)
+        count, video_fps, decoded = _video_frames(source)
+        stream = ((f"{source} (frame {i})", frame) for i, frame in enumerate(decoded))
+        fps = video_fps if fps is None else fps
+    else:
+        source = Path(frames)
+        if fps is None:
+            raise ValueError("fps: expected the frame rate of the folder of frames, got None")
+        count, named = _folder_frames(source)
+        stream = ((str(path), frame) for path, frame in named)
+    check_positive("fps", fps)
+    if log is None:
+        warnings.warn("no speed log: the imported dataset has no metric scale (a nominal "
+                      f"{NOMINAL_SPEED_KMH:g} km/h is written); distances learnt from it are right up to a factor, "
+                      "so evaluate with median scaling", stacklevel=2)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    labels = np.zeros((camera.height, camera.width), dtype=np.uint8)
+    names, standing, previous, decoded_frames = [], 0, None, 0
+    bar = tqdm(stream, total=count, desc="syndist import", unit="frame", disable=not progress)
+    for i, (where, frame) in enumerate(bar):
+        decoded_frames += 1
+        if frame.shape[:2] != (camera.height, camera.width):
+            raise RecordingError(f"{where}: frame is {frame.shape[1]}×{frame.shape[0]}, but the calibration "
+                                 f"{calibration_path} is for {camera.width}×{camera.height}")
+        time_us = round(i * 1e6 / fps)
+        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), Path(speed))[0])
+        vehicle = {"timestamp": str(time_us), "ego_speed": f"{speed_kmh:.6f}",
+                   "ego_speed_source": "nominal" if log is None else "measured"}
+        if previous is not None and i % every == 0:
+            if log is not None and 0.5 * (speed_kmh + float(previous[1]["ego_speed"])) < min_speed_kmh:
+                standing += 1
+            else:
+                stem = f"{len(names):05d}_{camera_name}"
+                _write_png(out / "rgb_images" / f"{stem}.png", frame)
+                _write_png(out / "previous_images" / f"{stem}_prev.png", previous[0])
+                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels)
+                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
+                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                names.append(stem)
+        previous = (frame, vehicle)
+    if not names:
+        raise RecordingError(f"{source}: no sample written ({decoded_frames} frames, {standing} standing pairs "
+                             f"skipped, every={every})")
+    (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
+    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
+    _write_json(out / "import.json", {
+        "source": str(source), "calibration": str(calibration_path), "speed": None if speed is None else str(speed),
+        "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
+        "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
+                                                      "rms_error_px": camera.fit_report.rms_error},
+        "semantic_labels": "none (all void)"})
+    return summary
+
+# %% [markdown]
+# A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it
+# sees as an mp4 (OpenCV's `mp4v` codec: lossy, like a real camera's), its calibration in OpenCV's format
+# (converted from the synthetic camera with `to_opencv_fisheye`) and a speed log. The car stands for the first
+# four frames (the world is rendered at one instant), then drives at 30 km/h.
+
+# %%
+from syndist.data import WoodScapeDataset
+from syndist.scenes import FRAME_INTERVAL, World, render
+
+import tempfile
+
+recording = Path(tempfile.mkdtemp(prefix="syndist_chapter11_"))  # the reader's recording would be here
+synthetic = woodscape_camera("FV", 256, 192)
+K_syn, D_syn, report_syn = synthetic.to_opencv_fisheye()
+print("synthetic camera → OpenCV:", report_syn)
+write_opencv_fisheye(recording / "calibration.yaml", K_syn, D_syn, 256, 192)
+
+world = World.generate(seed=3, duration=2.0, speed_kmh=30.0)
+still = 4
+world_times = [0.5 + max(0, i - still + 1) * FRAME_INTERVAL for i in range(10)]  # frames 0–3 at one instant
+writer = cv2.VideoWriter(str(recording / "drive.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (256, 192))
+renders = []
+for t in world_times:
+    renders.append(render(world, synthetic, t, supersample=1))
+    image = (renders[-1].image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    writer.write(np.ascontiguousarray(image[..., ::-1]))  # OpenCV writes BGR
+writer.release()
+rows = [f"{i / 30:.6f},{0.0 if i < still else 30.0}" for i in range(10)]
+(recording / "speed.csv").write_text("time_s,speed_kmh\n" + "\n".join(rows) + "\n", encoding="utf-8")
+
+summary = import_recording(recording / "imported", recording / "calibration.yaml", video=recording / "drive.mp4",
+                           speed=recording / "speed.csv", progress=False)
+print(f"imported {summary.samples} samples from {summary.frames} frames; {summary.standing} pairs of standing "
+      f"frames skipped; metric scale: {summary.metric_scale}; lens fit within {summary.fit_error:.3f} px")
+dataset = WoodScapeDataset(recording / "imported", split="train", cameras=("FV",), size=None, crop=False)
+item = dataset[-1]
+true_step = float(world.arc_length(world_times[-1]) - world.arc_length(world_times[-2]))
+print(f"{len(dataset)} samples read back; the last: image {tuple(item['image'].shape)}, displacement "
+      f"{float(item['displacement']):.4f} m (the world drove {true_step:.4f} m)")
+check(summary.standing == still - 1, "the pairs of standing frames are skipped")
+compare("displacement from speed × time", item["displacement"], torch.tensor(true_step), atol=1e-4, rtol=0)
+compare("image read back (mp4 is lossy)", (item["image"] - renders[-1].image[0]).abs().mean(),
+        torch.tensor(0.0), atol=0.03, rtol=0)
+
+# %% [markdown]
+# The import works for any fisheye that OpenCV calibrated. Two things to know when training on it: the
+# reader's default crop boxes (`crop=True`) are WoodScape's, cut for the bumper of WoodScape's car; for your
+# own camera pass `crop=False` or your own boxes. And the labels are all void: train the distance alone (the
+# `distance_only` row of chapter 06's ablations) or bring labels of your own.
+#
+# ## 3 · Point clouds
+#
+# A distance map is a point cloud: each pixel's unit ray times its distance is the point the pixel sees,
+# $\mathbf{X}_p = D_p\,\mathbf{r}_p$, in the camera frame (chapter 01's convention makes the same line work for
+# a pinhole camera, whose rays have $z = 1$ and whose range is depth). Through the extrinsic
+# $T_{v \leftarrow c} = [R \mid t]$, the camera → vehicle transform of the calibration, the points move to the
+# car's frame (ISO 8855: x forward, y left, z up, the origin on the ground under the rear axle):
+# $\mathbf{X}^v = R\,\mathbf{X} + t$. `write_ply` writes them, coloured, in the PLY format that MeshLab,
+# CloudCompare or Open3D open.
+
+# %%
+#| export
+FRAMES = ("camera", "vehicle")
+
+
+def point_cloud(distance: torch.Tensor, camera, image: torch.Tensor | None = None, frame: str = "camera"):
+    """The points a range map sees: ``X = rays × range`` (unit rays and distance for a fisheye camera, z = 1
+    rays and depth for a pinhole one), in the camera frame or, through ``camera.extrinsic`` (camera →
+    vehicle), the vehicle frame.
+
+    Args:
+        distance: B×1×H×W metres (0 or less: no value), at the camera's image size.
+        camera: a ``FisheyeCamera`` or ``PinholeCamera`` batch of B (or 1).
+        image: optional B×3×H×W colours in [0, 1].
+        frame: ``"camera"`` (OpenCV axes) or ``"vehicle"`` (ISO 8855).
+
+    Returns:
+        (points B×3×N, colours B×3×N or None, valid B×N bool) with N = H·W in row-major pixel order; valid:
+        a positive, finite range inside the lens's field of view.
+
+    Example:
+        >>> points, colours, valid = point_cloud(render.range_map, camera, render.image, frame="vehicle")
+        >>> write_ply("frame.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
+    sizes = check_shape("distance", distance, "B×1×H×W", {"H": camera.height, "W": camera.width})
+    if image is not None:
+        check_shape("image", image, "B×3×H×W", sizes)
+    B, N = sizes["B"], camera.height * camera.width
+    rays = camera.rays().to(distance.dtype).reshape(camera.batch_size, 3, N)  # B×3×N
+    points = rays * distance.reshape(B, 1, N)
+    valid = (distance.reshape(B, N) > 0) & torch.isfinite(distance.reshape(B, N))
+    if hasattr(camera, "fov_mask"):
+        valid &= camera.fov_mask().reshape(camera.batch_size, N).to(valid.device)
+    if frame == "vehicle":
+        extrinsic = camera.extrinsic.to(distance.dtype)  # B×4×4
+        points = extrinsic[:, :3, :3] @ points + extrinsic[:, :3, 3:]
+    colours = None if image is None else image.reshape(B, 3, N)
+    return points, colours, valid
+
+
+def write_ply(path, points: torch.Tensor, colours: torch.Tensor | None = None) -> Path:
+    """Write points (3×N, metres) and optional colours (3×N in [0, 1]) as a binary little-endian PLY file
+    (vertices ``x, y, z`` float32 and ``red, green, blue`` uint8)."""
+    check_shape("points", points, "3×N")
+    n = points.shape[1]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colours is not None:
+        check_shape("colours", colours, "3×N", {"N": n})
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(n, dtype=fields)
+    xyz = points.detach().cpu().double().numpy()
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = xyz[i]
+    if colours is not None:
+        rgb = (colours.detach().cpu().double().clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        for i, channel in enumerate(("red", "green", "blue")):
+            vertices[channel] = rgb[i]
+    header = ["ply", "format binary_little_endian 1.0", "comment syndist point cloud (metres)",
+              f"element vertex {n}"] + [f"property {'float' if t == '<f4' else 'uchar'} {name}" for name, t in fields]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(("\n".join(header + ["end_header"]) + "\n").encode("ascii") + vertices.tobytes())
+    return path
+
+# %% [markdown]
+# The check uses the world's own geometry: the road and its markings are the plane $z = 0$ of the vehicle
+# frame (the car drives on a flat street), so the ground-truth distance of the frame we imported, turned
+# into points, must put every road pixel on it.
+
+# %%
+from syndist.scenes import LANEMARKS, ROAD
+
+frame_render = renders[-1]
+points, colours, valid = point_cloud(frame_render.range_map, synthetic, frame_render.image, frame="vehicle")
+on_road = valid[0] & ((frame_render.semantic[0] == ROAD) | (frame_render.semantic[0] == LANEMARKS)).reshape(-1)
+height = points[0, 2, on_road]
+print(f"{int(valid.sum())} points, {int(on_road.sum())} on the road: height above the road "
+      f"{float(height.abs().max()) * 1000:.2f} mm at most")
+compare("road points' height in the vehicle frame (m)", height.abs().max(), torch.tensor(0.0), atol=1e-3, rtol=0)
+ply = write_ply(recording / "frame.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+print(f"wrote {ply.name}: {ply.stat().st_size / 1e6:.2f} MB")
+
+# %% [markdown]
+# A bird's-eye view of the frame: the ground truth (grey) and, in colour, a prediction. Until you have trained
+# a network (chapter 09), the prediction on this page is a stand-in: the ground truth scaled by 1.08 and
+# multiplied by a smooth random field of ±5 %, the kind of error a self-supervised network makes (a global
+# scale error and a blotchy relative one). Points within 25 m and above the road, seen from above.
+
+# %%
+generator = torch.Generator().manual_seed(0)
+field = torch.nn.functional.interpolate(torch.randn(1, 1, 6, 8, generator=generator), size=(192, 256),
+                                        mode="bicubic", align_corners=False)
+stand_in = frame_render.range_map * 1.08 * (1 + 0.05 * field.clamp(-2, 2) / 2)
+predicted, _, predicted_valid = point_cloud(stand_in, synthetic, frame="vehicle")
+
+
+def birds_eye(ax, points, keep, **style):
+    """Scatter x (forward) against y (left, drawn to the left) of the points where ``keep``."""
+    x, y = points[0, 0, keep].numpy(), points[0, 1, keep].numpy()
+    ax.scatter(-y, x, s=1, **style)
+
+
+near = valid[0] & (points[0].norm(dim=0) < 25) & (points[0, 2] > 0.05)
+fig, ax = plt.subplots(figsize=(7, 6))
+birds_eye(ax, points, near, color="0.55")
+birds_eye(ax, predicted, near & predicted_valid[0], color="tab:orange")
+ax.plot([0], [0], "k^", ms=8)
+handles = [plt.Line2D([], [], ls="", marker="o", color="0.55", label="ground truth"),
+           plt.Line2D([], [], ls="", marker="o", color="tab:orange", label="stand-in prediction (×1.08, ±5 %)"),
+           plt.Line2D([], [], ls="", marker="^", color="k", label="rear axle (vehicle origin)")]
+ax.set(xlabel="← left   y (m)   right →", ylabel="x forward (m)", aspect="equal",
+       title="Bird's-eye view of one frame's points above the road (vehicle frame)")
+ax.legend(handles=handles, loc="upper center", fontsize=8)
+plt.show()
+
+# %% [markdown]
+# ## 4 · The network in ONNX
+#
+# The paper closes on deployment: SynDistNet is meant to run "real-time on low-power embedded systems"
+# (Sec. 5). Those run ONNX models, through `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The
+# inference network is the encoder and the two decoders, image in, distance and semantic logits out: the pose
+# network and the losses only train it.
+#
+# Two of its layers are this course's own: the local self-attention of chapter 05 and the pixel-adaptive
+# convolution of chapter 06. Their fast forms are `torch.autograd.Function`s that loop over the $k^2$
+# offsets and write into slices of preallocated buffers, which is what makes them frugal in memory on a
+# training step; traced for ONNX, every write becomes nodes of its own, and the export does not finish in ten
+# minutes. So the export swaps in forms made of standard operators only (`exportable_layers`), with the same
+# values:
+#
+# - attention: its **reference form** `LocalSelfAttention.forward_unfold` (`unfold`, multiply, `softmax`,
+#   sum). It sits at strides 16 and 32, where its $k^2 = 49$ copies of keys and values are small;
+# - PAC: not its reference form, whose `unfold` makes 9 copies of the input and of the guide at up to full
+#   resolution (it triples the network's time in PyTorch), but **$k^2$ shifted 1×1 convolutions**,
+#   $x'_{ij} = B + \sum_r K(F_{ij}, F_{ij+r})\,(W_r x)_{ij+r}$, each offset $r$ a slice of the zero-padded
+#   input, one output-sized term at a time.
+#
+# The exporter is PyTorch's own, `torch.onnx.export` with `dynamo=True` (it needs the `onnx` and
+# `onnxscript` packages: the `onnx` extra); the model is exported for one input size.
+
+# %%
+#| export
+import contextlib
+import io
+import logging
+from contextlib import contextmanager
+from functools import partial
+
+
+def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
+                                  bias: torch.Tensor | None, sigma) -> torch.Tensor:
+    """Pixel-adaptive convolution as k² shifted 1×1 convolutions: the form that exports to ONNX.
+
+    ``x'_ij = B + Σ_r K(F_ij, F_{ij+r}) · (W_r x)_{ij+r}`` with ``K = exp(−½ ‖F_ij − F_{ij+r}‖² / σ²)``, each
+    offset ``r`` a slice of the zero-padded input and guide (zero padding: a neighbour outside the image
+    contributes nothing), ``W_r x`` a 1×1 convolution; the centre tap has K = 1. The same values as
+    ``syndist.models.pac.pixel_adaptive_conv2d_reference`` without its k² copies of ``x`` and of the guide:
+    only standard operators (Pad, Slice, Conv, Sub, Mul, ReduceSum, Exp, Add), one ``B×O×H×W`` term at a time.
+
+    Args:
+        x: B×C×H×W; guide: B×D×H×W; weight: O×C×k×k (k odd); bias: O or None; sigma: σ > 0.
+
+    Returns:
+        B×O×H×W.
+    """
+    from syndist.models.pac import _check_pac_inputs
+
+    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    H, W = x.shape[-2:]
+    k = weight.shape[-1]
+    p = k // 2
+    x_padded = torch.nn.functional.pad(x, (p, p, p, p))
+    guide_padded = torch.nn.functional.pad(guide, (p, p, p, p))
+    scale = -0.5 / sigma**2
+    out = torch.nn.functional.conv2d(x, weight[:, :, p : p + 1, p : p + 1], bias)  # the centre tap, K = 1
+    for dy in range(k):
+        for dx in range(k):
+            if (dy, dx) == (p, p):
+                continue
+            shifted = torch.nn.functional.conv2d(x_padded[:, :, dy : dy + H, dx : dx + W],
+                                                 weight[:, :, dy : dy + 1, dx : dx + 1])  # (W_r x) at ij + r
+            distance = (guide_padded[:, :, dy : dy + H, dx : dx + W] - guide).pow(2).sum(1, keepdim=True)
+            out = out + shifted * torch.exp(scale * distance)  # B×O×H×W += K^r ⊙ W_r x^r
+    return out
+
+
+def _pac_shifted_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    return pixel_adaptive_conv2d_shifted(x, guide, module.weight, module.bias, module.sigma)
+
+
+@contextmanager
+def exportable_layers(model: torch.nn.Module):
+    """Inside the ``with`` block, run every ``LocalSelfAttention`` of ``model`` through its reference
+    (``unfold``) form and every ``PixelAdaptiveConv2d`` through :func:`pixel_adaptive_conv2d_shifted`: the
+    same values, in standard operators only."""
+    from syndist.models.attention import LocalSelfAttention
+    from syndist.models.pac import PixelAdaptiveConv2d
+
+    swapped = []
+    for module in model.modules():
+        if isinstance(module, LocalSelfAttention):
+            module.forward = module.forward_unfold
+        elif isinstance(module, PixelAdaptiveConv2d):
+            module.forward = partial(_pac_shifted_forward, module)
+        else:
+            continue
+        swapped.append(module)
+    try:
+        yield model
+    finally:
+        for module in swapped:
+            del module.forward  # the instance attribute: the class's fast forward is back
+
+
+class InferenceNetwork(torch.nn.Module):
+    """SynDistNet for deployment: ``image`` B×3×H×W in [0, 1] → (``distance`` B×1×H×W metres, ``semantic``
+    B×S×H×W logits), or the distance alone for a network without a semantic head."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor):
+        out = self.model(image)
+        if "semantic" in out:
+            return out["distance"], out["semantic"]
+        return (out["distance"],)
+
+
+def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 256, opset: int = 18) -> Path:
+    """Export SynDistNet's inference network (distance and semantics) to ONNX for ``width``×``height`` images.
+
+    The attention and pixel-adaptive layers run in exportable forms (:func:`exportable_layers`); the model
+    is put in eval mode for the export and given back in the mode it had. Inputs: ``image`` 1×3×H×W float32 in
+    [0, 1]; outputs: ``distance`` 1×1×H×W metres and ``semantic`` 1×S×H×W logits.
+
+    Args:
+        model: a ``syndist.models.syndistnet.SynDistNet`` (with a distance head).
+        path: the ``.onnx`` file to write.
+        width, height: the input size, multiples of 32 (the encoder's stride).
+        opset: the ONNX operator set.
+
+    Raises:
+        ImportError: ``onnx`` or ``onnxscript`` is missing (``pip install 'syndist[onnx]'``).
+    """
+    for name, value in (("width", width), ("height", height)):
+        if check_size(name, value) % 32:
+            raise ValueError(f"{name}: expected a multiple of 32 (the encoder's stride), got {value}")
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ModuleNotFoundError as error:
+        raise ImportError(f"export_onnx needs the {error.name} package: pip install 'syndist[onnx]'") from None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    network = InferenceNetwork(model)
+    outputs = ["distance", "semantic"] if getattr(model, "semantic_decoder", None) is not None else ["distance"]
+    image = torch.rand(1, 3 * model.config.in_frames, height, width, generator=torch.Generator().manual_seed(0))
+    training = model.training
+    model.eval()
+    try:
+        # the exporter prints its progress and logs notes on optional packages it does not need here
+        registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+        level = registration.level
+        registration.setLevel(logging.ERROR)
+        with exportable_layers(model), torch.no_grad(), warnings.catch_warnings(), \
+                contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(network, (image,), dynamo=True, input_names=["image"],
+                                        output_names=outputs, opset_version=opset, verbose=False)
+        registration.setLevel(level)
+        program.save(str(path))
+    finally:
+        model.train(training)
+    return path
+
+
+def load_state_dict_file(path, config=None) -> torch.nn.Module:
+    """A ``SynDistNet(config)`` with the weights of a file saved by ``torch.save(model.state_dict(), path)``
+    (a dict holding that state dict under ``"model"`` is accepted too).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file: not a state dict of this configuration.
+    """
+    from syndist.models.syndistnet import SynDistNet
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such weights file")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and isinstance(state.get("model"), dict):
+        state = state["model"]
+    model = SynDistNet(config)
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as error:
+        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
+    return model
+
+# %% [markdown]
+# The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives
+# the same distance and semantics on an image of the synthetic street. A network with random weights would
+# do for the check; we use an untrained one here and the same function exports a trained one
+# (`syndist export-onnx --checkpoint weights.pt`, a file saved with `torch.save(model.state_dict(), path)`).
+# The latency of each, on this page's CPU, is measured in the same cell, a few interleaved runs each.
+
+# %%
+import statistics
+import tempfile
+
+import onnxruntime
+
+from syndist.models.syndistnet import SynDistNet
+
+torch.manual_seed(0)
+network = SynDistNet().eval()
+onnx_path = export_onnx(network, Path(tempfile.mkdtemp()) / "syndistnet.onnx", width=256, height=128)
+session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+street = torch.nn.functional.interpolate(frame_render.image, size=(128, 256), mode="area")
+with torch.no_grad():
+    expected = network(street)
+distance_onnx, semantic_onnx = session.run(None, {"image": street.numpy()})
+max_distance = float(np.abs(distance_onnx - expected["distance"].numpy()).max())
+max_logit = float(np.abs(semantic_onnx - expected["semantic"].numpy()).max())
+print(f"{onnx_path.name}: {onnx_path.stat().st_size / 1e6:.1f} MB; onnxruntime − PyTorch: distance "
+      f"{max_distance:.1e} m, logits {max_logit:.1e}")
+compare("ONNX distance (m)", torch.from_numpy(distance_onnx), expected["distance"], atol=1e-4, rtol=1e-5)
+compare("ONNX semantic logits", torch.from_numpy(semantic_onnx), expected["semantic"], atol=1e-4, rtol=1e-5)
+
+timings = {"PyTorch eager": [], "onnxruntime": []}
+for _ in range(3):
+    for name, run in (("PyTorch eager", lambda: network(street)),
+                      ("onnxruntime", lambda: session.run(None, {"image": street.numpy()}))):
+        with torch.no_grad():
+            start = time.perf_counter()
+            run()
+            timings[name].append(time.perf_counter() - start)
+eager_ms, onnx_ms = (statistics.median(timings[n]) * 1000 for n in timings)
+print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {eager_ms:.0f} ms, onnxruntime "
+      f"{onnx_ms:.0f} ms (median of 3): ratio {eager_ms / onnx_ms:.2f}")
+
+# %% [markdown]
+# Read the ratio before celebrating: what onnxruntime runs is not quite the network PyTorch runs, but the one
+# with the exportable layers. `bench/onnx.py` separates the two effects by timing a third variant, PyTorch
+# running the exportable layers (the exported graph, run eagerly), at the paper's 512×256, and prints the
+# ratios measured in one run: `python bench/onnx.py --size 512x256 --threads 1`.
+#
+# What is left to the reader's own recording: train on the imported folder (chapter 09's `syndist train`),
+# then predict and write one point cloud per frame.
+
+# %%
+#| hide
+print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
+
+# %% [markdown]
+# ## Summary
+#
+# - OpenCV's fisheye model (Kannala–Brandt, $r = f\theta(1 + d_1\theta^2 + \cdots + d_4\theta^8)$) and
+#   WoodScape's ($\rho = k_1\theta + \cdots + k_4\theta^4$) are both radial; $a = f_y/f_x$ and the principal
+#   point carry over exactly, and the radius is a weighted linear least-squares fit over the image's pixels,
+#   the weights $\cos^2\varphi + a^2\sin^2\varphi$ making it the sum of squared reprojection differences.
+#   `FisheyeCamera.from_opencv_fisheye` reports the largest difference in pixels (under 0.5 px for a
+#   typical lens, checked against `cv2.fisheye.projectPoints`) and refuses a lens beyond the bound (1 px by
+#   default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage` files.
+# - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
+#   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
+#   times, pairs where the car stands skipped; without a speed log, a warning: the scale is unknown, evaluate
+#   with median scaling.
+# - `point_cloud(distance, camera, image, frame)` is rays × range, in the camera frame or, through the
+#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ to
+#   micrometres.
+# - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
+#   standard operators (attention by `unfold`, PAC as $k^2$ shifted 1×1 convolutions), which the fast loops are
+#   not; `onnxruntime` gives the same outputs to float32 rounding.
+#
+# ## References
+#
+# - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
+#   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
+#   Driving.* WACV 2021. Sec. 3.1 (view synthesis through the fisheye projection), Sec. 3.3 (scale from the
+#   vehicle's speed), Sec. 5 (real-time on low-power embedded systems).
+# - J. Kannala, S. S. Brandt. *A Generic Camera Model and Calibration Method for Conventional, Wide-Angle, and
+#   Fish-Eye Lenses.* IEEE TPAMI 28(8), 2006 (the odd polynomial in θ).
+# - OpenCV, `cv2.fisheye` module documentation: the projection $\theta_d = \theta(1 + k_1\theta^2 + k_2\theta^4
+#   + k_3\theta^6 + k_4\theta^8)$, `projectPoints`, `calibrate`; `cv2.FileStorage` for YAML, XML and JSON.
+# - S. Yogamani et al. *WoodScape: A Multi-Task, Multi-Camera Fisheye Dataset for Autonomous Driving.* ICCV
+#   2019 (the fourth-order radial polynomial and the dataset layout).
+# - P. Bourke, *PLY — Polygon File Format* (the vertex format written by `write_ply`).
+# - ONNX and ONNX Runtime documentation (onnx.ai, onnxruntime.ai); PyTorch's `torch.onnx.export` with
+#   `dynamo=True`.
+#
+# ## Exercise
+#
+# `exercises/11_your_own_camera.py`: invert OpenCV's distorted angle by Newton's method and fit WoodScape's
+# polynomial to it by weighted least squares, graded against the conditions a solution must meet.
