@@ -494,8 +494,10 @@ def sample_pair(camera, seed: int = 0, speed_kmh: float = 30.0, moving_objects: 
 # **The check.** If distance, pose and images are right, then for every static pixel of frame $t$ that
 # frame $t-1$ also sees,
 #
-# $$\mathbf X = D_t(p)\,\mathbf r(p), \qquad p' = \pi\big(T_{t\to t-1}\mathbf X\big), \qquad
-#   I_{t-1}(p') \approx I_t(p), \qquad D_{t-1}(p') \approx \lVert T_{t\to t-1}\mathbf X\rVert .$$
+# $$\begin{aligned}
+#   \mathbf X &= D_t(p)\,\mathbf r(p), & p' &= \pi\big(T_{t\to t-1}\mathbf X\big), \\
+#   I_{t-1}(p') &\approx I_t(p), & D_{t-1}(p') &\approx \lVert T_{t\to t-1}\mathbf X\rVert .
+# \end{aligned}$$
 #
 # We do it with the camera model alone (`unproject`, `project`; chapter 03 packages it as view synthesis).
 # "Frame $t-1$ also sees it" is decided independently of the distance maps: a ray is cast from the

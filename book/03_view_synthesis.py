@@ -26,9 +26,11 @@
 # > Our self-supervised objective loss consists of a reconstruction matching term $\mathcal{L}_r$ that is
 # > calculated between the reconstructed $\hat{I}_{t'\to t}$ and original $I_t$ target images […]
 #
-# $$\tilde{\mathcal{L}}_{r}(I_t,\hat I_{t' \to t}) = \omega\,\frac{1 - \text{SSIM}(I_t,\hat I_{t' \to t})}{2}
-#   + (1-\omega)\,\big\| I_t - \hat I_{t' \to t} \big\|, \qquad
-#   \mathcal{L}_{r} = \min_{t^\prime \in \{t+1,t-1\}} \tilde{\mathcal{L}}_r(I_t, \hat I_{t' \to t}),$$
+# $$\begin{aligned}
+#   \tilde{\mathcal{L}}_{r}(I_t,\hat I_{t' \to t}) &= \omega\,\frac{1 - \text{SSIM}(I_t,\hat I_{t' \to t})}{2}
+#   + (1-\omega)\,\big\| I_t - \hat I_{t' \to t} \big\|, \\
+#   \mathcal{L}_{r} &= \min_{t^\prime \in \{t+1,t-1\}} \tilde{\mathcal{L}}_r(I_t, \hat I_{t' \to t}),
+# \end{aligned}$$
 #
 # with $T_{t \to t'} \in \mathrm{SE}(3)$ "predicting a set of 6 degrees of freedom" and
 # $t' \in \{t+1, t-1\}$. The reconstruction $\hat I_{t'\to t}$ is what this chapter computes. Written out
@@ -71,9 +73,11 @@ torch.set_num_threads(1)  # small tensors (≤ 150 k elements) in long loops: a 
 # skew matrix $[\boldsymbol\omega]_\times$, Rodrigues' formula with $\theta = \lVert\boldsymbol\omega\rVert$
 # and $\mathbf{k} = \boldsymbol\omega / \theta$:
 #
-# $$R = \exp([\boldsymbol\omega]_\times) = I + \sin\theta\,[\mathbf{k}]_\times + (1-\cos\theta)\,[\mathbf{k}]_\times^2,
-# \qquad T = \begin{bmatrix} R & \mathbf{t} \\ \mathbf{0}^\top & 1 \end{bmatrix},\qquad
-# \mathbf{X}' = R\,\mathbf{X} + \mathbf{t}.$$
+# $$\begin{aligned}
+#   R &= \exp([\boldsymbol\omega]_\times) = I + \sin\theta\,[\mathbf{k}]_\times + (1-\cos\theta)\,[\mathbf{k}]_\times^2, \\
+#   T &= \begin{bmatrix} R & \mathbf{t} \\ \mathbf{0}^\top & 1 \end{bmatrix}, \qquad
+#   \mathbf{X}' = R\,\mathbf{X} + \mathbf{t}.
+# \end{aligned}$$
 #
 # The formula divides by $\theta$, and the pose network starts near $\boldsymbol\omega = 0$: kornia's
 # `axis_angle_to_rotation_matrix` switches to the Taylor series there, so both values and gradients are

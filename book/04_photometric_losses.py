@@ -61,10 +61,9 @@ torch.set_num_threads(1)  # small tensors: a second thread only adds overhead
 # The structural similarity of Wang et al. (2004) compares two images window by window through their local
 # means $\mu$, variances $\sigma^2$ and covariance $\sigma_{xy}$:
 #
-# $$\text{SSIM}(x, y) = \frac{(2\mu_x\mu_y + C_1)(2\sigma_{xy} + C_2)}{(\mu_x^2 + \mu_y^2 + C_1)(\sigma_x^2 + \sigma_y^2 + C_2)},
-# \qquad C_1 = 0.01^2,\; C_2 = 0.03^2 \text{ (images in } [0, 1]).$$
+# $$\text{SSIM}(x, y) = \frac{(2\mu_x\mu_y + C_1)(2\sigma_{xy} + C_2)}{(\mu_x^2 + \mu_y^2 + C_1)(\sigma_x^2 + \sigma_y^2 + C_2)},$$
 #
-# It is 1 for identical windows and insensitive to a uniform change of brightness far more than an L1 norm
+# with the constants $C_1 = 0.01^2$ and $C_2 = 0.03^2$ for images in $[0, 1]$. It is 1 for identical windows and insensitive to a uniform change of brightness far more than an L1 norm
 # is. The loss uses the dissimilarity $\mathrm{DSSIM} = \mathrm{clamp}\big((1 - \text{SSIM})/2, 0, 1\big)$, computed
 # per pixel and per channel. Monodepth2, FisheyeDistanceNet and SynDistNet use a **3×3 box** window (a plain
 # average) on an image padded by **reflection**, so that the border pixels are compared with their mirror

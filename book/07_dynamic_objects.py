@@ -26,7 +26,7 @@
 # defines the mask (Eq. 8)
 #
 # $$\mu_{t,ij} = \begin{cases} 1, & M_{t,ij} \notin \mathcal{S}_{\mathrm{DC}} \;\land\;
-#   M_{t'\to t,ij} \notin \mathcal{S}_{\mathrm{DC}} \\ 0, & \text{else,} \end{cases} \tag{8}$$
+#   M_{t'\to t,ij} \notin \mathcal{S}_{\mathrm{DC}} \\ 0, & \text{else,} \end{cases}$$
 #
 # applied pixel-wise to the reconstruction loss. Not to every image: "we only want to mask out *moving*
 # DC-objects … we intend to learn the depth of dynamic objects from parking cars, but not from driving ones".

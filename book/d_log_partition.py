@@ -16,8 +16,10 @@
 #
 # Chapter 04 turns Barron's general robust loss $\rho(x, \alpha, c)$ into a negative log-likelihood,
 #
-# $$\mathrm{NLL}(x, \alpha, c) = \rho(x, \alpha, c) + \log c + \log Z(\alpha), \qquad
-#   Z(\alpha) = \int_{-\infty}^{\infty} \exp\big(-\rho(x, \alpha, 1)\big)\,dx,$$
+# $$\begin{aligned}
+#   \mathrm{NLL}(x, \alpha, c) &= \rho(x, \alpha, c) + \log c + \log Z(\alpha), \\
+#   Z(\alpha) &= \int_{-\infty}^{\infty} \exp\big(-\rho(x, \alpha, 1)\big)\,dx,
+# \end{aligned}$$
 #
 # so that the shape $\alpha$ can be learnt (SynDistNet, Sec. 3.3; Barron, CVPR 2019, Sec. 2). It uses two
 # functions whose numerics this appendix holds: `general_loss`, $\rho$ itself, which must be accurate in value

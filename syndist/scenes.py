@@ -2021,7 +2021,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
     Returns:
         The output folder.
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     config.validate()
     out = Path(config.out)

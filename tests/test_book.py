@@ -54,10 +54,7 @@ def bare_asserts(path: Path) -> list[int]:
 
 # Chapters whose check cells still use bare `assert`, expected to fail until every chapter is converted
 # (an XPASS says the entry can go; a chapter not listed here must pass).
-UNCONVERTED = {
-    "book/01_fisheye_geometry.py", "book/02_synthetic_world.py", "book/03_view_synthesis.py",
-    "book/05_self_attention_encoder.py", "book/06_semantic_guidance.py",
-}
+UNCONVERTED = {"book/05_self_attention_encoder.py", "book/06_semantic_guidance.py"}
 
 
 @pytest.mark.parametrize("chapter", [

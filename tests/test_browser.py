@@ -48,20 +48,8 @@ NO_NETWORK = [
 # chapter is fixed; an XPASS in the summary says the entry can go. An entry for a page the toc does not
 # list has no effect.
 TO_FIX = {
-    ("maths", "book/07_dynamic_objects"): "MathJax: \\tag not allowed in split environment (two displays)",
-    ("tex as text", "book/07_dynamic_objects"): "MathJax prints its error about \\tag inside split as the formula",
-    ("equation width", "book/d_log_partition"): "NLL(x, α, c) with Z(α) on one line",
-    ("errors", "book/b_dataset_formats"):
-        "tqdm.auto prints a TqdmWarning (no ipywidgets in the kernel); the book wants plain tqdm",
-    ("tex as text", "book/01_fisheye_geometry"): "\\text{cx\\_offset} and \\text{cy\\_offset} show their backslash",
-    ("equation width", "book/01_fisheye_geometry"): "the (χ, θ, u, v) projection display",
-    ("equation width", "book/02_synthetic_world"): "the frame-pair display (X, p′, I_{t−1}(p′), D_{t−1}(p′))",
-    ("equation width", "book/03_view_synthesis"): "the photometric error with its minimum; R = exp([ω]×) with T and X′",
-    ("equation width", "book/04_photometric_losses"): "SSIM with C1, C2 and '(images in [0, 1])'",
     ("equation width", "book/05_self_attention_encoder"): "the gradients of ℓ_δ; the q·k + q·r identity",
     ("equation width", "book/06_semantic_guidance"): "equation (12), the PAC kernel K with Σ",
-    ("errors", "book/02_synthetic_world"):
-        "tqdm.auto prints a TqdmWarning (no ipywidgets in the kernel); the book wants plain tqdm",
 }
 TEX_COMMAND = re.compile(
     r"\\(?:frac|theta|alpha|rho|mathbf|mathrm|begin|end|sum|sqrt|text|operatorname|hat|left|right)\b"
