@@ -1,0 +1,117 @@
+"""syndist.metrics against brute-force numpy loops over pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from syndist.metrics import (
+    DISTANCE_METRICS,
+    ConfusionAccumulator,
+    DistanceAccumulator,
+    distance_metrics,
+    mean_iou,
+)
+
+
+def brute_force_image(p, d, cap, median_scaling=False):
+    """Eigen et al.'s seven measures of one image, from lists of numbers, in the order of DISTANCE_METRICS."""
+    pairs = [(float(a), float(b)) for a, b in zip(p, d) if 1e-3 < b <= cap]
+    if not pairs:
+        return None
+    if median_scaling:
+        ps, ds = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
+        # torch's median is the lower middle value for an even count
+        lower = lambda x: np.sort(x)[(len(x) - 1) // 2]
+        pairs = [(a * lower(ds) / lower(ps), b) for a, b in pairs]
+    pairs = [(min(max(a, 1e-3), cap), b) for a, b in pairs]
+    n = len(pairs)
+    abs_rel = sum(abs(a - b) / b for a, b in pairs) / n
+    sq_rel = sum((a - b) ** 2 / b for a, b in pairs) / n
+    rmse = (sum((a - b) ** 2 for a, b in pairs) / n) ** 0.5
+    rmse_log = (sum((np.log(a) - np.log(b)) ** 2 for a, b in pairs) / n) ** 0.5
+    deltas = [sum(max(a / b, b / a) < 1.25**k for a, b in pairs) / n for k in (1, 2, 3)]
+    return [abs_rel, sq_rel, rmse, rmse_log, *deltas]
+
+
+def _batch(seed, B=3, H=6, W=7):
+    g = torch.Generator().manual_seed(seed)
+    gt = torch.rand(B, 1, H, W, generator=g) * 60
+    gt[gt < 5] = 0  # holes: no ground truth
+    pred = gt.clamp_min(1) * (0.5 + torch.rand(B, 1, H, W, generator=g))
+    pred = pred + 50 * (torch.rand(B, 1, H, W, generator=g) > 0.9)  # a few far off
+    return pred, gt
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("cap", [40.0, 80.0])
+@pytest.mark.parametrize("median_scaling", [False, True])
+def test_distance_metrics_against_loops(seed, cap, median_scaling):
+    pred, gt = _batch(seed)
+    rows = [brute_force_image(pred[b].flatten(), gt[b].flatten(), cap, median_scaling) for b in range(3)]
+    expected = np.mean([r for r in rows if r is not None], axis=0)
+    got = distance_metrics(pred, gt, cap, median_scaling=median_scaling)
+    np.testing.assert_allclose([got[k] for k in DISTANCE_METRICS], expected, atol=1e-9, rtol=1e-9)
+    assert got["images"] == 3
+
+
+def test_mask_and_empty_images():
+    pred, gt = _batch(2)
+    mask = torch.zeros_like(gt, dtype=torch.bool)
+    mask[0, :, :3] = True  # image 0: top rows only; images 1 and 2: nothing
+    got = distance_metrics(pred, gt, 40.0, mask=mask)
+    m = mask[0].flatten()
+    expected = brute_force_image(pred[0].flatten()[m], gt[0].flatten()[m], 40.0)
+    np.testing.assert_allclose([got[k] for k in DISTANCE_METRICS], expected, atol=1e-9, rtol=1e-9)
+    assert got["images"] == 1
+    nothing = distance_metrics(pred, torch.zeros_like(gt), 40.0)
+    assert nothing["images"] == 0 and np.isnan(nothing["abs_rel"])
+
+
+def test_accumulator_is_mean_over_images_of_a_dataset():
+    batches = [_batch(s, B=b) for s, b in ((3, 2), (4, 3))]
+    acc = DistanceAccumulator(40.0)
+    rows = []
+    for pred, gt in batches:
+        acc.update(pred, gt)
+        rows += [brute_force_image(pred[b].flatten(), gt[b].flatten(), 40.0) for b in range(len(gt))]
+    got = acc.compute()
+    np.testing.assert_allclose([got[k] for k in DISTANCE_METRICS], np.mean(rows, axis=0), atol=1e-9, rtol=1e-9)
+    assert got["images"] == 5
+
+
+def brute_force_iou(pred, gt, num_classes, ignore_index=None):
+    ious = []
+    for c in range(num_classes):
+        tp = fp = fn = 0
+        for p, g in zip(pred.flatten().tolist(), gt.flatten().tolist()):
+            if g == ignore_index:
+                continue
+            tp += p == c and g == c
+            fp += p == c and g != c
+            fn += p != c and g == c
+        ious.append(tp / (tp + fp + fn) if tp + fp + fn else float("nan"))
+    return ious
+
+
+@pytest.mark.parametrize("ignore_index", [None, 0])
+def test_mean_iou_against_loops(ignore_index):
+    g = torch.Generator().manual_seed(5)
+    gt = torch.randint(0, 5, (2, 6, 8), generator=g)  # classes 5..6 never occur
+    pred = torch.where(torch.rand(2, 6, 8, generator=g) < 0.6, gt, torch.randint(0, 6, (2, 6, 8), generator=g))
+    expected = brute_force_iou(pred, gt, 7, ignore_index)
+    got = mean_iou(pred, gt, 7, ignore_index=ignore_index)
+    np.testing.assert_allclose(got.per_class.numpy(), expected, atol=1e-12, rtol=1e-12, equal_nan=True)
+    assert got.miou == pytest.approx(np.nanmean(expected), abs=1e-12, rel=1e-12)
+    acc = ConfusionAccumulator(7, ignore_index)
+    acc.update(pred[:1], gt[:1])
+    acc.update(pred[1:], gt[1:])
+    assert acc.compute().miou == pytest.approx(got.miou, abs=1e-12, rel=1e-12)
+
+
+def test_bad_shapes_name_the_argument():
+    with pytest.raises(ValueError, match="gt"):
+        distance_metrics(torch.ones(1, 1, 4, 4), torch.ones(1, 4, 4), 40.0)
+    with pytest.raises(ValueError, match="max_distance"):
+        distance_metrics(torch.ones(1, 1, 4, 4), torch.ones(1, 1, 4, 4), 0.0)
