@@ -1,0 +1,256 @@
+"""syndist.train: configuration, data order, checkpoints, exact resume, the NaN policy, threads."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from syndist import train
+from syndist.train import (
+    CheckpointError,
+    ConfigError,
+    GlobalBatchSampler,
+    NonFiniteLossError,
+    TrainConfig,
+    Trainer,
+    choose_threads,
+    learning_rate,
+    load_checkpoint,
+    load_config,
+    save_checkpoint,
+)
+from tests.train_helpers import tiny_overrides
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+# -- configuration -----------------------------------------------------------------------------------
+def test_defaults_are_the_papers():
+    c = TrainConfig()
+    assert (c.data.width, c.data.height, c.data.batch_size) == (512, 256, 20)
+    assert (c.optim.name, c.optim.lr, c.optim.betas, c.optim.eps) == ("ranger", 1e-4, (0.95, 0.999), 1e-5)
+    assert (c.schedule.epochs, c.schedule.decay_epochs, c.schedule.decay_factor) == (17, (12,), 0.1)
+    assert c.optim.grad_clip_norm is None and c.init_distance is None
+
+
+def test_yaml_file_and_overrides(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("optim:\n  lr: 3.0e-4\nmodel:\n  depth: 50\n  decoder_channels: [8, 16, 32, 64, 128]\n"
+                    "data:\n  cameras: [FV, RV]\n", encoding="utf-8")
+    c = load_config(path, ["optim.lr=1e-3", "schedule.max_steps=7", "init_distance=2", "run.tensorboard=true"])
+    assert c.optim.lr == 1e-3 and c.model.depth == 50 and c.model.decoder_channels == (8, 16, 32, 64, 128)
+    assert c.data.cameras == ("FV", "RV") and c.schedule.max_steps == 7 and c.init_distance == 2.0
+    assert c.run.tensorboard is True
+    again = train.config_from_dict(TrainConfig, json.loads(json.dumps(train.config_to_dict(c))))
+    assert again == c
+
+
+def test_json_file(tmp_path):
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps({"loss": {"robust": "l1"}, "schedule": {"epochs": 3}}), encoding="utf-8")
+    c = load_config(path)
+    assert c.loss.robust == "l1" and c.schedule.epochs == 3
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["optim.lrr=1"], "optim.lrr: unknown key"),
+    (["optimiser.lr=1"], "optimiser: unknown key"),
+    (["optim.lr=fast"], "optim.lr: expected a number"),
+    (["data.batch_size=2.5"], "data.batch_size: expected an integer"),
+    (["model.use_attention=maybe"], "model.use_attention: expected true or false"),
+    (["optim.name=sgd"], "optim.name: expected one of"),
+    (["model.depth=34"], "model.depth"),
+    (["loss.robust=l3"], "loss.robust"),
+    (["data.width=100"], "data.width: expected a multiple of 32"),
+    (["optim.betas=[0.9]"], "optim.betas: expected a list of 2"),
+    (["optim.lr"], "expected key=value"),
+])
+def test_bad_configuration_names_the_key(overrides, key):
+    with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
+        load_config(None, overrides)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="no such configuration file"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_shipped_configs_load():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    names = sorted(p.name for p in root.glob("*.yaml"))
+    assert {"woodscape.yaml", "kitti.yaml", "laptop.yaml"} <= set(names)
+    woodscape = load_config(root / "woodscape.yaml", ["data.root=/data/woodscape"])
+    assert (woodscape.data.width, woodscape.data.height, woodscape.data.batch_size) == (512, 256, 20)
+    assert woodscape.optim == TrainConfig().optim and woodscape.schedule == TrainConfig().schedule
+    kitti = load_config(root / "kitti.yaml", ["data.root=/data/kitti"])
+    assert (kitti.data.width, kitti.data.height, kitti.model.range_kind) == (640, 192, "depth")
+    load_config(root / "laptop.yaml")
+
+
+# -- schedule, data order, threads -------------------------------------------------------------------
+def test_learning_rate_schedule_is_the_papers():
+    c = TrainConfig()
+    per_epoch = 10
+    assert learning_rate(c, 0, per_epoch) == 1e-4
+    assert learning_rate(c, 12 * per_epoch - 1, per_epoch) == 1e-4
+    assert learning_rate(c, 12 * per_epoch, per_epoch) == pytest.approx(1e-5, rel=1e-12, abs=0)
+    warm = dataclasses.replace(c, schedule=dataclasses.replace(c.schedule, warmup_steps=4))
+    assert learning_rate(warm, 1, per_epoch) == pytest.approx(0.5e-4, rel=1e-12, abs=0)
+
+
+def test_global_batch_sampler_does_not_depend_on_processes():
+    one = list(GlobalBatchSampler(20, batch_size=8, micro_batch_size=2, seed=3))  # 4 micro-batches per update
+    two = [list(GlobalBatchSampler(20, 8, 2, rank=r, world_size=2, seed=3)) for r in range(2)]
+    assert len(one) == 2 * 4 and all(len(m) == 2 for m in one)
+    for update in range(2):
+        mine = one[4 * update: 4 * update + 4]
+        assert mine[:2] == two[0][2 * update: 2 * update + 2] and mine[2:] == two[1][2 * update: 2 * update + 2]
+    flat = [i for m in one for i in m]
+    assert len(set(flat)) == 16  # no repeats in an epoch; 4 samples of the 20 left for the partial batch
+    resumed = GlobalBatchSampler(20, 8, 2, seed=3)
+    resumed.set_epoch(0, start=1)
+    assert list(resumed) == one[4:]
+
+
+def test_global_batch_sampler_rejects_uneven_split():
+    with pytest.raises(ValueError, match="data.batch_size"):
+        GlobalBatchSampler(20, batch_size=6, micro_batch_size=2, world_size=2)
+
+
+@pytest.mark.parametrize("cores", [1, 2, 4, 8, 16, 64])
+@pytest.mark.parametrize("processes", [1, 2, 4])
+@pytest.mark.parametrize("cuda", [False, True])
+def test_threads_and_workers_never_oversubscribe(cores, processes, cuda, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    threads, workers = choose_threads(cores=cores, local_processes=processes, cuda=cuda)
+    assert threads >= 1 and workers >= 0
+    assert (threads + workers) * processes <= max(cores, processes)
+
+
+def test_threads_explicit_and_environment(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert choose_threads(cores=8) == (3, 5)
+    assert choose_threads(threads=2, workers=1, cores=8) == (2, 1)
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert choose_threads(cores=2) == (2, 0)  # a laptop's two cores: no worker steals the network's
+
+
+def test_init_output_distance_closed_form():
+    from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+
+    for kind in ("distance", "depth"):
+        model = SynDistNet(SynDistNetConfig(use_attention=False, use_semantic_head=False,
+                                            use_semantic_guidance=False, range_kind=kind))
+        train.init_output_distance(model, 2.0)
+        for head in model.distance_decoder.heads:
+            torch.nn.init.zeros_(head.weight)  # only the bias left: D is the closed form's 2 m everywhere
+        out = model(torch.rand(1, 3, 64, 64))["distance"]
+        torch.testing.assert_close(out, torch.full_like(out, 2.0), atol=1e-5, rtol=1e-5)
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+def test_checkpoint_round_trip_loads_with_weights_only(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", {"step": 3, "weights": {"w": torch.arange(4.0)}, "config": {"x": [1]}})
+    assert torch.load(path, weights_only=True)["step"] == 3
+    state = load_checkpoint(path)
+    assert torch.equal(state["weights"]["w"], torch.arange(4.0)) and state["version"] == train.CHECKPOINT_VERSION
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_truncated_and_foreign_checkpoints_are_clear_errors(tmp_path):
+    good = save_checkpoint(tmp_path / "good.pt", {"step": 1})
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match="truncated.pt: not a readable checkpoint"):
+        load_checkpoint(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"model": torch.zeros(1)}, foreign)
+    with pytest.raises(CheckpointError, match="not a syndist checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 1})
+    before = path.read_bytes()
+
+    def broken_save(obj, file, *args, **kwargs):
+        file.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"step": 2})
+    assert path.read_bytes() == before and not list(tmp_path.glob(".*tmp"))
+
+
+# -- training: exact resume, the NaN policy ---------------------------------------------------------
+def _trainer(out, *extra):
+    return Trainer(load_config(None, tiny_overrides(out, *extra)))
+
+
+def test_two_steps_save_resume_two_steps_equals_four_steps(tmp_path):
+    straight = _trainer(tmp_path / "straight", "schedule.max_steps=4")
+    straight.fit()
+    first = _trainer(tmp_path / "split", "schedule.max_steps=2")
+    first.fit()
+    checkpoint = train.latest_checkpoint(tmp_path / "split")
+    assert checkpoint is not None and checkpoint.name == "step_0000002.pt"
+    second = _trainer(tmp_path / "split", "schedule.max_steps=4")
+    second.resume("auto")
+    assert second.step == 2 and second.batch_in_epoch == 2  # mid-epoch: 8 samples, batches of 2
+    second.fit()
+    a, b = straight.objective.state_dict(), second.objective.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    slow_a, slow_b = straight.optimizer.state_dict()["slow"], second.optimizer.state_dict()["slow"]
+    assert all(torch.equal(x, y) for ga, gb in zip(slow_a, slow_b) for x, y in zip(ga, gb))
+    log = [json.loads(line) for line in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+
+
+def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    trainer = _trainer(tmp_path, "schedule.max_steps=3", "run.checkpoint_every=1")
+    calls = {"n": 0}
+    forward = train.SynDistObjective.forward
+
+    def poisoned(self, *args, **kwargs):
+        loss, terms = forward(self, *args, **kwargs)
+        calls["n"] += 1
+        return (loss * float("nan"), terms) if calls["n"] == 2 else (loss, terms)
+
+    monkeypatch.setattr(train.SynDistObjective, "forward", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"step 1: the loss is not finite .*step_0000001.pt"):
+        trainer.fit()
+    assert train.latest_checkpoint(tmp_path).name == "step_0000001.pt"
+    load_checkpoint(train.latest_checkpoint(tmp_path))
+
+
+def test_nan_loss_skip_policy_leaves_the_weights(tmp_path, monkeypatch):
+    trainer = _trainer(tmp_path, "run.nan_policy=skip")
+    batches = next(trainer.batches())
+    before = {k: v.detach().clone() for k, v in trainer.objective.named_parameters()}  # not BN's running stats
+    forward = train.SynDistObjective.forward
+    monkeypatch.setattr(train.SynDistObjective, "forward",
+                        lambda self, *a, **k: (forward(self, *a, **k)[0] * float("inf"), {}))
+    record = trainer.train_step(batches)
+    assert record == {"skipped": 1.0} and trainer.skipped == 1
+    after = dict(trainer.objective.named_parameters())
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_missing_dataset_and_empty_split_are_clear(tmp_path):
+    from syndist.data import DatasetError
+
+    with pytest.raises(DatasetError, match="no such dataset folder"):
+        Trainer(load_config(None, tiny_overrides(tmp_path, f"data.root={tmp_path / 'nowhere'}")))
+    (tmp_path / "empty.txt").write_text("")
+    with pytest.raises(DatasetError, match="no samples"):
+        Trainer(load_config(None, tiny_overrides(tmp_path, f"data.train_split={tmp_path / 'empty.txt'}")))

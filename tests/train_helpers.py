@@ -1,0 +1,28 @@
+"""Shared by the training tests: a tiny synthetic WoodScape-layout dataset, rendered once per test process."""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+from pathlib import Path
+
+TINY = ["data.width=64", "data.height=32", "data.batch_size=2", "data.cameras=[FV]",
+        "model.use_attention=false", "model.use_semantic_head=false", "model.use_semantic_guidance=false",
+        "masking.enabled=false", "loss.scale_recovery=rescale", "run.device=cpu", "run.threads=1",
+        "data.workers=0", "run.log_every=1", "init_distance=2.0"]
+"""Overrides of a distance-only network on 64×32 images: a step in a fraction of a second."""
+
+
+@functools.lru_cache(maxsize=1)
+def tiny_dataset() -> Path:
+    """3 drives × 8 frames of the FV camera at 96×72 (train, val and test: 8 samples each)."""
+    from syndist.scenes import GenerateConfig, generate_dataset
+
+    root = Path(tempfile.mkdtemp(prefix="syndist_tiny_")) / "data"
+    generate_dataset(GenerateConfig(out=root, sequences=3, frames=8, width=96, height=72, cameras=("FV",),
+                                    supersample=1))
+    return root
+
+
+def tiny_overrides(out: Path, *extra: str) -> list[str]:
+    return [*TINY, f"data.root={tiny_dataset()}", f"run.out={out}", *extra]
