@@ -1621,13 +1621,16 @@ class Trainer:
             self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def validation_loader(self):
+        """This process's share of the validation split (every ``world_size``-th sample; the metrics'
+        accumulators sum the shares), or ``None`` when the data has no such split."""
         data = self.config.data
         try:
             dataset = build_dataset(data, data.val_split)
         except Exception as error:  # noqa: BLE001 - no validation split is allowed: say so and go on
             self._print(f"no validation ({error})")
             return None
-        return make_loader(dataset, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
+        share = torch.utils.data.Subset(dataset, range(self.dist.rank, len(dataset), self.dist.world_size))
+        return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
 
     def fit(self) -> dict:
         """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end."""
@@ -1645,7 +1648,7 @@ class Trainer:
             total = min(total, c.schedule.max_steps)
         eval_every = c.run.eval_every or per_epoch
         checkpoint_every = c.run.checkpoint_every or per_epoch
-        val_loader = self.validation_loader() if self.dist.is_main else None
+        val_loader = self.validation_loader()
         start, images = time.perf_counter(), 0
         bar = tqdm(total=total, initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
         for micro_batches in self.batches():
