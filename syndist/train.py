@@ -782,8 +782,11 @@ class SynDistObjective(nn.Module):
             mtl = _module("syndist.mtl", "chapter 08")
             terms["semantic"] = mtl.semantic_loss(out["semantic"].split(B)[0], batch["semantic"])
             loss = self.weighting({"distance": distance_loss, "semantic": terms["semantic"]})
+            terms.update({f"sigma_{task}": sigma for task, sigma in self.weighting.sigmas().items()})
         else:
             loss = distance_loss
+        if self.photometric.adaptive is not None:
+            terms["alpha"] = self.photometric.adaptive.alpha()
         return loss, {k: v.detach() for k, v in terms.items()}
 
     def _static_pixels(self, masking, logits, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:

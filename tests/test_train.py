@@ -254,3 +254,18 @@ def test_missing_dataset_and_empty_split_are_clear(tmp_path):
     (tmp_path / "empty.txt").write_text("")
     with pytest.raises(DatasetError, match="no samples"):
         Trainer(load_config(None, tiny_overrides(tmp_path, f"data.train_split={tmp_path / 'empty.txt'}")))
+
+
+def test_full_model_step_reaches_every_parameter(tmp_path):
+    # SynDistNet with attention, both heads, guidance and uncertainty weighting: every parameter gets a
+    # gradient (DistributedDataParallel needs it), the loss is finite, and σ and α are among the parameters.
+    trainer = _trainer(tmp_path, "model.use_attention=true", "model.use_semantic_head=true",
+                       "model.use_semantic_guidance=true")
+    batch = next(trainer.batches())[0]
+    loss, terms = trainer.objective(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and {"photometric", "smoothness", "consistency", "semantic"} <= set(terms)
+    missing = [name for name, p in trainer.objective.named_parameters() if p.requires_grad and p.grad is None]
+    assert missing == []
+    names = [name for name, _ in trainer.objective.named_parameters()]
+    assert "weighting.log_variance" in names and "photometric.adaptive.alpha_logit" in names
