@@ -8,7 +8,7 @@ NB := _build/nbval
 export OMP_NUM_THREADS ?= 2
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
-.PHONY: help install test unit notebooks book lab export check lint bench clean
+.PHONY: help install test unit notebooks book lab export check lint bench demo clean
 
 help:
 	@echo "make test   export check, ruff, pytest (package, exercises, chapters under nbval, the book build)"
@@ -16,6 +16,7 @@ help:
 	@echo "make lab    JupyterLab on the repository (book/*.py open as notebooks)"
 	@echo "make export write syndist/ and exercises/ from the chapters"
 	@echo "make bench  run the benchmarks in bench/"
+	@echo "make demo   render a small synthetic dataset, train SynDistNet on the CPU for 10 minutes, evaluate it"
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -56,6 +57,10 @@ lab: $(STAMP)
 
 bench: $(STAMP)
 	for f in bench/[a-z]*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+
+# The README's main job (chapter 09): data/demo, then runs/demo/{log.jsonl,metrics.json,learning_curve.png,predictions/}
+demo: $(STAMP)
+	BIN=$(BIN) bash scripts/demo.sh
 
 clean:
 	rm -rf _build .pytest_cache .ruff_cache

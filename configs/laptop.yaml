@@ -4,7 +4,9 @@
 #   - 128×64 images and batch 4: a step in about a second on two cores;
 #   - the output starts at 2 m (init_distance) instead of σ = 0.5 ≈ 50 m, where a street gives little signal;
 #   - lr 3e-4: ten minutes are a few hundred steps, not 17 epochs;
-#   - no loss clipping: with few steps, clipping the largest errors removes most of what there is to learn.
+#   - no loss clipping: with few steps, clipping the largest errors removes most of what there is to learn;
+#   - no dynamic-object mask: it starts after an epoch of segmentation training, and its gain is small
+#     (the paper calls it incremental on WoodScape); --set masking.enabled=true turns it on.
 data:
   source: synthetic
   root: data/demo
@@ -25,6 +27,8 @@ optim:
 schedule:
   epochs: 1000
   max_minutes: 10
+masking:
+  enabled: false
 init_distance: 2.0
 run:
   out: runs/demo

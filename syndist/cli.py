@@ -4,7 +4,9 @@ Commands::
 
     syndist export [--check]          write syndist/ and exercises/ from the chapters (literate.py)
     syndist generate --out DIR ...    render a synthetic fisheye dataset (syndist.scenes, chapter 02)
-    syndist train / evaluate / predict  training and inference (syndist.train, chapter 09)
+    syndist train --config FILE [--set K=V ...] --out RUN   train (syndist.train, chapter 09)
+    syndist evaluate --checkpoint CKPT --data ROOT --layout woodscape|kitti|synthetic [--split S]
+    syndist predict --checkpoint CKPT --input IMAGE|DIR --out DIR
 
 Options of a command that takes a configuration are built from that configuration's dataclass, so the
 command line and the code never disagree: each field is an option, its metadata ``help`` the help text.
@@ -134,14 +136,109 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _later_parser(sub: argparse._SubParsersAction, name: str, summary: str) -> None:
-    def run(args: argparse.Namespace) -> int:
-        module = _optional("syndist.train", "chapter 09")
-        return int(getattr(module, f"{name}_main")(args.rest) or 0)
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "train", help="train SynDistNet on WoodScape, KITTI or the synthetic world",
+        description="Train SynDistNet (syndist.train, chapter 09). The configuration is a YAML or JSON file of "
+        "TrainConfig's sections (configs/ has the paper's and a laptop's), changed by --set overrides. Several "
+        "processes: torchrun --standalone --nproc_per_node N -m syndist.cli train ...",
+    )
+    parser.add_argument("--config", default=None, help="YAML or JSON configuration (default: TrainConfig's defaults)")
+    parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                        help="override a field, e.g. --set optim.lr=3e-4 data.batch_size=8")
+    parser.add_argument("--out", default=None, help="run folder (run.out): config, log, checkpoints")
+    parser.add_argument("--resume", default=None, metavar="PATH|auto",
+                        help="continue a checkpoint, or 'auto': the newest in the run folder")
+    parser.set_defaults(func=_cmd_train)
 
-    parser = sub.add_parser(name, help=summary, description=f"{summary} (syndist.train, chapter 09).")
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help="options of the command (see chapter 09)")
-    parser.set_defaults(func=run)
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    train = _optional("syndist.train", "chapter 09")
+    overrides = list(args.overrides) + ([f"run.out={args.out}"] if args.out else [])
+    try:
+        config = train.load_config(args.config, overrides)
+    except train.ConfigError as error:
+        print(f"syndist train: {error}", file=sys.stderr)
+        return 2
+    try:
+        result = train.train(config, resume=args.resume)
+    except (train.CheckpointError, train.NonFiniteLossError, ValueError) as error:
+        print(f"syndist train: {error}", file=sys.stderr)
+        return 1
+    if result.get("eval"):
+        print(train.format_table({"validation": result["eval"]}))
+    return 0
+
+
+def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "evaluate", help="evaluate a checkpoint: distance metrics and mIoU",
+        description="Distance measures of Eigen et al. (Abs Rel, Sq Rel, RMSE, RMSE log, δ < 1.25ⁿ; capped at "
+        "40 m fisheye, 80 m KITTI) and mIoU of a checkpoint on a dataset (syndist.train, chapter 09).",
+    )
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
+    parser.add_argument("--data", default=None, help="dataset folder (omit for the on-the-fly synthetic worlds)")
+    parser.add_argument("--layout", choices=["woodscape", "kitti", "synthetic"], default="synthetic",
+                        help="the folder's layout; 'synthetic' is a `syndist generate` folder (WoodScape layout)")
+    parser.add_argument("--split", default="val", help="split name (root/NAME.txt); 'all' for every sample")
+    parser.add_argument("--baselines", default=None, metavar="SPLIT",
+                        help="also evaluate a constant and a per-row median distance fitted on this split")
+    parser.add_argument("--baselines-data", default=None, metavar="ROOT",
+                        help="the folder whose --baselines split fits the baselines (default: --data)")
+    parser.add_argument("--max-distance", type=float, default=None, help="cap, metres (default: 40 fisheye, 80 KITTI)")
+    parser.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--out", default=None, help="write the metrics as JSON to this file")
+    parser.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    train = _optional("syndist.train", "chapter 09")
+    try:
+        results = train.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
+                                            None if args.split == "all" else args.split, args.baselines,
+                                            args.batch_size, args.max_distance, args.device, args.baselines_data)
+    except (train.CheckpointError, ValueError) as error:
+        print(f"syndist evaluate: {error}", file=sys.stderr)
+        return 1
+    print(train.format_table(results))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+        print(f"syndist evaluate: wrote {args.out}")
+    return 0
+
+
+def _predict_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "predict", help="predict distance and semantics for images",
+        description="Colourised distance and segmentation PNGs, and the raw distance as a 16-bit PNG (metres × "
+        "256, the datasets' encoding), for one image or every PNG of a folder (syndist.train, chapter 09).",
+    )
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
+    parser.add_argument("--input", required=True, help="a PNG image or a folder of them")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--max-distance", type=float, default=40.0, help="top of the colour scale, metres")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.set_defaults(func=_cmd_predict)
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    train = _optional("syndist.train", "chapter 09")
+    source = Path(args.input)
+    inputs = sorted(source.glob("*.png")) if source.is_dir() else [source]
+    if not inputs or not all(p.is_file() for p in inputs):
+        print(f"syndist predict: {source}: no such image, or a folder without PNG images", file=sys.stderr)
+        return 1
+    try:
+        written = train.predict_images(args.checkpoint, inputs, args.out, args.device, args.max_distance)
+    except (train.CheckpointError, ValueError) as error:
+        print(f"syndist predict: {error}", file=sys.stderr)
+        return 1
+    print(f"syndist predict: wrote {len(written)} files to {args.out}")
+    return 0
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -161,9 +258,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     export.add_argument("--root", default=None, help="repository root (default: found above the current folder)")
     export.set_defaults(func=_cmd_export)
     _generate_parser(sub, with_options=command == "generate")
-    _later_parser(sub, "train", "train SynDistNet on WoodScape, KITTI or the synthetic world")
-    _later_parser(sub, "evaluate", "evaluate a checkpoint: distance metrics and mIoU")
-    _later_parser(sub, "predict", "predict distance and semantics for images")
+    _train_parser(sub)
+    _evaluate_parser(sub)
+    _predict_parser(sub)
     return parser
 
 

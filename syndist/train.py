@@ -425,7 +425,7 @@ def available_cores() -> int:
 
 
 def choose_threads(threads: int | None = None, workers: int | None = None, local_processes: int = 1,
-                   cores: int | None = None, cuda: bool = False) -> tuple[int, int]:
+                   cores: int | None = None, cuda: bool = False, load: float | None = None) -> tuple[int, int]:
     """Intra-op threads and DataLoader workers per process such that they never oversubscribe the cores.
 
     Each DataLoader worker runs on one thread (``worker_init``), so a process uses ``threads + workers``
@@ -436,8 +436,10 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
       ``workers = (share − 2) // 4`` (none on 2 to 5 cores), ``threads = share − workers``.
 
     An explicit ``threads`` or ``workers`` is kept; ``OMP_NUM_THREADS`` in the environment counts as an
-    explicit ``threads``. Two oversubscribed threads on a busy two-core machine can make small operators
-    tens of times slower (appendix e measures it), which is why the sum is capped.
+    explicit ``threads``. With ``load`` (the machine's load average, e.g. ``os.getloadavg()[0]``, read once
+    at the start), cores that other programs keep busy are not counted. Two threads that share a busy core
+    with another program can make a training step ten times slower than one thread (chapter 09 measured
+    60 s against 6 s per step at 128×64 on two cores beside other jobs), which is why the sum is capped.
 
     Returns:
         ``(threads, workers)``.
@@ -445,6 +447,9 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
     share = max(1, (cores or available_cores()) // max(1, local_processes))
     if threads is None and os.environ.get("OMP_NUM_THREADS", "").isdigit():
         threads = max(1, int(os.environ["OMP_NUM_THREADS"]))
+    if load is not None and threads is None and not cuda:
+        # cores other programs keep busy are not ours: a second thread on a busy core waits for it
+        share = max(1, min(share, round((cores or available_cores()) - load)))
     if workers is None:
         if cuda:
             workers = min(8, max(0, share - 1))
@@ -987,8 +992,9 @@ class Trainer:
     def __init__(self, config: TrainConfig, distributed: Distributed | None = None) -> None:
         self.config = c = config
         self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
         self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
-                                                    cuda=d.device.type == "cuda")
+                                                    cuda=d.device.type == "cuda", load=load)
         torch.set_num_threads(self.threads)
         self.out = Path(c.run.out)
         # The data: a seeded global order, micro-batches of it per process.
@@ -1280,7 +1286,8 @@ def format_table(rows: Mapping[str, Mapping[str, float]]) -> str:
 
 def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, layout: str = "synthetic",
                         split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
-                        max_distance: float | None = None, device: str = "cpu") -> dict[str, dict]:
+                        max_distance: float | None = None, device: str = "cpu",
+                        baselines_data: str | Path | None = None) -> dict[str, dict]:
     """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
     that split of the same folder, on the same pixels).
 
@@ -1290,6 +1297,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
             `syndist generate` folder in the WoodScape layout, or on the fly). split: a split name, or
             ``None`` for every sample of the folder.
         max_distance: the cap (default: the run's, 40 m fisheye and 80 m KITTI).
+        baselines_data: the folder whose ``baselines_split`` fits the baselines (default: ``data``).
 
     Returns:
         ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
@@ -1302,7 +1310,9 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     loader = make_loader(dataset, batch_size=batch_size)
     results = {"model": evaluate_model(model, loader, cap, device)}
     if baselines_split is not None:
-        fitted = median_baselines(build_dataset(data_config, baselines_split), cap)
+        fit_config = data_config if baselines_data is None else \
+            dataclasses.replace(data_config, root=str(baselines_data))
+        fitted = median_baselines(build_dataset(fit_config, baselines_split), cap)
         for name, prediction in fitted.items():
             results[name] = evaluate_model(None, loader, cap, device,
                                            predict=lambda b, p=prediction: p.to(b["image"].device).expand(
