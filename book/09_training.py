@@ -500,11 +500,24 @@ from syndist.losses import (
     total_loss,
     velocity_loss,
 )
+from syndist.masking import (
+    MaskingConfig,
+    MovingObjectMasking,
+    dynamic_mask,
+    moving_iou,
+    moving_object_mask,
+    segmentation_labels,
+    warp_labels,
+)
 from syndist.metrics import FISHEYE_CAP, KITTI_CAP, ConfusionAccumulator, DistanceAccumulator
 from syndist.models.decoders import range_from_sigmoid
 from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.optim import Ranger
+
+FRAME_KEYS = ("image_prev", "image", "image_next")
+"""The frames of a sample in temporal order (``image_next`` only when the source has it)."""
 
 
 @dataclass(frozen=True)
@@ -542,17 +555,6 @@ class DataConfig:
         "help": "jitter range: factors in [1 − s, 1 + s], hue shifts in [−s/4, s/4] turns"})
     max_distance: float | None = field(default=None, metadata={
         "help": "evaluation cap, metres (None: 40 fisheye, 80 KITTI, as in the paper)"})
-
-
-@dataclass(frozen=True)
-class MaskingConfig:
-    """The dynamic-object mask of chapter 07 (``syndist.masking``)."""
-
-    enabled: bool = field(default=True, metadata={"help": "mask moving dynamic objects out of the photometric loss"})
-    epsilon: float = field(default=0.1, metadata={
-        "help": "ε: fraction of the batch masked, the images with most motion"})
-    start_epoch: int = field(default=1, metadata={
-        "help": "first epoch (from 0) with masking: the segmentation must be learnt first"})
 
 
 @dataclass(frozen=True)
@@ -624,7 +626,7 @@ class TrainConfig:
 
     Every switch of the paper's ablations is a field: the robust loss (``loss.robust``), attention
     (``model.use_attention``), semantic guidance (``model.use_semantic_guidance``), masking
-    (``masking.enabled``), the MTL form (``mtl.form``), single or multi-scale (``model.num_scales``).
+    (``masking.use_masking``), the MTL form (``mtl.form``), single or multi-scale (``model.num_scales``).
     """
 
     data: DataConfig = field(default_factory=DataConfig)
@@ -660,455 +662,6 @@ class TrainConfig:
         if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
             raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
                              f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
-        if not 0 < self.masking.epsilon <= 1:
-            raise ValueError(f"masking.epsilon: expected in (0, 1], got {self.masking.epsilon}")
-
-
-# %% [markdown]
-# A configuration is read from YAML or JSON, with `--set section.key=value` overrides; an unknown key or a
-# value of the wrong type is an error that names the key.
-
-# %%
-#| export
-class ConfigError(ValueError):
-    """A configuration file or override that does not fit ``TrainConfig``; the message names the key."""
-
-
-def _type_name(kind) -> str:
-    return getattr(kind, "__name__", None) or str(kind).replace("typing.", "")
-
-
-def _convert(key: str, kind, value):
-    """``value`` (from YAML, JSON or ``--set``) as the field type ``kind``, or a ``ConfigError`` naming ``key``."""
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for option in (a for a in args if a is not type(None)):
-            try:
-                return _convert(key, option, value)
-            except ConfigError as error:
-                errors.append(str(error))
-        raise ConfigError(errors[0])
-    if origin is Literal:
-        if value not in args:
-            raise ConfigError(f"{key}: expected one of {', '.join(map(repr, args))}, got {value!r}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(f"{key}[{i}]", args[0], v) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{key}: expected a list of {len(args)}, got {value!r}")
-        return tuple(_convert(f"{key}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
-    if dataclasses.is_dataclass(kind):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{key}: expected a mapping of {kind.__name__}'s fields, got {value!r}")
-        return config_from_dict(kind, value, prefix=f"{key}.")
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        return float(value)
-    if kind is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{key}: cannot read a value of type {_type_name(kind)}")
-
-
-def config_from_dict(config_type: type = None, data: Mapping | None = None, prefix: str = ""):
-    """Build a (nested) configuration dataclass from a mapping; missing keys keep their defaults.
-
-    Raises:
-        ConfigError: an unknown key, a value of the wrong type, or a value the dataclass rejects, the
-            message beginning with the dotted key (``optim.lr: expected a number, got 'fast'``).
-    """
-    config_type = config_type or TrainConfig
-    data = data or {}
-    hints = typing.get_type_hints(config_type)
-    names = [f.name for f in dataclasses.fields(config_type) if f.init]
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key (expected one of {', '.join(names)})")
-    values = {name: _convert(prefix + name, hints[name], data[name]) for name in names if name in data}
-    try:
-        return config_type(**values)
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as error:
-        message = str(error)
-        if prefix and not message.startswith(prefix):
-            message = prefix + message
-        raise ConfigError(message) from None
-
-
-def config_to_dict(config) -> dict:
-    """The configuration as plain dicts, lists, numbers and strings (for YAML, JSON and checkpoints)."""
-    def plain(value):
-        if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-        if isinstance(value, (tuple, list)):
-            return [plain(v) for v in value]
-        return value
-    return plain(config)
-
-
-def _parse_value(text: str):
-    """A ``--set`` value: YAML's reading of it (``1e-4``, ``true``, ``null``, ``[1, 2]``), else the string."""
-    import yaml
-
-    try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-    if isinstance(value, str):
-        try:
-            return float(value)  # YAML 1.1 reads "1e-4" as a string
-        except ValueError:
-            return value
-    return value
-
-
-def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
-    """Apply ``key.sub=value`` overrides to a nested dict (a copy); the value is read as YAML."""
-    data = json.loads(json.dumps(data))
-    for item in overrides:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected key=value, e.g. optim.lr=3e-4")
-        *parents, last = key.split(".")
-        node = data
-        for i, part in enumerate(parents):
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"{'.'.join(parents[:i + 1])}: not a section, cannot set {key}")
-        node[last] = _parse_value(text)
-    return data
-
-
-def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Read a ``TrainConfig`` from a YAML or JSON file (or the defaults), then apply ``--set`` overrides.
-
-    Args:
-        path: a ``.yaml``/``.yml`` or ``.json`` file whose sections are ``TrainConfig``'s fields, or ``None``.
-        overrides: ``"section.key=value"`` strings, e.g. ``"optim.lr=3e-4"``.
-
-    Raises:
-        ConfigError: an unreadable file, an unknown key or a wrong type, naming the key.
-    """
-    data = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such configuration file")
-        text = path.read_text(encoding="utf-8")
-        try:
-            if path.suffix == ".json":
-                data = json.loads(text)
-            else:
-                import yaml
-
-                data = yaml.safe_load(text) or {}
-        except Exception as error:  # noqa: BLE001 - any parser error becomes one message naming the file
-            raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({error})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
-    return config_from_dict(TrainConfig, apply_overrides(data, overrides))
-
-
-# %% [markdown]
-# ## 4 · Processes, threads and data
-
-# %%
-#| export
-@dataclass(frozen=True)
-class Distributed:
-    """This process's place in a ``torchrun`` job (or a job of one).
-
-    Attributes:
-        rank, local_rank, world_size: from ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE`` (0, 0, 1 without torchrun).
-        local_world_size: processes on this machine (``LOCAL_WORLD_SIZE``), which share its cores.
-        device: this process's device.
-    """
-
-    rank: int = 0
-    local_rank: int = 0
-    world_size: int = 1
-    local_world_size: int = 1
-    device: torch.device = torch.device("cpu")
-
-    @property
-    def is_main(self) -> bool:
-        """Rank 0: the only process that writes files, logs and prints."""
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-
-def setup_distributed(device: str = "auto") -> Distributed:
-    """Detect ``torchrun`` and join its process group (NCCL on GPUs, gloo on CPUs); pick the device.
-
-    nanoGPT's way: a process started by ``torchrun`` has ``RANK`` in its environment; each process drives
-    the GPU ``LOCAL_RANK`` of its machine.
-    """
-    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("run.device: 'cuda' asked for, but torch.cuda.is_available() is False")
-    if "RANK" not in os.environ:
-        return Distributed(device=torch.device("cuda" if use_cuda else "cpu"))
-    rank, local_rank = int(os.environ["RANK"]), int(os.environ["LOCAL_RANK"])
-    world_size = int(os.environ["WORLD_SIZE"])
-    local_world_size = int(os.environ.get("LOCAL_WORLD_SIZE", world_size))
-    if use_cuda:
-        torch.cuda.set_device(local_rank)
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
-    return Distributed(rank, local_rank, world_size, local_world_size,
-                       torch.device(f"cuda:{local_rank}" if use_cuda else "cpu"))
-
-
-def available_cores() -> int:
-    """Cores this process may run on (its CPU affinity, which containers and ``taskset`` restrict)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
-
-
-def choose_threads(threads: int | None = None, workers: int | None = None, local_processes: int = 1,
-                   cores: int | None = None, cuda: bool = False, load: float | None = None) -> tuple[int, int]:
-    """Intra-op threads and DataLoader workers per process such that they never oversubscribe the cores.
-
-    Each DataLoader worker runs on one thread (``worker_init``), so a process uses ``threads + workers``
-    cores; the processes of one machine share its cores equally. Unless given:
-
-    - on a GPU, the CPU only prepares data: ``workers = cores − 1`` (at most 8), ``threads = 1``;
-    - on a CPU, the network is the work: workers only when there are cores to spare,
-      ``workers = (share − 2) // 4`` (none on 2 to 5 cores), ``threads = share − workers``.
-
-    An explicit ``threads`` or ``workers`` is kept; ``OMP_NUM_THREADS`` in the environment counts as an
-    explicit ``threads``. With ``load`` (the machine's load average, e.g. ``os.getloadavg()[0]``, read once
-    at the start), cores that other programs keep busy are not counted. Two threads that share a busy core
-    with another program can make a training step ten times slower than one thread (chapter 09 measured
-    60 s against 6 s per step at 128×64 on two cores beside other jobs), which is why the sum is capped.
-
-    Returns:
-        ``(threads, workers)``.
-    """
-    share = max(1, (cores or available_cores()) // max(1, local_processes))
-    if threads is None and os.environ.get("OMP_NUM_THREADS", "").isdigit():
-        threads = max(1, int(os.environ["OMP_NUM_THREADS"]))
-    if load is not None and threads is None and not cuda:
-        # cores other programs keep busy are not ours: a second thread on a busy core waits for it
-        share = max(1, min(share, round((cores or available_cores()) - load)))
-    if workers is None:
-        if cuda:
-            workers = min(8, max(0, share - 1))
-        else:
-            spare = share - (threads if threads is not None else 2)
-            workers = max(0, spare // 4) if threads is None else max(0, spare)
-            workers = min(workers, 8)
-    if threads is None:
-        threads = 1 if cuda else max(1, share - workers)
-    return threads, workers
-
-
-# %%
-#| export
-FRAME_KEYS = ("image_prev", "image", "image_next")
-"""The frames of a sample in temporal order (``image_next`` only when the source has it)."""
-
-
-def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool = True):
-    """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader."""
-    from syndist.data import WOODSCAPE_CROPS, crop_box
-    from syndist.scenes import woodscape_camera
-
-    camera = woodscape_camera(name)
-    if crop:
-        camera = camera.crop(*crop_box(WOODSCAPE_CROPS[name], camera.width, camera.height))
-    return camera.resize(width, height)
-
-
-class SyntheticPairs(torch.utils.data.Dataset):
-    """Seeded frame triples of the synthetic world, rendered on demand: sample ``i`` is world
-    ``seed + i`` (``scenes.sample_pair``), so any process or worker renders the same sample for the same ``i``.
-
-    Items are dicts like the WoodScape reader's (``image``, ``image_prev``, ``semantic``, ``camera``,
-    ``displacement``, ``distance_gt``, ``moving``), plus ``image_next`` and ``displacement_next`` with
-    ``with_next=True``.
-    """
-
-    def __init__(self, count: int, width: int, height: int, seed: int = 0, with_next: bool = True,
-                 crop: bool = True) -> None:
-        if count < 1:
-            raise ValueError(f"count: expected ≥ 1 samples, got {count}")
-        self.count, self.seed, self.with_next = count, seed, with_next
-        self.camera = synthetic_camera(width, height, crop=crop)
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> dict:
-        from syndist.scenes import sample_pair
-
-        pair = sample_pair(self.camera, seed=self.seed + index, with_next=self.with_next, supersample=1)
-        item = {"image": pair.image[0], "image_prev": pair.image_prev[0], "semantic": pair.semantic[0],
-                "camera": pair.camera, "displacement": pair.displacement[0].float(),
-                "distance_gt": pair.range_map[0], "moving": pair.moving[0], "name": f"synthetic_{self.seed + index}"}
-        if self.with_next:
-            item.update(image_next=pair.image_next[0], displacement_next=pair.displacement_next[0].float())
-        return item
-
-
-def build_dataset(config: DataConfig, split: str, kind: str = "fisheye"):
-    """The dataset of ``split`` (a split name, or ``"val"`` for the on-the-fly source's validation seeds)."""
-    from syndist.data import KittiRawDataset, WoodScapeDataset
-
-    size = (config.width, config.height)
-    if config.source == "kitti":
-        return KittiRawDataset(config.root, split, size=size)
-    if config.source == "woodscape" or config.root is not None:
-        return WoodScapeDataset(config.root, split, cameras=config.cameras, size=size, crop=config.crop)
-    train = split == config.train_split
-    count = config.synthetic_pairs if train else config.synthetic_val_pairs
-    seed = config.synthetic_seed + (0 if train else 1_000_000)  # validation worlds are never trained on
-    return SyntheticPairs(count, config.width, config.height, seed, config.use_next_frame, config.crop)
-
-
-def color_jitter(images: Sequence[torch.Tensor], strength: float, generator: torch.Generator) -> list[torch.Tensor]:
-    """The same random brightness, contrast, saturation and hue change applied to every frame of a sample.
-
-    Factors are drawn uniformly in ``[1 − s, 1 + s]`` and the hue shift in ``[−s/4, s/4]`` of a turn, from
-    ``generator``; kornia's ``adjust_*`` functions apply them. One draw for all frames: the photometric loss
-    compares the frames, and a change between them would be an error no distance explains.
-
-    Args:
-        images: ``3×H×W`` frames in [0, 1]. strength: ``s``. generator: a seeded CPU generator.
-    """
-    import kornia.enhance as K
-
-    u = torch.rand(4, generator=generator, dtype=torch.float64)
-    brightness, contrast, saturation = (1 - strength + 2 * strength * u[:3]).tolist()
-    hue = float((u[3] - 0.5) * strength / 2 * 2 * math.pi)  # radians
-    out = []
-    for image in images:
-        x = K.adjust_brightness(image, brightness - 1, clip_output=True)  # additive shift in kornia
-        x = K.adjust_contrast(x, contrast, clip_output=True)
-        x = K.adjust_saturation(x, saturation)
-        x = K.adjust_hue(x, hue).clamp(0, 1)
-        out.append(x)
-    return out
-
-
-class TrainingSamples(torch.utils.data.Dataset):
-    """A dataset's samples as the training step wants them: only the frames the step uses, and the
-    network's inputs ``input_*`` colour-jittered (the losses see the originals).
-
-    The jitter of sample ``i`` in epoch ``e`` is seeded by ``(seed, e, i)``: the same in any worker, any
-    process and after a resume.
-    """
-
-    def __init__(self, dataset, config: DataConfig, seed: int, train: bool) -> None:
-        self.dataset, self.config, self.seed, self.train = dataset, config, seed, train
-        self.epoch = 0
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index: int) -> dict:
-        item = dict(self.dataset[index])
-        if "depth_gt" in item:  # KITTI's name
-            item["distance_gt"] = item.pop("depth_gt")
-        if not self.config.use_next_frame:
-            item.pop("image_next", None)
-            item.pop("displacement_next", None)
-        frames = [k for k in FRAME_KEYS if k in item]
-        if self.train and self.config.color_augmentation:
-            seed = int(np.random.SeedSequence([self.seed, self.epoch, index]).generate_state(1)[0])
-            generator = torch.Generator().manual_seed(seed)
-            jittered = color_jitter([item[k] for k in frames], self.config.augmentation_strength, generator)
-        else:
-            jittered = [item[k] for k in frames]
-        item.update({f"input_{k}": x for k, x in zip(frames, jittered)})
-        return item
-
-
-class GlobalBatchSampler(torch.utils.data.Sampler):
-    """Micro-batches of a seeded shuffle, so that the global batch does not depend on the process count.
-
-    Epoch ``e``'s order is a permutation seeded by ``(seed, e)``; each global batch of ``batch_size``
-    indices is cut into ``world_size × accumulation`` micro-batches, and process ``rank`` takes its
-    ``accumulation`` consecutive ones. One process with ``accumulation = 2`` therefore sees exactly the
-    micro-batches that two processes see with ``accumulation = 1`` (what ``DistributedSampler`` cannot
-    promise, and what makes batch norm's statistics, and so the update, the same). The last partial batch
-    is dropped; ``start`` skips the batches of an epoch already trained (resuming).
-    """
-
-    def __init__(self, size: int, batch_size: int, micro_batch_size: int, rank: int = 0, world_size: int = 1,
-                 seed: int = 0, shuffle: bool = True) -> None:
-        if batch_size % (micro_batch_size * world_size):
-            raise ValueError(f"data.batch_size: expected a multiple of micro_batch_size × processes = "
-                             f"{micro_batch_size} × {world_size}, got {batch_size}")
-        if size < batch_size:
-            raise ValueError(f"data.batch_size: expected at most the {size} samples of the split, got {batch_size}")
-        self.size, self.batch_size, self.micro = size, batch_size, micro_batch_size
-        self.rank, self.world_size, self.seed, self.shuffle = rank, world_size, seed, shuffle
-        self.accumulation = batch_size // (micro_batch_size * world_size)
-        self.epoch, self.start = 0, 0
-
-    @property
-    def batches_per_epoch(self) -> int:
-        return self.size // self.batch_size
-
-    def set_epoch(self, epoch: int, start: int = 0) -> None:
-        self.epoch, self.start = epoch, start
-
-    def __len__(self) -> int:
-        return (self.batches_per_epoch - self.start) * self.accumulation
-
-    def __iter__(self) -> Iterator[list[int]]:
-        if self.shuffle:
-            generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            order = torch.randperm(self.size, generator=generator)
-        else:
-            order = torch.arange(self.size)
-        for b in range(self.start, self.batches_per_epoch):
-            batch = order[b * self.batch_size:(b + 1) * self.batch_size]
-            mine = batch.view(self.world_size, self.accumulation, self.micro)[self.rank]  # accumulation×micro
-            yield from (m.tolist() for m in mine)
-
-
-def worker_init(worker_id: int) -> None:
-    """Each DataLoader worker computes on one thread (``choose_threads`` counts one core per worker)."""
-    torch.set_num_threads(1)
-
-
-def _collate(items):
-    from syndist.data import collate
-
-    return collate(items)
-
-
-def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int = 0) -> torch.utils.data.DataLoader:
-    """A DataLoader over ``dataset`` with ``syndist.data.collate`` (cameras are joined, not stacked)."""
-    kwargs = dict(num_workers=workers, collate_fn=_collate, worker_init_fn=worker_init if workers else None,
-                  persistent_workers=False, pin_memory=False)
-    if batch_sampler is not None:
-        return torch.utils.data.DataLoader(dataset, batch_sampler=batch_sampler, **kwargs)
-    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, **kwargs)
 
 
 # %% [markdown]
@@ -1116,18 +669,6 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
 
 # %%
 #| export
-def _module(name: str, chapter: str):
-    """A module of a chapter this one builds on, imported when a configuration needs it."""
-    import importlib
-
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as error:
-        if error.name == name:
-            raise RuntimeError(f"{name} is needed by this configuration and is exported by {chapter}") from None
-        raise
-
-
 def init_output_distance(model: SynDistNet, distance: float) -> None:
     """Start every pixel's prediction at ``distance`` metres: zero the distance heads' weights' mean effect
     by setting their bias to the sigmoid's pre-image of ``distance``.
@@ -1162,12 +703,11 @@ class SynDistObjective(nn.Module):
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         if config.model.use_semantic_head and config.model.use_distance_head:
-            mtl = _module("syndist.mtl", "chapter 08")
             if config.mtl.form == "fixed":
-                self.weighting = mtl.FixedWeighting({"distance": 1.0, "semantic": config.mtl.semantic_weight})
+                self.weighting = FixedWeighting({"distance": 1.0, "semantic": config.mtl.semantic_weight})
             else:
-                self.weighting = mtl.UncertaintyWeighting(("distance", "semantic"), form=config.mtl.form,
-                                                          init_sigma=config.mtl.init_sigma)
+                self.weighting = UncertaintyWeighting(("distance", "semantic"), form=config.mtl.form,
+                                                      init_sigma=config.mtl.init_sigma)
         if config.init_distance is not None and self.depth.distance_decoder is not None:
             init_output_distance(self.depth, config.init_distance)
 
@@ -1216,8 +756,9 @@ class SynDistObjective(nn.Module):
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
         #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
         keep = None
-        if masking is not None and "semantic" in out:
-            keep = self._static_pixels(masking, out["semantic"], inputs, distances[t], poses[t - 1], camera, t, B)
+        if masking is not None and masking.collecting and "semantic" in out:
+            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses[t - 1], camera,
+                                       t, B)
 
         # 4. The photometric loss, target t from its sources (and target t−1 from t: backward sequence),
         #    at each scale, with the robust loss, per-pixel minimum, auto-mask, clipping and μ.
@@ -1252,8 +793,7 @@ class SynDistObjective(nn.Module):
 
         # 6. The semantic loss on frame t, and the two tasks weighted by their learnt uncertainty.
         if "semantic" in out and "semantic" in batch:
-            mtl = _module("syndist.mtl", "chapter 08")
-            terms["semantic"] = mtl.semantic_loss(out["semantic"].split(B)[0], batch["semantic"])
+            terms["semantic"] = semantic_loss(out["semantic"].split(B)[0], batch["semantic"])
             loss = self.weighting({"distance": distance_loss, "semantic": terms["semantic"]})
             terms.update({f"sigma_{task}": sigma for task, sigma in self.weighting.sigmas().items()})
         else:
@@ -1262,17 +802,20 @@ class SynDistObjective(nn.Module):
             terms["alpha"] = self.photometric.adaptive.alpha()
         return loss, {k: v.detach() for k, v in terms.items()}
 
-    def _static_pixels(self, masking, logits, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
-        """``B×1×H×W`` bool: false on the moving dynamic objects of the images ``masking`` selects."""
-        mod = _module("syndist.masking", "chapter 07")
+    def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
+        """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
+        selects as moving (chapter 07's ``μ``), true elsewhere."""
         with torch.no_grad():
-            labels = logits.argmax(1)  # (F·B)×H×W, frames in the order of `predicted`
+            labels = segmentation_labels(logits)  # (F·B)×H×W, frames in the order of `predicted`
             labels_t = labels[:B]
-            labels_prev = labels[B:2 * B] if len(labels) > B else self.depth(inputs[t - 1])["semantic"].argmax(1)
-            warped, valid = mod.warp_labels(labels_prev, distance_t.detach(), T_prev.detach(), camera)
-            dynamic = mod.dynamic_mask(labels_t, warped, valid)  # B×1×H×W
-            selected = masking.select(mod.moving_iou(labels_t, warped, valid))  # B
-        return ~(dynamic & selected.view(-1, 1, 1, 1))
+            labels_prev = labels[B:2 * B] if len(labels) > B else segmentation_labels(
+                self.depth(inputs[t - 1])["semantic"])
+            if self.config.masking.ground_truth_labels and "semantic_prev" in batch:
+                labels_t, labels_prev = batch["semantic"], batch["semantic_prev"]
+            warped, valid = warp_labels(labels_prev, distance_t.detach(), T_prev.detach(), camera)
+            mu = dynamic_mask(labels_t, warped, valid)  # B×1×H×W, true where kept
+            selected = masking.select(moving_iou(labels_t, warped, valid))  # B
+        return moving_object_mask(mu, selected)
 
 
 def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
@@ -1280,97 +823,8 @@ def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
     return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
 
 
-# %% [markdown]
-# ## 6 · Checkpoints that resume exactly
-
 # %%
 #| export
-CHECKPOINT_FORMAT = "syndist-checkpoint"
-CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file that is missing, truncated, foreign or of another version; the message names it."""
-
-
-def random_states() -> dict:
-    """Python's, numpy's and torch's (CPU and CUDA) random states, as tensors and numbers only."""
-    kind, keys, position, has_gauss, cached = np.random.get_state()
-    states = {"python": random.getstate(), "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)),
-                                                    "position": position, "has_gauss": has_gauss, "cached": cached},
-              "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def set_random_states(states: Mapping) -> None:
-    version, internal, gauss = states["python"]
-    random.setstate((version, tuple(internal), gauss))
-    n = states["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["position"], n["has_gauss"], n["cached"]))
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def save_checkpoint(path: str | Path, state: Mapping) -> Path:
-    """Write ``state`` atomically: to a temporary file beside ``path``, flushed, then renamed over it.
-
-    A crash while writing leaves the previous file (and any other checkpoint) as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as file:
-            torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return path
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint with ``torch.load(weights_only=True)`` (tensors and plain values only: no code runs).
-
-    Raises:
-        CheckpointError: the file is missing, truncated or unreadable, not a syndist checkpoint, or of an
-            unknown format version.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - a truncated zip, a pickle, a text file: one clear message
-        raise CheckpointError(f"{path}: not a readable checkpoint (truncated, or not written by torch.save): "
-                              f"{type(error).__name__}: {str(error)[:200]}") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a syndist checkpoint (no format '{CHECKPOINT_FORMAT}')")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {state.get('version')}, this syndist reads "
-                              f"version {CHECKPOINT_VERSION}")
-    return state
-
-
-def latest_checkpoint(run: str | Path) -> Path | None:
-    """The newest ``checkpoints/step_*.pt`` of a run folder (by step), or ``None``."""
-    found = sorted((Path(run) / "checkpoints").glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    return found[-1] if found else None
-
-
-# %% [markdown]
-# ## 7 · The loop
-
-# %%
-#| export
-class NonFiniteLossError(FloatingPointError):
-    """The loss was NaN or infinite; the message names the step and the terms."""
-
-
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
     """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
     s = config.schedule
@@ -1390,464 +844,3 @@ def build_optimizer(config: OptimConfig, parameters):
     return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
 
 
-def to_device(batch: Mapping, device: torch.device, channels_last: bool = False) -> dict:
-    """Tensors and cameras of a batch on ``device`` (images channels-last when asked)."""
-    out = {}
-    for key, value in batch.items():
-        if isinstance(value, torch.Tensor):
-            value = value.to(device, non_blocking=True)
-            if channels_last and value.dim() == 4 and value.shape[1] == 3:
-                value = value.contiguous(memory_format=torch.channels_last)
-        elif hasattr(value, "to") and hasattr(value, "rays"):  # a camera
-            value = value.to(device)
-        out[key] = value
-    return out
-
-
-def evaluation_cap(config: TrainConfig) -> float:
-    """The distance cap of the evaluation: the configuration's, else the paper's (40 m fisheye, 80 m KITTI)."""
-    if config.data.max_distance is not None:
-        return config.data.max_distance
-    return KITTI_CAP if config.data.source == "kitti" else FISHEYE_CAP
-
-
-@torch.no_grad()
-def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch.device | str = "cpu",
-                   predict=None) -> dict:
-    """Distance measures (and mIoU, and Abs Rel on moving pixels when the data has them) over ``loader``.
-
-    Args:
-        model: a ``SynDistNet`` (put in eval mode here, and back).
-        loader: batches with ``image``, ``distance_gt`` and optionally ``semantic`` and ``moving``.
-        max_distance: the cap, metres.
-        predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
-
-    Returns:
-        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``.
-    """
-    was_training = model.training if model is not None else False
-    if model is not None:
-        model.eval()
-    distance = DistanceAccumulator(max_distance)
-    moving = DistanceAccumulator(max_distance)
-    confusion = ConfusionAccumulator(model.config.num_classes) if model is not None and \
-        model.config.use_semantic_head else None
-    for batch in loader:
-        batch = to_device(batch, torch.device(device))
-        if "distance_gt" not in batch:
-            raise ValueError("loader: expected batches with distance_gt (ground truth) to evaluate distance")
-        if predict is None:
-            out = model(batch["image"])
-            pred = out["distance"]
-            if confusion is not None and "semantic" in batch:
-                confusion.update(out["semantic"].argmax(1), batch["semantic"])
-        else:
-            pred = predict(batch)
-        distance.update(pred, batch["distance_gt"])
-        if "moving" in batch:
-            moving.update(pred, batch["distance_gt"], batch["moving"].unsqueeze(1))
-    result = distance.compute()
-    if confusion is not None:
-        result["miou"] = confusion.compute().miou
-    if moving.images:
-        result["moving_abs_rel"] = moving.compute()["abs_rel"]
-    if model is not None:
-        model.train(was_training)
-    return result
-
-
-class Trainer:
-    """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
-
-    ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
-    ends it; ``resume(path)`` first continues a checkpoint exactly. The run folder ``run.out`` receives
-    ``config.yaml``, ``log.jsonl`` (one JSON object per log line and per evaluation) and
-    ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
-    """
-
-    def __init__(self, config: TrainConfig, distributed: Distributed | None = None) -> None:
-        self.config = c = config
-        self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
-        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-        self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
-                                                    cuda=d.device.type == "cuda", load=load)
-        torch.set_num_threads(self.threads)
-        self.out = Path(c.run.out)
-        # The data: a seeded global order, micro-batches of it per process.
-        micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
-        self.train_set = TrainingSamples(build_dataset(c.data, c.data.train_split), c.data, c.run.seed, train=True)
-        self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
-                                          seed=c.run.seed)
-        self.accumulation = self.sampler.accumulation
-        # The networks and every learnt loss parameter, in one module.
-        torch.manual_seed(c.run.seed)  # the same initial weights in every process
-        self.objective = SynDistObjective(c).to(d.device)
-        torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
-        random.seed(c.run.seed + d.rank)
-        np.random.seed(c.run.seed + d.rank)
-        if c.run.channels_last:
-            self.objective = self.objective.to(memory_format=torch.channels_last)
-        self.model = self.objective
-        if d.enabled:
-            self.model = nn.parallel.DistributedDataParallel(self.objective)
-        if c.run.compile:
-            self.model = torch.compile(self.model)
-        self.optimizer = build_optimizer(c.optim, [p for p in self.objective.parameters() if p.requires_grad])
-        self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
-        self.masking = None
-        if c.masking.enabled and c.model.use_semantic_head:
-            self.masking = _module("syndist.masking", "chapter 07").MovingObjectMasking(
-                epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
-        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
-        self.history: list[dict] = []
-
-    # -- state -------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        """Everything to continue exactly: weights (unwrapped), α and σ, optimiser with Lookahead's slow
-        weights, scaler, masking, counters, random states and the configuration."""
-        return {"config": config_to_dict(self.config), "objective": self.objective.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(),
-                "masking": self.masking.state_dict() if self.masking is not None else None,
-                "step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
-                "random": random_states(), "world_size": self.dist.world_size}
-
-    def load_state_dict(self, state: Mapping) -> None:
-        self.objective.load_state_dict(state["objective"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scaler.load_state_dict(state["scaler"])
-        if self.masking is not None and state.get("masking") is not None:
-            self.masking.load_state_dict(state["masking"])
-        self.step, self.epoch = int(state["step"]), int(state["epoch"])
-        self.batch_in_epoch = int(state["batch_in_epoch"])
-        set_random_states(state["random"])
-
-    def resume(self, path: str | Path) -> None:
-        """Continue from a checkpoint file, or ``"auto"``: the newest in the run folder (none: start afresh)."""
-        if str(path) == "auto":
-            path = latest_checkpoint(self.out)
-            if path is None:
-                return
-        self.load_state_dict(load_checkpoint(path))
-        self._print(f"resumed from {path} at step {self.step} (epoch {self.epoch})")
-
-    def save(self) -> Path | None:
-        """Write a checkpoint of this step (rank 0), keeping the newest ``run.keep_checkpoints``."""
-        if not self.dist.is_main:
-            return None
-        path = save_checkpoint(self.out / "checkpoints" / f"step_{self.step:07d}.pt", self.state_dict())
-        found = sorted((self.out / "checkpoints").glob("step_*.pt"))
-        for old in found[:-self.config.run.keep_checkpoints]:
-            old.unlink()
-        return path
-
-    # -- one update --------------------------------------------------------------------------------
-    def _autocast(self):
-        precision = self.config.run.precision
-        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
-        return torch.autocast(self.dist.device.type, dtype=dtype, enabled=dtype is not None)
-
-    def _all_finite(self, loss: torch.Tensor) -> bool:
-        """Whether the loss is finite in every process (one tiny all-reduce: a sync point)."""
-        flag = torch.isfinite(loss.detach()).float().reshape(1)
-        if self.dist.enabled:
-            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-        return bool(flag.item())
-
-    def train_step(self, micro_batches: Sequence[Mapping]) -> dict:
-        """One update from this process's micro-batches: forward, backward (gradients averaged over
-        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate."""
-        c = self.config
-        lr = learning_rate(c, self.step, self.sampler.batches_per_epoch)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
-        self.objective.train()
-        totals: dict[str, float] = {}
-        for i, batch in enumerate(micro_batches):
-            batch = to_device(batch, self.dist.device, c.run.channels_last)
-            # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
-            index = self.dist.rank * self.accumulation + i
-            generator = torch.Generator(self.dist.device).manual_seed(c.run.seed * 1_000_003 + self.step * 1009 + index)
-            last = i == len(micro_batches) - 1
-            sync = self.model.no_sync() if (self.dist.enabled and not last) else _nothing()
-            with sync:
-                with self._autocast():
-                    loss, terms = self.model(batch, masking=self.masking, generator=generator)
-                if not self._all_finite(loss):
-                    return self._non_finite(terms)
-                self.scaler.scale(loss / len(micro_batches)).backward()
-            for key, value in {"loss": loss.detach(), **terms}.items():
-                totals[key] = totals.get(key, 0.0) + float(value) / len(micro_batches)
-        if c.optim.grad_clip_norm is not None:
-            self.scaler.unscale_(self.optimizer)
-            nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        self.optimizer.zero_grad(set_to_none=True)
-        self.step += 1
-        self.skipped = 0
-        return {"lr": lr, **totals}
-
-    def _non_finite(self, terms: Mapping) -> dict:
-        """The NaN policy: 'stop' raises (the last checkpoint on disk is the last good state); 'skip'
-        drops this update, counts it, and stops after ``run.max_skipped`` in a row."""
-        self.optimizer.zero_grad(set_to_none=True)
-        described = ", ".join(f"{k} = {float(v):.4g}" for k, v in terms.items())
-        message = f"step {self.step}: the loss is not finite ({described})"
-        self.skipped += 1
-        if self.config.run.nan_policy == "stop" or self.skipped > self.config.run.max_skipped:
-            last = latest_checkpoint(self.out)
-            raise NonFiniteLossError(f"{message}; the last checkpoint is {last or 'none (none written yet)'}")
-        self._print(f"{message}: update skipped ({self.skipped} in a row)")
-        self.step += 1
-        return {"skipped": 1.0}
-
-    # -- the loop ----------------------------------------------------------------------------------
-    def _print(self, text: str) -> None:
-        if self.dist.is_main:
-            print(f"syndist train: {text}", file=sys.stderr, flush=True)
-
-    def _log(self, record: dict) -> None:
-        self.history.append(record)
-        if self.dist.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
-                file.write(json.dumps(record) + "\n")
-
-    def batches(self) -> Iterator[list[dict]]:
-        """This process's micro-batches of each update, epoch after epoch, from the current position."""
-        while self.epoch < self.config.schedule.epochs:
-            self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
-            self.train_set.epoch = self.epoch
-            loader = make_loader(self.train_set, self.sampler, workers=self.workers)
-            group = []
-            for batch in loader:
-                group.append(batch)
-                if len(group) == self.accumulation:
-                    yield group
-                    group = []
-            if self.masking is not None:
-                self.masking.end_epoch()
-            self.epoch, self.batch_in_epoch = self.epoch + 1, 0
-
-    def validation_loader(self):
-        """This process's share of the validation split (every ``world_size``-th sample; the metrics'
-        accumulators sum the shares), or ``None`` when the data has no such split."""
-        data = self.config.data
-        try:
-            dataset = build_dataset(data, data.val_split)
-        except Exception as error:  # noqa: BLE001 - no validation split is allowed: say so and go on
-            self._print(f"no validation ({error})")
-            return None
-        share = torch.utils.data.Subset(dataset, range(self.dist.rank, len(dataset), self.dist.world_size))
-        return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
-
-    def fit(self) -> dict:
-        """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end."""
-        from tqdm.auto import tqdm
-
-        c = self.config
-        if self.dist.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            import yaml
-
-            (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(c), sort_keys=False), encoding="utf-8")
-        per_epoch = self.sampler.batches_per_epoch
-        total = c.schedule.epochs * per_epoch
-        if c.schedule.max_steps is not None:
-            total = min(total, c.schedule.max_steps)
-        eval_every = c.run.eval_every or per_epoch
-        checkpoint_every = c.run.checkpoint_every or per_epoch
-        val_loader = self.validation_loader()
-        start, images = time.perf_counter(), 0
-        bar = tqdm(total=total, initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
-        for micro_batches in self.batches():
-            if self.step >= total:
-                break
-            if c.schedule.max_minutes is not None and time.perf_counter() - start > 60 * c.schedule.max_minutes:
-                self._print(f"wall-clock budget of {c.schedule.max_minutes} min reached at step {self.step}")
-                break
-            record = self.train_step(micro_batches)
-            self.batch_in_epoch += 1
-            images += c.data.batch_size
-            rate = images / (time.perf_counter() - start)
-            bar.update(1)
-            bar.set_postfix(loss=f"{record.get('loss', float('nan')):.4f}", img_s=f"{rate:.1f}")
-            if self.step % c.run.log_every == 0 or self.step == 1:
-                self._log({"step": self.step, "epoch": self.epoch, "images_per_s": rate,
-                           "seconds": time.perf_counter() - start, **record})
-            if self.step % checkpoint_every == 0:
-                self.save()
-            if val_loader is not None and self.step % eval_every == 0:
-                self._log({"step": self.step, "eval": evaluate_model(self.objective.depth, val_loader,
-                                                                      evaluation_cap(c), self.dist.device)})
-        bar.close()
-        self.save()
-        result = {"step": self.step, "seconds": time.perf_counter() - start}
-        if val_loader is not None:
-            result["eval"] = evaluate_model(self.objective.depth, val_loader, evaluation_cap(c), self.dist.device)
-            self._log({"step": self.step, "eval": result["eval"]})
-        return result
-
-
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
-    """Train with ``config`` (see :class:`Trainer`); ``resume`` a checkpoint path or ``"auto"``.
-
-    Returns:
-        ``{"step", "seconds", "eval"}`` on rank 0.
-    """
-    trainer = Trainer(config)
-    if resume is not None:
-        trainer.resume(resume)
-    try:
-        return trainer.fit()
-    finally:
-        if trainer.dist.enabled and dist.is_initialized():
-            dist.destroy_process_group()
-
-
-# %% [markdown]
-# ## 8 · Evaluation and prediction
-
-# %%
-#| export
-def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
-    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration."""
-    state = load_checkpoint(checkpoint)
-    config = config_from_dict(TrainConfig, state["config"])
-    model = SynDistNet(config.model)
-    prefix = "depth."
-    model.load_state_dict({k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)})
-    return model.to(device).eval(), config
-
-
-def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
-    """Two predictions that need no network, fitted on ``dataset``'s ground truth (valid pixels ≤ the cap):
-
-    - ``"constant"``: the median training distance, everywhere;
-    - ``"row_median"``: the median of each image row over the training images: a ground-plane prior,
-      since in a street the distance of a pixel depends mostly on its height in the image.
-
-    Returns:
-        ``{name: 1×1×H×W}`` maps, metres.
-    """
-    values = []
-    for i in range(len(dataset)):
-        gt = dataset[i].get("distance_gt", dataset[i].get("depth_gt"))
-        if gt is None:
-            raise ValueError("dataset: expected samples with distance_gt to fit the baselines")
-        values.append(gt[0])
-    stack = torch.stack(values)  # N×H×W
-    valid = (stack > 1e-3) & (stack <= max_distance)
-    constant = stack[valid].median()
-    H, W = stack.shape[-2:]
-    rows = torch.stack([stack[:, r][valid[:, r]].median() if valid[:, r].any() else constant for r in range(H)])
-    return {"constant": torch.full((1, 1, H, W), float(constant)),
-            "row_median": rows.view(1, 1, H, 1).expand(1, 1, H, W).contiguous()}
-
-
-def format_table(rows: Mapping[str, Mapping[str, float]]) -> str:
-    """A metrics table in the paper's column order, one row per method."""
-    columns = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "miou", "moving_abs_rel"]
-    columns = [c for c in columns if any(c in r for r in rows.values())]
-    width = max(len(name) for name in rows) + 2
-    lines = [" " * width + "".join(f"{c:>15s}" for c in columns)]
-    for name, r in rows.items():
-        lines.append(f"{name:<{width}s}" + "".join(f"{r[c]:15.4f}" if c in r else " " * 15 for c in columns))
-    return "\n".join(lines)
-
-
-def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, layout: str = "synthetic",
-                        split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
-                        max_distance: float | None = None, device: str = "cpu",
-                        baselines_data: str | Path | None = None) -> dict[str, dict]:
-    """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
-    that split of the same folder, on the same pixels).
-
-    Args:
-        checkpoint: a checkpoint file. data: the dataset folder (``None`` with ``layout="synthetic"``: the
-            run's on-the-fly validation worlds). layout: ``"woodscape"``, ``"kitti"`` or ``"synthetic"`` (a
-            `syndist generate` folder in the WoodScape layout, or on the fly). split: a split name, or
-            ``None`` for every sample of the folder.
-        max_distance: the cap (default: the run's, 40 m fisheye and 80 m KITTI).
-        baselines_data: the folder whose ``baselines_split`` fits the baselines (default: ``data``).
-
-    Returns:
-        ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
-    """
-    model, config = load_model(checkpoint, device)
-    source = {"synthetic": "synthetic", "woodscape": "woodscape", "kitti": "kitti"}[layout]
-    data_config = dataclasses.replace(config.data, source=source, root=None if data is None else str(data))
-    cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
-    dataset = build_dataset(data_config, split if split is not None else None)
-    loader = make_loader(dataset, batch_size=batch_size)
-    results = {"model": evaluate_model(model, loader, cap, device)}
-    if baselines_split is not None:
-        fit_config = data_config if baselines_data is None else \
-            dataclasses.replace(data_config, root=str(baselines_data))
-        fitted = median_baselines(build_dataset(fit_config, baselines_split), cap)
-        for name, prediction in fitted.items():
-            results[name] = evaluate_model(None, loader, cap, device,
-                                           predict=lambda b, p=prediction: p.to(b["image"].device).expand(
-                                               len(b["image"]), -1, -1, -1))
-    return results
-
-
-def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax: float = 40.0) -> np.ndarray:
-    """``H×W`` numbers → ``H×W×3`` uint8 RGB through a matplotlib colour map."""
-    import matplotlib
-
-    normalised = np.clip((values - vmin) / (vmax - vmin), 0, 1)
-    return (matplotlib.colormaps[cmap](normalised)[..., :3] * 255).astype(np.uint8)
-
-
-SEMANTIC_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 232], [220, 20, 60],
-                             [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
-"""RGB colours of WoodScape's ten classes (void, road, lanemarks, curb, person, rider, vehicles, bicycle,
-motorcycle, traffic sign), Cityscapes' where the classes match."""
-
-
-@torch.no_grad()
-def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: str | Path, device: str = "cpu",
-                   max_distance: float = 40.0) -> list[Path]:
-    """Distance and segmentation of image files with a trained checkpoint.
-
-    Each image is resized to the run's network size; for ``NAME.png`` the outputs are
-    ``NAME_distance.png`` (colourised, 0 to ``max_distance`` m), ``NAME_semantic.png`` (colours of
-    :data:`SEMANTIC_COLOURS`) and ``NAME_distance_raw.png`` (uint16, metres × 256, the datasets' encoding).
-
-    Returns:
-        The files written.
-    """
-    import cv2
-
-    from syndist.data import image_tensor, read_png
-    from syndist.scenes import encode_range
-
-    model, config = load_model(checkpoint, device)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for path in map(Path, inputs):
-        array = read_png(path, cv2.IMREAD_COLOR)
-        array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
-        result = model(image_tensor(array).unsqueeze(0).to(device))
-        files = {}
-        if "distance" in result:
-            distance = result["distance"][0].cpu()
-            files["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
-            files["distance_raw"] = encode_range(distance)
-        if "semantic" in result:
-            files["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
-        for suffix, image in files.items():
-            target = out / f"{path.stem}_{suffix}.png"
-            cv2.imwrite(str(target), image[..., ::-1] if image.ndim == 3 else image)
-            written.append(target)
-    return written

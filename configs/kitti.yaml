@@ -18,7 +18,7 @@ model:
   use_semantic_head: false
   use_semantic_guidance: false
 masking:
-  enabled: false
+  use_masking: false
 loss:
   robust: adaptive
   scale_recovery: rescale

@@ -3,17 +3,23 @@
 # (chapter 09 measures it):
 #   - 128×64 images and batch 4: a step in about a second on two cores;
 #   - the output starts at 2 m (init_distance) instead of σ = 0.5 ≈ 50 m, where a street gives little signal;
-#   - lr 3e-4: ten minutes are a few hundred steps, not 17 epochs;
+#   - Adam at lr 3e-4 instead of Ranger at 1e-4: ten minutes are a hundred to a few hundred steps, not 17
+#     epochs. RAdam's automatic warm-up lasts about 2/(1 − β₂) = 2,000 steps (its rectifier is 0.2 at step
+#     100) and Lookahead halves the progress of consistent steps: on the paper's schedule that is the first
+#     percent of training, on a laptop's it is all of it (a Ranger run made 83 steps without the distance
+#     improving);
+#   - frame t alone through the network (no backward sequence, no distance consistency, which need the
+#     distance of frame t−1 too): half the network's work per sample, spent on more samples;
 #   - no loss clipping: with few steps, clipping the largest errors removes most of what there is to learn;
 #   - no dynamic-object mask: it starts after an epoch of segmentation training, and its gain is small
-#     (the paper calls it incremental on WoodScape); --set masking.enabled=true turns it on.
+#     (the paper calls it incremental on WoodScape); --set masking.use_masking=true turns it on.
 data:
   source: synthetic
   root: data/demo
   width: 128
   height: 64
   batch_size: 4
-  cameras: [FV, MVL, MVR, RV]
+  cameras: [FV, RV]          # what scripts/demo.sh renders
 model:
   depth: 18
   num_scales: 1
@@ -21,15 +27,19 @@ loss:
   robust: adaptive
   scale_recovery: rescale
   clip: false
+  consistency_weight: 0.0
 optim:
-  name: ranger
+  name: adam
   lr: 3.0e-4
+  betas: [0.9, 0.999]
+  eps: 1.0e-8
 schedule:
   epochs: 1000
   max_minutes: 10
 masking:
-  enabled: false
+  use_masking: false
 init_distance: 2.0
+backward_sequence: false
 run:
   out: runs/demo
   device: cpu

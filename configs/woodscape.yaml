@@ -25,8 +25,9 @@ loss:
   robust: adaptive
   scale_recovery: rescale
 masking:
-  enabled: true
+  use_masking: true
   epsilon: 0.1
+  start_epoch: 12
 mtl:
   form: paper
 optim:

@@ -269,3 +269,28 @@ def test_full_model_step_reaches_every_parameter(tmp_path):
     assert missing == []
     names = [name for name, _ in trainer.objective.named_parameters()]
     assert "weighting.log_variance" in names and "photometric.adaptive.alpha_logit" in names
+
+
+def test_dynamic_mask_reaches_the_photometric_loss(tmp_path, monkeypatch):
+    # With every image selected as moving, the photometric loss of target t gets chapter 07's μ: false on
+    # the pixels the network labels dynamic (classes 4-8) in frame t; with none selected, all true.
+    trainer = _trainer(tmp_path, "model.use_semantic_head=true", "masking.use_masking=true",
+                       "masking.start_epoch=1")
+    batch = next(trainer.batches())[0]
+    masks = []
+    forward = train.PhotometricLoss.forward
+    monkeypatch.setattr(train.PhotometricLoss, "forward",
+                        lambda self, *a, **k: masks.append(k.get("mask")) or forward(self, *a, **k))
+    with torch.no_grad():
+        head = trainer.objective.depth.semantic_decoder.classifier
+        head.bias.copy_(torch.arange(10.0) * 0 - 100)
+        head.bias[6] = 100.0  # every pixel predicted "vehicles"
+    masking = trainer.masking
+    masking.epoch, masking.threshold = 1, 2.0  # active; every finite IoU is below 2
+    trainer.objective(batch, masking=masking)
+    assert masks[0] is not None and not masks[0].any()  # all dynamic, all selected: nothing left
+    masks.clear()
+    masking.threshold = -1.0  # nothing selected
+    trainer.objective(batch, masking=masking)
+    assert masks[0].all()
+    assert len(masking.log) == 2 * len(batch["image"])  # select logged each image's IoU, twice

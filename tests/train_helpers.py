@@ -8,7 +8,7 @@ from pathlib import Path
 
 TINY = ["data.width=64", "data.height=32", "data.batch_size=2", "data.cameras=[FV]",
         "model.use_attention=false", "model.use_semantic_head=false", "model.use_semantic_guidance=false",
-        "masking.enabled=false", "loss.scale_recovery=rescale", "run.device=cpu", "run.threads=1",
+        "masking.use_masking=false", "loss.scale_recovery=rescale", "run.device=cpu", "run.threads=1",
         "data.workers=0", "run.log_every=1", "init_distance=2.0"]
 """Overrides of a distance-only network on 64×32 images: a step in a fraction of a second."""
 
