@@ -17,3 +17,9 @@ parts:
   - caption: Learning from video
     chapters:
       - file: book/08_multitask_weighting
+  - caption: Training and results
+    chapters:
+      - file: book/09_training
+  - caption: Appendices
+    chapters:
+      - file: book/f_training_machinery

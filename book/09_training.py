@@ -665,7 +665,63 @@ class TrainConfig:
 
 
 # %% [markdown]
-# ## 5 · The training step
+# The paper's run and the laptop's differ in a handful of fields; `configs/` holds both (and KITTI's). The
+# differences, read from the files:
+
+# %%
+from syndist.literate import find_root
+from syndist.train import config_to_dict, load_config
+
+ROOT = find_root()
+
+
+def flat(d, prefix=""):
+    return {k2: v2 for k, v in d.items()
+            for k2, v2 in (flat(v, f"{prefix}{k}.").items() if isinstance(v, dict) else [(prefix + k, v)])}
+
+
+paper = flat(config_to_dict(load_config(ROOT / "configs" / "woodscape.yaml", ["data.root=WOODSCAPE"])))
+laptop = flat(config_to_dict(load_config(ROOT / "configs" / "laptop.yaml")))
+for key in paper:
+    if paper[key] != laptop[key] and not key.startswith(("run.", "data.root", "data.source", "data.cameras")):
+        print(f"{key:28s} paper {str(paper[key]):22s} laptop {laptop[key]}")
+check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["data.batch_size"] == 20,
+      "the paper's configuration: Ranger, lr 1e-4, batch 20")
+
+# %% [markdown]
+# Why each change: 128×64 images and batch 4 make a step about a second on two cores instead of a minute.
+# PyTorch's default bias puts the distance sigmoid at σ ≈ 0.5, every pixel at about 50 m (the paper's
+# $D = a\sigma + b$ from 0.1 to 100 m), far from a street's few metres, where the loss gives little signal:
+# `init_distance` starts the output at 2 m through the last layer's bias. Clipping the loss at mean + λ·std
+# removes, early on, most of the pixels there is something to learn from. RAdam's automatic warm-up and
+# Lookahead's averaging are the subject of the next figure. The paper's configuration stays as it is for GPUs.
+#
+# ## 4 · The training step
+#
+# One function, read top to bottom, turns a batch into a loss; the numbers are those of the comments in the
+# code.
+#
+# 1. Frames $t-1$ and $t$ (their colour-jittered copies) go through SynDistNet at once: distance $\hat D$
+#    and semantic logits for both.
+# 2. The pose network sees each pair in temporal order and predicts $T_{t-1\to t}$ (and $T_{t\to t+1}$
+#    when frame $t+1$ exists); its translation is rescaled to the distance driven, speed × time
+#    (`rescale_translation`, chapter 04): the metric scale of the paper, with no other supervision.
+# 3. For the images `MovingObjectMasking` selects as moving (chapter 07), the dynamic mask $\mu$ removes
+#    predicted dynamic objects of frame $t$ and of frame $t-1$ warped into $t$.
+# 4. View synthesis reconstructs frame $t$ from its neighbours (chapter 03), and the photometric loss
+#    (chapter 04: $\omega$·DSSIM + $(1-\omega)$·Barron's adaptive loss, minimum over sources, auto-masking,
+#    clipping, $\mu$) compares; with **backward-sequence training** (FisheyeDistanceNet) frame $t-1$ is
+#    also reconstructed from frame $t$ with the inverse pose.
+# 5. Edge-aware smoothness of each predicted distance, and the cross-sequence distance consistency between
+#    $\hat D_t$ and $\hat D_{t-1}$: $\mathcal L_{tot} = \mathcal L_r + \beta\mathcal L_s + \gamma\mathcal L_{dc}$
+#    (paper Eq. 1).
+# 6. The semantic cross-entropy of frame $t$ (Eq. 4), and the two tasks weighted by their learnt
+#    uncertainty (chapter 08, Eq. 8).
+#
+# Then `backward()` and the optimiser's step, in `Trainer.train_step` (appendix F). Every learnt part,
+# including the robust loss's α and the tasks' σ, lives in one module, `SynDistObjective`, so that one
+# optimiser, one `DistributedDataParallel` wrapper and one checkpoint cover them all. Every ablation of the
+# paper is a field of the configuration, not a branch of copied code.
 
 # %%
 #| export
@@ -699,7 +755,8 @@ class SynDistObjective(nn.Module):
         super().__init__()
         self.config = config
         self.depth = SynDistNet(config.model)
-        self.pose = PoseNet(pretrained=config.model.pretrained)
+        # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
+        self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         if config.model.use_semantic_head and config.model.use_distance_head:
@@ -844,3 +901,175 @@ def build_optimizer(config: OptimConfig, parameters):
     return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
 
 
+# %% [markdown]
+# The paper's schedule is `learning_rate`: $10^{-4}$ for 12 epochs, $10^{-5}$ for the last 5 of 17. On top of
+# it, RAdam's rectifier $r_t$ and Lookahead's averaging scale the steps actually taken. The figure shows
+# $r_t$: with $\beta_2 = 0.999$ it needs about two thousand steps to approach 1. On the paper's schedule,
+# 17 epochs of a dataset of 8,000 images at batch 20 are about 7,000 steps, and the warm-up is an early part
+# of them; in the laptop's ten minutes (a few hundred steps at most) it would be all of them, with steps
+# a fifth of their nominal size, and Lookahead halves what a consistent direction gains. That is why the
+# laptop configuration uses Adam at $3\cdot10^{-4}$.
+
+# %%
+#| echo: false
+steps = np.arange(1, 3001)
+fig, (ax_lr, ax_r) = plt.subplots(1, 2, figsize=(10, 3.2))
+from syndist.train import TrainConfig, learning_rate
+
+per_epoch = 400  # a dataset of 8,000 images at batch 20
+epochs = np.arange(17 * per_epoch)
+ax_lr.plot(epochs / per_epoch, [learning_rate(TrainConfig(), int(e), per_epoch) for e in epochs])
+ax_lr.set(yscale="log", xlabel="epoch", ylabel="learning rate", title="the paper's schedule")
+for beta2 in (0.999, 0.99):
+    rho_inf = 2 / (1 - beta2) - 1
+    rho = rho_inf - 2 * steps * beta2**steps / (1 - beta2**steps)
+    r = np.where(rho > 5, np.sqrt(np.clip((rho - 4) * (rho - 2) * rho_inf / ((rho_inf - 4) * (rho_inf - 2) * rho), 0, None)), np.nan)
+    ax_r.plot(steps, r, label=f"β₂ = {beta2}")
+ax_r.set(xlabel="step", ylabel="rectifier $r_t$", title="RAdam's automatic warm-up", ylim=(0, 1.05))
+ax_r.legend()
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 5 · A minute of training
+#
+# The real thing, small: SynDistNet with the laptop's settings on the four training samples of the
+# repository's `data_samples/woodscape` (a `syndist generate` folder), batch 2, for at most 30 steps or
+# a minute and a half. Both losses fall; the prediction of one sample before and after shows where it went.
+# (Four samples are not a dataset: this shows the machinery learning, not a model that generalises.)
+
+# %%
+import tempfile
+
+from syndist.data import WoodScapeDataset
+from syndist.train import Trainer
+
+samples = WoodScapeDataset(ROOT / "data_samples" / "woodscape", "train", size=(128, 64))
+run = Path(tempfile.mkdtemp(prefix="syndist_run_"))
+config = load_config(ROOT / "configs" / "laptop.yaml", [
+    f"run.out={run}", "data.batch_size=2", "schedule.max_steps=30", "schedule.max_minutes=1.5",
+    "run.log_every=1", "run.checkpoint_every=1000", "run.eval_every=1000", "run.seed=0"])
+trainer = Trainer(config, train_dataset=samples, val_dataset=samples)
+
+
+def predicted_distance(item):
+    model = trainer.objective.depth.eval()
+    with torch.no_grad():
+        return model(item["image"][None])["distance"][0, 0]
+
+
+sample = samples[0]
+before = predicted_distance(sample)
+start = time.perf_counter()
+result = trainer.fit()
+print(f"{result['step']} steps in {time.perf_counter() - start:.0f} s")
+after = predicted_distance(sample)
+history = [r for r in trainer.history if "loss" in r]
+first, last = history[0], history[-1]
+print(f"photometric {first['photometric']:.4f} → {last['photometric']:.4f}, "
+      f"semantic {first['semantic']:.3f} → {last['semantic']:.3f}")
+check(np.mean([r["loss"] for r in history[-3:]]) < history[0]["loss"], "the training loss falls")
+
+# %%
+#| echo: false
+fig, axes = plt.subplots(1, 5, figsize=(15, 2.3))
+gt = sample["distance_gt"][0]
+panels = [(sample["image"].permute(1, 2, 0), "frame t", None), (gt, "ground truth (m)", "magma_r"),
+          (before, "before training", "magma_r"), (after, f"after {result['step']} steps", "magma_r")]
+for ax, (image, title, cmap) in zip(axes, panels):
+    shown = ax.imshow(image, cmap=cmap, vmin=0 if cmap else None, vmax=30 if cmap else None)
+    ax.set(title=title, xticks=[], yticks=[])
+axes[4].plot([r["step"] for r in history], [r["photometric"] for r in history], label="photometric")
+axes[4].plot([r["step"] for r in history], [r["semantic"] / 40 for r in history], label="semantic / 40")
+axes[4].set(xlabel="step", title="training losses")
+axes[4].legend(fontsize=7)
+fig.colorbar(shown, ax=axes[1:4], fraction=0.02)
+plt.show()
+
+# %% [markdown]
+# ## 6 · Ten minutes: `make demo`
+#
+# `make demo` renders 28 drives (front and rear cameras) at the laptop's scale, trains with
+# `configs/laptop.yaml` for ten minutes of wall-clock time, and evaluates the last checkpoint on six
+# *other* drives (other worlds than any trained on) beside the two baselines of appendix F, fitted on the
+# training split's ground truth and measured on the same pixels: the median training distance everywhere,
+# and the median of each image row (a ground-plane prior). Its small outputs are in `results/demo/`
+# (`provenance.json` gives the command, the commit and the steps reached); the figure is
+# `scripts/learning_curve.py`'s (`python scripts/learning_curve.py runs/demo --metrics runs/demo/metrics.json`).
+
+# %%
+import json
+
+demo = ROOT / "results" / "demo"
+metrics = json.loads((demo / "metrics.json").read_text())
+provenance = json.loads((demo / "provenance.json").read_text())
+print(f"{provenance['command']} at {provenance['commit'][:10]}: {provenance['steps']} steps in "
+      f"{provenance['seconds'] / 60:.1f} min")
+from syndist.train import format_table
+
+print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["constant"],
+                    "per-row median": metrics["row_median"]}))
+check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three measured on the same images")
+
+# %%
+#| echo: false
+plt.figure(figsize=(10, 3.6))
+plt.imshow(plt.imread(demo / "learning_curve.png"))
+plt.axis("off")
+plt.show()
+
+# %% [markdown]
+# How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
+# says it, and `provenance.json` the steps reached. The per-row median is a strong baseline on a street:
+# it already knows that the road's distance grows towards the horizon. A model beats it when it has learnt
+# the scene's objects, not only the ground plane, which takes hundreds of steps at this size.
+#
+# ## 7 · On a GPU, and on several
+#
+# The same command with the paper's configuration:
+#
+# ```bash
+# syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape --out runs/woodscape
+# syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape run.precision=bf16 \
+#     run.channels_last=true --out runs/woodscape-bf16     # faster on recent GPUs
+# torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml \
+#     --set data.root=/data/woodscape --out runs/woodscape-4gpu
+# syndist evaluate --checkpoint runs/woodscape/checkpoints/step_0007000.pt --data /data/woodscape \
+#     --layout woodscape --split val
+# syndist predict --checkpoint runs/woodscape/checkpoints/step_0007000.pt --input my_images/ --out predictions/
+# ```
+#
+# `data.batch_size` is the *global* batch: with four processes each computes a quarter, and with
+# `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same (appendix F
+# checks it). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
+# holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars.
+# `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
+# GPU training in bf16 and inference in fp16.
+#
+# ## Summary
+#
+# - Ranger is torch's RAdam (β = 0.95, 0.999, ε = 1e-5) inside a twenty-line Lookahead (k = 6, α = 0.5)
+#   whose slow weights are in its `state_dict`; the paper's schedule is 1e-4 for 12 epochs, 1e-5 for 5.
+# - RAdam's rectifier is a warm-up of about $2/(1-\beta_2)$ steps: negligible in the paper's run, all of a
+#   ten-minute one.
+# - The metrics are Eigen et al.'s, per image and averaged, the ground truth capped at 40 m (fisheye) or
+#   80 m (KITTI) and the prediction clamped to the same range, without median scaling for a scale-aware model.
+# - One configuration holds every switch of the paper's ablations; the laptop's differs in resolution,
+#   output initialisation, optimiser, clipping and the frames through the network, and says why.
+# - The training step goes from frames to update in six numbered parts; the tool around it (checkpoints,
+#   `torchrun`, the commands) is in appendix F.
+#
+# ## References
+#
+# - V. Ravi Kumar et al., *SynDistNet*, WACV 2021: implementation details, Eq. 1, 4, 8, Tables 2–5.
+# - L. Liu et al., *On the Variance of the Adaptive Learning Rate and Beyond* (RAdam), ICLR 2020.
+# - M. Zhang et al., *Lookahead Optimizer: k steps forward, 1 step back*, NeurIPS 2019.
+# - D. Eigen, C. Puhrsch, R. Fergus, *Depth Map Prediction from a Single Image using a Multi-Scale Deep
+#   Network*, NeurIPS 2014 (the error measures).
+# - V. Ravi Kumar et al., *FisheyeDistanceNet*, ICRA 2020 (backward-sequence training, scale from speed).
+# - C. Godard et al., *Digging into Self-Supervised Monocular Depth Estimation* (monodepth2), ICCV 2019.
+#
+# ## Exercise
+#
+# `exercises/09_training.py`: write Abs Rel and δ < 1.25 with the paper's cap, per image and averaged, and
+# meet the mistakes that make published numbers disagree.

@@ -211,7 +211,7 @@ class TrainConfig:
                              f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
 
 
-# %% book/09_training.py, cell 14
+# %% book/09_training.py, cell 16
 def init_output_distance(model: SynDistNet, distance: float) -> None:
     """Start every pixel's prediction at ``distance`` metres: zero the distance heads' weights' mean effect
     by setting their bias to the sigmoid's pre-image of ``distance``.
@@ -242,7 +242,8 @@ class SynDistObjective(nn.Module):
         super().__init__()
         self.config = config
         self.depth = SynDistNet(config.model)
-        self.pose = PoseNet(pretrained=config.model.pretrained)
+        # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
+        self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         if config.model.use_semantic_head and config.model.use_distance_head:
@@ -366,7 +367,7 @@ def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
     return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
 
 
-# %% book/09_training.py, cell 15
+# %% book/09_training.py, cell 17
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
     """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
     s = config.schedule
