@@ -1019,6 +1019,14 @@ class Trainer:
             self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
         self.history: list[dict] = []
+        self.tensorboard = None
+        if c.run.tensorboard and d.is_main:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
+                                   "(pip install tensorboard), or set run.tensorboard=false") from None
+            self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
 
     # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -1131,6 +1139,12 @@ class Trainer:
             self.out.mkdir(parents=True, exist_ok=True)
             with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
                 file.write(json.dumps(record) + "\n")
+            if self.tensorboard is not None:
+                values = record.get("eval", record)
+                prefix = "val/" if "eval" in record else "train/"
+                for key, value in values.items():
+                    if isinstance(value, (int, float)) and key not in ("step", "epoch"):
+                        self.tensorboard.add_scalar(prefix + key, value, record["step"])
 
     def batches(self) -> Iterator[list[dict]]:
         """This process's micro-batches of each update, epoch after epoch, from the current position."""
