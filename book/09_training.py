@@ -1013,16 +1013,20 @@ check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three 
 
 # %%
 #| echo: false
-plt.figure(figsize=(10, 3.6))
-plt.imshow(plt.imread(demo / "learning_curve.png"))
-plt.axis("off")
-plt.show()
+for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.8))):
+    plt.figure(figsize=size)
+    plt.imshow(plt.imread(demo / name))
+    plt.axis("off")
+    plt.show()
 
 # %% [markdown]
 # How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
-# says it, and `provenance.json` the steps reached. The per-row median is a strong baseline on a street:
-# it already knows that the road's distance grows towards the horizon. A model beats it when it has learnt
-# the scene's objects, not only the ground plane, which takes hundreds of steps at this size.
+# says it, and `provenance.json` the steps reached. In the run above, SynDistNet beats the constant
+# baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies, and not yet the per-row median, which already
+# knows that the road's distance grows towards the horizon: the predictions show the ground plane learnt
+# first, the facades and cars not yet. Beating the per-row median takes learning the scene's objects,
+# which takes more steps than a machine busy with other work makes in ten minutes at this size; the log
+# of a longer run (`--set schedule.max_minutes=30`) shows it.
 #
 # ## 7 · On a GPU, and on several
 #

@@ -1097,7 +1097,8 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
                    max_distance: float = 40.0) -> list[Path]:
     """Distance and segmentation of image files with a trained checkpoint.
 
-    Each image is resized to the run's network size; for ``NAME.png`` the outputs are
+    Each image is resized to the run's network size, after WoodScape's ego-vehicle crop when its name ends
+    in a camera (``00012_FV.png``) and the run cropped; for ``NAME.png`` the outputs are
     ``NAME_distance.png`` (colourised, 0 to ``max_distance`` m), ``NAME_semantic.png`` (colours of
     :data:`SEMANTIC_COLOURS`) and ``NAME_distance_raw.png`` (uint16, metres × 256, the datasets' encoding).
 
@@ -1106,7 +1107,7 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     """
     import cv2
 
-    from syndist.data import image_tensor, read_png
+    from syndist.data import WOODSCAPE_CROPS, crop_box, image_tensor, read_png
     from syndist.scenes import encode_range
 
     model, config = load_model(checkpoint, device)
@@ -1115,6 +1116,11 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     written = []
     for path in map(Path, inputs):
         array = read_png(path, cv2.IMREAD_COLOR)
+        camera = path.stem.split("_")[-1]
+        if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
+            # a WoodScape camera's image: the ego-vehicle crop the network was trained with
+            left, top, width, height = crop_box(WOODSCAPE_CROPS[camera], array.shape[1], array.shape[0])
+            array = array[top:top + height, left:left + width]
         array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
         result = model(image_tensor(array).unsqueeze(0).to(device))
         files = {}

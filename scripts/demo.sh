@@ -17,4 +17,5 @@ CKPT=$(ls "$RUN"/checkpoints/step_*.pt | tail -1)
 "$BIN/syndist" evaluate --checkpoint "$CKPT" --data data/demo_test --split all --baselines train \
     --baselines-data data/demo --out "$RUN/metrics.json"
 "$BIN/syndist" predict --checkpoint "$CKPT" --input data/demo_test/rgb_images --out "$RUN/predictions"
-"$BIN/python" scripts/learning_curve.py "$RUN" --metrics "$RUN/metrics.json"
+"$BIN/python" scripts/learning_curve.py "$RUN" --metrics "$RUN/metrics.json" --predictions "$RUN/predictions" \
+    --data data/demo_test

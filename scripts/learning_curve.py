@@ -63,12 +63,41 @@ def plot(rows: list[dict], metrics: dict | None, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def draw_predictions(predictions: Path, data: Path, path: Path, count: int = 3) -> None:
+    """Image, ground truth and predicted distance (0-40 m) of the first ``count`` predicted images."""
+    import cv2
+    import numpy as np
+
+    from syndist.data import WOODSCAPE_CROPS, crop_box
+
+    names = sorted(p.name.replace("_distance_raw.png", "") for p in predictions.glob("*_distance_raw.png"))
+    names = names[:: max(1, len(names) // count)][:count]
+    fig, axes = plt.subplots(len(names), 3, figsize=(9, 1.6 * len(names)), squeeze=False)
+    for row, name in zip(axes, names):
+        raw = cv2.imread(str(predictions / f"{name}_distance_raw.png"), cv2.IMREAD_UNCHANGED) / 256.0
+        image = cv2.imread(str(data / "rgb_images" / f"{name}.png"))[..., ::-1]
+        gt = cv2.imread(str(data / "distance_gt" / f"{name}.png"), cv2.IMREAD_UNCHANGED) / 256.0
+        left, top, width, height = crop_box(WOODSCAPE_CROPS[name.split("_")[-1]], image.shape[1], image.shape[0])
+        image, gt = (a[top:top + height, left:left + width] for a in (image, gt))  # what the network saw
+        row[0].imshow(image)
+        row[1].imshow(np.where(gt > 0, gt, np.nan), cmap="magma_r", vmin=0, vmax=40)
+        row[2].imshow(raw, cmap="magma_r", vmin=0, vmax=40)
+        for ax, title in zip(row, (name, "ground truth", "SynDistNet")):
+            ax.set(title=title, xticks=[], yticks=[])
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="the run folder")
     parser.add_argument("--metrics", type=Path, default=None, help="metrics JSON of syndist evaluate --baselines")
     parser.add_argument("--results", type=Path, default=None, help="also copy the small outputs here")
     parser.add_argument("--command", default="make demo", help="the command that made the run (for provenance)")
+    parser.add_argument("--commit", default=None, help="the commit that made the run (default: HEAD)")
+    parser.add_argument("--predictions", type=Path, default=None,
+                        help="`syndist predict` output folder: also draw predictions.png of three images")
+    parser.add_argument("--data", type=Path, default=None, help="the dataset the predictions are of")
     args = parser.parse_args(argv)
     rows = read_log(args.run)
     with open(args.run / "learning_curve.csv", "w", newline="", encoding="utf-8") as file:
@@ -83,11 +112,14 @@ def main(argv=None) -> int:
             shutil.copy(args.run / name, args.results / name)
         if metrics:
             shutil.copy(args.metrics, args.results / "metrics.json")
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        commit = args.commit or head
         last = [r for r in rows if r.get("seconds") is not None]
         provenance = {"command": args.command, "commit": commit, "steps": rows[-1]["step"] if rows else 0,
                       "seconds": last[-1]["seconds"] if last else None, "python": sys.version.split()[0]}
         (args.results / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n", encoding="utf-8")
+    if args.predictions and args.data:
+        draw_predictions(args.predictions, args.data, (args.results or args.run) / "predictions.png")
     print(f"learning curve: {args.run / 'learning_curve.png'} ({len(rows)} rows)")
     return 0
 
