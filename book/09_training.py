@@ -1024,9 +1024,8 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # says it, and `provenance.json` the steps reached. In the run above, SynDistNet beats the constant
 # baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies, and not yet the per-row median, which already
 # knows that the road's distance grows towards the horizon: the predictions show the ground plane learnt
-# first, the facades and cars not yet. Beating the per-row median takes learning the scene's objects,
-# which takes more steps than a machine busy with other work makes in ten minutes at this size; the log
-# of a longer run (`--set schedule.max_minutes=30`) shows it.
+# first, the facades and cars not yet. Beating the per-row median takes learning the scene's objects, and
+# that takes more steps: a longer budget (`TRAIN_SET=schedule.max_minutes=30 make demo`) or a GPU.
 #
 # ## 7 · On a GPU, and on several
 #
