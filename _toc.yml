@@ -16,10 +16,16 @@ parts:
       - file: book/06_semantic_guidance
   - caption: Learning from video
     chapters:
+      - file: book/07_dynamic_objects
       - file: book/08_multitask_weighting
   - caption: Training and results
     chapters:
       - file: book/09_training
   - caption: Appendices
     chapters:
+      - file: book/a_synthetic_world
+      - file: book/b_dataset_formats
+      - file: book/c_fast_camera
+      - file: book/d_log_partition
       - file: book/f_training_machinery
+      - file: book/g_loss_machinery
