@@ -615,8 +615,9 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
     An explicit ``threads`` or ``workers`` is kept; ``OMP_NUM_THREADS`` in the environment counts as an
     explicit ``threads``. With ``load`` (the machine's load average, e.g. ``os.getloadavg()[0]``, read once
     at the start), cores that other programs keep busy are not counted. Two threads that share a busy core
-    with another program can make a training step ten times slower than one thread (chapter 09 measured
-    60 s against 6 s per step at 128×64 on two cores beside other jobs), which is why the sum is capped.
+    with another program can make a training step about ten times slower than one thread (``syndist train
+    --config configs/laptop.yaml --set schedule.max_steps=8 run.threads=2`` against ``run.threads=1`` on two
+    cores that another training job also uses), which is why the sum is capped.
 
     Returns:
         ``(threads, workers)``.
