@@ -1195,7 +1195,8 @@ class Trainer:
         checkpoint_every = c.run.checkpoint_every or per_epoch
         val_loader = self.validation_loader()
         start, images = time.perf_counter(), 0
-        bar = tqdm(total=total, initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
+        bar = tqdm(total=total if c.schedule.max_minutes is None or c.schedule.max_steps is not None else None,
+                   initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
         for micro_batches in self.batches():
             if self.step >= total:
                 break

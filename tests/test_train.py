@@ -140,6 +140,15 @@ def test_threads_explicit_and_environment(monkeypatch):
     assert choose_threads(cores=2) == (2, 0)  # a laptop's two cores: no worker steals the network's
 
 
+def test_threads_leave_the_busy_cores(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert choose_threads(cores=2, load=0.2) == (2, 0)
+    assert choose_threads(cores=2, load=1.6) == (1, 0)  # another program keeps a core busy
+    assert choose_threads(cores=2, load=9.0) == (1, 0)  # never fewer than one
+    assert sum(choose_threads(cores=16, load=8.0)) == 8  # threads + workers on the 8 idle cores
+    assert choose_threads(threads=2, cores=2, load=9.0)[0] == 2  # an explicit choice is kept
+
+
 def test_init_output_distance_closed_form():
     from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 
