@@ -23,12 +23,12 @@
 # 2. the evaluation metrics of Eigen et al. with the paper's caps (40 m fisheye, 80 m KITTI) and mIoU;
 # 3. the **training step**, one function to read from a batch of frames to an update, every ablation of
 #    the paper a field of one typed configuration;
-# 4. what makes it a tool: complete checkpoints that resume exactly, the `syndist train`, `evaluate` and
-#    `predict` commands, several processes with `torchrun`;
 #
-# and trains SynDistNet on the synthetic world, first for a minute here, then for ten in `make demo`.
+# and trains SynDistNet on the synthetic world, first for a minute here, then for ten in `make demo`. What
+# makes it a tool (configuration files, checkpoints that resume exactly, the `syndist train`, `evaluate`
+# and `predict` commands, several processes with `torchrun`) is in appendix F, *The training machinery*.
 #
-# It exports `syndist.optim`, `syndist.metrics` and `syndist.train`.
+# It exports `syndist.optim`, `syndist.metrics` and `syndist.train` (with appendix F).
 
 # %%
 #| hide
