@@ -7,7 +7,7 @@
 #     epochs. RAdam's automatic warm-up lasts about 2/(1 − β₂) = 2,000 steps (its rectifier is 0.2 at step
 #     100) and Lookahead halves the progress of consistent steps: on the paper's schedule that is the first
 #     percent of training, on a laptop's it is all of it (a Ranger run made 83 steps without the distance
-#     improving);
+#     improving); lr 1e-3 is too much: the distance ran to the top of its range within 100 steps;
 #   - frame t alone through the network (no backward sequence, no distance consistency, which need the
 #     distance of frame t−1 too): half the network's work per sample, spent on more samples;
 #   - no loss clipping: with few steps, clipping the largest errors removes most of what there is to learn;
