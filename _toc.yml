@@ -21,6 +21,9 @@ parts:
   - caption: Training and results
     chapters:
       - file: book/09_training
+  - caption: Your own data
+    chapters:
+      - file: book/11_your_own_camera
   - caption: Appendices
     chapters:
       - file: book/a_synthetic_world

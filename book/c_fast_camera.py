@@ -866,6 +866,23 @@ class FisheyeCamera(_Camera):
         self.theta_max = theta_max_of(self.k)
         self._inverse_table: InverseRhoTable | None = None
 
+    # -- OpenCV's fisheye model (chapter 11 writes the fit, next to its explanation) ------------------------
+    @classmethod
+    def from_opencv_fisheye(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
+                            dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":
+        """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D``: :func:`fisheye_from_opencv`."""
+        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device)  # noqa: F821
+
+    @classmethod
+    def from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
+                         device=None) -> "FisheyeCamera":
+        """One camera from an OpenCV FileStorage calibration file: :func:`fisheye_from_opencv_file`."""
+        return fisheye_from_opencv_file(cls, path, max_error, dtype, device)  # noqa: F821
+
+    def to_opencv_fisheye(self, index: int = 0, bound: float = 1.0, step: int = 1):
+        """Camera ``index`` as an OpenCV fisheye calibration (K, D and the fit's report): :func:`fisheye_to_opencv`."""
+        return fisheye_to_opencv(self, index, bound, step)  # noqa: F821
+
     # -- WoodScape ------------------------------------------------------------------------------------------
     @classmethod
     def from_woodscape(cls, calib, dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":
