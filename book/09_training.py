@@ -935,7 +935,8 @@ plt.show()
 #
 # The real thing, small: SynDistNet with the laptop's settings on the four training samples of the
 # repository's `data_samples/woodscape` (a `syndist generate` folder), batch 2, for at most 30 steps or
-# a minute and a half. Both losses fall; the prediction of one sample before and after shows where it went.
+# a minute and a half. The semantic loss falls fast, the photometric loss slowly; the prediction of one
+# sample before and after shows the distance leaving its initial 2 m.
 # (Four samples are not a dataset: this shows the machinery learning, not a model that generalises.)
 
 # %%
@@ -974,6 +975,7 @@ check(np.mean([r["loss"] for r in history[-3:]]) < history[0]["loss"], "the trai
 #| echo: false
 fig, axes = plt.subplots(1, 5, figsize=(15, 2.3))
 gt = sample["distance_gt"][0]
+gt = torch.where(gt > 0, gt, torch.nan)  # no value (sky): blank
 panels = [(sample["image"].permute(1, 2, 0), "frame t", None), (gt, "ground truth (m)", "magma_r"),
           (before, "before training", "magma_r"), (after, f"after {result['step']} steps", "magma_r")]
 for ax, (image, title, cmap) in zip(axes, panels):
@@ -983,7 +985,7 @@ axes[4].plot([r["step"] for r in history], [r["photometric"] for r in history], 
 axes[4].plot([r["step"] for r in history], [r["semantic"] / 40 for r in history], label="semantic / 40")
 axes[4].set(xlabel="step", title="training losses")
 axes[4].legend(fontsize=7)
-fig.colorbar(shown, ax=axes[1:4], fraction=0.02)
+fig.colorbar(shown, ax=axes[3], fraction=0.05, label="m")
 plt.show()
 
 # %% [markdown]
