@@ -18,6 +18,9 @@ parts:
     chapters:
       - file: book/07_dynamic_objects
       - file: book/08_multitask_weighting
+  - caption: Training and results
+    chapters:
+      - file: book/09_training
   - caption: Your own data
     chapters:
       - file: book/11_your_own_camera
@@ -27,4 +30,5 @@ parts:
       - file: book/b_dataset_formats
       - file: book/c_fast_camera
       - file: book/d_log_partition
+      - file: book/f_training_machinery
       - file: book/g_loss_machinery

@@ -1,0 +1,1080 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 09 · Training SynDistNet
+#
+# Chapters 01 to 08 built the parts: the fisheye camera, the synthetic world, view synthesis, the
+# photometric objective, the encoder, the semantically guided decoder, the dynamic-object mask and the
+# multi-task weighting. This chapter makes them **learn**. It builds
+#
+# 1. the optimiser the paper uses, *Ranger* (RAdam inside Lookahead), written out and checked against a
+#    plain-numpy reference;
+# 2. the evaluation metrics of Eigen et al. with the paper's caps (40 m fisheye, 80 m KITTI) and mIoU;
+# 3. the **training step**, one function to read from a batch of frames to an update, every ablation of
+#    the paper a field of one typed configuration;
+#
+# and trains SynDistNet on the synthetic world, first for a minute here, then for ten in `make demo`. What
+# makes it a tool (configuration files, checkpoints that resume exactly, the `syndist train`, `evaluate`
+# and `predict` commands, several processes with `torchrun`) is in appendix F, *The training machinery*.
+#
+# It exports `syndist.optim`, `syndist.metrics` and `syndist.train` (with appendix F).
+
+# %%
+#| hide
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from syndist.grading import check, compare
+
+torch.manual_seed(0)
+
+# %% [markdown]
+# ## 1 · Ranger: RAdam inside Lookahead
+#
+# The paper replaces FisheyeDistanceNet's Adam by *Ranger* (§ Implementation details): RAdam (Liu et al.,
+# 2020) inside Lookahead (Zhang et al., 2019), with a learning rate of $10^{-4}$ for 12 epochs and
+# $10^{-5}$ for the last 5 of 17.
+#
+# **RAdam.** Adam divides the first moment $\hat m_t$ by the root of the second, $\sqrt{\hat v_t}$. In the
+# first steps $\hat v_t$ is an average over a handful of gradients, and its variance is large: a few
+# unlucky steps are huge. Warm-up (a small learning rate at first) is the usual cure. RAdam computes how
+# many gradients the exponential average effectively holds, $\rho_t = \rho_\infty - 2t\beta_2^t/(1-\beta_2^t)$
+# with $\rho_\infty = 2/(1-\beta_2) - 1$, and
+#
+# $$\theta_t = \theta_{t-1} - \eta\,\hat m_t \cdot \begin{cases} r_t\,\sqrt{1-\beta_2^t}\,/\,(\sqrt{v_t}+\epsilon)
+#   & \rho_t > 5,\\ 1 & \text{otherwise,}\end{cases}\qquad
+#   r_t = \sqrt{\frac{(\rho_t-4)(\rho_t-2)\,\rho_\infty}{(\rho_\infty-4)(\rho_\infty-2)\,\rho_t}}.$$
+#
+# While the variance of the adaptive term is not defined ($\rho_t \le 5$: the first five steps at
+# $\beta_2 = 0.999$), RAdam is plain **momentum SGD**; then the rectifier $r_t$ grows from about 0 to 1: an
+# automatic warm-up. We use torch's `RAdam`; the test below checks it against the formula.
+#
+# **Lookahead.** Keep a second, *slow* copy $\phi$ of the weights, starting at $\theta_0$. Let the inner
+# optimiser take $k$ *fast* steps from $\phi$; then move the slow weights a fraction $\alpha$ of the way to the
+# fast ones and restart the fast ones there:
+#
+# $$\phi \leftarrow \phi + \alpha\,(\theta - \phi), \qquad \theta \leftarrow \phi \qquad \text{every } k \text{ steps.}$$
+#
+# The fast steps explore; the slow average keeps what they agree on. Ranger's usual $k = 6$, $\alpha = 0.5$, and
+# RAdam's $\beta = (0.95, 0.999)$, $\epsilon = 10^{-5}$ are the defaults here. Lookahead is twenty lines, and
+# its slow weights are part of its `state_dict`: a resumed run continues on the same slow weights.
+
+# %%
+#| export optim
+"""Ranger (chapter 09): RAdam (Liu et al., ICLR 2020) inside Lookahead (Zhang et al., NeurIPS 2019), the
+optimiser SynDistNet is trained with.
+
+``Lookahead`` wraps any ``torch.optim.Optimizer``; ``Ranger`` is torch's ``RAdam`` with Ranger's
+β = (0.95, 0.999) and ε = 1e-5 inside it.
+"""
+
+from collections.abc import Iterable
+
+import torch
+
+
+class Lookahead:
+    """Lookahead: ``k`` fast steps of an inner optimiser, then ``φ ← φ + α(θ − φ)``, ``θ ← φ``.
+
+    The slow weights ``φ`` start at the parameters' values when the ``Lookahead`` is built (``θ₀``) and
+    are synchronised every ``k`` calls of :meth:`step`. The learning rate and every other setting live in
+    the inner optimiser's ``param_groups``, which ``Lookahead.param_groups`` is (the same list).
+
+    Args:
+        optimizer: the inner ("fast") optimiser, e.g. ``torch.optim.RAdam``.
+        k: fast steps per synchronisation (≥ 1).
+        alpha: slow step size, in (0, 1].
+
+    Example:
+        >>> w = torch.nn.Parameter(torch.tensor([1.0]))
+        >>> opt = Lookahead(torch.optim.SGD([w], lr=0.1), k=2, alpha=0.5)
+        >>> for _ in range(2):
+        ...     opt.zero_grad(); (w ** 2 / 2).sum().backward(); opt.step()
+        >>> round(float(w), 4)  # fast: 1 → 0.9 → 0.81; slow: 1 + 0.5·(0.81 − 1)
+        0.905
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer, k: int = 6, alpha: float = 0.5) -> None:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"k: expected an integer ≥ 1, got {k!r}")
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(f"alpha: expected 0 < alpha ≤ 1, got {alpha!r}")
+        self.optimizer = optimizer
+        self.k = k
+        self.alpha = alpha
+        self.fast_steps = 0
+        self.slow = [[p.detach().clone() for p in group["params"]] for group in optimizer.param_groups]
+
+    @property
+    def param_groups(self) -> list[dict]:
+        return self.optimizer.param_groups
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.optimizer.zero_grad(set_to_none=set_to_none)
+
+    @torch.no_grad()
+    def synchronise(self) -> None:
+        """``φ ← φ + α(θ − φ)``, then ``θ ← φ``, for every parameter."""
+        for group, slow in zip(self.optimizer.param_groups, self.slow):
+            for p, phi in zip(group["params"], slow):
+                phi.add_(p.detach() - phi, alpha=self.alpha)
+                p.copy_(phi)
+
+    def step(self, closure=None):
+        """One fast step of the inner optimiser; every ``k``-th also synchronises the slow weights."""
+        loss = self.optimizer.step(closure)
+        self.fast_steps += 1
+        if self.fast_steps % self.k == 0:
+            self.synchronise()
+        return loss
+
+    def state_dict(self) -> dict:
+        """The inner optimiser's state, the slow weights and the step count (tensors and numbers only)."""
+        return {"inner": self.optimizer.state_dict(), "slow": [[phi.clone() for phi in s] for s in self.slow],
+                "fast_steps": self.fast_steps, "k": self.k, "alpha": self.alpha}
+
+    def load_state_dict(self, state: dict) -> None:
+        shapes = [[tuple(phi.shape) for phi in s] for s in self.slow]
+        given = [[tuple(phi.shape) for phi in s] for s in state["slow"]]
+        if shapes != given:
+            raise ValueError(f"state['slow']: expected slow weights of shapes {shapes}, got {given}")
+        self.optimizer.load_state_dict(state["inner"])
+        with torch.no_grad():
+            for slow, saved in zip(self.slow, state["slow"]):
+                for phi, value in zip(slow, saved):
+                    phi.copy_(value)
+        self.fast_steps, self.k, self.alpha = int(state["fast_steps"]), int(state["k"]), float(state["alpha"])
+
+
+class Ranger(Lookahead):
+    """Ranger: ``torch.optim.RAdam`` (β = (0.95, 0.999), ε = 1e-5) inside :class:`Lookahead` (k = 6, α = 0.5).
+
+    Args:
+        params: parameters or parameter groups, as for any torch optimiser.
+        lr: learning rate η (the paper's 1e-4).
+        betas: RAdam's (β₁, β₂).
+        eps: RAdam's ε, added to ``√v``.
+        weight_decay: L2 penalty added to the gradient (RAdam's, not decoupled).
+        k, alpha: Lookahead's synchronisation period and slow step size.
+    """
+
+    def __init__(self, params: Iterable, lr: float = 1e-4, betas: tuple[float, float] = (0.95, 0.999),
+                 eps: float = 1e-5, weight_decay: float = 0.0, k: int = 6, alpha: float = 0.5) -> None:
+        if not lr > 0:
+            raise ValueError(f"lr: expected > 0, got {lr!r}")
+        radam = torch.optim.RAdam(params, lr=lr, betas=tuple(betas), eps=eps, weight_decay=weight_decay)
+        super().__init__(radam, k=k, alpha=alpha)
+
+
+# %% [markdown]
+# The check: a quadratic $f(\theta) = \tfrac12(\theta - c)^\top A(\theta - c)$, RAdam and Lookahead written
+# again in plain numpy from the formulas above, 20 steps, the same trajectory.
+
+# %%
+from syndist.optim import Lookahead, Ranger
+
+
+def numpy_ranger(theta, grad, steps, lr, betas=(0.95, 0.999), eps=1e-5, k=6, alpha=0.5):
+    """RAdam + Lookahead from the formulas, in numpy: the independent reference."""
+    b1, b2 = betas
+    m, v, slow = np.zeros_like(theta), np.zeros_like(theta), theta.copy()
+    rho_inf = 2 / (1 - b2) - 1
+    for t in range(1, steps + 1):
+        g = grad(theta)
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        m_hat = m / (1 - b1**t)
+        rho = rho_inf - 2 * t * b2**t / (1 - b2**t)
+        if rho > 5:
+            r = math.sqrt((rho - 4) * (rho - 2) * rho_inf / ((rho_inf - 4) * (rho_inf - 2) * rho))
+            theta = theta - lr * m_hat * r * math.sqrt(1 - b2**t) / (np.sqrt(v) + eps)
+        else:
+            theta = theta - lr * m_hat  # the first steps: momentum SGD
+        if t % k == 0:
+            slow = slow + alpha * (theta - slow)
+            theta = slow.copy()
+    return theta
+
+
+rng = np.random.default_rng(0)
+A = np.diag([1.0, 4.0, 0.25])
+c = np.array([1.0, -2.0, 0.5])
+theta0 = rng.normal(size=3)
+param = torch.nn.Parameter(torch.tensor(theta0))
+ranger = Ranger([param], lr=0.05)
+for _ in range(20):
+    ranger.zero_grad()
+    (0.5 * (param - torch.tensor(c)) @ torch.tensor(A) @ (param - torch.tensor(c))).backward()
+    ranger.step()
+compare("Ranger, 20 steps on a quadratic", param.detach(), numpy_ranger(theta0, lambda t: A @ (t - c), 20, 0.05),
+        atol=1e-10, rtol=1e-8)
+
+# %% [markdown]
+# ## 2 · The metrics, with the paper's caps
+#
+# The paper reports the measures of Eigen et al. (2014) for distance: with $d$ the ground truth and
+# $\hat d$ the prediction over the valid pixels of an image,
+#
+# $$\text{Abs Rel} = \tfrac1N\sum \tfrac{|\hat d - d|}{d},\quad \text{Sq Rel} = \tfrac1N\sum \tfrac{(\hat d - d)^2}{d},\quad
+# \text{RMSE} = \sqrt{\tfrac1N\sum(\hat d - d)^2},\quad \text{RMSE}_{\log} = \sqrt{\tfrac1N\sum(\log\hat d - \log d)^2},$$
+#
+# and the fractions of pixels with $\max(\hat d/d, d/\hat d) < 1.25^n$, $n = 1, 2, 3$ ($\delta_1, \delta_2, \delta_3$).
+# Valid pixels have a ground truth in $(10^{-3}, d_{\max}]$ with $d_{\max}$ = 40 m on WoodScape (Tables 2–4) and
+# 80 m on KITTI (Table 5); the prediction is clamped to the same range. Each image gets its measures, and
+# the dataset's are their mean over images (as monodepth2 reports KITTI). The paper's own models are
+# *scale-aware* (speed × time): they are evaluated without the per-image median scaling that scale-less
+# methods need, which is an option (`median_scaling=True`). A `mask` restricts the measures to a subset of
+# pixels: Abs Rel on the pixels of moving objects is chapter 07's measure. Segmentation is measured by the
+# intersection over union per class, from a confusion matrix summed over the dataset, and its mean mIoU.
+
+# %%
+#| export metrics
+"""Evaluation measures (chapter 09): Eigen et al.'s distance errors with the paper's caps, mIoU, and
+accumulators that sum them over a dataset (and across processes).
+"""
+
+from typing import NamedTuple
+
+import torch
+import torch.distributed as dist
+
+from syndist.validation import check_positive, check_shape
+
+DISTANCE_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+"""Names of :func:`distance_metrics`' entries, in the paper's table order (``a1`` is δ < 1.25)."""
+MIN_DISTANCE = 1e-3
+"""Ground truth at or below this (metres) is "no value"; predictions are clamped to at least this."""
+FISHEYE_CAP = 40.0
+"""Metres: WoodScape distances are capped at 40 m for evaluation (paper, Tables 2–4)."""
+KITTI_CAP = 80.0
+"""Metres: KITTI depths are capped at 80 m (paper, Table 5)."""
+
+
+def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float,
+                               mask: torch.Tensor | None = None,
+                               median_scaling: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigen et al.'s seven measures for each image of a batch.
+
+    Args:
+        pred: ``B×1×H×W`` predicted distance (or depth), metres.
+        gt: ``B×1×H×W`` ground truth, metres; ``≤ 1e-3`` means no value.
+        max_distance: the cap, metres: pixels with ``gt > max_distance`` are not counted and ``pred`` is
+            clamped to ``[1e-3, max_distance]``.
+        mask: optional ``B×1×H×W`` bool, the pixels to measure (e.g. moving objects).
+        median_scaling: multiply each prediction by ``median(gt) / median(pred)`` over its valid pixels
+            (for scale-less methods), before clamping.
+
+    Returns:
+        ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for an image
+        without a valid pixel) and ``B`` bool, the images that had one.
+    """
+    sizes = check_shape("pred", pred, "B×1×H×W")
+    check_shape("gt", gt, "B×1×H×W", sizes)
+    check_positive("max_distance", max_distance)
+    valid = (gt > MIN_DISTANCE) & (gt <= max_distance)
+    if mask is not None:
+        check_shape("mask", mask, "B×1×H×W", sizes)
+        valid = valid & mask.bool()
+    rows = []
+    for b in range(sizes["B"]):
+        d, p = gt[b][valid[b]].double(), pred[b][valid[b]].double()
+        if d.numel() == 0:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        if median_scaling:
+            p = p * (d.median() / p.median())
+        p = p.clamp(MIN_DISTANCE, max_distance)
+        ratio = torch.maximum(p / d, d / p)
+        rows.append(torch.stack([
+            ((p - d).abs() / d).mean(), ((p - d) ** 2 / d).mean(), ((p - d) ** 2).mean().sqrt(),
+            ((p.log() - d.log()) ** 2).mean().sqrt(), (ratio < 1.25).double().mean(),
+            (ratio < 1.25**2).double().mean(), (ratio < 1.25**3).double().mean()]))
+    values = torch.stack(rows)
+    return values, ~values[:, 0].isnan()
+
+
+def distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float, mask: torch.Tensor | None = None,
+                     median_scaling: bool = False) -> dict[str, float]:
+    """``abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3`` of a batch: each image's, averaged over the images
+    that have a valid pixel (see :func:`per_image_distance_metrics` for the arguments).
+
+    Returns:
+        A dict of floats (NaN when no image has a valid pixel), and ``"images"``, how many were averaged.
+
+    Example:
+        >>> gt = torch.full((1, 1, 2, 2), 10.0)
+        >>> distance_metrics(gt * 1.1, gt, 40.0)["abs_rel"]  # 10 % too far everywhere
+        0.1...
+    """
+    values, counted = per_image_distance_metrics(pred, gt, max_distance, mask, median_scaling)
+    mean = values[counted].mean(dim=0) if counted.any() else values[0]
+    out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
+    out["images"] = int(counted.sum())
+    return out
+
+
+class IoU(NamedTuple):
+    """What :func:`mean_iou` returns: ``miou`` (a float, the mean over classes present in prediction or
+    ground truth) and ``per_class`` (``num_classes`` float64, NaN for a class absent from both)."""
+
+    miou: float
+    per_class: torch.Tensor
+
+
+def confusion_matrix(pred: torch.Tensor, gt: torch.Tensor, num_classes: int,
+                     ignore_index: int | None = None) -> torch.Tensor:
+    """``num_classes×num_classes`` int64 counts, row = ground-truth class, column = predicted class.
+
+    Args:
+        pred, gt: int64 labels of the same shape (``B×H×W``); ``gt == ignore_index`` pixels are not counted.
+    """
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred: expected the shape of gt {tuple(gt.shape)}, got {tuple(pred.shape)}")
+    keep = (gt >= 0) & (gt < num_classes)
+    if ignore_index is not None:
+        keep = keep & (gt != ignore_index)
+    index = gt[keep].long() * num_classes + pred[keep].long().clamp(0, num_classes - 1)
+    return torch.bincount(index, minlength=num_classes * num_classes).view(num_classes, num_classes).cpu()
+
+
+def iou_from_confusion(confusion: torch.Tensor) -> IoU:
+    """Per-class ``TP / (TP + FP + FN)`` and their mean over the classes that occur."""
+    confusion = confusion.double()
+    tp = confusion.diagonal()
+    union = confusion.sum(0) + confusion.sum(1) - tp
+    per_class = torch.where(union > 0, tp / union.clamp_min(1), torch.full_like(tp, float("nan")))
+    present = ~per_class.isnan()
+    return IoU(float(per_class[present].mean()) if present.any() else float("nan"), per_class)
+
+
+def mean_iou(pred: torch.Tensor, gt: torch.Tensor, num_classes: int, ignore_index: int | None = None) -> IoU:
+    """Intersection over union per class, and their mean, over all the pixels given.
+
+    Args:
+        pred: ``B×H×W`` int64 predicted classes (e.g. ``logits.argmax(1)``).
+        gt: ``B×H×W`` int64 ground-truth classes.
+        num_classes: the number of classes ``S``.
+        ignore_index: a ground-truth label not to count (e.g. 0, WoodScape's void), or ``None``.
+
+    Returns:
+        An :class:`IoU` ``(miou, per_class)``.
+    """
+    return iou_from_confusion(confusion_matrix(pred, gt, num_classes, ignore_index))
+
+
+def _all_reduce(tensor: torch.Tensor) -> torch.Tensor:
+    """Sum a CPU tensor over the processes of a ``torch.distributed`` run (itself when there is none)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return tensor
+    moved = tensor.to("cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(moved)
+    return moved.cpu()
+
+
+class DistanceAccumulator:
+    """Sums per-image distance measures over a dataset; :meth:`compute` gives their means.
+
+    Args:
+        max_distance, median_scaling: as for :func:`distance_metrics`.
+    """
+
+    def __init__(self, max_distance: float, median_scaling: bool = False) -> None:
+        self.max_distance, self.median_scaling = max_distance, median_scaling
+        self.sums = torch.zeros(7, dtype=torch.float64)
+        self.images = 0
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
+                                                     None if mask is None else mask.cpu(), self.median_scaling)
+        self.sums += values[counted].sum(dim=0)
+        self.images += int(counted.sum())
+
+    def compute(self) -> dict[str, float]:
+        """The means over every image seen (in every process of a distributed run)."""
+        total = _all_reduce(torch.cat([self.sums, torch.tensor([float(self.images)], dtype=torch.float64)]))
+        images = int(total[-1])
+        mean = total[:-1] / images if images else torch.full((7,), float("nan"))
+        out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
+        out["images"] = images
+        return out
+
+
+class ConfusionAccumulator:
+    """Sums the confusion matrix over a dataset; :meth:`compute` gives the :class:`IoU`."""
+
+    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
+        self.num_classes, self.ignore_index = num_classes, ignore_index
+        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.int64)
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
+        self.confusion += confusion_matrix(pred.detach(), gt.detach(), self.num_classes, self.ignore_index)
+
+    def compute(self) -> IoU:
+        return iou_from_confusion(_all_reduce(self.confusion.clone()))
+
+
+# %% [markdown]
+# A check against the definition, pixel by pixel in plain Python for one small image:
+
+# %%
+from syndist.metrics import distance_metrics, mean_iou
+
+g = torch.Generator().manual_seed(0)
+gt = torch.rand(1, 1, 4, 5, generator=g) * 50  # some beyond the 40 m cap
+pred = gt * (0.7 + 0.6 * torch.rand(1, 1, 4, 5, generator=g))
+pairs = [(float(p), float(d)) for p, d in zip(pred.flatten(), gt.flatten()) if 1e-3 < d <= 40]
+pairs = [(min(max(p, 1e-3), 40.0), d) for p, d in pairs]
+abs_rel = sum(abs(p - d) / d for p, d in pairs) / len(pairs)
+a1 = sum(max(p / d, d / p) < 1.25 for p, d in pairs) / len(pairs)
+got = distance_metrics(pred, gt, 40.0)
+compare("Abs Rel against a loop", got["abs_rel"], abs_rel, atol=1e-12, rtol=1e-12)
+compare("δ<1.25 against a loop", got["a1"], a1, atol=1e-12, rtol=1e-12)
+
+# %% [markdown]
+# ## 3 · One configuration for every run
+#
+# A run is described by one frozen `TrainConfig`: sections for the data, the network (chapter 06's
+# `SynDistNetConfig`), the objective (chapter 04's `LossConfig`), the mask, the multi-task weighting, the
+# optimiser, the schedule and the run itself. Each field carries its reason; the defaults are the paper's.
+
+# %%
+#| default_exp train
+#| export
+"""Training SynDistNet (chapter 09): the configuration, the data, the training step, checkpoints, the loop,
+evaluation and prediction, on one process or several (``torchrun``).
+
+One process on the CPU::
+
+    syndist train --config configs/laptop.yaml --out runs/laptop
+
+Several GPUs on one machine (``torchrun`` sets ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``; the global batch
+``data.batch_size`` stays the same whatever the number of processes)::
+
+    torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml --out runs/ws
+
+The same on CPUs (gloo): ``--set run.device=cpu``.
+"""
+
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+import typing
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+from syndist.geometry import invert_pose, pose_to_neighbour, view_synthesis
+from syndist.losses import (
+    LossConfig,
+    PhotometricLoss,
+    distance_consistency_loss,
+    multiscale_smoothness_loss,
+    rescale_translation,
+    total_loss,
+    velocity_loss,
+)
+from syndist.masking import (
+    MaskingConfig,
+    MovingObjectMasking,
+    dynamic_mask,
+    moving_iou,
+    moving_object_mask,
+    segmentation_labels,
+    warp_labels,
+)
+from syndist.metrics import FISHEYE_CAP, KITTI_CAP, ConfusionAccumulator, DistanceAccumulator
+from syndist.models.decoders import range_from_sigmoid
+from syndist.models.pose import PoseNet
+from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
+from syndist.optim import Ranger
+
+FRAME_KEYS = ("image_prev", "image", "image_next")
+"""The frames of a sample in temporal order (``image_next`` only when the source has it)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the frames come from and how they are batched."""
+
+    source: Literal["synthetic", "woodscape", "kitti"] = field(default="synthetic", metadata={
+        "help": "'synthetic' (rendered on the fly, or a `syndist generate` folder given as root), "
+                "'woodscape' or 'kitti' (a dataset folder, the readers of chapter 02)"})
+    root: str | None = field(default=None, metadata={
+        "help": "dataset folder (WoodScape or KITTI layout); for 'synthetic', None renders pairs on the fly"})
+    train_split: str = field(default="train", metadata={"help": "split file of the training samples (root/NAME.txt)"})
+    val_split: str = field(default="val", metadata={"help": "split file of the validation samples"})
+    width: int = field(default=512, metadata={"help": "network input width (pixels, divisible by 32)"})
+    height: int = field(default=256, metadata={"help": "network input height (pixels, divisible by 32)"})
+    batch_size: int = field(default=20, metadata={
+        "help": "global batch: images per update, summed over processes and accumulation steps"})
+    micro_batch_size: int | None = field(default=None, metadata={
+        "help": "images per forward pass and process (None: the global batch over the process count); "
+                "the rest is gradient accumulation"})
+    workers: int | None = field(default=None, metadata={
+        "help": "DataLoader worker processes (None: chosen so that threads and workers fit the cores)"})
+    cameras: tuple[str, ...] = field(default=("FV", "MVL", "MVR", "RV"), metadata={
+        "help": "WoodScape cameras to train on"})
+    crop: bool = field(default=True, metadata={"help": "crop WoodScape's ego-vehicle parts before resizing"})
+    synthetic_pairs: int = field(default=2000, metadata={
+        "help": "on-the-fly synthetic source: distinct seeded samples per epoch"})
+    synthetic_val_pairs: int = field(default=32, metadata={"help": "on-the-fly synthetic source: validation samples"})
+    synthetic_seed: int = field(default=0, metadata={"help": "seed of the first on-the-fly synthetic world"})
+    use_next_frame: bool = field(default=True, metadata={
+        "help": "use frame t+1 as a second source when the data has it (KITTI, on-the-fly synthetic)"})
+    color_augmentation: bool = field(default=True, metadata={
+        "help": "jitter brightness, contrast, saturation and hue of the network's inputs (losses see the originals)"})
+    augmentation_strength: float = field(default=0.2, metadata={
+        "help": "jitter range: factors in [1 − s, 1 + s], hue shifts in [−s/4, s/4] turns"})
+    max_distance: float | None = field(default=None, metadata={
+        "help": "evaluation cap, metres (None: 40 fisheye, 80 KITTI, as in the paper)"})
+
+
+@dataclass(frozen=True)
+class MTLConfig:
+    """How distance and semantic losses are weighted (chapter 08, ``syndist.mtl``)."""
+
+    form: Literal["paper", "omnidet", "kendall", "fixed"] = field(default="paper", metadata={
+        "help": "uncertainty weighting's form (paper Eq. 13), or fixed weights"})
+    init_sigma: float = field(default=1.0, metadata={"help": "initial σ of each task"})
+    semantic_weight: float = field(default=1.0, metadata={"help": "weight of the semantic loss for form='fixed'"})
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """The optimiser: Ranger by default (paper, implementation details)."""
+
+    name: Literal["ranger", "adam", "radam"] = field(default="ranger", metadata={
+        "help": "'ranger' (RAdam inside Lookahead, the paper's), 'radam' or 'adam'"})
+    lr: float = field(default=1e-4, metadata={"help": "initial learning rate (paper: 1e-4)"})
+    betas: tuple[float, float] = field(default=(0.95, 0.999), metadata={"help": "(β₁, β₂); Ranger's 0.95, 0.999"})
+    eps: float = field(default=1e-5, metadata={"help": "ε of the second moment"})
+    weight_decay: float = field(default=0.0, metadata={"help": "L2 weight decay"})
+    lookahead_k: int = field(default=6, metadata={"help": "Lookahead: fast steps per synchronisation"})
+    lookahead_alpha: float = field(default=0.5, metadata={"help": "Lookahead: slow step size α"})
+    grad_clip_norm: float | None = field(default=None, metadata={
+        "help": "clip the gradients' global norm to this (None: no clipping, the paper's)"})
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """How long, and the learning rate over time."""
+
+    epochs: int = field(default=17, metadata={"help": "epochs (paper: 17)"})
+    decay_epochs: tuple[int, ...] = field(default=(12,), metadata={
+        "help": "epochs after which the learning rate is multiplied by decay_factor (paper: 12)"})
+    decay_factor: float = field(default=0.1, metadata={"help": "the factor (paper: 1e-4 → 1e-5)"})
+    warmup_steps: int = field(default=0, metadata={"help": "linear warm-up steps (RAdam needs none)"})
+    max_steps: int | None = field(default=None, metadata={"help": "stop after this many updates"})
+    max_minutes: float | None = field(default=None, metadata={"help": "stop after this much wall-clock time"})
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Where the run writes, on what it runs, and how often it reports."""
+
+    out: str = field(default="runs/syndist", metadata={"help": "run folder: config, log, checkpoints, figures"})
+    device: Literal["auto", "cpu", "cuda"] = field(default="auto", metadata={"help": "'auto': CUDA when present"})
+    precision: Literal["fp32", "bf16", "fp16"] = field(default="fp32", metadata={
+        "help": "autocast precision on the GPU (fp16 with a gradient scaler)"})
+    channels_last: bool = field(default=False, metadata={"help": "channels-last memory format (faster on GPUs)"})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the networks"})
+    seed: int = field(default=0, metadata={"help": "seed of everything (each process adds its rank)"})
+    threads: int | None = field(default=None, metadata={
+        "help": "intra-op threads per process (None: the cores left over by the DataLoader workers)"})
+    log_every: int = field(default=10, metadata={"help": "steps between log lines"})
+    eval_every: int | None = field(default=None, metadata={"help": "steps between evaluations (None: each epoch)"})
+    checkpoint_every: int | None = field(default=None, metadata={
+        "help": "steps between checkpoints (None: each epoch)"})
+    keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept in the run folder, newest first"})
+    nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
+        "help": "a non-finite loss: 'stop' (error naming the step; the last checkpoint stays) or 'skip' the update"})
+    max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
+    tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars (needs tensorboard)"})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; saved in the run folder and in every checkpoint, never mutated.
+
+    Every switch of the paper's ablations is a field: the robust loss (``loss.robust``), attention
+    (``model.use_attention``), semantic guidance (``model.use_semantic_guidance``), masking
+    (``masking.use_masking``), the MTL form (``mtl.form``), single or multi-scale (``model.num_scales``).
+    """
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: SynDistNetConfig = field(default_factory=SynDistNetConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    mtl: MTLConfig = field(default_factory=MTLConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    init_distance: float | None = field(default=None, metadata={
+        "help": "start every pixel's prediction at this distance (metres) through the last layers' bias "
+                "(None: PyTorch's initialisation, σ ≈ 0.5, about 50 m)"})
+    backward_sequence: bool = field(default=True, metadata={
+        "help": "also reconstruct frame t−1 from frame t (FisheyeDistanceNet's backward-sequence training)"})
+
+    def __post_init__(self) -> None:
+        d = self.data
+        for name in ("width", "height"):
+            if getattr(d, name) % 32 or getattr(d, name) < 32:
+                raise ValueError(f"data.{name}: expected a multiple of 32, got {getattr(d, name)}")
+        if d.batch_size < 1:
+            raise ValueError(f"data.batch_size: expected ≥ 1, got {d.batch_size}")
+        if d.micro_batch_size is not None and not 1 <= d.micro_batch_size <= d.batch_size:
+            raise ValueError(f"data.micro_batch_size: expected 1 to data.batch_size = {d.batch_size}, "
+                             f"got {d.micro_batch_size}")
+        if d.source in ("woodscape", "kitti") and d.root is None:
+            raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
+        if not self.optim.lr > 0:
+            raise ValueError(f"optim.lr: expected > 0, got {self.optim.lr}")
+        if self.schedule.epochs < 1:
+            raise ValueError(f"schedule.epochs: expected ≥ 1, got {self.schedule.epochs}")
+        if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
+            raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
+                             f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
+
+
+# %% [markdown]
+# The paper's run and the laptop's differ in a handful of fields; `configs/` holds both (and KITTI's). The
+# differences, read from the files:
+
+# %%
+from syndist.literate import find_root
+from syndist.train import config_to_dict, load_config
+
+ROOT = find_root()
+
+
+def flat(d, prefix=""):
+    return {k2: v2 for k, v in d.items()
+            for k2, v2 in (flat(v, f"{prefix}{k}.").items() if isinstance(v, dict) else [(prefix + k, v)])}
+
+
+paper = flat(config_to_dict(load_config(ROOT / "configs" / "woodscape.yaml", ["data.root=WOODSCAPE"])))
+laptop = flat(config_to_dict(load_config(ROOT / "configs" / "laptop.yaml")))
+for key in paper:
+    if paper[key] != laptop[key] and not key.startswith(("run.", "data.root", "data.source", "data.cameras")):
+        print(f"{key:28s} paper {str(paper[key]):22s} laptop {laptop[key]}")
+check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["data.batch_size"] == 20,
+      "the paper's configuration: Ranger, lr 1e-4, batch 20")
+
+# %% [markdown]
+# Why each change: 128×64 images and batch 4 make a step about a second on two cores instead of a minute.
+# PyTorch's default bias puts the distance sigmoid at σ ≈ 0.5, every pixel at about 50 m (the paper's
+# $D = a\sigma + b$ from 0.1 to 100 m), far from a street's few metres, where the loss gives little signal:
+# `init_distance` starts the output at 2 m through the last layer's bias. Clipping the loss at mean + λ·std
+# removes, early on, most of the pixels there is something to learn from. RAdam's automatic warm-up and
+# Lookahead's averaging are the subject of the next figure. The paper's configuration stays as it is for GPUs.
+#
+# ## 4 · The training step
+#
+# One function, read top to bottom, turns a batch into a loss; the numbers are those of the comments in the
+# code.
+#
+# 1. Frames $t-1$ and $t$ (their colour-jittered copies) go through SynDistNet at once: distance $\hat D$
+#    and semantic logits for both.
+# 2. The pose network sees each pair in temporal order and predicts $T_{t-1\to t}$ (and $T_{t\to t+1}$
+#    when frame $t+1$ exists); its translation is rescaled to the distance driven, speed × time
+#    (`rescale_translation`, chapter 04): the metric scale of the paper, with no other supervision.
+# 3. For the images `MovingObjectMasking` selects as moving (chapter 07), the dynamic mask $\mu$ removes
+#    predicted dynamic objects of frame $t$ and of frame $t-1$ warped into $t$.
+# 4. View synthesis reconstructs frame $t$ from its neighbours (chapter 03), and the photometric loss
+#    (chapter 04: $\omega$·DSSIM + $(1-\omega)$·Barron's adaptive loss, minimum over sources, auto-masking,
+#    clipping, $\mu$) compares; with **backward-sequence training** (FisheyeDistanceNet) frame $t-1$ is
+#    also reconstructed from frame $t$ with the inverse pose.
+# 5. Edge-aware smoothness of each predicted distance, and the cross-sequence distance consistency between
+#    $\hat D_t$ and $\hat D_{t-1}$: $\mathcal L_{tot} = \mathcal L_r + \beta\mathcal L_s + \gamma\mathcal L_{dc}$
+#    (paper Eq. 1).
+# 6. The semantic cross-entropy of frame $t$ (Eq. 4), and the two tasks weighted by their learnt
+#    uncertainty (chapter 08, Eq. 8).
+#
+# Then `backward()` and the optimiser's step, in `Trainer.train_step` (appendix F). Every learnt part,
+# including the robust loss's α and the tasks' σ, lives in one module, `SynDistObjective`, so that one
+# optimiser, one `DistributedDataParallel` wrapper and one checkpoint cover them all. Every ablation of the
+# paper is a field of the configuration, not a branch of copied code.
+
+# %%
+#| export
+def init_output_distance(model: SynDistNet, distance: float) -> None:
+    """Start every pixel's prediction at ``distance`` metres: zero the distance heads' weights' mean effect
+    by setting their bias to the sigmoid's pre-image of ``distance``.
+
+    ``D = a·σ + b`` (fisheye) gives ``σ = (D − b)/a``; ``D = 1/(a·σ + b)`` (pinhole) gives ``σ = (1/D − b)/a``;
+    the bias is ``logit(σ)``. PyTorch's default bias gives ``σ ≈ 0.5``, about 50 m on the paper's
+    0.1–100 m range: far from a street's typical few metres, where the loss gives little signal.
+    """
+    c = model.config
+    if c.range_kind == "distance":
+        sigma = (distance - c.min_range) / (c.max_range - c.min_range)
+    else:
+        sigma = (1 / distance - 1 / c.max_range) / (1 / c.min_range - 1 / c.max_range)
+    with torch.no_grad():
+        for head in model.distance_decoder.heads:
+            head.bias.fill_(math.log(sigma / (1 - sigma)))
+
+
+class SynDistObjective(nn.Module):
+    """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
+
+    Holds the network (``depth``: ``SynDistNet``), the pose network, the photometric loss (with the
+    adaptive robust loss's α) and the multi-task weighting (with its σ), so that one optimiser, one
+    ``DistributedDataParallel`` and one checkpoint cover them all.
+    """
+
+    def __init__(self, config: TrainConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.depth = SynDistNet(config.model)
+        # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
+        self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
+        self.photometric = PhotometricLoss(config.loss)
+        self.weighting = None
+        if config.model.use_semantic_head and config.model.use_distance_head:
+            if config.mtl.form == "fixed":
+                self.weighting = FixedWeighting({"distance": 1.0, "semantic": config.mtl.semantic_weight})
+            else:
+                self.weighting = UncertaintyWeighting(("distance", "semantic"), form=config.mtl.form,
+                                                      init_sigma=config.mtl.init_sigma)
+        if config.init_distance is not None and self.depth.distance_decoder is not None:
+            init_output_distance(self.depth, config.init_distance)
+
+    def forward(self, batch: Mapping, masking=None,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The training loss of one (micro-)batch, and its terms (detached) for the log.
+
+        Args:
+            batch: ``image_prev``, ``image`` (and ``image_next``) ``B×3×H×W`` frames in [0, 1], the network's
+                inputs ``input_*`` (colour-jittered), ``camera``, ``displacement`` (``B`` metres; and
+                ``displacement_next``), ``semantic`` ``B×H×W`` labels of frame t.
+            masking: chapter 07's ``MovingObjectMasking`` (which images to mask), or ``None`` for no mask.
+            generator: the tie-break noise of the auto-mask.
+
+        Returns:
+            ``(loss, terms)``.
+        """
+        config, lc = self.config, self.config.loss
+        # 1. The frames, t−1, t (and t+1), through SynDistNet at once: B×3×H×W each → (F·B)×3×H×W.
+        keys = [k for k in FRAME_KEYS if k in batch]
+        frames = [batch[k] for k in keys]
+        inputs = [batch.get(f"input_{k}", batch[k]) for k in keys]
+        B = frames[0].shape[0]
+        camera = batch["camera"]
+        t = keys.index("image")
+        predicted = [t, t - 1] if (config.backward_sequence or lc.consistency_weight > 0) else [t]
+        out = self.depth(torch.cat([inputs[i] for i in predicted]))
+        distances = dict(zip(predicted, out["distance"].split(B)))  # frame index → B×1×H×W metres
+        scales = [dict(zip(predicted, d.split(B))) for d in out["distance_scales"]]
+        terms: dict[str, torch.Tensor] = {}
+
+        # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
+        #    rescaled to the distance driven (speed × time: metric scale, chapter 04).
+        poses, translations = {}, {}
+        for s in (t - 1, t + 1):
+            if not 0 <= s < len(frames):
+                continue
+            earlier, later = min(s, t), max(s, t)
+            axis_angle, translation = self.pose.motion(inputs[earlier], inputs[later])
+            displacement = batch["displacement" if s < t else "displacement_next"].to(translation.dtype)
+            translations[s] = (translation, displacement)
+            if lc.scale_recovery == "rescale":
+                translation = rescale_translation(translation, displacement)
+            poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
+
+        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
+        #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
+        keep = None
+        if masking is not None and masking.collecting and "semantic" in out:
+            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses[t - 1], camera,
+                                       t, B)
+
+        # 4. The photometric loss, target t from its sources (and target t−1 from t: backward sequence),
+        #    at each scale, with the robust loss, per-pixel minimum, auto-mask, clipping and μ.
+        photometric = []
+        for scale in scales:
+            targets = [(t, [s for s in poses], keep)]
+            if config.backward_sequence:
+                targets.append((t - 1, [t], None))
+            for target, sources, mask in targets:
+                T = {s: poses[s] for s in sources} if target == t else {t: invert_pose(poses[t - 1])}
+                warped = [view_synthesis(frames[s], scale[target], T[s], camera) for s in sources]
+                result = self.photometric(frames[target], [w[0] for w in warped], [w[1] for w in warped],
+                                          sources=[frames[s] for s in sources], mask=mask, generator=generator)
+                photometric.append(result.loss)
+        terms["photometric"] = torch.stack(photometric).mean()
+
+        # 5. Smoothness of each predicted frame, and the distance consistency between t and t−1.
+        sigmoid_scales = [dict(zip(predicted, s.split(B))) for s in out["sigmoid_scales"]]
+        smooth = [multiscale_smoothness_loss([_range(self.depth, s[i]) for s in sigmoid_scales], frames[i],
+                                             lc.smoothness_decay) for i in predicted]
+        terms["smoothness"] = torch.stack(smooth).mean()
+        consistency = None
+        if lc.consistency_weight > 0:
+            consistency = distance_consistency_loss(distances[t], distances[t - 1], poses[t - 1], camera)
+            terms["consistency"] = consistency
+        velocity = None
+        if lc.scale_recovery == "velocity":
+            velocity = torch.stack([velocity_loss(tr, d) for tr, d in translations.values()]).mean()
+            terms["velocity"] = velocity
+        distance_loss = total_loss(terms["photometric"], terms["smoothness"], consistency, velocity, lc)
+        terms["distance"] = distance_loss
+
+        # 6. The semantic loss on frame t, and the two tasks weighted by their learnt uncertainty.
+        if "semantic" in out and "semantic" in batch:
+            terms["semantic"] = semantic_loss(out["semantic"].split(B)[0], batch["semantic"])
+            loss = self.weighting({"distance": distance_loss, "semantic": terms["semantic"]})
+            terms.update({f"sigma_{task}": sigma for task, sigma in self.weighting.sigmas().items()})
+        else:
+            loss = distance_loss
+        if self.photometric.adaptive is not None:
+            terms["alpha"] = self.photometric.adaptive.alpha()
+        return loss, {k: v.detach() for k, v in terms.items()}
+
+    def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
+        """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
+        selects as moving (chapter 07's ``μ``), true elsewhere."""
+        with torch.no_grad():
+            labels = segmentation_labels(logits)  # (F·B)×H×W, frames in the order of `predicted`
+            labels_t = labels[:B]
+            labels_prev = labels[B:2 * B] if len(labels) > B else segmentation_labels(
+                self.depth(inputs[t - 1])["semantic"])
+            if self.config.masking.ground_truth_labels and "semantic_prev" in batch:
+                labels_t, labels_prev = batch["semantic"], batch["semantic_prev"]
+            warped, valid = warp_labels(labels_prev, distance_t.detach(), T_prev.detach(), camera)
+            mu = dynamic_mask(labels_t, warped, valid)  # B×1×H×W, true where kept
+            selected = masking.select(moving_iou(labels_t, warped, valid))  # B
+        return moving_object_mask(mu, selected)
+
+
+def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
+    c = model.config
+    return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
+
+
+# %%
+#| export
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
+    s = config.schedule
+    epoch = step // max(1, steps_per_epoch)
+    lr = config.optim.lr * s.decay_factor ** sum(epoch >= e for e in s.decay_epochs)
+    if s.warmup_steps:
+        lr *= min(1.0, (step + 1) / s.warmup_steps)
+    return lr
+
+
+def build_optimizer(config: OptimConfig, parameters):
+    """Ranger (the paper's), RAdam or Adam over ``parameters``."""
+    if config.name == "ranger":
+        return Ranger(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay,
+                      k=config.lookahead_k, alpha=config.lookahead_alpha)
+    kind = torch.optim.RAdam if config.name == "radam" else torch.optim.Adam
+    return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
+
+
+# %% [markdown]
+# The paper's schedule is `learning_rate`: $10^{-4}$ for 12 epochs, $10^{-5}$ for the last 5 of 17. On top of
+# it, RAdam's rectifier $r_t$ and Lookahead's averaging scale the steps actually taken. The figure shows
+# $r_t$: with $\beta_2 = 0.999$ it needs about two thousand steps to approach 1. On the paper's schedule,
+# 17 epochs of a dataset of 8,000 images at batch 20 are about 7,000 steps, and the warm-up is an early part
+# of them; in the laptop's ten minutes (a few hundred steps at most) it would be all of them, with steps
+# a fifth of their nominal size, and Lookahead halves what a consistent direction gains. That is why the
+# laptop configuration uses Adam at $3\cdot10^{-4}$.
+
+# %%
+#| echo: false
+steps = np.arange(1, 3001)
+fig, (ax_lr, ax_r) = plt.subplots(1, 2, figsize=(10, 3.2))
+from syndist.train import TrainConfig, learning_rate
+
+per_epoch = 400  # a dataset of 8,000 images at batch 20
+epochs = np.arange(17 * per_epoch)
+ax_lr.plot(epochs / per_epoch, [learning_rate(TrainConfig(), int(e), per_epoch) for e in epochs])
+ax_lr.set(yscale="log", xlabel="epoch", ylabel="learning rate", title="the paper's schedule")
+for beta2 in (0.999, 0.99):
+    rho_inf = 2 / (1 - beta2) - 1
+    rho = rho_inf - 2 * steps * beta2**steps / (1 - beta2**steps)
+    r = np.where(rho > 5, np.sqrt(np.clip((rho - 4) * (rho - 2) * rho_inf / ((rho_inf - 4) * (rho_inf - 2) * rho), 0, None)), np.nan)
+    ax_r.plot(steps, r, label=f"β₂ = {beta2}")
+ax_r.set(xlabel="step", ylabel="rectifier $r_t$", title="RAdam's automatic warm-up", ylim=(0, 1.05))
+ax_r.legend()
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
+# ## 5 · A minute of training
+#
+# The real thing, small: SynDistNet with the laptop's settings on the four training samples of the
+# repository's `data_samples/woodscape` (a `syndist generate` folder), batch 2, for at most 30 steps or
+# a minute and a half. The semantic loss falls fast, the photometric loss slowly; the prediction of one
+# sample before and after shows the distance leaving its initial 2 m.
+# (Four samples are not a dataset: this shows the machinery learning, not a model that generalises.)
+
+# %%
+import tempfile
+
+from syndist.data import WoodScapeDataset
+from syndist.train import Trainer
+
+samples = WoodScapeDataset(ROOT / "data_samples" / "woodscape", "train", size=(128, 64))
+run = Path(tempfile.mkdtemp(prefix="syndist_run_"))
+config = load_config(ROOT / "configs" / "laptop.yaml", [
+    f"run.out={run}", "data.batch_size=2", "schedule.max_steps=30", "schedule.max_minutes=1.5",
+    "run.log_every=1", "run.checkpoint_every=1000", "run.eval_every=1000", "run.seed=0"])
+trainer = Trainer(config, train_dataset=samples, val_dataset=samples)
+
+
+def predicted_distance(item):
+    model = trainer.objective.depth.eval()
+    with torch.no_grad():
+        return model(item["image"][None])["distance"][0, 0]
+
+
+sample = samples[0]
+before = predicted_distance(sample)
+start = time.perf_counter()
+result = trainer.fit()
+print(f"{result['step']} steps in {time.perf_counter() - start:.0f} s")
+after = predicted_distance(sample)
+history = [r for r in trainer.history if "loss" in r]
+first, last = history[0], history[-1]
+print(f"photometric {first['photometric']:.4f} → {last['photometric']:.4f}, "
+      f"semantic {first['semantic']:.3f} → {last['semantic']:.3f}")
+check(np.mean([r["loss"] for r in history[-3:]]) < history[0]["loss"], "the training loss falls")
+
+# %%
+#| echo: false
+fig, axes = plt.subplots(1, 5, figsize=(15, 2.3))
+gt = sample["distance_gt"][0]
+gt = torch.where(gt > 0, gt, torch.nan)  # no value (sky): blank
+panels = [(sample["image"].permute(1, 2, 0), "frame t", None), (gt, "ground truth (m)", "magma_r"),
+          (before, "before training", "magma_r"), (after, f"after {result['step']} steps", "magma_r")]
+for ax, (image, title, cmap) in zip(axes, panels):
+    shown = ax.imshow(image, cmap=cmap, vmin=0 if cmap else None, vmax=30 if cmap else None)
+    ax.set(title=title, xticks=[], yticks=[])
+axes[4].plot([r["step"] for r in history], [r["photometric"] for r in history], label="photometric")
+axes[4].plot([r["step"] for r in history], [r["semantic"] / 40 for r in history], label="semantic / 40")
+axes[4].set(xlabel="step", title="training losses")
+axes[4].legend(fontsize=7)
+fig.colorbar(shown, ax=axes[3], fraction=0.05, label="m")
+plt.show()
+
+# %% [markdown]
+# ## 6 · Ten minutes: `make demo`
+#
+# `make demo` renders 28 drives (front and rear cameras) at the laptop's scale, trains with
+# `configs/laptop.yaml` for ten minutes of wall-clock time, and evaluates the last checkpoint on six
+# *other* drives (other worlds than any trained on) beside the two baselines of appendix F, fitted on the
+# training split's ground truth and measured on the same pixels: the median training distance everywhere,
+# and the median of each image row (a ground-plane prior). Its small outputs are in `results/demo/`
+# (`provenance.json` gives the command, the commit and the steps reached); the figure is
+# `scripts/learning_curve.py`'s (`python scripts/learning_curve.py runs/demo --metrics runs/demo/metrics.json`).
+
+# %%
+import json
+
+demo = ROOT / "results" / "demo"
+metrics = json.loads((demo / "metrics.json").read_text())
+provenance = json.loads((demo / "provenance.json").read_text())
+print(f"{provenance['command']} at {provenance['commit'][:10]}: {provenance['steps']} steps in "
+      f"{provenance['seconds'] / 60:.1f} min")
+from syndist.train import format_table
+
+print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["constant"],
+                    "per-row median": metrics["row_median"]}))
+check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three measured on the same images")
+
+# %%
+#| echo: false
+for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.8))):
+    plt.figure(figsize=size)
+    plt.imshow(plt.imread(demo / name))
+    plt.axis("off")
+    plt.show()
+
+# %% [markdown]
+# How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
+# says it, and `provenance.json` the steps reached. In the run above, SynDistNet beats the constant
+# baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies, and not yet the per-row median, which already
+# knows that the road's distance grows towards the horizon: the predictions show the ground plane learnt
+# first, the facades and cars not yet. Beating the per-row median takes learning the scene's objects, and
+# that takes more steps: a longer budget (`TRAIN_SET=schedule.max_minutes=30 make demo`) or a GPU.
+#
+# ## 7 · On a GPU, and on several
+#
+# The same command with the paper's configuration:
+#
+# ```bash
+# syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape --out runs/woodscape
+# syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape run.precision=bf16 \
+#     run.channels_last=true --out runs/woodscape-bf16     # faster on recent GPUs
+# torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml \
+#     --set data.root=/data/woodscape --out runs/woodscape-4gpu
+# syndist evaluate --checkpoint runs/woodscape/checkpoints/step_0007000.pt --data /data/woodscape \
+#     --layout woodscape --split val
+# syndist predict --checkpoint runs/woodscape/checkpoints/step_0007000.pt --input my_images/ --out predictions/
+# ```
+#
+# `data.batch_size` is the *global* batch: with four processes each computes a quarter, and with
+# `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same (appendix F
+# checks it). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
+# holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars.
+# `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
+# GPU training in bf16 and inference in fp16.
+#
+# ## Summary
+#
+# - Ranger is torch's RAdam (β = 0.95, 0.999, ε = 1e-5) inside a twenty-line Lookahead (k = 6, α = 0.5)
+#   whose slow weights are in its `state_dict`; the paper's schedule is 1e-4 for 12 epochs, 1e-5 for 5.
+# - RAdam's rectifier is a warm-up of about $2/(1-\beta_2)$ steps: negligible in the paper's run, all of a
+#   ten-minute one.
+# - The metrics are Eigen et al.'s, per image and averaged, the ground truth capped at 40 m (fisheye) or
+#   80 m (KITTI) and the prediction clamped to the same range, without median scaling for a scale-aware model.
+# - One configuration holds every switch of the paper's ablations; the laptop's differs in resolution,
+#   output initialisation, optimiser, clipping and the frames through the network, and says why.
+# - The training step goes from frames to update in six numbered parts; the tool around it (checkpoints,
+#   `torchrun`, the commands) is in appendix F.
+#
+# ## References
+#
+# - V. Ravi Kumar et al., *SynDistNet*, WACV 2021: implementation details, Eq. 1, 4, 8, Tables 2–5.
+# - L. Liu et al., *On the Variance of the Adaptive Learning Rate and Beyond* (RAdam), ICLR 2020.
+# - M. Zhang et al., *Lookahead Optimizer: k steps forward, 1 step back*, NeurIPS 2019.
+# - D. Eigen, C. Puhrsch, R. Fergus, *Depth Map Prediction from a Single Image using a Multi-Scale Deep
+#   Network*, NeurIPS 2014 (the error measures).
+# - V. Ravi Kumar et al., *FisheyeDistanceNet*, ICRA 2020 (backward-sequence training, scale from speed).
+# - C. Godard et al., *Digging into Self-Supervised Monocular Depth Estimation* (monodepth2), ICCV 2019.
+#
+# ## Exercise
+#
+# `exercises/09_training.py`: write Abs Rel and δ < 1.25 with the paper's cap, per image and averaged, and
+# meet the mistakes that make published numbers disagree.
