@@ -236,7 +236,7 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
 #
 # **Threads.** A process computes on `threads` intra-op threads and each DataLoader worker on one; the
 # processes of a machine share its cores. `choose_threads` keeps the sum within the cores, and counts cores
-# that other programs keep busy (the load average at the start) as taken: a second thread that waits for a
+# that other programs keep busy (the system load, `os.getloadavg()`, at the start) as taken: a second thread that waits for a
 # busy core makes every small operator wait for it.
 
 # %%
@@ -247,7 +247,7 @@ class Distributed:
 
     Attributes:
         rank, local_rank, world_size: from ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE`` (0, 0, 1 without torchrun).
-        local_world_size: processes on this machine (``LOCAL_WORLD_SIZE``), which share its cores.
+        local_world_size: processes on this node (``LOCAL_WORLD_SIZE``), which share its cores.
         device: this process's device.
     """
 
@@ -309,7 +309,7 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
       ``workers = (share − 2) // 4`` (none on 2 to 5 cores), ``threads = share − workers``.
 
     An explicit ``threads`` or ``workers`` is kept; ``OMP_NUM_THREADS`` in the environment counts as an
-    explicit ``threads``. With ``load`` (the machine's load average, e.g. ``os.getloadavg()[0]``, read once
+    explicit ``threads``. With ``load`` (the one-minute system load, ``os.getloadavg()[0]``, read once
     at the start), cores that other programs keep busy are not counted. Two threads that share a busy core
     with another program can make a training step about ten times slower than one thread (``syndist train
     --config configs/laptop.yaml --set schedule.max_steps=8 run.threads=2`` against ``run.threads=1`` on two
