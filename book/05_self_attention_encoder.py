@@ -63,12 +63,19 @@ torch.set_num_threads(1)  # steadier than 2 on a busy 2-core machine (chapter 04
 # $$z_{ij} = \sum_{ab\,\in\,\mathcal N_k(ij)} \operatorname{softmax}_{ab}\!\left(q_{ij}^\top k_{ab} +
 #   q_{ij}^\top r_{a-i,\,b-j}\right) v_{ab}.$$
 #
-# With $N_h$ heads, the $d_{out}$ channels of $q$, $k$, $v$ and $r$ are split into $N_h$ groups of
-# $d = d_{out}/N_h$; head $h$ computes its own softmax with $q_h^\top(k_{h,ab} + r_{h,a-i,b-j})$ and the
-# heads' outputs are concatenated. Since $r$ is the concatenation of a row half and a column half, the
-# positional term of the first half of the heads depends on the row offset only, that of the other half on
-# the column offset only (with 8 heads: four and four); that is how the channel split falls, as in
-# Ramachandran et al.
+# With $N_h$ heads, the $d_{out}$ channels of $q$, $k$ and $v$ are split into $N_h$ groups of
+# $d = d_{out}/N_h$, and each head computes the single-headed attention above on its own group (Ramachandran
+# et al., §3.1: "multiple attention heads", each "as above"); the heads' outputs are concatenated. So each
+# head has its *own* row half and column half of the embedding. The layer stores two tables, $R^{row}$
+# (`rel_rows`) and $R^{col}$ (`rel_cols`), each $d_{out}/2 \times k$; head $h$ owns rows
+# $h\tfrac d2, \dots, (h+1)\tfrac d2 - 1$ of both (written $R_h$ below), so that
+#
+# $$r^{(h)}_{a-i,\,b-j} = \big[\,R^{row}_h[a-i]\ ;\ R^{col}_h[b-j]\,\big] \in \mathbb R^{d},\qquad
+#   z^{(h)}_{ij} = \sum_{ab} \operatorname{softmax}_{ab}\!\big(q^{(h)\top}_{ij}(k^{(h)}_{ab} +
+#   r^{(h)}_{a-i,\,b-j})\big)\, v^{(h)}_{ab}.$$
+#
+# (Cutting one $d_{out}$-long concatenation $[r_{a-i}; r_{b-j}]$ into heads instead would give the first half
+# of the heads row offsets only and the other half column offsets only: no head would know both.)
 #
 # Two decisions the equations leave open, made here on purpose:
 #
@@ -97,9 +104,10 @@ SynDistNet §4.1, eq. 10, after Ramachandran et al., *Stand-Alone Self-Attention
     z_ij = Σ_{ab ∈ N_k(ij)} softmax_ab( q_ij·k_ab + q_ij·r_{a−i, b−j} ) v_ab,
 
 per head, with ``q = W_Q x``, ``k = W_K x``, ``v = W_V x`` (1×1 bias-free convolutions) and
-``r_{a−i,b−j} = concat(rel_rows[:, a−i], rel_cols[:, b−j])``. Neighbours outside the image are left out of
-the softmax. ``local_attention`` is the exported, memory-frugal implementation; ``local_attention_unfold`` is
-the obvious one, kept as the reference it is tested against.
+per head ``h`` (of ``d = C/heads`` channels) ``r^(h)_{a−i,b−j} = concat(rel_rows[h·d/2:(h+1)·d/2, a−i],
+rel_cols[h·d/2:(h+1)·d/2, b−j])``: every head has its own row and column halves. Neighbours outside the
+image are left out of the softmax. ``local_attention`` is the exported, memory-frugal implementation;
+``local_attention_unfold`` is the obvious one, kept as the reference it is tested against.
 """
 
 import torch
@@ -109,23 +117,35 @@ from torch import nn
 from syndist.validation import check_shape, check_size
 
 
-def relative_embeddings(rel_rows: torch.Tensor, rel_cols: torch.Tensor) -> torch.Tensor:
-    """The relative position embedding of every offset of a k×k window.
+def relative_embeddings(rel_rows: torch.Tensor, rel_cols: torch.Tensor, heads: int) -> torch.Tensor:
+    """The relative position embedding of every offset of a k×k window, head by head.
 
-    ``r[:, a, b] = concat(rel_rows[:, a], rel_cols[:, b])``, where index ``a`` is the row offset ``a − k//2``
-    (from −k//2 to k//2) and ``b`` the column offset.
+    Head ``h`` owns the ``d = C/heads`` channels ``[h·d, (h+1)·d)`` of the result, and its embedding is its own
+    row half followed by its own column half:
+    ``r[h·d : (h+1)·d, a, b] = concat(rel_rows[h·d/2 : (h+1)·d/2, a], rel_cols[h·d/2 : (h+1)·d/2, b])``,
+    where index ``a`` is the row offset ``a − k//2`` (from −k//2 to k//2) and ``b`` the column offset.
 
     Args:
         rel_rows: ``C/2×k`` row-offset embeddings.
         rel_cols: ``C/2×k`` column-offset embeddings.
+        heads: number of heads; ``C/2`` must be a multiple of it (each head's ``d`` is even).
 
     Returns:
-        ``C×k×k`` embeddings.
+        ``C×k×k`` embeddings, channels grouped by head like the queries'.
+
+    Example:
+        With ``heads=1`` it is ``concat(rel_rows[:, a], rel_cols[:, b])``; with ``heads=2`` and ``C=4``,
+        channel 0 is ``rel_rows[0]``, 1 is ``rel_cols[0]``, 2 is ``rel_rows[1]``, 3 is ``rel_cols[1]``.
     """
     half, k = rel_rows.shape
-    rows = rel_rows[:, :, None].expand(half, k, k)  # C/2×k×k, varies with the row offset a
-    cols = rel_cols[:, None, :].expand(half, k, k)  # C/2×k×k, varies with the column offset b
-    return torch.cat([rows, cols], dim=0)
+    check_shape("rel_cols", rel_cols, f"{half}×{k}")
+    if half % heads != 0:
+        raise ValueError(f"heads: expected a divisor of the {half} embedding rows (each head owns an even "
+                         f"number of channels), got {heads}")
+    share = half // heads  # d/2: each head's rows of each table
+    rows = rel_rows.view(heads, share, k, 1).expand(heads, share, k, k)  # varies with the row offset a
+    cols = rel_cols.view(heads, share, 1, k).expand(heads, share, k, k)  # varies with the column offset b
+    return torch.cat([rows, cols], dim=1).reshape(2 * half, k, k)  # heads×d×k×k → C×k×k
 
 
 def neighbour_mask(height: int, width: int, kernel_size: int, device=None) -> torch.Tensor:
@@ -199,7 +219,8 @@ from syndist.models.attention import local_attention_unfold, neighbour_mask, rel
 
 
 def attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads):
-    """Eq. 10 pixel by pixel, head by head: z_ij = Σ_ab softmax(q·(k_ab + r_{a-i,b-j})) v_ab (float64)."""
+    """Eq. 10 pixel by pixel, head by head: z_ij = Σ_ab softmax(q·(k_ab + r_{a-i,b-j})) v_ab (float64),
+    head h with its own rows h·d/2 … (h+1)·d/2 − 1 of ``rel_rows`` and ``rel_cols``."""
     B, C, H, W = q.shape
     d, size, p = C // heads, rel_rows.shape[1], rel_rows.shape[1] // 2
     z = torch.zeros(B, C, H, W, dtype=torch.float64)
@@ -209,10 +230,11 @@ def attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads):
                 neighbours = [(a, b) for a in range(i - p, i + p + 1) for b in range(j - p, j + p + 1)
                               if 0 <= a < H and 0 <= b < W]
                 for h in range(heads):
-                    c = slice(h * d, (h + 1) * d)
+                    c = slice(h * d, (h + 1) * d)  # head h's channels of q, k, v
+                    own = slice(h * d // 2, (h + 1) * d // 2)  # and its rows of each embedding table
                     logits = []
                     for a, b in neighbours:
-                        r = torch.cat([rel_rows[:, a - i + p], rel_cols[:, b - j + p]])[c]
+                        r = torch.cat([rel_rows[own, a - i + p], rel_cols[own, b - j + p]])  # d numbers
                         logits.append(q[n, c, i, j] @ (k[n, c, a, b] + r))
                     weights = torch.stack(logits).softmax(0)
                     z[n, c, i, j] = sum(w * v[n, c, a, b] for w, (a, b) in zip(weights, neighbours))
@@ -224,7 +246,7 @@ C, heads, size = 8, 2, 5
 q, k, v = (torch.randn(2, C, 4, 6, dtype=torch.float64, generator=generator) for _ in range(3))
 rel_rows, rel_cols = (torch.randn(C // 2, size, dtype=torch.float64, generator=generator) for _ in range(2))
 by_equation = attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads)
-by_unfold = local_attention_unfold(q, k, v, relative_embeddings(rel_rows, rel_cols), heads)
+by_unfold = local_attention_unfold(q, k, v, relative_embeddings(rel_rows, rel_cols, heads), heads)
 print("max |unfold − equation| =", (by_unfold - by_equation).abs().max().item())
 assert torch.allclose(by_unfold, by_equation, atol=1e-12)
 
@@ -401,8 +423,9 @@ class LocalSelfAttention(nn.Module):
     """A stand-alone local self-attention layer with relative position embeddings (SynDistNet eq. 10).
 
     ``z_ij = Σ_{ab ∈ N_k(ij)} softmax_ab(q_ij·k_ab + q_ij·r_{a−i,b−j}) v_ab``, per head, with ``q, k, v``
-    from 1×1 bias-free convolutions and ``r = concat(rel_rows[:, a−i], rel_cols[:, b−j])`` split across
-    the heads like the channels. Neighbours outside the image are left out of the softmax. A drop-in for a
+    from 1×1 bias-free convolutions and, for head ``h`` of ``d = C_out/heads`` channels,
+    ``r^(h) = concat(rel_rows[h·d/2:(h+1)·d/2, a−i], rel_cols[h·d/2:(h+1)·d/2, b−j])``: each head has its
+    own row and column halves. Neighbours outside the image are left out of the softmax. A drop-in for a
     stride-1 ``k×k`` convolution: same input and output shapes.
 
     Initialisation: keys and values ``N(0, 1/C_in)``, queries ``N(0, 1/(C_in·d))`` with ``d = C_out/heads``,
@@ -411,7 +434,7 @@ class LocalSelfAttention(nn.Module):
 
     Args:
         in_channels: ``C_in``.
-        out_channels: ``C_out``; even and divisible by ``heads``.
+        out_channels: ``C_out``; a multiple of ``2·heads`` (each head's ``d`` is even).
         kernel_size: the window ``k``, odd.
         heads: number of heads ``N_h``.
 
@@ -426,8 +449,8 @@ class LocalSelfAttention(nn.Module):
             check_size(name, value)
         if kernel_size % 2 != 1:
             raise ValueError(f"kernel_size: expected an odd number, got {kernel_size}")
-        if out_channels % heads != 0 or out_channels % 2 != 0:
-            raise ValueError(f"out_channels: expected an even multiple of heads={heads}, got {out_channels}")
+        if out_channels % (2 * heads) != 0:  # each head: an even d, half row and half column embedding
+            raise ValueError(f"out_channels: expected a multiple of 2·heads = {2 * heads}, got {out_channels}")
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.heads = kernel_size, heads
         self.query = nn.Conv2d(in_channels, out_channels, 1, bias=False)
@@ -447,7 +470,7 @@ class LocalSelfAttention(nn.Module):
 
     def _projections(self, x: torch.Tensor):
         check_shape("x", x, f"B×{self.in_channels}×H×W")
-        rel = relative_embeddings(self.rel_rows, self.rel_cols)
+        rel = relative_embeddings(self.rel_rows, self.rel_cols, self.heads)
         return self.query(x), self.key(x), self.value(x), rel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -577,7 +600,13 @@ assert saved_fast * 5 < saved_unfold
 # parameter for parameter. The test suite compares every name and shape against torchvision's, frozen from
 # `torchvision.models.resnet18().state_dict()`.
 #
-# Where attention goes is a block-level choice: a block built with an `AttentionPlacement` replaces its 3×3
+# **Where attention goes is the course's choice.** The SynDistNet paper says that it "incorporate[s]
+# self-attention layers in the encoder" of its ResNet-18 (§4.1 and the implementation details), and no more:
+# not which stages, which blocks, nor the window or the number of heads. We follow Ramachandran et al., who
+# keep convolutions in the stem and the early stages and use attention in the later ones, and make the
+# placement a configuration, `AttentionPlacement` (default: stages 3 and 4, $k = 7$, 8 heads).
+#
+# Where attention goes is then a block-level choice: a block built with an `AttentionPlacement` replaces its 3×3
 # convolution `conv2` (in a basic block the second one, which has stride 1; in a bottleneck the only one)
 # with a `LocalSelfAttention` layer of the same width. Where that convolution had stride 2 (the first
 # bottleneck of a stage), attention is followed by a stride-2 average pool, as in Ramachandran et al. (who
@@ -614,7 +643,8 @@ class AttentionPlacement:
 
     In every block of the listed stages, the 3×3 convolution ``conv2`` becomes a ``LocalSelfAttention``
     of the same width (followed by a 3×3, stride-2, padding-1 average pool where that convolution had
-    stride 2, so that odd sizes round up like the convolution's). The
+    stride 2, so that odd sizes round up like the convolution's). The SynDistNet paper does not say where
+    its encoder's attention layers are; this placement is the course's choice. The
     default, stages 3 and 4 (strides 16 and 32), follows Ramachandran et al.: convolutions in the stem and
     early stages, where they found convolutions work better (they capture low-level features such as
     edges), attention in the later ones; and it keeps the cost affordable, as those stages have 16–64×
@@ -623,7 +653,7 @@ class AttentionPlacement:
     Attributes:
         stages: which of ``layer1`` … ``layer4`` (numbered 1 to 4) use attention.
         kernel_size: the attention window k (odd); 7 in Ramachandran et al.
-        heads: attention heads; must divide the widths of the chosen stages.
+        heads: attention heads; ``2·heads`` must divide the widths of the chosen stages.
     """
 
     stages: tuple[int, ...] = (3, 4)

@@ -16,8 +16,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def by_the_equation(q, k, v, rel_rows, rel_cols, heads):
-    """SynDistNet eq. 10 literally: for each query pixel and head, a softmax over the neighbours inside the
-    image of q·(k_ab + concat(rel_rows[:, a−i], rel_cols[:, b−j])), then the weighted sum of values."""
+    """SynDistNet eq. 10 literally: for each query pixel and head h (channels h·d … (h+1)·d − 1), a softmax over
+    the neighbours inside the image of q_h·(k_h,ab + concat(rel_rows[h·d/2:(h+1)·d/2, a−i],
+    rel_cols[h·d/2:(h+1)·d/2, b−j])), then the weighted sum of values: each head has its own row and column
+    halves of the embedding (Ramachandran et al.'s heads each compute single-headed attention)."""
     B, C, H, W = q.shape
     d, size = C // heads, rel_rows.shape[1]
     p = size // 2
@@ -29,10 +31,9 @@ def by_the_equation(q, k, v, rel_rows, rel_cols, heads):
                           if 0 <= a < H and 0 <= b < W]
                 for h in range(heads):
                     c = slice(h * d, (h + 1) * d)
-                    logits = torch.stack([
-                        q[n, c, i, j] @ (k[n, c, a, b] + torch.cat([rel_rows[:, a - i + p], rel_cols[:, b - j + p]])[c])
-                        for a, b in inside
-                    ])
+                    own = slice(h * d // 2, (h + 1) * d // 2)
+                    rel = [torch.cat([rel_rows[own, a - i + p], rel_cols[own, b - j + p]]) for a, b in inside]
+                    logits = torch.stack([q[n, c, i, j] @ (k[n, c, a, b] + r) for (a, b), r in zip(inside, rel)])
                     w = logits.softmax(0)
                     z[n, c, i, j] = sum(wi * v[n, c, a, b] for wi, (a, b) in zip(w, inside))
     return z
@@ -55,7 +56,7 @@ def random_inputs(batch, channels, height, width, size, seed=0, dtype=torch.floa
 def test_both_implementations_follow_the_equation(batch, channels, heads, height, width, size):
     q, k, v, rows, cols = random_inputs(batch, channels, height, width, size)
     expected = by_the_equation(q, k, v, rows, cols, heads)
-    rel = relative_embeddings(rows, cols)
+    rel = relative_embeddings(rows, cols, heads)
     torch.testing.assert_close(local_attention_unfold(q, k, v, rel, heads), expected, atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(local_attention(q, k, v, rel, heads), expected, atol=1e-12, rtol=1e-12)
 
@@ -65,7 +66,7 @@ def test_outside_neighbours_are_not_zero_padded_keys():
     # the equation leaves them out. Make the difference large: all values 1, so the output must be exactly 1.
     q, k, _, rows, cols = random_inputs(1, 4, 4, 4, 5)
     v = torch.ones_like(q)
-    out = local_attention(q, k, v, relative_embeddings(rows, cols), 2)
+    out = local_attention(q, k, v, relative_embeddings(rows, cols, 2), 2)
     torch.testing.assert_close(out, torch.ones_like(out), atol=1e-12, rtol=0)
 
 
@@ -74,8 +75,8 @@ def test_fast_matches_unfold_values_and_gradients(height, width, size):
     q, k, v, rows, cols = random_inputs(2, 16, height, width, size, grad=True)
     upstream = torch.randn(2, 16, height, width, dtype=torch.float64)
     inputs = [q, k, v, rows, cols]
-    fast = local_attention(q, k, v, relative_embeddings(rows, cols), 4)
-    slow = local_attention_unfold(q, k, v, relative_embeddings(rows, cols), 4)
+    fast = local_attention(q, k, v, relative_embeddings(rows, cols, 4), 4)
+    slow = local_attention_unfold(q, k, v, relative_embeddings(rows, cols, 4), 4)
     torch.testing.assert_close(fast, slow, atol=1e-12, rtol=1e-12)
     for g_fast, g_slow in zip(torch.autograd.grad(fast, inputs, upstream), torch.autograd.grad(slow, inputs, upstream)):
         torch.testing.assert_close(g_fast, g_slow, atol=1e-11, rtol=1e-11)
@@ -94,7 +95,7 @@ def test_float32_agreement_at_a_realistic_size():
 
 def test_gradcheck_fast():
     q, k, v, rows, cols = random_inputs(1, 4, 3, 3, 3, grad=True)
-    rel = relative_embeddings(rows, cols).detach().requires_grad_()
+    rel = relative_embeddings(rows, cols, 2).detach().requires_grad_()
     assert torch.autograd.gradcheck(lambda *t: local_attention(*t, 2), (q, k, v, rel))
 
 
@@ -132,9 +133,33 @@ def test_attention_weights_are_a_distribution_over_inside_neighbours():
 
 def test_relative_embeddings_layout():
     rows, cols = torch.arange(6.0).view(2, 3), 10 + torch.arange(6.0).view(2, 3)
-    r = relative_embeddings(rows, cols)
+    r = relative_embeddings(rows, cols, 1)  # one head: all rows, then all columns
     assert r.shape == (4, 3, 3)
     assert torch.equal(r[:, 0, 2], torch.tensor([0.0, 3.0, 12.0, 15.0]))  # row offset −1, column offset +1
+    r = relative_embeddings(rows, cols, 2)  # two heads of d = 2: each its own row, then its own column
+    assert torch.equal(r[:, 0, 2], torch.tensor([0.0, 12.0, 3.0, 15.0]))
+
+
+def test_every_head_sees_row_and_column_offsets():
+    # With 8 heads, a change of rel_rows alone must move every head's weights, and so must one of rel_cols.
+    torch.manual_seed(0)
+    layer = LocalSelfAttention(16, 32, kernel_size=5, heads=8).double()
+    x = torch.randn(1, 16, 6, 7, dtype=torch.float64)
+    before = layer.attention_weights(x)
+    for table in (layer.rel_rows, layer.rel_cols):
+        with torch.no_grad():
+            table.add_(torch.randn_like(table))
+        after = layer.attention_weights(x)
+        changed = (after - before).abs().amax(dim=(0, 2, 3, 4, 5))  # per head
+        assert (changed > 1e-3).all(), changed
+        before = after
+
+
+def test_relative_embeddings_validation():
+    with pytest.raises(ValueError, match="heads: expected a divisor of the 3 embedding rows"):
+        relative_embeddings(torch.zeros(3, 5), torch.zeros(3, 5), 2)
+    with pytest.raises(ValueError, match=r"rel_cols: expected 2×5, got 2×3"):
+        relative_embeddings(torch.zeros(2, 5), torch.zeros(2, 3), 1)
 
 
 def test_layer_parameters_and_attributes():
@@ -155,6 +180,8 @@ def test_validation():
         LocalSelfAttention(8, 8, kernel_size=4)
     with pytest.raises(ValueError, match="out_channels"):
         LocalSelfAttention(8, 12, heads=8)
+    with pytest.raises(ValueError, match=r"out_channels: expected a multiple of 2·heads = 8, got 12"):
+        LocalSelfAttention(8, 12, heads=4)  # d = 3: no even split into a row and a column half
     with pytest.raises(ValueError, match="heads: expected an integer > 0, got 0"):
         LocalSelfAttention(8, 8, heads=0)
     q = torch.randn(1, 8, 4, 4)

@@ -10,9 +10,10 @@ SynDistNet §4.1, eq. 10, after Ramachandran et al., *Stand-Alone Self-Attention
     z_ij = Σ_{ab ∈ N_k(ij)} softmax_ab( q_ij·k_ab + q_ij·r_{a−i, b−j} ) v_ab,
 
 per head, with ``q = W_Q x``, ``k = W_K x``, ``v = W_V x`` (1×1 bias-free convolutions) and
-``r_{a−i,b−j} = concat(rel_rows[:, a−i], rel_cols[:, b−j])``. Neighbours outside the image are left out of
-the softmax. ``local_attention`` is the exported, memory-frugal implementation; ``local_attention_unfold`` is
-the obvious one, kept as the reference it is tested against.
+per head ``h`` (of ``d = C/heads`` channels) ``r^(h)_{a−i,b−j} = concat(rel_rows[h·d/2:(h+1)·d/2, a−i],
+rel_cols[h·d/2:(h+1)·d/2, b−j])``: every head has its own row and column halves. Neighbours outside the
+image are left out of the softmax. ``local_attention`` is the exported, memory-frugal implementation;
+``local_attention_unfold`` is the obvious one, kept as the reference it is tested against.
 """
 
 import torch
@@ -22,23 +23,35 @@ from torch import nn
 from syndist.validation import check_shape, check_size
 
 
-def relative_embeddings(rel_rows: torch.Tensor, rel_cols: torch.Tensor) -> torch.Tensor:
-    """The relative position embedding of every offset of a k×k window.
+def relative_embeddings(rel_rows: torch.Tensor, rel_cols: torch.Tensor, heads: int) -> torch.Tensor:
+    """The relative position embedding of every offset of a k×k window, head by head.
 
-    ``r[:, a, b] = concat(rel_rows[:, a], rel_cols[:, b])``, where index ``a`` is the row offset ``a − k//2``
-    (from −k//2 to k//2) and ``b`` the column offset.
+    Head ``h`` owns the ``d = C/heads`` channels ``[h·d, (h+1)·d)`` of the result, and its embedding is its own
+    row half followed by its own column half:
+    ``r[h·d : (h+1)·d, a, b] = concat(rel_rows[h·d/2 : (h+1)·d/2, a], rel_cols[h·d/2 : (h+1)·d/2, b])``,
+    where index ``a`` is the row offset ``a − k//2`` (from −k//2 to k//2) and ``b`` the column offset.
 
     Args:
         rel_rows: ``C/2×k`` row-offset embeddings.
         rel_cols: ``C/2×k`` column-offset embeddings.
+        heads: number of heads; ``C/2`` must be a multiple of it (each head's ``d`` is even).
 
     Returns:
-        ``C×k×k`` embeddings.
+        ``C×k×k`` embeddings, channels grouped by head like the queries'.
+
+    Example:
+        With ``heads=1`` it is ``concat(rel_rows[:, a], rel_cols[:, b])``; with ``heads=2`` and ``C=4``,
+        channel 0 is ``rel_rows[0]``, 1 is ``rel_cols[0]``, 2 is ``rel_rows[1]``, 3 is ``rel_cols[1]``.
     """
     half, k = rel_rows.shape
-    rows = rel_rows[:, :, None].expand(half, k, k)  # C/2×k×k, varies with the row offset a
-    cols = rel_cols[:, None, :].expand(half, k, k)  # C/2×k×k, varies with the column offset b
-    return torch.cat([rows, cols], dim=0)
+    check_shape("rel_cols", rel_cols, f"{half}×{k}")
+    if half % heads != 0:
+        raise ValueError(f"heads: expected a divisor of the {half} embedding rows (each head owns an even "
+                         f"number of channels), got {heads}")
+    share = half // heads  # d/2: each head's rows of each table
+    rows = rel_rows.view(heads, share, k, 1).expand(heads, share, k, k)  # varies with the row offset a
+    cols = rel_cols.view(heads, share, 1, k).expand(heads, share, k, k)  # varies with the column offset b
+    return torch.cat([rows, cols], dim=1).reshape(2 * half, k, k)  # heads×d×k×k → C×k×k
 
 
 def neighbour_mask(height: int, width: int, kernel_size: int, device=None) -> torch.Tensor:
@@ -231,8 +244,9 @@ class LocalSelfAttention(nn.Module):
     """A stand-alone local self-attention layer with relative position embeddings (SynDistNet eq. 10).
 
     ``z_ij = Σ_{ab ∈ N_k(ij)} softmax_ab(q_ij·k_ab + q_ij·r_{a−i,b−j}) v_ab``, per head, with ``q, k, v``
-    from 1×1 bias-free convolutions and ``r = concat(rel_rows[:, a−i], rel_cols[:, b−j])`` split across
-    the heads like the channels. Neighbours outside the image are left out of the softmax. A drop-in for a
+    from 1×1 bias-free convolutions and, for head ``h`` of ``d = C_out/heads`` channels,
+    ``r^(h) = concat(rel_rows[h·d/2:(h+1)·d/2, a−i], rel_cols[h·d/2:(h+1)·d/2, b−j])``: each head has its
+    own row and column halves. Neighbours outside the image are left out of the softmax. A drop-in for a
     stride-1 ``k×k`` convolution: same input and output shapes.
 
     Initialisation: keys and values ``N(0, 1/C_in)``, queries ``N(0, 1/(C_in·d))`` with ``d = C_out/heads``,
@@ -241,7 +255,7 @@ class LocalSelfAttention(nn.Module):
 
     Args:
         in_channels: ``C_in``.
-        out_channels: ``C_out``; even and divisible by ``heads``.
+        out_channels: ``C_out``; a multiple of ``2·heads`` (each head's ``d`` is even).
         kernel_size: the window ``k``, odd.
         heads: number of heads ``N_h``.
 
@@ -256,8 +270,8 @@ class LocalSelfAttention(nn.Module):
             check_size(name, value)
         if kernel_size % 2 != 1:
             raise ValueError(f"kernel_size: expected an odd number, got {kernel_size}")
-        if out_channels % heads != 0 or out_channels % 2 != 0:
-            raise ValueError(f"out_channels: expected an even multiple of heads={heads}, got {out_channels}")
+        if out_channels % (2 * heads) != 0:  # each head: an even d, half row and half column embedding
+            raise ValueError(f"out_channels: expected a multiple of 2·heads = {2 * heads}, got {out_channels}")
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.heads = kernel_size, heads
         self.query = nn.Conv2d(in_channels, out_channels, 1, bias=False)
@@ -277,7 +291,7 @@ class LocalSelfAttention(nn.Module):
 
     def _projections(self, x: torch.Tensor):
         check_shape("x", x, f"B×{self.in_channels}×H×W")
-        rel = relative_embeddings(self.rel_rows, self.rel_cols)
+        rel = relative_embeddings(self.rel_rows, self.rel_cols, self.heads)
         return self.query(x), self.key(x), self.value(x), rel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,8 @@ class AttentionPlacement:
 
     In every block of the listed stages, the 3×3 convolution ``conv2`` becomes a ``LocalSelfAttention``
     of the same width (followed by a 3×3, stride-2, padding-1 average pool where that convolution had
-    stride 2, so that odd sizes round up like the convolution's). The
+    stride 2, so that odd sizes round up like the convolution's). The SynDistNet paper does not say where
+    its encoder's attention layers are; this placement is the course's choice. The
     default, stages 3 and 4 (strides 16 and 32), follows Ramachandran et al.: convolutions in the stem and
     early stages, where they found convolutions work better (they capture low-level features such as
     edges), attention in the later ones; and it keeps the cost affordable, as those stages have 16–64×
@@ -38,7 +39,7 @@ class AttentionPlacement:
     Attributes:
         stages: which of ``layer1`` … ``layer4`` (numbered 1 to 4) use attention.
         kernel_size: the attention window k (odd); 7 in Ramachandran et al.
-        heads: attention heads; must divide the widths of the chosen stages.
+        heads: attention heads; ``2·heads`` must divide the widths of the chosen stages.
     """
 
     stages: tuple[int, ...] = (3, 4)
