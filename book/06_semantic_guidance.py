@@ -643,11 +643,20 @@ print(layer, f"σ = {layer.sigma.item():.3f}", sorted(name for name, _ in layer.
 # The **semantic decoder** ends with a 3×3 convolution to the ten class logits at the input resolution, and
 # hands its five levels of features $F^{(l)}$ to the distance decoder. The **distance decoder** is the same
 # ladder, but its fusing convolution (step 4) at level $l$ is a `PixelAdaptiveConv2d` guided by $F^{(l)}$,
-# the semantic features of the same scale and resolution, as in the paper's Fig. 4. Its four finest levels
-# end in a 3×3 convolution and a sigmoid: the multi-scale outputs that monodepth2-style training uses
-# (chapter 09), at strides 1, 2, 4 and 8. The two decoders run in one forward pass and are trained together,
-# the paper's "one-stage" training: the semantic decoder is not pre-trained and frozen, as in Guizilini et
-# al., but learns while it guides.
+# the semantic features of the same scale and resolution, as in the paper's Fig. 4. Its finest level ends in
+# a 3×3 convolution and a sigmoid: the distance output, at the input resolution. The two decoders run in one
+# forward pass and are trained together, the paper's "one-stage" training: the semantic decoder is not
+# pre-trained and frozen, as in Guizilini et al., but learns while it guides.
+#
+# **One scale, not four.** Monodepth2 and FisheyeDistanceNet put such a head on each of the four finest
+# levels (strides 1, 2, 4, 8) and compute the photometric loss at every scale. SynDistNet does not: its
+# implementation details say that the robust loss let it "reduce training times on ResNet18 by performing a
+# single-scale image depth prediction than the multi-scale in FisheyeDistanceNet". The paper is not
+# consistent about it elsewhere: Sec. 3.1 averages the objective "per pixel, scale and image batch", and the
+# supplement's smoothness term is written over a pyramid. We take the implementation details at their word,
+# since they are the one place that describes what was trained: `num_scales=1` is SynDistNet's setting (one
+# output; an average "per scale" is then over one scale), and `num_scales=4` is the FisheyeDistanceNet
+# baseline's, kept as an ablation switch (`ablation_configs()["fisheyedistancenet"]`).
 #
 # Padding: every convolution in both decoders pads with zeros, so that the unguided distance decoder (the
 # ablation without semantic guidance) is exactly the guided one with a constant guide. (Monodepth2 pads
@@ -798,6 +807,9 @@ class SemanticDecoder(nn.Module):
 class DistanceDecoder(nn.Module):
     """Monodepth2-style decoder to sigmoid outputs at ``num_scales`` scales, optionally semantically guided.
 
+    SynDistNet predicts at a single scale (``num_scales=1``, the default); the FisheyeDistanceNet baseline
+    (like monodepth2) at four.
+
     Guided (``guidance_channels`` given), the fusing convolution of level ``l`` is a 3×3
     ``PixelAdaptiveConv2d`` whose guide is the semantic decoder's level-``l`` features ``F^(l)``
     (``B×guidance_channels[l]×H/2^l×W/2^l``); unguided, it is a plain 3×3 convolution, which is what the
@@ -808,7 +820,8 @@ class DistanceDecoder(nn.Module):
         channels: ``c_0 … c_4``, the decoder's channels at levels 0 to 4.
         guidance_channels: channels of the five guidance maps (``SemanticDecoder.channels``), or ``None``
             for the unguided decoder.
-        num_scales: number of outputs, scales ``s = 0 … num_scales − 1`` at strides ``2^s`` (1 to 5).
+        num_scales: number of outputs, scales ``s = 0 … num_scales − 1`` at strides ``2^s`` (1 to 5); 1 for
+            SynDistNet, 4 for FisheyeDistanceNet.
         init_sigma: initial PAC bandwidth of every level, in units of ``√D_l`` (the root of the guide's
             channel count): ``σ_l = init_sigma · √D_l``, so that ``‖F_ij − F_ab‖² / σ_l²`` is the *mean*
             squared difference per channel over ``init_sigma²``, whatever the level's width.
@@ -819,7 +832,7 @@ class DistanceDecoder(nn.Module):
     """
 
     def __init__(self, encoder_channels: Sequence[int], channels: Sequence[int] = DECODER_CHANNELS,
-                 guidance_channels: Sequence[int] | None = None, num_scales: int = 4, init_sigma: float = 1.0):
+                 guidance_channels: Sequence[int] | None = None, num_scales: int = 1, init_sigma: float = 1.0):
         super().__init__()
         if not 1 <= num_scales <= 5:
             raise ValueError(f"num_scales: expected 1 to 5, got {num_scales}")
@@ -900,7 +913,8 @@ def range_from_sigmoid(sigmoid: torch.Tensor, range_kind: str = "distance", min_
 #
 # On an encoder's five levels for a 64×128 input (random features: we check the plumbing, not the
 # learning), the semantic decoder must give 10 logits at 64×128 and guidance at strides 1 to 16, the
-# distance decoder four sigmoid maps at strides 1 to 8; the guided decoder with a constant guide must
+# distance decoder one sigmoid map at the input resolution (SynDistNet's setting) or, asked for four (the
+# FisheyeDistanceNet baseline's), four at strides 1 to 8; the guided decoder with a constant guide must
 # equal the unguided one with the same weights; and the conversion must land in $[0.1, 100]$ m at the
 # ends of the sigmoid, linearly for distance and through the disparity for depth.
 
@@ -916,8 +930,10 @@ semantic = semantic_decoder(features)
 sigmoids = guided_decoder(features, semantic.features)
 assert semantic.logits.shape == (2, 10, 64, 128)
 assert [tuple(f.shape[-2:]) for f in semantic.features] == [(64 // 2**l, 128 // 2**l) for l in range(5)]
-assert [tuple(s.shape) for s in sigmoids] == [(2, 1, 64 // 2**s, 128 // 2**s) for s in range(4)]
+assert [tuple(s.shape) for s in sigmoids] == [(2, 1, 64, 128)]
 assert all(((s > 0) & (s < 1)).all() for s in sigmoids)
+four_scales = DistanceDecoder(encoder_channels, num_scales=4)(features)
+assert [tuple(s.shape) for s in four_scales] == [(2, 1, 64 // 2**s, 128 // 2**s) for s in range(4)]
 
 unguided_decoder = DistanceDecoder(encoder_channels)  # plain convolutions, same layout
 loaded = unguided_decoder.load_state_dict(guided_decoder.state_dict(), strict=False)  # all but the σ's
@@ -956,13 +972,14 @@ plt.show()
 # One encoder, the semantic decoder, the distance decoder guided by it. A frozen configuration names every
 # switch of the paper's ablations:
 #
-# | paper's row | `use_attention` | `use_semantic_head` | `use_semantic_guidance` | `use_distance_head` |
-# | --- | --- | --- | --- | --- |
-# | distance-only baseline (Table 2 "RL", Table 1) | ✗ | ✗ | ✗ | ✓ |
-# | RL + Mask (Table 2: the mask needs predicted semantics) | ✗ | ✓ | ✗ | ✓ |
-# | RL + Self-Attn + Mask = the MTL baseline (Tables 1 and 2) | ✓ | ✓ | ✗ | ✓ |
-# | RL + Self-Attn + SEM (± Mask) = SynDistNet (Tables 1 and 2) | ✓ | ✓ | ✓ | ✓ |
-# | segmentation-only baseline (Table 1) | ✓ | ✓ | ✗ | ✗ |
+# | paper's row | `use_attention` | `use_semantic_head` | `use_semantic_guidance` | `use_distance_head` | `num_scales` |
+# | --- | --- | --- | --- | --- | --- |
+# | FisheyeDistanceNet (Table 2, first row) | ✗ | ✗ | ✗ | ✓ | 4 |
+# | distance-only baseline (Table 2 "RL", Table 1) | ✗ | ✗ | ✗ | ✓ | 1 |
+# | RL + Mask (Table 2: the mask needs predicted semantics) | ✗ | ✓ | ✗ | ✓ | 1 |
+# | RL + Self-Attn + Mask = the MTL baseline (Tables 1 and 2) | ✓ | ✓ | ✗ | ✓ | 1 |
+# | RL + Self-Attn + SEM (± Mask) = SynDistNet (Tables 1 and 2) | ✓ | ✓ | ✓ | ✓ | 1 |
+# | segmentation-only baseline (Table 1) | ✓ | ✓ | ✗ | ✗ | — |
 #
 # "RL" (the robust loss) and "Mask" (dynamic-object masking) are switches of the losses (chapters 04 and
 # 07), not of the network. (Table 1 is the paper's multi-task ablation, Table 2 its ablative analysis, in the
@@ -976,9 +993,9 @@ plt.show()
 #
 # - `"distance"`: `B×1×H×W` metres: distance along the ray for `range_kind="distance"` (fisheye), depth
 #   for `range_kind="depth"` (pinhole);
-# - `"distance_scales"`: the `num_scales` outputs, each upsampled to `H×W` before conversion to metres (so
-#   that every scale's photometric loss is computed at the input resolution, monodepth2's remedy against
-#   texture copying that the paper adopts, Sec. 3.1); entry 0 is `"distance"`;
+# - `"distance_scales"`: the `num_scales` outputs (one for SynDistNet), each upsampled to `H×W` before
+#   conversion to metres (so that with several scales every scale's photometric loss is computed at the
+#   input resolution, monodepth2's remedy against texture copying); entry 0 is `"distance"`;
 # - `"sigmoid_scales"`: the raw sigmoids at their own resolutions, `B×1×H/2^s×W/2^s` (for the smoothness
 #   term);
 # - `"semantic"`: `B×10×H×W` logits;
@@ -1027,7 +1044,9 @@ class SynDistNetConfig:
         "help": "'distance' (fisheye, D = a·σ + b) or 'depth' (pinhole, D = 1/(a·σ + b))"})
     min_range: float = field(default=0.1, metadata={"help": "smallest predictable range, metres"})
     max_range: float = field(default=100.0, metadata={"help": "largest predictable range, metres"})
-    num_scales: int = field(default=4, metadata={"help": "distance outputs at strides 1, 2, …, 2^(num_scales−1)"})
+    num_scales: int = field(default=1, metadata={
+        "help": "distance outputs at strides 1, 2, …, 2^(num_scales−1): 1 for SynDistNet (single-scale "
+                "prediction, the paper's implementation details), 4 for the FisheyeDistanceNet baseline"})
     in_frames: int = field(default=1, metadata={"help": "RGB frames stacked at the input"})
     pretrained: str | None = field(default=None, metadata={
         "help": "path of a torchvision ImageNet ResNet state_dict for the encoder"})
@@ -1058,19 +1077,23 @@ def ablation_configs(**overrides) -> dict[str, SynDistNetConfig]:
     """The network of each row of the paper's ablations (Tables 1 and 2), by name; ``overrides`` (e.g.
     ``depth=50``, ``range_kind="depth"``) apply to all of them.
 
-    ``distance_only`` (Table 2 "RL", Table 1 distance-only baseline), ``distance_with_semantic_head``
+    ``fisheyedistancenet`` (Table 2's first row: FisheyeDistanceNet's network, the distance-only network
+    predicting at four scales; its deformable convolutions are not reproduced, and its L1 loss is a switch of
+    the losses), ``distance_only`` (Table 2 "RL", Table 1 distance-only baseline), ``distance_with_semantic_head``
     (Table 2 "RL + Mask": the dynamic mask needs predicted semantics), ``mtl_baseline`` (Table 2
     "RL + Self-Attn + Mask", Table 1 MTL baseline), ``syndistnet`` (Table 2 "… + SEM", Table 1 SynDistNet),
-    ``segmentation_only`` (Table 1).
+    ``segmentation_only`` (Table 1). All but ``fisheyedistancenet`` predict at one scale.
     """
+    distance_only = dict(use_attention=False, use_semantic_head=False, use_semantic_guidance=False)
     rows = {
-        "distance_only": dict(use_attention=False, use_semantic_head=False, use_semantic_guidance=False),
+        "fisheyedistancenet": dict(distance_only, num_scales=4),
+        "distance_only": distance_only,
         "distance_with_semantic_head": dict(use_attention=False, use_semantic_guidance=False),
         "mtl_baseline": dict(use_semantic_guidance=False),
         "syndistnet": dict(),
         "segmentation_only": dict(use_distance_head=False, use_semantic_guidance=False),
     }
-    return {name: replace(SynDistNetConfig(), **row, **overrides) for name, row in rows.items()}
+    return {name: replace(SynDistNetConfig(), **{**row, **overrides}) for name, row in rows.items()}
 
 
 class SynDistNet(nn.Module):
@@ -1166,9 +1189,10 @@ for name, config in ablation_configs().items():
     if config.use_semantic_head:
         assert out["semantic"].shape == (1, 10, 64, 64)
     if config.use_distance_head:
-        assert out["distance"].shape == (1, 1, 64, 64) and len(out["distance_scales"]) == 4
+        scales = config.num_scales  # 4 for the FisheyeDistanceNet row, 1 for the others
+        assert out["distance"].shape == (1, 1, 64, 64) and len(out["distance_scales"]) == scales
         assert all(d.shape == (1, 1, 64, 64) and d.min() >= 0.1 and d.max() <= 100 for d in out["distance_scales"])
-        assert [s.shape[-1] for s in out["sigmoid_scales"]] == [64, 32, 16, 8]
+        assert [s.shape[-1] for s in out["sigmoid_scales"]] == [64, 32, 16, 8][:scales]
     parameters = sum(p.numel() for p in net.parameters()) / 1e6
     print(f"{name:28s} {parameters:5.2f} M parameters, outputs: {', '.join(sorted(out))}")
 
@@ -1286,7 +1310,8 @@ plt.show()
 #   in one forward pass (one-stage training). The sigmoid becomes metres by $D = a\sigma + b$ (fisheye
 #   distance) or $D = 1/(a\sigma + b)$ (pinhole depth), $D \in [0.1, 100]$.
 # - `SynDistNet(SynDistNetConfig(...))` has a switch for each row of the paper's ablations
-#   (`ablation_configs()`), returns distance at four scales and the logits, and takes any size divisible
+#   (`ablation_configs()`), returns distance at one scale (four for the FisheyeDistanceNet row, as the paper
+#   predicts at a single scale where FisheyeDistanceNet used four) and the logits, and takes any size divisible
 #   by 32.
 #
 # ## References

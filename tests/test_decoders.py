@@ -47,12 +47,18 @@ def test_distance_decoder_scales_and_range(num_scales, guided):
     assert all(((o > 0) & (o < 1)).all() for o in outputs)
 
 
+def test_distance_decoder_predicts_one_scale_by_default():
+    decoder = DistanceDecoder(R18)
+    assert decoder.num_scales == 1 and len(decoder.heads) == 1
+    assert [tuple(o.shape) for o in decoder(encoder_features(R18, 1, 64, 96))] == [(1, 1, 64, 96)]
+
+
 def test_guided_layers_are_pac_and_unguided_are_conv():
     guided = DistanceDecoder(R18, guidance_channels=DECODER_CHANNELS)
     unguided = DistanceDecoder(R18)
     assert sum(isinstance(m, PixelAdaptiveConv2d) for m in guided.modules()) == 5
     assert not any(isinstance(m, PixelAdaptiveConv2d) for m in unguided.modules())
-    assert sum(isinstance(m, nn.Conv2d) for m in unguided.modules()) == 5 + 5 + 4  # reduce, fuse, heads
+    assert sum(isinstance(m, nn.Conv2d) for m in unguided.modules()) == 5 + 5 + 1  # reduce, fuse, one head
 
 
 def test_guided_with_a_constant_guide_equals_unguided():

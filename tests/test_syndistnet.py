@@ -41,7 +41,7 @@ def test_every_switch_combination(switches):
         assert out["semantic"].shape == (1, 10, 64, 96) and out["semantic"].dtype == torch.float32
     if distance_head:
         assert out["distance"].shape == (1, 1, 64, 96)
-        assert len(out["distance_scales"]) == len(out["sigmoid_scales"]) == 4
+        assert len(out["distance_scales"]) == len(out["sigmoid_scales"]) == 1  # SynDistNet: a single scale
         assert out["distance_scales"][0] is out["distance"]
         for s, (d, sig) in enumerate(zip(out["distance_scales"], out["sigmoid_scales"])):
             assert d.shape == (1, 1, 64, 96) and sig.shape == (1, 1, 64 // 2**s, 96 // 2**s)
@@ -62,7 +62,27 @@ def test_paper_input_sizes(width, height, full_network):
         out = full_network(torch.rand(1, 3, height, width))
     assert out["distance"].shape == (1, 1, height, width)
     assert out["semantic"].shape == (1, 10, height, width)
-    assert out["sigmoid_scales"][3].shape == (1, 1, height // 8, width // 8)
+    assert [s.shape for s in out["sigmoid_scales"]] == [(1, 1, height, width)]
+
+
+def test_the_paper_predicts_one_scale_and_fisheyedistancenet_four():
+    # SynDistNet's implementation details: "a single-scale image depth prediction than the multi-scale in
+    # FisheyeDistanceNet".
+    assert SynDistNetConfig().num_scales == 1
+    rows = ablation_configs()
+    assert {name: c.num_scales for name, c in rows.items()} == {
+        "fisheyedistancenet": 4, "distance_only": 1, "distance_with_semantic_head": 1, "mtl_baseline": 1,
+        "syndistnet": 1, "segmentation_only": 1}
+    torch.manual_seed(0)
+    net = SynDistNet(rows["fisheyedistancenet"]).eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 64, 96))
+    assert [s.shape for s in out["sigmoid_scales"]] == [(1, 1, 64 // 2**s, 96 // 2**s) for s in range(4)]
+    for d, sig in zip(out["distance_scales"], out["sigmoid_scales"]):
+        upsampled = torch.nn.functional.interpolate(sig, size=(64, 96), mode="bilinear", align_corners=False)
+        torch.testing.assert_close(d, 0.1 + 99.9 * upsampled, atol=1e-5, rtol=1e-6)
+    # an override of num_scales applies to every row, FisheyeDistanceNet's included
+    assert all(c.num_scales == 2 for c in ablation_configs(num_scales=2).values())
 
 
 def test_return_guidance():
@@ -121,6 +141,7 @@ def test_ablation_rows():
     switches = {name: (c.use_attention, c.use_semantic_head, c.use_semantic_guidance, c.use_distance_head)
                 for name, c in rows.items()}
     assert switches == {
+        "fisheyedistancenet": (False, False, False, True),
         "distance_only": (False, False, False, True),
         "distance_with_semantic_head": (False, True, False, True),
         "mtl_baseline": (True, True, False, True),

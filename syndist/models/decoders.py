@@ -135,6 +135,9 @@ class SemanticDecoder(nn.Module):
 class DistanceDecoder(nn.Module):
     """Monodepth2-style decoder to sigmoid outputs at ``num_scales`` scales, optionally semantically guided.
 
+    SynDistNet predicts at a single scale (``num_scales=1``, the default); the FisheyeDistanceNet baseline
+    (like monodepth2) at four.
+
     Guided (``guidance_channels`` given), the fusing convolution of level ``l`` is a 3×3
     ``PixelAdaptiveConv2d`` whose guide is the semantic decoder's level-``l`` features ``F^(l)``
     (``B×guidance_channels[l]×H/2^l×W/2^l``); unguided, it is a plain 3×3 convolution, which is what the
@@ -145,7 +148,8 @@ class DistanceDecoder(nn.Module):
         channels: ``c_0 … c_4``, the decoder's channels at levels 0 to 4.
         guidance_channels: channels of the five guidance maps (``SemanticDecoder.channels``), or ``None``
             for the unguided decoder.
-        num_scales: number of outputs, scales ``s = 0 … num_scales − 1`` at strides ``2^s`` (1 to 5).
+        num_scales: number of outputs, scales ``s = 0 … num_scales − 1`` at strides ``2^s`` (1 to 5); 1 for
+            SynDistNet, 4 for FisheyeDistanceNet.
         init_sigma: initial PAC bandwidth of every level, in units of ``√D_l`` (the root of the guide's
             channel count): ``σ_l = init_sigma · √D_l``, so that ``‖F_ij − F_ab‖² / σ_l²`` is the *mean*
             squared difference per channel over ``init_sigma²``, whatever the level's width.
@@ -156,7 +160,7 @@ class DistanceDecoder(nn.Module):
     """
 
     def __init__(self, encoder_channels: Sequence[int], channels: Sequence[int] = DECODER_CHANNELS,
-                 guidance_channels: Sequence[int] | None = None, num_scales: int = 4, init_sigma: float = 1.0):
+                 guidance_channels: Sequence[int] | None = None, num_scales: int = 1, init_sigma: float = 1.0):
         super().__init__()
         if not 1 <= num_scales <= 5:
             raise ValueError(f"num_scales: expected 1 to 5, got {num_scales}")

@@ -39,7 +39,9 @@ class SynDistNetConfig:
         "help": "'distance' (fisheye, D = a·σ + b) or 'depth' (pinhole, D = 1/(a·σ + b))"})
     min_range: float = field(default=0.1, metadata={"help": "smallest predictable range, metres"})
     max_range: float = field(default=100.0, metadata={"help": "largest predictable range, metres"})
-    num_scales: int = field(default=4, metadata={"help": "distance outputs at strides 1, 2, …, 2^(num_scales−1)"})
+    num_scales: int = field(default=1, metadata={
+        "help": "distance outputs at strides 1, 2, …, 2^(num_scales−1): 1 for SynDistNet (single-scale "
+                "prediction, the paper's implementation details), 4 for the FisheyeDistanceNet baseline"})
     in_frames: int = field(default=1, metadata={"help": "RGB frames stacked at the input"})
     pretrained: str | None = field(default=None, metadata={
         "help": "path of a torchvision ImageNet ResNet state_dict for the encoder"})
@@ -70,19 +72,23 @@ def ablation_configs(**overrides) -> dict[str, SynDistNetConfig]:
     """The network of each row of the paper's ablations (Tables 1 and 2), by name; ``overrides`` (e.g.
     ``depth=50``, ``range_kind="depth"``) apply to all of them.
 
-    ``distance_only`` (Table 2 "RL", Table 1 distance-only baseline), ``distance_with_semantic_head``
+    ``fisheyedistancenet`` (Table 2's first row: FisheyeDistanceNet's network, the distance-only network
+    predicting at four scales; its deformable convolutions are not reproduced, and its L1 loss is a switch of
+    the losses), ``distance_only`` (Table 2 "RL", Table 1 distance-only baseline), ``distance_with_semantic_head``
     (Table 2 "RL + Mask": the dynamic mask needs predicted semantics), ``mtl_baseline`` (Table 2
     "RL + Self-Attn + Mask", Table 1 MTL baseline), ``syndistnet`` (Table 2 "… + SEM", Table 1 SynDistNet),
-    ``segmentation_only`` (Table 1).
+    ``segmentation_only`` (Table 1). All but ``fisheyedistancenet`` predict at one scale.
     """
+    distance_only = dict(use_attention=False, use_semantic_head=False, use_semantic_guidance=False)
     rows = {
-        "distance_only": dict(use_attention=False, use_semantic_head=False, use_semantic_guidance=False),
+        "fisheyedistancenet": dict(distance_only, num_scales=4),
+        "distance_only": distance_only,
         "distance_with_semantic_head": dict(use_attention=False, use_semantic_guidance=False),
         "mtl_baseline": dict(use_semantic_guidance=False),
         "syndistnet": dict(),
         "segmentation_only": dict(use_distance_head=False, use_semantic_guidance=False),
     }
-    return {name: replace(SynDistNetConfig(), **row, **overrides) for name, row in rows.items()}
+    return {name: replace(SynDistNetConfig(), **{**row, **overrides}) for name, row in rows.items()}
 
 
 class SynDistNet(nn.Module):
