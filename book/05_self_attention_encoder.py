@@ -90,7 +90,10 @@ torch.set_num_threads(1)  # steadier than 2 on a busy 2-core machine (chapter 04
 # `F.unfold` copies each pixel's $k\times k$ neighbourhood of keys and of values into a column: the keys
 # become a $B\times d_{out}\,k^2\times HW$ tensor, $k^2 = 49$ times the size of the keys themselves. `F.unfold`
 # pads with zeros; a mask (`neighbour_mask`) says which neighbours are really inside the image, and the
-# others get the logit $-\infty$, hence the weight 0.
+# others get the logit $-\infty$, hence the weight 0. The positional term needs no copy: $r$ depends on the
+# offset only, so $q_{ij}^\top r_{a-i,b-j}$ for all offsets is one $(HW\times d)\cdot(d\times k^2)$ product per
+# head, added to the content term $q_{ij}^\top k_{ab}$ (writing $q^\top(k + r)$ literally would copy the
+# unfolded keys once more).
 #
 # Inputs are checked at the public boundary with `syndist.validation.check_shape` (chapter 01), whose
 # errors name the argument and give the expected shape against the actual one.
@@ -184,8 +187,9 @@ def local_attention_unfold(
 ) -> torch.Tensor:
     """Local self-attention, the obvious way: unfold every k×k neighbourhood of keys and values.
 
-    ``z_ij = Σ_ab softmax_ab(q_ij·(k_ab + r_{a−i,b−j})) v_ab`` per head, neighbours outside the image left
+    ``z_ij = Σ_ab softmax_ab(q_ij·k_ab + q_ij·r_{a−i,b−j}) v_ab`` per head, neighbours outside the image left
     out of the softmax. Materialises ``B×C·k²×H·W`` copies of the keys and of the values: k² times their size.
+    The positional term ``q·r`` needs no copy (``r`` depends on the offset only): one matrix product per head.
 
     Args:
         query, key, value: ``B×C×H×W``.
@@ -199,9 +203,10 @@ def local_attention_unfold(
     d, kk = C // heads, k * k
     keys = F.unfold(key, k, padding=k // 2).view(B, heads, d, kk, H * W)  # zero-padded, masked below
     values = F.unfold(value, k, padding=k // 2).view(B, heads, d, kk, H * W)
-    q = query.reshape(B, heads, d, 1, H * W)
-    r = rel.reshape(heads, d, kk, 1)
-    logits = (q * (keys + r)).sum(dim=2)  # B×heads×k²×HW
+    q = query.reshape(B, heads, d, H * W)
+    content = (q.unsqueeze(3) * keys).sum(dim=2)  # B×heads×k²×HW: q_ij·k_ab
+    positional = torch.einsum("bhdn,hdo->bhon", q, rel.reshape(heads, d, kk))  # q_ij·r_{a−i,b−j}
+    logits = content + positional
     inside = neighbour_mask(H, W, k, query.device).view(kk, H * W)
     logits = logits.masked_fill(~inside, float("-inf"))
     weights = logits.softmax(dim=2)  # B×heads×k²×HW; the centre is always inside, so no row is all −∞

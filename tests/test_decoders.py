@@ -72,7 +72,7 @@ def test_guided_with_a_constant_guide_equals_unguided():
     constant = [torch.full((2, c, 64 // 2**l, 64 // 2**l), 0.3) for l, c in enumerate(DECODER_CHANNELS)]
     with torch.no_grad():
         for a, b in zip(guided(features, constant), unguided(features)):
-            assert torch.allclose(a, b, atol=1e-6)
+            assert torch.allclose(a, b, atol=1e-6, rtol=1e-6)
 
 
 def test_the_guide_changes_the_distance_and_gradients_reach_it():

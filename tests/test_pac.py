@@ -57,7 +57,7 @@ def random_inputs(batch, in_channels, guide_channels, out_channels, height, widt
 def test_matches_brute_force_loops(name, batch, height, width, k):
     inputs = random_inputs(batch, 3, 4, 2, height, width, k)
     expected = brute_force(**{**inputs, "sigma": 1.3})
-    assert torch.allclose(FUNCTIONS[name](**inputs), expected, atol=1e-12)
+    assert torch.allclose(FUNCTIONS[name](**inputs), expected, atol=1e-12, rtol=1e-12)
 
 
 @pytest.mark.parametrize("name", FUNCTIONS)
@@ -67,7 +67,7 @@ def test_constant_guide_is_conv2d(name, batch, k):
     inputs = random_inputs(batch, 5, 6, 4, 9, 11, k, seed=batch)
     inputs["guide"] = torch.full_like(inputs["guide"], -2.5)
     expected = F.conv2d(inputs["x"], inputs["weight"], inputs["bias"], padding=k // 2)
-    assert torch.allclose(FUNCTIONS[name](**inputs), expected, atol=1e-12)
+    assert torch.allclose(FUNCTIONS[name](**inputs), expected, atol=1e-12, rtol=1e-12)
 
 
 def test_layer_with_constant_guide_is_nn_conv2d():
@@ -78,7 +78,7 @@ def test_layer_with_constant_guide_is_nn_conv2d():
         conv.weight.copy_(layer.weight)
         conv.bias.copy_(layer.bias)
     x = torch.randn(2, 6, 13, 10)
-    assert torch.allclose(layer(x, torch.ones(2, 3, 13, 10)), conv(x), atol=1e-5)
+    assert torch.allclose(layer(x, torch.ones(2, 3, 13, 10)), conv(x), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("batch,height,width,k", [(1, 7, 9, 3), (2, 5, 6, 5), (3, 2, 3, 3), (2, 6, 1, 3)])
@@ -95,9 +95,9 @@ def test_fast_matches_unfold_values_and_gradients(batch, height, width, k, with_
         out = function(**{**inputs, **copies})
         gradients = torch.autograd.grad(out, list(copies.values()), upstream)
         results[name] = (out, dict(zip(copies, gradients)))
-    assert torch.allclose(results["fast"][0], results["unfold"][0], atol=1e-12)
+    assert torch.allclose(results["fast"][0], results["unfold"][0], atol=1e-12, rtol=1e-12)
     for key in leaves:
-        assert torch.allclose(results["fast"][1][key], results["unfold"][1][key], atol=1e-10), key
+        assert torch.allclose(results["fast"][1][key], results["unfold"][1][key], atol=1e-10, rtol=1e-10), key
 
 
 @pytest.mark.parametrize("requires", ["x", "guide", "weight", "sigma", "x+sigma"])
@@ -111,7 +111,7 @@ def test_partial_gradients_match(requires):
         out = function(**copies)
         results.append(torch.autograd.grad(out.square().sum(), [copies[key] for key in wanted]))
     for fast, unfold in zip(*results):
-        assert torch.allclose(fast, unfold, atol=1e-10)
+        assert torch.allclose(fast, unfold, atol=1e-10, rtol=1e-10)
 
 
 def test_float32_at_decoder_size():

@@ -21,6 +21,12 @@ def exp_se3(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor
     return T
 
 
+def frames(batch: int, height: int, width: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A seeded pair of random images ``batch×3×height×width`` in [0, 1]: the same inputs on every run."""
+    generator = torch.Generator().manual_seed(seed)
+    return tuple(torch.rand(batch, 3, height, width, generator=generator) for _ in range(2))
+
+
 @pytest.fixture(scope="module")
 def net():
     torch.manual_seed(0)
@@ -29,7 +35,7 @@ def net():
 
 @pytest.mark.parametrize("batch", [1, 2, 3])
 def test_output_is_the_rigid_motion_of_the_predicted_parameters(net, batch):
-    target, source = torch.rand(batch, 3, 64, 96), torch.rand(batch, 3, 64, 96)
+    target, source = frames(batch, 64, 96, seed=batch)
     with torch.no_grad():
         T = net(target, source)
         axis_angle, translation = net.motion(target, source)
@@ -40,14 +46,14 @@ def test_output_is_the_rigid_motion_of_the_predicted_parameters(net, batch):
 
 def test_small_motion_at_initialisation(net):
     with torch.no_grad():
-        axis_angle, translation = net.motion(torch.rand(4, 3, 64, 96), torch.rand(4, 3, 64, 96))
+        axis_angle, translation = net.motion(*frames(4, 64, 96, seed=10))
     # ×0.01 on the decoder's outputs: well under 3° and 5 cm for random images.
     assert axis_angle.norm(dim=1).max() < 0.05 and translation.norm(dim=1).max() < 0.05
     assert axis_angle.abs().max() > 0  # but not a constant zero
 
 
 def test_the_order_of_the_frames_matters(net):
-    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    a, b = frames(1, 64, 64, seed=11)
     with torch.no_grad():
         assert not torch.allclose(net(a, b), net(b, a))
 
@@ -69,7 +75,7 @@ def test_stem_takes_two_frames_and_imagenet_weights(tmp_path):
 def test_gradients_reach_every_parameter():
     torch.manual_seed(0)
     net = PoseNet()
-    T = net(torch.rand(2, 3, 64, 32), torch.rand(2, 3, 64, 32))
+    T = net(*frames(2, 64, 32, seed=12))
     (T[:, :3, 3].sum() + T[:, :3, :3].sum()).backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
