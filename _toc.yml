@@ -14,3 +14,6 @@ parts:
     chapters:
       - file: book/05_self_attention_encoder
       - file: book/06_semantic_guidance
+  - caption: Appendices
+    chapters:
+      - file: book/e_fast_layers

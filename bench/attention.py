@@ -1,8 +1,10 @@
-"""Local self-attention: the exported layer against the obvious (unfold) one, forward + backward on the CPU.
+"""Local self-attention: the exported layer (tiles) and the offset loop against the obvious (unfold) one.
 
-The issue's size: batch 4, 128 channels, 32×64 pixels, k = 7, 8 heads. Prints the median time of several
-runs, the peak memory of one forward + backward, both ratios, and the largest differences of the outputs
-and gradients. Run: ``.venv/bin/python bench/attention.py``.
+Forward + backward on the CPU at batch 4, 128 channels, 32×64 pixels, k = 7, 8 heads. Prints the largest
+differences of the outputs and gradients, the median time of interleaved runs (one warm-up first) at each
+thread count, **quiet and beside a competing load** (``bench/_load.py``: a 2-thread PyTorch job of this
+benchmark's own, stopped at the end), and the peak memory of one step. Run:
+``.venv/bin/python bench/attention.py`` (``--load quiet`` or ``--load loaded`` for one of the two).
 
 Peak memory is measured in two independent ways:
 
@@ -17,10 +19,6 @@ Peak memory is measured in two independent ways:
   kernel's resident-memory high-water mark just before the step and reports it after, minus its resident
   size before. This includes allocator overhead and fragmentation, so it is larger and noisier, but it
   needs no trust in the accounting.
-
-The machine's load average is printed too: on a shared 2-core machine, another busy process makes the
-two OpenMP threads wait for each other, which hurts the fast version's ~400 small operators more than the
-unfold version's few large ones.
 """
 
 from __future__ import annotations
@@ -28,18 +26,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 import weakref
 
 import torch
+from _load import load_average, quiet_and_loaded
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 from torch.utils.weak import WeakIdKeyDictionary
 
-from syndist.models.attention import LocalSelfAttention
+from syndist.models.attention import LocalSelfAttention, local_attention_offsets
 
 BATCH, CHANNELS, HEIGHT, WIDTH, KERNEL, HEADS = 4, 128, 32, 64, 7, 8
 
@@ -75,6 +72,12 @@ class PeakTensorMemory(TorchDispatchMode):
         return out
 
 
+def implementations(layer) -> dict:
+    """The three forwards of one layer: the exported tiles, the offset loop (appendix E), unfold."""
+    return {"unfold": layer.forward_unfold, "tiles": layer,
+            "offsets": lambda x: local_attention_offsets(*layer._projections(x), layer.heads)}
+
+
 def make_inputs(seed: int = 0):
     torch.manual_seed(seed)
     layer = LocalSelfAttention(CHANNELS, CHANNELS, kernel_size=KERNEL, heads=HEADS)
@@ -99,16 +102,6 @@ def peak_tensor_bytes(layer, forward, x, upstream) -> int:
     return tracker.peak
 
 
-def median_seconds(layer, forward, x, upstream, repeats: int) -> float:
-    step(layer, forward, x, upstream)  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step(layer, forward, x, upstream)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def rss_child(which: str) -> None:
     """Run one step in this (fresh) process and print its peak RSS increase in bytes, as JSON.
 
@@ -117,7 +110,7 @@ def rss_child(which: str) -> None:
     """
     torch.set_num_threads(2)
     layer, x, upstream = make_inputs()
-    forward = layer if which == "fast" else layer.forward_unfold
+    forward = implementations(layer)[which]
     with torch.no_grad():  # touch the parameters and the allocator once, outside the measurement
         forward(x[:1, :, :8, :8])
     with open("/proc/self/clear_refs", "w") as f:
@@ -146,7 +139,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7, help="timed runs per implementation (median)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                         help="torch CPU thread counts to time with (memory does not depend on them)")
-    parser.add_argument("--rss-child", choices=["fast", "unfold"], help=argparse.SUPPRESS)
+    parser.add_argument("--load", choices=["quiet", "loaded", "both"], default="both",
+                        help="time without and/or beside a competing 2-thread job")
+    parser.add_argument("--rss-child", choices=["unfold", "tiles", "offsets"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.rss_child:
         rss_child(args.rss_child)
@@ -165,18 +160,20 @@ def main() -> None:
         layer.to(dtype)
         xd = x.detach().to(dtype).requires_grad_()
         results = {}
-        for name, forward in [("fast", layer), ("unfold", layer.forward_unfold)]:
+        for name, forward in implementations(layer).items():
             xd.grad = None
             layer.zero_grad(set_to_none=True)
             out = forward(xd)
             out.backward(upstream.to(dtype))
             results[name] = [out.detach(), xd.grad.clone()] + [p.grad.clone() for p in layer.parameters()]
         names = ["output", "∂/∂x"] + [f"∂/∂{n}" for n, _ in layer.named_parameters()]
-        for n, a, b in zip(names, results["fast"], results["unfold"]):
+        pairs = [(f"{fast} {n}", a, b) for fast in ("tiles", "offsets")
+                 for n, a, b in zip(names, results[fast], results["unfold"])]
+        for n, a, b in pairs:
             diff, scale = (a - b).abs().max().item(), b.abs().max().item()
             if dtype == torch.float32:
                 worst_relative = max(worst_relative, diff / scale)
-                print(f"  float32 {n:<16s} max |fast − unfold| {diff:.2e}, relative to max |unfold| "
+                print(f"  float32 {n:<24s} max |· − unfold| {diff:.2e}, relative to max |unfold| "
                       f"{scale:8.3g}: {diff / scale:.1e}")
             else:
                 worst_absolute64 = max(worst_absolute64, diff)
@@ -184,26 +181,27 @@ def main() -> None:
     print(f"  agree to 1e-5: float32 relative {worst_relative:.1e} {'✓' if worst_relative <= 1e-5 else '✗'}, "
           f"float64 absolute {worst_absolute64:.1e} {'✓' if worst_absolute64 <= 1e-5 else '✗'}")
 
-    times = {}
+    forwards = implementations(layer)
+    print(f"{load_average()} before the timing")
+    rows = {}
     for threads in args.threads:
         torch.set_num_threads(threads)
-        times[threads] = (median_seconds(layer, layer, x, upstream, args.repeats),
-                          median_seconds(layer, layer.forward_unfold, x, upstream, args.repeats))
-    m_fast = peak_tensor_bytes(layer, layer, x, upstream)
-    m_unfold = peak_tensor_bytes(layer, layer.forward_unfold, x, upstream)
-    r_fast, r_unfold = peak_rss_bytes("fast"), peak_rss_bytes("unfold")
+        steps = {name: (lambda f=f: step(layer, f, x, upstream)) for name, f in forwards.items()}
+        rows[threads] = quiet_and_loaded(steps, args.repeats, args.load)
+    print(f"{load_average()} after the timing")
     mb = 2**20
-    print(f"time, median of {args.repeats} forward+backward steps:")
-    for threads, (t_fast, t_unfold) in times.items():
-        print(f"  {threads} thread{'s' if threads > 1 else ' '}: unfold {t_unfold * 1e3:6.0f} ms, fast "
-              f"{t_fast * 1e3:6.0f} ms, speed-up {t_unfold / t_fast:.2f}× (target ≥ 1.5×)")
-    print("peak memory of one forward+backward step:")
-    print(f"  tensor accounting: unfold {m_unfold / mb:5.0f} MB, fast {m_fast / mb:5.0f} MB, "
-          f"ratio {m_fast / m_unfold:.3f} (target ≤ 0.5)")
-    print(f"  peak RSS increase: unfold {r_unfold / mb:5.0f} MB, fast {r_fast / mb:5.0f} MB, "
-          f"ratio {r_fast / r_unfold:.3f}")
-    print(f"load average {os.getloadavg()[0]:.1f} after the run (another busy process on a 2-core machine "
-          "slows the fast version's many small operators with 2 threads most)")
+    print(f"time, median of {args.repeats} interleaved forward+backward steps; speed-up = unfold / that:")
+    for threads, result in rows.items():
+        for condition, t in result.items():
+            cells = ", ".join(f"{name} {t[name] * 1e3:6.0f} ms" + ("" if name == "unfold" else
+                              f" ({t['unfold'] / t[name]:.2f}×)") for name in forwards)
+            print(f"  {threads} thread{'s' if threads > 1 else ' '}, {condition:6s}: {cells}")
+    print("peak memory of one forward+backward step (tensor accounting; peak RSS increase in a fresh process):")
+    memory = {name: (peak_tensor_bytes(layer, f, x, upstream), peak_rss_bytes(name)) for name, f in forwards.items()}
+    for name, (tensors, rss) in memory.items():
+        print(f"  {name:8s} {tensors / mb:6.0f} MB ({tensors / memory['unfold'][0]:.3f} of unfold); "
+              f"RSS {rss / mb:6.0f} MB ({rss / memory['unfold'][1]:.3f})")
+
 
 if __name__ == "__main__":
     main()

@@ -1,13 +1,13 @@
 """Pixel-adaptive convolution: the fast layer against the unfold reference, forward + backward, on the CPU.
 
-Size (issue 6): batch 4, 64 → 64 channels, 64×128 pixels, k = 3, 32 guidance channels, float32.
+Size: batch 4, 64 → 64 channels, 64×128 pixels, k = 3, 32 guidance channels, float32.
 
-Time: median of ``--repeats`` forward + backward steps after two warm-up steps (gradients of x, guide,
-weight, bias and σ all computed), at each thread count of ``--threads`` (default: 1, then PyTorch's
-default). On a machine shared with other jobs, the 2-thread figures of the fast version suffer most: it
-runs about a hundred medium-sized operations per step, each a parallel region that waits for its second
-thread, and while another job holds the other core that wait is a scheduler time slice (an 8 ms ``exp_`` of
-34 000 elements was seen); the single-thread figures are the robust ones.
+Time: median of ``--repeats`` interleaved forward + backward steps after a warm-up step (gradients of x,
+guide, weight, bias and σ all computed), at each thread count of ``--threads`` (default: 1, then PyTorch's
+default), **quiet and beside a competing load** (``bench/_load.py``: a 2-thread PyTorch job of this
+benchmark's own, stopped at the end; ``--load quiet`` or ``--load loaded`` for one of the two). Beside such a
+job each parallel operator waits about one scheduler time slice for its second thread, so the figures
+depend on the number of operators more than on their size (appendix E).
 
 Memory, two ways:
 
@@ -21,8 +21,7 @@ Memory, two ways:
   Linux carries over from the parent process across ``exec``), runs one step and reads it again. It
   includes the allocator's and the OS's slack, so it is coarser.
 
-The variants' timed steps alternate (unfold, fast, unfold, …) so that load from other processes on a shared
-machine hits both alike.
+The variants' timed steps alternate (unfold, fast, unfold, …) so that a change of load hits both alike.
 
 Run: ``.venv/bin/python bench/pac.py``.
 """
@@ -32,13 +31,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
 import torch
+from _load import load_average, quiet_and_loaded
 from torch.profiler import ProfilerActivity, profile
 
 from syndist.models.pac import pixel_adaptive_conv2d, pixel_adaptive_conv2d_reference
@@ -66,18 +64,6 @@ def step(function, leaves: dict[str, torch.Tensor], upstream: torch.Tensor) -> N
     function(**leaves).backward(upstream)
     for leaf in leaves.values():
         leaf.grad = None
-
-
-def median_seconds(leaves, upstream, repeats: int) -> dict[str, float]:
-    """Median seconds of one step per variant, the variants' steps interleaved."""
-    times: dict[str, list[float]] = {name: [] for name in VARIANTS}
-    for repeat in range(repeats + 2):
-        for name, function in VARIANTS.items():
-            start = time.perf_counter()
-            step(function, leaves, upstream)
-            if repeat >= 2:  # two warm-up rounds
-                times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def peak_allocated_bytes(function, leaves, upstream) -> int:
@@ -122,6 +108,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", default="1,0",
                         help="comma-separated torch thread counts to time at (0: PyTorch's default)")
+    parser.add_argument("--load", choices=["quiet", "loaded", "both"], default="both",
+                        help="time without and/or beside a competing 2-thread job")
     parser.add_argument("--rss-child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.rss_child:
@@ -142,12 +130,15 @@ def main() -> None:
         print(f"{name:8s} {allocated / mib:11.1f} MiB {rss / mib:12.1f} MiB")
     (a_u, r_u), (a_f, r_f) = memory["unfold"], memory["fast"]
     print(f"{'ratio':8s} {a_u / a_f:11.2f} ×   {r_u / max(r_f, 1):12.2f} ×   (unfold / fast)")
+    print(f"{load_average()} before the timing")
     for threads in (int(t) or default_threads for t in args.threads.split(",")):
         torch.set_num_threads(threads)
-        seconds = median_seconds(leaves, upstream, args.repeats)
-        print(f"{threads} thread{'s' if threads > 1 else ' '}: median of {args.repeats}: "
-              f"unfold {seconds['unfold'] * 1e3:7.1f} ms, fast {seconds['fast'] * 1e3:7.1f} ms, "
-              f"unfold / fast = {seconds['unfold'] / seconds['fast']:.2f} ×")
+        steps = {name: (lambda f=f: step(f, leaves, upstream)) for name, f in VARIANTS.items()}
+        for condition, seconds in quiet_and_loaded(steps, args.repeats, args.load).items():
+            print(f"{threads} thread{'s' if threads > 1 else ' '}, {condition:6s}: median of {args.repeats}: "
+                  f"unfold {seconds['unfold'] * 1e3:7.1f} ms, fast {seconds['fast'] * 1e3:7.1f} ms, "
+                  f"unfold / fast = {seconds['unfold'] / seconds['fast']:.2f} ×")
+    print(f"{load_average()} after the timing")
     torch.set_num_threads(default_threads)
 
 if __name__ == "__main__":

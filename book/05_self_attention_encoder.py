@@ -22,8 +22,8 @@
 # 1. ResNet-18 and ResNet-50, written out, with the parameter names torchvision uses, so that ImageNet
 #    weights load from a file with `strict=True`, and a stem that takes $k$ stacked frames;
 # 2. the local self-attention layer with relative position embeddings, first the obvious way (unfold the
-#    $k\times k$ neighbourhoods), then a way that never copies them, which is several times faster and
-#    needs a tenth of the memory;
+#    $k\times k$ neighbourhoods), then by tiles of queries and two matrix products, several times faster
+#    in a fraction of the memory (the engineering behind it is {doc}`appendix E <e_fast_layers>`);
 # 3. the encoder with attention in its later stages, and the pose network that chapter 03's view synthesis
 #    needs.
 #
@@ -42,8 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from syndist.grading import check, compare
+
 torch.manual_seed(0)
-torch.set_num_threads(1)  # steadier than 2 on a busy 2-core machine (chapter 04 says why)
 
 # %% [markdown]
 # ## 1 · Local self-attention, as the paper writes it
@@ -252,175 +253,120 @@ q, k, v = (torch.randn(2, C, 4, 6, dtype=torch.float64, generator=generator) for
 rel_rows, rel_cols = (torch.randn(C // 2, size, dtype=torch.float64, generator=generator) for _ in range(2))
 by_equation = attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads)
 by_unfold = local_attention_unfold(q, k, v, relative_embeddings(rel_rows, rel_cols, heads), heads)
-print("max |unfold − equation| =", (by_unfold - by_equation).abs().max().item())
-assert torch.allclose(by_unfold, by_equation, atol=1e-12)
+compare("unfold attention against eq. 10 pixel by pixel", by_unfold, by_equation, atol=1e-12, rtol=1e-12)
 
 # %% [markdown]
-# ## 2 · Without the copies
+# ## 2 · Without the copies: tiles of queries and two matrix products
 #
-# Count what the unfold version stores at the size the benchmark uses (batch 4, 128 channels, 32×64, $k=7$,
-# 8 heads): keys and values unfolded, $2 \times 4\cdot128\cdot49\cdot2048$ floats, 400 MB, and the same
-# again for `keys + r` and for the products, all kept for the backward pass. Yet the *result* of the
-# logit computation is small: one number per head and per offset, $B\,N_h\,k^2\,HW$, which is $d = 16$
-# times smaller than the unfolded keys.
+# The unfold version's trouble is its $k^2$ copies of the keys and of the values: 49 of each at $k = 7$, and
+# autograd keeps them for the backward pass. The good version starts from an observation: neighbouring
+# pixels share almost all their neighbours. Cut the image into tiles of $t \times t$ query pixels. Every
+# query of a tile looks into the same $(t + k - 1) \times (t + k - 1)$ **halo** of keys around it; with
+# $t = 8$ and $k = 7$, a $14 \times 14$ block. Per tile and head, then,
 #
-# So loop over the $k^2$ offsets $(\delta_a, \delta_b)$ instead of copying. For one offset, the neighbour of
-# every pixel is the same image shifted by $(\delta_a, \delta_b)$: a **view** of the key tensor, no copy. The
-# logit of that offset is an elementwise product summed over each head's $d$ channels, restricted to the
-# rectangle of pixels whose neighbour is inside the image; everywhere else the logit is $-\infty$, which is
-# the border rule for free. Then:
+# 1. the logits of all its $t^2$ queries against all its halo's keys are **one matrix product**,
+#    $(t^2 \times d)\cdot(d \times (t+k-1)^2)$;
+# 2. the positional term $q_{ij}^\top r_{a-i,b-j}$ is computed for the $k^2$ offsets (one product per head, as
+#    in the unfold version) and placed where each query meets each key, by a fixed index;
+# 3. a mask sets to $-\infty$ every pair that is not a neighbour: keys outside the query's own $k\times k$
+#    window, and keys outside the image (the border rule);
+# 4. the softmax, and the output, the weights times the halo's values: **a second matrix product**.
 #
-# 1. *positional term*: $q_{ij}^\top r_{\delta}$ for all offsets at once is one small matmul per head,
-#    $(HW \times d)\cdot(d \times k^2)$;
-# 2. *content term*: for each offset, $\sum_{c\in h} q_{c,ij}\,k_{c,i+\delta_a,j+\delta_b}$ on the valid
-#    rectangle;
-# 3. a softmax over the $k^2$ offsets (two passes over a small tensor: its max, then the exponentials);
-# 4. *output*: for each offset, accumulate $w_\delta \cdot v$ shifted, in place (`addcmul_`).
+# A query scores $(t+k-1)^2 = 196$ keys of which 49 are its neighbours, so four times the multiply-adds of
+# the equation; in exchange every step is one large standard operator, batched over all tiles and heads,
+# and autograd derives the backward pass. The halos copy the keys and values $(t+k-1)^2/t^2 \approx 3$
+# times, not 49. Images whose sides are not multiples of $t$ are padded with query pixels whose outputs are
+# cut off.
 #
-# Autograd through that loop would work but is wasteful: every slice's backward allocates a zero tensor the
-# size of the whole key map. The backward is short enough to write by hand. With $w = \operatorname{softmax}(\ell)$
-# and $g = \partial L/\partial z$:
-#
-# $$\frac{\partial L}{\partial w_{\delta}} = g_{ij}\cdot v_{ij+\delta},\qquad
-#   \frac{\partial L}{\partial \ell_\delta} = w_\delta\Big(\frac{\partial L}{\partial w_\delta} -
-#   \sum_{\delta'} w_{\delta'}\frac{\partial L}{\partial w_{\delta'}}\Big),$$
-# $$\frac{\partial L}{\partial q_{ij}} = \sum_\delta \frac{\partial L}{\partial \ell_\delta}\,(k_{ij+\delta} + r_\delta),\quad
-#   \frac{\partial L}{\partial k_{ij+\delta}} \mathrel{+}= \frac{\partial L}{\partial \ell_\delta}\, q_{ij},\quad
-#   \frac{\partial L}{\partial v_{ij+\delta}} \mathrel{+}= w_\delta\, g_{ij},\quad
-#   \frac{\partial L}{\partial r_\delta} = \sum_{ij} \frac{\partial L}{\partial \ell_\delta}\, q_{ij}.$$
-#
-# Each is again a loop over offsets with shifted views, accumulated in place. The backward keeps only $q$,
-# $k$, $v$, $r$ and the weights $w$ (size $B\,N_h\,k^2\,HW$).
+# Why not loop over the 49 offsets with shifted views instead, which copies nothing and does exactly the
+# equation's multiply-adds? That version exists ({doc}`appendix E <e_fast_layers>`), with a hand-written
+# backward pass, and is the most frugal in memory; but it runs some six hundred small operators per
+# training step where the tiles run about sixty, and on a CPU whose cores are also busy with other work
+# (a data loader, a browser) every operator pays for its threads waiting for each other. The appendix
+# measures that, and the memory of all three versions.
 
 # %%
 #| export models.attention
-def _window(shift: int, size: int) -> tuple[int, int]:
-    """Query indices ``[lo, hi)`` whose neighbour ``index + shift`` lies in ``[0, size)``."""
-    return max(0, -shift), min(size, size - shift)
+def _tile_masks(height: int, width: int, kernel_size: int, tile: int, device=None):
+    """Which (query, halo key) pairs of each tile are neighbours, and which offset each pair is.
 
-
-def _offsets(kernel_size: int, height: int, width: int):
-    """Each offset of a k×k window, row-major: ``(index, query rows, query cols, key rows, key cols)``."""
-    p = kernel_size // 2
-    for a in range(kernel_size):
-        r0, r1 = _window(a - p, height)
-        for b in range(kernel_size):
-            c0, c1 = _window(b - p, width)
-            if r0 < r1 and c0 < c1:  # an offset larger than the image has no valid pixel at all
-                yield (a * kernel_size + b, slice(r0, r1), slice(c0, c1),
-                       slice(r0 + a - p, r1 + a - p), slice(c0 + b - p, c1 + b - p))
-
-
-def attention_logits(query: torch.Tensor, key: torch.Tensor, rel: torch.Tensor, heads: int) -> torch.Tensor:
-    """Logits ``q_ij·(k_{ij+δ} + r_δ)`` of every head and offset, ``−∞`` where the neighbour is outside.
-
-    Loops over the k² offsets with shifted views of ``key``; nothing of size ``k²·C·H·W`` is made.
-
-    Args:
-        query, key: ``B×C×H×W``.
-        rel: ``C×k×k`` relative embeddings.
-        heads: number of heads, a divisor of C.
+    Tiles of ``t×t`` queries cover the image padded to multiples of ``t``, row-major; the halo of a tile is
+    the ``h×h`` block (``h = t + k − 1``) starting ``k//2`` rows and columns before the tile.
 
     Returns:
-        ``B×heads×k²×H×W``, offsets row-major.
+        ``offset``: ``t²×h²`` int64, the row-major offset index ``a·k + b`` of halo key ``j`` seen from tile
+        pixel ``s`` (0 where the pair is not in the window); ``allowed``: ``T×t²×h²`` bool, true where the key
+        is in the query's window and inside the image (padding queries, cut off later, may also see keys
+        outside, so that no softmax row is empty).
     """
-    B, C, H, W = query.shape
-    k = rel.shape[-1]
-    d = C // heads
-    q = query.reshape(B, heads, d, H, W)
-    keys = key.reshape(B, heads, d, H, W)
-    # Content term q·k, offset by offset, on the rectangle of pixels whose neighbour is inside; −∞ elsewhere.
-    content = query.new_full((B, heads, k * k, H, W), float("-inf"))
-    for o, qr, qc, kr, kc in _offsets(k, H, W):
-        torch.sum(q[..., qr, qc] * keys[..., kr, kc], dim=2, out=content[:, :, o, qr, qc])
-    # Positional term q·r for all offsets at once: per head, (HW×d)·(d×k²).
-    positional = torch.einsum("bhdn,hdo->bhon", q.reshape(B, heads, d, H * W), rel.reshape(heads, d, k * k))
-    return content + positional.reshape(B, heads, k * k, H, W)
-
-
-class _LocalAttention(torch.autograd.Function):
-    """Local self-attention with a hand-written backward; see ``local_attention``.
-
-    Under CUDA autocast (mixed-precision training) it runs in float32: the inputs are cast up and autocast is
-    off inside, so the softmax never sees half-precision logits.
-    """
-
-    @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
-    def forward(ctx, query, key, value, rel, heads):
-        B, C, H, W = query.shape
-        k = rel.shape[-1]
-        d = C // heads
-        weights = attention_logits(query, key, rel, heads).softmax(dim=2)  # B×heads×k²×H×W, 0 outside
-        values = value.reshape(B, heads, d, H, W)
-        out = torch.zeros_like(values)
-        for o, qr, qc, kr, kc in _offsets(k, H, W):
-            out[..., qr, qc].addcmul_(weights[:, :, o, None, qr, qc], values[..., kr, kc])
-        ctx.save_for_backward(query, key, value, rel, weights)
-        ctx.heads = heads
-        return out.reshape(B, C, H, W)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    @torch.amp.custom_bwd(device_type="cuda")
-    def backward(ctx, grad_out):
-        query, key, value, rel, weights = ctx.saved_tensors
-        heads = ctx.heads
-        B, C, H, W = query.shape
-        k = rel.shape[-1]
-        d = C // heads
-        q, keys, values = (t.reshape(B, heads, d, H, W) for t in (query, key, value))
-        g = grad_out.reshape(B, heads, d, H, W)
-        grad_weights = torch.zeros_like(weights)
-        grad_value = torch.zeros_like(values)
-        for o, qr, qc, kr, kc in _offsets(k, H, W):
-            torch.sum(g[..., qr, qc] * values[..., kr, kc], dim=2, out=grad_weights[:, :, o, qr, qc])
-            grad_value[..., kr, kc].addcmul_(weights[:, :, o, None, qr, qc], g[..., qr, qc])
-        # Softmax backward: dℓ = w ⊙ (dw − Σ_δ w dw); zero where the neighbour is outside (w = 0 there).
-        grad_logits = weights * (grad_weights - (weights * grad_weights).sum(dim=2, keepdim=True))
-        grad_query = torch.zeros_like(q)
-        grad_key = torch.zeros_like(keys)
-        for o, qr, qc, kr, kc in _offsets(k, H, W):
-            dl = grad_logits[:, :, o, None, qr, qc]
-            grad_query[..., qr, qc].addcmul_(dl, keys[..., kr, kc])
-            grad_key[..., kr, kc].addcmul_(dl, q[..., qr, qc])
-        flat_grad_logits = grad_logits.reshape(B, heads, k * k, H * W)
-        grad_query += torch.einsum(
-            "bhon,hdo->bhdn", flat_grad_logits, rel.reshape(heads, d, k * k)
-        ).reshape(B, heads, d, H, W)
-        grad_rel = torch.einsum("bhon,bhdn->hdo", flat_grad_logits, q.reshape(B, heads, d, H * W))
-        return (grad_query.reshape(B, C, H, W), grad_key.reshape(B, C, H, W), grad_value.reshape(B, C, H, W),
-                grad_rel.reshape(C, k, k), None)
+    k, t, p, h = kernel_size, tile, kernel_size // 2, tile + kernel_size - 1
+    s, j = torch.arange(t * t, device=device), torch.arange(h * h, device=device)
+    a = j[None, :] // h - s[:, None] // t  # t²×h²: row offset + p of key j from query s
+    b = j[None, :] % h - s[:, None] % t
+    in_window = (a >= 0) & (a < k) & (b >= 0) & (b < k)
+    offset = torch.where(in_window, a * k + b, 0)
+    rows, cols = -(-height // t), -(-width // t)
+    tile_row = torch.arange(rows, device=device).repeat_interleave(cols)[:, None] * t  # T×1
+    tile_col = torch.arange(cols, device=device).repeat(rows)[:, None] * t
+    query_inside = (tile_row + s // t < height) & (tile_col + s % t < width)  # T×t²
+    key_row, key_col = tile_row - p + j // h, tile_col - p + j % h  # T×h²
+    key_inside = (key_row >= 0) & (key_row < height) & (key_col >= 0) & (key_col < width)
+    allowed = in_window[None] & (key_inside[:, None, :] | ~query_inside[:, :, None])
+    return offset, allowed
 
 
 def local_attention(
-    query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, rel: torch.Tensor, heads: int
+    query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, rel: torch.Tensor, heads: int, tile: int = 8
 ) -> torch.Tensor:
-    """Local self-attention without copies of the neighbourhoods (the exported implementation).
+    """Local self-attention by tiles of queries: two batched matrix products (the exported implementation).
 
-    Same result as ``local_attention_unfold``: ``z_ij = Σ_ab softmax_ab(q_ij·(k_ab + r_{a−i,b−j})) v_ab`` per
-    head, neighbours outside the image left out of the softmax. It loops over the k² offsets with shifted
-    views; forward and backward (hand-written, first order only) keep ``q, k, v, r`` and the
-    ``B×heads×k²×H×W`` attention weights, ``C/heads`` times less than one unfolded copy of the keys.
+    Same result as ``local_attention_unfold``, ``z_ij = Σ_ab softmax_ab(q_ij·k_ab + q_ij·r_{a−i,b−j}) v_ab``
+    per head, neighbours outside the image left out of the softmax. Each ``t×t`` tile of queries scores the
+    ``(t+k−1)²`` keys of its halo in one product, a mask keeps the k² neighbours of each query, and the
+    weights multiply the halo's values in a second product; autograd gives the backward pass. Memory: the
+    halos copy keys and values ``(t+k−1)²/t²`` times (3× for ``t = 8, k = 7``), the weights are
+    ``(t+k−1)²/k²`` times the ``B×heads×k²×H×W`` of the equation (4×).
 
     Args:
         query, key, value: ``B×C×H×W``.
         rel: ``C×k×k`` relative embeddings (``relative_embeddings``), k odd.
         heads: number of heads ``N_h``, a divisor of ``C``.
+        tile: the tile side ``t`` (a speed and memory trade-off; any ``t ≥ 1`` gives the same result).
 
     Returns:
         ``B×C×H×W``.
     """
-    _check_attention_inputs(query, key, value, rel, heads)
-    # One dtype throughout (under autocast the projections may be half precision while rel is float32).
-    key, value, rel = (t.to(query.dtype) for t in (key, value, rel))
-    return _LocalAttention.apply(query.contiguous(), key.contiguous(), value.contiguous(), rel.contiguous(), heads)
+    B, C, H, W, k = _check_attention_inputs(query, key, value, rel, heads)
+    check_size("tile", tile)
+    d, p, t, h = C // heads, k // 2, tile, tile + k - 1
+    rows, cols = -(-H // t), -(-W // t)
+    T, Hp, Wp = rows * cols, rows * t, cols * t
+    # Queries by tile: B×heads×T×t²×d (the image padded to Hp×Wp).
+    q = F.pad(query, (0, Wp - W, 0, Hp - H)).view(B, heads, d, rows, t, cols, t)
+    q = q.permute(0, 1, 3, 5, 4, 6, 2).reshape(B, heads, T, t * t, d)
 
+    def halos(x: torch.Tensor) -> torch.Tensor:  # B×C×H×W → B×heads×T×h²×d, zero outside the image
+        blocks = F.unfold(F.pad(x, (p, p + Wp - W, p, p + Hp - H)), h, stride=t)  # B×(C·h²)×T
+        return blocks.view(B, heads, d, h * h, T).permute(0, 1, 4, 3, 2)
+
+    offset, allowed = _tile_masks(H, W, k, t, query.device)
+    logits = q @ halos(key.to(query.dtype)).transpose(-1, -2)  # B×heads×T×t²×h²: q·k for every halo key
+    positional = torch.einsum("bhtsd,hdo->bhtso", q, rel.to(query.dtype).reshape(heads, d, k * k))  # q·r_δ
+    logits = logits + positional.gather(-1, offset.expand(B, heads, T, t * t, h * h))
+    weights = logits.masked_fill(~allowed, float("-inf")).softmax(dim=-1)  # 0 for non-neighbours
+    out = weights.to(value.dtype) @ halos(value)  # B×heads×T×t²×d
+    out = out.view(B, heads, rows, cols, t, t, d).permute(0, 1, 6, 2, 4, 3, 5).reshape(B, C, Hp, Wp)
+    return out[:, :, :H, :W]
+
+
+# %%
+#| hide
+from syndist.models.attention import attention_logits  # appendix E: the weights, offset by offset
 
 # %% [markdown]
-# The layer is then thin: three 1×1 convolutions and the two embedding tables. Its parameter names are the
-# ones the issue fixes (`query`, `key`, `value`, `rel_rows`, `rel_cols`) and it exposes `heads`,
-# `kernel_size` and, for the figures below, the attention weights.
+# The layer is then thin: three 1×1 convolutions and the two embedding tables, named `query`, `key`,
+# `value`, `rel_rows` and `rel_cols`; it exposes `heads`, `kernel_size` and, for the figures below, the
+# attention weights.
 
 # %%
 #| export models.attention
@@ -499,11 +445,12 @@ class LocalSelfAttention(nn.Module):
 
 
 # %% [markdown]
-# The check: the fast layer against the unfold one, values and all four gradients, on an odd-sized input
-# where the window is larger than the image in one direction (the hardest border case).
+# The check: the tiled layer against the unfold one, values and all five gradients, on an odd-sized input
+# where the window is larger than the image in one direction (the hardest border case), with tiles that
+# do not divide the image; and every tile size must give the same result.
 
 # %%
-from syndist.models.attention import LocalSelfAttention, attention_logits, local_attention
+from syndist.models.attention import LocalSelfAttention, local_attention
 
 torch.manual_seed(0)
 layer = LocalSelfAttention(16, 32, kernel_size=7, heads=8).double()
@@ -512,84 +459,14 @@ fast, obvious = layer(x), layer.forward_unfold(x)
 upstream = torch.randn_like(fast)
 grads_fast = torch.autograd.grad(fast, [x, *layer.parameters()], upstream)
 grads_obvious = torch.autograd.grad(obvious, [x, *layer.parameters()], upstream)
-print("max |fast − unfold|:", (fast - obvious).abs().max().item())
-assert torch.allclose(fast, obvious, atol=1e-12)
+compare("tiled attention against unfold", fast, obvious, atol=1e-12, rtol=1e-12)
 for (name, _), g_fast, g_obvious in zip([("x", None), *layer.named_parameters()], grads_fast, grads_obvious):
-    print(f"  ∂/∂{name:<14s} max |diff| = {(g_fast - g_obvious).abs().max().item():.2e}")
-    assert torch.allclose(g_fast, g_obvious, atol=1e-10)
-assert torch.autograd.gradcheck(
-    lambda *t: local_attention(*t, 2), [torch.randn(1, 4, 3, 4, dtype=torch.float64, requires_grad=True)
-                                        for _ in range(3)] + [torch.randn(4, 3, 3, dtype=torch.float64,
-                                                                          requires_grad=True)])
-
-# %% [markdown]
-# ### How much faster, how much smaller
-#
-# `bench/attention.py` measures both at the issue's size (batch 4, 128 channels, 32×64, $k = 7$, 8 heads),
-# forward + backward, on the CPU. Its peak memory is an accounting of tensors: a `TorchDispatchMode` sees
-# every operator of the step, forward and backward, registers the storage of each tensor an operator
-# returns, and a weak reference on that storage subtracts its bytes when it is freed; the peak of the
-# running sum is the most memory the step's tensors (activations, saved tensors, temporaries, gradients)
-# held at once. It also reports each implementation's peak resident memory in a fresh process, as a
-# check that needs no trust in the accounting. Measured on this course's 2-core machine while other jobs
-# kept it busy (load average about 4.5; the numbers the bench prints on yours are the ones to trust):
-#
-# | implementation | forward + backward, 1 thread | 2 threads | peak tensor memory | peak RSS increase |
-# | --- | --- | --- | --- | --- |
-# | unfold | 1.8 s | 3.3 s | 825 MB | 868 MB |
-# | offsets, hand-written backward | 0.48 s (3.8× faster) | 1.25 s (2.7×) | 85 MB (0.10×) | 136 MB (0.16×) |
-#
-# When the machine was quiet, one step with two threads took 0.8–0.9 s (unfold) against 0.14–0.19 s
-# (offsets); when it was busiest, the two-thread speed-up fell to about 1×, while one thread kept 4–6×.
-# Both agree to float rounding: in float32 the largest difference of the output or of any gradient is
-# $6\cdot10^{-7}$ of that quantity's size (a weight's gradient sums 8192 pixels and is in the hundreds), in
-# float64 $5\cdot10^{-13}$ absolutely.
-#
-# Timings on a shared 2-core machine vary from run to run; when another process keeps a core busy, the two
-# OpenMP threads wait for each other at every operator, which hurts the offset loop's ~400 small operators
-# more than unfold's few large ones. The memory is deterministic, and the heart of it can be counted right
-# here: what each implementation **saves for the backward pass**, seen through autograd's
-# saved-tensor hooks.
-
-# %%
-def saved_for_backward_bytes(forward, x):
-    """Bytes of the distinct storages autograd keeps for the backward pass of ``forward(x)``."""
-    storages = {}
-
-    def pack(tensor):
-        storages[tensor.untyped_storage().data_ptr()] = tensor.untyped_storage().nbytes()
-        return tensor
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
-        forward(x)
-    return sum(storages.values())
-
-
-torch.manual_seed(0)
-bench_layer = LocalSelfAttention(128, 128, kernel_size=7, heads=8)
-bench_x = torch.randn(2, 128, 32, 32, requires_grad=True)
-saved_fast = saved_for_backward_bytes(bench_layer, bench_x)
-saved_unfold = saved_for_backward_bytes(bench_layer.forward_unfold, bench_x)
-print(f"saved for backward, 2×128×32×32, k=7, 8 heads: offsets {saved_fast / 2**20:.0f} MB, "
-      f"unfold {saved_unfold / 2**20:.0f} MB ({saved_unfold / saved_fast:.1f}×)")
-assert saved_fast * 5 < saved_unfold
-
-# %% [markdown]
-# ### What a GPU kernel would change
-#
-# On a GPU the picture changes in two ways. First, the loop over 49 offsets launches about 150 small
-# kernels per forward and 250 per backward; at these sizes each does too little work to hide its launch
-# latency (a few microseconds), so the Python loop, not arithmetic, would bound the time. Second, memory
-# bandwidth rules: each offset reads $q$ and a shifted $k$ from memory again. A fused kernel (one CUDA or
-# Triton program per $t\times t$ tile of query pixels) would load the tile's queries and the $(t+k-1)^2$
-# halo of keys and values into shared memory once, compute the 49 logits, the softmax and the weighted sum
-# in registers, and write only $z$ (and, for the backward, either the weights or just the softmax's
-# log-sum-exp, recomputing the rest, as FlashAttention does). That reads each key and value about once
-# instead of 49 times; neighbourhood-attention libraries (NATTEN) do exactly this. The unfold version
-# would not be saved by a GPU either: its memory grows as $k^2$, 825 MB for this one small layer, which
-# at training resolution and batch size is what rules it out. No GPU is lent to this chapter's author, so
-# none of this is measured here; the code above uses only standard tensor operations and runs on a GPU
-# unchanged.
+    compare(f"∂/∂{name}", g_fast, g_obvious, atol=1e-10, rtol=1e-10)
+q, k, v = (torch.randn(1, 8, 9, 13, dtype=torch.float64) for _ in range(3))
+rel = torch.randn(8, 5, 5, dtype=torch.float64)
+for tile in (1, 3, 16):
+    compare(f"tile {tile} against tile 8", local_attention(q, k, v, rel, 2, tile=tile),
+            local_attention(q, k, v, rel, 2), atol=1e-12, rtol=1e-12)
 
 # %% [markdown]
 # ## 3 · ResNet, written out
@@ -957,16 +834,17 @@ from syndist.models.resnet import AttentionPlacement, ResNet, ResNetEncoder, ste
 
 for depth, expected in [(18, 11_689_512), (50, 25_557_032)]:
     count = sum(p.numel() for p in ResNet(depth).parameters())
-    print(f"ResNet-{depth}: {count:,} parameters, {len(ResNet(depth).state_dict())} state_dict entries")
-    assert count == expected
+    check(count == expected, f"ResNet-{depth} has torchvision's {expected:,} parameters "
+          f"({len(ResNet(depth).state_dict())} state_dict entries)")
 
 encoder = ResNetEncoder(18).eval()
 with torch.no_grad():
     features = encoder(torch.rand(2, 3, 256, 512))
 for level, f in enumerate(features):
     print(f"level {level}: stride {256 // f.shape[2]:2d}, {tuple(f.shape)}")
-assert [f.shape[1] for f in features] == encoder.channels == [64, 64, 128, 256, 512]
-assert [256 // f.shape[2] for f in features] == [2, 4, 8, 16, 32]
+check([f.shape[1] for f in features] == encoder.channels == [64, 64, 128, 256, 512],
+      "channels of the five levels: 64, 64, 128, 256, 512")
+check([256 // f.shape[2] for f in features] == [2, 4, 8, 16, 32], "strides of the five levels: 2, 4, 8, 16, 32")
 
 # %% [markdown]
 # ### Loading ImageNet weights, and the k-frame stem
@@ -991,54 +869,11 @@ with tempfile.TemporaryDirectory() as folder:
 image = torch.rand(1, 3, 64, 96)
 with torch.no_grad():
     f_one, f_two = one_frame(image), two_frames(torch.cat([image, image], dim=1))
-print("max |two frames of the same image − one frame| at stride 32:", (f_two[-1] - f_one[-1]).abs().max().item())
-assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(f_one, f_two))
-assert torch.equal(with_attention.layer3[0].conv1.weight, imagenet_like.layer3[0].conv1.weight)
+for level, (a, b) in enumerate(zip(f_one, f_two)):
+    compare(f"level {level}: two frames of the same image against one frame", b, a, atol=1e-5, rtol=1e-5)
+check(torch.equal(with_attention.layer3[0].conv1.weight, imagenet_like.layer3[0].conv1.weight),
+      "the encoder with attention keeps the checkpoint's other weights")
 print("attention layers (randomly initialised, the rest ImageNet's):", list(with_attention.attention_layers()))
-
-# %% [markdown]
-# ### What attention costs in the encoder
-#
-# The default placement (attention in stages 3 and 4) swaps four 3×3 convolutions of ResNet-18 for
-# attention. A 3×3 convolution of $C$ channels has $9C^2$ weights; the attention layer $3C^2 + C\,k$: the
-# encoder gets *smaller*. What attention costs is memory and time per pixel: each layer keeps the
-# $N_h k^2 HW$ attention weights for the backward pass and loops over the $k^2$ offsets, and stage 2
-# (stride 8) has four times the pixels of stage 3, stage 1 sixteen times. The cell counts the weights kept
-# (exact) and times the forward pass (median of three, interleaved; on a shared machine only roughly right),
-# for one 128×256 image.
-
-# %%
-image = torch.rand(1, 3, 128, 256)
-rows = {"plain ResNet-18": False, "attention in stages 3–4 (default)": True,
-        "attention in stages 2–4": AttentionPlacement(stages=(2, 3, 4)),
-        "attention in stages 1–4": AttentionPlacement(stages=(1, 2, 3, 4))}
-models = {name: ResNetEncoder(18, attention=attention).eval() for name, attention in rows.items()}
-
-
-def attention_weight_bytes(model) -> int:
-    """Bytes of the B×heads×k²×H×W attention weights all attention layers keep, for ``image``."""
-    sizes = []
-    hooks = [m.register_forward_hook(lambda m, inputs, out: sizes.append(m.heads * m.kernel_size**2
-                                                                         * out[0, 0].numel() * 4))
-             for m in model.attention_layers().values()]
-    with torch.no_grad():
-        model(image)
-    for hook in hooks:
-        hook.remove()
-    return sum(sizes)
-
-
-times = {name: [] for name in models}
-with torch.no_grad():
-    for _ in range(4):  # the first round is a warm-up
-        for name, model in models.items():
-            start = time.perf_counter()
-            model(image)
-            times[name].append(time.perf_counter() - start)
-for name, model in models.items():
-    params = sum(p.numel() for p in model.parameters())
-    print(f"{name:<36s} {params / 1e6:5.2f} M parameters, attention weights kept "
-          f"{attention_weight_bytes(model) / 2**20:5.1f} MB, forward {np.median(times[name][1:]) * 1e3:4.0f} ms")
 
 # %% [markdown]
 # ## 4 · What attention looks at
@@ -1067,7 +902,7 @@ for name, model in models.items():
 from syndist.camera import FisheyeCamera
 from syndist.scenes import sample_pair
 
-# WoodScape's front camera (shared/DESIGN.md), resized to 192×144 for speed.
+# A WoodScape front camera (its public calibration, 1280×966), resized to 192×144 for speed.
 front = FisheyeCamera(k=torch.tensor([[339.749, -31.988, 48.275, -7.201]]), cx=torch.tensor([640 - 0.5 + 3.942]),
                       cy=torch.tensor([483 - 0.5 - 3.093]), aspect_ratio=torch.tensor([1.0]), width=1280,
                       height=966).resize(192, 144)
@@ -1135,10 +970,11 @@ plt.show()
 edge = interior & (share_of_window < 0.6) & (labels != 0)
 print(f"{int(edge.sum())} edge pixels: own class is {share_of_window[edge].mean():.0%} of the window on "
       f"average and gets {share_of_weight[edge].mean():.0%} of the attention")
-assert share_of_weight[edge].mean() > 1.5 * share_of_window[edge].mean()
-assert torch.allclose(weights.sum(dim=(0, 1)), torch.ones(H, W), atol=1e-5)
+check(share_of_weight[edge].mean() > 1.5 * share_of_window[edge].mean(),
+      "near class boundaries, the own class gets over 1.5 times its share of the window")
+compare("weights summed over each window", weights.sum(dim=(0, 1)), torch.ones(H, W), atol=1e-5, rtol=1e-5)
 # A bilateral filter's largest weight is the query pixel's own (colour difference 0, distance 0), everywhere.
-assert (weights.flatten(0, 1).argmax(dim=0) == 3 * 7 + 3).all()
+check((weights.flatten(0, 1).argmax(dim=0) == 3 * 7 + 3).all(), "every pixel gives itself the largest weight")
 
 # %% [markdown]
 # ### Receptive field: 3×3 convolution against 7×7 attention
@@ -1169,10 +1005,8 @@ for ax, (name, module) in zip(axes, layers.items()):
     ax.imshow(field, cmap="viridis")
     ax.set_title(f"{name}\nreaches {extent[0]}×{extent[1]}, {params:,} parameters", fontsize=9)
     ax.axis("off")
-    if "attention" in name:
-        assert extent == [7, 7]
-    elif name.startswith("one"):
-        assert extent == [3, 3]
+    expected_reach = {"one 3×3 convolution": [3, 3], "two 3×3 convolutions": [5, 5], "one 7×7 attention layer": [7, 7]}
+    check(extent == expected_reach[name], f"{name} reaches {expected_reach[name][0]}×{expected_reach[name][1]}")
 fig.suptitle("|∂z(10, 10)/∂x|: which inputs one output pixel depends on")
 plt.tight_layout()
 plt.show()
@@ -1264,10 +1098,11 @@ with torch.no_grad():
 R = T[:, :3, :3]
 print("T shape", tuple(T.shape), "| rotation angle (deg):", axis_angle.norm(dim=1).rad2deg().tolist(),
       "| translation (m):", translation.norm(dim=1).tolist())
-assert torch.allclose(R.transpose(1, 2) @ R, torch.eye(3).expand(2, 3, 3), atol=1e-5)
-assert torch.allclose(torch.linalg.det(R), torch.ones(2), atol=1e-5)
-assert torch.equal(T[:, 3], torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(2, 4))
-assert (axis_angle.norm(dim=1) < 0.05).all() and (translation.norm(dim=1) < 0.05).all()
+compare("RᵀR", R.transpose(1, 2) @ R, torch.eye(3).expand(2, 3, 3), atol=1e-5, rtol=1e-5)
+compare("det R", torch.linalg.det(R), torch.ones(2), atol=1e-5, rtol=1e-5)
+check(torch.equal(T[:, 3], torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(2, 4)), "last row 0 0 0 1")
+check((axis_angle.norm(dim=1) < 0.05).all() and (translation.norm(dim=1) < 0.05).all(),
+      "almost no motion at initialisation (under 0.05 rad and 0.05 m)")
 
 # %% [markdown]
 # ## Summary
@@ -1278,13 +1113,14 @@ assert (axis_angle.norm(dim=1) < 0.05).all() and (translation.norm(dim=1) < 0.05
 # - Local self-attention (SynDistNet eq. 10) weighs each $k\times k$ neighbourhood by
 #   $\operatorname{softmax}(q^\top(k + r))$, with relative row and column embeddings; neighbours outside the
 #   image are left out of the softmax, not zero-padded.
-# - The obvious implementation copies every neighbourhood ($k^2$ times the keys and values). Looping over
-#   the $k^2$ offsets with shifted views, with a hand-written backward, computes the same thing (to float
-#   rounding) several times faster in a small fraction of the memory; a fused GPU kernel would go further
-#   by reading each key once.
-# - By default attention replaces the 3×3 convolutions of stages 3–4, where it is cheap; the
-#   `AttentionPlacement` dataclass makes that a configuration, and the pose network is a plain ResNet-18
-#   on two frames.
+# - The obvious implementation copies every neighbourhood ($k^2$ times the keys and values). Tiles of
+#   queries that share one halo of keys turn the layer into two batched matrix products: the same result
+#   (to float rounding), several times faster, in a fraction of the memory, and fast also on a busy CPU
+#   ({doc}`appendix E <e_fast_layers>` compares it with a loop over the offsets and a hand-written backward).
+# - By default attention replaces the 3×3 convolutions of stages 3–4, where it is cheap (appendix E
+#   measures the other placements); the paper does not say where its attention layers are, so the
+#   `AttentionPlacement` dataclass makes that a configuration. The pose network is a plain ResNet-18 on two
+#   frames.
 #
 # ## References
 #

@@ -41,9 +41,9 @@
 # the output channel and multiply the cost of the kernel by the channel count). And $B \in \mathbb{R}^1$ is
 # read, as in `nn.Conv2d`, as one bias per output channel.
 #
-# This chapter writes the obvious PAC with `unfold`, checks it, derives a fast one with its own backward pass,
-# proves that the two agree, and then builds the semantic decoder, the PAC-guided distance decoder and the
-# whole network, `SynDistNet`.
+# This chapter writes the obvious PAC with `unfold`, checks it, checks a fast one against it (the fast one's
+# derivation and its backward pass are {doc}`appendix E <e_fast_layers>`), and then builds the semantic
+# decoder, the PAC-guided distance decoder and the whole network, `SynDistNet`.
 
 # %%
 #| default_exp models.pac
@@ -79,7 +79,7 @@ def _as_sigma(sigma, like: torch.Tensor) -> torch.Tensor:
     """
     if not isinstance(sigma, torch.Tensor):
         check_positive("sigma", sigma)
-        sigma = torch.tensor(float(sigma))
+        return torch.tensor(float(sigma), dtype=like.dtype, device=like.device)  # not via float32
     if sigma.numel() != 1:
         raise ValueError(f"sigma: expected one bandwidth, got a tensor of shape {format_shape(sigma.shape)}")
     return sigma.reshape(()).to(dtype=like.dtype, device=like.device)
@@ -181,6 +181,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from syndist.grading import check, compare
 from syndist.models.pac import adaptive_kernel, pixel_adaptive_conv2d_reference
 
 torch.manual_seed(0)
@@ -190,7 +191,7 @@ bias = torch.randn(4, dtype=torch.float64)
 constant_guide = torch.full((2, 6, 9, 11), 0.7, dtype=torch.float64)
 conv = F.conv2d(x, weight, bias, padding=1)
 pac = pixel_adaptive_conv2d_reference(x, constant_guide, weight, bias, sigma=0.5)
-assert torch.allclose(pac, conv, atol=1e-12), (pac - conv).abs().max()
+compare("PAC with a constant guide against F.conv2d", pac, conv, atol=1e-12, rtol=1e-12)
 
 guide = torch.randn(2, 6, 9, 11, dtype=torch.float64)
 sigma = 1.7
@@ -202,9 +203,7 @@ for a in range(i - 1, i + 2):
             K = torch.exp(-0.5 * (guide[1, :, i, j] - guide[1, :, a, b]).pow(2).sum() / sigma**2)
             by_hand += K * (weight[o, :, a - i + 1, b - j + 1] * x[1, :, a, b]).sum()
 pac = pixel_adaptive_conv2d_reference(x, guide, weight, bias, sigma)
-assert torch.allclose(pac[1, o, i, j], by_hand, atol=1e-12)
-print(f"constant guide = nn.Conv2d: max |diff| {(pixel_adaptive_conv2d_reference(x, constant_guide, weight, bias, 0.5) - conv).abs().max():.1e}")
-print(f"corner pixel by hand {by_hand.item():.6f}, unfold PAC {pac[1, o, i, j].item():.6f}")
+compare("corner pixel: unfold PAC against eq. 11 by hand", pac[1, o, i, j], by_hand, atol=1e-12, rtol=1e-12)
 
 # %% [markdown]
 # ### What the kernel sees around a semantic edge
@@ -248,310 +247,55 @@ plt.show()
 edges = {s: adaptive_kernel(edge_guide, s, kernel_size=7)[0, :, :, 20, 18] for s in (0.5, 4.0)}  # left edge
 for s, edge in edges.items():  # the window's centre column 3 is the car's first column; columns 0–2 are road
     print(f"σ = {s}: K across the edge ≤ {edge[:, :3].max():.3f}, on the car's side ≥ {edge[:, 3:].min():.3f}")
-assert edges[0.5][:, :3].max() < 0.01 and edges[0.5][:, 3:].min() > 0.5  # narrow σ: the road is cut off
-assert edges[4.0].min() > 0.6  # wide σ: almost a plain convolution
+check(edges[0.5][:, :3].max() < 0.01 and edges[0.5][:, 3:].min() > 0.5,
+      "σ = 0.5: K < 0.01 across the edge (the road is cut off), > 0.5 on the car's side")
+check(edges[4.0].min() > 0.6, "σ = 4: K > 0.6 everywhere in the window (almost a plain convolution)")
 
 # %% [markdown]
-# ## What the unfold costs, and a fast PAC
+# ## A fast PAC
 #
 # At the decoder's scale the unfold version is expensive in memory. For a batch of 4, 64 channels at 64×128
 # and a 3×3 kernel, the unfolded input alone is $4 \cdot 64 \cdot 9 \cdot 64 \cdot 128$ floats = 75 MB, the
 # product with $K$ another 75 MB, the unfolded guide (32 channels) 38 MB and the feature differences another
 # 38 MB, and autograd keeps most of them alive until the backward pass.
 #
-# **Forward.** Nothing forces us to hold all $k^2$ offsets at once. Loop over the $k^2$ offsets
-# $r = (a - i, b - j)$; for each, the shifted neighbour image $x^{r}$ (with $x^{r}_{ij} = x_{i+r}$) and the
-# kernel $K^r = \exp(-\lVert F - F^{r}\rVert^2 / 2\sigma^2)$, one number per pixel ($B\times1\times H\times W$).
-# Because $K^r$ does not depend on the channel, it can be applied *after* the weights:
+# Nothing forces us to hold all $k^2$ offsets at once. Because $K^r$, the kernel at offset $r$, does not
+# depend on the channel, it can be applied *after* the weights:
 #
 # $$x' = B + \sum_{r} W_{r}\,(K^{r} \odot x^{r}) = B + \sum_r K^r \odot (W_r\, x^r),$$
 #
-# where $W_r$ is the `O×C` slice of the weights at that offset, so $W_r x^r$ is a 1×1 convolution, one
-# matrix product, and the element-wise work is over the $O$ output channels instead of the $C$ input
-# channels (the decoder's fusing layers have $C$ up to 3 $O$). At the centre tap $K = 1$ and the kernel is
-# skipped. At any moment one offset's temporaries exist, in buffers reused from offset to offset.
-#
-# One more trick makes $x^r$ free. Pad the image and flatten its rows: with padded row length
-# $W_p = W + 2p$, the neighbour at offset $(d_y, d_x)$ of flat position $n = i W_p + j$ is at
-# $n + d_y W_p + d_x$, so every $x^r$ is a plain slice of the flat buffer, a `C×(H·W_p)` matrix that the
-# matrix product reads in place, with no copy. The $2p$ extra positions per row (whose windows wrap into the
-# next row) are computed and thrown away: a cost of $W_p / W$, 1.6 % at $W = 128$.
-#
-# And $K$ is symmetric, $K(F_{ij}, F_{ab}) = K(F_{ab}, F_{ij})$: the kernel of offset $-r$ at pixel $ij$ is
-# the kernel of offset $r$ at pixel $ij - r$. On the flat layout, where offset $r$ is the flat shift
-# $\delta = r_y W_p + r_x$ from the centre, one difference image $E_m = F_m - F_{m+\delta}$, computed over
-# $N + \delta$ positions instead of the $N = H W_p$ outputs, serves both offsets of a mirrored pair $\pm\delta$:
-# half the work on the guide, in both passes.
-#
-# **Backward.** Left to autograd, the loop would save every $K^r \odot x^r$ or $W_r x^r$ and every
-# $F - F^{r}$ for the backward pass, $k^2$ of each: hardly better than unfold. So we write the backward pass
-# ourselves, save only $x$, $F$, $W$ and $\sigma$, and recompute $K^r$ offset by offset (cheap: $D$ products
-# per pixel). With $g = \partial L/\partial x'$, for each offset
-#
-# $$\frac{\partial L}{\partial W_r} = \sum_{\text{batch, pixels}} (K^r \odot g)\, {x^r}^{\!\top},\qquad
-# \frac{\partial L}{\partial x^r} = W_r^{\top} (K^r \odot g),\qquad
-# \kappa^r = K^r \frac{\partial L}{\partial K^r} = K^r \sum_o g_o\, (W_r x^r)_o,$$
-#
-# and, with $d^r = \lVert F - F^r \rVert^2$ and $K^r = \exp(-d^r/2\sigma^2)$,
-#
-# $$\frac{\partial L}{\partial d^r} = -\frac{\kappa^r}{2\sigma^2},\qquad
-# \frac{\partial L}{\partial F} \mathrel{+}= 2 (F - F^r) \frac{\partial L}{\partial d^r},\qquad
-# \frac{\partial L}{\partial F^r} \mathrel{-}= 2 (F - F^r) \frac{\partial L}{\partial d^r},\qquad
-# \frac{\partial L}{\partial \sigma} \mathrel{+}= \sum \frac{\kappa^r d^r}{\sigma^3},$$
-#
-# and $\partial L/\partial B = \sum g$. Gradients for the shifted views $x^r$ and $F^r$ are added into the
-# padded gradient buffers at the shifted place (for $x$, by the matrix product itself, accumulating in
-# place), and the padding is cut off at the end. The guide's gradient of a mirrored pair is one update too:
-# both offsets add $2E_m\,\partial L/\partial d$ at $m$ and subtract it at $m + \delta$ (for $-\delta$ the
-# difference is $-E$ and the two ends swap), so their coefficients are summed first. Where a neighbour lies
-# in the padding, $x^r = 0$, so $W_r x^r$, $\kappa^r$ and every term above vanish: the value of $K$ there
-# never matters. On the thrown-away positions $g = 0$, so they contribute nothing either.
-#
-# The price is one more pass over the kernel computation, and one more matrix product, in the backward
-# pass; the gain is that memory no longer grows with $k^2$. The measured figures are in the table further down.
+# where $x^r$ is the image shifted by $r$ and $W_r$ the `O×C` slice of the weights at that offset, so
+# $W_r x^r$ is a 1×1 convolution, one matrix product. `pixel_adaptive_conv2d` computes exactly this, with
+# every shifted image a plain slice of one flattened, padded buffer, the two kernels of a mirrored pair of
+# offsets from one computation ($K$ is symmetric), and a hand-written backward pass that recomputes the
+# kernels instead of storing them, so that its memory does not grow with $k^2$.
+# {doc}`Appendix E <e_fast_layers>` derives it, its backward pass and its speed; here we check it against
+# the unfold version, values and all five gradients, on an odd-sized image with a 5×5 kernel.
 
 # %%
-#| export
-def _flat_padded(t: torch.Tensor, p: int) -> torch.Tensor:
-    """Zero-pad ``B×C×H×W`` by ``p`` (and one more row at the bottom) and flatten the rows: ``B×C×L``.
-
-    On this flat layout, with padded row length ``Wp = W + 2p``, the neighbour at offset ``(dy − p, dx − p)``
-    of output pixel ``n = i·Wp + j`` sits at ``n + dy·Wp + dx``: every shifted image is the plain slice
-    ``[:, :, s : s + H·Wp]`` with ``s = dy·Wp + dx``, a matrix that BLAS reads in place. The extra bottom row
-    keeps the last slice inside the buffer.
-    """
-    return F.pad(t, (p, p, p, p + 1)).flatten(2)
-
-
-def _mirrored_offsets(k: int, row: int) -> list[tuple[int, int, int, int, int]]:
-    """The offsets after the centre tap in flat order, each with its mirror: ``(dy, dx, dy', dx', δ)``.
-
-    On the flat layout (row length ``row``) offset ``(dy, dx)`` is the shift ``s = dy·row + dx`` and the centre
-    is ``c = p·row + p``; ``δ = s − c > 0``, and the mirror ``(k−1−dy, k−1−dx)`` is the shift ``c − δ``.
-    """
-    p = k // 2
-    centre = p * row + p
-    return [(dy, dx, k - 1 - dy, k - 1 - dx, dy * row + dx - centre)
-            for dy in range(k) for dx in range(k) if dy * row + dx > centre]
-
-
-def _pair_kernel(guide_flat: torch.Tensor, centre: int, delta: int, N: int, scale: torch.Tensor,
-                 difference: torch.Tensor, squares: torch.Tensor, distance: torch.Tensor,
-                 kernel: torch.Tensor) -> int:
-    """The kernels of the offsets ``+δ`` and ``−δ`` at once, from their symmetry ``K(F_ij, F_ab) = K(F_ab, F_ij)``.
-
-    Over the flat positions ``m ∈ [c − δ, c + N)`` (``c`` the centre's shift), writes ``E = F[m] − F[m + δ]``
-    into ``difference``, ``‖E‖²`` into ``distance`` (``squares`` is scratch; it may be ``difference``
-    itself) and ``exp(scale ‖E‖²)`` into ``kernel``. Output position ``n`` reads offset ``+δ`` at index
-    ``n + δ`` and offset ``−δ`` at index ``n`` (where ``F − F^{−δ} = −E``). Returns the length ``N + δ``.
-    """
-    length, low = N + delta, centre - delta
-    torch.sub(guide_flat[:, :, low : low + length], guide_flat[:, :, centre : centre + length],
-              out=difference[:, :, :length])
-    torch.sum(torch.mul(difference[:, :, :length], difference[:, :, :length], out=squares[:, :, :length]),
-              dim=1, out=distance[:, :length])
-    torch.mul(distance[:, :length].unsqueeze(1), scale, out=kernel[:, :, :length]).exp_()
-    return length
-
-
-class PixelAdaptiveConv2dFunction(torch.autograd.Function):
-    """``x' = B + Σ_r K^r ⊙ (W_r x^r)``, one offset ``r`` at a time, with a hand-written backward pass.
-
-    Works on the flattened padded layout of ``_flat_padded``: outputs are computed for ``H × (W + 2p)``
-    positions and the ``2p`` extra columns of each row (whose windows wrap around) are dropped; in the
-    backward pass their upstream gradient is zero, so they contribute nothing. Mirrored offsets ``±r``
-    share one kernel computation (``_pair_kernel``). Saves only ``x``, ``guide``, ``weight`` and ``sigma``;
-    the kernels are recomputed in the backward pass, so memory does not grow with ``k²``. The temporaries
-    live in buffers allocated once per call (on the CPU a fresh large tensor costs page faults every time).
-    Under CUDA autocast it runs in float32 (squared feature distances and the exponential are not safe in
-    float16). First-order gradients only.
-    """
-
-    @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
-    def forward(ctx, x, guide, weight, bias, sigma):
-        B, C, H, W = x.shape
-        O, _, k, _ = weight.shape
-        D, p = guide.shape[1], k // 2
-        Wp, N = W + 2 * p, H * (W + 2 * p)  # padded row length; positions computed
-        centre = p * Wp + p  # flat shift of the centre tap
-        x_flat, guide_flat = _flat_padded(x, p), _flat_padded(guide, p)  # B×C×L, B×D×L
-        weights = weight.permute(2, 3, 0, 1).contiguous()  # k×k×O×C: W_r, contiguous for BLAS
-        scale = -0.5 / sigma**2
-        out = x.new_zeros(B, O, N) if bias is None else bias.view(1, O, 1).expand(B, O, N).contiguous()
-        # the centre tap: K = 1, a plain 1×1 convolution
-        out.baddbmm_(weights[p, p].expand(B, O, C), x_flat[:, :, centre : centre + N])
-        capacity = N + 2 * centre  # the longest pair range, N + δ_max
-        difference, distance = x.new_empty(B, D, capacity), x.new_empty(B, capacity)
-        kernel, product = x.new_empty(B, 1, capacity), x.new_empty(B, O, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
-            _pair_kernel(guide_flat, centre, delta, N, scale, difference, difference, distance, kernel)
-            for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
-                shift = ty * Wp + tx
-                torch.bmm(weights[ty, tx].expand(B, O, C), x_flat[:, :, shift : shift + N], out=product)  # W_r x^r
-                out.addcmul_(product, kernel[:, :, start : start + N])  # += K^r ⊙ (W_r x^r)
-        ctx.save_for_backward(x, guide, weight, sigma)
-        ctx.has_bias = bias is not None
-        return out.view(B, O, H, Wp)[..., :W].contiguous()
-
-    @staticmethod
-    @torch.amp.custom_bwd(device_type="cuda")
-    @once_differentiable
-    def backward(ctx, grad_out):
-        x, guide, weight, sigma = ctx.saved_tensors
-        need_x, need_guide, need_weight, need_bias, need_sigma = ctx.needs_input_grad
-        B, C, H, W = x.shape
-        O, _, k, _ = weight.shape
-        D, p = guide.shape[1], k // 2
-        Wp, N = W + 2 * p, H * (W + 2 * p)
-        centre = p * Wp + p
-        x_flat, guide_flat = _flat_padded(x, p), _flat_padded(guide, p)
-        weights = weight.permute(2, 3, 0, 1).contiguous()  # k×k×O×C
-        g = F.pad(grad_out, (0, 2 * p)).flatten(2)  # B×O×N: ∂L/∂x', zero on the dropped columns
-        scale = -0.5 / sigma**2
-        grad_x_flat = torch.zeros_like(x_flat) if need_x else None
-        grad_guide_flat = torch.zeros_like(guide_flat) if need_guide else None
-        grad_weights = torch.zeros_like(weights) if need_weight else None
-        grad_sigma = torch.zeros_like(sigma) if need_sigma else None
-
-        def taps(ty: int, tx: int, g_kernel: torch.Tensor) -> None:
-            """∂L/∂W_r = Σ (K^r ⊙ g) x^rᵀ and ∂L/∂x^r = W_rᵀ (K^r ⊙ g), the latter added at the shifted place."""
-            shift = ty * Wp + tx
-            if need_weight:
-                grad_weights[ty, tx] = torch.bmm(g_kernel, x_flat[:, :, shift : shift + N].transpose(1, 2)).sum(0)
-            if need_x:
-                grad_x_flat[:, :, shift : shift + N].baddbmm_(weights[ty, tx].t().expand(B, C, O), g_kernel)
-
-        taps(p, p, g)  # the centre tap: K = 1 and F − F^r = 0, so nothing for the guide or σ
-        capacity = N + 2 * centre
-        difference, squares = x.new_empty(B, D, capacity), x.new_empty(B, D, capacity)
-        distance, kernel, gamma = x.new_empty(B, capacity), x.new_empty(B, 1, capacity), x.new_empty(B, capacity)
-        g_kernel, product, kappa = x.new_empty(B, O, N), x.new_empty(B, O, N), x.new_empty(B, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
-            length = _pair_kernel(guide_flat, centre, delta, N, scale, difference, squares, distance, kernel)
-            gamma[:, :length].zero_()
-            for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
-                kernel_r = kernel[:, :, start : start + N]  # K^r, recomputed
-                taps(ty, tx, torch.mul(g, kernel_r, out=g_kernel))  # with K^r ⊙ g
-                if need_guide or need_sigma:
-                    shift = ty * Wp + tx
-                    torch.bmm(weights[ty, tx].expand(B, O, C), x_flat[:, :, shift : shift + N], out=product)
-                    torch.sum(product.mul_(g), dim=1, out=kappa)  # ∂L/∂K^r = Σ_o g_o (W_r x^r)_o
-                    kappa.mul_(kernel_r.squeeze(1))  # κ^r = K^r ∂L/∂K^r
-                    if need_sigma:  # ∂L/∂σ += Σ κ^r d^r / σ³
-                        grad_sigma += (kappa * distance[:, start : start + N]).sum() / sigma**3
-                    gamma[:, start : start + N] += kappa
-            if need_guide:
-                # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += 2 E ∂L/∂d and ∂L/∂F[m + δ] −= the same, for both offsets of the
-                # pair at once (for −δ, F − F^r = −E and the two ends swap: the same two updates)
-                coefficient = (gamma[:, :length] * (2.0 * scale)).unsqueeze(1)
-                low = centre - delta
-                grad_guide_flat[:, :, low : low + length].addcmul_(difference[:, :, :length], coefficient)
-                grad_guide_flat[:, :, centre : centre + length].addcmul_(difference[:, :, :length], coefficient,
-                                                                         value=-1.0)
-
-        def crop(flat: torch.Tensor) -> torch.Tensor:  # B×C×L → B×C×H×W, the padding cut off
-            return flat.view(flat.shape[0], flat.shape[1], H + 2 * p + 1, Wp)[:, :, p : p + H, p : p + W].contiguous()
-
-        grad_x = crop(grad_x_flat) if need_x else None
-        grad_guide = crop(grad_guide_flat) if need_guide else None
-        grad_weight = grad_weights.permute(2, 3, 0, 1).contiguous() if need_weight else None
-        grad_bias = grad_out.sum((0, 2, 3)) if (need_bias and ctx.has_bias) else None
-        return grad_x, grad_guide, grad_weight, grad_bias, grad_sigma
-
-
-def pixel_adaptive_conv2d(
-    x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, sigma
-) -> torch.Tensor:
-    """Pixel-adaptive convolution, ``x'_ij = Σ_ab K(F_ij, F_ab) · W[a−i, b−j] · x_ab + B``, fast.
-
-    ``K(F_ij, F_ab) = exp(−½ ‖F_ij − F_ab‖² / σ²)``; zero padding (neighbours outside the image contribute
-    nothing); stride 1, output the size of the input. Equal, in values and gradients, to
-    ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and recomputes
-    the kernels in its own backward pass, so its memory does not grow with ``k²``.
-
-    Args:
-        x: ``B×C×H×W`` input.
-        guide: ``B×D×H×W`` guidance features ``F`` (any ``D``).
-        weight: ``O×C×k×k`` weights (``k`` odd).
-        bias: ``O`` biases, or ``None``.
-        sigma: bandwidth ``σ > 0``: a number or a 0-dim tensor (differentiable).
-
-    Returns:
-        ``B×O×H×W``.
-
-    Example:
-        With ``guide = torch.zeros(B, 1, H, W)`` every ``K`` is 1 and the result is
-        ``F.conv2d(x, weight, bias, padding=k // 2)``.
-    """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
-    return PixelAdaptiveConv2dFunction.apply(x, guide, weight, bias, sigma)
-
-
-# %% [markdown]
-# ### Check: the fast PAC against the unfold PAC
-#
-# Values and all five gradients, on an odd-sized image (so that both borders and the corners are exercised)
-# with a 5×5 kernel, and `torch.autograd.gradcheck` of the hand-written backward pass against finite
-# differences, in float64 on a tiny input.
+#| hide
+from syndist.grading import check, compare
+from syndist.models.pac import pixel_adaptive_conv2d  # appendix E
 
 # %%
-from syndist.models.pac import pixel_adaptive_conv2d
-
-torch.manual_seed(0)
+generator = torch.Generator().manual_seed(0)
 tensors = {
-    "x": torch.randn(3, 4, 7, 9, dtype=torch.float64),
-    "guide": torch.randn(3, 5, 7, 9, dtype=torch.float64),
-    "weight": torch.randn(6, 4, 5, 5, dtype=torch.float64),
-    "bias": torch.randn(6, dtype=torch.float64),
+    "x": torch.randn(3, 4, 7, 9, dtype=torch.float64, generator=generator),
+    "guide": torch.randn(3, 5, 7, 9, dtype=torch.float64, generator=generator),
+    "weight": torch.randn(6, 4, 5, 5, dtype=torch.float64, generator=generator),
+    "bias": torch.randn(6, dtype=torch.float64, generator=generator),
     "sigma": torch.tensor(1.3, dtype=torch.float64),
 }
-upstream = torch.randn(3, 6, 7, 9, dtype=torch.float64)
+upstream = torch.randn(3, 6, 7, 9, dtype=torch.float64, generator=generator)
 results = {}
 for name, function in [("fast", pixel_adaptive_conv2d), ("unfold", pixel_adaptive_conv2d_reference)]:
     leaves = {key: value.clone().requires_grad_() for key, value in tensors.items()}
     out = function(**leaves)
     out.backward(upstream)
     results[name] = (out.detach(), {key: leaf.grad for key, leaf in leaves.items()})
-assert torch.allclose(results["fast"][0], results["unfold"][0], atol=1e-12)
+compare("fast PAC against unfold PAC", results["fast"][0], results["unfold"][0], atol=1e-12, rtol=1e-12)
 for key in tensors:
-    difference = (results["fast"][1][key] - results["unfold"][1][key]).abs().max().item()
-    print(f"∂L/∂{key:<7s} fast vs unfold: max |diff| {difference:.1e}")
-    assert difference < 1e-10, key
-
-tiny = [torch.randn(shape, dtype=torch.float64, requires_grad=True) for shape in [(2, 2, 4, 5), (2, 3, 4, 5), (2, 2, 3, 3), (2,)]]
-tiny.append(torch.tensor(0.9, dtype=torch.float64, requires_grad=True))
-assert torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny))
-print("gradcheck of the hand-written backward pass: passed")
-
-# %% [markdown]
-# ### How much faster, how much smaller
-#
-# `bench/pac.py` measures both at the size the issue asks for (batch 4, 64 channels, 64×128, $k = 3$, 32
-# guidance channels), forward and backward together, median of 9 runs with the two versions' runs
-# interleaved. Memory is the **peak of the bytes held by PyTorch's CPU allocator** during one step, above
-# what it held before (inputs and weights excluded), read from the `[memory]` events that `torch.profiler`
-# records with `profile_memory=True`: each event carries the allocator's running total, and the peak of that
-# total is what must fit, which a sum of allocation sizes would overstate. As a second, independent opinion
-# the script reports how much the peak resident memory (`VmHWM`) of a fresh process grows during one step.
-#
-# | batch 4, 64 ch, 64×128, k = 3, D = 32 | unfold PAC | fast PAC | unfold / fast |
-# | --- | --- | --- | --- |
-# | forward + backward, median, 1 thread | 924 ms | 155 ms | 6.0 × |
-# | peak allocated (profiler) | 337 MiB | 79 MiB | 4.2 × |
-# | peak RSS growth (fresh process) | 386 MiB | 122 MiB | 3.2 × |
-#
-# (This course's reference machine is a 2-core CPU shared with other jobs. At 2 threads the timings there
-# were dominated by that load: the fast version runs about a hundred medium-sized operations per step, each
-# a parallel region that must wait for its second thread, and with the other core busy with another job
-# that wait is a scheduler time slice: the profiler showed even a 34 000-element `exp_` taking 8 ms. The
-# unfold version, with a few large operations, suffers less, and the 2-thread ratio fell below 1. The
-# single-thread figures are the robust ones; `bench/pac.py` prints both.)
-#
-# The fast version is not a CUDA kernel: on a GPU each offset costs a handful of kernel launches (for the
-# four mirrored pairs and the centre, about 40 per forward pass), which is still a good trade against
-# allocating $k^2$ copies of the input; a fused kernel (one thread per output pixel, looping over the
-# window) would remove the launches too.
+    compare(f"∂L/∂{key}", results["fast"][1][key], results["unfold"][1][key], atol=1e-10, rtol=1e-10)
 
 # %% [markdown]
 # ## The layer
@@ -624,8 +368,9 @@ with torch.no_grad():
     reference.weight.copy_(layer.weight)
     reference.bias.copy_(layer.bias)
 image = torch.randn(2, 8, 12, 20)
-assert torch.allclose(layer(image, torch.zeros(2, 3, 12, 20)), reference(image), atol=1e-5)
-assert math.isclose(layer.sigma.item(), 2.0, rel_tol=1e-6)
+compare("the layer with a constant guide against nn.Conv2d", layer(image, torch.zeros(2, 3, 12, 20)),
+        reference(image), atol=1e-5, rtol=1e-5)
+compare("σ = exp(log σ)", layer.sigma, torch.tensor(2.0), atol=0, rtol=1e-6)
 print(layer, f"σ = {layer.sigma.item():.3f}", sorted(name for name, _ in layer.named_parameters()))
 
 # %% [markdown]
@@ -928,28 +673,29 @@ semantic_decoder = SemanticDecoder(encoder_channels)
 guided_decoder = DistanceDecoder(encoder_channels, guidance_channels=semantic_decoder.channels)
 semantic = semantic_decoder(features)
 sigmoids = guided_decoder(features, semantic.features)
-assert semantic.logits.shape == (2, 10, 64, 128)
-assert [tuple(f.shape[-2:]) for f in semantic.features] == [(64 // 2**l, 128 // 2**l) for l in range(5)]
-assert [tuple(s.shape) for s in sigmoids] == [(2, 1, 64, 128)]
-assert all(((s > 0) & (s < 1)).all() for s in sigmoids)
+check(semantic.logits.shape == (2, 10, 64, 128), "semantic logits: 2×10×64×128")
+check([tuple(f.shape[-2:]) for f in semantic.features] == [(64 // 2**l, 128 // 2**l) for l in range(5)],
+      "guidance at strides 1, 2, 4, 8, 16")
+check([tuple(s.shape) for s in sigmoids] == [(2, 1, 64, 128)], "one distance sigmoid, at the input resolution")
+check(all(((s > 0) & (s < 1)).all() for s in sigmoids), "sigmoids inside (0, 1)")
 four_scales = DistanceDecoder(encoder_channels, num_scales=4)(features)
-assert [tuple(s.shape) for s in four_scales] == [(2, 1, 64 // 2**s, 128 // 2**s) for s in range(4)]
+check([tuple(s.shape) for s in four_scales] == [(2, 1, 64 // 2**s, 128 // 2**s) for s in range(4)],
+      "num_scales=4 (FisheyeDistanceNet): strides 1, 2, 4, 8")
 
 unguided_decoder = DistanceDecoder(encoder_channels)  # plain convolutions, same layout
 loaded = unguided_decoder.load_state_dict(guided_decoder.state_dict(), strict=False)  # all but the σ's
-assert not loaded.missing_keys and all(key.endswith("log_sigma") for key in loaded.unexpected_keys)
+check(not loaded.missing_keys and all(key.endswith("log_sigma") for key in loaded.unexpected_keys),
+      "the unguided decoder has the guided one's weights but the σ's")
 constant = [torch.ones(2, d, 64 // 2**l, 128 // 2**l) for l, d in enumerate(semantic_decoder.channels)]
 with torch.no_grad():
-    difference = max((g - u).abs().max().item()
-                     for g, u in zip(guided_decoder(features, constant), unguided_decoder(features)))
-assert difference < 1e-5, difference
+    for g, u in zip(guided_decoder(features, constant), unguided_decoder(features)):
+        compare("guided decoder with a constant guide against the unguided one", g, u, atol=1e-5, rtol=1e-5)
 
 ends = torch.tensor([0.0, 0.5, 1.0])
-print("distance at σ = 0, ½, 1:", range_from_sigmoid(ends, "distance").tolist())
-print("depth    at σ = 0, ½, 1:", [round(v, 4) for v in range_from_sigmoid(ends, "depth").tolist()])
-assert torch.allclose(range_from_sigmoid(ends, "distance"), torch.tensor([0.1, 50.05, 100.0]))
-assert torch.allclose(range_from_sigmoid(ends, "depth"), torch.tensor([100.0, 1 / (0.01 + 9.99 / 2), 0.1]))
-print(f"guided = unguided with a constant guide: max |diff| {difference:.1e}")
+compare("distance at σ = 0, ½, 1", range_from_sigmoid(ends, "distance"), torch.tensor([0.1, 50.05, 100.0]),
+        atol=1e-6, rtol=1e-6)
+compare("depth at σ = 0, ½, 1", range_from_sigmoid(ends, "depth"), torch.tensor([100.0, 1 / (0.01 + 9.99 / 2), 0.1]),
+        atol=1e-6, rtol=1e-6)
 
 # %%
 #| echo: false
@@ -1185,16 +931,16 @@ for name, config in ablation_configs().items():
         out = net(image)
     expected = ({"semantic"} if config.use_semantic_head else set()) | (
         {"distance", "distance_scales", "sigmoid_scales"} if config.use_distance_head else set())
-    assert set(out) == expected, (name, set(out))
+    parameters = sum(p.numel() for p in net.parameters()) / 1e6
+    check(set(out) == expected, f"{name} ({parameters:.2f} M parameters): outputs {', '.join(sorted(out))}")
     if config.use_semantic_head:
-        assert out["semantic"].shape == (1, 10, 64, 64)
+        check(out["semantic"].shape == (1, 10, 64, 64), "  logits 1×10×64×64")
     if config.use_distance_head:
         scales = config.num_scales  # 4 for the FisheyeDistanceNet row, 1 for the others
-        assert out["distance"].shape == (1, 1, 64, 64) and len(out["distance_scales"]) == scales
-        assert all(d.shape == (1, 1, 64, 64) and d.min() >= 0.1 and d.max() <= 100 for d in out["distance_scales"])
-        assert [s.shape[-1] for s in out["sigmoid_scales"]] == [64, 32, 16, 8][:scales]
-    parameters = sum(p.numel() for p in net.parameters()) / 1e6
-    print(f"{name:28s} {parameters:5.2f} M parameters, outputs: {', '.join(sorted(out))}")
+        check(out["distance"].shape == (1, 1, 64, 64) and len(out["distance_scales"]) == scales
+              and all(d.shape == (1, 1, 64, 64) and d.min() >= 0.1 and d.max() <= 100 for d in out["distance_scales"])
+              and [s.shape[-1] for s in out["sigmoid_scales"]] == [64, 32, 16, 8][:scales],
+              f"  {scales} distance scale{'s' if scales > 1 else ''}, 1×1×64×64 each, inside [0.1, 100] m")
 
 for gradients in (True, False):
     net = SynDistNet(SynDistNetConfig(use_attention=False, guidance_gradients=gradients))  # attention: ch. 05
@@ -1204,24 +950,20 @@ for gradients in (True, False):
     sigma_gradient = sum(m.log_sigma.grad.abs() for m in net.distance_decoder.modules() if hasattr(m, "log_sigma"))
     print(f"guidance_gradients={gradients}: |∂D/∂(semantic decoder)| = {semantic_gradient:.2e}, "
           f"|∂D/∂log σ| = {sigma_gradient:.2e}")
-    assert (semantic_gradient > 0) == gradients and sigma_gradient > 0
+    check((semantic_gradient > 0) == gradients and sigma_gradient > 0,
+          f"guidance_gradients={gradients}: the semantic decoder {'gets' if gradients else 'gets no'} gradient "
+          "through the guide; the σ's get gradient")
 
 # %% [markdown]
 # ### What the guidance costs
 #
-# `bench/network.py` times SynDistNet-R18 at 512×256 (batch 1, CPU) beside a plain ResNet-18
-# encoder-decoder of the same widths (the `distance_only` row), with the steps in between:
-#
-# | network (params) | forward, 1 thread | fwd + bwd, 1 thread | forward, 2 threads | fwd + bwd, 2 threads |
-# | --- | --- | --- | --- | --- |
-# | plain R18 encoder-decoder (14.3 M) | 203 ms = 1 × | 610 ms = 1 × | 109 ms = 1 × | 335 ms = 1 × |
-# | MTL baseline: attention, two decoders (13.6 M) | 1.47 × | 1.55 × | 1.52 × | 1.49 × |
-# | SynDistNet without attention (17.5 M) | 1.87 × | 1.97 × | 1.72 × | 1.90 × |
-# | SynDistNet-R18 (13.6 M) | 2.08 × | 2.01 × | 1.85 × | 2.16 × |
-#
-# The second decoder costs half a network, the pixel-adaptive layers another 0.3 to 0.6, and attention
-# (chapter 05) the rest; the whole is about twice the plain network. (Attention replaces 3×3 convolutions
-# in stages 3 and 4, which is why the networks with it have fewer parameters.)
+# `python bench/network.py` times SynDistNet-R18 at 512×256 (batch 1, CPU, forward and forward + backward,
+# quiet and beside a competing job) against a plain ResNet-18 encoder-decoder of the same widths (the
+# `distance_only` row), with the steps in between: the MTL baseline (attention, two decoders, no guidance)
+# and SynDistNet without attention. Its ratios tell what each part costs: the second decoder, the
+# pixel-adaptive layers and the attention. (Attention replaces 3×3 convolutions in stages 3 and 4, which is
+# why the networks with it have fewer parameters.) `python bench/inference.py` gives the forward-only
+# latency, eager and compiled.
 
 # %% [markdown]
 # ## The two decoders on a synthetic image
@@ -1264,14 +1006,15 @@ with torch.no_grad():
     ideal_kernel = adaptive_kernel(one_hot, 0.5, 3).mean(dim=(1, 2))[0]
 
 distance = outputs["distance"][0, 0]
-assert outputs["semantic"].shape == (1, 10, 256, 512) and distance.shape == (256, 512)
-assert distance.min() >= 0.1 and distance.max() <= 100
+check(outputs["semantic"].shape == (1, 10, 256, 512) and distance.shape == (256, 512), "logits and distance at 512×256")
+check(distance.min() >= 0.1 and distance.max() <= 100, "distance inside [0.1, 100] m")
 inner = (slice(1, -1), slice(1, -1))  # border pixels have neighbours outside the image (K = 0 there)
-print(f"untrained finest PAC layer: mean K over the window in [{untrained_kernel[inner].min():.4f}, 1]")
-assert untrained_kernel[inner].min() > 0.9  # it starts as almost a convolution
+check(untrained_kernel[inner].min() > 0.9, f"untrained finest PAC layer: mean K over the window in "
+      f"[{untrained_kernel[inner].min():.4f}, 1], almost a convolution")
 labels = frame.semantic[:1, None].float()
 class_edge = (F.max_pool2d(labels, 3, 1, 1) != -F.max_pool2d(-labels, 3, 1, 1))[0, 0]  # a 3×3 window holds 2 classes
-assert torch.all(ideal_kernel[inner][~class_edge[inner]] == 1) and ideal_kernel[inner][class_edge[inner]].max() < 0.95
+check(torch.all(ideal_kernel[inner][~class_edge[inner]] == 1) and ideal_kernel[inner][class_edge[inner]].max() < 0.95,
+      "labels as guide: K = 1 inside the classes, below 0.95 on every class edge")
 
 fig, axes = plt.subplots(2, 4, figsize=(16, 4.4))
 label_style = dict(cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
@@ -1304,7 +1047,7 @@ plt.show()
 # - The obvious implementation unfolds input and guide, $k^2$ copies of each. The fast one loops over the
 #   $k^2$ offsets with shifted views, accumulates 1×1 convolutions, and has a hand-derived backward pass
 #   that recomputes the kernels instead of storing them: same values and gradients (checked against the
-#   unfold version and by `gradcheck`), memory independent of $k^2$.
+#   unfold version here, by `gradcheck` in {doc}`appendix E <e_fast_layers>`), memory independent of $k^2$.
 # - `SemanticDecoder` and `DistanceDecoder` are monodepth2-style ladders; the distance decoder's fusing
 #   convolutions are PAC layers guided by the semantic decoder's features at the same scale, both decoders
 #   in one forward pass (one-stage training). The sigmoid becomes metres by $D = a\sigma + b$ (fisheye

@@ -7,6 +7,7 @@ import torch
 from syndist.models.attention import (
     LocalSelfAttention,
     local_attention,
+    local_attention_offsets,
     local_attention_unfold,
     neighbour_mask,
     relative_embeddings,
@@ -59,6 +60,9 @@ def test_both_implementations_follow_the_equation(batch, channels, heads, height
     rel = relative_embeddings(rows, cols, heads)
     torch.testing.assert_close(local_attention_unfold(q, k, v, rel, heads), expected, atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(local_attention(q, k, v, rel, heads), expected, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(local_attention_offsets(q, k, v, rel, heads), expected, atol=1e-12, rtol=1e-12)
+    for tile in (1, 2, 5):  # any tile size, dividing the image or not
+        torch.testing.assert_close(local_attention(q, k, v, rel, heads, tile=tile), expected, atol=1e-12, rtol=1e-12)
 
 
 def test_outside_neighbours_are_not_zero_padded_keys():
@@ -70,12 +74,13 @@ def test_outside_neighbours_are_not_zero_padded_keys():
     torch.testing.assert_close(out, torch.ones_like(out), atol=1e-12, rtol=0)
 
 
-@pytest.mark.parametrize("height, width, size", [(5, 9, 7), (8, 3, 5), (6, 6, 3)])
-def test_fast_matches_unfold_values_and_gradients(height, width, size):
+@pytest.mark.parametrize("fast_attention", [local_attention, local_attention_offsets], ids=["tiles", "offsets"])
+@pytest.mark.parametrize("height, width, size", [(5, 9, 7), (8, 3, 5), (6, 6, 3), (11, 17, 7)])
+def test_fast_matches_unfold_values_and_gradients(height, width, size, fast_attention):
     q, k, v, rows, cols = random_inputs(2, 16, height, width, size, grad=True)
-    upstream = torch.randn(2, 16, height, width, dtype=torch.float64)
+    upstream = torch.randn(2, 16, height, width, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     inputs = [q, k, v, rows, cols]
-    fast = local_attention(q, k, v, relative_embeddings(rows, cols, 4), 4)
+    fast = fast_attention(q, k, v, relative_embeddings(rows, cols, 4), 4)
     slow = local_attention_unfold(q, k, v, relative_embeddings(rows, cols, 4), 4)
     torch.testing.assert_close(fast, slow, atol=1e-12, rtol=1e-12)
     for g_fast, g_slow in zip(torch.autograd.grad(fast, inputs, upstream), torch.autograd.grad(slow, inputs, upstream)):
@@ -93,10 +98,11 @@ def test_float32_agreement_at_a_realistic_size():
         torch.testing.assert_close(g_fast, g_slow, atol=1e-5 * g_slow.abs().max().item(), rtol=1e-5)
 
 
-def test_gradcheck_fast():
+@pytest.mark.parametrize("fast_attention", [local_attention, local_attention_offsets], ids=["tiles", "offsets"])
+def test_gradcheck_fast(fast_attention):
     q, k, v, rows, cols = random_inputs(1, 4, 3, 3, 3, grad=True)
     rel = relative_embeddings(rows, cols, 2).detach().requires_grad_()
-    assert torch.autograd.gradcheck(lambda *t: local_attention(*t, 2), (q, k, v, rel))
+    assert torch.autograd.gradcheck(lambda *t: fast_attention(*t, 2), (q, k, v, rel))
 
 
 def test_gradcheck_layer():
@@ -200,3 +206,23 @@ def test_runs_under_autocast():
     fast.float().sum().backward()
     assert x.grad.dtype == torch.float32 and layer.rel_rows.grad.dtype == torch.float32
     assert torch.isfinite(x.grad).all()
+
+
+def test_offset_loop_computes_in_float32_under_autocast():
+    # Under bfloat16 autocast the offset loop casts its inputs up and computes in float32, so it must equal
+    # the float32 computation on the same (bfloat16-rounded) projections, and its gradients must be float32.
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 8, 5, 6).bfloat16().requires_grad_() for _ in range(3))
+    rel = torch.randn(8, 3, 3, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = local_attention_offsets(q, k, v, rel, 2)
+        out.sum().backward()
+    assert out.dtype == torch.float32 and rel.grad.dtype == torch.float32 and q.grad.dtype == torch.bfloat16
+    expected = local_attention_unfold(q.float(), k.float(), v.float(), rel, 2)
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_tile_must_be_positive():
+    q = torch.randn(1, 4, 3, 3)
+    with pytest.raises(ValueError, match="tile: expected an integer > 0, got 0"):
+        local_attention(q, q, q, torch.randn(4, 3, 3), 2, tile=0)

@@ -214,3 +214,29 @@ def test_errors_name_the_argument():
         pixel_adaptive_conv2d(torch.randn(1, 3, 4, 4), torch.randn(1, 2, 4, 4), torch.randn(4, 3, 3, 3), None, -1.0)
     with pytest.raises(ValueError, match="weight: expected an odd kernel size"):
         pixel_adaptive_conv2d(torch.randn(1, 3, 4, 4), torch.randn(1, 2, 4, 4), torch.randn(4, 3, 2, 2), None, 1.0)
+
+
+def test_fast_pac_computes_in_float32_under_autocast():
+    # Under bfloat16 autocast the fast PAC casts its inputs up and computes in float32 (squared feature
+    # distances and exp are not safe in half precision): it must equal the float32 unfold PAC on the same
+    # bfloat16-rounded inputs, and give float32 gradients to float32 parameters.
+    torch.manual_seed(0)
+    layer = PixelAdaptiveConv2d(4, 6, kernel_size=3, init_sigma=1.5)
+    x = torch.randn(2, 4, 7, 9).bfloat16().requires_grad_()
+    guide = torch.randn(2, 3, 7, 9).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(x, guide)
+        out.sum().backward()
+    assert out.dtype == torch.float32 and layer.weight.grad.dtype == torch.float32
+    assert layer.log_sigma.grad.dtype == torch.float32 and x.grad.dtype == torch.bfloat16
+    expected = pixel_adaptive_conv2d_reference(x.float(), guide.float(), layer.weight, layer.bias, layer.sigma)
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", FUNCTIONS)
+def test_a_python_float_sigma_keeps_float64_precision(name):
+    # sigma = 1.7 given as a number must mean 1.7 in float64, not float32's 1.70000005 cast up.
+    inputs = random_inputs(1, 3, 4, 2, 5, 6, 3, seed=3)
+    as_number = FUNCTIONS[name](**{**inputs, "sigma": 1.7})
+    as_tensor = FUNCTIONS[name](**{**inputs, "sigma": torch.tensor(1.7, dtype=torch.float64)})
+    torch.testing.assert_close(as_number, as_tensor, atol=0, rtol=0)

@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/06_semantic_guidance.py, cell 18
+# %% book/06_semantic_guidance.py, cell 16
 """SynDistNet's decoders (chapter 06): a semantic decoder, a distance decoder whose fusing convolutions are
 pixel-adaptive convolutions guided by the semantic decoder's features at the same scale, and the map from
 the distance decoder's sigmoid to metres.

@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/05_self_attention_encoder.py, cell 17
+# %% book/05_self_attention_encoder.py, cell 15
 """ResNet-18 and ResNet-50 encoders with torchvision's parameter names, optional local self-attention in
 chosen stages, ImageNet weights from a local file and a stem for k stacked frames (chapter 05).
 
@@ -146,7 +146,7 @@ class Bottleneck(nn.Module):
 ARCHITECTURES = {18: (BasicBlock, (2, 2, 2, 2)), 50: (Bottleneck, (3, 4, 6, 3))}
 
 
-# %% book/05_self_attention_encoder.py, cell 19
+# %% book/05_self_attention_encoder.py, cell 17
 def _load_state_dict(source: str | Path | dict) -> dict[str, torch.Tensor]:
     if isinstance(source, dict):
         return dict(source)

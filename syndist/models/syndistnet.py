@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/06_semantic_guidance.py, cell 23
+# %% book/06_semantic_guidance.py, cell 21
 """SynDistNet (Ravi Kumar et al., WACV 2021), assembled (chapter 06): a ResNet encoder with optional local
 self-attention, a semantic decoder, and a distance decoder guided by the semantic features through
 pixel-adaptive convolutions; configured by ``SynDistNetConfig``, with a switch for every ablation row.
