@@ -1,4 +1,4 @@
-"""Local self-attention: the exported layer (tiles) and the offset loop against the obvious (unfold) one.
+"""Local self-attention: the two fast implementations (tiles, offset loop) against the obvious (unfold) one.
 
 Forward + backward on the CPU at batch 4, 128 channels, 32×64 pixels, k = 7, 8 heads. Prints the largest
 differences of the outputs and gradients, the median time of interleaved runs (one warm-up first) at each
@@ -36,7 +36,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 from torch.utils.weak import WeakIdKeyDictionary
 
-from syndist.models.attention import LocalSelfAttention, local_attention_offsets
+from syndist.models.attention import LocalSelfAttention, local_attention, local_attention_offsets
 
 BATCH, CHANNELS, HEIGHT, WIDTH, KERNEL, HEADS = 4, 128, 32, 64, 7, 8
 
@@ -74,7 +74,8 @@ class PeakTensorMemory(TorchDispatchMode):
 
 def implementations(layer) -> dict:
     """The three forwards of one layer: the exported tiles, the offset loop (appendix E), unfold."""
-    return {"unfold": layer.forward_unfold, "tiles": layer,
+    return {"unfold": layer.forward_unfold,
+            "tiles": lambda x: local_attention(*layer._projections(x), layer.heads),
             "offsets": lambda x: local_attention_offsets(*layer._projections(x), layer.heads)}
 
 

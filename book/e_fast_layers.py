@@ -274,8 +274,12 @@ def offsets_forward(x):
     return local_attention_offsets(*bench_layer._projections(x), bench_layer.heads)
 
 
+def tiles_forward(x):
+    return local_attention(*bench_layer._projections(x), bench_layer.heads)
+
+
 saved = {"unfold": saved_for_backward_bytes(bench_layer.forward_unfold, bench_x),
-         "tiles (chapter 05)": saved_for_backward_bytes(bench_layer, bench_x),
+         "tiles (chapter 05)": saved_for_backward_bytes(tiles_forward, bench_x),
          "offsets": saved_for_backward_bytes(offsets_forward, bench_x)}
 for name, nbytes in saved.items():
     print(f"saved for backward, 1×64×24×24, k=7, 8 heads, {name:<18s} {nbytes / 2**20:6.1f} MB")
@@ -617,10 +621,20 @@ check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck o
 # a tile at once in two batched matrix products: a few dozen operators per step, each large, and BLAS
 # kernels that use the cores well. They do four times the multiply-adds of the equation and keep more for
 # the backward pass than the offset loop (the figure below), but stay well ahead of unfold quiet *and*
-# loaded, which is why `LocalSelfAttention` uses them. The offset loop stays in the package
-# (`local_attention_offsets`) for memory-bound uses. A third route, `torch.compile`, can fuse the loop
-# into one kernel, but needs a C++ compiler on the CPU and a long first call, which a course should not
-# demand.
+# loaded. With a single intra-op thread there is no one to wait for, and the offset loop, with the fewest
+# multiply-adds, is the faster of the two; so `LocalSelfAttention(implementation="auto")`, the default,
+# runs the offset loop on a CPU with one intra-op thread (and no autocast) and the tiles everywhere else
+# (`"tiles"` or `"offsets"` force one). A third route, `torch.compile`, can fuse the loop into one kernel,
+# but needs a C++ compiler on the CPU and a long first call, which a course should not demand.
+#
+# The PAC's offset loop has the same weakness, less severely: with $k = 3$ it runs a few hundred operators
+# per step, not six hundred, and on one thread it stays several times faster than unfold; but beside a
+# busy job, with two threads, it falls to about the unfold version's speed (`python bench/pac.py` shows
+# both conditions side by side). Batching its offsets a row at a time, with strided views and one matrix
+# product per row, did not help: `einsum` and the strided views brought their own copies, and the operator
+# count fell by only a quarter while the work per step doubled. A formulation with few operators and no
+# $k^2$ copies is still to be found for it; a fused kernel, on a GPU or through a compiler, is the natural
+# one.
 #
 # The cell below counts the operators of one forward and backward pass of each version with
 # `torch.profiler` (the count does not depend on the machine), and the figure puts them beside the memory
@@ -636,7 +650,7 @@ def operator_count(forward, *inputs) -> int:
 
 
 counts = {"unfold": operator_count(bench_layer.forward_unfold, bench_x),
-          "tiles (chapter 05)": operator_count(bench_layer, bench_x),
+          "tiles (chapter 05)": operator_count(tiles_forward, bench_x),
           "offsets": operator_count(offsets_forward, bench_x)}
 for name, count in counts.items():
     print(f"attention, {name:<18s} {count:5d} operator calls per forward + backward")

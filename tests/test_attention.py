@@ -226,3 +226,31 @@ def test_tile_must_be_positive():
     q = torch.randn(1, 4, 3, 3)
     with pytest.raises(ValueError, match="tile: expected an integer > 0, got 0"):
         local_attention(q, q, q, torch.randn(4, 3, 3), 2, tile=0)
+
+
+def test_implementations_of_the_layer_agree_and_auto_chooses_by_threads():
+    torch.manual_seed(0)
+    layers = {name: LocalSelfAttention(8, 16, kernel_size=5, heads=4, implementation=name).double()
+              for name in ("tiles", "offsets")}
+    layers["offsets"].load_state_dict(layers["tiles"].state_dict())
+    x = torch.randn(2, 8, 7, 9, dtype=torch.float64, requires_grad=True)
+    outputs = {name: layer(x) for name, layer in layers.items()}
+    torch.testing.assert_close(outputs["tiles"], outputs["offsets"], atol=1e-12, rtol=1e-12)
+    grads = {name: torch.autograd.grad(out.square().sum(), [x, *layers[name].parameters()])
+             for name, out in outputs.items()}
+    for a, b in zip(grads["tiles"], grads["offsets"]):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+    auto = LocalSelfAttention(8, 16, kernel_size=5, heads=4)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert auto.uses_offsets(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not auto.uses_offsets(x)
+        torch.set_num_threads(2)
+        assert not auto.uses_offsets(x)
+    finally:
+        torch.set_num_threads(previous)
+    assert layers["offsets"].uses_offsets(x) and not layers["tiles"].uses_offsets(x)
+    with pytest.raises(ValueError, match="implementation: expected 'auto', 'tiles' or 'offsets', got 'fast'"):
+        LocalSelfAttention(8, 16, implementation="fast")

@@ -17,6 +17,8 @@ image are left out of the softmax. ``local_attention`` is the exported, memory-f
 ``local_attention_unfold`` is the obvious one, kept as the reference it is tested against.
 """
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -119,6 +121,7 @@ def local_attention_unfold(
 
 
 # %% book/05_self_attention_encoder.py, cell 8
+@functools.lru_cache(maxsize=64)  # constants of the image size: made once, not in every forward pass
 def _tile_masks(height: int, width: int, kernel_size: int, tile: int, device=None):
     """Which (query, halo key) pairs of each tile are neighbours, and which offset each pair is.
 
@@ -127,9 +130,9 @@ def _tile_masks(height: int, width: int, kernel_size: int, tile: int, device=Non
 
     Returns:
         ``offset``: ``t²×h²`` int64, the row-major offset index ``a·k + b`` of halo key ``j`` seen from tile
-        pixel ``s`` (0 where the pair is not in the window); ``allowed``: ``T×t²×h²`` bool, true where the key
-        is in the query's window and inside the image (padding queries, cut off later, may also see keys
-        outside, so that no softmax row is empty).
+        pixel ``s`` (0 where the pair is not in the window); ``blocked``: ``T×t²×h²`` bool, false only where
+        the key is in the query's window and inside the image (padding queries, cut off later, may also see
+        keys outside, so that no softmax row is empty).
     """
     k, t, p, h = kernel_size, tile, kernel_size // 2, tile + kernel_size - 1
     s, j = torch.arange(t * t, device=device), torch.arange(h * h, device=device)
@@ -144,7 +147,7 @@ def _tile_masks(height: int, width: int, kernel_size: int, tile: int, device=Non
     key_row, key_col = tile_row - p + j // h, tile_col - p + j % h  # T×h²
     key_inside = (key_row >= 0) & (key_row < height) & (key_col >= 0) & (key_col < width)
     allowed = in_window[None] & (key_inside[:, None, :] | ~query_inside[:, :, None])
-    return offset, allowed
+    return offset, ~allowed
 
 
 def local_attention(
@@ -181,11 +184,11 @@ def local_attention(
         blocks = F.unfold(F.pad(x, (p, p + Wp - W, p, p + Hp - H)), h, stride=t)  # B×(C·h²)×T
         return blocks.view(B, heads, d, h * h, T).permute(0, 1, 4, 3, 2)
 
-    offset, allowed = _tile_masks(H, W, k, t, query.device)
+    offset, blocked = _tile_masks(H, W, k, t, query.device)
     logits = q @ halos(key.to(query.dtype)).transpose(-1, -2)  # B×heads×T×t²×h²: q·k for every halo key
     positional = torch.einsum("bhtsd,hdo->bhtso", q, rel.to(query.dtype).reshape(heads, d, k * k))  # q·r_δ
     logits = logits + positional.gather(-1, offset.expand(B, heads, T, t * t, h * h))
-    weights = logits.masked_fill(~allowed, float("-inf")).softmax(dim=-1)  # 0 for non-neighbours
+    weights = logits.masked_fill(blocked, float("-inf")).softmax(dim=-1)  # 0 for non-neighbours
     out = weights.to(value.dtype) @ halos(value)  # B×heads×T×t²×d
     out = out.view(B, heads, rows, cols, t, t, d).permute(0, 1, 6, 2, 4, 3, 5).reshape(B, C, Hp, Wp)
     return out[:, :, :H, :W]
@@ -205,18 +208,29 @@ class LocalSelfAttention(nn.Module):
     embeddings ``N(0, 1)``, so that for unit-variance inputs the logits start with unit variance (the paper
     does not divide them by √d, so the scale lives in the query's initialisation).
 
+    Which implementation runs (the results agree to float rounding): ``"tiles"`` (``local_attention``, a few
+    dozen large operators), ``"offsets"`` (``local_attention_offsets``, appendix E: the fewest multiply-adds
+    and the least memory, but some six hundred operators per step, each of which waits for every intra-op
+    thread), or ``"auto"``: offsets on a CPU running one intra-op thread without autocast, where operators
+    cost no waiting, tiles everywhere else.
+
     Args:
         in_channels: ``C_in``.
         out_channels: ``C_out``; a multiple of ``2·heads`` (each head's ``d`` is even).
         kernel_size: the window ``k``, odd.
         heads: number of heads ``N_h``.
+        implementation: ``"auto"``, ``"tiles"`` or ``"offsets"``.
 
     Shape:
         ``B×C_in×H×W`` → ``B×C_out×H×W``.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 7, heads: int = 8):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 7, heads: int = 8,
+                 implementation: str = "auto"):
         super().__init__()
+        if implementation not in ("auto", "tiles", "offsets"):
+            raise ValueError(f"implementation: expected 'auto', 'tiles' or 'offsets', got {implementation!r}")
+        self.implementation = implementation
         for name, value in (("in_channels", in_channels), ("out_channels", out_channels),
                             ("kernel_size", kernel_size), ("heads", heads)):
             check_size(name, value)
@@ -246,7 +260,16 @@ class LocalSelfAttention(nn.Module):
         rel = relative_embeddings(self.rel_rows, self.rel_cols, self.heads)
         return self.query(x), self.key(x), self.value(x), rel
 
+    def uses_offsets(self, x: torch.Tensor) -> bool:
+        """Whether ``forward(x)`` runs the offset loop (see ``implementation``)."""
+        if self.implementation != "auto":
+            return self.implementation == "offsets"
+        cpu = x.device.type == "cpu"
+        return cpu and torch.get_num_threads() == 1 and not torch.is_autocast_enabled("cpu")
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.uses_offsets(x):
+            return local_attention_offsets(*self._projections(x), self.heads)
         return local_attention(*self._projections(x), self.heads)
 
     def forward_unfold(self, x: torch.Tensor) -> torch.Tensor:
