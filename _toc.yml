@@ -30,5 +30,6 @@ parts:
       - file: book/b_dataset_formats
       - file: book/c_fast_camera
       - file: book/d_log_partition
+      - file: book/e_fast_layers
       - file: book/f_training_machinery
       - file: book/g_loss_machinery
