@@ -71,9 +71,11 @@ torch.manual_seed(0)
 # (`rel_rows`) and $R^{col}$ (`rel_cols`), each $d_{out}/2 \times k$; head $h$ owns rows
 # $h\tfrac d2, \dots, (h+1)\tfrac d2 - 1$ of both (written $R_h$ below), so that
 #
-# $$r^{(h)}_{a-i,\,b-j} = \big[\,R^{row}_h[a-i]\ ;\ R^{col}_h[b-j]\,\big] \in \mathbb R^{d},\qquad
-#   z^{(h)}_{ij} = \sum_{ab} \operatorname{softmax}_{ab}\!\big(q^{(h)\top}_{ij}(k^{(h)}_{ab} +
-#   r^{(h)}_{a-i,\,b-j})\big)\, v^{(h)}_{ab}.$$
+# $$\begin{aligned}
+#   r^{(h)}_{a-i,\,b-j} &= \big[\,R^{row}_h[a-i]\ ;\ R^{col}_h[b-j]\,\big] \in \mathbb R^{d},\\
+#   z^{(h)}_{ij} &= \sum_{ab} \operatorname{softmax}_{ab}\!\big(q^{(h)\top}_{ij}(k^{(h)}_{ab} +
+#   r^{(h)}_{a-i,\,b-j})\big)\, v^{(h)}_{ab}.
+# \end{aligned}$$
 #
 # (Cutting one $d_{out}$-long concatenation $[r_{a-i}; r_{b-j}]$ into heads instead would give the first half
 # of the heads row offsets only and the other half column offsets only: no head would know both.)
@@ -911,9 +913,13 @@ print("attention layers (randomly initialised, the rest ImageNet's):", list(with
 # embedding and the first column embedding, which we set to $-\beta\,\delta^2$ for offset $\delta$, and into
 # a sixth channel where the key holds $-\tfrac{s^2}{2}\lVert\tilde x_{ab}\rVert^2$. The logit is then
 #
-# $$q_{ij}^\top k_{ab} + q_{ij}^\top r_{a-i,b-j} = s^2\, \tilde x_{ij}\cdot\tilde x_{ab} - \tfrac{s^2}{2}\lVert\tilde x_{ab}\rVert^2
-#   - \beta\big((a-i)^2 + (b-j)^2\big) = -\tfrac{s^2}{2}\lVert\tilde x_{ij} - \tilde x_{ab}\rVert^2
-#   - \beta\big((a-i)^2 + (b-j)^2\big) + \tfrac{s^2}{2}\lVert\tilde x_{ij}\rVert^2,$$
+# $$\begin{aligned}
+#   q_{ij}^\top k_{ab} + q_{ij}^\top r_{a-i,b-j}
+#   &= s^2\, \tilde x_{ij}\cdot\tilde x_{ab} - \tfrac{s^2}{2}\lVert\tilde x_{ab}\rVert^2
+#      - \beta\big((a-i)^2 + (b-j)^2\big) \\
+#   &= -\tfrac{s^2}{2}\lVert\tilde x_{ij} - \tilde x_{ab}\rVert^2
+#      - \beta\big((a-i)^2 + (b-j)^2\big) + \tfrac{s^2}{2}\lVert\tilde x_{ij}\rVert^2,
+# \end{aligned}$$
 #
 # and the last term, the same for every neighbour, drops out of the softmax: the layer has become a
 # *bilateral filter* (Gaussian in colour difference and in distance), weighing neighbours by colour

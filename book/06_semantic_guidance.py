@@ -29,9 +29,9 @@
 # The kernel is a Gaussian of the feature difference (Eq. 12),
 #
 # $$K(F_{ij},F_{ab}) = \exp\left(-\tfrac{1}{2} (F_{ij} - F_{ab})^\top \Sigma_{ijab}^{-1} (F_{ij} - F_{ab})\right),
-# \qquad \Sigma_{ijab} = \sigma^2 \cdot \mathbf{1}^D, \tag{12}$$
+# \tag{12}$$
 #
-# so $K = \exp(-\lVert F_{ij} - F_{ab}\rVert^2 / 2\sigma^2)$ with one learnable bandwidth $\sigma$. Where the
+# with $\Sigma_{ijab} = \sigma^2 \cdot \mathbf{1}^D$, so $K = \exp(-\lVert F_{ij} - F_{ab}\rVert^2 / 2\sigma^2)$ with one learnable bandwidth $\sigma$. Where the
 # neighbour $ab$ has the features of the centre pixel, $K = 1$ and the tap acts as an ordinary convolution;
 # across a semantic edge the features differ, $K \to 0$, and the neighbour is left out. With a constant guide
 # a PAC *is* a convolution.

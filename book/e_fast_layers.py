@@ -77,13 +77,15 @@ torch.manual_seed(0)
 # size of the whole key map. The backward is short enough to write by hand. With $w = \operatorname{softmax}(\ell)$
 # and $g = \partial L/\partial z$:
 #
-# $$\frac{\partial L}{\partial w_{\delta}} = g_{ij}\cdot v_{ij+\delta},\qquad
-#   \frac{\partial L}{\partial \ell_\delta} = w_\delta\Big(\frac{\partial L}{\partial w_\delta} -
-#   \sum_{\delta'} w_{\delta'}\frac{\partial L}{\partial w_{\delta'}}\Big),$$
-# $$\frac{\partial L}{\partial q_{ij}} = \sum_\delta \frac{\partial L}{\partial \ell_\delta}\,(k_{ij+\delta} + r_\delta),\quad
-#   \frac{\partial L}{\partial k_{ij+\delta}} \mathrel{+}= \frac{\partial L}{\partial \ell_\delta}\, q_{ij},\quad
-#   \frac{\partial L}{\partial v_{ij+\delta}} \mathrel{+}= w_\delta\, g_{ij},\quad
-#   \frac{\partial L}{\partial r_\delta} = \sum_{ij} \frac{\partial L}{\partial \ell_\delta}\, q_{ij}.$$
+# $$\begin{aligned}
+#   \frac{\partial L}{\partial w_{\delta}} &= g_{ij}\cdot v_{ij+\delta}, &
+#   \frac{\partial L}{\partial \ell_\delta} &= w_\delta\Big(\frac{\partial L}{\partial w_\delta} -
+#   \sum_{\delta'} w_{\delta'}\frac{\partial L}{\partial w_{\delta'}}\Big), \\
+#   \frac{\partial L}{\partial q_{ij}} &= \sum_\delta \frac{\partial L}{\partial \ell_\delta}\,(k_{ij+\delta} + r_\delta), &
+#   \frac{\partial L}{\partial k_{ij+\delta}} &\mathrel{+}= \frac{\partial L}{\partial \ell_\delta}\, q_{ij}, \\
+#   \frac{\partial L}{\partial v_{ij+\delta}} &\mathrel{+}= w_\delta\, g_{ij}, &
+#   \frac{\partial L}{\partial r_\delta} &= \sum_{ij} \frac{\partial L}{\partial \ell_\delta}\, q_{ij}.
+# \end{aligned}$$
 #
 # Each is again a loop over offsets with shifted views, accumulated in place. The backward keeps only $q$,
 # $k$, $v$, $r$ and the weights $w$ (size $B\,N_h\,k^2\,HW$).
@@ -368,16 +370,20 @@ check(kept["attention in stages 1–4"] > kept["attention in stages 2–4"] > ke
 # ourselves, save only $x$, $F$, $W$ and $\sigma$, and recompute $K^r$ offset by offset (cheap: $D$ products
 # per pixel). With $g = \partial L/\partial x'$, for each offset
 #
-# $$\frac{\partial L}{\partial W_r} = \sum_{\text{batch, pixels}} (K^r \odot g)\, {x^r}^{\!\top},\qquad
-# \frac{\partial L}{\partial x^r} = W_r^{\top} (K^r \odot g),\qquad
-# \kappa^r = K^r \frac{\partial L}{\partial K^r} = K^r \sum_o g_o\, (W_r x^r)_o,$$
+# $$\begin{aligned}
+#   \frac{\partial L}{\partial W_r} &= \sum_{\text{batch, pixels}} (K^r \odot g)\, {x^r}^{\!\top}, &
+#   \frac{\partial L}{\partial x^r} &= W_r^{\top} (K^r \odot g), \\
+#   \kappa^r &= K^r \frac{\partial L}{\partial K^r} = K^r \sum_o g_o\, (W_r x^r)_o,
+# \end{aligned}$$
 #
 # and, with $d^r = \lVert F - F^r \rVert^2$ and $K^r = \exp(-d^r/2\sigma^2)$,
 #
-# $$\frac{\partial L}{\partial d^r} = -\frac{\kappa^r}{2\sigma^2},\qquad
-# \frac{\partial L}{\partial F} \mathrel{+}= 2 (F - F^r) \frac{\partial L}{\partial d^r},\qquad
-# \frac{\partial L}{\partial F^r} \mathrel{-}= 2 (F - F^r) \frac{\partial L}{\partial d^r},\qquad
-# \frac{\partial L}{\partial \sigma} \mathrel{+}= \sum \frac{\kappa^r d^r}{\sigma^3},$$
+# $$\begin{aligned}
+#   \frac{\partial L}{\partial d^r} &= -\frac{\kappa^r}{2\sigma^2}, &
+#   \frac{\partial L}{\partial \sigma} &\mathrel{+}= \sum \frac{\kappa^r d^r}{\sigma^3}, \\
+#   \frac{\partial L}{\partial F} &\mathrel{+}= 2 (F - F^r) \frac{\partial L}{\partial d^r}, &
+#   \frac{\partial L}{\partial F^r} &\mathrel{-}= 2 (F - F^r) \frac{\partial L}{\partial d^r},
+# \end{aligned}$$
 #
 # and $\partial L/\partial B = \sum g$. Gradients for the shifted views $x^r$ and $F^r$ are added into the
 # padded gradient buffers at the shifted place (for $x$, by the matrix product itself, accumulating in

@@ -52,16 +52,7 @@ def bare_asserts(path: Path) -> list[int]:
     return sorted(found)
 
 
-# Chapters whose check cells still use bare `assert`, expected to fail until every chapter is converted
-# (an XPASS says the entry can go; a chapter not listed here must pass).
-UNCONVERTED = {"book/05_self_attention_encoder.py", "book/06_semantic_guidance.py"}
-
-
-@pytest.mark.parametrize("chapter", [
-    pytest.param(name, marks=pytest.mark.xfail(strict=False, reason="until every chapter is converted"))
-    if name in UNCONVERTED else name
-    for name in (f"book/{p.name}" for p in chapter_files(ROOT))
-])
+@pytest.mark.parametrize("chapter", [f"book/{p.name}" for p in chapter_files(ROOT)])
 def test_check_cells_use_grading(chapter: str):
     """A chapter's checks are `syndist.grading`'s `check`/`compare`, one style (a bare `assert` says nothing
     when it passes, and is skipped under `python -O`)."""

@@ -44,13 +44,6 @@ NO_NETWORK = [
     "--proxy-server=127.0.0.1:9",  # every request goes to a port nothing listens on
     "--host-resolver-rules=MAP * ~NOTFOUND",  # and no host name resolves
 ]
-# Known defects of a chapter, by (check, page): that check is expected to fail on that page until the
-# chapter is fixed; an XPASS in the summary says the entry can go. An entry for a page the toc does not
-# list has no effect.
-TO_FIX = {
-    ("equation width", "book/05_self_attention_encoder"): "the gradients of ℓ_δ; the q·k + q·r identity",
-    ("equation width", "book/06_semantic_guidance"): "equation (12), the PAC kernel K with Σ",
-}
 TEX_COMMAND = re.compile(
     r"\\(?:frac|theta|alpha|rho|mathbf|mathrm|begin|end|sum|sqrt|text|operatorname|hat|left|right)\b"
 )
@@ -69,14 +62,6 @@ def toc_pages() -> list[str]:
 
 
 PAGES = toc_pages()
-
-
-def pages_for(check: str) -> list:
-    """The pages as test parameters, those with a known defect for `check` marked as expected to fail."""
-    return [
-        pytest.param(p, marks=pytest.mark.xfail(strict=False, reason=TO_FIX[check, p])) if (check, p) in TO_FIX else p
-        for p in PAGES
-    ]
 
 
 def find_browser() -> str | None:
@@ -260,7 +245,7 @@ def local_target(page_file: Path, url: str) -> Path | None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", pages_for("maths"))
+@pytest.mark.parametrize("page", PAGES)
 def test_maths_is_rendered(page: str, rendered: dict[str, RenderedPage]):
     dom = rendered[page].dom
     maths = dom.select(".math")
@@ -281,7 +266,7 @@ def test_maths_is_rendered(page: str, rendered: dict[str, RenderedPage]):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", pages_for("tex as text"))
+@pytest.mark.parametrize("page", PAGES)
 def test_no_tex_is_printed_as_text_in_a_formula(page: str, rendered: dict[str, RenderedPage]):
     """`\\text{cx\\_offset}` prints its backslash: text mode does not read `\\_`."""
     literal = [t.get_text() for t in rendered[page].dom.find_all("mtext") if "\\" in t.get_text()]
@@ -289,7 +274,7 @@ def test_no_tex_is_printed_as_text_in_a_formula(page: str, rendered: dict[str, R
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", pages_for("equation width"))
+@pytest.mark.parametrize("page", PAGES)
 def test_display_equations_fit_the_column(page: str, rendered: dict[str, RenderedPage]):
     """A display wider than the text column is cut at its right edge (it scrolls, behind a scroll bar)."""
     overflowing = rendered[page].overflowing
@@ -322,7 +307,7 @@ def test_every_image_and_asset_resolves(page: str, rendered: dict[str, RenderedP
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", pages_for("errors"))
+@pytest.mark.parametrize("page", PAGES)
 def test_no_error_is_shown(page: str, rendered: dict[str, RenderedPage]):
     result = rendered[page]
     article = result.dom.find(class_="bd-article") or result.dom.body
