@@ -1013,6 +1013,12 @@ print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["
                     "per-row median": metrics["row_median"]}))
 check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three measured on the same images")
 
+# the same checkpoint, camera by camera (scripts/metrics_by_camera.py, the command in its docstring)
+for camera, table in json.loads((demo / "metrics_by_camera.json").read_text()).items():
+    print(f"\n{camera} only")
+    print(format_table({"SynDistNet": table["model"], "constant median": table["constant"],
+                        "per-row median": table["row_median"]}))
+
 # %%
 #| echo: false
 for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.8))):
@@ -1023,11 +1029,15 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 
 # %% [markdown]
 # How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
-# says it, and `provenance.json` the steps reached. In the run above, SynDistNet beats the constant
-# baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies, and not yet the per-row median, which already
-# knows that the road's distance grows towards the horizon: the predictions show the ground plane learnt
-# first, the facades and cars not yet. Beating the per-row median takes learning the scene's objects, and
-# that takes more steps: a longer budget (`TRAIN_SET=schedule.max_minutes=30 make demo`) or a GPU.
+# says it, and `provenance.json` the steps reached. Over both cameras, SynDistNet beats the constant
+# baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies but not the per-row median, which already knows
+# that the road's distance grows towards the horizon. Camera by camera the picture splits: on the **front**
+# camera the network beats both baselines on every distance measure, with less than half the per-row
+# median's Abs Rel; on the **rear** camera it has not learnt the scene at all (its ground is predicted far
+# too near, its RMSE log is worse than the constant's). The rear camera looks back along the drive, so its
+# scene contracts towards the image centre instead of expanding; why its view synthesis teaches so little
+# here is open, and until it is found the laptop demo's honest figure is the front camera's. Training the
+# front camera alone is `TRAIN_SET='data.cameras=[FV]' make demo`.
 #
 # ## 7 · On a GPU, and on several
 #

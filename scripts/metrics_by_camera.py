@@ -1,0 +1,65 @@
+"""Evaluate a checkpoint camera by camera, beside the two median baselines fitted on that camera alone.
+
+    python scripts/metrics_by_camera.py runs/demo/checkpoints/step_0000494.pt --data data/demo_test \
+        --baselines-data data/demo --out results/demo/metrics_by_camera.json
+
+`syndist evaluate` averages over every image of the test folder; a rig whose cameras see different scenes
+(the front camera looks along the drive, the rear one back at where the car has been) can hide a camera
+that learns nothing behind one that learns well. This prints and writes one table per camera.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+from syndist.train import (
+    build_dataset,
+    evaluate_model,
+    evaluation_cap,
+    format_table,
+    load_model,
+    make_loader,
+    median_baselines,
+)
+
+
+def metrics_by_camera(checkpoint: Path, data: Path, baselines_data: Path, batch_size: int = 8) -> dict:
+    """``{camera: {"model" | "constant" | "row_median": metrics}}`` on every sample of ``data``."""
+    model, config = load_model(checkpoint)
+    cap = evaluation_cap(config)
+    results = {}
+    for camera in config.data.cameras:
+        test = dataclasses.replace(config.data, source="synthetic", root=str(data), cameras=(camera,))
+        loader = make_loader(build_dataset(test, None), batch_size=batch_size)
+        table = {"model": evaluate_model(model, loader, cap)}
+        fitted = median_baselines(build_dataset(dataclasses.replace(test, root=str(baselines_data)), "train"), cap)
+        for name, prediction in fitted.items():
+            table[name] = evaluate_model(None, loader, cap,
+                                         predict=lambda b, p=prediction: p.expand(len(b["image"]), -1, -1, -1))
+        results[camera] = table
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--data", type=Path, required=True, help="the test folder (a `syndist generate` output)")
+    parser.add_argument("--baselines-data", type=Path, required=True, help="the folder whose train split fits "
+                        "the baselines")
+    parser.add_argument("--out", type=Path, default=None, help="write the tables here as JSON")
+    args = parser.parse_args(argv)
+    results = metrics_by_camera(args.checkpoint, args.data, args.baselines_data)
+    for camera, table in results.items():
+        print(camera)
+        print(format_table(table))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
