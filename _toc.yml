@@ -33,3 +33,4 @@ parts:
       - file: book/e_fast_layers
       - file: book/f_training_machinery
       - file: book/g_loss_machinery
+      - file: book/h_resnet_details

@@ -154,6 +154,8 @@ COURSE = [
      "the loop, evaluation and prediction", "`syndist.train`"),
     ("g", "G · the objective's machinery", "the loss's configuration, containers and validation; several scales; "
      "the velocity alternative", "`syndist.losses`"),
+    ("h", "H · the ResNet in detail", "the classifier with torchvision's names, ImageNet weights loaded strictly, "
+     "the k-frame stem", "`syndist.models.resnet`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]

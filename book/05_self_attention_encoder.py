@@ -20,7 +20,8 @@
 # (SynDistNet §4.1, after Ramachandran et al.'s *stand-alone self-attention*, 2019). This chapter builds:
 #
 # 1. ResNet-18 and ResNet-50, written out, with the parameter names torchvision uses, so that ImageNet
-#    weights load from a file with `strict=True`, and a stem that takes $k$ stacked frames;
+#    weights load from a file with `strict=True` ({doc}`appendix H <h_resnet_details>`), and a stem that
+#    takes $k$ stacked frames;
 # 2. the local self-attention layer with relative position embeddings, first the obvious way (unfold the
 #    $k\times k$ neighbourhoods), then by tiles of queries and two matrix products, several times faster
 #    in a fraction of the memory (the engineering behind it is {doc}`appendix E <e_fast_layers>`);
@@ -31,11 +32,6 @@
 
 # %%
 #| hide
-import math
-import tempfile
-import time
-from pathlib import Path
-
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
@@ -220,44 +216,8 @@ def local_attention_unfold(
 
 
 # %% [markdown]
-# Before anything faster, the obvious version must be right. A third implementation, as slow and literal as
-# possible, loops over query pixels and builds each softmax over the neighbours that are inside the image
-# from the equation itself. On a tiny input it must agree with the unfold version, borders included.
-
-# %%
-from syndist.models.attention import local_attention_unfold, neighbour_mask, relative_embeddings
-
-
-def attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads):
-    """Eq. 10 pixel by pixel, head by head: z_ij = Σ_ab softmax(q·(k_ab + r_{a-i,b-j})) v_ab (float64),
-    head h with its own rows h·d/2 … (h+1)·d/2 − 1 of ``rel_rows`` and ``rel_cols``."""
-    B, C, H, W = q.shape
-    d, size, p = C // heads, rel_rows.shape[1], rel_rows.shape[1] // 2
-    z = torch.zeros(B, C, H, W, dtype=torch.float64)
-    for n in range(B):
-        for i in range(H):
-            for j in range(W):
-                neighbours = [(a, b) for a in range(i - p, i + p + 1) for b in range(j - p, j + p + 1)
-                              if 0 <= a < H and 0 <= b < W]
-                for h in range(heads):
-                    c = slice(h * d, (h + 1) * d)  # head h's channels of q, k, v
-                    own = slice(h * d // 2, (h + 1) * d // 2)  # and its rows of each embedding table
-                    logits = []
-                    for a, b in neighbours:
-                        r = torch.cat([rel_rows[own, a - i + p], rel_cols[own, b - j + p]])  # d numbers
-                        logits.append(q[n, c, i, j] @ (k[n, c, a, b] + r))
-                    weights = torch.stack(logits).softmax(0)
-                    z[n, c, i, j] = sum(w * v[n, c, a, b] for w, (a, b) in zip(weights, neighbours))
-    return z
-
-
-generator = torch.Generator().manual_seed(1)
-C, heads, size = 8, 2, 5
-q, k, v = (torch.randn(2, C, 4, 6, dtype=torch.float64, generator=generator) for _ in range(3))
-rel_rows, rel_cols = (torch.randn(C // 2, size, dtype=torch.float64, generator=generator) for _ in range(2))
-by_equation = attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads)
-by_unfold = local_attention_unfold(q, k, v, relative_embeddings(rel_rows, rel_cols, heads), heads)
-compare("unfold attention against eq. 10 pixel by pixel", by_unfold, by_equation, atol=1e-12, rtol=1e-12)
+# {doc}`Appendix E <e_fast_layers>` checks this obvious version against the equation itself, pixel by
+# pixel and head by head, borders included; everything faster below is checked against it.
 
 # %% [markdown]
 # ## 2 · Without the copies: tiles of queries and two matrix products
@@ -282,14 +242,10 @@ compare("unfold attention against eq. 10 pixel by pixel", by_unfold, by_equation
 # times, not 49. Images whose sides are not multiples of $t$ are padded with query pixels whose outputs are
 # cut off.
 #
-# Why not loop over the 49 offsets with shifted views instead, which copies nothing and does exactly the
-# equation's multiply-adds? That version exists ({doc}`appendix E <e_fast_layers>`), with a hand-written
-# backward pass, and is the most frugal in memory; but it runs some six hundred small operators per
-# training step where the tiles run about sixty, and on a CPU whose cores are also busy with other work
-# (a data loader, a browser) every operator pays for its threads waiting for each other. The appendix
-# measures that, and the memory of all three versions. The layer below uses the tiles, except on a CPU
-# running a single intra-op thread, where no thread waits and the offset loop is faster
-# (`implementation="auto"`).
+# A loop over the 49 offsets with shifted views copies nothing and has a hand-written backward pass
+# ({doc}`appendix E <e_fast_layers>`, which measures all three versions), but runs ten times as many small
+# operators, each of which waits for every thread of a busy CPU; the layer uses it only on a CPU running a
+# single intra-op thread (`implementation="auto"`), the tiles everywhere else.
 
 # %%
 #| export models.attention
@@ -505,23 +461,16 @@ for tile in (1, 3, 16):
 # convolution of a bottleneck carries the stride, as here, torchvision's ResNet-50 is "ResNet v1.5".
 #
 # We write them with exactly torchvision's attribute names (`conv1`, `bn1`, `layer1.0.conv1`,
-# `layer2.0.downsample.0`, `fc`, …), so that `torch.load` of a torchvision ImageNet checkpoint fits
-# parameter for parameter. The test suite compares every name and shape against torchvision's, frozen from
-# `torchvision.models.resnet18().state_dict()`.
+# `layer2.0.downsample.0`, …), so that a torchvision ImageNet checkpoint fits parameter for parameter
+# ({doc}`appendix H <h_resnet_details>`).
 #
 # **Where attention goes is the course's choice.** The SynDistNet paper says that it "incorporate[s]
-# self-attention layers in the encoder" of its ResNet-18 (§4.1 and the implementation details), and no more:
-# not which stages, which blocks, nor the window or the number of heads. We follow Ramachandran et al., who
-# keep convolutions in the stem and the early stages and use attention in the later ones, and make the
-# placement a configuration, `AttentionPlacement` (default: stages 3 and 4, $k = 7$, 8 heads).
-#
-# Where attention goes is then a block-level choice: a block built with an `AttentionPlacement` replaces its 3×3
-# convolution `conv2` (in a basic block the second one, which has stride 1; in a bottleneck the only one)
-# with a `LocalSelfAttention` layer of the same width. Where that convolution had stride 2 (the first
-# bottleneck of a stage), attention is followed by a stride-2 average pool, as in Ramachandran et al. (who
-# pool 2×2; we pool 3×3 with padding 1, so that odd sizes round up exactly like the strided convolution and
-# the shortcut do). The layer keeps the name `conv2`, so the rest of the block, `bn2` included, keeps its
-# ImageNet weights.
+# self-attention layers in the encoder" of its ResNet-18 (§4.1 and the implementation details), and no more.
+# We follow Ramachandran et al., who keep convolutions in the stem and the early stages and attention in the
+# later ones, and make the placement a configuration, `AttentionPlacement` (default: stages 3 and 4,
+# $k = 7$, 8 heads). In those stages every block's 3×3 convolution `conv2` becomes a `LocalSelfAttention`
+# of the same width, followed by a 3×3 stride-2 average pool where the convolution had stride 2 (odd sizes
+# then round up like the shortcut's). The layer keeps the name `conv2`, so `bn2` keeps its ImageNet weights.
 
 # %%
 #| default_exp models.resnet
@@ -683,39 +632,11 @@ ARCHITECTURES = {18: (BasicBlock, (2, 2, 2, 2)), 50: (Bottleneck, (3, 4, 6, 3))}
 #   $64\times3\times7\times7$ kernel is repeated $k$ times along the input channels and divided by $k$, so
 #   that $k$ copies of the same image give exactly the ImageNet response; the pose network uses $k = 2$.
 #
-# **The `fc` question.** A torchvision checkpoint holds the classifier `fc.weight` (1000×512 for R18) and
-# `fc.bias`. The encoder has no classifier, and pretending otherwise (an unused `fc` inside the encoder)
-# would put 0.5–2 M dead parameters in every optimiser. So `ResNet` (the classifier, torchvision's shape)
-# loads a full checkpoint with `strict=True`, and `ResNetEncoder.load_imagenet` **strips exactly
-# `fc.weight` and `fc.bias`** (and nothing else) before loading the rest with `strict=True`. When the
-# encoder has attention layers, the 3×3 kernels they replace are dropped too, by name, and the load is
-# checked to have left out exactly the attention layers' own parameters, nothing more, nothing less.
+# How a torchvision checkpoint, classifier and all, loads into an encoder that has no classifier and may
+# have attention layers, is {doc}`appendix H <h_resnet_details>`.
 
 # %%
 #| export
-def _load_state_dict(source: str | Path | dict) -> dict[str, torch.Tensor]:
-    if isinstance(source, dict):
-        return dict(source)
-    state = torch.load(Path(source), map_location="cpu", weights_only=True)
-    if not isinstance(state, dict):
-        raise ValueError(f"pretrained: expected a file holding a state_dict, got a {type(state).__name__}")
-    return dict(state)
-
-
-def stem_for_frames(weight: torch.Tensor, in_frames: int) -> torch.Tensor:
-    """ImageNet's stem kernel for ``in_frames`` stacked RGB frames: repeated along the inputs, divided by k.
-
-    Args:
-        weight: ``64×3×7×7`` kernel.
-        in_frames: k.
-
-    Returns:
-        ``64×3k×7×7``; convolving k identical frames with it equals convolving one with ``weight``.
-    """
-    check_shape("weight", weight, "O×3×S×S")
-    return weight.repeat(1, in_frames, 1, 1) / in_frames
-
-
 class ResNetEncoder(nn.Module):
     """A ResNet-18 or ResNet-50 that returns its five feature levels, with torchvision's parameter names.
 
@@ -796,73 +717,27 @@ class ResNetEncoder(nn.Module):
         return {name: m for name, m in self.named_modules() if isinstance(m, LocalSelfAttention)}
 
     def load_imagenet(self, source: str | Path | dict) -> None:
-        """Load torchvision ImageNet weights (a ``.pth`` path or a ``state_dict``), strictly.
-
-        ``fc.weight`` and ``fc.bias`` (the classifier, which an encoder does not have) are stripped, and
-        ``conv1.weight`` is adapted to ``in_frames`` (``stem_for_frames``). Without attention, the rest
-        loads with ``strict=True``. With attention, the 3×3 kernels ``…conv2.weight`` that attention layers
-        replace are dropped too, and the load must leave out exactly the attention layers' own parameters
-        (they keep their initialisation); any other missing or unexpected key raises.
-
-        Checkpoints older than PyTorch 0.4 have no ``num_batches_tracked`` buffers; batch norm fills them in.
+        """Load torchvision ImageNet weights (a ``.pth`` path or a ``state_dict``), strictly:
+        ``load_imagenet_into`` (appendix H) strips the classifier ``fc.*``, adapts the stem to ``in_frames``
+        and leaves out exactly the attention layers' own parameters.
 
         Raises:
             RuntimeError: a key that is neither the encoder's nor ``fc.*``, or a missing one.
         """
-        state = _load_state_dict(source)
-        for name in ("fc.weight", "fc.bias"):
-            state.pop(name, None)
-        if self.in_frames != 1 and "conv1.weight" in state:
-            state["conv1.weight"] = stem_for_frames(state["conv1.weight"], self.in_frames)
-        attention = self.attention_layers()
-        if not attention:
-            self.load_state_dict(state, strict=True)
-            return
-        replaced = {name.removesuffix(".attention") + ".weight" for name in attention}
-        for name in replaced:
-            state.pop(name, None)
-        own = {f"{name}.{p}" for name, m in attention.items() for p, _ in m.named_parameters()}
-        result = self.load_state_dict(state, strict=False)
-        if set(result.missing_keys) != own or result.unexpected_keys:
-            raise RuntimeError(
-                "load_imagenet: the checkpoint does not fit this encoder: "
-                f"missing {sorted(set(result.missing_keys) - own)}, unexpected {sorted(result.unexpected_keys)}"
-            )
+        load_imagenet_into(self, source)
 
-
-class ResNet(ResNetEncoder):
-    """torchvision's ImageNet classifier shape: the encoder plus global average pooling and ``fc``.
-
-    Its ``state_dict`` has exactly the keys (and shapes) of ``torchvision.models.resnet18()`` /
-    ``resnet50()``, so a torchvision checkpoint loads with ``load_state_dict(..., strict=True)``.
-
-    Shape:
-        ``B×3k×H×W`` images in [0, 1] → ``B×num_classes`` logits.
-    """
-
-    def __init__(self, depth: int = 18, in_frames: int = 1, num_classes: int = 1000,
-                 attention: bool | AttentionPlacement = False):
-        super().__init__(depth, in_frames, attention)
-        self.avgpool = nn.AdaptiveAvgPool2d(1)
-        self.fc = nn.Linear(self.channels[-1], num_classes)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        features = super().forward(x)[-1]
-        return self.fc(self.avgpool(features).flatten(1))
-
-
-# %% [markdown]
-# Two checks that do not need torchvision. The parameter counts of torchvision's ResNet-18 and ResNet-50
-# are famous numbers, 11 689 512 and 25 557 032; ours must have exactly those. And the five levels must
-# have the strides and channels the contract promises.
 
 # %%
-from syndist.models.resnet import AttentionPlacement, ResNet, ResNetEncoder, stem_for_frames
+#| hide
+from syndist.models.resnet import load_imagenet_into  # appendix H
 
-for depth, expected in [(18, 11_689_512), (50, 25_557_032)]:
-    count = sum(p.numel() for p in ResNet(depth).parameters())
-    check(count == expected, f"ResNet-{depth} has torchvision's {expected:,} parameters "
-          f"({len(ResNet(depth).state_dict())} state_dict entries)")
+# %% [markdown]
+# The check: the five levels have the strides and channels the contract promises. (That ResNet-18 and
+# ResNet-50 have exactly torchvision's parameters, and that ImageNet weights load strictly, is checked in
+# {doc}`appendix H <h_resnet_details>`.)
+
+# %%
+from syndist.models.resnet import AttentionPlacement, ResNetEncoder
 
 encoder = ResNetEncoder(18).eval()
 with torch.no_grad():
@@ -872,35 +747,6 @@ for level, f in enumerate(features):
 check([f.shape[1] for f in features] == encoder.channels == [64, 64, 128, 256, 512],
       "channels of the five levels: 64, 64, 128, 256, 512")
 check([256 // f.shape[2] for f in features] == [2, 4, 8, 16, 32], "strides of the five levels: 2, 4, 8, 16, 32")
-
-# %% [markdown]
-# ### Loading ImageNet weights, and the k-frame stem
-#
-# No download happens at run time: `pretrained` is a path to a file you downloaded once (torchvision's
-# `resnet18-f37072fd.pth`, for instance). Here a classifier with random weights stands in for it, saved
-# to a temporary file. The classifier loads it strictly; the encoder strips `fc`; and a two-frame encoder
-# fed the same frame twice must give exactly the one-frame encoder's features.
-
-# %%
-torch.manual_seed(0)
-imagenet_like = ResNet(18)
-with tempfile.TemporaryDirectory() as folder:
-    path = Path(folder) / "resnet18-imagenet.pth"
-    torch.save(imagenet_like.state_dict(), path)
-    classifier = ResNet(18)
-    classifier.load_state_dict(torch.load(path, weights_only=True), strict=True)
-    one_frame = ResNetEncoder(18, pretrained=path).eval()
-    two_frames = ResNetEncoder(18, in_frames=2, pretrained=path).eval()
-    with_attention = ResNetEncoder(18, attention=True, pretrained=path).eval()
-
-image = torch.rand(1, 3, 64, 96)
-with torch.no_grad():
-    f_one, f_two = one_frame(image), two_frames(torch.cat([image, image], dim=1))
-for level, (a, b) in enumerate(zip(f_one, f_two)):
-    compare(f"level {level}: two frames of the same image against one frame", b, a, atol=1e-5, rtol=1e-5)
-check(torch.equal(with_attention.layer3[0].conv1.weight, imagenet_like.layer3[0].conv1.weight),
-      "the encoder with attention keeps the checkpoint's other weights")
-print("attention layers (randomly initialised, the rest ImageNet's):", list(with_attention.attention_layers()))
 
 # %% [markdown]
 # ## 4 · What attention looks at
@@ -1139,7 +985,8 @@ check((axis_angle.norm(dim=1) < 0.05).all() and (translation.norm(dim=1) < 0.05)
 # ## Summary
 #
 # - ResNet-18/50 are a few dozen lines once written out; with torchvision's names their ImageNet weights
-#   load strictly from a file (the classifier as is; the encoder with `fc` stripped, by name). A stem for
+#   load strictly from a file (the classifier as is; the encoder with `fc` stripped, by name:
+#   {doc}`appendix H <h_resnet_details>`). A stem for
 #   $k$ frames repeats the stem kernel and divides it by $k$.
 # - Local self-attention (SynDistNet eq. 10) weighs each $k\times k$ neighbourhood by
 #   $\operatorname{softmax}(q^\top(k + r))$, with relative row and column embeddings; neighbours outside the

@@ -247,6 +247,48 @@ check(torch.autograd.gradcheck(lambda *t: local_attention_offsets(*t, 2), tiny),
       "gradcheck of the hand-written backward pass")
 
 # %% [markdown]
+# ### The reference of the references: eq. 10, pixel by pixel
+#
+# Chapter 05's unfold version is the reference every faster version is tested against, so it must itself be
+# right. A third implementation, as slow and literal as possible, loops over query pixels and builds each
+# softmax over the neighbours that are inside the image from the equation itself. On a tiny input it must
+# agree with the unfold version, borders included.
+
+# %%
+def attention_by_the_equation(q, k, v, rel_rows, rel_cols, heads):
+    """Eq. 10 pixel by pixel, head by head: z_ij = Σ_ab softmax(q·(k_ab + r_{a-i,b-j})) v_ab (float64),
+    head h with its own rows h·d/2 … (h+1)·d/2 − 1 of ``rel_rows`` and ``rel_cols``."""
+    B, C, H, W = q.shape
+    d, size, p = C // heads, rel_rows.shape[1], rel_rows.shape[1] // 2
+    z = torch.zeros(B, C, H, W, dtype=torch.float64)
+    for n in range(B):
+        for i in range(H):
+            for j in range(W):
+                neighbours = [(a, b) for a in range(i - p, i + p + 1) for b in range(j - p, j + p + 1)
+                              if 0 <= a < H and 0 <= b < W]
+                for h in range(heads):
+                    c = slice(h * d, (h + 1) * d)  # head h's channels of q, k, v
+                    own = slice(h * d // 2, (h + 1) * d // 2)  # and its rows of each embedding table
+                    logits = []
+                    for a, b in neighbours:
+                        r = torch.cat([rel_rows[own, a - i + p], rel_cols[own, b - j + p]])  # d numbers
+                        logits.append(q[n, c, i, j] @ (k[n, c, a, b] + r))
+                    weights = torch.stack(logits).softmax(0)
+                    z[n, c, i, j] = sum(w * v[n, c, a, b] for w, (a, b) in zip(weights, neighbours))
+    return z
+
+
+eq_generator = torch.Generator().manual_seed(1)
+eq_channels, eq_heads, eq_size = 8, 2, 5
+eq_q, eq_k, eq_v = (torch.randn(2, eq_channels, 4, 6, dtype=torch.float64, generator=eq_generator)
+                    for _ in range(3))
+eq_rows, eq_cols = (torch.randn(eq_channels // 2, eq_size, dtype=torch.float64, generator=eq_generator)
+                    for _ in range(2))
+by_equation = attention_by_the_equation(eq_q, eq_k, eq_v, eq_rows, eq_cols, eq_heads)
+by_unfold = local_attention_unfold(eq_q, eq_k, eq_v, relative_embeddings(eq_rows, eq_cols, eq_heads), eq_heads)
+compare("unfold attention against eq. 10 pixel by pixel", by_unfold, by_equation, atol=1e-12, rtol=1e-12)
+
+# %% [markdown]
 # ### Memory
 #
 # What each version **saves for the backward pass** is deterministic and can be counted right here,

@@ -120,7 +120,7 @@ def local_attention_unfold(
     return out.reshape(B, C, H, W)
 
 
-# %% book/05_self_attention_encoder.py, cell 8
+# %% book/05_self_attention_encoder.py, cell 7
 @functools.lru_cache(maxsize=64)  # constants of the image size: made once, not in every forward pass
 def _tile_masks(height: int, width: int, kernel_size: int, tile: int, device=None):
     """Which (query, halo key) pairs of each tile are neighbours, and which offset each pair is.
@@ -194,7 +194,7 @@ def local_attention(
     return out[:, :, :H, :W]
 
 
-# %% book/05_self_attention_encoder.py, cell 11
+# %% book/05_self_attention_encoder.py, cell 10
 class LocalSelfAttention(nn.Module):
     """A stand-alone local self-attention layer with relative position embeddings (SynDistNet eq. 10).
 

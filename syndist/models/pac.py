@@ -164,7 +164,7 @@ class PixelAdaptiveConv2d(nn.Module):
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}"
 
 
-# %% book/e_fast_layers.py, cell 12
+# %% book/e_fast_layers.py, cell 14
 def _flat_padded(t: torch.Tensor, p: int) -> torch.Tensor:
     """Zero-pad ``B×C×H×W`` by ``p`` (and one more row at the bottom) and flatten the rows: ``B×C×L``.
 

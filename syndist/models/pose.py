@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/05_self_attention_encoder.py, cell 27
+# %% book/05_self_attention_encoder.py, cell 25
 """The pose network: a ResNet-18 on a pair of frames and a small decoder to a rigid motion (chapter 05).
 
 After monodepth2's pose network (Godard et al., ICCV 2019), as used by FisheyeDistanceNet and SynDistNet.
