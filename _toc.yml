@@ -34,3 +34,4 @@ parts:
       - file: book/f_training_machinery
       - file: book/g_loss_machinery
       - file: book/h_resnet_details
+      - file: book/i_your_own_data

@@ -156,6 +156,8 @@ COURSE = [
      "the velocity alternative", "`syndist.losses`"),
     ("h", "H · the ResNet in detail", "the classifier with torchvision's names, ImageNet weights loaded strictly, "
      "the k-frame stem", "`syndist.models.resnet`"),
+    ("i", "I · your own data: file formats and export plumbing", "OpenCV calibration files, the recording "
+     "import's validation, the ONNX export's plumbing", "`syndist.camera`, `syndist.deploy`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]

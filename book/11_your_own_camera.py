@@ -391,134 +391,16 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
 
 
 
-# %% [markdown]
-# Calibration files. `cv2.fisheye.calibrate` gives `K` and `D`; they are usually saved with
-# `cv2.FileStorage` as YAML, XML or JSON. `read_opencv_fisheye` reads those (and ROS's `camera_matrix` /
-# `distortion_coefficients` names), `write_opencv_fisheye` writes them, and `FisheyeCamera.from_opencv_file`
-# does both steps; every error names the file and the key.
-
-
 # %%
-#| export camera
-import cv2
-
-_OPENCV_KEYS = {"K": ("K", "camera_matrix", "cameraMatrix"), "D": ("D", "distortion_coefficients", "dist_coeffs"),
-                "width": ("image_width", "width"), "height": ("image_height", "height")}
-
-
-def _file_node(storage, names: tuple[str, ...]):
-    for name in names:
-        node = storage.getNode(name)
-        if not node.empty():
-            return name, node
-    return None, None
-
-
-def _node_numbers(node, path: Path, key: str) -> np.ndarray:
-    """A FileStorage node as float64 numbers: a matrix (``!!opencv-matrix``), a sequence, a ``data`` map
-    (ROS's camera_info), or one number."""
-    if node.isMap() and not node.getNode("data").empty():
-        node = node.getNode("data")
-    if node.isSeq():
-        values = [node.at(i) for i in range(node.size())]
-        if not all(v.isReal() or v.isInt() for v in values):
-            raise ValueError(f"{path}: {key}: expected numbers, got a sequence of something else")
-        return np.array([v.real() for v in values], dtype=np.float64)
-    if node.isReal() or node.isInt():
-        return np.array([node.real()], dtype=np.float64)
-    matrix = node.mat()
-    if matrix is None:
-        raise ValueError(f"{path}: {key}: expected a matrix or a list of numbers")
-    return np.asarray(matrix, dtype=np.float64)
-
-
-def read_opencv_fisheye(path) -> dict:
-    """An OpenCV fisheye calibration file (``cv2.FileStorage``: YAML, XML or JSON) as a dict.
-
-    Reads ``K`` (or ``camera_matrix``, 3×3: a matrix or 9 numbers), ``D`` (or ``distortion_coefficients``,
-    four numbers), ``image_width`` / ``image_height`` (or ``width`` / ``height``) and, optionally,
-    ``extrinsic`` (a 4×4 camera → vehicle transform, ISO 8855 vehicle frame). This is what
-    ``cv2.FileStorage.write`` produces after ``cv2.fisheye.calibrate`` (see :func:`write_opencv_fisheye`).
-
-    Returns:
-        ``{"K": 3×3, "D": (4,), "width": int, "height": int, "extrinsic": 4×4 or None}`` (numpy float64).
-
-    Raises:
-        FileNotFoundError: no such file. ValueError: naming the file and the key: unreadable, a key missing,
-            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such calibration file")
-    try:
-        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        opened = storage.isOpened()
-    except cv2.error as error:
-        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {error.msg.strip()}") from None
-    if not opened:
-        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)")
-    try:
-        found = {}
-        for field, names in _OPENCV_KEYS.items():
-            key, node = _file_node(storage, names)
-            if node is None:
-                raise ValueError(f"{path}: missing key '{names[0]}' (or {', '.join(repr(n) for n in names[1:])})")
-            found[field] = (key, _node_numbers(node, path, key))
-        key, K = found["K"]
-        if K.size != 9:
-            raise ValueError(f"{path}: {key}: expected a 3×3 camera matrix (9 numbers), got {K.size} numbers")
-        key, D = found["D"]
-        if D.size != 4:
-            raise ValueError(f"{path}: {key}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}"
-                             + (" (that is cv2's pinhole distortion model)" if D.size >= 5 else ""))
-        size = {}
-        for field in ("width", "height"):
-            key, value = found[field]
-            if value.size != 1 or value[0] != round(value[0]) or value[0] < 1:
-                raise ValueError(f"{path}: {key}: expected a positive whole number of pixels, got {value.tolist()}")
-            size[field] = int(value[0])
-        extrinsic = None
-        node = storage.getNode("extrinsic")
-        if not node.empty():
-            extrinsic = _node_numbers(node, path, "extrinsic")
-            if extrinsic.size != 16:
-                raise ValueError(f"{path}: extrinsic: expected a 4×4 matrix, got {extrinsic.size} numbers")
-            extrinsic = extrinsic.reshape(4, 4)
-    finally:
-        storage.release()
-    return {"K": K.reshape(3, 3), "D": D.reshape(4), **size, "extrinsic": extrinsic}
-
-
-def write_opencv_fisheye(path, K, D, width: int, height: int, extrinsic=None) -> Path:
-    """Write an OpenCV fisheye calibration with ``cv2.FileStorage`` (format from the suffix: .yaml/.yml,
-    .xml or .json), in the keys :func:`read_opencv_fisheye` reads first."""
-    K, D = _opencv_matrices(K, D)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    storage.write("image_width", int(width))
-    storage.write("image_height", int(height))
-    storage.write("K", K)
-    storage.write("D", D.reshape(1, 4))
-    if extrinsic is not None:
-        storage.write("extrinsic", np.asarray(extrinsic, dtype=np.float64).reshape(4, 4))
-    storage.release()
-    return path
-
-
-def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                             device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
-    """``FisheyeCamera.from_opencv_file(path)``: :func:`read_opencv_fisheye`, then
-    :meth:`FisheyeCamera.from_opencv_fisheye` (errors name the file)."""
-    calibration = read_opencv_fisheye(path)
-    try:
-        return cls.from_opencv_fisheye(calibration["K"], calibration["D"], calibration["width"],
-                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device)
-    except LensFitError as error:
-        raise LensFitError(f"{path}: {error}", error.report) from None
-
+#| hide
+# FisheyeCamera's methods raise the package's LensFitError: the one the cells below catch
+from syndist.camera import LensFitError  # noqa: F811
 
 # %% [markdown]
+# Calibration files, as `cv2.FileStorage` saves them (YAML, XML or JSON), are read by `read_opencv_fisheye`
+# and written by `write_opencv_fisheye` ({doc}`appendix I <i_your_own_data>`); `FisheyeCamera.from_opencv_file`
+# does both steps.
+#
 # A typical calibration: a 512×512 fisheye with a field of view near 195° and mild distortion, the kind of
 # numbers `cv2.fisheye.calibrate` returns for such a lens. The check projects every pixel's ray (of those in
 # front of the camera: `cv2.fisheye.projectPoints` computes $\theta = \operatorname{atan}(\chi/z)$ and so
@@ -626,112 +508,6 @@ class RecordingError(ValueError):
 
 
 @dataclass(frozen=True)
-class SpeedLog:
-    """A speed log: times (s, from the first frame) and speeds (km/h), increasing in time."""
-
-    time: np.ndarray
-    speed_kmh: np.ndarray
-
-    def at(self, time: np.ndarray, path: Path) -> np.ndarray:
-        """Speeds (km/h) at ``time`` (s) by linear interpolation; times outside the log are an error."""
-        time = np.asarray(time, dtype=np.float64)
-        outside = (time < self.time[0] - 1e-6) | (time > self.time[-1] + 1e-6)
-        if outside.any():
-            first = float(time[outside][0])
-            raise RecordingError(f"{path}: the log covers {self.time[0]:.3f} s to {self.time[-1]:.3f} s, "
-                                 f"but a frame is at {first:.3f} s")
-        return np.interp(time, self.time, self.speed_kmh)
-
-
-def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
-    """A speed CSV: a header with ``time_s`` and ``speed_kmh`` (or ``speed_mps``), one row per reading.
-
-    Raises:
-        RecordingError: naming the file and the line: a missing column, a value that is not a finite number,
-            a negative speed, a time not after the previous one, a gap longer than ``max_gap`` seconds, fewer
-            than two rows.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingError(f"{path}: no such speed file")
-    with path.open(newline="", encoding="utf-8") as file:
-        reader = csv.DictReader(file)
-        columns = [c.strip() for c in (reader.fieldnames or [])]
-        reader.fieldnames = columns
-        speed_column = next((c for c in ("speed_kmh", "speed_mps") if c in columns), None)
-        if "time_s" not in columns or speed_column is None:
-            raise RecordingError(f"{path}:1: expected a header with time_s and speed_kmh (or speed_mps), "
-                                 f"got {','.join(columns) or 'nothing'}")
-        factor = 3.6 if speed_column == "speed_mps" else 1.0
-        times, speeds = [], []
-        for line, row in enumerate(reader, start=2):
-            try:
-                t, v = float(row["time_s"]), float(row[speed_column]) * factor
-            except (TypeError, ValueError):
-                raise RecordingError(f"{path}:{line}: expected numbers in time_s and {speed_column}, "
-                                     f"got {row.get('time_s')!r}, {row.get(speed_column)!r}") from None
-            if not (math.isfinite(t) and math.isfinite(v)) or v < 0:
-                raise RecordingError(f"{path}:{line}: expected a finite time and a speed ≥ 0, got {t}, {v}")
-            if times and t <= times[-1]:
-                raise RecordingError(f"{path}:{line}: time_s {t} is not after the previous row's {times[-1]} "
-                                     "(timestamps must increase)")
-            if times and t - times[-1] > max_gap:
-                raise RecordingError(f"{path}:{line}: a gap of {t - times[-1]:.3f} s since the previous row "
-                                     f"(at most {max_gap} s)")
-            times.append(t)
-            speeds.append(v)
-    if len(times) < 2:
-        raise RecordingError(f"{path}: expected at least two rows of readings, got {len(times)}")
-    return SpeedLog(np.array(times), np.array(speeds))
-
-
-def _video_frames(path: Path):
-    """(count or None, fps, iterator of BGR frames) of a video, decoded by OpenCV's VideoCapture."""
-    if not path.is_file():
-        raise RecordingError(f"{path}: no such video file")
-    capture = cv2.VideoCapture(str(path))
-    first = capture.read() if capture.isOpened() else (False, None)
-    if not first[0]:
-        capture.release()
-        raise RecordingError(f"{path}: unreadable video (OpenCV's VideoCapture could not decode a frame)")
-    fps = capture.get(cv2.CAP_PROP_FPS)
-    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
-
-    def frames():
-        try:
-            yield first[1]
-            while True:
-                ok, frame = capture.read()
-                if not ok:
-                    return
-                yield frame
-        finally:
-            capture.release()
-
-    if not (fps and math.isfinite(fps) and fps > 0):
-        raise RecordingError(f"{path}: the video states no frame rate; pass fps")
-    return count, float(fps), frames()
-
-
-def _folder_frames(folder: Path):
-    """(count, iterator of (path, BGR frame)) of the images in a folder, in name order."""
-    if not folder.is_dir():
-        raise RecordingError(f"{folder}: no such folder of frames")
-    paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
-    if not paths:
-        raise RecordingError(f"{folder}: no image files ({', '.join(FRAME_SUFFIXES)})")
-
-    def frames():
-        for path in paths:
-            frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if frame is None:
-                raise RecordingError(f"{path}: unreadable image")
-            yield path, frame
-
-    return len(paths), frames()
-
-
-@dataclass(frozen=True)
 class ImportSummary:
     """What :func:`import_recording` wrote: ``samples`` samples from ``frames`` decoded frames,
     ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it."""
@@ -742,18 +518,6 @@ class ImportSummary:
     standing: int
     metric_scale: bool
     fit_error: float
-
-
-def _write_png(path: Path, array: np.ndarray) -> None:
-    """Write a PNG (BGR or single-channel, as OpenCV holds it), or an OSError naming the path."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise OSError(f"{path}: could not write the image")
-
-
-def _write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
@@ -856,6 +620,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                                                       "rms_error_px": camera.fit_report.rms_error},
         "semantic_labels": "none (all void)"})
     return summary
+
+# %%
+#| hide
+from syndist.deploy import (  # appendix I: the speed log, the frame readers, the writers
+    SpeedLog, _folder_frames, _video_frames, _write_json, _write_png, read_speed_log)
 
 # %% [markdown]
 # A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it
@@ -1043,183 +812,12 @@ plt.show()
 # inference network is the encoder and the two decoders, image in, distance and semantic logits out: the pose
 # network and the losses only train it.
 #
-# Two of its layers are this course's own: the local self-attention of chapter 05 and the pixel-adaptive
-# convolution of chapter 06. Their fast forms are `torch.autograd.Function`s that loop over the $k^2$
-# offsets and write into slices of preallocated buffers, which is what makes them frugal in memory on a
-# training step; traced for ONNX, every write becomes nodes of its own, and the export does not finish in ten
-# minutes. So the export swaps in forms made of standard operators only (`exportable_layers`), with the same
-# values:
+# Two of its layers are this course's own, chapter 05's attention and chapter 06's pixel-adaptive
+# convolution, and their fast forms (loops over the $k^2$ offsets writing into preallocated buffers) do not
+# trace into ONNX in reasonable time. `export_onnx` (`syndist export-onnx`) therefore swaps in forms made of
+# standard operators only, with the same values, and exports with PyTorch's own `torch.onnx.export`
+# (`dynamo=True`; the `onnx` extra); how, is {doc}`appendix I <i_your_own_data>`.
 #
-# - attention: its **reference form** `LocalSelfAttention.forward_unfold` (`unfold`, multiply, `softmax`,
-#   sum). It sits at strides 16 and 32, where its $k^2 = 49$ copies of keys and values are small;
-# - PAC: not its reference form, whose `unfold` makes 9 copies of the input and of the guide at up to full
-#   resolution (it triples the network's time in PyTorch), but **$k^2$ shifted 1×1 convolutions**,
-#   $x'_{ij} = B + \sum_r K(F_{ij}, F_{ij+r})\,(W_r x)_{ij+r}$, each offset $r$ a slice of the zero-padded
-#   input, one output-sized term at a time.
-#
-# The exporter is PyTorch's own, `torch.onnx.export` with `dynamo=True` (it needs the `onnx` and
-# `onnxscript` packages: the `onnx` extra); the model is exported for one input size.
-
-# %%
-#| export
-import contextlib
-import io
-import logging
-from contextlib import contextmanager
-from functools import partial
-
-
-def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
-                                  bias: torch.Tensor | None, sigma) -> torch.Tensor:
-    """Pixel-adaptive convolution as k² shifted 1×1 convolutions: the form that exports to ONNX.
-
-    ``x'_ij = B + Σ_r K(F_ij, F_{ij+r}) · (W_r x)_{ij+r}`` with ``K = exp(−½ ‖F_ij − F_{ij+r}‖² / σ²)``, each
-    offset ``r`` a slice of the zero-padded input and guide (zero padding: a neighbour outside the image
-    contributes nothing), ``W_r x`` a 1×1 convolution; the centre tap has K = 1. The same values as
-    ``syndist.models.pac.pixel_adaptive_conv2d_reference`` without its k² copies of ``x`` and of the guide:
-    only standard operators (Pad, Slice, Conv, Sub, Mul, ReduceSum, Exp, Add), one ``B×O×H×W`` term at a time.
-
-    Args:
-        x: B×C×H×W; guide: B×D×H×W; weight: O×C×k×k (k odd); bias: O or None; sigma: σ > 0.
-
-    Returns:
-        B×O×H×W.
-    """
-    from syndist.models.pac import _check_pac_inputs
-
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
-    H, W = x.shape[-2:]
-    k = weight.shape[-1]
-    p = k // 2
-    x_padded = torch.nn.functional.pad(x, (p, p, p, p))
-    guide_padded = torch.nn.functional.pad(guide, (p, p, p, p))
-    scale = -0.5 / sigma**2
-    out = torch.nn.functional.conv2d(x, weight[:, :, p : p + 1, p : p + 1], bias)  # the centre tap, K = 1
-    for dy in range(k):
-        for dx in range(k):
-            if (dy, dx) == (p, p):
-                continue
-            shifted = torch.nn.functional.conv2d(x_padded[:, :, dy : dy + H, dx : dx + W],
-                                                 weight[:, :, dy : dy + 1, dx : dx + 1])  # (W_r x) at ij + r
-            distance = (guide_padded[:, :, dy : dy + H, dx : dx + W] - guide).pow(2).sum(1, keepdim=True)
-            out = out + shifted * torch.exp(scale * distance)  # B×O×H×W += K^r ⊙ W_r x^r
-    return out
-
-
-def _pac_shifted_forward(module, x: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
-    return pixel_adaptive_conv2d_shifted(x, guide, module.weight, module.bias, module.sigma)
-
-
-@contextmanager
-def exportable_layers(model: torch.nn.Module):
-    """Inside the ``with`` block, run every ``LocalSelfAttention`` of ``model`` through its reference
-    (``unfold``) form and every ``PixelAdaptiveConv2d`` through :func:`pixel_adaptive_conv2d_shifted`: the
-    same values, in standard operators only."""
-    from syndist.models.attention import LocalSelfAttention
-    from syndist.models.pac import PixelAdaptiveConv2d
-
-    swapped = []
-    for module in model.modules():
-        if isinstance(module, LocalSelfAttention):
-            module.forward = module.forward_unfold
-        elif isinstance(module, PixelAdaptiveConv2d):
-            module.forward = partial(_pac_shifted_forward, module)
-        else:
-            continue
-        swapped.append(module)
-    try:
-        yield model
-    finally:
-        for module in swapped:
-            del module.forward  # the instance attribute: the class's fast forward is back
-
-
-class InferenceNetwork(torch.nn.Module):
-    """SynDistNet for deployment: ``image`` B×3×H×W in [0, 1] → (``distance`` B×1×H×W metres, ``semantic``
-    B×S×H×W logits), or the distance alone for a network without a semantic head."""
-
-    def __init__(self, model: torch.nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, image: torch.Tensor):
-        out = self.model(image)
-        if "semantic" in out:
-            return out["distance"], out["semantic"]
-        return (out["distance"],)
-
-
-def export_onnx(model: torch.nn.Module, path, width: int = 512, height: int = 256, opset: int = 18) -> Path:
-    """Export SynDistNet's inference network (distance and semantics) to ONNX for ``width``×``height`` images.
-
-    The attention and pixel-adaptive layers run in exportable forms (:func:`exportable_layers`); the model
-    is put in eval mode for the export and given back in the mode it had. Inputs: ``image`` 1×3×H×W float32 in
-    [0, 1]; outputs: ``distance`` 1×1×H×W metres and ``semantic`` 1×S×H×W logits.
-
-    Args:
-        model: a ``syndist.models.syndistnet.SynDistNet`` (with a distance head).
-        path: the ``.onnx`` file to write.
-        width, height: the input size, multiples of 32 (the encoder's stride).
-        opset: the ONNX operator set.
-
-    Raises:
-        ImportError: ``onnx`` or ``onnxscript`` is missing (``pip install 'syndist[onnx]'``).
-    """
-    for name, value in (("width", width), ("height", height)):
-        if check_size(name, value) % 32:
-            raise ValueError(f"{name}: expected a multiple of 32 (the encoder's stride), got {value}")
-    try:
-        import onnx  # noqa: F401
-        import onnxscript  # noqa: F401
-    except ModuleNotFoundError as error:
-        raise ImportError(f"export_onnx needs the {error.name} package: pip install 'syndist[onnx]'") from None
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    network = InferenceNetwork(model)
-    outputs = ["distance", "semantic"] if getattr(model, "semantic_decoder", None) is not None else ["distance"]
-    image = torch.rand(1, 3 * model.config.in_frames, height, width, generator=torch.Generator().manual_seed(0))
-    training = model.training
-    model.eval()
-    try:
-        # the exporter prints its progress and logs notes on optional packages it does not need here
-        registration = logging.getLogger("torch.onnx._internal.exporter._registration")
-        level = registration.level
-        registration.setLevel(logging.ERROR)
-        with exportable_layers(model), torch.no_grad(), warnings.catch_warnings(), \
-                contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            program = torch.onnx.export(network, (image,), dynamo=True, input_names=["image"],
-                                        output_names=outputs, opset_version=opset, verbose=False)
-        registration.setLevel(level)
-        program.save(str(path))
-    finally:
-        model.train(training)
-    return path
-
-
-def load_state_dict_file(path, config=None) -> torch.nn.Module:
-    """A ``SynDistNet(config)`` with the weights of a file saved by ``torch.save(model.state_dict(), path)``
-    (a dict holding that state dict under ``"model"`` is accepted too).
-
-    Raises:
-        FileNotFoundError: no such file. ValueError: naming the file: not a state dict of this configuration.
-    """
-    from syndist.models.syndistnet import SynDistNet
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such weights file")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and isinstance(state.get("model"), dict):
-        state = state["model"]
-    model = SynDistNet(config)
-    try:
-        model.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as error:
-        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
-    return model
-
-# %% [markdown]
 # The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives
 # the same distance and semantics on an image of the synthetic street. A network with random weights would
 # do for the check; we use an untrained one here and the same function exports a trained one
@@ -1232,6 +830,7 @@ import tempfile
 
 import onnxruntime
 
+from syndist.deploy import export_onnx
 from syndist.models.syndistnet import SynDistNet
 
 torch.manual_seed(0)
