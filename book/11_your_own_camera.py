@@ -33,6 +33,9 @@
 #
 # A synthetic street (chapter 02) stands in for the reader's recording throughout, because it comes with the
 # ground truth that lets every step be checked.
+#
+# The file formats, the import's validation and the ONNX export's plumbing are
+# {doc}`appendix I <i_your_own_data>`.
 
 # %%
 #| default_exp deploy

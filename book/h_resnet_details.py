@@ -139,8 +139,9 @@ class ResNet(ResNetEncoder):
 
 # %% [markdown]
 # The parameter counts of torchvision's ResNet-18 and ResNet-50 are famous numbers, 11 689 512 and
-# 25 557 032; ours must have exactly those. Where they sit is the figure: most of ResNet-18's parameters are
-# in its last stage, the one where chapter 05 puts attention, and ResNet-50's classifier alone is 2 M.
+# 25 557 032; ours must have exactly those. Where they sit is the figure: nine tenths of ResNet-18's
+# parameters are in its last two stages, the ones where chapter 05 puts attention, and ResNet-50's classifier
+# alone is 2 M.
 
 # %%
 from syndist.models.resnet import ResNet, load_imagenet_into, stem_for_frames
