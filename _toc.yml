@@ -33,3 +33,5 @@ parts:
       - file: book/e_fast_layers
       - file: book/f_training_machinery
       - file: book/g_loss_machinery
+      - file: book/h_resnet_details
+      - file: book/i_your_own_data
