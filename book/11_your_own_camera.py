@@ -839,11 +839,11 @@ from syndist.models.syndistnet import SynDistNet
 torch.manual_seed(0)
 network = SynDistNet().eval()
 onnx_path = export_onnx(network, Path(tempfile.mkdtemp()) / "syndistnet.onnx", width=256, height=128)
-session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+runtime = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
 street = torch.nn.functional.interpolate(frame_render.image, size=(128, 256), mode="area")
 with torch.no_grad():
     expected = network(street)
-distance_onnx, semantic_onnx = session.run(None, {"image": street.numpy()})
+distance_onnx, semantic_onnx = runtime.run(None, {"image": street.numpy()})
 max_distance = float(np.abs(distance_onnx - expected["distance"].numpy()).max())
 max_logit = float(np.abs(semantic_onnx - expected["semantic"].numpy()).max())
 print(f"{onnx_path.name}: {onnx_path.stat().st_size / 1e6:.1f} MB; onnxruntime − PyTorch: distance "
@@ -854,7 +854,7 @@ compare("ONNX semantic logits", torch.from_numpy(semantic_onnx), expected["seman
 timings = {"PyTorch eager": [], "onnxruntime": []}
 for _ in range(3):
     for name, run in (("PyTorch eager", lambda: network(street)),
-                      ("onnxruntime", lambda: session.run(None, {"image": street.numpy()}))):
+                      ("onnxruntime", lambda: runtime.run(None, {"image": street.numpy()}))):
         with torch.no_grad():
             start = time.perf_counter()
             run()
