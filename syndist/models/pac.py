@@ -207,6 +207,23 @@ def _pair_kernel(guide_flat: torch.Tensor, centre: int, delta: int, N: int, scal
     return length
 
 
+def _on_one_thread(like: torch.Tensor, function, *args):
+    """``function(*args)`` with one intra-op thread where ``like`` is on the CPU, the thread count restored after.
+
+    The offset loop is a few hundred operators; on a CPU each one wide enough to go parallel ends at a barrier
+    where every thread waits for the slowest, and a thread that another process has displaced waits a whole
+    scheduler time slice. On one thread there is no barrier (section 3 measures it).
+    """
+    threads = torch.get_num_threads()
+    if like.device.type != "cpu" or threads == 1:
+        return function(*args)
+    torch.set_num_threads(1)
+    try:
+        return function(*args)
+    finally:
+        torch.set_num_threads(threads)
+
+
 class PixelAdaptiveConv2dFunction(torch.autograd.Function):
     """``x' = B + Σ_r K^r ⊙ (W_r x^r)``, one offset ``r`` at a time, with a hand-written backward pass.
 
@@ -223,6 +240,10 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, guide, weight, bias, sigma):
+        return _on_one_thread(x, PixelAdaptiveConv2dFunction._forward, ctx, x, guide, weight, bias, sigma)
+
+    @staticmethod
+    def _forward(ctx, x, guide, weight, bias, sigma):
         B, C, H, W = x.shape
         O, _, k, _ = weight.shape
         D, p = guide.shape[1], k // 2
@@ -251,7 +272,8 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_out):
         with torch.autocast(grad_out.device.type, enabled=False):
-            return PixelAdaptiveConv2dFunction._backward(ctx, grad_out.to(ctx.saved_tensors[0].dtype))
+            grad_out = grad_out.to(ctx.saved_tensors[0].dtype)
+            return _on_one_thread(grad_out, PixelAdaptiveConv2dFunction._backward, ctx, grad_out)
 
     @staticmethod
     def _backward(ctx, grad_out):
@@ -271,32 +293,39 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
         grad_weights = torch.zeros_like(weights) if need_weight else None
         grad_sigma = torch.zeros_like(sigma) if need_sigma else None
 
-        def taps(ty: int, tx: int, g_kernel: torch.Tensor) -> None:
-            """∂L/∂W_r = Σ (K^r ⊙ g) x^rᵀ and ∂L/∂x^r = W_rᵀ (K^r ⊙ g), the latter added at the shifted place."""
+        need_kappa = need_guide or need_sigma
+        grad_x_r = x.new_empty(B, C, N)  # ∂L/∂x^r of one offset
+
+        def taps(ty: int, tx: int, g_kernel: torch.Tensor, kappa: torch.Tensor | None = None) -> None:
+            """∂L/∂W_r = Σ (K^r ⊙ g) x^rᵀ and ∂L/∂x^r = W_rᵀ (K^r ⊙ g), the latter added at the shifted place;
+            with ``kappa``, also κ^r = Σ_c x^r_c (∂L/∂x^r)_c into it."""
             shift = ty * Wp + tx
+            x_r = x_flat[:, :, shift : shift + N]
             if need_weight:
-                grad_weights[ty, tx] = torch.bmm(g_kernel, x_flat[:, :, shift : shift + N].transpose(1, 2)).sum(0)
-            if need_x:
+                grad_weights[ty, tx] = torch.bmm(g_kernel, x_r.transpose(1, 2)).sum(0)
+            if kappa is None and need_x:
                 grad_x_flat[:, :, shift : shift + N].baddbmm_(weights[ty, tx].t().expand(B, C, O), g_kernel)
+            elif kappa is not None:
+                torch.bmm(weights[ty, tx].t().expand(B, C, O), g_kernel, out=grad_x_r)
+                if need_x:
+                    grad_x_flat[:, :, shift : shift + N] += grad_x_r
+                torch.sum(grad_x_r.mul_(x_r), dim=1, out=kappa)
 
         taps(p, p, g)  # the centre tap: K = 1 and F − F^r = 0, so nothing for the guide or σ
         capacity = N + 2 * centre
         difference, squares = x.new_empty(B, D, capacity), x.new_empty(B, D, capacity)
         distance, kernel, gamma = x.new_empty(B, capacity), x.new_empty(B, 1, capacity), x.new_empty(B, capacity)
-        g_kernel, product, kappa = x.new_empty(B, O, N), x.new_empty(B, O, N), x.new_empty(B, N)
+        g_kernel, kappa = x.new_empty(B, O, N), x.new_empty(B, N)
         for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
             length = _pair_kernel(guide_flat, centre, delta, N, scale, difference, squares, distance, kernel)
             gamma[:, :length].zero_()
             for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
                 kernel_r = kernel[:, :, start : start + N]  # K^r, recomputed
-                taps(ty, tx, torch.mul(g, kernel_r, out=g_kernel))  # with K^r ⊙ g
-                if need_guide or need_sigma:
-                    shift = ty * Wp + tx
-                    torch.bmm(weights[ty, tx].expand(B, O, C), x_flat[:, :, shift : shift + N], out=product)
-                    torch.sum(product.mul_(g), dim=1, out=kappa)  # ∂L/∂K^r = Σ_o g_o (W_r x^r)_o
-                    kappa.mul_(kernel_r.squeeze(1))  # κ^r = K^r ∂L/∂K^r
-                    if need_sigma:  # ∂L/∂σ += Σ κ^r d^r / σ³
-                        grad_sigma += (kappa * distance[:, start : start + N]).sum() / sigma**3
+                # with K^r ⊙ g; κ^r = K^r Σ_o g_o (W_r x^r)_o = Σ_c x^r_c (W_rᵀ (K^r ⊙ g))_c, from ∂L/∂x^r
+                taps(ty, tx, torch.mul(g, kernel_r, out=g_kernel), kappa if need_kappa else None)
+                if need_kappa:
+                    if need_sigma:  # ∂L/∂σ = Σ κ^r d^r / σ³, divided at the end
+                        grad_sigma += (kappa * distance[:, start : start + N]).sum()
                     gamma[:, start : start + N] += kappa
             if need_guide:
                 # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += 2 E ∂L/∂d and ∂L/∂F[m + δ] −= the same, for both offsets of the
@@ -314,6 +343,7 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
         grad_guide = crop(grad_guide_flat) if need_guide else None
         grad_weight = grad_weights.permute(2, 3, 0, 1).contiguous() if need_weight else None
         grad_bias = grad_out.sum((0, 2, 3)) if (need_bias and ctx.has_bias) else None
+        grad_sigma = grad_sigma / sigma**3 if need_sigma else None
         return grad_x, grad_guide, grad_weight, grad_bias, grad_sigma
 
 
