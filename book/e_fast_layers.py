@@ -376,6 +376,18 @@ check(kept["attention in stages 1–4"] > kept["attention in stages 2–4"] > ke
 #   \kappa^r &= K^r \frac{\partial L}{\partial K^r} = K^r \sum_o g_o\, (W_r x^r)_o,
 # \end{aligned}$$
 #
+# $\kappa^r$ needs no matrix product of its own. $K^r$ is one number per pixel, so it moves inside the
+# sum over $o$, and the sum over $o$ of $g_o (W_r x^r)_o = \sum_{o,c} g_o W_{r,oc}\, x^r_c$ can be taken
+# first over $o$:
+#
+# $$\kappa^r = \sum_c x^r_c \sum_o W_{r,oc}\,(K^r \odot g)_o
+#   = \sum_c x^r_c \Big(\frac{\partial L}{\partial x^r}\Big)_c ,$$
+#
+# a product of two `C×N` images summed over the channels, with $\partial L/\partial x^r$ the product the
+# input's gradient computes anyway. That saves one matrix product $W_r x^r$ for each of the $k^2 - 1$
+# offsets off the centre: the backward pass makes $2k^2$ matrix products instead of $3k^2 - 1$ (18 instead
+# of 26 for $k = 3$), the forward pass $k^2$.
+#
 # and, with $d^r = \lVert F - F^r \rVert^2$ and $K^r = \exp(-d^r/2\sigma^2)$,
 #
 # $$\begin{aligned}
@@ -393,8 +405,8 @@ check(kept["attention in stages 1–4"] > kept["attention in stages 2–4"] > ke
 # in the padding, $x^r = 0$, so $W_r x^r$, $\kappa^r$ and every term above vanish: the value of $K$ there
 # never matters. On the thrown-away positions $g = 0$, so they contribute nothing either.
 #
-# The price is one more pass over the kernel computation, and one more matrix product, in the backward
-# pass; the gain is that memory no longer grows with $k^2$.
+# The price is one more pass over the kernel computation in the backward pass; the gain is that memory no
+# longer grows with $k^2$.
 
 # %%
 #| export models.pac
@@ -636,6 +648,26 @@ tiny.append(torch.tensor(0.9, dtype=torch.float64, requires_grad=True))
 check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck of the hand-written backward pass")
 
 # %% [markdown]
+# And the matrix products of the backward pass, counted by `torch.profiler`: $2k^2$ with $\kappa$ taken from
+# the input's gradient, where computing $W_r x^r$ again would make $3k^2 - 1$. On the CPU the thread count is
+# the caller's again afterwards.
+
+# %%
+def backward_matrix_products(*inputs) -> int:
+    """Calls of ``bmm`` and ``baddbmm(_)`` in the backward pass of one ``pixel_adaptive_conv2d``."""
+    out = pixel_adaptive_conv2d(*inputs)
+    with profile() as prof:
+        out.backward(torch.ones_like(out))
+    return sum(e.count for e in prof.key_averages() if e.key in ("aten::bmm", "aten::baddbmm", "aten::baddbmm_"))
+
+
+threads_before = torch.get_num_threads()
+products = backward_matrix_products(*tiny)
+print(f"k = 3: {products} matrix products in the backward pass (3k² − 1 = 26 without the saving)")
+check(products == 2 * 3**2, "the backward pass makes 2k² matrix products")
+check(torch.get_num_threads() == threads_before, "the caller's intra-op thread count is restored")
+
+# %% [markdown]
 # ## 3 · Fast on a quiet CPU, slow on a busy one
 #
 # On a quiet 2-core CPU both offset loops beat their unfold versions several times over (`bench/attention.py`
@@ -663,14 +695,26 @@ check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck o
 # (`"tiles"` or `"offsets"` force one). A third route, `torch.compile`, can fuse the loop into one kernel,
 # but needs a C++ compiler on the CPU and a long first call, which a course should not demand.
 #
-# The PAC's offset loop has the same weakness, less severely: with $k = 3$ it runs a few hundred operators
-# per step, not six hundred, and on one thread it stays several times faster than unfold; but beside a
-# busy job, with two threads, it falls to about the unfold version's speed (`python bench/pac.py` shows
-# both conditions side by side). Batching its offsets a row at a time, with strided views and one matrix
-# product per row, did not help: `einsum` and the strided views brought their own copies, and the operator
-# count fell by only a quarter while the work per step doubled. A formulation with few operators and no
-# $k^2$ copies is still to be found for it; a fused kernel, on a GPU or through a compiler, is the natural
-# one.
+# The PAC's offset loop has the same weakness: with $k = 3$ it runs about two hundred operators per step,
+# and beside a busy job, with two threads, it fell to about the unfold version's speed. Two ways to fewer,
+# larger operators did not pay. Batching its offsets a row at a time, with strided views and one matrix
+# product per row: `einsum` and the strided views brought their own copies, and the operator count fell by
+# only a quarter while the work per step doubled. Tiles of rows, each unfolded (`F.unfold`) and multiplied
+# by all the weights at once, with `F.fold` for the input's gradient and $\kappa$ from it as above, some
+# seventy operators per step: gradients equal to float rounding, but on one thread about 1.8× slower than
+# the loop (unfold, fold and the element-wise work over $C k^2$ channels cost what the saved operators had),
+# and beside a busy job no faster than the loop.
+#
+# What did pay is to keep the loop and take away the barrier: `PixelAdaptiveConv2dFunction` runs its forward
+# and backward passes with **one intra-op thread** on the CPU (`_on_one_thread`, which puts the thread
+# count back afterwards; on a GPU nothing changes). The loop loses the second core's share of its
+# multiply-adds and no longer waits a time slice at each of its operators. `python bench/pac.py --load both`
+# (batch 4, 64 → 64 channels, 64×128, $k = 3$, forward + backward) on a 2-core x86 CPU gave, in one run,
+# the fast PAC against unfold at PyTorch's default of two threads 7.0× faster quiet and 3.8× faster beside
+# the competing job, and with one thread 5.0× and 5.2×; unfold's peak allocation was 3.9× the fast PAC's.
+# The choice has a limit: a CPU with many idle cores would run unfold's few large operators on all of them
+# and the loop on one, so there the ratio shrinks; on such a machine a GPU, or a fused kernel through a
+# compiler, is the better route anyway.
 #
 # The cell below counts the operators of one forward and backward pass of each version with
 # `torch.profiler` (the count does not depend on the machine), and the figure puts them beside the memory
@@ -712,8 +756,10 @@ plt.show()
 #   hand-written backward pass: the least memory. The tiled attention of chapter 05 does the 49 offsets of
 #   a tile in two batched matrix products: a few dozen operators instead of six hundred.
 # - The PAC offset by offset works on a flattened padded layout where each shifted image is a slice that
-#   BLAS reads in place, shares the kernel of mirrored offsets, and recomputes the kernels in its own
-#   backward pass, so that its memory does not grow with $k^2$.
+#   BLAS reads in place, shares the kernel of mirrored offsets, recomputes the kernels in its own backward
+#   pass, so that its memory does not grow with $k^2$, and takes $\kappa^r$ from the input's gradient
+#   instead of a matrix product of its own. On the CPU it runs on one intra-op thread, which keeps it ahead
+#   of unfold when other work shares the cores.
 # - On a CPU busy with other work each parallel operator costs about a scheduler time slice: count
 #   operators, not only multiply-adds. `bench/attention.py`, `bench/pac.py` and `bench/network.py` print
 #   quiet and loaded figures side by side.
