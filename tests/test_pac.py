@@ -100,7 +100,27 @@ def test_fast_matches_unfold_values_and_gradients(batch, height, width, k, with_
         assert torch.allclose(results["fast"][1][key], results["unfold"][1][key], atol=1e-10, rtol=1e-10), key
 
 
-@pytest.mark.parametrize("requires", ["x", "guide", "weight", "sigma", "x+sigma"])
+def test_fast_pac_on_several_threads_matches_and_restores_the_thread_count():
+    """On the CPU the fast PAC runs on one intra-op thread; the caller's count is back after both passes."""
+    inputs = random_inputs(2, 3, 4, 2, 5, 6, 3)
+    upstream = torch.randn(2, 2, 5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        results = []
+        for function in FUNCTIONS.values():
+            copies = {key: value.clone().requires_grad_() for key, value in inputs.items()}
+            out = function(**copies)
+            assert torch.get_num_threads() == 2
+            results.append((out, *torch.autograd.grad(out, list(copies.values()), upstream)))
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    for fast, unfold in zip(*results):
+        assert torch.allclose(fast, unfold, atol=1e-10, rtol=1e-10)
+
+
+@pytest.mark.parametrize("requires", ["x", "guide", "weight", "sigma", "x+sigma", "weight+guide"])
 def test_partial_gradients_match(requires):
     """The backward pass skips what is not needed; what it does compute must not change."""
     inputs = random_inputs(2, 3, 4, 2, 5, 6, 3)
