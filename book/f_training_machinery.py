@@ -1169,14 +1169,19 @@ plt.show()
 # A configuration survives the trip to YAML/JSON and back, and the thread choice never oversubscribes:
 
 # %%
+import os
+from unittest import mock
+
 config = load_config(None, ["optim.lr=3e-4", "data.cameras=[FV, RV]", "model.decoder_channels=[8, 16, 32, 64, 128]"])
 check(config_from_dict(TrainConfig, json.loads(json.dumps(config_to_dict(config)))) == config,
       "TrainConfig → JSON → TrainConfig is the identity")
-for cores in (2, 4, 16):
-    for processes in (1, 2):
-        threads, workers = choose_threads(None, None, processes, cores=cores, load=0.0)
-        check((threads + workers) * processes <= cores,
-              f"{cores} cores, {processes} process(es): {threads} threads + {workers} workers each")
+with mock.patch.dict(os.environ):  # the automatic choice: an OMP_NUM_THREADS set outside is an override
+    os.environ.pop("OMP_NUM_THREADS", None)
+    for cores in (2, 4, 16):
+        for processes in (1, 2):
+            threads, workers = choose_threads(None, None, processes, cores=cores, load=0.0)
+            check((threads + workers) * processes <= cores,
+                  f"{cores} cores, {processes} process(es): {threads} threads + {workers} workers each")
 print(choose_threads(None, None, 1, cores=2, load=1.5), "on two cores with another program busy")
 
 # %% [markdown]
