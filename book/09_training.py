@@ -58,9 +58,11 @@ torch.manual_seed(0)
 # many gradients the exponential average effectively holds, $\rho_t = \rho_\infty - 2t\beta_2^t/(1-\beta_2^t)$
 # with $\rho_\infty = 2/(1-\beta_2) - 1$, and
 #
-# $$\theta_t = \theta_{t-1} - \eta\,\hat m_t \cdot \begin{cases} r_t\,\sqrt{1-\beta_2^t}\,/\,(\sqrt{v_t}+\epsilon)
-#   & \rho_t > 5,\\ 1 & \text{otherwise,}\end{cases}\qquad
-#   r_t = \sqrt{\frac{(\rho_t-4)(\rho_t-2)\,\rho_\infty}{(\rho_\infty-4)(\rho_\infty-2)\,\rho_t}}.$$
+# $$\begin{aligned}
+#   \theta_t &= \theta_{t-1} - \eta\,\hat m_t \cdot \begin{cases} r_t\,\sqrt{1-\beta_2^t}\,/\,(\sqrt{v_t}+\epsilon)
+#   & \rho_t > 5,\\ 1 & \text{otherwise,}\end{cases}\\
+#   r_t &= \sqrt{\frac{(\rho_t-4)(\rho_t-2)\,\rho_\infty}{(\rho_\infty-4)(\rho_\infty-2)\,\rho_t}}.
+# \end{aligned}$$
 #
 # While the variance of the adaptive term is not defined ($\rho_t \le 5$: the first five steps at
 # $\beta_2 = 0.999$), RAdam is plain **momentum SGD**; then the rectifier $r_t$ grows from about 0 to 1: an
@@ -232,8 +234,12 @@ compare("Ranger, 20 steps on a quadratic", param.detach(), numpy_ranger(theta0, 
 # The paper reports the measures of Eigen et al. (2014) for distance: with $d$ the ground truth and
 # $\hat d$ the prediction over the valid pixels of an image,
 #
-# $$\text{Abs Rel} = \tfrac1N\sum \tfrac{|\hat d - d|}{d},\quad \text{Sq Rel} = \tfrac1N\sum \tfrac{(\hat d - d)^2}{d},\quad
-# \text{RMSE} = \sqrt{\tfrac1N\sum(\hat d - d)^2},\quad \text{RMSE}_{\log} = \sqrt{\tfrac1N\sum(\log\hat d - \log d)^2},$$
+# $$\begin{aligned}
+#   \text{Abs Rel} &= \tfrac1N\sum \tfrac{|\hat d - d|}{d}, &
+#   \text{Sq Rel} &= \tfrac1N\sum \tfrac{(\hat d - d)^2}{d}, \\
+#   \text{RMSE} &= \sqrt{\tfrac1N\sum(\hat d - d)^2}, &
+#   \text{RMSE}_{\log} &= \sqrt{\tfrac1N\sum(\log\hat d - \log d)^2},
+# \end{aligned}$$
 #
 # and the fractions of pixels with $\max(\hat d/d, d/\hat d) < 1.25^n$, $n = 1, 2, 3$ ($\delta_1, \delta_2, \delta_3$).
 # Valid pixels have a ground truth in $(10^{-3}, d_{\max}]$ with $d_{\max}$ = 40 m on WoodScape (Tables 2–4) and

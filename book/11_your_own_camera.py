@@ -95,13 +95,17 @@ np.random.seed(0)
 # $\mathbf{X} = (x, y, z)$ by its angle of incidence $\theta = \operatorname{atan}(\chi / z)$,
 # $\chi = \sqrt{x^2 + y^2}$, and its azimuth $\varphi$:
 #
-# $$\theta_d = \theta\,(1 + d_1\theta^2 + d_2\theta^4 + d_3\theta^6 + d_4\theta^8), \qquad
-#   u = c_x + f_x\,\theta_d \cos\varphi, \qquad v = c_y + f_y\,\theta_d \sin\varphi.$$
+# $$\begin{aligned}
+#   \theta_d &= \theta\,(1 + d_1\theta^2 + d_2\theta^4 + d_3\theta^6 + d_4\theta^8), \\
+#   u &= c_x + f_x\,\theta_d \cos\varphi, \qquad v = c_y + f_y\,\theta_d \sin\varphi.
+# \end{aligned}$$
 #
 # WoodScape's model (chapter 01) is
 #
-# $$\rho(\theta) = k_1\theta + k_2\theta^2 + k_3\theta^3 + k_4\theta^4, \qquad
-#   u = c_x + \rho(\theta)\cos\varphi, \qquad v = c_y + a\,\rho(\theta)\sin\varphi.$$
+# $$\begin{aligned}
+#   \rho(\theta) &= k_1\theta + k_2\theta^2 + k_3\theta^3 + k_4\theta^4, \\
+#   u &= c_x + \rho(\theta)\cos\varphi, \qquad v = c_y + a\,\rho(\theta)\sin\varphi.
+# \end{aligned}$$
 #
 # Both are radial: the same azimuth, a radius that depends on $\theta$ alone. Matching them term by term
 # gives the aspect ratio $a = f_y / f_x$, the same principal point (both put pixel $(0, 0)$ at the centre of
@@ -555,7 +559,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
             calibration's, a bad speed log (with its line), no frame to write.
         LensFitError, ValueError: the calibration file (naming it; see ``FisheyeCamera.from_opencv_file``).
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     from syndist.data import WOODSCAPE_CAMERAS
 
@@ -905,8 +909,9 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #   vehicle's speed), Sec. 5 (real-time on low-power embedded systems).
 # - J. Kannala, S. S. Brandt. *A Generic Camera Model and Calibration Method for Conventional, Wide-Angle, and
 #   Fish-Eye Lenses.* IEEE TPAMI 28(8), 2006 (the odd polynomial in θ).
-# - OpenCV, `cv2.fisheye` module documentation: the projection $\theta_d = \theta(1 + k_1\theta^2 + k_2\theta^4
-#   + k_3\theta^6 + k_4\theta^8)$, `projectPoints`, `calibrate`; `cv2.FileStorage` for YAML, XML and JSON.
+# - OpenCV, `cv2.fisheye` module documentation: the projection
+#   $\theta_d = \theta(1 + k_1\theta^2 + k_2\theta^4 + k_3\theta^6 + k_4\theta^8)$, `projectPoints`, `calibrate`;
+#   `cv2.FileStorage` for YAML, XML and JSON.
 # - S. Yogamani et al. *WoodScape: A Multi-Task, Multi-Camera Fisheye Dataset for Autonomous Driving.* ICCV
 #   2019 (the fourth-order radial polynomial and the dataset layout).
 # - P. Bourke, *PLY — Polygon File Format* (the vertex format written by `write_ply`).

@@ -915,7 +915,7 @@ class Trainer:
 
     def fit(self) -> dict:
         """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end."""
-        from tqdm.auto import tqdm
+        from tqdm import tqdm
 
         c = self.config
         if self.dist.is_main:

@@ -88,7 +88,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
             calibration's, a bad speed log (with its line), no frame to write.
         LensFitError, ValueError: the calibration file (naming it; see ``FisheyeCamera.from_opencv_file``).
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     from syndist.data import WOODSCAPE_CAMERAS
 
