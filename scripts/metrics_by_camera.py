@@ -11,36 +11,10 @@ that learns nothing behind one that learns well. This prints and writes one tabl
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
-from syndist.train import (
-    build_dataset,
-    evaluate_model,
-    evaluation_cap,
-    format_table,
-    load_model,
-    make_loader,
-    median_baselines,
-)
-
-
-def metrics_by_camera(checkpoint: Path, data: Path, baselines_data: Path, batch_size: int = 8) -> dict:
-    """``{camera: {"model" | "constant" | "row_median": metrics}}`` on every sample of ``data``."""
-    model, config = load_model(checkpoint)
-    cap = evaluation_cap(config)
-    results = {}
-    for camera in config.data.cameras:
-        test = dataclasses.replace(config.data, source="synthetic", root=str(data), cameras=(camera,))
-        loader = make_loader(build_dataset(test, None), batch_size=batch_size)
-        table = {"model": evaluate_model(model, loader, cap)}
-        fitted = median_baselines(build_dataset(dataclasses.replace(test, root=str(baselines_data)), "train"), cap)
-        for name, prediction in fitted.items():
-            table[name] = evaluate_model(None, loader, cap,
-                                         predict=lambda b, p=prediction: p.expand(len(b["image"]), -1, -1, -1))
-        results[camera] = table
-    return results
+from syndist.train import evaluate_checkpoint, format_table, load_model
 
 
 def main(argv=None) -> int:
@@ -51,7 +25,10 @@ def main(argv=None) -> int:
                         "the baselines")
     parser.add_argument("--out", type=Path, default=None, help="write the tables here as JSON")
     args = parser.parse_args(argv)
-    results = metrics_by_camera(args.checkpoint, args.data, args.baselines_data)
+    _, config = load_model(args.checkpoint)
+    results = {camera: evaluate_checkpoint(args.checkpoint, args.data, split=None, baselines_split="train",
+                                           batch_size=8, baselines_data=args.baselines_data, cameras=(camera,))
+               for camera in config.data.cameras}
     for camera, table in results.items():
         print(camera)
         print(format_table(table))

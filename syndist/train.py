@@ -1300,7 +1300,8 @@ def format_table(rows: Mapping[str, Mapping[str, float]]) -> str:
 def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, layout: str = "synthetic",
                         split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
                         max_distance: float | None = None, device: str = "cpu",
-                        baselines_data: str | Path | None = None) -> dict[str, dict]:
+                        baselines_data: str | Path | None = None,
+                        cameras: Sequence[str] | None = None) -> dict[str, dict]:
     """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
     that split of the same folder, on the same pixels).
 
@@ -1311,6 +1312,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
             ``None`` for every sample of the folder.
         max_distance: the cap (default: the run's, 40 m fisheye and 80 m KITTI).
         baselines_data: the folder whose ``baselines_split`` fits the baselines (default: ``data``).
+        cameras: evaluate (and fit the baselines on) these cameras only (default: the run's), e.g. ``("RV",)``
+            to see one camera of a rig that an average over all of them would hide.
 
     Returns:
         ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
@@ -1318,6 +1321,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     model, config = load_model(checkpoint, device)
     source = {"synthetic": "synthetic", "woodscape": "woodscape", "kitti": "kitti"}[layout]
     data_config = dataclasses.replace(config.data, source=source, root=None if data is None else str(data))
+    if cameras is not None:
+        data_config = dataclasses.replace(data_config, cameras=tuple(cameras))
     cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
     dataset = build_dataset(data_config, split if split is not None else None)
     loader = make_loader(dataset, batch_size=batch_size)
