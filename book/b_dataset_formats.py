@@ -48,7 +48,8 @@ from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.grading import check, compare
 from syndist.scenes import (  # chapter 02 and appendix A
     CLASS_NAMES, FRAME_INTERVAL, FRAME_INTERVAL_US, KITTI_MOUNT, KITTI_P_RECT_02, KITTI_SIZE, WOODSCAPE_CAMERAS, View, World,
-    kitti_camera, relative_pose, render, sample_pair, vehicle_from_camera, woodscape_camera,
+    kitti_camera, relative_pose, render, sample_pair, vehicle_from_camera, with_lead_vehicle,
+    woodscape_camera,
 )
 from syndist.validation import check_finite
 
@@ -264,6 +265,15 @@ class GenerateConfig:
     first_turn: float | None = field(default=None, metadata={
         "help": "metres (10 to 30): every drive turns at its first crossing, its arc beginning this far in; "
                 "at 30 km/h --first-turn 10 --start-time 1.3 puts the frames in the turn"})
+    turn_share: float = field(default=0.0, metadata={
+        "help": "fraction of the drives (drawn per drive from its seed) that turn at their first crossing, "
+                "every frame on the arc"})
+    lead_share: float = field(default=0.0, metadata={
+        "help": "fraction of the drives with a car ahead in the ego lane at the ego speed (the "
+                "infinite-distance case of chapter 07)"})
+    val_sequences: int = field(default=1, metadata={
+        "help": "drives of the val split (the ones before the test drives)"})
+    test_sequences: int = field(default=1, metadata={"help": "drives of the test split (the last ones)"})
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first field that is out of range."""
@@ -288,6 +298,15 @@ class GenerateConfig:
             raise ValueError(f"start_time: expected > 0 seconds, got {self.start_time}")
         if self.first_turn is not None and not 10.0 <= self.first_turn <= 30.0:
             raise ValueError(f"first_turn: expected 10 ≤ metres ≤ 30 or None, got {self.first_turn}")
+        for name in ("turn_share", "lead_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name}: expected a fraction in [0, 1], got {getattr(self, name)}")
+        if self.turn_share + self.lead_share > 1:
+            raise ValueError(f"turn_share + lead_share: expected at most 1, got {self.turn_share + self.lead_share}")
+        for name in ("val_sequences", "test_sequences"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
 
 
 def _write_png(path: Path, array: np.ndarray) -> None:
@@ -317,20 +336,59 @@ def encode_range(range_map: torch.Tensor) -> np.ndarray:
     return code.to(torch.int32).numpy().astype(np.uint16)
 
 
-def _splits(sequences: int) -> dict[str, list[int]]:
-    """Sequences of each split: the last is test, the one before val, the rest train (as many as exist)."""
+def _splits(sequences: int, val: int = 1, test: int = 1) -> dict[str, list[int]]:
+    """Sequences of each split: the last ``test`` are test, the ``val`` before them val, the rest train. With
+    too few drives for that: two drives are train and val, one is train."""
     order = list(range(sequences))
-    if sequences >= 3:
-        return {"train": order[:-2], "val": [order[-2]], "test": [order[-1]]}
+    if sequences > val + test:
+        first_val, first_test = sequences - val - test, sequences - test
+        splits = {"train": order[:first_val], "val": order[first_val:first_test], "test": order[first_test:]}
+        return {name: drives for name, drives in splits.items() if drives or name == "train"}
     if sequences == 2:
         return {"train": [0], "val": [1]}
-    return {"train": [0]}
+    return {"train": order}
 
 
-def _frame_times(config: GenerateConfig, count: int) -> tuple[list[int], list[float]]:
-    """Microsecond offsets (integers, as written) and the matching times (s) of ``count`` frames."""
-    offsets = [round(config.start_time * 1e6) + k * FRAME_INTERVAL_US for k in range(count)]
+def _frame_times(config: GenerateConfig, count: int, start: float | None = None) -> tuple[list[int], list[float]]:
+    """Microsecond offsets (integers, as written) and the matching times (s) of ``count`` frames from
+    ``start`` (default ``config.start_time``)."""
+    start = config.start_time if start is None else start
+    offsets = [round(start * 1e6) + k * FRAME_INTERVAL_US for k in range(count)]
     return offsets, [o * 1e-6 for o in offsets]
+
+
+def drive_kind(config: GenerateConfig, sequence: int) -> str:
+    """``"turn"``, ``"lead"`` or ``"straight"``: drive ``sequence``'s kind, drawn from its seed with
+    probabilities ``turn_share``, ``lead_share`` and the rest (the same drive is the same kind in any run)."""
+    u = float(np.random.default_rng([config.seed + sequence, 29]).random())
+    if u < config.turn_share:
+        return "turn"
+    return "lead" if u < config.turn_share + config.lead_share else "straight"
+
+
+def drive_world(config: GenerateConfig, sequence: int, count: int) -> tuple[World, list[int], list[float]]:
+    """The world of drive ``sequence`` and its ``count`` frame offsets (µs) and times (s).
+
+    A ``"turn"`` drive turns 10 m in and its frames start 0.5 m into the arc (found on the world's own
+    arc length); a ``"lead"`` drive gets a car 12 m ahead at the ego speed at its middle frame
+    (``with_lead_vehicle``).
+    """
+    kind = drive_kind(config, sequence)
+    first_turn = 10.0 if kind == "turn" else config.first_turn
+    span = (count - 1) * FRAME_INTERVAL
+    speed = config.speed_kmh / 3.6
+    latest_start = config.start_time if kind != "turn" else (first_turn + 0.5) / (speed * (1 - config.speed_variation))
+    world = World.generate(config.seed + sequence, duration=latest_start + span + 0.5, speed_kmh=config.speed_kmh,
+                           speed_variation=config.speed_variation, moving_objects=config.moving_objects,
+                           agents=18, first_turn=first_turn)
+    start = None
+    if kind == "turn":
+        grid = np.linspace(0.0, latest_start, 20001)
+        start = float(np.interp(first_turn + 0.5, world.arc_length(grid), grid))
+    offsets, times = _frame_times(config, count, start)
+    if kind == "lead":
+        world = with_lead_vehicle(world, times[count // 2], seed=sequence)
+    return world, offsets, times
 
 
 def generate_dataset(config: GenerateConfig) -> Path:
@@ -351,13 +409,15 @@ def generate_dataset(config: GenerateConfig) -> Path:
     with tqdm(total=config.sequences * per_sequence, desc=f"syndist generate ({config.layout})", unit="image") as bar:
         writer = _write_woodscape_sequence if config.layout == "woodscape" else _write_kitti_sequence
         records = [writer(config, out, sequence, bar) for sequence in range(config.sequences)]
-    for split, sequences in _splits(config.sequences).items():
+    splits = _splits(config.sequences, config.val_sequences, config.test_sequences)
+    for split, sequences in splits.items():
         lines = [line for s in sequences for line in records[s]]
         (out / f"{split}.txt").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
     summary = {"config": {k: (list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Path) else v)
                           for k, v in dataclasses.asdict(config).items() if k != "out"},
                "generator": "syndist.scenes.generate_dataset", "frame_interval_us": FRAME_INTERVAL_US,
-               "splits": _splits(config.sequences),
+               "splits": splits,
+               "drives": [drive_kind(config, s) for s in range(config.sequences)],
                "cameras": "FV is WoodScape's real front calibration; MVL, MVR and RV are synthetic",
                "classes": list(CLASS_NAMES)}
     _write_json(out / "synthetic.json", summary)
@@ -366,10 +426,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
 
 def _write_woodscape_sequence(config: GenerateConfig, out: Path, sequence: int, bar) -> list[str]:
     """One drive in the WoodScape layout; returns its split-file lines ``NNNNN_CAM.png``."""
-    offsets, times = _frame_times(config, config.frames + 1)
-    world = World.generate(config.seed + sequence, duration=times[-1] + 0.5, speed_kmh=config.speed_kmh,
-                           speed_variation=config.speed_variation, moving_objects=config.moving_objects,
-                           agents=18, first_turn=config.first_turn)
+    world, offsets, times = drive_world(config, sequence, config.frames + 1)
     base_us = 1_600_000_000_000_000 + sequence * 3_600_000_000  # an hour apart, in µs since the epoch
     lines = []
     for name in config.cameras:
@@ -438,10 +495,7 @@ def _kitti_timestamp(nanoseconds: int) -> str:
 def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar) -> list[str]:
     """One drive in the KITTI raw layout; returns its split-file lines ``DATE/DRIVE NNNNNNNNNN l``."""
     count = config.frames + 2  # every sample has a previous and a next frame
-    offsets, times = _frame_times(config, count)
-    world = World.generate(config.seed + sequence, duration=times[-1] + 0.5, speed_kmh=config.speed_kmh,
-                           speed_variation=config.speed_variation, moving_objects=config.moving_objects,
-                           agents=18, first_turn=config.first_turn)
+    world, offsets, times = drive_world(config, sequence, count)
     camera = kitti_camera(config.width, config.height)
     view = View.of(camera, config.supersample)
     drive = f"{KITTI_DATE}_drive_{sequence + 1:04d}_sync"
