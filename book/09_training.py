@@ -789,6 +789,9 @@ class SynDistObjective(nn.Module):
             ``(loss, terms)``.
         """
         config, lc = self.config, self.config.loss
+        if not config.model.use_distance_head:  # segmentation only (the paper's Table 1): no geometry at all
+            loss = semantic_loss(self.depth(batch.get("input_image", batch["image"]))["semantic"], batch["semantic"])
+            return loss, {"semantic": loss.detach()}
         # 1. The frames, t−1, t (and t+1), through SynDistNet at once: B×3×H×W each → (F·B)×3×H×W.
         keys = [k for k in FRAME_KEYS if k in batch]
         frames = [batch[k] for k in keys]

@@ -675,7 +675,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
 
     Returns:
-        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``.
+        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``; a
+        network without a distance head gets ``images`` and ``miou`` only.
     """
     was_training = model.training if model is not None else False
     if model is not None:
@@ -684,21 +685,25 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     moving = DistanceAccumulator(max_distance)
     confusion = ConfusionAccumulator(model.config.num_classes) if model is not None and \
         model.config.use_semantic_head else None
+    images = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
         if "distance_gt" not in batch:
             raise ValueError("loader: expected batches with distance_gt (ground truth) to evaluate distance")
         if predict is None:
             out = model(batch["image"])
-            pred = out["distance"]
+            pred = out.get("distance")
             if confusion is not None and "semantic" in batch:
                 confusion.update(out["semantic"].argmax(1), batch["semantic"])
         else:
             pred = predict(batch)
+        images += len(batch["image"])
+        if pred is None:  # segmentation only
+            continue
         distance.update(pred, batch["distance_gt"])
         if "moving" in batch:
             moving.update(pred, batch["distance_gt"], batch["moving"].unsqueeze(1))
-    result = distance.compute()
+    result = distance.compute() if distance.images else {"images": images}
     if confusion is not None:
         result["miou"] = confusion.compute().miou
     if moving.images:

@@ -270,6 +270,9 @@ class SynDistObjective(nn.Module):
             ``(loss, terms)``.
         """
         config, lc = self.config, self.config.loss
+        if not config.model.use_distance_head:  # segmentation only (the paper's Table 1): no geometry at all
+            loss = semantic_loss(self.depth(batch.get("input_image", batch["image"]))["semantic"], batch["semantic"])
+            return loss, {"semantic": loss.detach()}
         # 1. The frames, t−1, t (and t+1), through SynDistNet at once: B×3×H×W each → (F·B)×3×H×W.
         keys = [k for k in FRAME_KEYS if k in batch]
         frames = [batch[k] for k in keys]
@@ -939,7 +942,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
 
     Returns:
-        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``.
+        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``; a
+        network without a distance head gets ``images`` and ``miou`` only.
     """
     was_training = model.training if model is not None else False
     if model is not None:
@@ -948,21 +952,25 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     moving = DistanceAccumulator(max_distance)
     confusion = ConfusionAccumulator(model.config.num_classes) if model is not None and \
         model.config.use_semantic_head else None
+    images = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
         if "distance_gt" not in batch:
             raise ValueError("loader: expected batches with distance_gt (ground truth) to evaluate distance")
         if predict is None:
             out = model(batch["image"])
-            pred = out["distance"]
+            pred = out.get("distance")
             if confusion is not None and "semantic" in batch:
                 confusion.update(out["semantic"].argmax(1), batch["semantic"])
         else:
             pred = predict(batch)
+        images += len(batch["image"])
+        if pred is None:  # segmentation only
+            continue
         distance.update(pred, batch["distance_gt"])
         if "moving" in batch:
             moving.update(pred, batch["distance_gt"], batch["moving"].unsqueeze(1))
-    result = distance.compute()
+    result = distance.compute() if distance.images else {"images": images}
     if confusion is not None:
         result["miou"] = confusion.compute().miou
     if moving.images:
