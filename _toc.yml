@@ -21,6 +21,7 @@ parts:
   - caption: Training and results
     chapters:
       - file: book/09_training
+      - file: book/10_ablations
   - caption: Your own data
     chapters:
       - file: book/11_your_own_camera

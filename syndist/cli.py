@@ -8,6 +8,7 @@ Commands::
     syndist evaluate --checkpoint CKPT --data ROOT --layout woodscape|kitti|synthetic [--split S]
     syndist predict --checkpoint CKPT --input IMAGE|DIR --out DIR
     syndist import / export-onnx      a recording as a dataset, the network as ONNX (syndist.deploy, chapter 11)
+    syndist benchmark --out DIR / ablate --config FILE --out DIR   the paper's ablations (syndist.ablation, ch. 10)
 
 Options of a command that takes a configuration are built from that configuration's dataclass, so the
 command line and the code never disagree: each field is an option, its metadata ``help`` the help text.
@@ -342,6 +343,74 @@ def _cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def _benchmark_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "benchmark", help="render the fixed synthetic benchmark of the ablations (chapter 10)",
+        description="Render the ablation benchmark (syndist.ablation.benchmark_config): fixed seeds, train, val "
+        "and test drives, four fisheye cameras (or KITTI's pinhole camera), straight drives, turns and drives "
+        "behind a car at the ego speed. The same arguments always write the same bytes.",
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--preset", default="laptop", choices=("laptop", "gpu"),
+                        help="laptop: 40 drives at 256×192; gpu: 240 drives at 1280×966 (default: laptop)")
+    parser.add_argument("--layout", default="woodscape", choices=("woodscape", "kitti"),
+                        help="fisheye (WoodScape layout) or pinhole (KITTI layout) (default: woodscape)")
+    parser.set_defaults(func=_cmd_benchmark)
+
+
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    ablation = _optional("syndist.ablation", "chapter 10")
+    out = ablation.generate_benchmark(args.out, args.preset, args.layout)
+    print(f"syndist benchmark: wrote {out}")
+    return 0
+
+
+def _ablate_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "ablate", help="train and evaluate the rows of the paper's ablations (chapter 10)",
+        description="Train each named row of the paper's ablation tables (syndist.ablation.ABLATION_ROWS) on "
+        "the same data and budget for each seed, evaluate it on the test split beside two baselines, and write "
+        "OUT/results.json, results.csv and results.md (mean ± std over seeds) and OUT/panels/. Resumable: "
+        "run it again to continue.",
+    )
+    parser.add_argument("--config", required=True,
+                        help="base training configuration (e.g. configs/ablation_laptop.yaml)")
+    parser.add_argument("--rows", nargs="+", default=[], metavar="ROW", help="rows to run (default: all)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], metavar="N", help="seeds (default: 0 1)")
+    parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                        help="override a field of the base configuration for every row")
+    parser.add_argument("--out", required=True, help="ablation folder")
+    parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, as processes (default: 1)")
+    parser.add_argument("--panels", type=int, default=5, help="test frames per qualitative panel (default: 5)")
+    parser.add_argument("--report", action="store_true", help="only rewrite the tables from the finished runs")
+    parser.add_argument("--list", action="store_true", help="print the rows and exit")
+    parser.set_defaults(func=_cmd_ablate)
+
+
+def _cmd_ablate(args: argparse.Namespace) -> int:
+    ablation = _optional("syndist.ablation", "chapter 10")
+    train = _optional("syndist.train", "chapter 09")
+    if args.list:
+        for name, row in ablation.ABLATION_ROWS.items():
+            print(f"{name:20s} {row.label}  [{', '.join(row.tables)}]")
+        return 0
+    if args.report:
+        ablation.write_results(args.out)
+        print((Path(args.out) / "results.md").read_text(encoding="utf-8"))
+        return 0
+    config = ablation.AblationConfig(config=args.config, out=args.out, rows=tuple(args.rows), seeds=tuple(args.seeds),
+                                     overrides=tuple(args.overrides), split=args.split, jobs=args.jobs,
+                                     panels=args.panels)
+    try:
+        ablation.run_ablation(config)
+    except (ablation.AblationError, train.ConfigError) as error:
+        print(f"syndist ablate: {error}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "results.md").read_text(encoding="utf-8"))
+    return 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole command line; ``command`` (the first argument) says which command's options to load."""
     parser = argparse.ArgumentParser(
@@ -364,6 +433,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _predict_parser(sub)
     _import_parser(sub)
     _export_onnx_parser(sub, with_options=command == "export-onnx")
+    _benchmark_parser(sub)
+    _ablate_parser(sub)
     return parser
 
 

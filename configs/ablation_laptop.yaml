@@ -1,0 +1,43 @@
+# The base of `syndist ablate` on a laptop CPU (chapter 10): every row of the ablation trains with these
+# settings, and the row sets only its switches (network, robust loss, mask). The benchmark comes first:
+#   syndist benchmark --out data/benchmark
+#   syndist ablate --config configs/ablation_laptop.yaml --seeds 0 1 --jobs 2 --out results/ablation
+# What differs from the paper's configs/ablation_gpu.yaml is what configs/laptop.yaml changes for a CPU
+# (chapter 09 measures it): 128×64 images, batch 4, Adam at 3e-4, the output starting at 2 m, frame t
+# alone through the network, no loss clipping; and a fixed budget of updates instead of 17 epochs.
+# The mask starts in the second epoch (180 updates), after one epoch of semantic training.
+data:
+  source: synthetic
+  root: data/benchmark
+  train_split: train
+  val_split: val
+  width: 128
+  height: 64
+  batch_size: 4
+  cameras: [FV, MVL, MVR, RV]
+  workers: 0
+model:
+  depth: 18
+loss:
+  scale_recovery: rescale
+  clip: false
+  consistency_weight: 0.0
+optim:
+  name: adam
+  lr: 3.0e-4
+  betas: [0.9, 0.999]
+  eps: 1.0e-8
+schedule:
+  epochs: 1000
+  max_steps: 300
+masking:
+  start_epoch: 1
+init_distance: 2.0
+backward_sequence: false
+run:
+  out: runs/ablation
+  device: cpu
+  log_every: 10
+  eval_every: 100000
+  checkpoint_every: 50
+  keep_checkpoints: 1
