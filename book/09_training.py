@@ -521,6 +521,7 @@ from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.optim import Ranger
+from syndist.validation import check_shape
 
 FRAME_KEYS = ("image_prev", "image", "image_next")
 """The frames of a sample in temporal order (``image_next`` only when the source has it)."""
@@ -648,6 +649,11 @@ class TrainConfig:
                 "(None: PyTorch's initialisation, σ ≈ 0.5, about 50 m)"})
     backward_sequence: bool = field(default=True, metadata={
         "help": "also reconstruct frame t−1 from frame t (FisheyeDistanceNet's backward-sequence training)"})
+    pose_frame: Literal["camera", "vehicle"] = field(default="camera", metadata={
+        "help": "the frame the pose network's motion is read in: 'camera' (each camera's own motion, the "
+                "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
+                "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
+                "is its own vehicle frame, so 'vehicle' there is 'camera')"})
 
     def __post_init__(self) -> None:
         d = self.data
@@ -700,7 +706,9 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # $D = a\sigma + b$ from 0.1 to 100 m), far from a street's few metres, where the loss gives little signal:
 # `init_distance` starts the output at 2 m through the last layer's bias. Clipping the loss at mean + λ·std
 # removes, early on, most of the pixels there is something to learn from. RAdam's automatic warm-up and
-# Lookahead's averaging are the subject of the next figure. The paper's configuration stays as it is for GPUs.
+# Lookahead's averaging are the subject of the next figure. The demo trains a front and a rear camera with one
+# pose network, which learns their motion once as the car's (`pose_frame`, section 4). The paper's
+# configuration stays as it is for GPUs.
 #
 # ## 4 · The training step
 #
@@ -711,7 +719,8 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 #    and semantic logits for both.
 # 2. The pose network sees each pair in temporal order and predicts $T_{t-1\to t}$ (and $T_{t\to t+1}$
 #    when frame $t+1$ exists); its translation is rescaled to the distance driven, speed × time
-#    (`rescale_translation`, chapter 04): the metric scale of the paper, with no other supervision.
+#    (`rescale_translation`, chapter 04): the metric scale of the paper, with no other supervision. With
+#    `pose_frame: vehicle` the prediction is the car's motion, turned into the camera's (below).
 # 3. For the images `MovingObjectMasking` selects as moving (chapter 07), the dynamic mask $\mu$ removes
 #    predicted dynamic objects of frame $t$ and of frame $t-1$ warped into $t$.
 # 4. View synthesis reconstructs frame $t$ from its neighbours (chapter 03), and the photometric loss
@@ -728,6 +737,28 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # including the robust loss's α and the tasks' σ, lives in one module, `SynDistObjective`, so that one
 # optimiser, one `DistributedDataParallel` wrapper and one checkpoint cover them all. Every ablation of the
 # paper is a field of the configuration, not a branch of copied code.
+#
+# **Whose motion does the pose network predict?** Read as each camera's own motion (`pose_frame: camera`,
+# the paper's setting), a pose network shared by a rig must tell from the image which way that camera
+# moves: when the car drives forward, the front camera moves forward along its optical axis and the rear
+# camera backward along its own. On the demo's front and rear cameras it did not learn to: after a ten-minute
+# run in the camera frame, its translations for the front camera pointed against the true $T_{t\to t-1}$'s
+# (cosine −1 on every held-out image: the convention's sign, since it predicts $T_{t-1\to t}$) and those for
+# the rear camera along them (cosine +1 on every image: the wrong way). With the length fixed to speed ×
+# time, no positive distance explains the rear camera's warp but a very far one (no parallax); the auto-mask
+# then drops those pixels, since the unwarped source matches as well, and the pose gets no gradient to turn
+# round: a local minimum. Reading the
+# prediction as the **vehicle's** motion $T^{v}$ (`pose_frame: vehicle`) gives every camera of the rig one
+# motion to learn, "the car drove forward", and the known extrinsic $C$ (camera → vehicle) turns it into
+# each camera's:
+#
+# $$
+# T^{c}_{t\to s} = C^{-1}\, T^{v}_{t\to s}\, C .
+# $$
+#
+# The translation is rescaled before the conjugation, to the vehicle's own travel, which the odometry
+# measures. A camera without an extrinsic (the KITTI reader's) is its own vehicle frame, and there the two
+# settings are one.
 
 # %%
 #| export
@@ -747,6 +778,27 @@ def init_output_distance(model: SynDistNet, distance: float) -> None:
     with torch.no_grad():
         for head in model.distance_decoder.heads:
             head.bias.fill_(math.log(sigma / (1 - sigma)))
+
+
+def camera_pose_from_vehicle(T_vehicle: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
+    """A camera's relative pose from the vehicle's: ``T^c = C⁻¹ · T^v · C``.
+
+    A point ``X`` in camera ``t``'s frame is ``C·X`` in vehicle ``t``'s, ``T^v·C·X`` in vehicle ``s``'s and
+    ``C⁻¹·T^v·C·X`` in camera ``s``'s: the camera rides on the vehicle with a fixed extrinsic ``C``.
+
+    Args:
+        T_vehicle: ``B×4×4`` ``T^v_t→s``, points in the vehicle frame at ``t`` into the vehicle frame at ``s``.
+        extrinsic: ``B×4×4`` (or ``1×4×4``, shared) ``C``, camera → vehicle (``camera.extrinsic``).
+
+    Returns:
+        ``B×4×4`` ``T^c_t→s``, points in camera ``t``'s frame into camera ``s``'s. For a rear camera
+        (``C`` turned 180° about the vertical) a vehicle moving forward gives a camera moving backward.
+    """
+    sizes = check_shape("T_vehicle", T_vehicle, "B×4×4")
+    shared = extrinsic.ndim == 3 and extrinsic.shape[0] == 1  # one camera for the whole batch
+    check_shape("extrinsic", extrinsic, "1×4×4" if shared else "B×4×4", sizes)
+    C = extrinsic.to(T_vehicle.dtype)
+    return invert_pose(C) @ T_vehicle @ C
 
 
 class SynDistObjective(nn.Module):
@@ -803,7 +855,8 @@ class SynDistObjective(nn.Module):
         terms: dict[str, torch.Tensor] = {}
 
         # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
-        #    rescaled to the distance driven (speed × time: metric scale, chapter 04).
+        #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
+        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic.
         poses, translations = {}, {}
         for s in (t - 1, t + 1):
             if not 0 <= s < len(frames):
@@ -815,6 +868,8 @@ class SynDistObjective(nn.Module):
             if lc.scale_recovery == "rescale":
                 translation = rescale_translation(translation, displacement)
             poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
+            if config.pose_frame == "vehicle":
+                poses[s] = camera_pose_from_vehicle(poses[s], camera.extrinsic)  # C⁻¹·T^v_t→s·C
 
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
         #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).

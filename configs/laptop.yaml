@@ -13,6 +13,9 @@
 #   - no loss clipping: with few steps, clipping the largest errors removes most of what there is to learn;
 #   - no dynamic-object mask: it starts after an epoch of segmentation training, and its gain is small
 #     (the paper calls it incremental on WoodScape); --set masking.use_masking=true turns it on.
+#   - the pose network predicts the vehicle's motion (pose_frame: vehicle), which each camera's extrinsic
+#     turns into its own: one pose network for the front and rear cameras otherwise learns "forward" for
+#     both, and the rear camera's distance never recovers from the wrong sign.
 data:
   source: synthetic
   root: data/demo
@@ -40,6 +43,7 @@ masking:
   use_masking: false
 init_distance: 2.0
 backward_sequence: false
+pose_frame: vehicle
 run:
   out: runs/demo
   device: cpu

@@ -7,6 +7,7 @@
 #   torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml \
 #       --set data.root=/data/woodscape --out runs/woodscape
 # Faster on a recent GPU, outside the paper's description: --set run.precision=bf16 run.channels_last=true
+# One pose network for the whole rig, outside the paper's description too: --set pose_frame=vehicle
 data:
   source: woodscape
   root: null            # the WoodScape folder: --set data.root=PATH

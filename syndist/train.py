@@ -62,6 +62,7 @@ from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.optim import Ranger
+from syndist.validation import check_shape
 
 FRAME_KEYS = ("image_prev", "image", "image_next")
 """The frames of a sample in temporal order (``image_next`` only when the source has it)."""
@@ -189,6 +190,11 @@ class TrainConfig:
                 "(None: PyTorch's initialisation, σ ≈ 0.5, about 50 m)"})
     backward_sequence: bool = field(default=True, metadata={
         "help": "also reconstruct frame t−1 from frame t (FisheyeDistanceNet's backward-sequence training)"})
+    pose_frame: Literal["camera", "vehicle"] = field(default="camera", metadata={
+        "help": "the frame the pose network's motion is read in: 'camera' (each camera's own motion, the "
+                "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
+                "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
+                "is its own vehicle frame, so 'vehicle' there is 'camera')"})
 
     def __post_init__(self) -> None:
         d = self.data
@@ -228,6 +234,27 @@ def init_output_distance(model: SynDistNet, distance: float) -> None:
     with torch.no_grad():
         for head in model.distance_decoder.heads:
             head.bias.fill_(math.log(sigma / (1 - sigma)))
+
+
+def camera_pose_from_vehicle(T_vehicle: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
+    """A camera's relative pose from the vehicle's: ``T^c = C⁻¹ · T^v · C``.
+
+    A point ``X`` in camera ``t``'s frame is ``C·X`` in vehicle ``t``'s, ``T^v·C·X`` in vehicle ``s``'s and
+    ``C⁻¹·T^v·C·X`` in camera ``s``'s: the camera rides on the vehicle with a fixed extrinsic ``C``.
+
+    Args:
+        T_vehicle: ``B×4×4`` ``T^v_t→s``, points in the vehicle frame at ``t`` into the vehicle frame at ``s``.
+        extrinsic: ``B×4×4`` (or ``1×4×4``, shared) ``C``, camera → vehicle (``camera.extrinsic``).
+
+    Returns:
+        ``B×4×4`` ``T^c_t→s``, points in camera ``t``'s frame into camera ``s``'s. For a rear camera
+        (``C`` turned 180° about the vertical) a vehicle moving forward gives a camera moving backward.
+    """
+    sizes = check_shape("T_vehicle", T_vehicle, "B×4×4")
+    shared = extrinsic.ndim == 3 and extrinsic.shape[0] == 1  # one camera for the whole batch
+    check_shape("extrinsic", extrinsic, "1×4×4" if shared else "B×4×4", sizes)
+    C = extrinsic.to(T_vehicle.dtype)
+    return invert_pose(C) @ T_vehicle @ C
 
 
 class SynDistObjective(nn.Module):
@@ -284,7 +311,8 @@ class SynDistObjective(nn.Module):
         terms: dict[str, torch.Tensor] = {}
 
         # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
-        #    rescaled to the distance driven (speed × time: metric scale, chapter 04).
+        #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
+        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic.
         poses, translations = {}, {}
         for s in (t - 1, t + 1):
             if not 0 <= s < len(frames):
@@ -296,6 +324,8 @@ class SynDistObjective(nn.Module):
             if lc.scale_recovery == "rescale":
                 translation = rescale_translation(translation, displacement)
             poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
+            if config.pose_frame == "vehicle":
+                poses[s] = camera_pose_from_vehicle(poses[s], camera.extrinsic)  # C⁻¹·T^v_t→s·C
 
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
         #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).

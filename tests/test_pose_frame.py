@@ -1,0 +1,143 @@
+"""The pose network's motion read in the vehicle frame (``pose_frame``, chapter 09): the conjugation
+``T^c = C⁻¹·T^v·C`` against the synthetic world's own camera motion, the poses the training step warps with
+for a front and a rear camera, and the configuration key."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from syndist import train
+from syndist.camera import FisheyeCamera
+from syndist.scenes import World, relative_pose, woodscape_camera
+from syndist.train import ConfigError, SynDistObjective, camera_pose_from_vehicle, load_config, synthetic_camera
+from tests.train_helpers import TINY
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+_VIEW_SYNTHESIS = train.view_synthesis
+
+
+# -- the conjugation against the world's trajectory ------------------------------------------------------
+def _planar_pose(x: float, y: float, psi: float) -> np.ndarray:
+    """4×4 vehicle → world from the rear axle's (x, y, heading ψ) on the ground, written out in numpy."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+@pytest.fixture(scope="module")
+def turning_world() -> World:
+    # 30 km/h, the turn's arc beginning 15 m (1.8 s) into the drive: instants 2.2 to 2.8 s are in the turn.
+    return World.generate(seed=3, duration=4.0, first_turn=15.0, agents=0)
+
+
+@pytest.mark.parametrize("name", ["FV", "RV"])
+@pytest.mark.parametrize("time, other", [(2.5, 2.2), (2.5, 2.8)])
+def test_vehicle_motion_conjugated_is_the_cameras_motion(turning_world, name, time, other):
+    # The vehicle's motion from its route's (x, y, ψ) at the two instants, conjugated with the camera's
+    # extrinsic, equals the camera's motion the world renders with (relative_pose), in a turn.
+    world, camera = turning_world, woodscape_camera(name)
+    x0, y0, psi0 = (float(v) for v in world.route.pose(world.arc_length(time)))
+    x1, y1, psi1 = (float(v) for v in world.route.pose(world.arc_length(other)))
+    assert abs(psi1 - psi0) > 0.05  # the car turns between the two instants: a rotation to get right
+    T_vehicle = np.linalg.inv(_planar_pose(x1, y1, psi1)) @ _planar_pose(x0, y0, psi0)  # vehicle t → vehicle s
+    got = camera_pose_from_vehicle(torch.from_numpy(T_vehicle)[None], camera.extrinsic.double())
+    expected = relative_pose(world, camera, time, other)
+    assert torch.allclose(got, expected, atol=1e-5, rtol=0)
+
+
+def test_conjugation_validates_shapes():
+    with pytest.raises(ValueError, match="extrinsic: expected"):
+        camera_pose_from_vehicle(torch.eye(4).expand(3, 4, 4), torch.eye(4).expand(2, 4, 4))
+    with pytest.raises(ValueError, match="T_vehicle: expected"):
+        camera_pose_from_vehicle(torch.eye(4), torch.eye(4)[None])
+
+
+# -- the training step -----------------------------------------------------------------------------------
+def _warp_poses(pose_frame: str, camera, monkeypatch, translation=(-2.0, 0.0, 0.0), displacement=0.3):
+    """The ``T`` of every ``view_synthesis`` call of one training step whose pose network is stubbed to
+    predict ``translation`` and no rotation for every image (frame t−1 → t): one B×4×4 per call."""
+    torch.manual_seed(0)
+    config = load_config(None, [*TINY, f"pose_frame={pose_frame}", "backward_sequence=true"])
+    objective = SynDistObjective(config)
+    B = camera.extrinsic.shape[0]
+    monkeypatch.setattr(objective.pose, "motion", lambda earlier, later: (
+        torch.zeros(B, 3), torch.tensor(translation).expand(B, 3).clone()))
+    seen = []
+    monkeypatch.setattr(train, "view_synthesis", lambda source, range_map, T, cam: (
+        seen.append(T.detach().clone()) or _VIEW_SYNTHESIS(source, range_map, T, cam)))
+    batch = {"image_prev": torch.rand(B, 3, 32, 64), "image": torch.rand(B, 3, 32, 64), "camera": camera,
+             "displacement": torch.full((B,), displacement)}
+    objective(batch)
+    return seen
+
+
+def _expected(extrinsic: torch.Tensor, translation, displacement: float) -> np.ndarray:
+    """T^c_t→t−1 written out: the stub's T_{t−1→t} (no rotation) rescaled to ``displacement``, inverted
+    (T_t→t−1 = its negated translation), conjugated with C = ``extrinsic`` (camera → vehicle)."""
+    t = np.asarray(translation, dtype=np.float64)
+    T_vehicle = np.eye(4)
+    T_vehicle[:3, 3] = -t / np.linalg.norm(t) * displacement
+    C = extrinsic.double().numpy()
+    return np.stack([np.linalg.inv(c) @ T_vehicle @ c for c in C])
+
+
+def test_vehicle_frame_turns_one_motion_into_forward_front_and_backward_rear(monkeypatch):
+    # One vehicle motion, "the car drove 0.3 m forward" (a T_{t−1→t} of −x), gives the front camera a
+    # camera-frame translation opposite to the rear camera's: frame t−1's front camera is behind (points
+    # farther along its optical axis, +z), the rear camera's is ahead of it (nearer, −z).
+    camera = FisheyeCamera.cat([synthetic_camera(64, 32, "FV"), synthetic_camera(64, 32, "RV")])
+    poses = _warp_poses("vehicle", camera, monkeypatch)
+    assert len(poses) == 2  # target t from t−1, target t−1 from t (backward sequence)
+    T = poses[0].double()
+    expected = _expected(camera.extrinsic, (-2.0, 0.0, 0.0), 0.3)
+    np.testing.assert_allclose(T.numpy(), expected, atol=1e-5, rtol=0)
+    front, rear = T[0, :3, 3], T[1, :3, 3]
+    assert front[2] > 0.25 and rear[2] < -0.25  # along +z, then −z, of a 0.3 m travel
+    assert torch.allclose(front.norm(), torch.tensor(0.3, dtype=torch.float64), atol=1e-5, rtol=0)
+    assert float(torch.nn.functional.cosine_similarity(front, rear, dim=0)) < -0.95
+    # the backward sequence reconstructs t−1 from t with the inverse of the same camera-frame pose
+    np.testing.assert_allclose(poses[1].double().numpy(), np.linalg.inv(expected), atol=1e-5, rtol=0)
+    # read as each camera's motion, the same prediction moves both cameras the same way
+    same = _warp_poses("camera", camera, monkeypatch)[0]
+    assert torch.equal(same[0], same[1])
+
+
+def test_vehicle_frame_is_the_camera_frame_without_an_extrinsic(monkeypatch):
+    fv = synthetic_camera(64, 32, "FV")
+    bare = FisheyeCamera(fv.k, fv.cx, fv.cy, fv.aspect_ratio, fv.width, fv.height)  # identity extrinsic
+    assert torch.equal(bare.extrinsic, torch.eye(4)[None])
+    vehicle = _warp_poses("vehicle", bare, monkeypatch, translation=(0.3, -0.1, 1.5))
+    camera = _warp_poses("camera", bare, monkeypatch, translation=(0.3, -0.1, 1.5))
+    for a, b in zip(vehicle, camera, strict=True):
+        assert torch.allclose(a, b, atol=1e-6, rtol=0)
+
+
+# -- the configuration -----------------------------------------------------------------------------------
+def test_pose_frame_from_yaml_and_override(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("pose_frame: vehicle\n", encoding="utf-8")
+    assert load_config(path).pose_frame == "vehicle"
+    assert load_config(None, ["pose_frame=vehicle"]).pose_frame == "vehicle"
+    assert load_config(path, ["pose_frame=camera"]).pose_frame == "camera"
+    assert load_config(None).pose_frame == "camera"  # the paper's: each camera's own motion
+
+
+def test_bad_pose_frame_names_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="pose_frame: expected one of"):
+        load_config(None, ["pose_frame=car"])
+    path = tmp_path / "run.yaml"
+    path.write_text("pose_frame: 3\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="pose_frame"):
+        load_config(path)
+
+
+def test_shipped_configs_pose_frames():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    assert load_config(root / "laptop.yaml").pose_frame == "vehicle"  # a front and a rear camera, one PoseNet
+    assert load_config(root / "woodscape.yaml", ["data.root=/data/woodscape"]).pose_frame == "camera"
+    assert load_config(root / "kitti.yaml", ["data.root=/data/kitti"]).pose_frame == "camera"
