@@ -1,10 +1,12 @@
 # The base of `syndist ablate` on a laptop CPU (chapter 10): every row of the ablation trains with these
 # settings, and the row sets only its switches (network, robust loss, mask). The benchmark comes first:
 #   syndist benchmark --out data/benchmark
-#   syndist ablate --config configs/ablation_laptop.yaml --seeds 0 1 --jobs 2 --out results/ablation
+#   syndist ablate --config configs/ablation_laptop.yaml --seeds 0 1 --jobs 2 --set run.threads=1 \
+#       --out runs/ablation_laptop
 # What differs from the paper's configs/ablation_gpu.yaml is what configs/laptop.yaml changes for a CPU
 # (chapter 09 measures it): 128×64 images, batch 4, Adam at 3e-4, the output starting at 2 m, frame t
-# alone through the network, no loss clipping; and a fixed budget of updates instead of 17 epochs.
+# alone through the network, no loss clipping, one pose network for the rig reading the car's motion
+# (pose_frame: vehicle); and a fixed budget of updates instead of 17 epochs.
 # The mask starts in the second epoch (180 updates), after one epoch of semantic training.
 data:
   source: synthetic
@@ -29,11 +31,12 @@ optim:
   eps: 1.0e-8
 schedule:
   epochs: 1000
-  max_steps: 300
+  max_steps: 400
 masking:
   start_epoch: 1
 init_distance: 2.0
 backward_sequence: false
+pose_frame: vehicle
 run:
   out: runs/ablation
   device: cpu
