@@ -31,6 +31,7 @@
 # %%
 #| hide
 import csv  # noqa: F401 (the exported cells below use these in the package)
+import dataclasses
 import json  # noqa: F401
 import math  # noqa: F401
 import tempfile
@@ -44,7 +45,7 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera, LensFitError, _opencv_matrices
-from syndist.deploy import FRAME_SUFFIXES, RecordingError
+from syndist.deploy import FRAME_SUFFIXES, FRAMES, RecordingError, point_cloud, write_ply
 from syndist.grading import check, compare
 from syndist.validation import check_size
 
@@ -424,9 +425,10 @@ plt.show()
 #   input, one output-sized term at a time.
 #
 # The exporter is PyTorch's own, `torch.onnx.export` with `dynamo=True` (it needs the `onnx` and
-# `onnxscript` packages: the `onnx` extra); the model is exported for one input size. `load_state_dict_file`
-# gives `syndist export-onnx --checkpoint` its network: a `SynDistNet` with the weights of a file saved by
-# `torch.save(model.state_dict(), path)`.
+# `onnxscript` packages: the `onnx` extra); the model is exported for one input size. `load_network` gives
+# `syndist export-onnx --checkpoint` its network: from a checkpoint that `syndist train` wrote (the network
+# built from the run's own configuration), or a `SynDistNet` with the weights of a file saved by
+# `torch.save(model.state_dict(), path)` (`load_state_dict_file`).
 
 # %%
 #| export deploy
@@ -588,6 +590,33 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     return model
 
 
+def load_network(path, config=None):
+    """The network of ``path``, whichever of the two files it is: a checkpoint written by ``syndist train``
+    (``syndist.train.save_checkpoint``; its own configuration builds the network and ``config`` is not used),
+    or a state dict saved by ``torch.save(model.state_dict(), path)`` (a ``SynDistNet(config)``, see
+    :func:`load_state_dict_file`).
+
+    Returns:
+        (model in eval mode, the run's ``TrainConfig`` for a training checkpoint or None for a state dict).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file: unreadable, or weights of another
+            configuration. ``syndist.train.CheckpointError``: a training checkpoint of another format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint or weights file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - a truncated zip, a pickle, a text file: one clear message
+        raise ValueError(f"{path}: not a file written by torch.save ({type(error).__name__})") from None
+    if isinstance(state, dict) and state.get("format") == "syndist-checkpoint":
+        from syndist.train import load_model
+
+        return load_model(path)
+    return load_state_dict_file(path, config).eval(), None
+
+
 # %% [markdown]
 # The check: the shifted form of the pixel-adaptive convolution against its reference (`unfold`) form of
 # chapter 06, and `exportable_layers` swapping both layers of a SynDistNet for the ``with`` block only, with
@@ -622,6 +651,273 @@ for name in fast:
     compare(f"{name}: exportable layers against the fast ones", exportable[name], fast[name], atol=1e-4, rtol=1e-4)
 
 # %% [markdown]
+# ## 4 · Predictions out: a point cloud per frame and a video
+#
+# `syndist predict` (chapter 09) writes a distance and a segmentation image per input. For a camera of the
+# reader's own it also writes what chapter 11 builds: with `--point-clouds`, one coloured PLY per frame, the
+# points $\mathbf{X}_p = D_p\,\mathbf{r}_p$ of the predicted distance through the camera model, in the camera
+# or (`--frame vehicle`) the vehicle frame; and for a video input, a video of the predictions (the frame, the
+# distance and, for a network with a semantic head, the segmentation side by side), decoded with OpenCV's
+# `VideoCapture` and written with its `VideoWriter` (`mp4v`).
+#
+# The camera of a prediction is the calibration's camera taken through what the network's input went
+# through: WoodScape's ego-vehicle crop when the run cropped and the image's name ends in a WoodScape
+# camera (as `syndist.train.predict_images` does), then the resize to the run's size (`FisheyeCamera.crop`
+# and `.resize`). The calibration is a file (`--calibration`: OpenCV's FileStorage, or a WoodScape JSON),
+# or, for the images of a WoodScape-layout folder (what `syndist import` writes), each image's own
+# `calibration_data/calibration/NAME.json`.
+
+# %%
+#| export deploy
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+"""File suffixes that ``syndist predict`` reads as a video."""
+
+
+def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
+    """A fisheye camera from a calibration file: a WoodScape JSON (an ``intrinsic`` object) or an OpenCV
+    fisheye calibration (``cv2.FileStorage`` YAML, XML or JSON, see ``read_opencv_fisheye``)."""
+    path = Path(path)
+    if path.suffix.lower() == ".json" and path.is_file():
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            data = None
+        if isinstance(data, dict) and "intrinsic" in data:
+            return FisheyeCamera.from_woodscape(path)
+    return FisheyeCamera.from_opencv_file(path, max_error=max_error)
+
+
+def _input_crop(name: str, config, width: int, height: int):
+    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
+    from syndist.data import WOODSCAPE_CROPS, crop_box
+
+    camera = name.split("_")[-1]
+    if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
+        return crop_box(WOODSCAPE_CROPS[camera], width, height)
+    return None
+
+
+def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
+    """The camera of the network's output for an image called ``name`` seen by ``camera``: the run's crop
+    (see :func:`_input_crop`), then the resize to ``config.data.width``×``config.data.height``."""
+    box = _input_crop(name, config, camera.width, camera.height)
+    if box is not None:
+        camera = camera.crop(*box)
+    return camera.resize(config.data.width, config.data.height)
+
+
+def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
+    """H×W×3 uint8 RGB → the network's 1×3×h×w input, cropped and resized as ``predict_images`` does."""
+    from syndist.data import image_tensor
+
+    box = _input_crop(name, config, rgb.shape[1], rgb.shape[0])
+    if box is not None:
+        left, top, width, height = box
+        rgb = rgb[top:top + height, left:left + width]
+    rgb = cv2.resize(rgb, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
+    return image_tensor(np.ascontiguousarray(rgb)).unsqueeze(0)
+
+
+def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
+    """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
+    ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
+    from syndist.scenes import encode_range
+    from syndist.train import SEMANTIC_COLOURS, colourise
+
+    pictures = {}
+    if "distance" in result:
+        distance = result["distance"][0].cpu()
+        pictures["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
+        pictures["distance_raw"] = encode_range(distance)
+    if "semantic" in result:
+        pictures["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
+    return pictures
+
+
+def _camera_of(name: str, source: Path, calibration, cache: dict) -> FisheyeCamera:
+    """The camera of an input: the ``calibration`` file, else a WoodScape folder's JSON beside the image."""
+    if calibration is not None:
+        path = Path(calibration)
+    elif source.parent.name in ("rgb_images", "previous_images"):
+        path = source.parent.parent / "calibration_data" / "calibration" / f"{name.removesuffix('_prev')}.json"
+        if not path.is_file():
+            raise RecordingError(f"{source}: no calibration for the point cloud: {path} does not exist "
+                                 "(pass calibration)")
+    else:
+        raise RecordingError(f"{source}: no calibration for the point cloud (pass calibration: an OpenCV "
+                             "FileStorage file or a WoodScape JSON)")
+    if path not in cache:
+        cache[path] = read_camera_file(path)
+    return cache[path]
+
+
+@dataclass(frozen=True)
+class PredictionSummary:
+    """What :func:`predict_recording` wrote: ``frames`` predictions, the ``files`` (PNG, PLY), the ``video``."""
+
+    frames: int
+    files: tuple[Path, ...]
+    video: Path | None
+
+
+@torch.no_grad()
+def predict_recording(checkpoint, out, images=None, video=None, calibration=None, point_clouds: bool = True,
+                      frame: str = "camera", video_out=None, write_video: bool = True, max_distance: float = 40.0,
+                      device: str = "cpu", progress: bool = True) -> PredictionSummary:
+    """Predict every frame of a video or every image of a list; write point clouds and a video of it.
+
+    Per image ``NAME.png``: ``NAME_distance.png``, ``NAME_distance_raw.png``, ``NAME_semantic.png`` (as
+    ``syndist.train.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
+    ``NAME.mp4``: with ``point_clouds``, ``NAME_{i:05d}.ply``; and the video ``NAME_predictions.mp4`` (or
+    ``video_out``): the network's input, its distance (and segmentation) side by side, at the video's rate.
+    A point cloud holds the pixels with a prediction inside the lens's field of view: ``rays × distance``
+    (:func:`point_cloud`), coloured by the input.
+
+    Args:
+        checkpoint: a checkpoint written by ``syndist train``.
+        out: output folder.
+        images: image files (PNG); or video: a video file (exactly one of the two).
+        calibration: the camera at the inputs' size (:func:`read_camera_file`); for images in a WoodScape
+            folder's ``rgb_images``, default: each image's ``calibration_data/calibration`` JSON.
+        point_clouds: write a PLY per frame. frame: ``"camera"`` or ``"vehicle"`` (needs the extrinsic).
+        video_out, write_video: the predictions' video (video input only).
+
+    Raises:
+        RecordingError, ValueError: naming the file: an unreadable video, a frame of another size than the
+            calibration, no calibration, a vehicle frame without an extrinsic.
+    """
+    from tqdm import tqdm
+
+    from syndist.data import read_png
+    from syndist.train import load_model
+
+    if (images is None) == (video is None):
+        raise ValueError("images, video: expected exactly one of a list of images and a video file")
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
+    model, config = load_model(checkpoint, device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if video is not None:
+        source = Path(video)
+        count, fps, decoded = _video_frames(source)
+        stream = ((f"{source.stem}_{i:05d}", source, frame_bgr[..., ::-1]) for i, frame_bgr in enumerate(decoded))
+    else:
+        count, fps = len(images), None
+        stream = ((Path(p).stem, Path(p), read_png(Path(p), cv2.IMREAD_COLOR)) for p in images)
+    written, cameras, writer, video_path, n = [], {}, None, None, 0
+    try:
+        for name, where, rgb in tqdm(stream, total=count, desc="syndist predict", unit="frame",
+                                     disable=not progress):
+            n += 1
+            image = network_input(rgb, name, config)
+            result = model(image.to(device))
+            pictures = prediction_images(result, max_distance)
+            if video is None:
+                for suffix, picture in pictures.items():
+                    target = out / f"{name}_{suffix}.png"
+                    _write_png(target, picture[..., ::-1] if picture.ndim == 3 else picture)
+                    written.append(target)
+            elif write_video:
+                panel = np.concatenate([(image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)]
+                                       + [pictures[k] for k in ("distance", "semantic") if k in pictures], axis=1)
+                if writer is None:
+                    video_path = Path(video_out) if video_out is not None else out / f"{source.stem}_predictions.mp4"
+                    video_path.parent.mkdir(parents=True, exist_ok=True)
+                    writer = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                             (panel.shape[1], panel.shape[0]))
+                    if not writer.isOpened():
+                        raise OSError(f"{video_path}: OpenCV's VideoWriter could not open it (mp4v)")
+                writer.write(np.ascontiguousarray(panel[..., ::-1]))
+            if point_clouds and "distance" in result:
+                full = _camera_of(name, where, calibration, cameras)
+                if (full.width, full.height) != (rgb.shape[1], rgb.shape[0]):
+                    raise RecordingError(f"{where}: the image is {rgb.shape[1]}×{rgb.shape[0]}, the calibration "
+                                         f"is for {full.width}×{full.height}")
+                if frame == "vehicle" and torch.equal(full.extrinsic[0], torch.eye(4, dtype=full.extrinsic.dtype)):
+                    raise RecordingError(f"{where}: frame='vehicle' needs the camera → vehicle extrinsic, and the "
+                                         "calibration has none (identity)")
+                camera = prediction_camera(full, config, name)
+                distance = result["distance"].cpu().to(camera.k.dtype)
+                points, colours, valid = point_cloud(distance, camera, image.to(distance.dtype), frame)
+                target = write_ply(out / f"{name}.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+                written.append(target)
+    finally:
+        if writer is not None:
+            writer.release()
+    if video_path is not None:
+        written.append(video_path)
+    return PredictionSummary(n, tuple(written), video_path)
+
+
+# %% [markdown]
+# The check: a network with random weights stands in for a trained one (the geometry does not care); its
+# prediction for a frame of a short synthetic video becomes a PLY whose points, read back, are the
+# camera's rays times the predicted distance, and the video of the predictions has the input's frames.
+
+# %%
+from syndist.deploy import predict_recording
+from syndist.models.syndistnet import SynDistNetConfig
+from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
+from syndist.train import TrainConfig, config_to_dict, load_model, save_checkpoint
+
+# a checkpoint in the trainer's format, holding an untrained distance-only network at 64×64
+config = TrainConfig(data=dataclasses.replace(TrainConfig().data, width=64, height=64, crop=False),
+                     model=SynDistNetConfig(use_attention=False, use_semantic_head=False,
+                                            use_semantic_guidance=False))
+torch.manual_seed(0)
+untrained = SynDistNet(config.model)
+checkpoint = save_checkpoint(folder / "step_0000000.pt", {"config": config_to_dict(config), "objective": {
+    f"depth.{key}": value for key, value in untrained.state_dict().items()}})
+
+camera = woodscape_camera("FV", 128, 96)
+world = World.generate(seed=2, duration=1.0, speed_kmh=30.0)
+writer = cv2.VideoWriter(str(folder / "drive.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (128, 96))
+for i in range(3):
+    rgb = render(world, camera, 0.3 + i * FRAME_INTERVAL, supersample=1).image[0].permute(1, 2, 0).numpy()
+    writer.write(np.ascontiguousarray((rgb * 255 + 0.5).astype(np.uint8)[..., ::-1]))
+writer.release()
+K_camera, D_camera, _ = camera.to_opencv_fisheye()
+write_opencv_fisheye(folder / "drive.yaml", K_camera, D_camera, 128, 96, camera.extrinsic[0].numpy())
+summary = predict_recording(checkpoint, folder / "predicted", video=folder / "drive.mp4",
+                            calibration=folder / "drive.yaml", frame="vehicle", progress=False)
+print(f"{summary.frames} frames: {', '.join(p.name for p in summary.files)}")
+
+# the first frame again, by hand: the decoded frame, resized, through the network; rays × distance
+capture = cv2.VideoCapture(str(folder / "drive.mp4"))
+first = cv2.resize(capture.read()[1][..., ::-1], (64, 64), interpolation=cv2.INTER_AREA)
+capture.release()
+network_, _ = load_model(checkpoint)
+with torch.no_grad():
+    distance = network_(torch.from_numpy(np.ascontiguousarray(first)).permute(2, 0, 1)[None].float() / 255)["distance"]
+small = FisheyeCamera.from_opencv_file(folder / "drive.yaml").resize(64, 64)
+inside = small.fov_mask().reshape(-1)
+rays = small.rays().reshape(3, -1)
+expected = small.extrinsic[0, :3, :3] @ (rays * distance.reshape(1, -1)) + small.extrinsic[0, :3, 3:]
+header, body = (folder / "predicted" / "drive_00000.ply").read_bytes().split(b"end_header\n", 1)
+vertices = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
+                                      ("b", "u1")])
+check(len(vertices) == int(inside.sum()), "one point per pixel inside the lens's field of view")
+compare("PLY points against rays × predicted distance (vehicle frame, m)",
+        torch.from_numpy(np.stack([vertices["x"], vertices["y"], vertices["z"]]).astype(np.float32)),
+        expected[:, inside], atol=1e-4, rtol=1e-5)
+capture = cv2.VideoCapture(str(summary.video))
+count, panel = 0, None
+while (grabbed := capture.read())[0]:
+    count, panel = count + 1, grabbed[1]
+capture.release()
+check(count == 3 and panel.shape == (64, 128, 3), "the video: 3 frames of input | distance, 128×64")
+
+# %%
+#| echo: false
+fig, ax = plt.subplots(figsize=(7, 2.6))
+ax.imshow(panel[..., ::-1])
+ax.set(title="the last frame of drive_predictions.mp4: the network's input and its distance (untrained)")
+ax.axis("off")
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
 # ## Summary
 #
 # - `read_opencv_fisheye` reads `cv2.FileStorage` calibrations (YAML, XML, JSON; OpenCV's and ROS's key
@@ -631,7 +927,8 @@ for name in fast:
 #   `SpeedLog.at` interpolates it at the frames' times; frames come from `VideoCapture` or a folder.
 # - `exportable_layers` runs attention by `unfold` and PAC as $k^2$ shifted 1×1 convolutions, the same values
 #   in standard operators; `export_onnx` exports under it with `torch.onnx.export(dynamo=True)`, and
-#   `load_state_dict_file` loads the weights `syndist export-onnx --checkpoint` names.
+#   `load_network` loads the network `syndist export-onnx --checkpoint` names: a training checkpoint or a
+#   state dict.
 #
 # ## References
 #

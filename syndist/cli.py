@@ -6,7 +6,7 @@ Commands::
     syndist generate --out DIR ...    render a synthetic fisheye dataset (syndist.scenes, chapter 02)
     syndist train --config FILE [--set K=V ...] --out RUN   train (syndist.train, chapter 09)
     syndist evaluate --checkpoint CKPT --data ROOT --layout woodscape|kitti|synthetic [--split S]
-    syndist predict --checkpoint CKPT --input IMAGE|DIR --out DIR
+    syndist predict --checkpoint CKPT --input IMAGE|DIR|VIDEO --out DIR [--point-clouds]
     syndist import / export-onnx      a recording as a dataset, the network as ONNX (syndist.deploy, chapter 11)
 
 Options of a command that takes a configuration are built from that configuration's dataclass, so the
@@ -219,27 +219,64 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _predict_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
-        "predict", help="predict distance and semantics for images",
+        "predict", help="predict distance and semantics for images or a video; point clouds",
         description="Colourised distance and segmentation PNGs, and the raw distance as a 16-bit PNG (metres × "
-        "256, the datasets' encoding), for one image or every PNG of a folder (syndist.train, chapter 09).",
+        "256, the datasets' encoding), for one image or every PNG of a folder (syndist.train, chapter 09). "
+        "For a video (decoded by OpenCV's VideoCapture): a video of the predictions, the network's input, "
+        "its distance and segmentation side by side (NAME_predictions.mp4, mp4v). With --point-clouds: a "
+        "coloured PLY per image or frame, rays × predicted distance through the camera model, in the camera "
+        "or the vehicle frame (syndist.deploy, chapter 11).",
     )
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
-    parser.add_argument("--input", required=True, help="a PNG image or a folder of them")
+    parser.add_argument("--input", required=True, help="a PNG image, a folder of them, or a video file (" +
+                        ", ".join(_VIDEO_SUFFIXES) + ")")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--max-distance", type=float, default=40.0, help="top of the colour scale, metres")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    clouds = parser.add_argument_group("point clouds and video (chapter 11)")
+    clouds.add_argument("--point-clouds", action="store_true",
+                        help="also write NAME.ply per image (NAME_00012.ply per frame of a video): the points "
+                        "inside the lens's field of view, coloured by the input")
+    clouds.add_argument("--calibration", type=Path, default=None,
+                        help="the camera of the inputs, at their size: an OpenCV fisheye calibration "
+                        "(cv2.FileStorage YAML, XML or JSON) or a WoodScape calibration JSON (default for images "
+                        "in a WoodScape folder's rgb_images: each image's calibration_data/calibration/NAME.json)")
+    clouds.add_argument("--frame", choices=["camera", "vehicle"], default="camera",
+                        help="the point clouds' frame: camera (OpenCV axes: x right, y down, z forward) or "
+                        "vehicle (ISO 8855 through the calibration's extrinsic) (default: camera)")
+    clouds.add_argument("--prediction-video", action=argparse.BooleanOptionalAction, default=True,
+                        help="for a video input, write the video of the predictions (default: yes)")
+    clouds.add_argument("--video-out", type=Path, default=None,
+                        help="where to write it (default: OUT/NAME_predictions.mp4)")
     parser.set_defaults(func=_cmd_predict)
+
+
+_VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")  # syndist.deploy.VIDEO_SUFFIXES
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     train = _optional("syndist.train", "chapter 09")
     source = Path(args.input)
-    inputs = sorted(source.glob("*.png")) if source.is_dir() else [source]
+    is_video = source.suffix.lower() in _VIDEO_SUFFIXES
+    inputs = [source] if is_video else sorted(source.glob("*.png")) if source.is_dir() else [source]
     if not inputs or not all(p.is_file() for p in inputs):
-        print(f"syndist predict: {source}: no such image, or a folder without PNG images", file=sys.stderr)
+        print(f"syndist predict: {source}: no such image or video, or a folder without PNG images", file=sys.stderr)
         return 1
     try:
-        written = train.predict_images(args.checkpoint, inputs, args.out, args.device, args.max_distance)
+        if is_video or args.point_clouds:
+            from syndist.deploy import RecordingError, predict_recording
+
+            try:
+                summary = predict_recording(args.checkpoint, args.out, images=None if is_video else inputs,
+                                            video=source if is_video else None, calibration=args.calibration,
+                                            point_clouds=args.point_clouds, frame=args.frame,
+                                            video_out=args.video_out, write_video=args.prediction_video,
+                                            max_distance=args.max_distance, device=args.device)
+            except (RecordingError, FileNotFoundError, OSError) as error:
+                raise ValueError(str(error)) from None
+            written = summary.files
+        else:
+            written = train.predict_images(args.checkpoint, inputs, args.out, args.device, args.max_distance)
     except (train.CheckpointError, ValueError) as error:
         print(f"syndist predict: {error}", file=sys.stderr)
         return 1
@@ -298,19 +335,22 @@ def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> 
         "export-onnx",
         help="export the inference network (distance and semantics) to ONNX",
         description="Export SynDistNet's inference network to ONNX for one input size, the attention and "
-        "pixel-adaptive layers in standard operators. --checkpoint takes a file saved with "
-        "torch.save(model.state_dict(), path) (or a dict holding it under 'model'); the network options must "
-        "match the ones it was trained with. Without --checkpoint the weights are random (a test of the "
-        "export).",
+        "pixel-adaptive layers in standard operators. --checkpoint takes a checkpoint written by syndist train "
+        "(RUN/checkpoints/step_*.pt: the network is built from the run's configuration, and the network "
+        "options below are not used), or a file saved with torch.save(model.state_dict(), path) (or a dict "
+        "holding it under 'model'), for which the network options must match the ones it was trained with. "
+        "Without --checkpoint the weights are random (a test of the export).",
     )
-    parser.add_argument("--checkpoint", type=Path, default=None, help="state_dict file of the trained network")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a syndist train checkpoint, or a state_dict file of the network")
     parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
-    parser.add_argument("--size", default="512x256", help="input WIDTHxHEIGHT, multiples of 32 (default: 512x256)")
+    parser.add_argument("--size", default=None, help="input WIDTHxHEIGHT, multiples of 32 (default: the run's "
+                        "training size for a syndist train checkpoint, else 512x256)")
     parser.add_argument("--opset", type=int, default=18, help="ONNX operator set (default: 18)")
     if not with_options:
         return
     config_type = _optional("syndist.models.syndistnet", "chapter 06").SynDistNetConfig
-    group = parser.add_argument_group("network (SynDistNetConfig)")
+    group = parser.add_argument_group("network (SynDistNetConfig; for a state_dict file or random weights)")
     add_dataclass_arguments(group, config_type)
     parser.set_defaults(func=_cmd_export_onnx, config_type=config_type)
 
@@ -318,23 +358,32 @@ def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> 
 def _cmd_export_onnx(args: argparse.Namespace) -> int:
     import torch
 
-    from syndist.deploy import export_onnx, load_state_dict_file
+    from syndist.deploy import export_onnx, load_network
     from syndist.models.syndistnet import SynDistNet
 
     try:
-        width, height = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        print(f"syndist export-onnx: --size: expected WIDTHxHEIGHT like 512x256, got {args.size!r}", file=sys.stderr)
-        return 2
-    try:
         config = dataclass_from_args(args.config_type, args)
+        run = None
         if args.checkpoint is None:
             torch.manual_seed(0)
             model = SynDistNet(config)
         else:
-            model = load_state_dict_file(args.checkpoint, config)
+            model, run = load_network(args.checkpoint, config)
+        if run is not None and config != args.config_type():
+            given = [f.name for f in dataclasses.fields(config) if getattr(config, f.name) != getattr(
+                args.config_type(), f.name) and getattr(config, f.name) != getattr(run.model, f.name)]
+            if given:
+                print(f"syndist export-onnx: {args.checkpoint} is a syndist train checkpoint: its network "
+                      f"configuration is used, not --{', --'.join(g.replace('_', '-') for g in given)}",
+                      file=sys.stderr)
+        size = args.size or (f"{run.data.width}x{run.data.height}" if run is not None else "512x256")
+        try:
+            width, height = (int(v) for v in size.lower().split("x"))
+        except ValueError:
+            print(f"syndist export-onnx: --size: expected WIDTHxHEIGHT like 512x256, got {size!r}", file=sys.stderr)
+            return 2
         path = export_onnx(model, args.out, width, height, args.opset)
-    except (ValueError, FileNotFoundError, ImportError) as error:
+    except (ValueError, FileNotFoundError, ImportError, RuntimeError) as error:
         print(f"syndist export-onnx: {error}", file=sys.stderr)
         return 2
     print(f"syndist export-onnx: wrote {path} ({width}×{height}"
