@@ -496,7 +496,9 @@ plt.show()
 #   N-th frame;
 # - the speed log is a CSV with a header, `time_s` (seconds from the first frame) and `speed_kmh` (or
 #   `speed_mps`), increasing in time and without gaps longer than `max_gap` seconds; it is interpolated
-#   linearly at each frame's time;
+#   linearly at each frame's time; or, for a car with a GPS receiver and no speed log, a **GPS track**
+#   (`--gps`: a CSV of `time_s,latitude,longitude`, or a GPX file), whose speed is the great-circle
+#   (haversine) distance between consecutive fixes over their time step;
 # - frames where the car stands still (speed below `min_speed_kmh`) have no parallax to learn from, and are
 #   skipped and counted;
 # - **without a speed log** the scale is unknown. The import says so (a warning, and `"metric_scale": false`
@@ -529,7 +531,8 @@ class ImportSummary:
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
                      fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
-                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True) -> ImportSummary:
+                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True, gps=None,
+                     gps_max_gap: float = 2.0) -> ImportSummary:
     """Write a recording as a WoodScape-layout dataset that :class:`syndist.data.WoodScapeDataset` reads.
 
     Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
@@ -542,12 +545,14 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         out: the output folder (created).
         calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
         video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
-        speed: a speed CSV (:func:`read_speed_log`), or None: scale-ambiguous (a warning, a nominal speed).
+        speed: a speed CSV (:func:`read_speed_log`), or gps: a GPS track (:func:`read_gps_track`: CSV or
+            GPX), or neither: scale-ambiguous (a warning, a nominal speed).
         every: keep every ``every``-th frame as a sample.
         fps: frames per second; required for a folder of frames, and overrides the video's own.
         camera_name: one of WoodScape's FV, MVL, MVR, RV (the name the reader selects cameras by).
         min_speed_kmh: pairs slower than this are skipped (with a speed log).
-        max_gap: the longest gap (s) accepted between two rows of the speed log.
+        max_gap: the longest gap (s) accepted between two rows of the speed log; gps_max_gap: between two
+            GPS fixes.
         max_error: the largest reprojection difference (pixels) accepted for the lens fit.
         progress: show a tqdm progress bar.
 
@@ -571,7 +576,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     calibration_path = Path(calibration)
     camera = FisheyeCamera.from_opencv_file(calibration_path, max_error=max_error, dtype=torch.float64)
     calibration_json = camera.to_woodscape(name=camera_name)
-    log = None if speed is None else read_speed_log(speed, max_gap)
+    if speed is not None and gps is not None:
+        raise ValueError("speed, gps: expected at most one of a speed log and a GPS track, got both")
+    log_path = Path(speed if speed is not None else gps) if speed is not None or gps is not None else None
+    log = read_speed_log(speed, max_gap) if speed is not None else None if gps is None else \
+        read_gps_track(gps, gps_max_gap)
     if video is not None:
         source = Path(video)
         count, video_fps, decoded = _video_frames(source)
@@ -599,7 +608,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
             raise RecordingError(f"{where}: frame is {frame.shape[1]}×{frame.shape[0]}, but the calibration "
                                  f"{calibration_path} is for {camera.width}×{camera.height}")
         time_us = round(i * 1e6 / fps)
-        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), Path(speed))[0])
+        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), log_path)[0])
         vehicle = {"timestamp": str(time_us), "ego_speed": f"{speed_kmh:.6f}",
                    "ego_speed_source": "nominal" if log is None else "measured"}
         if previous is not None and i % every == 0:
@@ -621,7 +630,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
     summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
     _write_json(out / "import.json", {
-        "source": str(source), "calibration": str(calibration_path), "speed": None if speed is None else str(speed),
+        "source": str(source), "calibration": str(calibration_path),
+        "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
                                                       "rms_error_px": camera.fit_report.rms_error},
@@ -630,8 +640,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
 
 # %%
 #| hide
-from syndist.deploy import (  # appendix I: the speed log, the frame readers, the writers
-    SpeedLog, _folder_frames, _video_frames, _write_json, _write_png, read_speed_log)
+from syndist.deploy import (  # appendix I: the speed log, the GPS track, the frame readers, the writers
+    SpeedLog, _folder_frames, _video_frames, _write_json, _write_png, read_gps_track, read_speed_log)
 
 # %% [markdown]
 # A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it

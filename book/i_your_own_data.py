@@ -21,12 +21,15 @@
 # 1. the **calibration files**: `cv2.FileStorage`'s YAML, XML and JSON, read and written, every error naming
 #    the file and the key;
 # 2. the **recording import's validation**: the speed log (a CSV checked line by line and interpolated at
-#    the frames' times), the frame readers (a video, a folder of images) and the writers;
+#    the frames' times) or a GPS track, the frame readers (a video, a folder of images) and the writers;
 # 3. the **ONNX export's plumbing**: the attention and pixel-adaptive layers swapped for forms made of
-#    standard operators, the export itself, and loading a weights file for `syndist export-onnx`.
+#    standard operators, the export itself, and loading a checkpoint for `syndist export-onnx`;
+# 4. **predictions out**: what `syndist predict` writes for a camera of one's own, a point cloud per frame
+#    and a video of a video's predictions.
 #
-# They export into `syndist.camera` (1) and `syndist.deploy` (2, 3); the tests of `tests/test_deploy.py` and
-# `tests/test_opencv_calibration.py` exercise each error path.
+# They export into `syndist.camera` (1) and `syndist.deploy` (2–4); the tests of `tests/test_deploy.py`,
+# `tests/test_gps_track.py`, `tests/test_own_camera_roundtrip.py` and `tests/test_opencv_calibration.py`
+# exercise each error path.
 
 # %%
 #| hide
@@ -239,8 +242,16 @@ for path, words in [(folder / "pinhole.yaml", "pinhole"), (missing, "missing key
 # The **speed log** is a CSV with a header, `time_s` (seconds from the first frame) and `speed_kmh` (or
 # `speed_mps`), increasing in time and without gaps longer than `max_gap` seconds; `read_speed_log` checks it
 # line by line, and `SpeedLog.at` interpolates it linearly at each frame's time, refusing a frame the log does
-# not cover. The **frames** come from OpenCV's `VideoCapture`, whose frame rate must be stated, or from a
-# folder of images in name order. The **writers** raise an error naming the path rather than returning
+# not cover. A car without a speed log may have a **GPS track** instead (a CSV of `time_s`, `latitude`,
+# `longitude`, or a GPX file): `read_gps_track` turns each pair of consecutive fixes into the mean speed of
+# their interval, the great-circle distance between them by the haversine formula on a sphere of the Earth's
+# mean radius $R$ = 6,371,008.8 m,
+#
+# $$d = 2R\,\operatorname{asin}\sqrt{\sin^2\frac{\Delta\varphi}{2}
+#   + \cos\varphi_1\cos\varphi_2\sin^2\frac{\Delta\lambda}{2}}, \qquad v = \frac{d}{\Delta t},$$
+#
+# placed at the interval's middle and checked fix by fix like the speed log. The **frames** come from
+# OpenCV's `VideoCapture`, whose frame rate must be stated, or from a folder of images in name order. The **writers** raise an error naming the path rather than returning
 # `False` as `cv2.imwrite` does.
 
 # %%
@@ -303,6 +314,101 @@ def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
     if len(times) < 2:
         raise RecordingError(f"{path}: expected at least two rows of readings, got {len(times)}")
     return SpeedLog(np.array(times), np.array(speeds))
+
+
+EARTH_RADIUS_M = 6_371_008.8
+"""The Earth's mean radius (IUGG, metres): the sphere of the haversine formula."""
+
+
+def haversine_distance(lat1, lon1, lat2, lon2) -> np.ndarray:
+    """Great-circle distance (m) between points given in degrees, on a sphere of :data:`EARTH_RADIUS_M`:
+    ``d = 2R·asin(√(sin²(Δφ/2) + cos φ₁ cos φ₂ sin²(Δλ/2)))`` (numpy arrays or numbers, broadcast)."""
+    phi1, phi2 = np.radians(lat1), np.radians(lat2)
+    a = np.sin((phi2 - phi1) / 2) ** 2 + np.cos(phi1) * np.cos(phi2) * np.sin(np.radians(lon2 - lon1) / 2) ** 2
+    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+def _gpx_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, seconds from the first point, latitude, longitude) of a GPX file's track points."""
+    import datetime
+    import xml.etree.ElementTree as ElementTree
+
+    try:
+        tree = ElementTree.parse(path)
+    except ElementTree.ParseError as error:
+        raise RecordingError(f"{path}:{error.position[0]}: not a GPX (XML) file: {error}") from None
+    points = [e for e in tree.iter() if e.tag.rsplit("}", 1)[-1] == "trkpt"]
+    fixes, start = [], None
+    for number, point in enumerate(points, start=1):
+        where = f"{path}: track point {number}"
+        stamp = next((e.text for e in point if e.tag.rsplit("}", 1)[-1] == "time"), None)
+        try:
+            lat, lon = float(point.get("lat")), float(point.get("lon"))
+            when = datetime.datetime.fromisoformat((stamp or "").strip().replace("Z", "+00:00")).timestamp()
+        except (TypeError, ValueError):
+            raise RecordingError(f"{where}: expected lat, lon attributes and an ISO 8601 <time>, got "
+                                 f"{point.get('lat')!r}, {point.get('lon')!r}, {stamp!r}") from None
+        start = when if start is None else start
+        fixes.append((number, when - start, lat, lon))
+    return fixes
+
+
+def _csv_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, time_s, latitude, longitude) of a GPS CSV with a header time_s,latitude,longitude."""
+    with path.open(newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = columns
+        if not {"time_s", "latitude", "longitude"} <= set(columns):
+            raise RecordingError(f"{path}:1: expected a header with time_s, latitude and longitude, "
+                                 f"got {','.join(columns) or 'nothing'}")
+        fixes = []
+        for line, row in enumerate(reader, start=2):
+            try:
+                fixes.append((line, float(row["time_s"]), float(row["latitude"]), float(row["longitude"])))
+            except (TypeError, ValueError):
+                raise RecordingError(f"{path}:{line}: expected numbers in time_s, latitude and longitude, got "
+                                     f"{row.get('time_s')!r}, {row.get('latitude')!r}, {row.get('longitude')!r}")\
+                    from None
+    return fixes
+
+
+def read_gps_track(path, max_gap: float = 2.0) -> SpeedLog:
+    """The speed of a GPS track: the haversine distance between consecutive fixes over their time step.
+
+    A CSV with a header ``time_s,latitude,longitude`` (seconds from the first frame, degrees), or a GPX file
+    (``<trkpt lat= lon=><time>``; its first point is the first frame, time 0). Fix ``j`` and ``j + 1`` give
+    the mean speed ``v_j = d(j, j+1) / (t_{j+1} − t_j)`` of that interval, placed at its middle; the log
+    holds those (and the first and last intervals' speeds at the first and last fix), and ``SpeedLog.at``
+    interpolates them at the frames. No smoothing: a noisy receiver gives a noisy speed.
+
+    Raises:
+        RecordingError: naming the file and the line (CSV) or track point (GPX): a missing column, a value
+            that is not a number, a latitude outside ±90° or longitude outside ±180°, a time not after the
+            previous one, a gap longer than ``max_gap`` seconds, fewer than two fixes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such GPS file")
+    gpx = path.suffix.lower() == ".gpx"
+    fixes = _gpx_fixes(path) if gpx else _csv_fixes(path)
+    for k, (line, t, lat, lon) in enumerate(fixes):
+        where = f"{path}: track point {line}" if gpx else f"{path}:{line}"
+        if not (math.isfinite(t) and abs(lat) <= 90 and abs(lon) <= 180):
+            raise RecordingError(f"{where}: expected a finite time, latitude in [−90, 90] and longitude in "
+                                 f"[−180, 180] degrees, got {t}, {lat}, {lon}")
+        if k and t <= fixes[k - 1][1]:
+            raise RecordingError(f"{where}: time {t} is not after the previous fix's {fixes[k - 1][1]} "
+                                 "(timestamps must increase)")
+        if k and t - fixes[k - 1][1] > max_gap:
+            raise RecordingError(f"{where}: a gap of {t - fixes[k - 1][1]:.3f} s since the previous fix "
+                                 f"(at most {max_gap} s)")
+    if len(fixes) < 2:
+        raise RecordingError(f"{path}: expected at least two GPS fixes, got {len(fixes)}")
+    _, t, lat, lon = (np.array(column, dtype=np.float64) for column in zip(*fixes))
+    speed = haversine_distance(lat[:-1], lon[:-1], lat[1:], lon[1:]) / np.diff(t) * 3.6  # km/h per interval
+    times = np.r_[t[0], 0.5 * (t[:-1] + t[1:]), t[-1]]
+    return SpeedLog(times, np.r_[speed[0], speed, speed[-1]])
 
 
 def _video_frames(path: Path):
@@ -406,6 +512,21 @@ ax.set(xlabel="time from the first frame (s)", ylabel="speed (km/h)",
 ax.legend(fontsize=8)
 plt.tight_layout()
 plt.show()
+
+# %% [markdown]
+# The GPS track's check, a closed form: a car driving north along a meridian at 12.5 m/s (45 km/h), one fix
+# every 0.2 s, is at latitude $\varphi_0 + vt/R$; its speed at every frame must be 45 km/h.
+
+# %%
+from syndist.deploy import read_gps_track
+
+gps_path = folder / "gps.csv"
+fixes = [f"{t:.1f},{48.0 + math.degrees(12.5 * t / 6_371_008.8):.12f},11.5" for t in np.arange(0, 1.01, 0.2)]
+gps_path.write_text("time_s,latitude,longitude\n" + "\n".join(fixes) + "\n", encoding="utf-8")
+gps_speeds = read_gps_track(gps_path).at(frame_times[frame_times <= 1.0], gps_path)
+print(f"speeds from the GPS track at {len(gps_speeds)} frames: {gps_speeds.min():.6f} to {gps_speeds.max():.6f} km/h")
+compare("speed from a meridian track at 12.5 m/s (km/h)", torch.from_numpy(gps_speeds),
+        torch.full((len(gps_speeds),), 45.0, dtype=torch.float64), atol=0, rtol=1e-6)
 
 # %% [markdown]
 # ## 3 · The ONNX export's plumbing
@@ -924,11 +1045,15 @@ plt.show()
 #   names), `write_opencv_fisheye` writes them; a missing key or a pinhole model is refused, naming the file
 #   and the key.
 # - `read_speed_log` checks a speed CSV line by line (header, numbers, speeds ≥ 0, increasing times, gaps);
-#   `SpeedLog.at` interpolates it at the frames' times; frames come from `VideoCapture` or a folder.
+#   `SpeedLog.at` interpolates it at the frames' times; `read_gps_track` gives the same log from a GPS track
+#   (haversine distance over time); frames come from `VideoCapture` or a folder.
 # - `exportable_layers` runs attention by `unfold` and PAC as $k^2$ shifted 1×1 convolutions, the same values
 #   in standard operators; `export_onnx` exports under it with `torch.onnx.export(dynamo=True)`, and
 #   `load_network` loads the network `syndist export-onnx --checkpoint` names: a training checkpoint or a
 #   state dict.
+# - `predict_recording` (`syndist predict --point-clouds`, or a video input) writes a coloured PLY per frame,
+#   rays × predicted distance through the calibration cropped and resized like the network's input, and a
+#   video of the predictions.
 #
 # ## References
 #
@@ -936,3 +1061,6 @@ plt.show()
 # - ROS `sensor_msgs/CameraInfo` and `camera_calibration_parsers` (the `camera_matrix` and
 #   `distortion_coefficients` names).
 # - PyTorch's `torch.onnx.export` with `dynamo=True`; ONNX and ONNX Runtime documentation.
+# - R. W. Sinnott, *Virtues of the Haversine*, Sky and Telescope 68(2), 1984 (the great-circle distance);
+#   H. Moritz, *Geodetic Reference System 1980*, Journal of Geodesy 74, 2000 (the mean radius
+#   R₁ = 6,371,008.8 m); the GPX 1.1 schema (topografix.com).

@@ -291,15 +291,23 @@ def _import_parser(sub: argparse._SubParsersAction) -> None:
         help="import a fisheye video (or frames), an OpenCV calibration and a speed log as a WoodScape dataset",
         description="Write a recording as a WoodScape-layout folder that WoodScapeDataset (and syndist train) "
         "reads: images, previous images, calibration JSON per frame, vehicle data (timestamps in µs, speed in "
-        "km/h). Without --speed the scale is unknown: a warning, a nominal speed, evaluate with median scaling.",
+        "km/h). Without --speed or --gps the scale is unknown: a warning, a nominal speed, evaluate with median "
+        "scaling.",
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--video", type=Path, help="a video file, decoded by OpenCV's VideoCapture")
     source.add_argument("--frames", type=Path, help="a folder of images (read in name order; needs --fps)")
     parser.add_argument("--calibration", type=Path, required=True,
                         help="OpenCV fisheye calibration (cv2.FileStorage YAML, XML or JSON with K and D)")
-    parser.add_argument("--speed", type=Path, default=None,
-                        help="CSV with a header time_s,speed_kmh (or speed_mps); seconds from the first frame")
+    speed = parser.add_mutually_exclusive_group()
+    speed.add_argument("--speed", type=Path, default=None,
+                       help="CSV with a header time_s,speed_kmh (or speed_mps); seconds from the first frame")
+    speed.add_argument("--gps", type=Path, default=None,
+                       help="a GPS track instead: CSV with a header time_s,latitude,longitude (seconds from the "
+                       "first frame, degrees), or a GPX file (its first point at the first frame); speed = "
+                       "haversine distance between consecutive fixes / their time step")
+    parser.add_argument("--gps-max-gap", type=float, default=2.0,
+                        help="the longest time between two GPS fixes accepted, seconds (default: 2.0)")
     parser.add_argument("--every", type=int, default=1, help="keep every N-th frame as a sample (default: 1)")
     parser.add_argument("--fps", type=float, default=None, help="frame rate (default: the video's own)")
     parser.add_argument("--camera-name", default="FV", choices=["FV", "MVL", "MVR", "RV"],
@@ -318,7 +326,8 @@ def _cmd_import(args: argparse.Namespace) -> int:
     try:
         summary = import_recording(args.out, args.calibration, video=args.video, frames=args.frames,
                                    speed=args.speed, every=args.every, fps=args.fps, camera_name=args.camera_name,
-                                   min_speed_kmh=args.min_speed_kmh, max_error=args.max_error)
+                                   min_speed_kmh=args.min_speed_kmh, max_error=args.max_error, gps=args.gps,
+                                   gps_max_gap=args.gps_max_gap)
     except (RecordingError, ValueError, FileNotFoundError) as error:
         print(f"syndist import: {error}", file=sys.stderr)
         return 2

@@ -58,7 +58,8 @@ class ImportSummary:
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
                      fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
-                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True) -> ImportSummary:
+                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True, gps=None,
+                     gps_max_gap: float = 2.0) -> ImportSummary:
     """Write a recording as a WoodScape-layout dataset that :class:`syndist.data.WoodScapeDataset` reads.
 
     Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
@@ -71,12 +72,14 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         out: the output folder (created).
         calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
         video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
-        speed: a speed CSV (:func:`read_speed_log`), or None: scale-ambiguous (a warning, a nominal speed).
+        speed: a speed CSV (:func:`read_speed_log`), or gps: a GPS track (:func:`read_gps_track`: CSV or
+            GPX), or neither: scale-ambiguous (a warning, a nominal speed).
         every: keep every ``every``-th frame as a sample.
         fps: frames per second; required for a folder of frames, and overrides the video's own.
         camera_name: one of WoodScape's FV, MVL, MVR, RV (the name the reader selects cameras by).
         min_speed_kmh: pairs slower than this are skipped (with a speed log).
-        max_gap: the longest gap (s) accepted between two rows of the speed log.
+        max_gap: the longest gap (s) accepted between two rows of the speed log; gps_max_gap: between two
+            GPS fixes.
         max_error: the largest reprojection difference (pixels) accepted for the lens fit.
         progress: show a tqdm progress bar.
 
@@ -100,7 +103,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     calibration_path = Path(calibration)
     camera = FisheyeCamera.from_opencv_file(calibration_path, max_error=max_error, dtype=torch.float64)
     calibration_json = camera.to_woodscape(name=camera_name)
-    log = None if speed is None else read_speed_log(speed, max_gap)
+    if speed is not None and gps is not None:
+        raise ValueError("speed, gps: expected at most one of a speed log and a GPS track, got both")
+    log_path = Path(speed if speed is not None else gps) if speed is not None or gps is not None else None
+    log = read_speed_log(speed, max_gap) if speed is not None else None if gps is None else \
+        read_gps_track(gps, gps_max_gap)
     if video is not None:
         source = Path(video)
         count, video_fps, decoded = _video_frames(source)
@@ -128,7 +135,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
             raise RecordingError(f"{where}: frame is {frame.shape[1]}×{frame.shape[0]}, but the calibration "
                                  f"{calibration_path} is for {camera.width}×{camera.height}")
         time_us = round(i * 1e6 / fps)
-        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), Path(speed))[0])
+        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), log_path)[0])
         vehicle = {"timestamp": str(time_us), "ego_speed": f"{speed_kmh:.6f}",
                    "ego_speed_source": "nominal" if log is None else "measured"}
         if previous is not None and i % every == 0:
@@ -150,7 +157,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
     summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
     _write_json(out / "import.json", {
-        "source": str(source), "calibration": str(calibration_path), "speed": None if speed is None else str(speed),
+        "source": str(source), "calibration": str(calibration_path),
+        "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
                                                       "rms_error_px": camera.fit_report.rms_error},
@@ -285,6 +293,101 @@ def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
     return SpeedLog(np.array(times), np.array(speeds))
 
 
+EARTH_RADIUS_M = 6_371_008.8
+"""The Earth's mean radius (IUGG, metres): the sphere of the haversine formula."""
+
+
+def haversine_distance(lat1, lon1, lat2, lon2) -> np.ndarray:
+    """Great-circle distance (m) between points given in degrees, on a sphere of :data:`EARTH_RADIUS_M`:
+    ``d = 2R·asin(√(sin²(Δφ/2) + cos φ₁ cos φ₂ sin²(Δλ/2)))`` (numpy arrays or numbers, broadcast)."""
+    phi1, phi2 = np.radians(lat1), np.radians(lat2)
+    a = np.sin((phi2 - phi1) / 2) ** 2 + np.cos(phi1) * np.cos(phi2) * np.sin(np.radians(lon2 - lon1) / 2) ** 2
+    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+def _gpx_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, seconds from the first point, latitude, longitude) of a GPX file's track points."""
+    import datetime
+    import xml.etree.ElementTree as ElementTree
+
+    try:
+        tree = ElementTree.parse(path)
+    except ElementTree.ParseError as error:
+        raise RecordingError(f"{path}:{error.position[0]}: not a GPX (XML) file: {error}") from None
+    points = [e for e in tree.iter() if e.tag.rsplit("}", 1)[-1] == "trkpt"]
+    fixes, start = [], None
+    for number, point in enumerate(points, start=1):
+        where = f"{path}: track point {number}"
+        stamp = next((e.text for e in point if e.tag.rsplit("}", 1)[-1] == "time"), None)
+        try:
+            lat, lon = float(point.get("lat")), float(point.get("lon"))
+            when = datetime.datetime.fromisoformat((stamp or "").strip().replace("Z", "+00:00")).timestamp()
+        except (TypeError, ValueError):
+            raise RecordingError(f"{where}: expected lat, lon attributes and an ISO 8601 <time>, got "
+                                 f"{point.get('lat')!r}, {point.get('lon')!r}, {stamp!r}") from None
+        start = when if start is None else start
+        fixes.append((number, when - start, lat, lon))
+    return fixes
+
+
+def _csv_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, time_s, latitude, longitude) of a GPS CSV with a header time_s,latitude,longitude."""
+    with path.open(newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = columns
+        if not {"time_s", "latitude", "longitude"} <= set(columns):
+            raise RecordingError(f"{path}:1: expected a header with time_s, latitude and longitude, "
+                                 f"got {','.join(columns) or 'nothing'}")
+        fixes = []
+        for line, row in enumerate(reader, start=2):
+            try:
+                fixes.append((line, float(row["time_s"]), float(row["latitude"]), float(row["longitude"])))
+            except (TypeError, ValueError):
+                raise RecordingError(f"{path}:{line}: expected numbers in time_s, latitude and longitude, got "
+                                     f"{row.get('time_s')!r}, {row.get('latitude')!r}, {row.get('longitude')!r}")\
+                    from None
+    return fixes
+
+
+def read_gps_track(path, max_gap: float = 2.0) -> SpeedLog:
+    """The speed of a GPS track: the haversine distance between consecutive fixes over their time step.
+
+    A CSV with a header ``time_s,latitude,longitude`` (seconds from the first frame, degrees), or a GPX file
+    (``<trkpt lat= lon=><time>``; its first point is the first frame, time 0). Fix ``j`` and ``j + 1`` give
+    the mean speed ``v_j = d(j, j+1) / (t_{j+1} − t_j)`` of that interval, placed at its middle; the log
+    holds those (and the first and last intervals' speeds at the first and last fix), and ``SpeedLog.at``
+    interpolates them at the frames. No smoothing: a noisy receiver gives a noisy speed.
+
+    Raises:
+        RecordingError: naming the file and the line (CSV) or track point (GPX): a missing column, a value
+            that is not a number, a latitude outside ±90° or longitude outside ±180°, a time not after the
+            previous one, a gap longer than ``max_gap`` seconds, fewer than two fixes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such GPS file")
+    gpx = path.suffix.lower() == ".gpx"
+    fixes = _gpx_fixes(path) if gpx else _csv_fixes(path)
+    for k, (line, t, lat, lon) in enumerate(fixes):
+        where = f"{path}: track point {line}" if gpx else f"{path}:{line}"
+        if not (math.isfinite(t) and abs(lat) <= 90 and abs(lon) <= 180):
+            raise RecordingError(f"{where}: expected a finite time, latitude in [−90, 90] and longitude in "
+                                 f"[−180, 180] degrees, got {t}, {lat}, {lon}")
+        if k and t <= fixes[k - 1][1]:
+            raise RecordingError(f"{where}: time {t} is not after the previous fix's {fixes[k - 1][1]} "
+                                 "(timestamps must increase)")
+        if k and t - fixes[k - 1][1] > max_gap:
+            raise RecordingError(f"{where}: a gap of {t - fixes[k - 1][1]:.3f} s since the previous fix "
+                                 f"(at most {max_gap} s)")
+    if len(fixes) < 2:
+        raise RecordingError(f"{path}: expected at least two GPS fixes, got {len(fixes)}")
+    _, t, lat, lon = (np.array(column, dtype=np.float64) for column in zip(*fixes))
+    speed = haversine_distance(lat[:-1], lon[:-1], lat[1:], lon[1:]) / np.diff(t) * 3.6  # km/h per interval
+    times = np.r_[t[0], 0.5 * (t[:-1] + t[1:]), t[-1]]
+    return SpeedLog(times, np.r_[speed[0], speed, speed[-1]])
+
+
 def _video_frames(path: Path):
     """(count or None, fps, iterator of BGR frames) of a video, decoded by OpenCV's VideoCapture."""
     if not path.is_file():
@@ -343,7 +446,7 @@ def _write_json(path: Path, data) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
-# %% book/i_your_own_data.py, cell 13
+# %% book/i_your_own_data.py, cell 15
 import contextlib
 import io
 import logging
@@ -529,7 +632,7 @@ def load_network(path, config=None):
     return load_state_dict_file(path, config).eval(), None
 
 
-# %% book/i_your_own_data.py, cell 17
+# %% book/i_your_own_data.py, cell 19
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 """File suffixes that ``syndist predict`` reads as a video."""
 
