@@ -837,8 +837,10 @@ plt.show()
 #
 # The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives
 # the same distance and semantics on an image of the synthetic street. A network with random weights would
-# do for the check; we use an untrained one here and the same function exports a trained one
-# (`syndist export-onnx --checkpoint weights.pt`, a file saved with `torch.save(model.state_dict(), path)`).
+# do for the check; we use an untrained one here and the same function exports a trained one:
+# `syndist export-onnx --checkpoint RUN/checkpoints/step_0001000.pt --out model.onnx` takes a checkpoint of
+# `syndist train` (the network built from the run's configuration, at the run's size unless `--size` says
+# otherwise) or a file saved with `torch.save(model.state_dict(), path)`.
 # The latency of each, on this page's CPU, is measured in the same cell, a few interleaved runs each.
 
 # %%
@@ -883,8 +885,31 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
 # running the exportable layers (the exported graph, run eagerly), at the paper's 512×256, and prints the
 # ratios measured in one run: `python bench/onnx.py --size 512x256 --threads 1`.
 #
-# What is left to the reader's own recording: train on the imported folder (chapter 09's `syndist train`),
-# then predict and write one point cloud per frame.
+# ## 5 · Your recording, end to end
+#
+# The whole path for a recording of one's own, in four commands (a car with a GPS receiver and no speed log
+# passes `--gps track.csv` or `--gps track.gpx` instead of `--speed`: appendix I computes the speed from the
+# fixes):
+#
+# ```bash
+# syndist import --video drive.mp4 --calibration opencv.yaml --speed speed.csv --out data/mine
+# syndist train --config configs/laptop.yaml --set data.source=woodscape data.root=data/mine \
+#     data.crop=false data.cameras=[FV] model.use_semantic_head=false model.use_semantic_guidance=false \
+#     --out runs/mine
+# CKPT=$(ls runs/mine/checkpoints/step_*.pt | tail -n 1)   # the newest checkpoint
+# syndist predict --checkpoint $CKPT --input drive.mp4 --calibration opencv.yaml \
+#     --point-clouds --frame vehicle --out predictions/
+# syndist export-onnx --checkpoint $CKPT --out mine.onnx
+# ```
+#
+# The imported folder has no semantic labels, hence a distance-only network, and no ego-vehicle crop of
+# WoodScape's. `syndist predict` on a video writes `drive_predictions.mp4` (the network's input beside its
+# distance) and, with `--point-clouds`, one coloured `drive_00012.ply` per frame: `point_cloud` above, with
+# the calibration resized to the network's input (`--frame vehicle` needs the calibration file's
+# `extrinsic`, the camera → vehicle transform). Given the imported folder's `rgb_images/` instead of the
+# video, it finds each image's calibration in the folder. `tests/test_own_camera_roundtrip.py` runs these
+# four steps on a synthetic recording, small enough to take seconds, and checks the clouds against the
+# camera's rays and the world's ray-traced geometry.
 
 # %%
 #| hide
@@ -902,11 +927,11 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #   default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage` files.
 # - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
 #   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
-#   times, pairs where the car stands skipped; without a speed log, a warning: the scale is unknown, evaluate
-#   with median scaling.
+#   times (or computed from a GPS track, `--gps`), pairs where the car stands skipped; without either, a
+#   warning: the scale is unknown, evaluate with median scaling.
 # - `point_cloud(distance, camera, image, frame)` is rays × range, in the camera frame or, through the
 #   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ to
-#   micrometres.
+#   micrometres. `syndist predict --point-clouds` writes one per frame, and a video of a video's predictions.
 # - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
 #   standard operators (attention by `unfold`, PAC as $k^2$ shifted 1×1 convolutions), which the fast loops are
 #   not; `onnxruntime` gives the same outputs to float32 rounding.
