@@ -58,7 +58,8 @@ class ImportSummary:
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
                      fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
-                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True) -> ImportSummary:
+                     max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True, gps=None,
+                     gps_max_gap: float = 2.0) -> ImportSummary:
     """Write a recording as a WoodScape-layout dataset that :class:`syndist.data.WoodScapeDataset` reads.
 
     Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
@@ -71,12 +72,14 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         out: the output folder (created).
         calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
         video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
-        speed: a speed CSV (:func:`read_speed_log`), or None: scale-ambiguous (a warning, a nominal speed).
+        speed: a speed CSV (:func:`read_speed_log`), or gps: a GPS track (:func:`read_gps_track`: CSV or
+            GPX), or neither: scale-ambiguous (a warning, a nominal speed).
         every: keep every ``every``-th frame as a sample.
         fps: frames per second; required for a folder of frames, and overrides the video's own.
         camera_name: one of WoodScape's FV, MVL, MVR, RV (the name the reader selects cameras by).
         min_speed_kmh: pairs slower than this are skipped (with a speed log).
-        max_gap: the longest gap (s) accepted between two rows of the speed log.
+        max_gap: the longest gap (s) accepted between two rows of the speed log; gps_max_gap: between two
+            GPS fixes.
         max_error: the largest reprojection difference (pixels) accepted for the lens fit.
         progress: show a tqdm progress bar.
 
@@ -100,7 +103,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     calibration_path = Path(calibration)
     camera = FisheyeCamera.from_opencv_file(calibration_path, max_error=max_error, dtype=torch.float64)
     calibration_json = camera.to_woodscape(name=camera_name)
-    log = None if speed is None else read_speed_log(speed, max_gap)
+    if speed is not None and gps is not None:
+        raise ValueError("speed, gps: expected at most one of a speed log and a GPS track, got both")
+    log_path = Path(speed if speed is not None else gps) if speed is not None or gps is not None else None
+    log = read_speed_log(speed, max_gap) if speed is not None else None if gps is None else \
+        read_gps_track(gps, gps_max_gap)
     if video is not None:
         source = Path(video)
         count, video_fps, decoded = _video_frames(source)
@@ -128,7 +135,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
             raise RecordingError(f"{where}: frame is {frame.shape[1]}×{frame.shape[0]}, but the calibration "
                                  f"{calibration_path} is for {camera.width}×{camera.height}")
         time_us = round(i * 1e6 / fps)
-        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), Path(speed))[0])
+        speed_kmh = NOMINAL_SPEED_KMH if log is None else float(log.at(np.array([i / fps]), log_path)[0])
         vehicle = {"timestamp": str(time_us), "ego_speed": f"{speed_kmh:.6f}",
                    "ego_speed_source": "nominal" if log is None else "measured"}
         if previous is not None and i % every == 0:
@@ -150,7 +157,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
     summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
     _write_json(out / "import.json", {
-        "source": str(source), "calibration": str(calibration_path), "speed": None if speed is None else str(speed),
+        "source": str(source), "calibration": str(calibration_path),
+        "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
                                                       "rms_error_px": camera.fit_report.rms_error},
@@ -285,6 +293,101 @@ def read_speed_log(path, max_gap: float = 0.5) -> SpeedLog:
     return SpeedLog(np.array(times), np.array(speeds))
 
 
+EARTH_RADIUS_M = 6_371_008.8
+"""The Earth's mean radius (IUGG, metres): the sphere of the haversine formula."""
+
+
+def haversine_distance(lat1, lon1, lat2, lon2) -> np.ndarray:
+    """Great-circle distance (m) between points given in degrees, on a sphere of :data:`EARTH_RADIUS_M`:
+    ``d = 2R·asin(√(sin²(Δφ/2) + cos φ₁ cos φ₂ sin²(Δλ/2)))`` (numpy arrays or numbers, broadcast)."""
+    phi1, phi2 = np.radians(lat1), np.radians(lat2)
+    a = np.sin((phi2 - phi1) / 2) ** 2 + np.cos(phi1) * np.cos(phi2) * np.sin(np.radians(lon2 - lon1) / 2) ** 2
+    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+def _gpx_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, seconds from the first point, latitude, longitude) of a GPX file's track points."""
+    import datetime
+    import xml.etree.ElementTree as ElementTree
+
+    try:
+        tree = ElementTree.parse(path)
+    except ElementTree.ParseError as error:
+        raise RecordingError(f"{path}:{error.position[0]}: not a GPX (XML) file: {error}") from None
+    points = [e for e in tree.iter() if e.tag.rsplit("}", 1)[-1] == "trkpt"]
+    fixes, start = [], None
+    for number, point in enumerate(points, start=1):
+        where = f"{path}: track point {number}"
+        stamp = next((e.text for e in point if e.tag.rsplit("}", 1)[-1] == "time"), None)
+        try:
+            lat, lon = float(point.get("lat")), float(point.get("lon"))
+            when = datetime.datetime.fromisoformat((stamp or "").strip().replace("Z", "+00:00")).timestamp()
+        except (TypeError, ValueError):
+            raise RecordingError(f"{where}: expected lat, lon attributes and an ISO 8601 <time>, got "
+                                 f"{point.get('lat')!r}, {point.get('lon')!r}, {stamp!r}") from None
+        start = when if start is None else start
+        fixes.append((number, when - start, lat, lon))
+    return fixes
+
+
+def _csv_fixes(path: Path) -> list[tuple[int, float, float, float]]:
+    """(line, time_s, latitude, longitude) of a GPS CSV with a header time_s,latitude,longitude."""
+    with path.open(newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = columns
+        if not {"time_s", "latitude", "longitude"} <= set(columns):
+            raise RecordingError(f"{path}:1: expected a header with time_s, latitude and longitude, "
+                                 f"got {','.join(columns) or 'nothing'}")
+        fixes = []
+        for line, row in enumerate(reader, start=2):
+            try:
+                fixes.append((line, float(row["time_s"]), float(row["latitude"]), float(row["longitude"])))
+            except (TypeError, ValueError):
+                raise RecordingError(f"{path}:{line}: expected numbers in time_s, latitude and longitude, got "
+                                     f"{row.get('time_s')!r}, {row.get('latitude')!r}, {row.get('longitude')!r}")\
+                    from None
+    return fixes
+
+
+def read_gps_track(path, max_gap: float = 2.0) -> SpeedLog:
+    """The speed of a GPS track: the haversine distance between consecutive fixes over their time step.
+
+    A CSV with a header ``time_s,latitude,longitude`` (seconds from the first frame, degrees), or a GPX file
+    (``<trkpt lat= lon=><time>``; its first point is the first frame, time 0). Fix ``j`` and ``j + 1`` give
+    the mean speed ``v_j = d(j, j+1) / (t_{j+1} − t_j)`` of that interval, placed at its middle; the log
+    holds those (and the first and last intervals' speeds at the first and last fix), and ``SpeedLog.at``
+    interpolates them at the frames. No smoothing: a noisy receiver gives a noisy speed.
+
+    Raises:
+        RecordingError: naming the file and the line (CSV) or track point (GPX): a missing column, a value
+            that is not a number, a latitude outside ±90° or longitude outside ±180°, a time not after the
+            previous one, a gap longer than ``max_gap`` seconds, fewer than two fixes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such GPS file")
+    gpx = path.suffix.lower() == ".gpx"
+    fixes = _gpx_fixes(path) if gpx else _csv_fixes(path)
+    for k, (line, t, lat, lon) in enumerate(fixes):
+        where = f"{path}: track point {line}" if gpx else f"{path}:{line}"
+        if not (math.isfinite(t) and abs(lat) <= 90 and abs(lon) <= 180):
+            raise RecordingError(f"{where}: expected a finite time, latitude in [−90, 90] and longitude in "
+                                 f"[−180, 180] degrees, got {t}, {lat}, {lon}")
+        if k and t <= fixes[k - 1][1]:
+            raise RecordingError(f"{where}: time {t} is not after the previous fix's {fixes[k - 1][1]} "
+                                 "(timestamps must increase)")
+        if k and t - fixes[k - 1][1] > max_gap:
+            raise RecordingError(f"{where}: a gap of {t - fixes[k - 1][1]:.3f} s since the previous fix "
+                                 f"(at most {max_gap} s)")
+    if len(fixes) < 2:
+        raise RecordingError(f"{path}: expected at least two GPS fixes, got {len(fixes)}")
+    _, t, lat, lon = (np.array(column, dtype=np.float64) for column in zip(*fixes))
+    speed = haversine_distance(lat[:-1], lon[:-1], lat[1:], lon[1:]) / np.diff(t) * 3.6  # km/h per interval
+    times = np.r_[t[0], 0.5 * (t[:-1] + t[1:]), t[-1]]
+    return SpeedLog(times, np.r_[speed[0], speed, speed[-1]])
+
+
 def _video_frames(path: Path):
     """(count or None, fps, iterator of BGR frames) of a video, decoded by OpenCV's VideoCapture."""
     if not path.is_file():
@@ -343,7 +446,7 @@ def _write_json(path: Path, data) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
-# %% book/i_your_own_data.py, cell 13
+# %% book/i_your_own_data.py, cell 15
 import contextlib
 import io
 import logging
@@ -500,3 +603,212 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     except (RuntimeError, TypeError, AttributeError) as error:
         raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
     return model
+
+
+def load_network(path, config=None):
+    """The network of ``path``, whichever of the two files it is: a checkpoint written by ``syndist train``
+    (``syndist.train.save_checkpoint``; its own configuration builds the network and ``config`` is not used),
+    or a state dict saved by ``torch.save(model.state_dict(), path)`` (a ``SynDistNet(config)``, see
+    :func:`load_state_dict_file`).
+
+    Returns:
+        (model in eval mode, the run's ``TrainConfig`` for a training checkpoint or None for a state dict).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming the file: unreadable, or weights of another
+            configuration. ``syndist.train.CheckpointError``: a training checkpoint of another format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint or weights file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - a truncated zip, a pickle, a text file: one clear message
+        raise ValueError(f"{path}: not a file written by torch.save ({type(error).__name__})") from None
+    if isinstance(state, dict) and state.get("format") == "syndist-checkpoint":
+        from syndist.train import load_model
+
+        return load_model(path)
+    return load_state_dict_file(path, config).eval(), None
+
+
+# %% book/i_your_own_data.py, cell 19
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+"""File suffixes that ``syndist predict`` reads as a video."""
+
+
+def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
+    """A fisheye camera from a calibration file: a WoodScape JSON (an ``intrinsic`` object) or an OpenCV
+    fisheye calibration (``cv2.FileStorage`` YAML, XML or JSON, see ``read_opencv_fisheye``)."""
+    path = Path(path)
+    if path.suffix.lower() == ".json" and path.is_file():
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            data = None
+        if isinstance(data, dict) and "intrinsic" in data:
+            return FisheyeCamera.from_woodscape(path)
+    return FisheyeCamera.from_opencv_file(path, max_error=max_error)
+
+
+def _input_crop(name: str, config, width: int, height: int):
+    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
+    from syndist.data import WOODSCAPE_CROPS, crop_box
+
+    camera = name.split("_")[-1]
+    if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
+        return crop_box(WOODSCAPE_CROPS[camera], width, height)
+    return None
+
+
+def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
+    """The camera of the network's output for an image called ``name`` seen by ``camera``: the run's crop
+    (see :func:`_input_crop`), then the resize to ``config.data.width``×``config.data.height``."""
+    box = _input_crop(name, config, camera.width, camera.height)
+    if box is not None:
+        camera = camera.crop(*box)
+    return camera.resize(config.data.width, config.data.height)
+
+
+def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
+    """H×W×3 uint8 RGB → the network's 1×3×h×w input, cropped and resized as ``predict_images`` does."""
+    from syndist.data import image_tensor
+
+    box = _input_crop(name, config, rgb.shape[1], rgb.shape[0])
+    if box is not None:
+        left, top, width, height = box
+        rgb = rgb[top:top + height, left:left + width]
+    rgb = cv2.resize(rgb, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
+    return image_tensor(np.ascontiguousarray(rgb)).unsqueeze(0)
+
+
+def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
+    """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
+    ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
+    from syndist.scenes import encode_range
+    from syndist.train import SEMANTIC_COLOURS, colourise
+
+    pictures = {}
+    if "distance" in result:
+        distance = result["distance"][0].cpu()
+        pictures["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
+        pictures["distance_raw"] = encode_range(distance)
+    if "semantic" in result:
+        pictures["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
+    return pictures
+
+
+def _camera_of(name: str, source: Path, calibration, cache: dict) -> FisheyeCamera:
+    """The camera of an input: the ``calibration`` file, else a WoodScape folder's JSON beside the image."""
+    if calibration is not None:
+        path = Path(calibration)
+    elif source.parent.name in ("rgb_images", "previous_images"):
+        path = source.parent.parent / "calibration_data" / "calibration" / f"{name.removesuffix('_prev')}.json"
+        if not path.is_file():
+            raise RecordingError(f"{source}: no calibration for the point cloud: {path} does not exist "
+                                 "(pass calibration)")
+    else:
+        raise RecordingError(f"{source}: no calibration for the point cloud (pass calibration: an OpenCV "
+                             "FileStorage file or a WoodScape JSON)")
+    if path not in cache:
+        cache[path] = read_camera_file(path)
+    return cache[path]
+
+
+@dataclass(frozen=True)
+class PredictionSummary:
+    """What :func:`predict_recording` wrote: ``frames`` predictions, the ``files`` (PNG, PLY), the ``video``."""
+
+    frames: int
+    files: tuple[Path, ...]
+    video: Path | None
+
+
+@torch.no_grad()
+def predict_recording(checkpoint, out, images=None, video=None, calibration=None, point_clouds: bool = True,
+                      frame: str = "camera", video_out=None, write_video: bool = True, max_distance: float = 40.0,
+                      device: str = "cpu", progress: bool = True) -> PredictionSummary:
+    """Predict every frame of a video or every image of a list; write point clouds and a video of it.
+
+    Per image ``NAME.png``: ``NAME_distance.png``, ``NAME_distance_raw.png``, ``NAME_semantic.png`` (as
+    ``syndist.train.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
+    ``NAME.mp4``: with ``point_clouds``, ``NAME_{i:05d}.ply``; and the video ``NAME_predictions.mp4`` (or
+    ``video_out``): the network's input, its distance (and segmentation) side by side, at the video's rate.
+    A point cloud holds the pixels with a prediction inside the lens's field of view: ``rays × distance``
+    (:func:`point_cloud`), coloured by the input.
+
+    Args:
+        checkpoint: a checkpoint written by ``syndist train``.
+        out: output folder.
+        images: image files (PNG); or video: a video file (exactly one of the two).
+        calibration: the camera at the inputs' size (:func:`read_camera_file`); for images in a WoodScape
+            folder's ``rgb_images``, default: each image's ``calibration_data/calibration`` JSON.
+        point_clouds: write a PLY per frame. frame: ``"camera"`` or ``"vehicle"`` (needs the extrinsic).
+        video_out, write_video: the predictions' video (video input only).
+
+    Raises:
+        RecordingError, ValueError: naming the file: an unreadable video, a frame of another size than the
+            calibration, no calibration, a vehicle frame without an extrinsic.
+    """
+    from tqdm import tqdm
+
+    from syndist.data import read_png
+    from syndist.train import load_model
+
+    if (images is None) == (video is None):
+        raise ValueError("images, video: expected exactly one of a list of images and a video file")
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
+    model, config = load_model(checkpoint, device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if video is not None:
+        source = Path(video)
+        count, fps, decoded = _video_frames(source)
+        stream = ((f"{source.stem}_{i:05d}", source, frame_bgr[..., ::-1]) for i, frame_bgr in enumerate(decoded))
+    else:
+        count, fps = len(images), None
+        stream = ((Path(p).stem, Path(p), read_png(Path(p), cv2.IMREAD_COLOR)) for p in images)
+    written, cameras, writer, video_path, n = [], {}, None, None, 0
+    try:
+        for name, where, rgb in tqdm(stream, total=count, desc="syndist predict", unit="frame",
+                                     disable=not progress):
+            n += 1
+            image = network_input(rgb, name, config)
+            result = model(image.to(device))
+            pictures = prediction_images(result, max_distance)
+            if video is None:
+                for suffix, picture in pictures.items():
+                    target = out / f"{name}_{suffix}.png"
+                    _write_png(target, picture[..., ::-1] if picture.ndim == 3 else picture)
+                    written.append(target)
+            elif write_video:
+                panel = np.concatenate([(image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)]
+                                       + [pictures[k] for k in ("distance", "semantic") if k in pictures], axis=1)
+                if writer is None:
+                    video_path = Path(video_out) if video_out is not None else out / f"{source.stem}_predictions.mp4"
+                    video_path.parent.mkdir(parents=True, exist_ok=True)
+                    writer = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                             (panel.shape[1], panel.shape[0]))
+                    if not writer.isOpened():
+                        raise OSError(f"{video_path}: OpenCV's VideoWriter could not open it (mp4v)")
+                writer.write(np.ascontiguousarray(panel[..., ::-1]))
+            if point_clouds and "distance" in result:
+                full = _camera_of(name, where, calibration, cameras)
+                if (full.width, full.height) != (rgb.shape[1], rgb.shape[0]):
+                    raise RecordingError(f"{where}: the image is {rgb.shape[1]}×{rgb.shape[0]}, the calibration "
+                                         f"is for {full.width}×{full.height}")
+                if frame == "vehicle" and torch.equal(full.extrinsic[0], torch.eye(4, dtype=full.extrinsic.dtype)):
+                    raise RecordingError(f"{where}: frame='vehicle' needs the camera → vehicle extrinsic, and the "
+                                         "calibration has none (identity)")
+                camera = prediction_camera(full, config, name)
+                distance = result["distance"].cpu().to(camera.k.dtype)
+                points, colours, valid = point_cloud(distance, camera, image.to(distance.dtype), frame)
+                target = write_ply(out / f"{name}.ply", points[0][:, valid[0]], colours[0][:, valid[0]])
+                written.append(target)
+    finally:
+        if writer is not None:
+            writer.release()
+    if video_path is not None:
+        written.append(video_path)
+    return PredictionSummary(n, tuple(written), video_path)
