@@ -623,7 +623,16 @@ class RunConfig:
     nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
         "help": "a non-finite loss: 'stop' (error naming the step; the last checkpoint stays) or 'skip' the update"})
     max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
-    tensorboard: bool = field(default=False, metadata={"help": "also write TensorBoard scalars (needs tensorboard)"})
+    tensorboard: bool = field(default=False, metadata={
+        "help": "also write TensorBoard scalars and image panels to run.out/tensorboard (needs tensorboard)"})
+    image_every: int | None = field(default=None, metadata={
+        "help": "steps between TensorBoard image panels (None: every evaluation, run.eval_every; and step 1)"})
+
+    def __post_init__(self) -> None:
+        for name in ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints", "image_every"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"run.{name}: expected ≥ 1, got {value}")
 
 
 @dataclass(frozen=True)
@@ -1063,7 +1072,8 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # `data.batch_size` is the *global* batch: with four processes each computes a quarter, and with
 # `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same (appendix F
 # checks it). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
-# holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars.
+# holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars and
+# image panels (input, predicted distance, semantics, the dynamic mask μ).
 # `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
 # GPU training in bf16 and inference in fp16.
 #

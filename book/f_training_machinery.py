@@ -626,9 +626,22 @@ def latest_checkpoint(run: str | Path) -> Path | None:
 # %% [markdown]
 # ## 5 · The loop
 #
-# `Trainer` puts the parts together. What a person watches: a tqdm bar (step, loss, images/s), `log.jsonl`
-# in the run folder (one JSON object per logged step, one per evaluation: what `scripts/learning_curve.py`
-# plots), and checkpoints every `run.checkpoint_every` steps.
+# `Trainer` puts the parts together. What a person watches: a tqdm bar (step, loss, images/s, the time
+# left), `log.jsonl` in the run folder (one JSON object per logged step, one per evaluation: what
+# `scripts/learning_curve.py` plots), and checkpoints every `run.checkpoint_every` steps.
+#
+# **TensorBoard.** With `run.tensorboard=true` the same numbers go to `run.out/tensorboard`, and image panels
+# every `run.image_every` steps (by default at each evaluation, and at step 1): the input frame $t$, the
+# predicted distance (colourised from 0 m to the evaluation cap), the predicted semantics in the class
+# colours, and, once masking is active, the mask $\mu$ that the photometric loss applied (black: removed).
+# They show what the step itself computed: hooks on the objective, the network and the photometric loss keep
+# the first micro-batch's tensors of that step, so no forward pass is added.
+#
+# **Out of GPU memory.** An out-of-memory error in a step or an evaluation ends the run with a message that
+# names the step, the micro-batch size and what to change: a smaller `data.micro_batch_size` (the same global
+# batch, accumulated over more micro-batches: the same update), `run.precision=bf16`, `run.channels_last=true`.
+# Nothing is saved after it, so the newest checkpoint is the last good state and `--resume auto` goes on
+# from it.
 #
 # **A non-finite loss.** The default policy is to *stop*: the error names the step and the loss's terms, and
 # since a checkpoint is only written after a good update, the newest checkpoint on disk is the last good
@@ -640,6 +653,10 @@ def latest_checkpoint(run: str | Path) -> Path | None:
 class NonFiniteLossError(FloatingPointError):
     """The loss was NaN or infinite; the message names the step and the terms."""
 
+
+class TrainingOutOfMemoryError(RuntimeError):
+    """A training step or an evaluation ran out of device memory; the message names the step, the
+    micro-batch size and what to change."""
 
 
 def to_device(batch: Mapping, device: torch.device, channels_last: bool = False) -> dict:
@@ -708,6 +725,76 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     return result
 
 
+class TrainingPanels:
+    """What TensorBoard's image panels show of one training step, kept while the step runs.
+
+    Hooks on the objective, its network and its photometric loss keep, for the first micro-batch of an
+    *armed* step, its first ``count`` images: frame t (``image``), the network's distance and semantic logits
+    of frame t (the training step puts frame t first in the network's batch), and the mask ``μ`` the
+    photometric loss receives first (target t at the finest scale; ``None`` without masking). Nothing is
+    kept on other steps, and no forward pass is added.
+
+    Args:
+        objective: the ``SynDistObjective`` whose step is shown.
+        count: images per panel (at most the micro-batch).
+    """
+
+    def __init__(self, objective: SynDistObjective, count: int = 4) -> None:
+        self.count, self.armed, self.captured = count, False, {}
+        self.hooks = [objective.register_forward_pre_hook(self._batch, with_kwargs=True),
+                      objective.depth.register_forward_hook(self._network),
+                      objective.photometric.register_forward_pre_hook(self._loss, with_kwargs=True)]
+
+    def arm(self) -> None:
+        """Keep the tensors of the next step."""
+        self.armed, self.captured = True, {}
+
+    def _batch(self, module, args, kwargs) -> None:
+        if self.armed and "image" not in self.captured:
+            batch = args[0] if args else kwargs["batch"]
+            self.captured["image"] = batch["image"][: self.count].detach()
+
+    def _network(self, module, args, output) -> None:
+        if self.armed and "image" in self.captured and "network" not in self.captured:
+            n = len(self.captured["image"])
+            self.captured["network"] = {k: output[k][:n].detach() for k in ("distance", "semantic") if k in output}
+
+    def _loss(self, module, args, kwargs) -> None:
+        if self.armed and "image" in self.captured and "mask" not in self.captured:
+            mask = kwargs.get("mask")
+            self.captured["mask"] = None if mask is None else mask[: len(self.captured["image"])].detach()
+
+    def write(self, writer, step: int, max_distance: float, show_mask: bool = True) -> list[str]:
+        """Add the kept step's panels to a ``SummaryWriter`` (one image per tag, the panel's images side by
+        side), then disarm.
+
+        Tags: ``images/input`` (frame t), ``images/distance`` (0 to ``max_distance`` metres, ``colourise``),
+        ``images/semantic`` (:data:`SEMANTIC_COLOURS`), ``images/dynamic_mask`` (``μ``: white kept, black
+        removed; with ``show_mask`` and a mask).
+
+        Returns:
+            The tags written.
+        """
+        kept, self.armed, self.captured = self.captured, False, {}
+        panels = {}
+        if "image" in kept:
+            panels["images/input"] = (kept["image"].float().clamp(0, 1).cpu().numpy() * 255).round().astype(
+                np.uint8).transpose(0, 2, 3, 1)
+        network = kept.get("network", {})
+        if "distance" in network:
+            panels["images/distance"] = np.stack([colourise(d[0], vmax=max_distance)
+                                                  for d in network["distance"].float().cpu().numpy()])
+        if "semantic" in network:
+            labels = network["semantic"].argmax(1).cpu().numpy()
+            panels["images/semantic"] = SEMANTIC_COLOURS[labels % len(SEMANTIC_COLOURS)]
+        if show_mask and kept.get("mask") is not None:
+            mask = kept["mask"][:, 0].cpu().numpy().astype(np.uint8) * 255
+            panels["images/dynamic_mask"] = np.repeat(mask[..., None], 3, axis=-1)
+        for tag, images in panels.items():
+            writer.add_images(tag, images, step, dataformats="NHWC")
+        return list(panels)
+
+
 class Trainer:
     """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
 
@@ -764,6 +851,7 @@ class Trainer:
                 raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
                                    "(pip install tensorboard), or set run.tensorboard=false") from None
             self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
+        self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
 
     # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -865,6 +953,44 @@ class Trainer:
         self.step += 1
         return {"skipped": 1.0}
 
+    def _out_of_memory(self, during: str, images: int, error: BaseException) -> TrainingOutOfMemoryError:
+        """The error for running out of device memory ``during`` a step or an evaluation of ``images``
+        per batch: it names the step and says what to change. The gradients are freed; nothing is saved,
+        so the newest checkpoint stays the last good state."""
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.dist.device.type == "cuda":
+            torch.cuda.empty_cache()
+        c, d = self.config, self.dist
+        batch, processes = c.data.batch_size, d.world_size
+        remedies = []
+        smaller = [m for m in range(self.sampler.micro - 1, 0, -1) if batch % (m * processes) == 0]
+        if smaller:
+            remedies.append(f"data.micro_batch_size={smaller[0]} (the same global batch of {batch}, in "
+                            f"{batch // (smaller[0] * processes)} accumulated micro-batches per process: the "
+                            f"same update)")
+        if c.run.precision == "fp32":
+            remedies.append("run.precision=bf16 (activations in half the memory)")
+        if not c.run.channels_last:
+            remedies.append("run.channels_last=true")
+        remedies.append("smaller images (data.width, data.height) or a smaller encoder (model.depth)")
+        last = latest_checkpoint(self.out)
+        kept = f"the last checkpoint, {last}, is kept" if last is not None else "no checkpoint was written yet"
+        reason = str(error).strip().splitlines()[0][:160] if str(error).strip() else type(error).__name__
+        spread = f" in each of {processes} processes" if d.enabled else ""
+        return TrainingOutOfMemoryError(
+            f"step {self.step}: out of memory on {d.device} in {during}, with {images} image(s) of "
+            f"{c.data.width}×{c.data.height} per micro-batch (data.micro_batch_size; global batch "
+            f"data.batch_size={batch}: {self.accumulation} micro-batch(es) per update{spread}); {kept} and "
+            f"nothing was saved after it. Set (--set) {'; or '.join(remedies)}; then continue with "
+            f"--resume auto. ({reason})")
+
+    def _evaluate(self, loader) -> dict:
+        """``evaluate_model`` on the validation loader, with the out-of-memory message of a step."""
+        try:
+            return evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
+        except torch.cuda.OutOfMemoryError as error:
+            raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
+
     # -- the loop ----------------------------------------------------------------------------------
     def _print(self, text: str) -> None:
         if self.dist.is_main:
@@ -914,7 +1040,19 @@ class Trainer:
         return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
 
     def fit(self) -> dict:
-        """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end."""
+        """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end.
+
+        Raises:
+            NonFiniteLossError: a non-finite loss (``run.nan_policy``). TrainingOutOfMemoryError: a step or an
+                evaluation ran out of device memory. Either way the newest checkpoint is the last good state.
+        """
+        try:
+            return self._fit()
+        finally:
+            if self.tensorboard is not None:
+                self.tensorboard.flush()
+
+    def _fit(self) -> dict:
         from tqdm import tqdm
 
         c = self.config
@@ -927,37 +1065,55 @@ class Trainer:
         total = c.schedule.epochs * per_epoch
         if c.schedule.max_steps is not None:
             total = min(total, c.schedule.max_steps)
+        budget = None if c.schedule.max_minutes is None else 60 * c.schedule.max_minutes
         eval_every = c.run.eval_every or per_epoch
         checkpoint_every = c.run.checkpoint_every or per_epoch
+        image_every = c.run.image_every or eval_every
         val_loader = self.validation_loader()
-        start, images = time.perf_counter(), 0
-        bar = tqdm(total=total if c.schedule.max_minutes is None or c.schedule.max_steps is not None else None,
+        start, images, first = time.perf_counter(), 0, self.step
+        bar = tqdm(total=total if budget is None or c.schedule.max_steps is not None else None,
                    initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
-        for micro_batches in self.batches():
-            if self.step >= total:
-                break
-            if c.schedule.max_minutes is not None and time.perf_counter() - start > 60 * c.schedule.max_minutes:
-                self._print(f"wall-clock budget of {c.schedule.max_minutes} min reached at step {self.step}")
-                break
-            record = self.train_step(micro_batches)
-            self.batch_in_epoch += 1
-            images += c.data.batch_size
-            rate = images / (time.perf_counter() - start)
-            bar.update(1)
-            bar.set_postfix(loss=f"{record.get('loss', float('nan')):.4f}", img_s=f"{rate:.1f}")
-            if self.step % c.run.log_every == 0 or self.step == 1:
-                self._log({"step": self.step, "epoch": self.epoch, "images_per_s": rate,
-                           "seconds": time.perf_counter() - start, **record})
-            if self.step % checkpoint_every == 0:
-                self.save()
-            if val_loader is not None and self.step % eval_every == 0:
-                self._log({"step": self.step, "eval": evaluate_model(self.objective.depth, val_loader,
-                                                                      evaluation_cap(c), self.dist.device)})
-        bar.close()
+        with bar:
+            for micro_batches in self.batches():
+                if self.step >= total:
+                    break
+                elapsed = time.perf_counter() - start
+                if budget is not None and elapsed > budget:
+                    self._print(f"wall-clock budget of {c.schedule.max_minutes} min reached at step {self.step}")
+                    break
+                panels = self.panels is not None and (self.step == 0 or (self.step + 1) % image_every == 0)
+                if panels:
+                    self.panels.arm()
+                try:
+                    record = self.train_step(micro_batches)
+                except torch.cuda.OutOfMemoryError as error:
+                    raise self._out_of_memory("the training step", self.sampler.micro, error) from error
+                if panels:
+                    self.panels.write(self.tensorboard, self.step, evaluation_cap(c),
+                                      show_mask=self.masking is not None and self.masking.active)
+                self.batch_in_epoch += 1
+                images += c.data.batch_size
+                elapsed = time.perf_counter() - start
+                rate = images / elapsed
+                bar.update(1)
+                postfix = {"loss": f"{record.get('loss', float('nan')):.4f}", "img_s": f"{rate:.1f}"}
+                if budget is not None:  # the time left: the budget's, or the remaining steps' if sooner
+                    left = budget - elapsed
+                    if bar.total is not None:
+                        left = min(left, (bar.total - self.step) * elapsed / (self.step - first))
+                    postfix["eta"] = tqdm.format_interval(max(0.0, left))
+                bar.set_postfix(postfix)
+                if self.step % c.run.log_every == 0 or self.step == 1:
+                    self._log({"step": self.step, "epoch": self.epoch, "images_per_s": rate,
+                               "seconds": elapsed, **record})
+                if self.step % checkpoint_every == 0:
+                    self.save()
+                if val_loader is not None and self.step % eval_every == 0:
+                    self._log({"step": self.step, "eval": self._evaluate(val_loader)})
         self.save()
         result = {"step": self.step, "seconds": time.perf_counter() - start}
         if val_loader is not None:
-            result["eval"] = evaluate_model(self.objective.depth, val_loader, evaluation_cap(c), self.dist.device)
+            result["eval"] = self._evaluate(val_loader)
             self._log({"step": self.step, "eval": result["eval"]})
         return result
 
