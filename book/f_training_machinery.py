@@ -965,9 +965,9 @@ class Trainer:
         remedies = []
         smaller = [m for m in range(self.sampler.micro - 1, 0, -1) if batch % (m * processes) == 0]
         if smaller:
+            each = " per process" if d.enabled else ""
             remedies.append(f"data.micro_batch_size={smaller[0]} (the same global batch of {batch}, in "
-                            f"{batch // (smaller[0] * processes)} accumulated micro-batches per process: the "
-                            f"same update)")
+                            f"{batch // (smaller[0] * processes)} accumulated micro-batches{each}: the same update)")
         if c.run.precision == "fp32":
             remedies.append("run.precision=bf16 (activations in half the memory)")
         if not c.run.channels_last:

@@ -168,7 +168,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 2
     try:
         result = train.train(config, resume=args.resume)
-    except (train.CheckpointError, train.NonFiniteLossError, ValueError) as error:
+    except (train.CheckpointError, train.NonFiniteLossError, train.TrainingOutOfMemoryError, ValueError) as error:
         print(f"syndist train: {error}", file=sys.stderr)
         return 1
     if result.get("eval"):

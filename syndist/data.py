@@ -289,7 +289,11 @@ def collate(items: Sequence[dict]) -> dict:
         if isinstance(values[0], torch.Tensor):
             shapes = {tuple(v.shape) for v in values}
             if len(shapes) > 1:
-                raise ValueError(f"{key}: expected one shape in the batch, got {sorted(shapes)}")
+                first = {}  # the first sample of each shape, by its name where items have one
+                for i, (item, value) in enumerate(zip(items, values)):
+                    first.setdefault(tuple(value.shape), item.get("name", f"item {i}"))
+                samples = ", ".join(f"{first[s]} is {s}" for s in sorted(shapes))
+                raise ValueError(f"{key}: expected one shape in the batch, got {sorted(shapes)} ({samples})")
             batch[key] = torch.stack(values)
         elif isinstance(values[0], (FisheyeCamera, PinholeCamera)):
             batch[key] = type(values[0]).cat(values)

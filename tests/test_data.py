@@ -351,8 +351,11 @@ def test_collate_rejects_an_empty_list_and_mixed_shapes(tiny):
     small = data.WoodScapeDataset(tiny, size=(32, 16))[0]
     large = data.WoodScapeDataset(tiny, size=(64, 32))[0]
     shapes = r"\[\(3, 16, 32\), \(3, 32, 64\)\]"
-    with pytest.raises(ValueError, match=rf"^image: expected one shape in the batch, got {shapes}$"):
+    named = r"\(00000_FV is \(3, 16, 32\), 00000_FV is \(3, 32, 64\)\)"
+    with pytest.raises(ValueError, match=rf"^image: expected one shape in the batch, got {shapes} {named}$"):
         data.collate([small, large])
+    with pytest.raises(ValueError, match=r"\(item 0 is \(1,\), item 1 is \(2,\)\)$"):
+        data.collate([{"x": torch.zeros(1)}, {"x": torch.zeros(2)}])
     items = [small, data.WoodScapeDataset(tiny, size=(32, 16))[1]]
     del items[1]["distance_gt"]  # a key missing from one item is dropped, not an error
     assert "distance_gt" not in data.collate(items) and data.collate(items)["image"].shape == (2, 3, 16, 32)

@@ -96,3 +96,122 @@ def test_no_tensorboard_no_hooks(tmp_path):
 def test_image_every_must_be_positive():
     with pytest.raises(train.ConfigError, match="run.image_every: expected ≥ 1, got 0"):
         load_config(None, ["run.image_every=0"])
+
+
+# -- out of GPU memory --------------------------------------------------------------------------------
+def _out_of_memory_on_call(monkeypatch, n):
+    """``SynDistObjective.forward`` raises CUDA's out-of-memory error on its ``n``-th call (from 1)."""
+    calls = {"n": 0}
+    forward = train.SynDistObjective.forward
+
+    def forward_or_fail(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        return forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(train.SynDistObjective, "forward", forward_or_fail)
+    return calls
+
+
+def test_out_of_memory_names_the_step_and_the_remedies_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    # Batches of 4 in micro-batches of 2: the second micro-batch of step 2 fails after the first's backward.
+    trainer = _trainer(tmp_path, "data.batch_size=4", "data.micro_batch_size=2", "schedule.max_steps=3",
+                       "run.checkpoint_every=1")
+    _out_of_memory_on_call(monkeypatch, 4)
+    with pytest.raises(TrainingOutOfMemoryError) as raised:
+        trainer.fit()
+    message = str(raised.value)
+    checkpoint = tmp_path / "checkpoints" / "step_0000001.pt"
+    for part in ("step 1: out of memory on cpu in the training step", "2 image(s) of 64×32 per micro-batch",
+                 "data.batch_size=4: 2 micro-batch(es) per update", f"the last checkpoint, {checkpoint}, is kept",
+                 "data.micro_batch_size=1 (the same global batch of 4, in 4 accumulated micro-batches",
+                 "run.precision=bf16", "run.channels_last=true", "--resume auto", "Tried to allocate 2.00 GiB"):
+        assert part in message, part
+    assert isinstance(raised.value.__cause__, torch.OutOfMemoryError)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step_0000001.pt"]
+    assert train.load_checkpoint(checkpoint)["step"] == 1
+    assert all(p.grad is None for p in trainer.objective.parameters())  # the half-accumulated gradients freed
+
+
+def test_out_of_memory_in_the_command_is_a_message_and_exit_status_1(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    overrides = [o for o in tiny_overrides(run, "schedule.max_steps=1", "run.precision=bf16") if "run.out=" not in o]
+    _out_of_memory_on_call(monkeypatch, 1)
+    assert cli.main(["train", "--set", *overrides, "--out", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "syndist train: step 0: out of memory" in err and "no checkpoint was written yet" in err
+    assert "run.precision=bf16" not in err and "Traceback" not in err  # already bf16: not suggested
+    assert not (run / "checkpoints").exists()
+
+
+def test_out_of_memory_in_the_evaluation_is_named(tmp_path, monkeypatch):
+    trainer = _trainer(tmp_path, "schedule.max_steps=2", "run.eval_every=1", "run.checkpoint_every=1")
+
+    def evaluate_fails(*args, **kwargs):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory")
+
+    monkeypatch.setattr(train, "evaluate_model", evaluate_fails)
+    with pytest.raises(TrainingOutOfMemoryError, match=r"step 1: out of memory on cpu in the evaluation, with 2 "):
+        trainer.fit()
+    assert train.latest_checkpoint(tmp_path).name == "step_0000001.pt"
+
+
+# -- the progress bar ------------------------------------------------------------------------------------
+def test_progress_bar_shows_step_loss_images_per_second_and_time_left(tmp_path, capsys):
+    # With a wall-clock budget the bar's total is not the whole schedule: the time left is its own field.
+    _trainer(tmp_path, "schedule.max_steps=2", "schedule.max_minutes=30").fit()
+    bar = capsys.readouterr().err.split("\r")[-2]  # the last update before the bar closed
+    assert "2/2" in bar and "loss=" in bar and "img_s=" in bar and "eta=" in bar, bar
+
+
+# -- bad input: what the other test files leave out -------------------------------------------------------
+def test_nan_skip_counts_and_stops_after_max_skipped_in_a_row(tmp_path, monkeypatch):
+    # Non-finite losses at updates 0, 2 and 3 with run.max_skipped=1: 0 is skipped, 1 trains (the count
+    # starts again), 2 is skipped, 3 is the second in a row and stops the run naming it.
+    trainer = _trainer(tmp_path, "run.nan_policy=skip", "run.max_skipped=1", "schedule.max_steps=6",
+                       "run.checkpoint_every=1")
+    calls = {"n": 0}
+    forward = train.SynDistObjective.forward
+
+    def poisoned(self, *args, **kwargs):
+        loss, terms = forward(self, *args, **kwargs)
+        calls["n"] += 1
+        return (loss * float("nan"), terms) if calls["n"] in (1, 3, 4) else (loss, terms)
+
+    monkeypatch.setattr(train.SynDistObjective, "forward", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"^step 3: the loss is not finite .*step_0000003.pt$"):
+        trainer.fit()
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [(r["step"], "skipped" in r, "loss" in r) for r in log] == [(1, True, False), (2, False, True),
+                                                                      (3, True, False)]
+    assert trainer.skipped == 2 and train.load_checkpoint(train.latest_checkpoint(tmp_path))["step"] == 3
+
+
+def test_calibration_without_a_field_names_the_file_and_the_key(tmp_path):
+    import shutil
+
+    from syndist.data import DatasetError
+    from tests.train_helpers import tiny_dataset
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_dataset(), root)
+    for path in (root / "calibration_data" / "calibration").glob("*.json"):
+        calibration = json.loads(path.read_text())
+        del calibration["intrinsic"]["k1"]
+        path.write_text(json.dumps(calibration))
+    trainer = _trainer(tmp_path / "run", f"data.root={root}", "schedule.max_steps=1")
+    with pytest.raises(DatasetError, match=r"calibration/\d+_FV\.json: calibration dict: missing key 'intrinsic.k1'"):
+        trainer.fit()
+
+
+def test_mixed_image_sizes_in_one_batch_name_the_samples(tmp_path):
+    from syndist.data import WoodScapeDataset
+    from tests.train_helpers import tiny_dataset
+
+    same = WoodScapeDataset(tiny_dataset(), "train", cameras=("FV",), size=(64, 32))
+    smaller = WoodScapeDataset(tiny_dataset(), "train", cameras=("FV",), size=(32, 16))
+    mixed = [same[i] for i in range(7)] + [smaller[7]]  # one sample of another size
+    config = load_config(None, tiny_overrides(tmp_path, "data.batch_size=8", "schedule.max_steps=1"))
+    with pytest.raises(ValueError, match=rf"^image: expected one shape .*{smaller.names[7]} is \(3, 16, 32\)"):
+        Trainer(config, train_dataset=mixed, val_dataset=[]).fit()
