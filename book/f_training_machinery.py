@@ -849,7 +849,7 @@ class Trainer:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
                 raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
-                                   "(pip install tensorboard), or set run.tensorboard=false") from None
+                                   "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
             self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
         self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
 

@@ -93,6 +93,14 @@ def test_no_tensorboard_no_hooks(tmp_path):
     assert not trainer.objective._forward_pre_hooks and not trainer.objective.depth._forward_hooks
 
 
+def test_tensorboard_missing_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # what an absent package gives: ImportError
+    with pytest.raises(RuntimeError, match=r"run.tensorboard: the tensorboard package is not installed"):
+        _trainer(tmp_path, "run.tensorboard=true")
+
+
 def test_image_every_must_be_positive():
     with pytest.raises(train.ConfigError, match="run.image_every: expected ≥ 1, got 0"):
         load_config(None, ["run.image_every=0"])
