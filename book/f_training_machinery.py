@@ -1346,6 +1346,52 @@ with mock.patch.dict(os.environ):  # the automatic choice: an OMP_NUM_THREADS se
 print(choose_threads(None, None, 1, cores=2, load=1.5), "on two cores with another program busy")
 
 # %% [markdown]
+# What TensorBoard shows of a step: one step of a small SynDistNet on two seeded synthetic frames, with
+# masking active from the first step and the ground-truth labels warped (the ablation
+# `masking.ground_truth_labels`, so that $\mu$ is meaningful before the network has learnt anything), read
+# back from the run's event file as TensorBoard reads it. Every pixel that frame $t$'s ground truth labels
+# dynamic must be removed by $\mu$. After one step the distance is still the 8 m it starts at and the
+# semantics are noise: over a run, these panels are where one watches them take shape.
+
+# %%
+import io
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from syndist.masking import DYNAMIC_CLASSES
+from syndist.train import Trainer
+
+run = Path(tempfile.mkdtemp()) / "run"
+small = load_config(None, ["data.width=128", "data.height=64", "data.batch_size=2", "data.cameras=[FV]",
+                           "data.synthetic_pairs=2", "data.synthetic_val_pairs=1", "data.workers=0",
+                           "model.use_attention=false", "init_distance=8", "masking.start_epoch=0",
+                           "masking.ground_truth_labels=true", "schedule.max_steps=1", "run.device=cpu",
+                           "run.threads=1", "run.tensorboard=true", f"run.out={run}"])
+trainer = Trainer(small)
+trainer.masking.threshold = 2.0  # as if the epoch before had ended: every image with dynamic pixels is selected
+trainer.fit()
+events = EventAccumulator(str(run / "tensorboard"), size_guidance={"images": 0})
+events.Reload()
+panels = {tag: plt.imread(io.BytesIO(events.Images(tag)[0].encoded_image_string))
+          for tag in events.Tags()["images"]}
+check(set(panels) == {"images/input", "images/distance", "images/semantic", "images/dynamic_mask"},
+      "four panels: input, distance, semantics, μ")
+first = next(iter(GlobalBatchSampler(2, 2, 2, seed=small.run.seed)))  # the step's micro-batch
+dynamic = np.concatenate([np.isin(trainer.train_set.dataset[i]["semantic"].numpy(), DYNAMIC_CLASSES)
+                          for i in first], axis=1)
+check(dynamic.any() and (panels["images/dynamic_mask"][..., 0][dynamic] == 0).all(),
+      f"μ removes all {dynamic.sum()} pixels of dynamic objects in frame t")
+
+# %%
+#| echo: false
+fig, axes = plt.subplots(4, 1, figsize=(7, 7.2))
+for ax, (tag, image) in zip(axes, panels.items()):
+    ax.imshow(image)
+    ax.set(title=tag, xticks=[], yticks=[])
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
 # ## Summary
 #
 # - Configuration: YAML/JSON plus `--set`, each value checked against its field's type, errors naming the key.
@@ -1354,6 +1400,9 @@ print(choose_threads(None, None, 1, cores=2, load=1.5), "on two cores with anoth
 # - A seeded global order cut into micro-batches: the update does not depend on the number of processes.
 # - Complete, atomic checkpoints read with `weights_only=True`; 2 steps + save + resume + 2 steps equals 4.
 # - A non-finite loss stops the run naming the step, the last checkpoint being the last good state.
+# - Running out of GPU memory stops it too, naming the step, the micro-batch size and what to change.
+# - TensorBoard (`run.tensorboard=true`): the logged numbers, and panels of input, distance, semantics
+#   and $\mu$ taken from the step itself every `run.image_every` steps.
 #
 # References: A. Karpathy, *nanoGPT* (`train.py`: DDP and gradient accumulation); PyTorch documentation,
 # *DistributedDataParallel*, *torch.load(weights_only=True)*; Godard et al., *Digging into self-supervised
