@@ -725,3 +725,106 @@ print(f"RMSE after 10 updates: rl {results['summary']['rl']['rmse']['mean']:.2f}
 check(set(results["runs"]) == {"rl", "syndistnet"}, "both rows must have a finished run")
 compare("resumed RMSE", again["runs"]["syndistnet"]["0"]["rmse"], results["runs"]["syndistnet"]["0"]["rmse"],
         atol=1e-9, rtol=0)
+
+# %% [markdown]
+# ## 5 · The tables, measured
+#
+# The committed run trained every row of the three tables for 400 updates (batch 4, 128×64, the laptop
+# base `configs/ablation_laptop.yaml`) with two seeds, on the laptop benchmark, and evaluated each on its
+# 192 test images (8 drives × 6 frames × 4 cameras, 40 m cap, no median scaling). Its command, commit and
+# configuration are in `results/ablation/results.json`; `scripts/ablation_results.py` copied its small
+# outputs there. The cell below reads them, checks that the summary is what the runs say, and shows the
+# three tables beside the paper's changes.
+
+# %%
+#| hide
+from IPython.display import Markdown, display  # noqa: E402
+
+results = json.loads((RESULTS / "results.json").read_text())
+runs, summary = results["runs"], results["summary"]
+meta = results["meta"]
+print("command:", meta["command"], "\ncommit: ", meta["commit"])
+seeds = {name: sorted(runs[name]) for name in runs}
+print({name: len(s) for name, s in seeds.items()}, "seeds per row")
+# the summary again, from the per-seed figures, independently of collect_results
+for name, per_seed in runs.items():
+    for key in ("rmse", "abs_rel", "miou"):
+        values = [m[key] for m in per_seed.values() if key in m]
+        if values:
+            compare(f"{name} {key} mean", summary[name][key]["mean"], float(np.mean(values)), atol=1e-12, rtol=1e-12)
+check(all(m.get("images") == results["baselines"]["constant"]["images"] for r in runs.values() for m in r.values()),
+      "every row and the baselines are evaluated on the same test images")
+check(min(len(s) for s in seeds.values()) >= 2, "every row has at least two seeds")
+display(Markdown(markdown_tables(results, columns=("abs_rel", "rmse", "rmse_log", "a1", "moving_abs_rel", "miou"))))
+
+# %%
+#| echo: false
+def _bars(ax, names, key, title, scale=1.0):
+    means = [summary[n][key]["mean"] * scale if key in summary.get(n, {}) else np.nan for n in names]
+    stds = [summary[n][key]["std"] * scale if key in summary.get(n, {}) else 0 for n in names]
+    y = np.arange(len(names))
+    ax.barh(y, means, xerr=stds, color="tab:blue", alpha=0.8, capsize=3)
+    for b, style in (("constant", ":"), ("row_median", "--")):
+        if key in results["baselines"].get(b, {}):
+            ax.axvline(results["baselines"][b][key] * scale, color="k", ls=style, lw=1, label=b.replace("_", " "))
+    ax.set_yticks(y, [ABLATION_ROWS[n].label for n in names], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_title(title, fontsize=9)
+
+
+contributions = [n for n in ABLATION_ROWS if "contributions" in ABLATION_ROWS[n].tables and n in summary]
+fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), gridspec_kw=dict(width_ratios=[1.3, 1, 1]))
+_bars(axes[0], contributions, "rmse", "RMSE (m), mean ± std over seeds")
+axes[0].legend(fontsize=7, loc="lower right")
+first = contributions[0]
+ours = [relative_change(summary[n]["rmse"]["mean"], summary[first]["rmse"]["mean"], "rmse") for n in contributions]
+paper = [relative_change(ABLATION_ROWS[n].paper["rmse"], ABLATION_ROWS[first].paper["rmse"], "rmse")
+         for n in contributions]
+y = np.arange(len(contributions))
+axes[1].barh(y - 0.2, ours, height=0.4, label="ours (synthetic, 400 updates)", color="tab:blue")
+axes[1].barh(y + 0.2, paper, height=0.4, label="paper (WoodScape, 17 epochs)", color="tab:orange")
+axes[1].axvline(0, color="k", lw=0.8)
+axes[1].set_yticks(y, [""] * len(y))
+axes[1].invert_yaxis()
+axes[1].set_title("RMSE improvement over the first row (%)", fontsize=9)
+axes[1].legend(fontsize=7)
+_bars(axes[2], contributions, "moving_abs_rel", "Abs Rel on moving-object pixels")
+axes[2].set_yticks(y, [""] * len(y))
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# *Left: RMSE of each row of Table 2 on the benchmark's test drives, with the two baselines. Middle: each
+# row's improvement over the FisheyeDistanceNet row, ours beside the paper's. Right: Abs Rel on the pixels
+# of moving objects, where the mask should help.*
+
+# %%
+#| echo: false
+fig, axes = plt.subplots(1, 3, figsize=(13, 2.6))
+mtl = [n for n in ABLATION_ROWS if "mtl" in ABLATION_ROWS[n].tables and n in summary]
+_bars(axes[0], mtl, "miou", "mIoU (%), Table 1", scale=100)
+_bars(axes[1], [n for n in mtl if "rmse" in summary[n]], "rmse", "RMSE (m), Table 1")
+robust = [n for n in ABLATION_ROWS if "robust" in ABLATION_ROWS[n].tables and n in summary]
+_bars(axes[2], robust, "rmse", "RMSE (m), Table 3")
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# *Table 1 (multi-task learning) and Table 3 (the robust loss's shape) on the benchmark.*
+#
+# ## 6 · What the networks see
+#
+# In the spirit of the paper's Fig. 4: the same test frames (the first column behind a car at the ego
+# speed, then one frame of each camera) for the FisheyeDistanceNet row and for SynDistNet, and for the
+# robust-loss row without and with the mask. Rows are image, predicted distance (0–40 m, dark is near)
+# and predicted semantics; the networks without a semantic head leave the last row empty.
+
+# %%
+#| echo: false
+names = [n for n in ("fisheyedistancenet", "syndistnet", "rl", "rl_mask") if (RESULTS / "panels" / f"{n}_seed0.png").is_file()]
+fig, axes = plt.subplots(len(names), 1, figsize=(11, 3.9 * len(names)))
+for ax, n in zip(np.atleast_1d(axes), names):
+    ax.imshow(plt.imread(RESULTS / "panels" / f"{n}_seed0.png"))
+    ax.axis("off")
+fig.tight_layout()
+plt.show()
