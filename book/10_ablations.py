@@ -828,3 +828,52 @@ for ax, n in zip(np.atleast_1d(axes), names):
     ax.axis("off")
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# ## 7 · What the measurements say
+#
+# RESULTS_DISCUSSION
+#
+# ## 8 · The full ablation on a GPU
+#
+# The same command runs the paper's setting: the `gpu` benchmark (240 drives rendered at WoodScape's
+# 1280×966), trained at 512×256 with batch 20, Ranger at $10^{-4}$ for 12 epochs and $10^{-5}$ for the
+# last 5 of 17, the mask from epoch 12 (`configs/ablation_gpu.yaml`):
+#
+# ```bash
+# syndist benchmark --preset gpu --out data/benchmark_gpu
+# syndist ablate --config configs/ablation_gpu.yaml --seeds 0 1 2 --out runs/ablation_gpu
+# ```
+#
+# One row on several GPUs is a training with that row's switches; `syndist ablate --rows syndistnet
+# --seeds 0` runs one row, and `syndist train` takes the row's settings with `--set` under `torchrun`
+# (appendix F). The pinhole rows are the same with `syndist benchmark --layout kitti` and
+# `data.source=kitti`, where the cap is 80 m.
+#
+# ## Summary
+#
+# - A benchmark with exact ground truth turns the paper's tables into something a reader can re-run: one
+#   command renders it, the same bytes every time, with turns and cars at the ego speed in fixed shares.
+# - Each row of Tables 1–3 is a name, a network of `ablation_configs()` and a few configuration switches;
+#   contradictions are refused before anything trains.
+# - `syndist ablate` trains every row and seed under one budget, resumes what an interruption left, and
+#   writes `results.json`, a CSV and Markdown tables with the two baselines and the paper's changes.
+# - Compare directions and sizes, not absolute numbers: the paper's are on real fisheye video after 17
+#   epochs at 512×256, ours on a synthetic street after 400 updates at 128×64.
+#
+# ## References
+#
+# - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
+#   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
+#   Driving.* WACV 2021. Tables 1–3.
+# - V. Ravi Kumar et al. *FisheyeDistanceNet: Self-Supervised Scale-Aware Distance Estimation using
+#   Monocular Fisheye Camera for Autonomous Driving.* ICRA 2020.
+# - J. T. Barron. *A General and Adaptive Robust Loss Function.* CVPR 2019.
+# - D. Eigen, C. Puhrsch, R. Fergus. *Depth Map Prediction from a Single Image using a Multi-Scale Deep
+#   Network.* NeurIPS 2014 (the metrics).
+#
+# ## Exercise
+#
+# `exercises/10_ablations.py`: add a row of your own and decide, from two rows' per-seed figures, whether a
+# contribution is bigger than the noise between seeds. Before running your row, write down which way you
+# expect it to move RMSE and Abs Rel on moving objects, and why.
