@@ -557,10 +557,11 @@ def _provenance(ablation: AblationConfig, base) -> dict:
             "torch": torch.__version__}
 
 
-def write_results(out: str | Path, meta: Mapping | None = None) -> dict:
-    """Rewrite ``results.json``, ``results.csv`` and ``results.md`` of ``out`` from its finished runs."""
+def write_results(out: str | Path, meta: Mapping | None = None, rows: Mapping[str, AblationRow] | None = None) -> dict:
+    """Rewrite ``results.json``, ``results.csv`` and ``results.md`` of ``out`` from its finished runs
+    (``rows``: their descriptions, default ``ABLATION_ROWS``)."""
     out = Path(out)
-    results = collect_results(out)
+    results = collect_results(out, rows)
     meta_path = out / "meta.json"
     if meta is not None:
         _write_json(meta_path, dict(meta))
@@ -587,17 +588,18 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     from syndist.train import available_cores, load_config
 
     base = load_config(ablation.config, ablation.overrides)
-    if base.data.root is None:
+    if base.data.root is None or not Path(base.data.root).is_dir():
         raise AblationError(f"{ablation.config}: data.root: expected the benchmark folder "
-                            "(syndist benchmark --out DIR), got None")
+                            f"(syndist benchmark --out DIR), got {base.data.root}")
     chosen = select_rows(ablation.rows, rows)
+    described = {**ABLATION_ROWS, **chosen}  # rows passed in are tabulated too
     if not ablation.seeds:
         raise AblationError("seeds: expected at least one seed")
     for name, row in chosen.items():  # every contradiction before any training
         row_config(base, name, row, ablation.seeds[0], run_folder(ablation.out, name, ablation.seeds[0]))
     out = Path(ablation.out)
     meta = _provenance(ablation, base)
-    write_results(out, meta)
+    write_results(out, meta, described)
     if not (out / "baselines.json").is_file():
         _write_json(out / "baselines.json", fit_baselines(base, ablation.split))
     jobs = [(name, row, seed) for seed in ablation.seeds for name, row in chosen.items()]
@@ -605,7 +607,7 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
         for name, row, seed in jobs:
             run_one(base, name, row, seed, out, ablation.split)
             write_panels(out, name, seed, ablation.split, ablation.panels)
-            write_results(out)
+            write_results(out, rows=described)
     else:
         import concurrent.futures
         import multiprocessing
@@ -617,8 +619,8 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
             for future in concurrent.futures.as_completed(futures):
                 name, seed, _ = future.result()
                 write_panels(out, name, seed, ablation.split, ablation.panels)
-                write_results(out)
-    return write_results(out)
+                write_results(out, rows=described)
+    return write_results(out, rows=described)
 
 
 # %% [markdown]
