@@ -92,10 +92,10 @@ _MASK = {"masking.use_masking": True}
 ABLATION_ROWS: dict[str, AblationRow] = {
     "fisheyedistancenet": AblationRow(
         "FisheyeDistanceNet (L1, 4 scales)", "fisheyedistancenet", {"loss.robust": "l1", **_NO_MASK},
-        ("contributions", "robust"), _paper(0.152, 0.768, 2.723, 0.210, 0.812, 0.954, 0.974)),
+        ("contributions", "robust", "scales"), _paper(0.152, 0.768, 2.723, 0.210, 0.812, 0.954, 0.974)),
     "rl": AblationRow(
         "+ RL (distance only)", "distance_only", {"loss.robust": "adaptive", **_NO_MASK},
-        ("contributions", "mtl", "robust"), _paper(0.142, 0.537, 2.316, 0.179, 0.878, 0.971, 0.985)),
+        ("contributions", "mtl", "robust", "scales"), _paper(0.142, 0.537, 2.316, 0.179, 0.878, 0.971, 0.985)),
     "rl_mask": AblationRow(
         "+ RL + Mask", "distance_with_semantic_head", {"loss.robust": "adaptive", **_MASK},
         ("contributions",), _paper(0.133, 0.491, 2.264, 0.168, 0.868, 0.976, 0.988)),
@@ -119,13 +119,20 @@ ABLATION_ROWS: dict[str, AblationRow] = {
     "alpha_2": AblationRow(
         "fixed α = 2", "distance_only", {"loss.robust": "fixed", "loss.alpha": 2.0, **_NO_MASK},
         ("robust",), _paper(0.154, 0.631, 2.532, 0.198, 0.832, 0.965, 0.981)),
+    "l1_one_scale": AblationRow(
+        "L1, one scale", "distance_only", {"loss.robust": "l1", **_NO_MASK}, ("scales",)),
+    "rl_four_scales": AblationRow(
+        "RL, four scales", "fisheyedistancenet", {"loss.robust": "adaptive", **_NO_MASK}, ("scales",)),
 }
 """The rows of the paper's Tables 1–3 (ResNet-18, WoodScape, 512×256, 40 m cap), by name. Table 1's
 "distance only" is Table 2's "+ RL" and Table 3's adaptive row; Table 1's MTL baseline is Table 2's
-"+ RL + Self-Attn + Mask" (their RMSEs are the same figures in the paper)."""
+"+ RL + Self-Attn + Mask" (their RMSEs are the same figures in the paper). Two rows of the course's own,
+``l1_one_scale`` and ``rl_four_scales``, cross the loss with the number of scales: the "+ RL" step of Table 2
+changes both."""
 
 TABLES = {"contributions": "Table 2: one contribution at a time", "mtl": "Table 1: multi-task learning",
-          "robust": "Table 3: the robust loss's shape"}
+          "robust": "Table 3: the robust loss's shape",
+          "scales": "Beyond the paper: the loss and the number of scales, crossed"}
 
 
 # %% book/10_ablations.py, cell 11
@@ -363,9 +370,11 @@ def write_results(out: str | Path, meta: Mapping | None = None, rows: Mapping[st
     out = Path(out)
     results = collect_results(out, rows)
     meta_path = out / "meta.json"
-    if meta is not None:
-        _write_json(meta_path, dict(meta))
-    results["meta"] = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    invocations = json.loads(meta_path.read_text())["invocations"] if meta_path.is_file() else []
+    if meta is not None:  # one more call of run_ablation on this folder: a resume, or more rows or seeds
+        invocations.append(dict(meta))
+        _write_json(meta_path, {"invocations": invocations})
+    results["meta"] = {"invocations": invocations}
     _write_json(out / "results.json", results)
     write_csv(results, out / "results.csv")
     (out / "results.md").write_text(markdown_tables(results), encoding="utf-8")

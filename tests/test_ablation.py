@@ -181,7 +181,8 @@ def test_ablate_writes_well_formed_results(ablated):
     assert all(math.isfinite(m["rmse"]) for m in results["baselines"].values())
     assert results["rows"]["rl"]["label"] == ABLATION_ROWS["rl"].label
     assert results["rows"]["rl"]["paper"]["rmse"] == 2.316  # Table 2, "+ RL"
-    meta = results["meta"]
+    assert len(results["meta"]["invocations"]) == 1  # one call of syndist ablate on this folder
+    meta = results["meta"]["invocations"][0]
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
     assert meta["commit"] == head and len(head) == 40
     assert meta["command"] == " ".join(["syndist", *argv])
