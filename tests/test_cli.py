@@ -13,7 +13,7 @@ import pytest
 from syndist import cli
 
 
-@pytest.mark.parametrize("command", ["export", "generate", "train", "evaluate", "predict"])
+@pytest.mark.parametrize("command", ["export", "generate", "train", "evaluate", "predict", "benchmark", "ablate"])
 def test_every_command_has_help(command):
     result = subprocess.run([sys.executable, "-m", "syndist.cli", command, "--help"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
@@ -22,7 +22,7 @@ def test_every_command_has_help(command):
 
 def test_top_level_help_lists_the_commands():
     result = subprocess.run([sys.executable, "-m", "syndist.cli", "--help"], capture_output=True, text=True)
-    for command in ("export", "generate", "train", "evaluate", "predict"):
+    for command in ("export", "generate", "train", "evaluate", "predict", "benchmark", "ablate"):
         assert command in result.stdout
 
 
