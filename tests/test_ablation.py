@@ -232,7 +232,7 @@ def test_ablate_resumes_after_an_interruption(ablated, tmp_path):
                                                                                "metrics.json").read_text()))
 
 
-@pytest.mark.slow  # about 45 s on two loaded cores: two spawned processes each import torch before training
+@pytest.mark.slow  # tens of seconds: two spawned processes each import torch before they train
 def test_ablate_with_two_jobs_gives_the_same_metrics(ablated, tmp_path):
     # Two worker processes train the two seeds of rl at once; each must match the serial run of the fixture.
     out, settings, _ = ablated
