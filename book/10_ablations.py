@@ -57,10 +57,11 @@ RESULTS = ROOT / "results" / "ablation"
 #
 # The benchmark is a folder in WoodScape's layout (appendix B) rendered by `syndist generate` from fixed
 # seeds, with its own train, validation and test drives: each drive is its own world, so no street of a
-# test drive was ever seen in training. A quarter of the drives turn at their first crossing (the pose
-# network must learn rotation too), and a fifth drive behind a car that keeps the ego speed: the case of
-# chapter 07, where the photometric loss is best explained by an infinite distance and only the mask
-# helps. Drives are drawn per seed, so the same seed is the same kind of drive in any run.
+# test drive was ever seen in training. Each drive turns at its first crossing with probability a quarter
+# (the pose network must learn rotation too), or drives behind a car that keeps the ego speed with
+# probability a fifth: the case of chapter 07, where the photometric loss is best explained by an infinite
+# distance and only the mask helps. The kind is drawn from the drive's seed, so the same seed is the same
+# kind of drive in any run.
 #
 # Two presets: `laptop` (the drives rendered at 256×192, trained at 128×64) and `gpu` (rendered at
 # 1280×966, WoodScape's size, trained at the paper's 512×256). A pinhole variant in KITTI's layout is the
@@ -101,8 +102,9 @@ KITTI_PRESETS: dict[str, dict] = {
 
 
 def benchmark_config(out: str | Path, preset: str = "laptop", layout: str = "woodscape") -> GenerateConfig:
-    """The ``GenerateConfig`` of the ablation benchmark: fixed seed 0, a quarter of the drives in a turn,
-    a fifth behind a car at the ego speed, moving agents, four cameras (or KITTI's one pinhole camera).
+    """The ``GenerateConfig`` of the ablation benchmark: fixed seed 0, each drive in a turn with probability
+    1/4 or behind a car at the ego speed with probability 1/5, moving agents, four cameras (or KITTI's one
+    pinhole camera).
 
     Args:
         out: the folder to write. preset: ``"laptop"`` or ``"gpu"`` (``BENCHMARK_PRESETS``).
@@ -171,10 +173,12 @@ with tempfile.TemporaryDirectory() as tmp:
             m1 = cv2.imread(str(a / "motion_annotations/gtLabels" / f"{stem}.png"), -1) > 0
             kept[s] = (m0 & m1).sum() / max((m0 | m1).sum(), 1)
 print(len(files), "files, identical on the second run:", same, "| kinds:", kinds_tiny)
+print({s: round(float(v), 3) for s, v in kept.items()}, "share of the lead car's pixels kept from frame to frame")
 print({k: np.round(v, 2).tolist() for k, v in rotations.items()}, "degrees between frames")
 check(same, "the benchmark must be the same bytes on every run")
 check(min(rotations.get("turn", [0])) > 1.0 and max(rotations.get("straight", [0]) + rotations.get("lead", [0])) < 0.2,
       "turning drives rotate by more than a degree a frame, straight ones by almost nothing")
+check(len(kept) > 0 and min(kept.values()) > 0.9, "a car at the ego speed stays where it is in the image")
 
 # %% [markdown]
 # ## 2 · Rows are configurations
@@ -466,8 +470,8 @@ def relative_change(value: float, reference: float, key: str) -> float:
 
 
 def markdown_tables(results: Mapping, columns: Sequence[str] = (*METRICS, "moving_abs_rel", "miou")) -> str:
-    """The three tables (paper Tables 2, 1, 3) as Markdown: mean ± std over seeds, and the RMSE (or mIoU)
-    change against each table's first row, ours beside the paper's."""
+    """The tables (paper Tables 2, 1, 3, and the loss crossed with the scales) as Markdown: mean ± std over
+    seeds, and the RMSE change against each table's first row, ours beside the paper's."""
     summary, described = results["summary"], results["rows"]
     lines = []
     for table, title in TABLES.items():
@@ -556,7 +560,8 @@ def _provenance(ablation: AblationConfig, base) -> dict:
     from syndist.train import config_to_dict
 
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).resolve().parent).stdout.strip()  # the package's repository
     except (OSError, subprocess.CalledProcessError):
         commit = None
     return {"command": " ".join(["syndist", "ablate", *sys.argv[2:]]) if sys.argv[1:2] == ["ablate"] else None,
@@ -843,6 +848,54 @@ plt.show()
 # %% [markdown]
 # ## 7 · What the measurements say
 #
+# Each contribution is measured by the pair of rows that differ by it alone, compared seed by seed (the
+# same seed gives both rows the same data order and the same initial weights of what they share), and
+# called clear when the mean change is more than two standard errors of the per-seed changes. With two
+# seeds that is a weak test; a run that diverges in one seed shows as a large spread.
+
+# %%
+#| echo: false
+EFFECTS = [
+    ("the robust loss and one scale (Table 2, + RL)", "fisheyedistancenet", "rl"),
+    ("the robust loss alone, one scale", "l1_one_scale", "rl"),
+    ("the robust loss alone, four scales", "fisheyedistancenet", "rl_four_scales"),
+    ("four scales instead of one, L1", "l1_one_scale", "fisheyedistancenet"),
+    ("four scales instead of one, RL", "rl", "rl_four_scales"),
+    ("a semantic head and the mask (+ Mask)", "rl", "rl_mask"),
+    ("self-attention (+ Self-Attn)", "rl_mask", "rl_attn_mask"),
+    ("semantic guidance (+ SEM)", "rl_attn_mask", "syndistnet"),
+    ("the mask alone, on the full network", "rl_attn_sem", "syndistnet"),
+    ("adaptive α against α = 1", "alpha_1", "rl"),
+]
+
+
+def paired(a: str, b: str, key: str = "rmse") -> tuple[float, float, int]:
+    """Mean and sample std of b − a over the seeds both rows have, and their count."""
+    common = sorted(set(runs.get(a, {})) & set(runs.get(b, {})))
+    d = np.array([runs[b][s][key] - runs[a][s][key] for s in common if key in runs[a][s] and key in runs[b][s]])
+    return (float(d.mean()), float(d.std(ddof=1)) if d.size > 1 else float("nan"), int(d.size)) if d.size else \
+        (float("nan"), float("nan"), 0)
+
+
+diverged = {(n, seed): m["a1"] < 0.25 for n, r in runs.items() for seed, m in r.items() if "a1" in m}
+print("runs whose δ<1.25 fell below 0.25 (the constant baseline's is "
+      f"{results['baselines']['constant']['a1']:.2f}):", sorted(f"{n}/seed {s}" for (n, s), d in diverged.items() if d))
+verdicts = {}
+print(f"{'change':48s} {'Δ RMSE (m)':>16s} {'Δ Abs Rel moving':>18s}  verdict on RMSE")
+for label, a, b in EFFECTS:
+    mean, std, n = paired(a, b)
+    moving, moving_std, _ = paired(a, b, "moving_abs_rel")
+    if n == 0:
+        continue
+    clear = n > 1 and abs(mean) > 2 * std / np.sqrt(n)
+    verdicts[label] = "better" if clear and mean < 0 else "worse" if clear else "within the seeds' noise"
+    print(f"{label:48s} {mean:+7.2f} ± {std:5.2f}   {moving:+8.3f} ± {moving_std:5.3f}  {verdicts[label]}")
+miou_gain = [paired("segmentation_only", b, "miou") for b in ("rl_attn_mask", "syndistnet")]
+print("mIoU with distance as a second task, against segmentation alone: " +
+      ", ".join(f"{b} {100 * m:+.1f} ± {100 * sd:.1f} points" for b, (m, sd, _) in zip(("MTL baseline", "SynDistNet"),
+                                                                                       miou_gain)))
+
+# %% [markdown]
 # RESULTS_DISCUSSION
 #
 # ## 8 · The full ablation on a GPU

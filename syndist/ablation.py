@@ -35,8 +35,9 @@ KITTI_PRESETS: dict[str, dict] = {
 
 
 def benchmark_config(out: str | Path, preset: str = "laptop", layout: str = "woodscape") -> GenerateConfig:
-    """The ``GenerateConfig`` of the ablation benchmark: fixed seed 0, a quarter of the drives in a turn,
-    a fifth behind a car at the ego speed, moving agents, four cameras (or KITTI's one pinhole camera).
+    """The ``GenerateConfig`` of the ablation benchmark: fixed seed 0, each drive in a turn with probability
+    1/4 or behind a car at the ego speed with probability 1/5, moving agents, four cameras (or KITTI's one
+    pinhole camera).
 
     Args:
         out: the folder to write. preset: ``"laptop"`` or ``"gpu"`` (``BENCHMARK_PRESETS``).
@@ -293,8 +294,8 @@ def relative_change(value: float, reference: float, key: str) -> float:
 
 
 def markdown_tables(results: Mapping, columns: Sequence[str] = (*METRICS, "moving_abs_rel", "miou")) -> str:
-    """The three tables (paper Tables 2, 1, 3) as Markdown: mean ± std over seeds, and the RMSE (or mIoU)
-    change against each table's first row, ours beside the paper's."""
+    """The tables (paper Tables 2, 1, 3, and the loss crossed with the scales) as Markdown: mean ± std over
+    seeds, and the RMSE change against each table's first row, ours beside the paper's."""
     summary, described = results["summary"], results["rows"]
     lines = []
     for table, title in TABLES.items():
@@ -356,7 +357,8 @@ def _provenance(ablation: AblationConfig, base) -> dict:
     from syndist.train import config_to_dict
 
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).resolve().parent).stdout.strip()  # the package's repository
     except (OSError, subprocess.CalledProcessError):
         commit = None
     return {"command": " ".join(["syndist", "ablate", *sys.argv[2:]]) if sys.argv[1:2] == ["ablate"] else None,

@@ -431,13 +431,13 @@ def _ablate_parser(sub: argparse._SubParsersAction) -> None:
         "OUT/results.json, results.csv and results.md (mean ± std over seeds) and OUT/panels/. Resumable: "
         "run it again to continue.",
     )
-    parser.add_argument("--config", required=True,
-                        help="base training configuration (e.g. configs/ablation_laptop.yaml)")
+    parser.add_argument("--config", default=None,
+                        help="base training configuration (e.g. configs/ablation_laptop.yaml); needed to train")
     parser.add_argument("--rows", nargs="+", default=[], metavar="ROW", help="rows to run (default: all)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], metavar="N", help="seeds (default: 0 1)")
     parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                         help="override a field of the base configuration for every row")
-    parser.add_argument("--out", required=True, help="ablation folder")
+    parser.add_argument("--out", default=None, help="ablation folder; needed to train and with --report")
     parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, as processes (default: 1)")
     parser.add_argument("--panels", type=int, default=5, help="test frames per qualitative panel (default: 5)")
@@ -453,6 +453,10 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         for name, row in ablation.ABLATION_ROWS.items():
             print(f"{name:20s} {row.label}  [{', '.join(row.tables)}]")
         return 0
+    missing = [f"--{name}" for name in (("out",) if args.report else ("config", "out")) if getattr(args, name) is None]
+    if missing:
+        print(f"syndist ablate: {' and '.join(missing)} required", file=sys.stderr)
+        return 2
     if args.report:
         ablation.write_results(args.out)
         print((Path(args.out) / "results.md").read_text(encoding="utf-8"))
