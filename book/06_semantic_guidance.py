@@ -267,8 +267,8 @@ check(edges[4.0].min() > 0.6, "σ = 4: K > 0.6 everywhere in the window (almost 
 # where $x^r$ is the image shifted by $r$ and $W_r$ the `O×C` slice of the weights at that offset, so
 # $W_r x^r$ is a 1×1 convolution, one matrix product. `pixel_adaptive_conv2d` computes exactly this, with
 # every shifted image a plain slice of one flattened, padded buffer, the two kernels of a mirrored pair of
-# offsets from one computation ($K$ is symmetric), and a hand-written backward pass that recomputes the
-# kernels instead of storing them, so that its memory does not grow with $k^2$.
+# offsets from one computation ($K$ is symmetric), and a hand-written backward pass that keeps only one
+# squared feature distance per pixel and pair of offsets, not $k^2$ copies of the input.
 # {doc}`Appendix E <e_fast_layers>` derives it, its backward pass and its speed; here we check it against
 # the unfold version, values and all five gradients, on an odd-sized image with a 5×5 kernel.
 
@@ -1046,8 +1046,9 @@ plt.show()
 #   off; with a constant guide it is the convolution.
 # - The obvious implementation unfolds input and guide, $k^2$ copies of each. The fast one loops over the
 #   $k^2$ offsets with shifted views, accumulates 1×1 convolutions, and has a hand-derived backward pass
-#   that recomputes the kernels instead of storing them: same values and gradients (checked against the
-#   unfold version here, by `gradcheck` in {doc}`appendix E <e_fast_layers>`), memory independent of $k^2$.
+#   that recomputes the kernels from one squared feature distance per pixel and pair of offsets: same values
+#   and gradients (checked against the unfold version here, by `gradcheck` in
+#   {doc}`appendix E <e_fast_layers>`), and none of unfold's $k^2$ copies of the input.
 # - `SemanticDecoder` and `DistanceDecoder` are monodepth2-style ladders; the distance decoder's fusing
 #   convolutions are PAC layers guided by the semantic decoder's features at the same scale, both decoders
 #   in one forward pass (one-stage training). The sigmoid becomes metres by $D = a\sigma + b$ (fisheye

@@ -409,8 +409,10 @@ check(kept["attention in stages 1–4"] > kept["attention in stages 2–4"] > ke
 #
 # **Backward.** Left to autograd, the loop would save every $K^r \odot x^r$ or $W_r x^r$ and every
 # $F - F^{r}$ for the backward pass, $k^2$ of each: hardly better than unfold. So we write the backward pass
-# ourselves, save only $x$, $F$, $W$ and $\sigma$, and recompute $K^r$ offset by offset (cheap: $D$ products
-# per pixel). With $g = \partial L/\partial x'$, for each offset
+# ourselves. It keeps $x$ and $F$ in the padded flat layout of the forward pass, $W$, $\sigma$ and the squared
+# feature distances $d^r = \lVert F - F^r \rVert^2$ of each mirrored pair, one number per pixel and pair
+# ($(k^2-1)/2$ of them, 4 for $k = 3$, each about the size of one channel of $x$), from which $K^r$ is one
+# exponential again. With $g = \partial L/\partial x'$, for each offset
 #
 # $$\begin{aligned}
 #   \frac{\partial L}{\partial W_r} &= \sum_{\text{batch, pixels}} (K^r \odot g)\, {x^r}^{\!\top}, &
@@ -442,13 +444,18 @@ check(kept["attention in stages 1–4"] > kept["attention in stages 2–4"] > ke
 # and $\partial L/\partial B = \sum g$. Gradients for the shifted views $x^r$ and $F^r$ are added into the
 # padded gradient buffers at the shifted place (for $x$, by the matrix product itself, accumulating in
 # place), and the padding is cut off at the end. The guide's gradient of a mirrored pair is one update too:
-# both offsets add $2E_m\,\partial L/\partial d$ at $m$ and subtract it at $m + \delta$ (for $-\delta$ the
-# difference is $-E$ and the two ends swap), so their coefficients are summed first. Where a neighbour lies
+# both offsets add $a_m E_m$ at $m$ and subtract it at $m + \delta$, with $a = 2\,\partial L/\partial d$ (for
+# $-\delta$ the difference is $-E$ and the two ends swap), so their coefficients are summed first. And
+# $E_m = F_m - F_{m+\delta}$ need not be formed again: the two updates are $a_m F_m$ and $a_m F_{m+\delta}$ at
+# both ends, the cross terms $-a_m F_{m+\delta}$ at $m$ and $-a_m F_m$ at $m + \delta$ are one update each, and
+# the diagonal ones are gathered for all pairs in one coefficient per position and multiplied by $F$ once at
+# the end. Where a neighbour lies
 # in the padding, $x^r = 0$, so $W_r x^r$, $\kappa^r$ and every term above vanish: the value of $K$ there
 # never matters. On the thrown-away positions $g = 0$, so they contribute nothing either.
 #
-# The price is one more pass over the kernel computation in the backward pass; the gain is that memory no
-# longer grows with $k^2$.
+# The price is one more exponential per pair in the backward pass; the gain is that memory grows with $k^2$
+# only by the $(k^2-1)/2$ distance maps, one number per pixel each, where unfold keeps $k^2$ copies of the
+# $C$-channel input.
 
 # %%
 #| export models.pac
@@ -517,9 +524,11 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
     Works on the flattened padded layout of ``_flat_padded``: outputs are computed for ``H × (W + 2p)``
     positions and the ``2p`` extra columns of each row (whose windows wrap around) are dropped; in the
     backward pass their upstream gradient is zero, so they contribute nothing. Mirrored offsets ``±r``
-    share one kernel computation (``_pair_kernel``). Saves only ``x``, ``guide``, ``weight`` and ``sigma``;
-    the kernels are recomputed in the backward pass, so memory does not grow with ``k²``. The temporaries
-    live in buffers allocated once per call (on the CPU a fresh large tensor costs page faults every time).
+    share one kernel computation (``_pair_kernel``). Saves the padded ``x`` and ``guide``, the weights,
+    ``sigma`` and the squared feature distance of each pair (one number per pixel and pair); the kernels are
+    one exponential of them again in the backward pass, so memory grows with ``k²`` only by those scalar
+    maps. The temporaries live in buffers allocated once per call (on the CPU a fresh large tensor costs page
+    faults every time).
     Under autocast (any device) ``pixel_adaptive_conv2d`` calls it in float32 with autocast off (squared
     feature distances and the exponential are not safe in half precision), and the backward pass runs with
     autocast off too. First-order gradients only.
@@ -542,17 +551,19 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
         out = x.new_zeros(B, O, N) if bias is None else bias.view(1, O, 1).expand(B, O, N).contiguous()
         # the centre tap: K = 1, a plain 1×1 convolution
         out.baddbmm_(weights[p, p].expand(B, O, C), x_flat[:, :, centre : centre + N])
+        pairs = _mirrored_offsets(k, Wp)
         capacity = N + 2 * centre  # the longest pair range, N + δ_max
-        difference, distance = x.new_empty(B, D, capacity), x.new_empty(B, capacity)
+        difference = x.new_empty(B, D, capacity)
+        distances = x.new_empty(len(pairs), B, capacity)  # ‖E‖² of each pair, kept for the backward pass
         kernel, product = x.new_empty(B, 1, capacity), x.new_empty(B, O, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
+        for (dy, dx, mirror_dy, mirror_dx, delta), distance in zip(pairs, distances):
             _pair_kernel(guide_flat, centre, delta, N, scale, difference, difference, distance, kernel)
             for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
                 shift = ty * Wp + tx
                 torch.bmm(weights[ty, tx].expand(B, O, C), x_flat[:, :, shift : shift + N], out=product)  # W_r x^r
                 out.addcmul_(product, kernel[:, :, start : start + N])  # += K^r ⊙ (W_r x^r)
-        ctx.save_for_backward(x, guide, weight, sigma)
-        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x_flat, guide_flat, weights, sigma, distances)
+        ctx.shape, ctx.has_bias = (B, C, H, W), bias is not None
         return out.view(B, O, H, Wp)[..., :W].contiguous()
 
     @staticmethod
@@ -564,32 +575,31 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
 
     @staticmethod
     def _backward(ctx, grad_out):
-        x, guide, weight, sigma = ctx.saved_tensors
+        x_flat, guide_flat, weights, sigma, distances = ctx.saved_tensors
         need_x, need_guide, need_weight, need_bias, need_sigma = ctx.needs_input_grad
-        B, C, H, W = x.shape
-        O, _, k, _ = weight.shape
-        D, p = guide.shape[1], k // 2
+        B, C, H, W = ctx.shape
+        k, _, O, _ = weights.shape
+        p = k // 2
         Wp, N = W + 2 * p, H * (W + 2 * p)
         centre = p * Wp + p
-        x_flat, guide_flat = _flat_padded(x, p), _flat_padded(guide, p)
-        weights = weight.permute(2, 3, 0, 1).contiguous()  # k×k×O×C
         g = F.pad(grad_out, (0, 2 * p)).flatten(2)  # B×O×N: ∂L/∂x', zero on the dropped columns
         scale = -0.5 / sigma**2
         grad_x_flat = torch.zeros_like(x_flat) if need_x else None
-        grad_guide_flat = torch.zeros_like(guide_flat) if need_guide else None
-        grad_weights = torch.zeros_like(weights) if need_weight else None
+        grad_weights = x_flat.new_empty(weights.shape) if need_weight else None  # every tap writes its own
         grad_sigma = torch.zeros_like(sigma) if need_sigma else None
-
         need_kappa = need_guide or need_sigma
-        grad_x_r = x.new_empty(B, C, N)  # ∂L/∂x^r of one offset
+        grad_x_r = x_flat.new_empty(B, C, N)  # ∂L/∂x^r of one offset
 
         def taps(ty: int, tx: int, g_kernel: torch.Tensor, kappa: torch.Tensor | None = None) -> None:
             """∂L/∂W_r = Σ (K^r ⊙ g) x^rᵀ and ∂L/∂x^r = W_rᵀ (K^r ⊙ g), the latter added at the shifted place;
             with ``kappa``, also κ^r = Σ_c x^r_c (∂L/∂x^r)_c into it."""
             shift = ty * Wp + tx
             x_r = x_flat[:, :, shift : shift + N]
-            if need_weight:
-                grad_weights[ty, tx] = torch.bmm(g_kernel, x_r.transpose(1, 2)).sum(0)
+            if need_weight:  # summed over the batch, straight into the tap's O×C slice
+                if B == 1:
+                    torch.mm(g_kernel[0], x_r[0].t(), out=grad_weights[ty, tx])
+                else:
+                    torch.sum(torch.bmm(g_kernel, x_r.transpose(1, 2)), dim=0, out=grad_weights[ty, tx])
             if kappa is None and need_x:
                 grad_x_flat[:, :, shift : shift + N].baddbmm_(weights[ty, tx].t().expand(B, C, O), g_kernel)
             elif kappa is not None:
@@ -599,15 +609,18 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
                 torch.sum(grad_x_r.mul_(x_r), dim=1, out=kappa)
 
         taps(p, p, g)  # the centre tap: K = 1 and F − F^r = 0, so nothing for the guide or σ
-        capacity = N + 2 * centre
-        difference, squares = x.new_empty(B, D, capacity), x.new_empty(B, D, capacity)
-        distance, kernel, gamma = x.new_empty(B, capacity), x.new_empty(B, 1, capacity), x.new_empty(B, capacity)
-        g_kernel, kappa = x.new_empty(B, O, N), x.new_empty(B, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
-            length = _pair_kernel(guide_flat, centre, delta, N, scale, difference, squares, distance, kernel)
+        capacity = distances.shape[-1]
+        kernel, gamma = x_flat.new_empty(B, 1, capacity), x_flat.new_empty(B, capacity)
+        g_kernel, kappa = x_flat.new_empty(B, O, N), x_flat.new_empty(B, N)
+        if need_guide:
+            grad_guide_flat = torch.zeros_like(guide_flat)
+            diagonal = x_flat.new_zeros(B, 1, guide_flat.shape[-1])  # Σ of the coefficients at each position
+        for (dy, dx, mirror_dy, mirror_dx, delta), distance in zip(_mirrored_offsets(k, Wp), distances):
+            length = N + delta
+            torch.mul(distance[:, :length].unsqueeze(1), scale, out=kernel[:, :, :length]).exp_()  # K, again
             gamma[:, :length].zero_()
             for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
-                kernel_r = kernel[:, :, start : start + N]  # K^r, recomputed
+                kernel_r = kernel[:, :, start : start + N]
                 # with K^r ⊙ g; κ^r = K^r Σ_o g_o (W_r x^r)_o = Σ_c x^r_c (W_rᵀ (K^r ⊙ g))_c, from ∂L/∂x^r
                 taps(ty, tx, torch.mul(g, kernel_r, out=g_kernel), kappa if need_kappa else None)
                 if need_kappa:
@@ -615,19 +628,23 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
                         grad_sigma += (kappa * distance[:, start : start + N]).sum()
                     gamma[:, start : start + N] += kappa
             if need_guide:
-                # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += 2 E ∂L/∂d and ∂L/∂F[m + δ] −= the same, for both offsets of the
-                # pair at once (for −δ, F − F^r = −E and the two ends swap: the same two updates)
+                # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += a (F[m] − F[m + δ]) and ∂L/∂F[m + δ] −= the same, with
+                # a = 2 ∂L/∂d summed over the pair: the F[m] a and F[m + δ] a terms are gathered in
+                # `diagonal` (one product at the end), the cross terms are one update each
                 coefficient = (gamma[:, :length] * (2.0 * scale)).unsqueeze(1)
                 low = centre - delta
-                grad_guide_flat[:, :, low : low + length].addcmul_(difference[:, :, :length], coefficient)
-                grad_guide_flat[:, :, centre : centre + length].addcmul_(difference[:, :, :length], coefficient,
-                                                                         value=-1.0)
+                diagonal[:, :, low : low + length] += coefficient
+                diagonal[:, :, centre : centre + length] += coefficient
+                grad_guide_flat[:, :, low : low + length].addcmul_(guide_flat[:, :, centre : centre + length],
+                                                                   coefficient, value=-1.0)
+                grad_guide_flat[:, :, centre : centre + length].addcmul_(guide_flat[:, :, low : low + length],
+                                                                         coefficient, value=-1.0)
 
         def crop(flat: torch.Tensor) -> torch.Tensor:  # B×C×L → B×C×H×W, the padding cut off
             return flat.view(flat.shape[0], flat.shape[1], H + 2 * p + 1, Wp)[:, :, p : p + H, p : p + W].contiguous()
 
         grad_x = crop(grad_x_flat) if need_x else None
-        grad_guide = crop(grad_guide_flat) if need_guide else None
+        grad_guide = crop(grad_guide_flat.addcmul_(guide_flat, diagonal)) if need_guide else None
         grad_weight = grad_weights.permute(2, 3, 0, 1).contiguous() if need_weight else None
         grad_bias = grad_out.sum((0, 2, 3)) if (need_bias and ctx.has_bias) else None
         grad_sigma = grad_sigma / sigma**3 if need_sigma else None
@@ -641,8 +658,9 @@ def pixel_adaptive_conv2d(
 
     ``K(F_ij, F_ab) = exp(−½ ‖F_ij − F_ab‖² / σ²)``; zero padding (neighbours outside the image contribute
     nothing); stride 1, output the size of the input. Equal, in values and gradients, to
-    ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and recomputes
-    the kernels in its own backward pass, so its memory does not grow with ``k²``.
+    ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and keeps, for
+    its own backward pass, one squared feature distance per pixel and pair of offsets instead of ``k²``
+    copies of ``x``.
 
     Args:
         x: ``B×C×H×W`` input.
@@ -696,11 +714,12 @@ check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck o
 
 # %%
 def backward_matrix_products(*inputs) -> int:
-    """Calls of ``bmm`` and ``baddbmm(_)`` in the backward pass of one ``pixel_adaptive_conv2d``."""
+    """Calls of ``mm``, ``bmm`` and ``baddbmm(_)`` in the backward pass of one ``pixel_adaptive_conv2d``."""
     out = pixel_adaptive_conv2d(*inputs)
     with profile() as prof:
         out.backward(torch.ones_like(out))
-    return sum(e.count for e in prof.key_averages() if e.key in ("aten::bmm", "aten::baddbmm", "aten::baddbmm_"))
+    return sum(e.count for e in prof.key_averages()
+               if e.key in ("aten::mm", "aten::bmm", "aten::baddbmm", "aten::baddbmm_"))
 
 
 threads_before = torch.get_num_threads()
@@ -799,10 +818,10 @@ plt.show()
 #   hand-written backward pass: the least memory. The tiled attention of chapter 05 does the 49 offsets of
 #   a tile in two batched matrix products: a few dozen operators instead of six hundred.
 # - The PAC offset by offset works on a flattened padded layout where each shifted image is a slice that
-#   BLAS reads in place, shares the kernel of mirrored offsets, recomputes the kernels in its own backward
-#   pass, so that its memory does not grow with $k^2$, and takes $\kappa^r$ from the input's gradient
-#   instead of a matrix product of its own. On the CPU it runs on one intra-op thread, which keeps it ahead
-#   of unfold when other work shares the cores.
+#   BLAS reads in place, shares the kernel of mirrored offsets, keeps one squared feature distance per pixel
+#   and pair of offsets for its own backward pass instead of $k^2$ copies of the input, and takes $\kappa^r$
+#   from the input's gradient instead of a matrix product of its own. On the CPU it runs on one intra-op
+#   thread, which keeps it ahead of unfold when other work shares the cores.
 # - On a CPU busy with other work each parallel operator costs about a scheduler time slice: count
 #   operators, not only multiply-adds. `bench/attention.py`, `bench/pac.py` and `bench/network.py` print
 #   quiet and loaded figures side by side.

@@ -81,13 +81,15 @@ def test_layer_with_constant_guide_is_nn_conv2d():
     assert torch.allclose(layer(x, torch.ones(2, 3, 13, 10)), conv(x), atol=1e-5, rtol=1e-5)
 
 
+# more output channels than input channels, and fewer (as in the decoder's fusing layers)
+@pytest.mark.parametrize("in_channels,out_channels", [(4, 6), (6, 2)])
 @pytest.mark.parametrize("batch,height,width,k", [(1, 7, 9, 3), (2, 5, 6, 5), (3, 2, 3, 3), (2, 6, 1, 3)])
 @pytest.mark.parametrize("with_bias", [True, False])
-def test_fast_matches_unfold_values_and_gradients(batch, height, width, k, with_bias):
-    inputs = random_inputs(batch, 4, 5, 6, height, width, k, seed=height * width)
+def test_fast_matches_unfold_values_and_gradients(batch, height, width, k, with_bias, in_channels, out_channels):
+    inputs = random_inputs(batch, in_channels, 5, out_channels, height, width, k, seed=height * width)
     if not with_bias:
         inputs["bias"] = None
-    upstream = torch.randn(batch, 6, height, width, dtype=torch.float64)
+    upstream = torch.randn(batch, out_channels, height, width, dtype=torch.float64)
     leaves = {key: value for key, value in inputs.items() if value is not None}
     results = {}
     for name, function in FUNCTIONS.items():
@@ -142,8 +144,9 @@ def test_float32_at_decoder_size():
 
 
 @pytest.mark.parametrize("with_bias", [True, False])
-def test_gradcheck(with_bias):
-    inputs = random_inputs(2, 2, 3, 2, 4, 5, 3, seed=7)
+@pytest.mark.parametrize("in_channels,out_channels", [(2, 2), (3, 1)])
+def test_gradcheck(with_bias, in_channels, out_channels):
+    inputs = random_inputs(2, in_channels, 3, out_channels, 4, 5, 3, seed=7)
     inputs["sigma"] = torch.tensor(0.9, dtype=torch.float64)
     if not with_bias:
         inputs["bias"] = None

@@ -230,9 +230,11 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
     Works on the flattened padded layout of ``_flat_padded``: outputs are computed for ``H × (W + 2p)``
     positions and the ``2p`` extra columns of each row (whose windows wrap around) are dropped; in the
     backward pass their upstream gradient is zero, so they contribute nothing. Mirrored offsets ``±r``
-    share one kernel computation (``_pair_kernel``). Saves only ``x``, ``guide``, ``weight`` and ``sigma``;
-    the kernels are recomputed in the backward pass, so memory does not grow with ``k²``. The temporaries
-    live in buffers allocated once per call (on the CPU a fresh large tensor costs page faults every time).
+    share one kernel computation (``_pair_kernel``). Saves the padded ``x`` and ``guide``, the weights,
+    ``sigma`` and the squared feature distance of each pair (one number per pixel and pair); the kernels are
+    one exponential of them again in the backward pass, so memory grows with ``k²`` only by those scalar
+    maps. The temporaries live in buffers allocated once per call (on the CPU a fresh large tensor costs page
+    faults every time).
     Under autocast (any device) ``pixel_adaptive_conv2d`` calls it in float32 with autocast off (squared
     feature distances and the exponential are not safe in half precision), and the backward pass runs with
     autocast off too. First-order gradients only.
@@ -255,17 +257,19 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
         out = x.new_zeros(B, O, N) if bias is None else bias.view(1, O, 1).expand(B, O, N).contiguous()
         # the centre tap: K = 1, a plain 1×1 convolution
         out.baddbmm_(weights[p, p].expand(B, O, C), x_flat[:, :, centre : centre + N])
+        pairs = _mirrored_offsets(k, Wp)
         capacity = N + 2 * centre  # the longest pair range, N + δ_max
-        difference, distance = x.new_empty(B, D, capacity), x.new_empty(B, capacity)
+        difference = x.new_empty(B, D, capacity)
+        distances = x.new_empty(len(pairs), B, capacity)  # ‖E‖² of each pair, kept for the backward pass
         kernel, product = x.new_empty(B, 1, capacity), x.new_empty(B, O, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
+        for (dy, dx, mirror_dy, mirror_dx, delta), distance in zip(pairs, distances):
             _pair_kernel(guide_flat, centre, delta, N, scale, difference, difference, distance, kernel)
             for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
                 shift = ty * Wp + tx
                 torch.bmm(weights[ty, tx].expand(B, O, C), x_flat[:, :, shift : shift + N], out=product)  # W_r x^r
                 out.addcmul_(product, kernel[:, :, start : start + N])  # += K^r ⊙ (W_r x^r)
-        ctx.save_for_backward(x, guide, weight, sigma)
-        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x_flat, guide_flat, weights, sigma, distances)
+        ctx.shape, ctx.has_bias = (B, C, H, W), bias is not None
         return out.view(B, O, H, Wp)[..., :W].contiguous()
 
     @staticmethod
@@ -277,32 +281,31 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
 
     @staticmethod
     def _backward(ctx, grad_out):
-        x, guide, weight, sigma = ctx.saved_tensors
+        x_flat, guide_flat, weights, sigma, distances = ctx.saved_tensors
         need_x, need_guide, need_weight, need_bias, need_sigma = ctx.needs_input_grad
-        B, C, H, W = x.shape
-        O, _, k, _ = weight.shape
-        D, p = guide.shape[1], k // 2
+        B, C, H, W = ctx.shape
+        k, _, O, _ = weights.shape
+        p = k // 2
         Wp, N = W + 2 * p, H * (W + 2 * p)
         centre = p * Wp + p
-        x_flat, guide_flat = _flat_padded(x, p), _flat_padded(guide, p)
-        weights = weight.permute(2, 3, 0, 1).contiguous()  # k×k×O×C
         g = F.pad(grad_out, (0, 2 * p)).flatten(2)  # B×O×N: ∂L/∂x', zero on the dropped columns
         scale = -0.5 / sigma**2
         grad_x_flat = torch.zeros_like(x_flat) if need_x else None
-        grad_guide_flat = torch.zeros_like(guide_flat) if need_guide else None
-        grad_weights = torch.zeros_like(weights) if need_weight else None
+        grad_weights = x_flat.new_empty(weights.shape) if need_weight else None  # every tap writes its own
         grad_sigma = torch.zeros_like(sigma) if need_sigma else None
-
         need_kappa = need_guide or need_sigma
-        grad_x_r = x.new_empty(B, C, N)  # ∂L/∂x^r of one offset
+        grad_x_r = x_flat.new_empty(B, C, N)  # ∂L/∂x^r of one offset
 
         def taps(ty: int, tx: int, g_kernel: torch.Tensor, kappa: torch.Tensor | None = None) -> None:
             """∂L/∂W_r = Σ (K^r ⊙ g) x^rᵀ and ∂L/∂x^r = W_rᵀ (K^r ⊙ g), the latter added at the shifted place;
             with ``kappa``, also κ^r = Σ_c x^r_c (∂L/∂x^r)_c into it."""
             shift = ty * Wp + tx
             x_r = x_flat[:, :, shift : shift + N]
-            if need_weight:
-                grad_weights[ty, tx] = torch.bmm(g_kernel, x_r.transpose(1, 2)).sum(0)
+            if need_weight:  # summed over the batch, straight into the tap's O×C slice
+                if B == 1:
+                    torch.mm(g_kernel[0], x_r[0].t(), out=grad_weights[ty, tx])
+                else:
+                    torch.sum(torch.bmm(g_kernel, x_r.transpose(1, 2)), dim=0, out=grad_weights[ty, tx])
             if kappa is None and need_x:
                 grad_x_flat[:, :, shift : shift + N].baddbmm_(weights[ty, tx].t().expand(B, C, O), g_kernel)
             elif kappa is not None:
@@ -312,15 +315,18 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
                 torch.sum(grad_x_r.mul_(x_r), dim=1, out=kappa)
 
         taps(p, p, g)  # the centre tap: K = 1 and F − F^r = 0, so nothing for the guide or σ
-        capacity = N + 2 * centre
-        difference, squares = x.new_empty(B, D, capacity), x.new_empty(B, D, capacity)
-        distance, kernel, gamma = x.new_empty(B, capacity), x.new_empty(B, 1, capacity), x.new_empty(B, capacity)
-        g_kernel, kappa = x.new_empty(B, O, N), x.new_empty(B, N)
-        for dy, dx, mirror_dy, mirror_dx, delta in _mirrored_offsets(k, Wp):
-            length = _pair_kernel(guide_flat, centre, delta, N, scale, difference, squares, distance, kernel)
+        capacity = distances.shape[-1]
+        kernel, gamma = x_flat.new_empty(B, 1, capacity), x_flat.new_empty(B, capacity)
+        g_kernel, kappa = x_flat.new_empty(B, O, N), x_flat.new_empty(B, N)
+        if need_guide:
+            grad_guide_flat = torch.zeros_like(guide_flat)
+            diagonal = x_flat.new_zeros(B, 1, guide_flat.shape[-1])  # Σ of the coefficients at each position
+        for (dy, dx, mirror_dy, mirror_dx, delta), distance in zip(_mirrored_offsets(k, Wp), distances):
+            length = N + delta
+            torch.mul(distance[:, :length].unsqueeze(1), scale, out=kernel[:, :, :length]).exp_()  # K, again
             gamma[:, :length].zero_()
             for ty, tx, start in ((dy, dx, delta), (mirror_dy, mirror_dx, 0)):
-                kernel_r = kernel[:, :, start : start + N]  # K^r, recomputed
+                kernel_r = kernel[:, :, start : start + N]
                 # with K^r ⊙ g; κ^r = K^r Σ_o g_o (W_r x^r)_o = Σ_c x^r_c (W_rᵀ (K^r ⊙ g))_c, from ∂L/∂x^r
                 taps(ty, tx, torch.mul(g, kernel_r, out=g_kernel), kappa if need_kappa else None)
                 if need_kappa:
@@ -328,19 +334,23 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
                         grad_sigma += (kappa * distance[:, start : start + N]).sum()
                     gamma[:, start : start + N] += kappa
             if need_guide:
-                # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += 2 E ∂L/∂d and ∂L/∂F[m + δ] −= the same, for both offsets of the
-                # pair at once (for −δ, F − F^r = −E and the two ends swap: the same two updates)
+                # ∂L/∂d = −κ / 2σ²; ∂L/∂F[m] += a (F[m] − F[m + δ]) and ∂L/∂F[m + δ] −= the same, with
+                # a = 2 ∂L/∂d summed over the pair: the F[m] a and F[m + δ] a terms are gathered in
+                # `diagonal` (one product at the end), the cross terms are one update each
                 coefficient = (gamma[:, :length] * (2.0 * scale)).unsqueeze(1)
                 low = centre - delta
-                grad_guide_flat[:, :, low : low + length].addcmul_(difference[:, :, :length], coefficient)
-                grad_guide_flat[:, :, centre : centre + length].addcmul_(difference[:, :, :length], coefficient,
-                                                                         value=-1.0)
+                diagonal[:, :, low : low + length] += coefficient
+                diagonal[:, :, centre : centre + length] += coefficient
+                grad_guide_flat[:, :, low : low + length].addcmul_(guide_flat[:, :, centre : centre + length],
+                                                                   coefficient, value=-1.0)
+                grad_guide_flat[:, :, centre : centre + length].addcmul_(guide_flat[:, :, low : low + length],
+                                                                         coefficient, value=-1.0)
 
         def crop(flat: torch.Tensor) -> torch.Tensor:  # B×C×L → B×C×H×W, the padding cut off
             return flat.view(flat.shape[0], flat.shape[1], H + 2 * p + 1, Wp)[:, :, p : p + H, p : p + W].contiguous()
 
         grad_x = crop(grad_x_flat) if need_x else None
-        grad_guide = crop(grad_guide_flat) if need_guide else None
+        grad_guide = crop(grad_guide_flat.addcmul_(guide_flat, diagonal)) if need_guide else None
         grad_weight = grad_weights.permute(2, 3, 0, 1).contiguous() if need_weight else None
         grad_bias = grad_out.sum((0, 2, 3)) if (need_bias and ctx.has_bias) else None
         grad_sigma = grad_sigma / sigma**3 if need_sigma else None
@@ -354,8 +364,9 @@ def pixel_adaptive_conv2d(
 
     ``K(F_ij, F_ab) = exp(−½ ‖F_ij − F_ab‖² / σ²)``; zero padding (neighbours outside the image contribute
     nothing); stride 1, output the size of the input. Equal, in values and gradients, to
-    ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and recomputes
-    the kernels in its own backward pass, so its memory does not grow with ``k²``.
+    ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and keeps, for
+    its own backward pass, one squared feature distance per pixel and pair of offsets instead of ``k²``
+    copies of ``x``.
 
     Args:
         x: ``B×C×H×W`` input.
