@@ -49,15 +49,16 @@ def competing_load(threads: int = 2, max_seconds: float = 600.0) -> Iterator[sub
             child.wait()
 
 
-def interleaved_medians(functions: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+def interleaved_medians(functions: dict[str, Callable[[], object]], repeats: int,
+                        clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
     """Median seconds of each function, one warm-up call each first, then ``repeats`` rounds interleaved
-    (a, b, c, a, b, c, …) so that a change of load hits all of them alike."""
+    (a, b, c, a, b, c, …) so that a change of load hits all of them alike; ``clock`` as in ``wall_times``."""
     for function in functions.values():
         function()
     times: dict[str, list[float]] = {name: [] for name in functions}
     for _ in range(repeats):
         for name, function in functions.items():
-            times[name] += wall_times(function, 1, warm_up=False)
+            times[name] += wall_times(function, 1, warm_up=False, clock=clock)
     return {name: statistics.median(values) for name, values in times.items()}
 
 
@@ -67,15 +68,16 @@ def load_average() -> str:
 
 
 def quiet_and_loaded(functions: dict[str, Callable[[], object]], repeats: int, mode: str,
-                     load_threads: int = 2) -> dict[str, dict[str, float]]:
+                     load_threads: int = 2, clock: Callable[[], float] = time.perf_counter
+                     ) -> dict[str, dict[str, float]]:
     """Interleaved medians without the competing load and/or with it: ``{"quiet": …, "loaded": …}``.
 
-    ``mode`` is ``"quiet"``, ``"loaded"`` or ``"both"``.
+    ``mode`` is ``"quiet"``, ``"loaded"`` or ``"both"``; ``clock`` as in ``wall_times``.
     """
     results: dict[str, dict[str, float]] = {}
     if mode in ("quiet", "both"):
-        results["quiet"] = interleaved_medians(functions, repeats)
+        results["quiet"] = interleaved_medians(functions, repeats, clock)
     if mode in ("loaded", "both"):
         with competing_load(load_threads):
-            results["loaded"] = interleaved_medians(functions, repeats)
+            results["loaded"] = interleaved_medians(functions, repeats, clock)
     return results

@@ -7,15 +7,21 @@ import time
 from collections.abc import Callable
 
 
-def wall_times(function: Callable[[], object], repeats: int, warm_up: bool = True) -> list[float]:
-    """Seconds taken by each of ``repeats`` calls of ``function()``, after one untimed warm-up call."""
+def wall_times(function: Callable[[], object], repeats: int, warm_up: bool = True,
+               clock: Callable[[], float] = time.perf_counter) -> list[float]:
+    """Seconds taken by each of ``repeats`` calls of ``function()``, after one untimed warm-up call.
+
+    ``clock`` is wall-clock time by default; ``time.process_time`` gives the CPU time of this process
+    instead, which on one intra-op thread does not count the time other processes hold the core (on
+    several threads it adds theirs up).
+    """
     if warm_up:
         function()
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         function()
-        times.append(time.perf_counter() - start)
+        times.append(clock() - start)
     return times
 
 

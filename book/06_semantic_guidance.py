@@ -959,11 +959,15 @@ for gradients in (True, False):
 #
 # `python bench/network.py` times SynDistNet-R18 at 512×256 (batch 1, CPU, forward and forward + backward,
 # quiet and beside a competing job) against a plain ResNet-18 encoder-decoder of the same widths (the
-# `distance_only` row), with the steps in between: the MTL baseline (attention, two decoders, no guidance)
-# and SynDistNet without attention. Its ratios tell what each part costs: the second decoder, the
-# pixel-adaptive layers and the attention. (Attention replaces 3×3 convolutions in stages 3 and 4, which is
-# why the networks with it have fewer parameters.) `python bench/inference.py` gives the forward-only
-# latency, eager and compiled.
+# `distance_only` row), with the steps in between: the plain network with both decoders (no attention, no
+# guidance), the MTL baseline (attention, two decoders, no guidance) and SynDistNet without attention. Its
+# ratios tell what each part costs: the second decoder, the pixel-adaptive layers and the attention.
+# (Attention replaces 3×3 convolutions in stages 3 and 4, which is why the networks with it have fewer
+# parameters.) `python bench/network.py --parts` times the encoder and the decoders alone and prints each
+# one's share of SynDistNet-R18's forward + backward: the semantic decoder costs about what the distance
+# decoder of the plain network costs, so a network with both decoders is well over the plain one before
+# any attention or guidance is added. `python bench/inference.py` gives the forward-only latency, eager and
+# compiled.
 
 # %% [markdown]
 # ## The two decoders on a synthetic image
