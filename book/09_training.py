@@ -1103,14 +1103,20 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # %% [markdown]
 # How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
 # says it, and `provenance.json` the steps reached. Over both cameras, SynDistNet beats the constant
-# baseline on Abs Rel, Sq Rel, RMSE and the δ accuracies but not the per-row median, which already knows
-# that the road's distance grows towards the horizon. Camera by camera the picture splits: on the **front**
+# baseline on Abs Rel, RMSE log and the δ accuracies, and the per-row median, which already knows that
+# the road's distance grows towards the horizon, only on δ < 1.25. Camera by camera the picture splits: on the **front**
 # camera the network beats both baselines on every distance measure, with less than half the per-row
-# median's Abs Rel; on the **rear** camera it has not learnt the scene at all (its ground is predicted far
-# too near, its RMSE log is worse than the constant's). The rear camera looks back along the drive, so its
-# scene contracts towards the image centre instead of expanding; why its view synthesis teaches so little
-# here is open, and until it is found the laptop demo's honest figure is the front camera's. Training the
-# front camera alone is `TRAIN_SET='data.cameras=[FV]' make demo`.
+# median's Abs Rel; on the **rear** camera it does not (its Sq Rel and RMSE are worse than the
+# constant's). Reading the pose as the vehicle's motion (section 4) removed the reversed
+# translation that the camera frame gave the rear camera, but it does not make every run learn the rear
+# camera's motion: `scripts/pose_direction.py` (the command in its docstring) finds this run's translations
+# for the front camera along the true ones on every held-out sample (cosine +1) and those for the rear
+# camera almost perpendicular to them (cosine near 0). With the length fixed to speed × time, a
+# perpendicular motion cannot explain the rear camera's frames with the right distances, the same trap as
+# before in a milder form. Which way a run goes depends on the run (chapter 10 finds early training on this world
+# fragile in other ways too); a stronger prior on how a car moves, forward on the ground plane, is the
+# next thing to try. Until then the laptop demo's honest figure is the front camera's; training the front
+# camera alone is `TRAIN_SET='data.cameras=[FV]' make demo`.
 #
 # ## 7 · On a GPU, and on several
 #
