@@ -745,12 +745,14 @@ compare("resumed RMSE", again["runs"]["syndistnet"]["0"]["rmse"], results["runs"
 # %% [markdown]
 # ## 5 · The tables, measured
 #
-# The committed run trained every row of the three tables for 400 updates (batch 4, 128×64, the laptop
-# base `configs/ablation_laptop.yaml`) with two seeds, on the laptop benchmark, and evaluated each on its
-# 192 test images (8 drives × 6 frames × 4 cameras, 40 m cap, no median scaling). Its command, commit and
-# configuration are in `results/ablation/results.json`; `scripts/ablation_results.py` copied its small
-# outputs there. The cell below reads them, checks that the summary is what the runs say, and shows the
-# three tables beside the paper's changes.
+# The committed run trained every row of the three tables, and the two crossed rows, for 400 updates
+# (batch 4, 128×64, the laptop base `configs/ablation_laptop.yaml`) with two seeds, on the laptop
+# benchmark, and evaluated each on its 192 test images (8 drives × 6 frames × 4 cameras, 40 m cap, no
+# median scaling). Two runs of `syndist ablate` on the same folder made it, the rows of the paper's tables
+# and then the crossed rows, two processes of one thread each on a two-core CPU (the time a run took is
+# printed below). Their commands, commits and configuration are in `results/ablation/results.json`;
+# `scripts/ablation_results.py` copied the small outputs there. The cell below reads them, checks that the
+# summary is what the runs say, and shows the tables beside the paper's changes.
 
 # %%
 #| hide
@@ -762,6 +764,8 @@ for call in results["meta"]["invocations"]:
     print("command:", call["command"], "\n  at commit", call["commit"])
 seeds = {name: sorted(runs[name]) for name in runs}
 print({name: len(s) for name, s in seeds.items()}, "seeds per row")
+minutes = [m["seconds"] / 60 for r in runs.values() for m in r.values()]
+print(f"training time of a run: {min(minutes):.1f} to {max(minutes):.1f} min, median {np.median(minutes):.1f} min")
 # the summary again, from the per-seed figures, independently of collect_results
 for name, per_seed in runs.items():
     for key in ("rmse", "abs_rel", "miou"):
@@ -816,17 +820,21 @@ plt.show()
 
 # %%
 #| echo: false
-fig, axes = plt.subplots(1, 3, figsize=(13, 2.6))
+fig, axes = plt.subplots(2, 2, figsize=(12, 5))
 mtl = [n for n in ABLATION_ROWS if "mtl" in ABLATION_ROWS[n].tables and n in summary]
-_bars(axes[0], mtl, "miou", "mIoU (%), Table 1", scale=100)
-_bars(axes[1], [n for n in mtl if "rmse" in summary[n]], "rmse", "RMSE (m), Table 1")
+_bars(axes[0, 0], [n for n in mtl if "miou" in summary[n]], "miou", "mIoU (%), Table 1", scale=100)
+_bars(axes[0, 1], [n for n in mtl if "rmse" in summary[n]], "rmse", "RMSE (m), Table 1")
 robust = [n for n in ABLATION_ROWS if "robust" in ABLATION_ROWS[n].tables and n in summary]
-_bars(axes[2], robust, "rmse", "RMSE (m), Table 3")
+_bars(axes[1, 0], robust, "rmse", "RMSE (m), Table 3")
+crossed = [n for n in ABLATION_ROWS if "scales" in ABLATION_ROWS[n].tables and n in summary]
+_bars(axes[1, 1], crossed, "rmse", "RMSE (m), the loss and the scales crossed")
+axes[1, 1].legend(fontsize=7, loc="lower right")
 fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# *Table 1 (multi-task learning) and Table 3 (the robust loss's shape) on the benchmark.*
+# *Table 1 (multi-task learning), Table 3 (the robust loss's shape) and the crossed rows on the benchmark;
+# the dotted line is the constant baseline, the dashed one the per-row median.*
 #
 # ## 6 · What the networks see
 #
@@ -896,7 +904,27 @@ print("mIoU with distance as a second task, against segmentation alone: " +
                                                                                        miou_gain)))
 
 # %% [markdown]
-# RESULTS_DISCUSSION
+# Read against the paper, three findings hold in both seeds:
+#
+# - **The robust loss helps**, with one scale and with four: in the crossed rows RMSE is lower with the
+#   adaptive loss than with L1 in every seed, the direction of the paper's Table 3, and smaller in size.
+#   No fixed α is clearly better or worse than the adaptive one here.
+# - **One scale is fragile at this budget.** In seed 0 every distance-only row with one scale diverged: its
+#   δ < 1.25 fell below the constant baseline's, and its RMSE ended metres above the other seed's. So did
+#   two of the four multi-task rows with one scale; no run with four scales did. The
+#   paper's "+ RL" step changes the loss *and* drops three scales; on this benchmark the second dominates
+#   Table 2's first step, and only the crossed rows tell the two apart.
+# - **Segmentation gains from distance as a second task**: SynDistNet's mIoU is above the
+#   segmentation-only network's in both seeds, the direction of Table 1.
+#
+# What does not show: self-attention, semantic guidance and the mask each change RMSE by less than the
+# two seeds differ, and the mask leaves Abs Rel on moving objects where it was. After 400 updates (a little
+# over two epochs of the 720 training samples) the networks predict a smooth street, the ground plane
+# and the façades, with few edges (the panels above): they beat the per-row median in Abs Rel and
+# δ < 1.25 but hardly in RMSE. The contributions the paper measures act on detail the networks have not
+# learnt yet: object boundaries, thin structures, cars that move. What this run says is about the early
+# phase, where the stability of the optimisation decides more than the architecture; the paper's claims
+# about the late phase are what the GPU configuration below tests, on the same benchmark.
 #
 # ## 8 · The full ablation on a GPU
 #
@@ -923,7 +951,10 @@ print("mIoU with distance as a second task, against segmentation alone: " +
 # - `syndist ablate` trains every row and seed under one budget, resumes what an interruption left, and
 #   writes `results.json`, a CSV and Markdown tables with the two baselines and the paper's changes.
 # - Compare directions and sizes, not absolute numbers: the paper's are on real fisheye video after 17
-#   epochs at 512×256, ours on a synthetic street after 400 updates at 128×64.
+#   epochs at 512×256, ours on a synthetic street after 400 updates at 128×64. There, the robust loss
+#   helps and multi-task learning helps segmentation, as in the paper; one output scale makes early
+#   training fragile, which the paper's "+ RL" row hides; the architectural contributions are within the
+#   noise between seeds.
 #
 # ## References
 #
