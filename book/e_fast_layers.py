@@ -771,8 +771,8 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 # count back afterwards; on a GPU nothing changes). The loop loses the second core's share of its
 # multiply-adds and no longer waits a time slice at each of its operators. `python bench/pac.py --load both`
 # (batch 4, 64 → 64 channels, 64×128, $k = 3$, forward + backward) on a 2-core x86 CPU gave, in one run,
-# the fast PAC against unfold at PyTorch's default of two threads 6.8× faster quiet and 4.3× faster beside
-# the competing job, and with one thread 4.7× and 4.5×; unfold's peak allocation was 4.2× the fast PAC's
+# the fast PAC against unfold at PyTorch's default of two threads 3.4× faster quiet and 6.1× faster beside
+# the competing job, and with one thread 5.6× and 4.7×; unfold's peak allocation was 4.7× the fast PAC's
 # (the κ saving needs one `C×N` buffer, which takes the place of the $W_r x^r$ one).
 # The choice has a limit: a CPU with many idle cores would run unfold's few large operators on all of them
 # and the loop on one, so there the ratio shrinks, and a GPU or a fused kernel through a compiler is the
