@@ -199,13 +199,6 @@ def run_folder(out: str | Path, name: str, seed: int) -> Path:
     return Path(out) / "runs" / name / f"seed_{seed}"
 
 
-def _finished_step(run: Path) -> int:
-    from syndist.train import latest_checkpoint
-
-    latest = latest_checkpoint(run)
-    return -1 if latest is None else int(latest.stem.split("_")[1])
-
-
 def evaluate_run(checkpoint: str | Path, config, split: str = "test") -> dict:
     """Metrics of a checkpoint on ``split`` of the run's dataset: distance measures (40 m cap fisheye, 80 m
     pinhole), Abs Rel on moving-object pixels and mIoU, as ``syndist evaluate`` computes them."""
@@ -217,13 +210,10 @@ def evaluate_run(checkpoint: str | Path, config, split: str = "test") -> dict:
 
 def fit_baselines(config, split: str = "test") -> dict[str, dict]:
     """The constant and per-row-median baselines, fitted on the training split, evaluated on ``split``."""
-    from syndist.train import build_dataset, evaluate_model, evaluation_cap, make_loader, median_baselines
+    from syndist.train import build_dataset, evaluate_baselines, evaluation_cap, make_loader
 
-    cap = evaluation_cap(config)
-    fitted = median_baselines(build_dataset(config.data, config.data.train_split), cap)
     loader = make_loader(build_dataset(config.data, split), batch_size=4)
-    return {name: evaluate_model(None, loader, cap, predict=lambda b, p=p: p.expand(len(b["image"]), -1, -1, -1))
-            for name, p in fitted.items()}
+    return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
 
 
 def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
@@ -238,7 +228,7 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
     resume = "auto" if latest_checkpoint(run) is not None else None
     summary = train(config, resume=resume)
     metrics = evaluate_run(latest_checkpoint(run), config, split)
-    metrics.update(step=int(summary.get("step", _finished_step(run))), seconds=float(summary.get("seconds", 0.0)))
+    metrics.update(step=int(summary["step"]), seconds=float(summary["seconds"]))
     _write_json(done, metrics)
     return metrics
 

@@ -1520,12 +1520,21 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     if baselines_split is not None:
         fit_config = data_config if baselines_data is None else \
             dataclasses.replace(data_config, root=str(baselines_data))
-        fitted = median_baselines(build_dataset(fit_config, baselines_split), cap)
-        for name, prediction in fitted.items():
-            results[name] = evaluate_model(None, loader, cap, device,
-                                           predict=lambda b, p=prediction: p.to(b["image"].device).expand(
-                                               len(b["image"]), -1, -1, -1))
+        results.update(evaluate_baselines(build_dataset(fit_config, baselines_split), loader, cap, device))
     return results
+
+
+def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "cpu") -> dict[str, dict]:
+    """The two ``median_baselines`` fitted on ``fit_dataset``, each evaluated over ``loader`` like a model.
+
+    Returns:
+        ``{"constant": metrics, "row_median": metrics}`` (``evaluate_model``'s measures).
+    """
+    fitted = median_baselines(fit_dataset, max_distance)
+    return {name: evaluate_model(None, loader, max_distance, device,
+                                 predict=lambda b, p=prediction: p.to(b["image"].device).expand(
+                                     len(b["image"]), -1, -1, -1))
+            for name, prediction in fitted.items()}
 
 
 def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax: float = 40.0) -> np.ndarray:
