@@ -44,8 +44,13 @@ notebooks: $(STAMP)
 	rm -rf $(NB)
 	$(BIN)/python -m syndist.literate notebooks $(NB)
 
+# Every temporary file of the tests and the chapters' kernels goes to $(TESTTMP), emptied before and removed
+# after a passing run: nothing is left in /tmp from one run to the next.
+TESTTMP := _build/tmp
 test: check lint notebooks
-	$(BIN)/python -m pytest tests $(NB)/book --nbval-lax --nbval-current-env --nbval-cell-timeout=600 -p no:cacheprovider
+	rm -rf $(TESTTMP) && mkdir -p $(TESTTMP)
+	TMPDIR=$(abspath $(TESTTMP)) $(BIN)/python -m pytest tests $(NB)/book --nbval-lax --nbval-current-env --nbval-cell-timeout=600 -p no:cacheprovider
+	rm -rf $(TESTTMP)
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest tests -m "not slow" -p no:cacheprovider

@@ -655,7 +655,8 @@ from syndist.scenes import FRAME_INTERVAL, World, render
 
 import tempfile
 
-recording = Path(tempfile.mkdtemp(prefix="syndist_chapter11_"))  # the reader's recording would be here
+scratch = tempfile.TemporaryDirectory(prefix="syndist_chapter11_")  # removed when the kernel stops
+recording = Path(scratch.name)  # the reader's recording would be here
 synthetic = woodscape_camera("FV", 256, 192)
 K_syn, D_syn, report_syn = synthetic.to_opencv_fisheye()
 print("synthetic camera → OpenCV:", report_syn)
@@ -854,7 +855,7 @@ from syndist.models.syndistnet import SynDistNet
 
 torch.manual_seed(0)
 network = SynDistNet().eval()
-onnx_path = export_onnx(network, Path(tempfile.mkdtemp()) / "syndistnet.onnx", width=256, height=128)
+onnx_path = export_onnx(network, recording / "syndistnet.onnx", width=256, height=128)
 runtime = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
 street = torch.nn.functional.interpolate(frame_render.image, size=(128, 256), mode="area")
 with torch.no_grad():

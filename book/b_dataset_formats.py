@@ -1035,7 +1035,8 @@ class KittiRawDataset(torch.utils.data.Dataset):
 from syndist.data import WOODSCAPE_CROPS, KittiRawDataset, WoodScapeDataset, collate, crop_box
 from syndist.scenes import GenerateConfig, generate_dataset
 
-scratch = Path(tempfile.mkdtemp(prefix="syndist_02_"))
+scratch_folder = tempfile.TemporaryDirectory(prefix="syndist_02_")  # removed when the kernel stops
+scratch = Path(scratch_folder.name)
 woodscape_root = generate_dataset(GenerateConfig(out=scratch / "woodscape", sequences=2, frames=1, width=320,
                                                  height=240, cameras=("FV", "MVL"), seed=3))
 kitti_root = generate_dataset(GenerateConfig(out=scratch / "kitti", layout="kitti", sequences=1, frames=1,

@@ -1375,7 +1375,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from syndist.masking import DYNAMIC_CLASSES
 from syndist.train import Trainer
 
-run = Path(tempfile.mkdtemp()) / "run"
+scratch = tempfile.TemporaryDirectory(prefix="syndist_f_")  # removed when the kernel stops
+run = Path(scratch.name) / "run"
 small = load_config(None, ["data.width=128", "data.height=64", "data.batch_size=2", "data.cameras=[FV]",
                            "data.synthetic_pairs=2", "data.synthetic_val_pairs=1", "data.workers=0",
                            "model.use_attention=false", "init_distance=8", "masking.start_epoch=0",

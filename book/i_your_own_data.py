@@ -53,7 +53,8 @@ from syndist.grading import check, compare
 from syndist.validation import check_size
 
 torch.manual_seed(0)
-folder = Path(tempfile.mkdtemp(prefix="syndist_appendix_i_"))
+scratch = tempfile.TemporaryDirectory(prefix="syndist_appendix_i_")  # removed when the kernel stops
+folder = Path(scratch.name)
 
 # %% [markdown]
 # ## 1 · Calibration files

@@ -84,7 +84,8 @@ hit = marched < 1e6
 check(hit.sum() > 20 and (~hit).sum() > 20, "the rays include both hits and misses")
 compare("first hit, t × |d| (m)", got[hit] * length[hit, 0], marched[hit], atol=6e-4, rtol=0)  # one 0.5 mm step
 
-folder = Path(tempfile.mkdtemp())
+scratch = tempfile.TemporaryDirectory()  # removed when the kernel stops
+folder = Path(scratch.name)
 scenes.generate_dataset(scenes.GenerateConfig(out=folder, sequences=1, frames=3, width=48, height=32,
                                               cameras=("FV",), supersample=1, speed_variation=0.2, seed=4))
 for k in range(3):

@@ -73,16 +73,16 @@ def _one_thread(one_thread):
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory) -> tuple[Path, object]:
-    out = tmp_path_factory.mktemp("benchmark") / "bench"
+def bench(module_tmp) -> tuple[Path, object]:
+    out = module_tmp / "benchmark" / "bench"
     config = dataclasses.replace(benchmark_config(out), **TINY_BENCHMARK)
     return generate_dataset(config), config
 
 
 @pytest.fixture(scope="module")
-def ablated(tmp_path_factory, bench) -> tuple[Path, tuple[str, ...], list[str]]:
+def ablated(module_tmp, bench) -> tuple[Path, tuple[str, ...], list[str]]:
     """``syndist ablate`` through ``syndist.cli.main``: the ablation folder, its overrides and its argv."""
-    out = tmp_path_factory.mktemp("ablation") / "ablation"
+    out = module_tmp / "ablation" / "ablation"
     settings = tiny_settings(bench[0])
     argv = ["ablate", "--config", str(BASE), "--rows", *ROWS, "--seeds", *map(str, SEEDS), "--set", *settings,
             "--out", str(out), "--panels", "2"]
@@ -210,7 +210,10 @@ def test_ablate_resumes_after_an_interruption(ablated, tmp_path):
     out, settings, _ = ablated
     # A kill during the last two updates of rl, seed 0: its step-4 checkpoint and metrics never written.
     resumed = tmp_path / "resumed"
-    shutil.copytree(out, resumed)
+    interrupted = run_folder(out, "rl", 0) / "checkpoints"
+    # the finished runs are skipped by their metrics.json: their checkpoints (~300 MB each) are not copied
+    shutil.copytree(out, resumed, ignore=lambda folder, names: [] if Path(folder) == interrupted else
+                    [n for n in names if n.endswith(".pt")])
     run = run_folder(resumed, "rl", 0)
     (run / "checkpoints" / "step_0000004.pt").unlink()
     (run / "metrics.json").unlink()

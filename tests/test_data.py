@@ -17,9 +17,9 @@ SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory) -> Path:
+def tiny(module_tmp) -> Path:
     """A small WoodScape-layout dataset: two drives, two samples each, two cameras, 64×48."""
-    out = tmp_path_factory.mktemp("woodscape")
+    out = module_tmp / "woodscape"
     scenes.generate_dataset(scenes.GenerateConfig(out=out, sequences=2, frames=2, width=64, height=48,
                                                   cameras=("FV", "MVL"), supersample=1, seed=11))
     return out

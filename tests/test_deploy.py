@@ -22,10 +22,11 @@ STILL = 3  # frames 0..2 rendered at one instant: the car stands
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
+def recording(module_tmp):
     """A synthetic drive written as an mp4, an OpenCV calibration (converted from the synthetic camera) and a
     speed log; the world and the renders are kept for comparison."""
-    root = tmp_path_factory.mktemp("recording")
+    root = module_tmp / "recording"
+    root.mkdir()
     camera = woodscape_camera("FV", *SIZE)
     K, D, report = camera.to_opencv_fisheye()
     assert report.ok

@@ -37,9 +37,10 @@ def ply_points(path) -> torch.Tensor:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(module_tmp):
     """The whole round trip once; each test checks one of its products."""
-    root = tmp_path_factory.mktemp("own_camera")
+    root = module_tmp / "own_camera"
+    root.mkdir()
     camera = woodscape_camera("FV", *SIZE)
     K, D, report = camera.to_opencv_fisheye()
     assert report.ok

@@ -13,12 +13,18 @@ TINY = ["data.width=64", "data.height=32", "data.batch_size=2", "data.cameras=[F
 """Overrides of a distance-only network on 64×32 images: a step in a fraction of a second."""
 
 
+_SCRATCH: list[tempfile.TemporaryDirectory] = []
+"""The tiny dataset's folder, alive as long as the test process."""
+
+
 @functools.lru_cache(maxsize=1)
 def tiny_dataset() -> Path:
     """3 drives × 8 frames of the FV camera at 96×72 (train, val and test: 8 samples each)."""
     from syndist.scenes import GenerateConfig, generate_dataset
 
-    root = Path(tempfile.mkdtemp(prefix="syndist_tiny_")) / "data"
+    scratch = tempfile.TemporaryDirectory(prefix="syndist_tiny_")  # removed when the process exits
+    _SCRATCH.append(scratch)
+    root = Path(scratch.name) / "data"
     generate_dataset(GenerateConfig(out=root, sequences=3, frames=8, width=96, height=72, cameras=("FV",),
                                     supersample=1))
     return root
