@@ -663,6 +663,10 @@ class TrainConfig:
                 "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
                 "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
                 "is its own vehicle frame, so 'vehicle' there is 'camera')"})
+    pose_prior: Literal["free", "planar"] = field(default="free", metadata={
+        "help": "'free': the pose network's six numbers as they are; 'planar' (with pose_frame 'vehicle'): "
+                "a car driving forward on a flat road without side-slip, so only the yaw θ is learnt and the "
+                "translation runs along the chord of the arc, at θ/2 from the heading (planar_vehicle_motion)"})
 
     def __post_init__(self) -> None:
         d = self.data
@@ -683,6 +687,9 @@ class TrainConfig:
         if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
             raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
                              f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
+        if self.pose_prior == "planar" and self.pose_frame != "vehicle":
+            raise ValueError(f"pose_prior: 'planar' constrains the vehicle's motion; expected pose_frame = "
+                             f"'vehicle', got {self.pose_frame!r}")
 
 
 # %% [markdown]
@@ -716,7 +723,8 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # `init_distance` starts the output at 2 m through the last layer's bias. Clipping the loss at mean + λ·std
 # removes, early on, most of the pixels there is something to learn from. RAdam's automatic warm-up and
 # Lookahead's averaging are the subject of the next figure. The demo trains a front and a rear camera with one
-# pose network, which learns their motion once as the car's (`pose_frame`, section 4). The paper's
+# pose network, which learns their motion once as the car's, a car's on a flat road (`pose_frame`,
+# `pose_prior`, section 4). The paper's
 # configuration stays as it is for GPUs.
 #
 # ## 4 · The training step
@@ -729,7 +737,8 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # 2. The pose network sees each pair in temporal order and predicts $T_{t-1\to t}$ (and $T_{t\to t+1}$
 #    when frame $t+1$ exists); its translation is rescaled to the distance driven, speed × time
 #    (`rescale_translation`, chapter 04): the metric scale of the paper, with no other supervision. With
-#    `pose_frame: vehicle` the prediction is the car's motion, turned into the camera's (below).
+#    `pose_frame: vehicle` the prediction is the car's motion, turned into the camera's, and with
+#    `pose_prior: planar` a car's on a flat road (both below).
 # 3. For the images `MovingObjectMasking` selects as moving (chapter 07), the dynamic mask $\mu$ removes
 #    predicted dynamic objects of frame $t$ and of frame $t-1$ warped into $t$.
 # 4. View synthesis reconstructs frame $t$ from its neighbours (chapter 03), and the photometric loss
@@ -768,6 +777,26 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # The translation is rescaled before the conjugation, to the vehicle's own travel, which the odometry
 # measures. A camera without an extrinsic (the KITTI reader's) is its own vehicle frame, and there the two
 # settings are one.
+#
+# **A car does not slide sideways.** Even in the vehicle frame, six free numbers per pair leave the pose
+# network room for motions no car makes: sideways, upwards, pitching. On a flat road without side-slip the
+# motion between two frames has one unknown, the yaw $\theta$ about the vehicle's up axis: the car drives an
+# arc of constant curvature, whose chord leaves the heading at half the turn, and the odometry measures the
+# arc's length $d$ (speed × time). In the convention of `pose_to_neighbour` ($T_{t-1\to t}$, the vehicle
+# frame of ISO 8855, x forward and z up):
+#
+# $$
+# R = R_z(\theta), \qquad
+# \mathbf t = -L \begin{pmatrix} \cos\frac{\theta}{2} & \sin\frac{\theta}{2} & 0 \end{pmatrix}^{\top}, \qquad
+# L = d\,\frac{\sin(\theta/2)}{\theta/2} .
+# $$
+#
+# `pose_prior: planar` (`planar_vehicle_motion`) keeps $\theta$ from the network's rotation and builds the
+# rest from it and $d$, in place of `rescale_translation`: the translation's direction is no longer
+# learnt, so no camera of the rig can learn it wrong. It is a prior, and wrong where its assumptions are: on
+# ramps and speed bumps (pitch), when the car reverses, and for a camera with no extrinsic (the KITTI
+# reader's), which `SynDistObjective` refuses; keep `free` there. The check below compares the prior with
+# the synthetic world's own trajectory in a turn, carried into the rear camera by its extrinsic.
 
 # %%
 #| export
@@ -808,6 +837,39 @@ def camera_pose_from_vehicle(T_vehicle: torch.Tensor, extrinsic: torch.Tensor) -
     check_shape("extrinsic", extrinsic, "1×4×4" if shared else "B×4×4", sizes)
     C = extrinsic.to(T_vehicle.dtype)
     return invert_pose(C) @ T_vehicle @ C
+
+
+def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
+                          displacement: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The vehicle's motion ``T^v_earlier→later`` of a car on a flat road without side-slip, from a pose
+    network's six numbers: a yaw ``θ`` about the vehicle's up axis and a translation along the chord.
+
+    The vehicle frame is ISO 8855's (x forward, y left, z up). Between two frames a car drives an arc of
+    constant curvature; its chord leaves the heading at half the turn. Written as ``T_earlier→later``
+    (points of the earlier frame into the later one) the rotation is ``R_z(θ)`` and the translation is
+    ``−L·(cos θ/2, sin θ/2, 0)`` for a chord of length ``L`` driven forward. An arc of length ``d`` has the
+    chord ``L = d·sin(θ/2)/(θ/2)``.
+
+    Args:
+        axis_angle: ``B×3`` predicted rotation vectors (radians); only the z component ``θ`` is kept.
+        translation: ``B×3`` predicted translations (metres); with ``displacement`` only ignored.
+        displacement: ``B`` distances driven forward along the arc (metres, speed × time); ``None`` keeps
+            the prediction's component along the chord instead (its sign and length).
+
+    Returns:
+        ``(axis_angle, translation)``, ``B×3`` each: ``(0, 0, θ)`` and the chord.
+    """
+    sizes = check_shape("axis_angle", axis_angle, "B×3")
+    check_shape("translation", translation, "B×3", sizes)
+    theta = axis_angle[:, 2]
+    zero = torch.zeros_like(theta)
+    chord = torch.stack([torch.cos(theta / 2), torch.sin(theta / 2), zero], dim=1)  # B×3, unit
+    if displacement is None:
+        length = -(translation * chord).sum(dim=1)  # forward is a positive length
+    else:
+        check_shape("displacement", displacement, "B", sizes)
+        length = displacement.to(chord.dtype) * torch.sinc(theta / (2 * math.pi))  # d·sin(θ/2)/(θ/2)
+    return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
 class SynDistObjective(nn.Module):
@@ -868,7 +930,8 @@ class SynDistObjective(nn.Module):
 
         # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
         #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
-        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic.
+        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic;
+        #    with pose_prior "planar" only its yaw is kept, and the translation is the arc's chord.
         poses, translations = {}, {}
         for s in (t - 1, t + 1):
             if not 0 <= s < len(frames):
@@ -876,8 +939,12 @@ class SynDistObjective(nn.Module):
             earlier, later = min(s, t), max(s, t)
             axis_angle, translation = self.pose.motion(inputs[earlier], inputs[later])
             displacement = batch["displacement" if s < t else "displacement_next"].to(translation.dtype)
+            if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
+                _check_vehicle_frame(camera)
+                axis_angle, translation = planar_vehicle_motion(
+                    axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
             translations[s] = (translation, displacement)
-            if lc.scale_recovery == "rescale":
+            if lc.scale_recovery == "rescale" and config.pose_prior == "free":
                 translation = rescale_translation(translation, displacement)
             poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
             if config.pose_frame == "vehicle":
@@ -948,10 +1015,56 @@ class SynDistObjective(nn.Module):
         return moving_object_mask(mu, selected)
 
 
+def _check_vehicle_frame(camera) -> None:
+    """``pose_prior: planar`` reads the motion in ISO 8855's vehicle frame: refuse a camera whose extrinsic
+    is the identity (no extrinsic given), whose own frame (y down, z forward) it would then be."""
+    eye = torch.eye(4, dtype=camera.extrinsic.dtype, device=camera.extrinsic.device)
+    if bool((camera.extrinsic == eye).all(dim=(1, 2)).any()):
+        raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → ISO 8855 vehicle frame, "
+                         "x forward, z up); the batch's camera.extrinsic is the identity (none was given); "
+                         "give the rig's calibration or set pose_prior=free")
+
+
 def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
     c = model.config
     return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
 
+
+# %%
+from syndist.geometry import pose_from_axis_angle
+from syndist.scenes import World, relative_pose, woodscape_camera
+from syndist.train import camera_pose_from_vehicle, planar_vehicle_motion
+
+turning = World.generate(seed=3, duration=4.0, first_turn=15.0, agents=0)  # the arc begins 1.8 s in
+rear = woodscape_camera("RV")
+
+
+def planar_error(t0: float, t1: float, translation=(0.3, -0.2, 0.1)) -> tuple[float, float]:
+    """Largest entry of |T − T_world| for the rear camera between instants t0 and t1: the planar prior
+    fed the world's yaw and a wrong translation, and the free reading of the same six numbers."""
+    x0, y0, psi0 = (float(v) for v in turning.route.pose(turning.arc_length(t0)))
+    x1, y1, psi1 = (float(v) for v in turning.route.pose(turning.arc_length(t1)))
+    axis_angle = torch.tensor([[0.02, -0.01, psi0 - psi1]], dtype=torch.float64)  # T_t0→t1 turns by −Δψ
+    wrong = torch.tensor([translation], dtype=torch.float64)
+    driven = torch.tensor([float(turning.arc_length(t1) - turning.arc_length(t0))], dtype=torch.float64)
+    expected = relative_pose(turning, rear, t0, t1)
+    errors = []
+    for aa, tr in (planar_vehicle_motion(axis_angle, wrong, driven), (axis_angle, wrong)):
+        T = camera_pose_from_vehicle(pose_from_axis_angle(aa, tr), rear.extrinsic.double())
+        errors.append(float((T - expected).abs().max()))
+    return errors[0], errors[1]
+
+
+for t0, t1 in [(2.5, 2.6), (2.2, 2.8), (1.75, 1.85)]:
+    planar, free = planar_error(t0, t1)
+    print(f"{t0:.2f} s → {t1:.2f} s: planar prior {planar:.1e}, free reading {free:.2f}")
+check(planar_error(2.5, 2.6)[0] < 1e-6 and planar_error(2.2, 2.8)[0] < 1e-6,
+      "in the arc the planar prior is the world's motion of the rear camera, whatever the translation said")
+
+# %% [markdown]
+# Within an arc the prior is exact, for a tenth of a second as for a 41° turn over 0.6 s; the last line,
+# across the instant where the straight meets the arc, shows its error where the curvature changes between
+# two frames.
 
 # %%
 #| export
@@ -1019,7 +1132,8 @@ from syndist.data import WoodScapeDataset
 from syndist.train import Trainer
 
 samples = WoodScapeDataset(ROOT / "data_samples" / "woodscape", "train", size=(128, 64))
-run = Path(tempfile.mkdtemp(prefix="syndist_run_"))
+scratch = tempfile.TemporaryDirectory(prefix="syndist_run_")  # removed when the kernel stops
+run = Path(scratch.name)
 config = load_config(ROOT / "configs" / "laptop.yaml", [
     f"run.out={run}", "data.batch_size=2", "schedule.max_steps=30", "schedule.max_minutes=1.5",
     "run.log_every=1", "run.checkpoint_every=1000", "run.eval_every=1000", "run.seed=0"])

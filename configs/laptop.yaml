@@ -15,7 +15,10 @@
 #     (the paper calls it incremental on WoodScape); --set masking.use_masking=true turns it on.
 #   - the pose network predicts the vehicle's motion (pose_frame: vehicle), which each camera's extrinsic
 #     turns into its own: one pose network for the front and rear cameras otherwise learns "forward" for
-#     both, and the rear camera's distance never recovers from the wrong sign.
+#     both, and the rear camera's distance never recovers from the wrong sign;
+#   - that motion is a car's on a flat road (pose_prior: planar): the network learns the yaw alone and the
+#     translation runs along the arc's chord; with six free numbers the rear camera's translation settled
+#     perpendicular to the true one in a ten-minute run.
 data:
   source: synthetic
   root: data/demo
@@ -44,6 +47,7 @@ masking:
 init_distance: 2.0
 backward_sequence: false
 pose_frame: vehicle
+pose_prior: planar
 run:
   out: runs/demo
   device: cpu

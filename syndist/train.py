@@ -204,6 +204,10 @@ class TrainConfig:
                 "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
                 "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
                 "is its own vehicle frame, so 'vehicle' there is 'camera')"})
+    pose_prior: Literal["free", "planar"] = field(default="free", metadata={
+        "help": "'free': the pose network's six numbers as they are; 'planar' (with pose_frame 'vehicle'): "
+                "a car driving forward on a flat road without side-slip, so only the yaw θ is learnt and the "
+                "translation runs along the chord of the arc, at θ/2 from the heading (planar_vehicle_motion)"})
 
     def __post_init__(self) -> None:
         d = self.data
@@ -224,6 +228,9 @@ class TrainConfig:
         if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
             raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
                              f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
+        if self.pose_prior == "planar" and self.pose_frame != "vehicle":
+            raise ValueError(f"pose_prior: 'planar' constrains the vehicle's motion; expected pose_frame = "
+                             f"'vehicle', got {self.pose_frame!r}")
 
 
 # %% book/09_training.py, cell 16
@@ -264,6 +271,39 @@ def camera_pose_from_vehicle(T_vehicle: torch.Tensor, extrinsic: torch.Tensor) -
     check_shape("extrinsic", extrinsic, "1×4×4" if shared else "B×4×4", sizes)
     C = extrinsic.to(T_vehicle.dtype)
     return invert_pose(C) @ T_vehicle @ C
+
+
+def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
+                          displacement: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The vehicle's motion ``T^v_earlier→later`` of a car on a flat road without side-slip, from a pose
+    network's six numbers: a yaw ``θ`` about the vehicle's up axis and a translation along the chord.
+
+    The vehicle frame is ISO 8855's (x forward, y left, z up). Between two frames a car drives an arc of
+    constant curvature; its chord leaves the heading at half the turn. Written as ``T_earlier→later``
+    (points of the earlier frame into the later one) the rotation is ``R_z(θ)`` and the translation is
+    ``−L·(cos θ/2, sin θ/2, 0)`` for a chord of length ``L`` driven forward. An arc of length ``d`` has the
+    chord ``L = d·sin(θ/2)/(θ/2)``.
+
+    Args:
+        axis_angle: ``B×3`` predicted rotation vectors (radians); only the z component ``θ`` is kept.
+        translation: ``B×3`` predicted translations (metres); with ``displacement`` only ignored.
+        displacement: ``B`` distances driven forward along the arc (metres, speed × time); ``None`` keeps
+            the prediction's component along the chord instead (its sign and length).
+
+    Returns:
+        ``(axis_angle, translation)``, ``B×3`` each: ``(0, 0, θ)`` and the chord.
+    """
+    sizes = check_shape("axis_angle", axis_angle, "B×3")
+    check_shape("translation", translation, "B×3", sizes)
+    theta = axis_angle[:, 2]
+    zero = torch.zeros_like(theta)
+    chord = torch.stack([torch.cos(theta / 2), torch.sin(theta / 2), zero], dim=1)  # B×3, unit
+    if displacement is None:
+        length = -(translation * chord).sum(dim=1)  # forward is a positive length
+    else:
+        check_shape("displacement", displacement, "B", sizes)
+        length = displacement.to(chord.dtype) * torch.sinc(theta / (2 * math.pi))  # d·sin(θ/2)/(θ/2)
+    return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
 class SynDistObjective(nn.Module):
@@ -324,7 +364,8 @@ class SynDistObjective(nn.Module):
 
         # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
         #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
-        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic.
+        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic;
+        #    with pose_prior "planar" only its yaw is kept, and the translation is the arc's chord.
         poses, translations = {}, {}
         for s in (t - 1, t + 1):
             if not 0 <= s < len(frames):
@@ -332,8 +373,12 @@ class SynDistObjective(nn.Module):
             earlier, later = min(s, t), max(s, t)
             axis_angle, translation = self.pose.motion(inputs[earlier], inputs[later])
             displacement = batch["displacement" if s < t else "displacement_next"].to(translation.dtype)
+            if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
+                _check_vehicle_frame(camera)
+                axis_angle, translation = planar_vehicle_motion(
+                    axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
             translations[s] = (translation, displacement)
-            if lc.scale_recovery == "rescale":
+            if lc.scale_recovery == "rescale" and config.pose_prior == "free":
                 translation = rescale_translation(translation, displacement)
             poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
             if config.pose_frame == "vehicle":
@@ -404,12 +449,22 @@ class SynDistObjective(nn.Module):
         return moving_object_mask(mu, selected)
 
 
+def _check_vehicle_frame(camera) -> None:
+    """``pose_prior: planar`` reads the motion in ISO 8855's vehicle frame: refuse a camera whose extrinsic
+    is the identity (no extrinsic given), whose own frame (y down, z forward) it would then be."""
+    eye = torch.eye(4, dtype=camera.extrinsic.dtype, device=camera.extrinsic.device)
+    if bool((camera.extrinsic == eye).all(dim=(1, 2)).any()):
+        raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → ISO 8855 vehicle frame, "
+                         "x forward, z up); the batch's camera.extrinsic is the identity (none was given); "
+                         "give the rig's calibration or set pose_prior=free")
+
+
 def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
     c = model.config
     return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
 
 
-# %% book/09_training.py, cell 17
+# %% book/09_training.py, cell 19
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
     """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
     s = config.schedule

@@ -1,6 +1,7 @@
 """The pose network's motion read in the vehicle frame (``pose_frame``, chapter 09): the conjugation
 ``T^c = C⁻¹·T^v·C`` against the synthetic world's own camera motion, the poses the training step warps with
-for a front and a rear camera, and the configuration key."""
+for a front and a rear camera, the planar prior on the vehicle's motion (``pose_prior``) against the same
+trajectory, and the configuration keys."""
 
 from __future__ import annotations
 
@@ -12,8 +13,16 @@ import torch
 
 from syndist import train
 from syndist.camera import FisheyeCamera
+from syndist.geometry import pose_from_axis_angle
 from syndist.scenes import World, relative_pose, woodscape_camera
-from syndist.train import ConfigError, SynDistObjective, camera_pose_from_vehicle, load_config, synthetic_camera
+from syndist.train import (
+    ConfigError,
+    SynDistObjective,
+    camera_pose_from_vehicle,
+    load_config,
+    planar_vehicle_motion,
+    synthetic_camera,
+)
 from tests.train_helpers import TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -56,15 +65,16 @@ def test_conjugation_validates_shapes():
 
 
 # -- the training step -----------------------------------------------------------------------------------
-def _warp_poses(pose_frame: str, camera, monkeypatch, translation=(-2.0, 0.0, 0.0), displacement=0.3):
+def _warp_poses(pose_frame: str, camera, monkeypatch, translation=(-2.0, 0.0, 0.0), displacement=0.3,
+                prior: str = "free", axis_angle=(0.0, 0.0, 0.0)):
     """The ``T`` of every ``view_synthesis`` call of one training step whose pose network is stubbed to
-    predict ``translation`` and no rotation for every image (frame t−1 → t): one B×4×4 per call."""
+    predict ``translation`` and ``axis_angle`` for every image (frame t−1 → t): one B×4×4 per call."""
     torch.manual_seed(0)
-    config = load_config(None, [*TINY, f"pose_frame={pose_frame}", "backward_sequence=true"])
+    config = load_config(None, [*TINY, f"pose_frame={pose_frame}", f"pose_prior={prior}", "backward_sequence=true"])
     objective = SynDistObjective(config)
     B = camera.extrinsic.shape[0]
     monkeypatch.setattr(objective.pose, "motion", lambda earlier, later: (
-        torch.zeros(B, 3), torch.tensor(translation).expand(B, 3).clone()))
+        torch.tensor(axis_angle).expand(B, 3).clone(), torch.tensor(translation).expand(B, 3).clone()))
     seen = []
     monkeypatch.setattr(train, "view_synthesis", lambda source, range_map, T, cam: (
         seen.append(T.detach().clone()) or _VIEW_SYNTHESIS(source, range_map, T, cam)))
@@ -115,6 +125,80 @@ def test_vehicle_frame_is_the_camera_frame_without_an_extrinsic(monkeypatch):
         assert torch.allclose(a, b, atol=1e-6, rtol=0)
 
 
+# -- the planar prior -------------------------------------------------------------------------------------
+def _world_motion(world: World, t0: float, t1: float) -> tuple[float, float]:
+    """The vehicle's yaw ``θ`` of ``T_t0→t1`` (−Δψ) and the arc length driven from t0 to t1, from the route."""
+    psi0 = float(world.route.pose(world.arc_length(t0))[2])
+    psi1 = float(world.route.pose(world.arc_length(t1))[2])
+    return psi0 - psi1, float(world.arc_length(t1) - world.arc_length(t0))
+
+
+@pytest.mark.parametrize("name", ["FV", "RV", "MVL"])
+@pytest.mark.parametrize("t0, t1", [(2.5, 2.6), (2.2, 2.8), (0.4, 0.5)])
+def test_planar_prior_is_the_worlds_motion_in_an_arc_whatever_the_translation(turning_world, name, t0, t1):
+    # Fed the route's yaw (and rotation and translation noise the prior must drop), the prior's motion,
+    # conjugated into the camera, is the motion the world renders with: in the arc (a 41° turn over 0.6 s
+    # included) and on the straight before it.
+    theta, driven = _world_motion(turning_world, t0, t1)
+    camera = woodscape_camera(name)
+    axis_angle = torch.tensor([[0.03, -0.02, theta]], dtype=torch.float64)
+    for wrong in ([0.3, -0.2, 0.1], [-5.0, 2.0, 0.0], [0.0, 0.0, 0.0]):
+        aa, tr = planar_vehicle_motion(axis_angle, torch.tensor([wrong], dtype=torch.float64),
+                                       torch.tensor([driven], dtype=torch.float64))
+        got = camera_pose_from_vehicle(pose_from_axis_angle(aa, tr), camera.extrinsic.double())
+        assert torch.allclose(got, relative_pose(turning_world, camera, t0, t1), atol=1e-6, rtol=0)
+
+
+def test_planar_prior_without_odometry_keeps_the_translation_along_the_chord():
+    # θ = 0.4: the chord (cos 0.2, sin 0.2, 0); the prediction's component along it, sign included.
+    chord = np.array([math.cos(0.2), math.sin(0.2), 0.0])
+    for t in ([-1.0, 0.3, 0.7], [0.5, -0.1, 0.0]):
+        aa, tr = planar_vehicle_motion(torch.tensor([[0.1, 0.2, 0.4]], dtype=torch.float64),
+                                       torch.tensor([t], dtype=torch.float64))
+        np.testing.assert_allclose(aa[0].numpy(), [0.0, 0.0, 0.4], atol=1e-12)
+        np.testing.assert_allclose(tr[0].numpy(), np.dot(t, chord) * chord, atol=1e-12)
+
+
+def test_planar_prior_chord_is_differentiable_in_the_yaw():
+    # The yaw alone carries the gradient of the translation's direction: against the closed form's
+    # derivative d/dθ of −d·sinc(θ/2)·(cos θ/2, sin θ/2, 0), by torch.autograd.gradcheck.
+    theta = torch.tensor([[0.0, 0.0, 0.3], [0.0, 0.0, -0.05]], dtype=torch.float64, requires_grad=True)
+    translation = torch.randn(2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    driven = torch.tensor([0.8, 0.3], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a: planar_vehicle_motion(a, translation, driven)[1], (theta,))
+    _, tr = planar_vehicle_motion(theta, translation, driven)
+    tr.sum().backward()
+    assert theta.grad[:, 2].abs().min() > 0 and theta.grad[:, :2].abs().max() == 0
+
+
+def test_planar_prior_in_the_training_step_moves_each_camera_by_its_extrinsic(monkeypatch):
+    # A stub predicting a sideways, upward translation and a pitch: with the prior both cameras move as
+    # "the car drove 0.3 m forward and did not turn", the front camera along +z and the rear one along −z.
+    camera = FisheyeCamera.cat([synthetic_camera(64, 32, "FV"), synthetic_camera(64, 32, "RV")])
+    poses = _warp_poses("vehicle", camera, monkeypatch, translation=(0.1, 2.0, 0.5), prior="planar",
+                        axis_angle=(0.2, 0.0, 0.0))
+    expected = _expected(camera.extrinsic, (-1.0, 0.0, 0.0), 0.3)
+    np.testing.assert_allclose(poses[0].double().numpy(), expected, atol=1e-5, rtol=0)
+    free = _warp_poses("vehicle", camera, monkeypatch, translation=(0.1, 2.0, 0.5), axis_angle=(0.2, 0.0, 0.0))
+    assert not np.allclose(free[0].double().numpy(), expected, atol=1e-2)
+
+
+def test_planar_prior_refuses_a_camera_without_an_extrinsic(monkeypatch):
+    fv = synthetic_camera(64, 32, "FV")
+    bare = FisheyeCamera(fv.k, fv.cx, fv.cy, fv.aspect_ratio, fv.width, fv.height)
+    with pytest.raises(ValueError, match="pose_prior: 'planar' needs each camera's extrinsic"):
+        _warp_poses("vehicle", bare, monkeypatch, prior="planar")
+
+
+def test_planar_prior_needs_the_vehicle_frame():
+    with pytest.raises(ConfigError, match="pose_prior: 'planar' constrains the vehicle's motion"):
+        load_config(None, ["pose_prior=planar", "pose_frame=camera"])
+    with pytest.raises(ConfigError, match="pose_prior: expected one of"):
+        load_config(None, ["pose_prior=flat", "pose_frame=vehicle"])
+    assert load_config(None, ["pose_prior=planar", "pose_frame=vehicle"]).pose_prior == "planar"
+    assert load_config(None).pose_prior == "free"
+
+
 # -- the configuration -----------------------------------------------------------------------------------
 def test_pose_frame_from_yaml_and_override(tmp_path):
     path = tmp_path / "run.yaml"
@@ -139,5 +223,6 @@ def test_shipped_configs_pose_frames():
 
     root = Path(__file__).resolve().parents[1] / "configs"
     assert load_config(root / "laptop.yaml").pose_frame == "vehicle"  # a front and a rear camera, one PoseNet
+    assert load_config(root / "laptop.yaml").pose_prior == "planar"
     assert load_config(root / "woodscape.yaml", ["data.root=/data/woodscape"]).pose_frame == "camera"
     assert load_config(root / "kitti.yaml", ["data.root=/data/kitti"]).pose_frame == "camera"
