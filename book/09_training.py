@@ -496,7 +496,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from syndist.geometry import invert_pose, pose_to_neighbour, view_synthesis
+from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis
 from syndist.losses import (
     LossConfig,
     PhotometricLoss,
@@ -937,18 +937,10 @@ class SynDistObjective(nn.Module):
             if not 0 <= s < len(frames):
                 continue
             earlier, later = min(s, t), max(s, t)
-            axis_angle, translation = self.pose.motion(inputs[earlier], inputs[later])
-            displacement = batch["displacement" if s < t else "displacement_next"].to(translation.dtype)
-            if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
-                _check_vehicle_frame(camera)
-                axis_angle, translation = planar_vehicle_motion(
-                    axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
-            translations[s] = (translation, displacement)
-            if lc.scale_recovery == "rescale" and config.pose_prior == "free":
-                translation = rescale_translation(translation, displacement)
-            poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
-            if config.pose_frame == "vehicle":
-                poses[s] = camera_pose_from_vehicle(poses[s], camera.extrinsic)  # C⁻¹·T^v_t→s·C
+            displacement = batch["displacement" if s < t else "displacement_next"]
+            T, measured = self.camera_motion(inputs[earlier], inputs[later], displacement, camera)
+            translations[s] = (measured, displacement.to(measured.dtype))
+            poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
 
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
         #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
@@ -998,6 +990,38 @@ class SynDistObjective(nn.Module):
         if self.photometric.adaptive is not None:
             terms["alpha"] = self.photometric.adaptive.alpha()
         return loss, {k: v.detach() for k, v in terms.items()}
+
+    def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
+                      camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """The camera's motion between two frames as the training step warps with it.
+
+        The pose network's six numbers for the ordered pair, with ``pose_prior`` applied, the translation
+        rescaled to ``displacement`` (``loss.scale_recovery: rescale``) and, with ``pose_frame: vehicle``,
+        turned into the camera's frame by its extrinsic.
+
+        Args:
+            earlier, later: ``B×3×H×W`` the two frames in temporal order.
+            displacement: ``B`` metres driven between them (speed × time).
+            camera: the batch's camera (its ``extrinsic``, camera → vehicle).
+
+        Returns:
+            ``T^c_earlier→later`` (``B×4×4``) and the translation the velocity loss measures (``B×3``, metres,
+            in the frame ``pose_frame`` names, before any rescaling).
+        """
+        config, lc = self.config, self.config.loss
+        axis_angle, translation = self.pose.motion(earlier, later)
+        displacement = displacement.to(translation.dtype)
+        if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
+            _check_vehicle_frame(camera)
+            axis_angle, translation = planar_vehicle_motion(
+                axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
+        measured = translation
+        if lc.scale_recovery == "rescale" and config.pose_prior == "free":
+            translation = rescale_translation(translation, displacement)
+        T = pose_from_axis_angle(axis_angle, translation)
+        if config.pose_frame == "vehicle":
+            T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
+        return T, measured
 
     def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
         """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
@@ -1216,21 +1240,22 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 
 # %% [markdown]
 # How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
-# says it, and `provenance.json` the steps reached. Over both cameras, SynDistNet beats the constant
-# baseline on Abs Rel, RMSE log and the δ accuracies, and the per-row median, which already knows that
-# the road's distance grows towards the horizon, only on δ < 1.25. Camera by camera the picture splits: on the **front**
-# camera the network beats both baselines on every distance measure, with less than half the per-row
-# median's Abs Rel; on the **rear** camera it does not (its Sq Rel and RMSE are worse than the
-# constant's). Reading the pose as the vehicle's motion (section 4) removed the reversed
-# translation that the camera frame gave the rear camera, but it does not make every run learn the rear
-# camera's motion: `scripts/pose_direction.py` (the command in its docstring) finds this run's translations
-# for the front camera along the true ones on every held-out sample (cosine +1) and those for the rear
-# camera almost perpendicular to them (cosine near 0). With the length fixed to speed × time, a
-# perpendicular motion cannot explain the rear camera's frames with the right distances, the same trap as
-# before in a milder form. Which way a run goes depends on the run (chapter 10 finds early training on this world
-# fragile in other ways too); a stronger prior on how a car moves, forward on the ground plane, is the
-# next thing to try. Until then the laptop demo's honest figure is the front camera's; training the front
-# camera alone is `TRAIN_SET='data.cameras=[FV]' make demo`.
+# says it, and `provenance.json` the steps reached. SynDistNet beats both baselines on every distance
+# measure, over both cameras and on each camera alone, the per-row median included, which already knows
+# that the road's distance grows towards the horizon. One entry does not: on the front camera, Abs Rel on
+# moving objects is no better than the constant baseline's; a car driving ahead at the ego speed shows no
+# parallax (chapter 07), and the demo trains without the dynamic mask.
+#
+# The rear camera learns because of the two choices of section 4. Read as each camera's own motion, the
+# pose network learnt "forward" for both cameras, and the rear camera's distance never recovered from the
+# reversed translation. Read as the vehicle's motion with six free numbers (`pose_frame: vehicle`,
+# `pose_prior: free`), a ten-minute run ended with the rear camera's translations almost perpendicular to
+# the true ones (cosine near 0) and its distance worse than the constant baseline's: with the length fixed
+# to speed × time, a sideways motion explains the frames with no right distance, and the auto-mask drops
+# what it cannot explain. The planar prior leaves the pose network only the yaw, and the translation's
+# direction is right by construction. `scripts/pose_direction.py` (the command in its docstring) measures
+# both directions and the rotation's error; `TRAIN_SET=pose_prior=free make demo` repeats the run without
+# the prior.
 #
 # ## 7 · On a GPU, and on several
 #

@@ -1,9 +1,10 @@
 """How well a checkpoint's pose network knows which way each camera moves.
 
-    python scripts/pose_direction.py runs/demo/checkpoints/step_0000611.pt data/demo_test --cameras FV RV
+    python scripts/pose_direction.py runs/demo/checkpoints/step_0000612.pt data/demo_test --cameras FV RV
 
-For every sample of the folder, the pose network's T_{t-1→t} (translation rescaled to speed × time, and
-turned into the camera's frame when the run reads poses in the vehicle frame) against the ground truth
+For every sample of the folder, the camera's T_{t-1→t} as the training step warps with it
+(``SynDistObjective.camera_motion``: the run's pose prior, the translation rescaled to speed × time, turned
+into the camera's frame when the run reads poses in the vehicle frame) against the ground truth
 ``pose_gt/NAME.json`` (``T_prev_from_current``, whose inverse is T_{t-1→t}): the cosine between the two
 translations (+1: the right direction, −1: reversed, 0: perpendicular) and the rotation error in degrees.
 """
@@ -17,9 +18,8 @@ from pathlib import Path
 import torch
 
 from syndist.data import WoodScapeDataset
-from syndist.geometry import invert_pose, pose_from_axis_angle
-from syndist.losses import rescale_translation
-from syndist.train import SynDistObjective, TrainConfig, camera_pose_from_vehicle, config_from_dict, load_checkpoint
+from syndist.geometry import invert_pose
+from syndist.train import SynDistObjective, TrainConfig, config_from_dict, load_checkpoint
 
 
 def main(argv=None) -> int:
@@ -34,18 +34,15 @@ def main(argv=None) -> int:
     objective.load_state_dict(state["objective"])
     objective.eval()
     size = (config.data.width, config.data.height)
-    print(f"{args.checkpoint}: pose_frame={config.pose_frame}")
+    print(f"{args.checkpoint}: pose_frame={config.pose_frame}, pose_prior={config.pose_prior}")
     for camera in args.cameras:
         dataset = WoodScapeDataset(args.data, None, cameras=(camera,), size=size, crop=config.data.crop)
         cosines, angles = [], []
         for i in range(len(dataset)):
             item = dataset[i]
-            with torch.no_grad():
-                axis_angle, translation = objective.pose.motion(item["image_prev"][None], item["image"][None])
-                translation = rescale_translation(translation, item["displacement"][None].float())
-                T = pose_from_axis_angle(axis_angle, translation)  # T_{t-1→t}, in the frame pose_frame names
-                if config.pose_frame == "vehicle":
-                    T = camera_pose_from_vehicle(T, item["camera"].extrinsic)
+            with torch.no_grad():  # T^c_{t-1→t}, as the training step warps with it
+                T, _ = objective.camera_motion(item["image_prev"][None], item["image"][None],
+                                               item["displacement"][None].float(), item["camera"])
             truth = json.loads((args.data / "pose_gt" / f"{item['name']}.json").read_text())["T_prev_from_current"]
             truth = invert_pose(torch.tensor(truth, dtype=torch.float32)[None])[0]  # T_{t-1→t}
             cosines.append(torch.nn.functional.cosine_similarity(T[0, :3, 3], truth[:3, 3], dim=0))

@@ -37,7 +37,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from syndist.geometry import invert_pose, pose_to_neighbour, view_synthesis
+from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis
 from syndist.losses import (
     LossConfig,
     PhotometricLoss,
@@ -371,18 +371,10 @@ class SynDistObjective(nn.Module):
             if not 0 <= s < len(frames):
                 continue
             earlier, later = min(s, t), max(s, t)
-            axis_angle, translation = self.pose.motion(inputs[earlier], inputs[later])
-            displacement = batch["displacement" if s < t else "displacement_next"].to(translation.dtype)
-            if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
-                _check_vehicle_frame(camera)
-                axis_angle, translation = planar_vehicle_motion(
-                    axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
-            translations[s] = (translation, displacement)
-            if lc.scale_recovery == "rescale" and config.pose_prior == "free":
-                translation = rescale_translation(translation, displacement)
-            poses[s] = pose_to_neighbour(axis_angle, translation, s - t)  # T_t→s, B×4×4
-            if config.pose_frame == "vehicle":
-                poses[s] = camera_pose_from_vehicle(poses[s], camera.extrinsic)  # C⁻¹·T^v_t→s·C
+            displacement = batch["displacement" if s < t else "displacement_next"]
+            T, measured = self.camera_motion(inputs[earlier], inputs[later], displacement, camera)
+            translations[s] = (measured, displacement.to(measured.dtype))
+            poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
 
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
         #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
@@ -432,6 +424,38 @@ class SynDistObjective(nn.Module):
         if self.photometric.adaptive is not None:
             terms["alpha"] = self.photometric.adaptive.alpha()
         return loss, {k: v.detach() for k, v in terms.items()}
+
+    def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
+                      camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """The camera's motion between two frames as the training step warps with it.
+
+        The pose network's six numbers for the ordered pair, with ``pose_prior`` applied, the translation
+        rescaled to ``displacement`` (``loss.scale_recovery: rescale``) and, with ``pose_frame: vehicle``,
+        turned into the camera's frame by its extrinsic.
+
+        Args:
+            earlier, later: ``B×3×H×W`` the two frames in temporal order.
+            displacement: ``B`` metres driven between them (speed × time).
+            camera: the batch's camera (its ``extrinsic``, camera → vehicle).
+
+        Returns:
+            ``T^c_earlier→later`` (``B×4×4``) and the translation the velocity loss measures (``B×3``, metres,
+            in the frame ``pose_frame`` names, before any rescaling).
+        """
+        config, lc = self.config, self.config.loss
+        axis_angle, translation = self.pose.motion(earlier, later)
+        displacement = displacement.to(translation.dtype)
+        if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
+            _check_vehicle_frame(camera)
+            axis_angle, translation = planar_vehicle_motion(
+                axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
+        measured = translation
+        if lc.scale_recovery == "rescale" and config.pose_prior == "free":
+            translation = rescale_translation(translation, displacement)
+        T = pose_from_axis_angle(axis_angle, translation)
+        if config.pose_frame == "vehicle":
+            T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
+        return T, measured
 
     def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
         """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
