@@ -6,7 +6,8 @@
 # What differs from the paper's configs/ablation_gpu.yaml is what configs/laptop.yaml changes for a CPU
 # (chapter 09 measures it): 128×64 images, batch 4, Adam at 3e-4, the output starting at 2 m, frame t
 # alone through the network, no loss clipping, one pose network for the rig reading the car's motion
-# (pose_frame: vehicle); and a fixed budget of updates instead of 17 epochs.
+# (pose_frame: vehicle); and a fixed budget of updates instead of 17 epochs. The pose prior stays free
+# (laptop.yaml's is planar): results/ablation was measured so, and every row shares it.
 # The mask starts in the second epoch (180 updates), after one epoch of semantic training.
 data:
   source: synthetic
