@@ -180,7 +180,7 @@ plt.show()
 # No download happens at run time: `pretrained` is a path to a file you downloaded once (torchvision's
 # `resnet18-f37072fd.pth`, for instance). Here a classifier with random weights stands in for it, saved
 # to a temporary file. The classifier loads it strictly; the encoder strips `fc`; and a two-frame encoder
-# fed the same frame twice must give exactly the one-frame encoder's features.
+# fed the same frame twice must give the one-frame encoder's features, to rounding.
 
 # %%
 torch.manual_seed(0)
@@ -194,11 +194,14 @@ with tempfile.TemporaryDirectory() as folder:
     two_frames = ResNetEncoder(18, in_frames=2, pretrained=path).eval()
     with_attention = ResNetEncoder(18, attention=True, pretrained=path).eval()
 
-image = torch.rand(1, 3, 64, 96)
+# in float64, so that the sum of two half kernels against the whole one differs by rounding only (in float32
+# the difference grows through 18 layers to about 1e-5, and depends on the convolution algorithm chosen)
+image = torch.rand(1, 3, 64, 96, dtype=torch.float64)
 with torch.no_grad():
-    f_one, f_two = one_frame(image), two_frames(torch.cat([image, image], dim=1))
+    f_one = one_frame.double()(image)
+    f_two = two_frames.double()(torch.cat([image, image], dim=1))
 for level, (a, b) in enumerate(zip(f_one, f_two)):
-    compare(f"level {level}: two frames of the same image against one frame", b, a, atol=1e-5, rtol=1e-5)
+    compare(f"level {level}: two frames of the same image against one frame", b, a, atol=1e-10, rtol=1e-10)
 check(torch.equal(with_attention.layer3[0].conv1.weight, imagenet_like.layer3[0].conv1.weight),
       "the encoder with attention keeps the checkpoint's other weights")
 print("attention layers (randomly initialised, the rest ImageNet's):", list(with_attention.attention_layers()))
