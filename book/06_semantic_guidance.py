@@ -966,8 +966,12 @@ for gradients in (True, False):
 # parameters.) `python bench/network.py --parts` times the encoder and the decoders alone and prints each
 # one's share of SynDistNet-R18's forward + backward: the semantic decoder costs about what the distance
 # decoder of the plain network costs, so a network with both decoders is well over the plain one before
-# any attention or guidance is added. `python bench/inference.py` gives the forward-only latency, eager and
-# compiled.
+# any attention or guidance is added. On a 2-core AMD EPYC CPU with one thread, quiet (three runs of
+# `python bench/network.py --threads 1 --load quiet --repeats 5`, torch 2.13), forward + backward took,
+# against the plain network: 1.47–1.53× with both decoders, 1.79–1.87× for SynDistNet-R18, which is
+# 1.18–1.24× the plain network with both decoders. With two threads the ratios were higher (SynDistNet-R18
+# 2.2–2.3× the plain network in two runs): the pixel-adaptive layers run on one thread (appendix E says why).
+# `python bench/inference.py` gives the forward-only latency, eager and compiled.
 
 # %% [markdown]
 # ## The two decoders on a synthetic image

@@ -241,7 +241,8 @@ def test_ablate_with_two_jobs_gives_the_same_metrics(ablated, tmp_path):
     # Two worker processes train the two seeds of rl at once; each must match the serial run of the fixture.
     out, settings, _ = ablated
     parallel = run_ablation(AblationConfig(config=str(BASE), out=str(tmp_path / "parallel"), rows=("rl",),
-                                           seeds=SEEDS, overrides=settings, jobs=2, panels=1))
+                                           seeds=SEEDS, overrides=(*settings, "run.keep_checkpoints=1"), jobs=2,
+                                           panels=1))
     serial = json.loads((out / "results.json").read_text())
     assert set(parallel["runs"]) == {"rl"} and (tmp_path / "parallel" / "panels" / "rl_seed1.png").is_file()
     for name, seeds in {"rl": serial["runs"]["rl"]}.items():
