@@ -690,6 +690,9 @@ class TrainConfig:
         if self.pose_prior == "planar" and self.pose_frame != "vehicle":
             raise ValueError(f"pose_prior: 'planar' constrains the vehicle's motion; expected pose_frame = "
                              f"'vehicle', got {self.pose_frame!r}")
+        if self.pose_prior == "planar" and d.source == "kitti":
+            raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → vehicle), which the "
+                             "KITTI reader does not give; expected pose_prior = 'free' with data.source = 'kitti'")
 
 
 # %% [markdown]
@@ -795,8 +798,9 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # rest from it and $d$, in place of `rescale_translation`: the translation's direction is no longer
 # learnt, so no camera of the rig can learn it wrong. It is a prior, and wrong where its assumptions are: on
 # ramps and speed bumps (pitch), when the car reverses, and for a camera with no extrinsic (the KITTI
-# reader's), which `SynDistObjective` refuses; keep `free` there. The check below compares the prior with
-# the synthetic world's own trajectory in a turn, carried into the rear camera by its extrinsic.
+# reader's), which the configuration and `SynDistObjective` refuse; keep `free` there. The check below
+# compares the prior with the synthetic world's own trajectory in a turn, carried into the rear camera by
+# its extrinsic.
 
 # %%
 #| export
@@ -888,6 +892,7 @@ class SynDistObjective(nn.Module):
         self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
+        self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked
         if config.model.use_semantic_head and config.model.use_distance_head:
             if config.mtl.form == "fixed":
                 self.weighting = FixedWeighting({"distance": 1.0, "semantic": config.mtl.semantic_weight})
@@ -1012,7 +1017,9 @@ class SynDistObjective(nn.Module):
         axis_angle, translation = self.pose.motion(earlier, later)
         displacement = displacement.to(translation.dtype)
         if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
-            _check_vehicle_frame(camera)
+            if not self._vehicle_frame_checked:  # once: the check reads the extrinsic back from the device
+                _check_vehicle_frame(camera)
+                self._vehicle_frame_checked = True
             axis_angle, translation = planar_vehicle_motion(
                 axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
         measured = translation

@@ -160,8 +160,8 @@ def test_planar_prior_without_odometry_keeps_the_translation_along_the_chord():
 
 
 def test_planar_prior_chord_is_differentiable_in_the_yaw():
-    # The yaw alone carries the gradient of the translation's direction: against the closed form's
-    # derivative d/dθ of −d·sinc(θ/2)·(cos θ/2, sin θ/2, 0), by torch.autograd.gradcheck.
+    # The yaw alone carries the gradient of the translation, −d·sinc(θ/2)·(cos θ/2, sin θ/2, 0): autograd's
+    # gradient against finite differences (torch.autograd.gradcheck), and none for the dropped components.
     theta = torch.tensor([[0.0, 0.0, 0.3], [0.0, 0.0, -0.05]], dtype=torch.float64, requires_grad=True)
     translation = torch.randn(2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     driven = torch.tensor([0.8, 0.3], dtype=torch.float64)
@@ -195,6 +195,8 @@ def test_planar_prior_needs_the_vehicle_frame():
         load_config(None, ["pose_prior=planar", "pose_frame=camera"])
     with pytest.raises(ConfigError, match="pose_prior: expected one of"):
         load_config(None, ["pose_prior=flat", "pose_frame=vehicle"])
+    with pytest.raises(ConfigError, match="which the KITTI reader does not give"):
+        load_config(None, ["pose_prior=planar", "pose_frame=vehicle", "data.source=kitti", "data.root=/data/kitti"])
     assert load_config(None, ["pose_prior=planar", "pose_frame=vehicle"]).pose_prior == "planar"
     assert load_config(None).pose_prior == "free"
 
