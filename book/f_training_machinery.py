@@ -539,8 +539,9 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
 #
 # A checkpoint holds everything the next step depends on: the networks and the learnt loss parameters
 # (α, σ) in one `state_dict`, the optimiser with Lookahead's slow weights, the gradient scaler, the masking
-# state, the step, epoch and position in the epoch, every random state, the configuration and a format
-# version. It is written to a temporary file and renamed over the old one (a crash mid-write leaves the
+# state, the step, epoch and position in the epoch, the wall-clock time trained so far (so that a resumed
+# run's `schedule.max_minutes` counts the time before the interruption too), every random state, the
+# configuration and a format version. It is written to a temporary file and renamed over the old one (a crash mid-write leaves the
 # previous checkpoint intact), and it is read with `torch.load(weights_only=True)`: tensors and plain values
 # only, no code runs while loading a file someone sent you.
 
@@ -847,6 +848,7 @@ class Trainer:
         if c.masking.use_masking and c.model.use_semantic_head:
             self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
         self.history: list[dict] = []
         self.tensorboard = None
         if c.run.tensorboard and d.is_main:
@@ -866,7 +868,13 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(),
                 "masking": self.masking.state_dict() if self.masking is not None else None,
                 "step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
-                "random": random_states(), "world_size": self.dist.world_size}
+                "seconds": self.seconds(), "random": random_states(), "world_size": self.dist.world_size}
+
+    def seconds(self) -> float:
+        """Wall-clock seconds of training so far, over every run that led to this state (a resumed run
+        carries its checkpoint's time on, so ``schedule.max_minutes`` budgets the whole training)."""
+        running = 0.0 if self._segment_start is None else time.perf_counter() - self._segment_start
+        return self.seconds_before + running
 
     def load_state_dict(self, state: Mapping) -> None:
         self.objective.load_state_dict(state["objective"])
@@ -876,6 +884,7 @@ class Trainer:
             self.masking.load_state_dict(state["masking"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
+        self.seconds_before = float(state.get("seconds", 0.0))  # checkpoints older than the field: 0
         set_random_states(state["random"])
 
     def resume(self, path: str | Path) -> None:
@@ -1076,14 +1085,14 @@ class Trainer:
         image_every = c.run.image_every or eval_every
         val_loader = self.validation_loader()
         start, images, first = time.perf_counter(), 0, self.step
+        self._segment_start = start
         bar = tqdm(total=total if budget is None or c.schedule.max_steps is not None else None,
                    initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
         with bar:
             for micro_batches in self.batches():
                 if self.step >= total:
                     break
-                elapsed = time.perf_counter() - start
-                if budget is not None and elapsed > budget:
+                if budget is not None and self.seconds() > budget:
                     self._print(f"wall-clock budget of {c.schedule.max_minutes} min reached at step {self.step}")
                     break
                 panels = self.panels is not None and (self.step == 0 or (self.step + 1) % image_every == 0)
@@ -1099,24 +1108,24 @@ class Trainer:
                 self.batch_in_epoch += 1
                 images += c.data.batch_size
                 elapsed = time.perf_counter() - start
-                rate = images / elapsed
+                rate, spent = images / elapsed, self.seconds()
                 bar.update(1)
                 postfix = {"loss": f"{record.get('loss', float('nan')):.4f}", "img_s": f"{rate:.1f}"}
                 if budget is not None:  # the time left: the budget's, or the remaining steps' if sooner
-                    left = budget - elapsed
+                    left = budget - spent
                     if bar.total is not None:
                         left = min(left, (bar.total - self.step) * elapsed / (self.step - first))
                     postfix["eta"] = tqdm.format_interval(max(0.0, left))
                 bar.set_postfix(postfix)
                 if self.step % c.run.log_every == 0 or self.step == 1:
                     self._log({"step": self.step, "epoch": self.epoch, "images_per_s": rate,
-                               "seconds": elapsed, **record})
+                               "seconds": spent, **record})
                 if self.step % checkpoint_every == 0:
                     self.save()
                 if val_loader is not None and self.step % eval_every == 0:
                     self._log({"step": self.step, "eval": self._evaluate(val_loader)})
         self.save()
-        result = {"step": self.step, "seconds": time.perf_counter() - start}
+        result = {"step": self.step, "seconds": self.seconds()}
         if val_loader is not None:
             result["eval"] = self._evaluate(val_loader)
             self._log({"step": self.step, "eval": result["eval"]})

@@ -225,6 +225,26 @@ def test_two_steps_save_resume_two_steps_equals_four_steps(tmp_path):
     assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
 
 
+def test_wall_clock_budget_counts_the_time_before_a_resume(tmp_path):
+    """A resumed run's ``schedule.max_minutes`` is the whole training's: the checkpoint carries its time on."""
+    first = _trainer(tmp_path, "schedule.max_steps=2")
+    first.fit()
+    spent = load_checkpoint(train.latest_checkpoint(tmp_path))["seconds"]
+    assert spent > 0
+    # a budget of half the time already trained: the resumed run stops before its first step
+    second = _trainer(tmp_path, "schedule.max_steps=4", f"schedule.max_minutes={spent / 120}")
+    second.resume("auto")
+    assert second.fit()["step"] == 2
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == [1, 2]
+    # without a budget it trains on, and its time adds to the first run's
+    third = _trainer(tmp_path, "schedule.max_steps=3")
+    third.resume("auto")
+    result = third.fit()
+    assert result["step"] == 3 and result["seconds"] > spent
+    assert spent < load_checkpoint(train.latest_checkpoint(tmp_path))["seconds"] <= result["seconds"]
+
+
 def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
     trainer = _trainer(tmp_path, "schedule.max_steps=3", "run.checkpoint_every=1")
     calls = {"n": 0}
