@@ -515,7 +515,7 @@ from syndist.masking import (
     segmentation_labels,
     warp_labels,
 )
-from syndist.metrics import FISHEYE_CAP, KITTI_CAP, ConfusionAccumulator, DistanceAccumulator
+from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
 from syndist.models.decoders import range_from_sigmoid
 from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig

@@ -44,7 +44,7 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from syndist.grading import check, compare
-from syndist.metrics import FISHEYE_CAP, KITTI_CAP, ConfusionAccumulator, DistanceAccumulator
+from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
 from syndist.models.syndistnet import SynDistNet
 from syndist.masking import MovingObjectMasking
 from syndist.train import (
@@ -57,6 +57,7 @@ from syndist.train import (
     learning_rate,
 )
 from syndist.optim import Ranger
+from syndist.validation import check_shape
 
 # %% [markdown]
 # ## 1 · Configuration files and overrides
@@ -682,8 +683,26 @@ def evaluation_cap(config: TrainConfig) -> float:
 
 
 @torch.no_grad()
+def median_scale(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> torch.Tensor:
+    """``pred`` times ``median(gt) / median(pred)`` of each image, over its valid pixels (``gt`` in
+    ``(1e-3, max_distance]``): the usual evaluation of a network whose scale is unknown.
+
+    Args:
+        pred, gt: ``B×1×H×W`` metres. An image without a valid pixel keeps its prediction.
+
+    Returns:
+        ``B×1×H×W``.
+    """
+    check_shape("pred", pred, "B×1×H×W")
+    check_shape("gt", gt, "B×1×H×W", {"B": pred.shape[0], "H": pred.shape[2], "W": pred.shape[3]})
+    valid = (gt > MIN_DISTANCE) & (gt <= max_distance)
+    factors = [gt[b][valid[b]].median() / pred[b][valid[b]].median() if valid[b].any() else pred.new_ones(())
+               for b in range(len(pred))]
+    return pred * torch.stack(factors).to(pred.dtype).view(-1, 1, 1, 1)
+
+
 def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch.device | str = "cpu",
-                   predict=None) -> dict:
+                   predict=None, median_scaling: bool = False) -> dict:
     """Distance measures (and mIoU, and Abs Rel on moving pixels when the data has them) over ``loader``.
 
     Args:
@@ -691,6 +710,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         loader: batches with ``image``, ``distance_gt`` and optionally ``semantic`` and ``moving``.
         max_distance: the cap, metres.
         predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
+        median_scaling: scale each image's prediction by ``median_scale`` first (every measure, the
+            moving pixels' included, then sees the same scaled prediction).
 
     Returns:
         A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``; a
@@ -718,6 +739,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         images += len(batch["image"])
         if pred is None:  # segmentation only
             continue
+        if median_scaling:
+            pred = median_scale(pred, batch["distance_gt"], max_distance)
         distance.update(pred, batch["distance_gt"])
         if "moving" in batch:
             moving.update(pred, batch["distance_gt"], batch["moving"].unsqueeze(1))
@@ -1218,7 +1241,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
                         split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
                         max_distance: float | None = None, device: str = "cpu",
                         baselines_data: str | Path | None = None,
-                        cameras: Sequence[str] | None = None) -> dict[str, dict]:
+                        cameras: Sequence[str] | None = None, median_scaling: bool | None = None) -> dict[str, dict]:
     """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
     that split of the same folder, on the same pixels).
 
@@ -1231,6 +1254,9 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
         baselines_data: the folder whose ``baselines_split`` fits the baselines (default: ``data``).
         cameras: evaluate (and fit the baselines on) these cameras only (default: the run's), e.g. ``("RV",)``
             to see one camera of a rig that an average over all of them would hide.
+        median_scaling: scale every method's prediction per image by ``median_scale`` (for a network
+            trained without a metric scale); ``None``: on where the folder's ``import.json`` (written by
+            `syndist import`) says ``"metric_scale": false``, off otherwise.
 
     Returns:
         ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
@@ -1243,22 +1269,37 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
     dataset = build_dataset(data_config, split if split is not None else None)
     loader = make_loader(dataset, batch_size=batch_size)
-    results = {"model": evaluate_model(model, loader, cap, device)}
+    if median_scaling is None:
+        median_scaling = data is not None and not recording_has_metric_scale(data)
+    results = {"model": evaluate_model(model, loader, cap, device, median_scaling=median_scaling)}
     if baselines_split is not None:
         fit_config = data_config if baselines_data is None else \
             dataclasses.replace(data_config, root=str(baselines_data))
-        results.update(evaluate_baselines(build_dataset(fit_config, baselines_split), loader, cap, device))
+        results.update(evaluate_baselines(build_dataset(fit_config, baselines_split), loader, cap, device,
+                                          median_scaling))
     return results
 
 
-def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "cpu") -> dict[str, dict]:
+def recording_has_metric_scale(root: str | Path) -> bool:
+    """``False`` where ``root/import.json`` (`syndist import`) says the recording had no speed, else ``True``."""
+    path = Path(root) / "import.json"
+    if not path.is_file():
+        return True
+    try:
+        return bool(json.loads(path.read_text(encoding="utf-8")).get("metric_scale", True))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+
+
+def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "cpu",
+                       median_scaling: bool = False) -> dict[str, dict]:
     """The two ``median_baselines`` fitted on ``fit_dataset``, each evaluated over ``loader`` like a model.
 
     Returns:
         ``{"constant": metrics, "row_median": metrics}`` (``evaluate_model``'s measures).
     """
     fitted = median_baselines(fit_dataset, max_distance)
-    return {name: evaluate_model(None, loader, max_distance, device,
+    return {name: evaluate_model(None, loader, max_distance, device, median_scaling=median_scaling,
                                  predict=lambda b, p=prediction: p.to(b["image"].device).expand(
                                      len(b["image"]), -1, -1, -1))
             for name, prediction in fitted.items()}

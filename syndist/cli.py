@@ -193,6 +193,10 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--baselines-data", default=None, metavar="ROOT",
                         help="the folder whose --baselines split fits the baselines (default: --data)")
     parser.add_argument("--max-distance", type=float, default=None, help="cap, metres (default: 40 fisheye, 80 KITTI)")
+    parser.add_argument("--median-scaling", action=argparse.BooleanOptionalAction, default=None,
+                        help="scale each prediction by median(ground truth) / median(prediction) of its image "
+                        "(for a network trained without a metric scale; default: on for a `syndist import` "
+                        "folder made without --speed or --gps, off otherwise)")
     parser.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--out", default=None, help="write the metrics as JSON to this file")
@@ -204,13 +208,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     train = _optional("syndist.train", "chapter 09")
     try:
+        scaling = args.median_scaling
+        if scaling is None:
+            scaling = args.data is not None and not train.recording_has_metric_scale(args.data)
+            if scaling:
+                print(f"syndist evaluate: {Path(args.data) / 'import.json'} says the recording has no metric "
+                      "scale: every prediction is median-scaled (--no-median-scaling to turn it off)")
         results = train.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
                                             None if args.split == "all" else args.split, args.baselines,
-                                            args.batch_size, args.max_distance, args.device, args.baselines_data)
+                                            args.batch_size, args.max_distance, args.device, args.baselines_data,
+                                            median_scaling=scaling)
     except (train.CheckpointError, ValueError) as error:
         print(f"syndist evaluate: {error}", file=sys.stderr)
         return 1
-    print(train.format_table(results))
+    print(("median-scaled\n" if scaling else "") + train.format_table(results))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")

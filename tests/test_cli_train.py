@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -35,6 +36,21 @@ def test_train_evaluate_predict(tmp_path, capsys):
     assert set(table) == {"model", "constant", "row_median"}
     assert table["model"]["images"] == table["constant"]["images"] == 8
     assert "row_median" in capsys.readouterr().out
+    # a `syndist import` folder without a speed: median scaling unless told otherwise
+    unscaled = tmp_path / "unscaled"
+    shutil.copytree(tiny_dataset(), unscaled)
+    (unscaled / "import.json").write_text(json.dumps({"metric_scale": False}), encoding="utf-8")
+    tables = {}
+    for name, data, flags in (("auto", unscaled, []), ("explicit", tiny_dataset(), ["--median-scaling"]),
+                              ("off", unscaled, ["--no-median-scaling"])):
+        assert cli.main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--split", "test",
+                         *flags, "--out", str(tmp_path / f"{name}.json")]) == 0
+        tables[name] = json.loads((tmp_path / f"{name}.json").read_text())["model"]
+        said = capsys.readouterr().out
+        assert ("import.json says the recording has no metric scale" in said) == (name == "auto")
+    assert tables["auto"] == pytest.approx(tables["explicit"], rel=1e-9)
+    assert tables["off"] == pytest.approx(table["model"], rel=1e-9)
+    assert tables["auto"]["abs_rel"] != pytest.approx(tables["off"]["abs_rel"], rel=1e-3)
     out = tmp_path / "predictions"
     assert cli.main(["predict", "--checkpoint", str(checkpoint), "--input", str(tiny_dataset() / "rgb_images"),
                      "--out", str(out)]) == 0

@@ -115,3 +115,31 @@ def test_bad_shapes_name_the_argument():
         distance_metrics(torch.ones(1, 1, 4, 4), torch.ones(1, 4, 4), 40.0)
     with pytest.raises(ValueError, match="max_distance"):
         distance_metrics(torch.ones(1, 1, 4, 4), torch.ones(1, 1, 4, 4), 0.0)
+
+
+def test_evaluate_model_median_scaling_against_loops():
+    """``evaluate_model(median_scaling=True)``: every image's prediction scaled by median(gt) / median(pred)
+    of its valid pixels, the moving pixels' Abs Rel measured on that same scaled prediction."""
+    from syndist.train import evaluate_model
+
+    pred, gt = _batch(3)
+    moving = torch.zeros_like(gt, dtype=torch.bool)[:, 0]
+    moving[:, 2:5, 1:4] = True
+    batches = [{"image": torch.zeros(3, 3, 6, 7), "distance_gt": gt, "moving": moving, "pred": pred}]
+    got = evaluate_model(None, batches, 40.0, predict=lambda b: b["pred"], median_scaling=True)
+    rows = [brute_force_image(pred[b].flatten(), gt[b].flatten(), 40.0, median_scaling=True) for b in range(3)]
+    np.testing.assert_allclose([got[k] for k in DISTANCE_METRICS], np.mean(rows, axis=0), atol=1e-9, rtol=1e-6)
+    moving_abs_rel = []
+    for b in range(3):
+        p, d = pred[b].flatten().double(), gt[b].flatten().double()
+        valid = (d > 1e-3) & (d <= 40.0)
+        lower = lambda x: np.sort(x.numpy())[(len(x) - 1) // 2]
+        scaled = (p * lower(d[valid]) / lower(p[valid])).clamp(1e-3, 40.0)
+        inside = valid & moving[b].flatten()
+        if inside.any():
+            moving_abs_rel.append(float(((scaled - d).abs() / d)[inside].mean()))
+    assert got["moving_abs_rel"] == pytest.approx(np.mean(moving_abs_rel), rel=1e-6)
+    # a prediction off by a constant factor is scored like the right one
+    again = evaluate_model(None, batches, 40.0, predict=lambda b: 7.5 * b["pred"], median_scaling=True)
+    assert again == pytest.approx(got, rel=1e-5)
+    assert evaluate_model(None, batches, 40.0, predict=lambda b: 7.5 * b["pred"])["abs_rel"] > 2 * got["abs_rel"]
