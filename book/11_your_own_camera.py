@@ -58,6 +58,7 @@ import csv
 import json
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -408,8 +409,8 @@ from syndist.camera import LensFitError  # noqa: F811
 # and written by `write_opencv_fisheye` ({doc}`appendix I <i_your_own_data>`); `FisheyeCamera.from_opencv_file`
 # does both steps.
 #
-# A typical calibration: a 512×512 fisheye with a field of view near 195° and mild distortion, the kind of
-# numbers `cv2.fisheye.calibrate` returns for such a lens. The check projects every pixel's ray (of those in
+# A typical calibration: a 512×512 fisheye with a focal length of 191 px and mild distortion (the report
+# below gives the widest angle the image sees), the kind of numbers `cv2.fisheye.calibrate` returns for such a lens. The check projects every pixel's ray (of those in
 # front of the camera: `cv2.fisheye.projectPoints` computes $\theta = \operatorname{atan}(\chi/z)$ and so
 # cannot project points at or behind the image plane) with **OpenCV's own projection** and compares it with
 # the pixel the ray came from.
@@ -503,9 +504,12 @@ plt.show()
 #   skipped and counted;
 # - **without a speed log** the scale is unknown. The import says so (a warning, and `"metric_scale": false`
 #   in `import.json`), writes a nominal constant speed, marked `"ego_speed_source": "nominal"` in each vehicle
-#   file, so that the layout stays readable, and cannot skip standing frames. A network trained on it gives
-#   distances up to an unknown factor: evaluate it with **median scaling** (multiply each prediction by
-#   median(ground truth) / median(prediction)).
+#   file, so that the layout stays readable, and cannot tell standing frames for sure. It lists the pairs
+#   whose images hardly differ (`still_looking` in `import.json`: at the floor of the recording's image
+#   differences, which a camera's noise sets) and warns, so that you can drop them from `train.txt`. A
+#   network trained on it gives distances up to an unknown factor: it is evaluated with **median scaling**
+#   (each prediction multiplied by median(ground truth) / median(prediction)), which `syndist evaluate`
+#   applies by itself to such a folder.
 #
 # The recording has no semantic labels: `semantic_annotations/gtLabels/` gets all-void (0) images, so that
 # the reader's layout is complete. Every error names the file, and where it helps the line or the frame.
@@ -519,7 +523,8 @@ class RecordingError(ValueError):
 @dataclass(frozen=True)
 class ImportSummary:
     """What :func:`import_recording` wrote: ``samples`` samples from ``frames`` decoded frames,
-    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it."""
+    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it;
+    without one, ``still_looking``: the samples whose two images hardly differ (the car may have stood)."""
 
     out: Path
     frames: int
@@ -527,6 +532,22 @@ class ImportSummary:
     standing: int
     metric_scale: bool
     fit_error: float
+    still_looking: tuple[str, ...] = ()
+
+
+def still_looking_pairs(names: Sequence[str], differences: Sequence[float], fraction: float = 0.2) -> list[str]:
+    """The samples whose two images hardly differ: with no speed log, the pairs where the car probably stood.
+
+    A pair's difference is its mean absolute image difference (grey levels); a camera's sensor noise gives
+    every pair a floor, the smallest difference seen. A pair looks still when it is within ``fraction`` of
+    the way from that floor to the recording's median, and under half the median (so that in a recording
+    where the car never stops, the slowest pairs are not taken for standing ones).
+    """
+    if not differences:
+        return []
+    floor, median = float(np.min(differences)), float(np.median(differences))
+    threshold = min(floor + fraction * (median - floor), 0.5 * median)
+    return [name for name, difference in zip(names, differences) if difference <= threshold and difference < median]
 
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
@@ -538,8 +559,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
     ``{n:05d}_{camera_name}``, its previous image frame ``i − 1``; the vehicle files hold both frames'
     timestamps (µs, from the first frame) and speeds (km/h). Pairs whose mean speed is below
-    ``min_speed_kmh`` are skipped (the car stands: no parallax). Also written: the calibration JSON per
-    sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and ``import.json``.
+    ``min_speed_kmh`` are skipped (the car stands: no parallax); without a speed log such pairs cannot be
+    told for sure, and those whose images hardly differ (:func:`still_looking_pairs`) are listed in
+    ``import.json`` and a warning instead, for the user to drop from ``train.txt``. Also written: the
+    calibration JSON per sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and
+    ``import.json``.
 
     Args:
         out: the output folder (created).
@@ -600,7 +624,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     labels = np.zeros((camera.height, camera.width), dtype=np.uint8)
-    names, standing, previous, decoded_frames = [], 0, None, 0
+    names, differences, standing, previous, decoded_frames = [], [], 0, None, 0
     bar = tqdm(stream, total=count, desc="syndist import", unit="frame", disable=not progress)
     for i, (where, frame) in enumerate(bar):
         decoded_frames += 1
@@ -623,19 +647,27 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                 _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
                 _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 names.append(stem)
+                differences.append(float(np.abs(frame.astype(np.int16) - previous[0].astype(np.int16)).mean()))
         previous = (frame, vehicle)
     if not names:
         raise RecordingError(f"{source}: no sample written ({decoded_frames} frames, {standing} standing pairs "
                              f"skipped, every={every})")
     (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
-    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
+    still = [] if log is not None else still_looking_pairs(names, differences)
+    if still:
+        warnings.warn(f"{len(still)} of {len(names)} pairs hardly differ (at the floor of the recording's image "
+                      f"differences): the car may have stood, and a pair without motion teaches no distance; "
+                      f"they are listed in {out / 'import.json'} (still_looking): drop them from train.txt if so",
+                      stacklevel=2)
+    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error,
+                            tuple(still))
     _write_json(out / "import.json", {
         "source": str(source), "calibration": str(calibration_path),
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
                                                       "rms_error_px": camera.fit_report.rms_error},
-        "semantic_labels": "none (all void)"})
+        "still_looking": still, "semantic_labels": "none (all void)"})
     return summary
 
 # %%
@@ -790,37 +822,71 @@ ply = write_ply(recording / "frame.ply", points[0][:, valid[0]], colours[0][:, v
 print(f"wrote {ply.name}: {ply.stat().st_size / 1e6:.2f} MB")
 
 # %% [markdown]
-# A bird's-eye view of the frame: the ground truth (grey) and, in colour, a prediction. Until you have trained
-# a network (chapter 09), the prediction on this page is a stand-in: the ground truth scaled by 1.08 and
-# multiplied by a smooth random field of ±5 %, the kind of error a self-supervised network makes (a global
-# scale error and a blotchy relative one). Points within 25 m and above the road, seen from above.
+# What a trained network's point cloud looks like beside the truth: one held-out front-camera frame of
+# `make demo` (chapter 09's ten-minute laptop run, on drives it never saw), the network's predicted distance
+# and the rendered ground truth at the network's 128×64 input, both through the same camera into the
+# vehicle frame. The files are that run's small outputs (`results/demo/point_cloud.npz` and `.json`, written
+# by `scripts/demo_point_cloud.py`; the JSON holds the command, the commit and the camera; the run's own
+# provenance is `results/demo/provenance.json`). The frame is a typical one: its Abs Rel is close to the
+# front camera's over the whole test set. Points within 25 m and above the road, seen from above.
 
 # %%
-generator = torch.Generator().manual_seed(0)
-field = torch.nn.functional.interpolate(torch.randn(1, 1, 6, 8, generator=generator), size=(192, 256),
-                                        mode="bicubic", align_corners=False)
-stand_in = frame_render.range_map * 1.08 * (1 + 0.05 * field.clamp(-2, 2) / 2)
-predicted, _, predicted_valid = point_cloud(stand_in, synthetic, frame="vehicle")
+import json
+
+from syndist.literate import find_root
+
+demo = find_root() / "results" / "demo"
+frame_meta = json.loads((demo / "point_cloud.json").read_text())
+arrays = np.load(demo / "point_cloud.npz")
+demo_camera = FisheyeCamera.from_woodscape(frame_meta["camera"])
+demo_image = torch.from_numpy(arrays["image"]).float()[None] / 255
+clouds = {name: point_cloud(torch.from_numpy(arrays[name].astype(np.float32))[None, None], demo_camera,
+                            demo_image, frame="vehicle")
+          for name in ("ground_truth", "predicted")}
+truth_points, _, truth_valid = clouds["ground_truth"]
+predicted_points, _, predicted_valid = clouds["predicted"]
+truth_range = truth_points[0].sub(demo_camera.extrinsic[0, :3, 3:]).norm(dim=0)  # metres from the camera
+near = truth_valid[0] & predicted_valid[0] & (truth_range < 25) & (truth_points[0, 2] > 0.05)
+error = (predicted_points[0] - truth_points[0]).norm(dim=0)[near] / truth_range[near]
+front = json.loads((demo / "metrics_by_camera.json").read_text())["FV"]["model"]["abs_rel"]
+print(f"{frame_meta['frame']} (step {frame_meta['checkpoint_step']}): Abs Rel {frame_meta['abs_rel']:.3f} "
+      f"(the front camera over the test set: {front:.3f}); {int(near.sum())} points shown; median distance "
+      "between a predicted point and its true one:")
+for low, high in ((0, 5), (5, 10), (10, 15), (15, 25)):
+    band = (truth_range[near] >= low) & (truth_range[near] < high)
+    print(f"  {low:2d}–{high:2d} m from the camera: {float(error[band].median()) * 100:5.1f} % of the range "
+          f"({int(band.sum())} points)")
+check(abs(frame_meta["abs_rel"] - front) < 0.02, "the pictured frame is a typical one of the test set")
 
 
 def birds_eye(ax, points, keep, **style):
     """Scatter x (forward) against y (left, drawn to the left) of the points where ``keep``."""
     x, y = points[0, 0, keep].numpy(), points[0, 1, keep].numpy()
-    ax.scatter(-y, x, s=1, **style)
+    ax.scatter(-y, x, s=2, **style)
 
 
-near = valid[0] & (points[0].norm(dim=0) < 25) & (points[0, 2] > 0.05)
-fig, ax = plt.subplots(figsize=(7, 6))
-birds_eye(ax, points, near, color="0.55")
-birds_eye(ax, predicted, near & predicted_valid[0], color="tab:orange")
+fig, (ax_image, ax) = plt.subplots(1, 2, figsize=(11, 5.5), gridspec_kw={"width_ratios": [1, 1.2]})
+ax_image.imshow(arrays["image"].transpose(1, 2, 0))
+ax_image.set(title=f"held-out frame {frame_meta['frame']} (network input)", xticks=[], yticks=[])
+birds_eye(ax, truth_points, near, color="0.55")
+birds_eye(ax, predicted_points, near, color="tab:orange")
 ax.plot([0], [0], "k^", ms=8)
 handles = [plt.Line2D([], [], ls="", marker="o", color="0.55", label="ground truth"),
-           plt.Line2D([], [], ls="", marker="o", color="tab:orange", label="stand-in prediction (×1.08, ±5 %)"),
+           plt.Line2D([], [], ls="", marker="o", color="tab:orange", label="predicted (make demo's network)"),
            plt.Line2D([], [], ls="", marker="^", color="k", label="rear axle (vehicle origin)")]
 ax.set(xlabel="← left   y (m)   right →", ylabel="x forward (m)", aspect="equal",
-       title="Bird's-eye view of one frame's points above the road (vehicle frame)")
-ax.legend(handles=handles, loc="upper center", fontsize=8)
+       title="Bird's-eye view, points above the road (vehicle frame)")
+ax.legend(handles=handles, loc="lower right", fontsize=8)
 plt.show()
+
+# %% [markdown]
+# Read the cloud by range, as the printed bands do. Between 5 and 15 m the network places the walls and the
+# parked cars within a few percent, and the street's shape is there. Beyond 15 m it bends the walls inwards:
+# far surfaces seen edge-on move little between frames, so the photometric loss says little about them, and
+# ten minutes at 128×64 leave them too close. The nearest points, the side of the van parked at the right
+# of the image, 3 to 5 m away and seen through the edge of the lens, are placed worst of all. A
+# self-supervised network trained on a laptop is not a LiDAR; chapter 09's longer schedules are how it gets
+# closer.
 
 # %% [markdown]
 # ## 4 · The network in ONNX
@@ -896,21 +962,29 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
 # syndist import --video drive.mp4 --calibration opencv.yaml --speed speed.csv --out data/mine
 # syndist train --config configs/laptop.yaml --set data.source=woodscape data.root=data/mine \
 #     data.crop=false data.cameras=[FV] model.use_semantic_head=false model.use_semantic_guidance=false \
-#     --out runs/mine
+#     pose_prior=free --out runs/mine
 # CKPT=$(ls runs/mine/checkpoints/step_*.pt | tail -n 1)   # the newest checkpoint
 # syndist predict --checkpoint $CKPT --input drive.mp4 --calibration opencv.yaml \
-#     --point-clouds --frame vehicle --out predictions/
+#     --point-clouds --out predictions/
 # syndist export-onnx --checkpoint $CKPT --out mine.onnx
 # ```
 #
 # The imported folder has no semantic labels, hence a distance-only network, and no ego-vehicle crop of
-# WoodScape's. `syndist predict` on a video writes `drive_predictions.mp4` (the network's input beside its
-# distance) and, with `--point-clouds`, one coloured `drive_00012.ply` per frame: `point_cloud` above, with
-# the calibration resized to the network's input (`--frame vehicle` needs the calibration file's
-# `extrinsic`, the camera → vehicle transform). Given the imported folder's `rgb_images/` instead of the
+# WoodScape's. A calibration from `cv2.fisheye.calibrate` says how the lens projects, not where the camera
+# sits on the car, so the pose network predicts the camera's own motion in six free numbers
+# (`pose_prior=free`): chapter 09's planar prior reads the motion in the car's frame and needs the camera's
+# mounting. Where the calibration file has it (an `extrinsic`, the 4×4 camera → vehicle transform, x forward
+# and z up, as WoodScape's files give it), leave `pose_prior=free` out, and `--frame vehicle` puts the point
+# clouds in the car's frame. Without a speed log (or a GPS track) the distance comes out in an unknown unit:
+# `syndist evaluate` on such a folder median-scales every prediction (it reads `import.json`;
+# `--no-median-scaling` turns that off), which is all a scale-less network can be measured by.
+#
+# `syndist predict` on a video writes `drive_predictions.mp4` (the network's input beside its distance)
+# and, with `--point-clouds`, one coloured `drive_00012.ply` per frame: `point_cloud` above, with the
+# calibration resized to the network's input. Given the imported folder's `rgb_images/` instead of the
 # video, it finds each image's calibration in the folder. `tests/test_own_camera_roundtrip.py` runs these
-# four steps on a synthetic recording, small enough to take seconds, and checks the clouds against the
-# camera's rays and the world's ray-traced geometry.
+# four steps on a synthetic recording, small enough to take seconds, with and without the extrinsic, and
+# checks the clouds against the camera's rays and the world's ray-traced geometry.
 
 # %%
 #| hide
@@ -929,10 +1003,10 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 # - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
 #   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
 #   times (or computed from a GPS track, `--gps`), pairs where the car stands skipped; without either, a
-#   warning: the scale is unknown, evaluate with median scaling.
+#   warning: the scale is unknown, and `syndist evaluate` median-scales the predictions on that folder.
 # - `point_cloud(distance, camera, image, frame)` is rays × range, in the camera frame or, through the
-#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ to
-#   micrometres. `syndist predict --point-clouds` writes one per frame, and a video of a video's predictions.
+#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ within
+#   the millimetre the check allows. `syndist predict --point-clouds` writes one per frame, and a video of a video's predictions.
 # - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
 #   standard operators (attention by `unfold`, PAC as $k^2$ shifted 1×1 convolutions), which the fast loops are
 #   not; `onnxruntime` gives the same outputs to float32 rounding.

@@ -533,16 +533,17 @@ compare("speed from a meridian track at 12.5 m/s (km/h)", torch.from_numpy(gps_s
 # ## 3 · The ONNX export's plumbing
 #
 # The inference network that chapter 11 exports (the encoder and the two decoders) has two layers of this
-# course's own: the local self-attention of chapter 05 and the pixel-adaptive convolution of chapter 06. Their fast forms are `torch.autograd.Function`s that loop over the $k^2$
-# offsets and write into slices of preallocated buffers, which is what makes them frugal in memory on a
-# training step; traced for ONNX, every write becomes nodes of its own, and the export does not finish in ten
-# minutes. So the export swaps in forms made of standard operators only (`exportable_layers`), with the same
-# values:
+# course's own: the local self-attention of chapter 05 and the pixel-adaptive convolution of chapter 06.
+# Their fast forms are `torch.autograd.Function`s that loop over the $k^2$ offsets and write into slices of
+# preallocated buffers, which is what makes them frugal in memory on a training step; traced for ONNX,
+# every slice and every in-place write becomes nodes of its own, dozens of them per layer and offset loop,
+# which the exporter has to trace and the runtime to schedule one by one. So the export swaps in forms made
+# of standard operators only (`exportable_layers`), with the same values:
 #
 # - attention: its **reference form** `LocalSelfAttention.forward_unfold` (`unfold`, multiply, `softmax`,
 #   sum). It sits at strides 16 and 32, where its $k^2 = 49$ copies of keys and values are small;
 # - PAC: not its reference form, whose `unfold` makes 9 copies of the input and of the guide at up to full
-#   resolution (it triples the network's time in PyTorch), but **$k^2$ shifted 1×1 convolutions**,
+#   resolution, but **$k^2$ shifted 1×1 convolutions**,
 #   $x'_{ij} = B + \sum_r K(F_{ij}, F_{ij+r})\,(W_r x)_{ij+r}$, each offset $r$ a slice of the zero-padded
 #   input, one output-sized term at a time.
 #

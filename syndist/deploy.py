@@ -22,6 +22,7 @@ import csv
 import json
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,7 +47,8 @@ class RecordingError(ValueError):
 @dataclass(frozen=True)
 class ImportSummary:
     """What :func:`import_recording` wrote: ``samples`` samples from ``frames`` decoded frames,
-    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it."""
+    ``standing`` pairs skipped because the car stood still, ``metric_scale`` whether a speed log fixed it;
+    without one, ``still_looking``: the samples whose two images hardly differ (the car may have stood)."""
 
     out: Path
     frames: int
@@ -54,6 +56,22 @@ class ImportSummary:
     standing: int
     metric_scale: bool
     fit_error: float
+    still_looking: tuple[str, ...] = ()
+
+
+def still_looking_pairs(names: Sequence[str], differences: Sequence[float], fraction: float = 0.2) -> list[str]:
+    """The samples whose two images hardly differ: with no speed log, the pairs where the car probably stood.
+
+    A pair's difference is its mean absolute image difference (grey levels); a camera's sensor noise gives
+    every pair a floor, the smallest difference seen. A pair looks still when it is within ``fraction`` of
+    the way from that floor to the recording's median, and under half the median (so that in a recording
+    where the car never stops, the slowest pairs are not taken for standing ones).
+    """
+    if not differences:
+        return []
+    floor, median = float(np.min(differences)), float(np.median(differences))
+    threshold = min(floor + fraction * (median - floor), 0.5 * median)
+    return [name for name, difference in zip(names, differences) if difference <= threshold and difference < median]
 
 
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
@@ -65,8 +83,11 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     Frame ``i`` (time ``i / fps`` s) with ``i ≥ 1`` and ``i`` a multiple of ``every`` becomes sample
     ``{n:05d}_{camera_name}``, its previous image frame ``i − 1``; the vehicle files hold both frames'
     timestamps (µs, from the first frame) and speeds (km/h). Pairs whose mean speed is below
-    ``min_speed_kmh`` are skipped (the car stands: no parallax). Also written: the calibration JSON per
-    sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and ``import.json``.
+    ``min_speed_kmh`` are skipped (the car stands: no parallax); without a speed log such pairs cannot be
+    told for sure, and those whose images hardly differ (:func:`still_looking_pairs`) are listed in
+    ``import.json`` and a warning instead, for the user to drop from ``train.txt``. Also written: the
+    calibration JSON per sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and
+    ``import.json``.
 
     Args:
         out: the output folder (created).
@@ -127,7 +148,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     labels = np.zeros((camera.height, camera.width), dtype=np.uint8)
-    names, standing, previous, decoded_frames = [], 0, None, 0
+    names, differences, standing, previous, decoded_frames = [], [], 0, None, 0
     bar = tqdm(stream, total=count, desc="syndist import", unit="frame", disable=not progress)
     for i, (where, frame) in enumerate(bar):
         decoded_frames += 1
@@ -150,19 +171,27 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                 _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
                 _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 names.append(stem)
+                differences.append(float(np.abs(frame.astype(np.int16) - previous[0].astype(np.int16)).mean()))
         previous = (frame, vehicle)
     if not names:
         raise RecordingError(f"{source}: no sample written ({decoded_frames} frames, {standing} standing pairs "
                              f"skipped, every={every})")
     (out / "train.txt").write_text("".join(f"{n}.png\n" for n in names), encoding="utf-8")
-    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error)
+    still = [] if log is not None else still_looking_pairs(names, differences)
+    if still:
+        warnings.warn(f"{len(still)} of {len(names)} pairs hardly differ (at the floor of the recording's image "
+                      f"differences): the car may have stood, and a pair without motion teaches no distance; "
+                      f"they are listed in {out / 'import.json'} (still_looking): drop them from train.txt if so",
+                      stacklevel=2)
+    summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error,
+                            tuple(still))
     _write_json(out / "import.json", {
         "source": str(source), "calibration": str(calibration_path),
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
                                                       "rms_error_px": camera.fit_report.rms_error},
-        "semantic_labels": "none (all void)"})
+        "still_looking": still, "semantic_labels": "none (all void)"})
     return summary
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import torch
 
 from syndist.camera import write_opencv_fisheye
 from syndist.data import WoodScapeDataset
-from syndist.deploy import RecordingError, import_recording, read_speed_log
+from syndist.deploy import RecordingError, import_recording, read_speed_log, still_looking_pairs
 from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
 
 SIZE = (128, 96)
@@ -116,6 +117,8 @@ def test_calibration_with_wrong_coefficient_count_is_named(recording, tmp_path):
 
 @pytest.mark.parametrize("rows, message", [
     (["0.0,10", "0.1,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after"),
+    (["0.0,10", "0.2,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after"),
+    (["0.0,10", "0.1,10", "0.3,-5"], r"speed.csv:4: "),
     (["0.0,10", "0.1,10", "2.0,10"], r"speed.csv:4: a gap of 1.900 s"),
     (["0.0,10", "0.1,fast"], r"speed.csv:3: expected numbers"),
 ])
@@ -282,3 +285,33 @@ def test_new_commands_have_help(command):
     result = subprocess.run([sys.executable, "-m", "syndist.cli", command, "--help"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith(f"usage: syndist {command}")
+
+
+def test_import_without_speed_lists_the_pairs_that_look_still(recording, tmp_path):
+    """Without a speed log the standing pairs cannot be skipped for sure: the pairs whose images hardly differ
+    (frames 0-2 of the recording are one instant) are listed in import.json, with a warning; the moving
+    ones are not."""
+    with pytest.warns(UserWarning) as caught:
+        summary = import_recording(tmp_path / "out", recording["root"] / "calibration.yaml",
+                                   video=recording["root"] / "drive.mp4", progress=False)
+    assert summary.samples == FRAMES - 1
+    assert summary.still_looking == tuple(f"{n:05d}_FV" for n in range(STILL - 1))  # pairs (0, 1) and (1, 2)
+    assert any("2 of 6 pairs hardly differ" in str(w.message) for w in caught)
+    written = json.loads((tmp_path / "out" / "import.json").read_text())
+    assert written["still_looking"] == list(summary.still_looking) and written["metric_scale"] is False
+    with_speed = import_recording(tmp_path / "measured", recording["root"] / "calibration.yaml",
+                                  video=recording["root"] / "drive.mp4", speed=recording["root"] / "speed.csv",
+                                  progress=False)
+    assert with_speed.still_looking == () and with_speed.standing == STILL - 1
+
+
+def test_still_looking_pairs_follow_the_recordings_noise():
+    """A camera's noise adds a floor to every pair's difference: the still pairs are found above any floor,
+    and a recording where the car never stops has none, its slowest pairs included."""
+    names = ["a", "b", "c", "d", "e"]
+    moving = [0.1, 6.0, 7.0, 0.2, 6.5]
+    for floor in (0.0, 0.5, 2.0, 4.0):
+        assert still_looking_pairs(names, [d + floor for d in moving]) == ["a", "d"], floor
+    assert still_looking_pairs(names, [4.6, 6.5, 7.9, 5.0, 7.1]) == []
+    assert still_looking_pairs(names, [3.0] * 5) == []  # no pair stands out
+    assert still_looking_pairs([], []) == []

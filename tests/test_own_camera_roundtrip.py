@@ -6,6 +6,9 @@ world's geometry."""
 
 from __future__ import annotations
 
+import shlex
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -22,6 +25,7 @@ SIZE = (128, 96)  # the recording
 NETWORK = (64, 32)  # the network (TINY's data.width, data.height)
 FRAMES = 6
 START = 0.4  # s: the world's time of the first frame
+ROOT = Path(__file__).resolve().parents[1]
 PLY_DTYPE = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
 
 
@@ -34,6 +38,18 @@ def read_ply(path) -> np.ndarray:
 def ply_points(path) -> torch.Tensor:
     vertices = read_ply(path)
     return torch.from_numpy(np.stack([vertices["x"], vertices["y"], vertices["z"]]).astype(np.float32))
+
+
+def chapter_train_command(data: Path, out: Path, *extra: str) -> list[str]:
+    """Chapter 11's ``syndist train`` command for a recording, read from the chapter (its bash block), with
+    the folders replaced and ``TINY``'s sizes (and ``extra``) added to its overrides."""
+    text = (ROOT / "book" / "11_your_own_camera.py").read_text(encoding="utf-8")
+    block = text.split("# syndist train --config configs/laptop.yaml", 1)[1].split("# CKPT=", 1)[0]
+    line = "train --config configs/laptop.yaml" + block.replace("\\\n#", " ")
+    words = shlex.split(line.replace("data/mine", str(data)).replace("runs/mine", str(out)))
+    words[words.index("configs/laptop.yaml")] = str(ROOT / "configs" / "laptop.yaml")
+    at = words.index("--set") + 1
+    return [*words[:at], *TINY, *extra, *words[at:]]
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +75,7 @@ def run(module_tmp):
     imported = root / "imported"
     assert cli.main(["import", "--video", str(root / "drive.mp4"), "--calibration", str(root / "calibration.yaml"),
                      "--speed", str(root / "speed.csv"), "--out", str(imported)]) == 0
-    overrides = [*TINY, "data.source=woodscape", f"data.root={imported}", "data.crop=false",
-                 "schedule.max_steps=2"]
-    assert cli.main(["train", "--set", *overrides, "--out", str(root / "run")]) == 0
+    assert cli.main(chapter_train_command(imported, root / "run", "schedule.max_steps=2")) == 0
     checkpoint = root / "run" / "checkpoints" / "step_0000002.pt"
     assert checkpoint.is_file()
     assert cli.main(["predict", "--checkpoint", str(checkpoint), "--input", str(imported / "rgb_images"),
@@ -212,3 +226,28 @@ def test_predict_errors_name_the_file(run, tmp_path, capsys):
     assert cli.main(["predict", "--checkpoint", str(run["checkpoint"]), "--input", str(run["root"] / "drive.mp4"),
                      "--point-clouds", "--calibration", str(small), "--out", str(tmp_path)]) == 1
     assert "the calibration is for 64×48" in capsys.readouterr().err
+
+
+def test_chapter_command_trains_on_a_calibration_without_extrinsic(run, tmp_path, capsys):
+    """A ``cv2.fisheye.calibrate`` file has no extrinsic: the chapter's command (``pose_prior=free``) trains
+    on it, and the laptop configuration's planar prior alone is refused, naming the remedy. With the
+    extrinsic (the round trip's calibration) the planar prior trains."""
+    camera = run["camera"]
+    K, D, _ = camera.to_opencv_fisheye()
+    write_opencv_fisheye(tmp_path / "calibration.yaml", K, D, *SIZE)
+    imported = tmp_path / "imported"
+    assert cli.main(["import", "--video", str(run["root"] / "drive.mp4"), "--calibration",
+                     str(tmp_path / "calibration.yaml"), "--speed", str(run["root"] / "speed.csv"),
+                     "--out", str(imported)]) == 0
+    command = chapter_train_command(imported, tmp_path / "free", "schedule.max_steps=1")
+    assert cli.main(command) == 0
+    assert (tmp_path / "free" / "checkpoints" / "step_0000001.pt").is_file()
+    capsys.readouterr()
+    planar = [word for word in chapter_train_command(imported, tmp_path / "planar", "schedule.max_steps=1")
+              if word != "pose_prior=free"]
+    assert cli.main(planar) == 1
+    error = capsys.readouterr().err
+    assert "extrinsic is the identity" in error and "set pose_prior=free" in error
+    with_extrinsic = [word for word in chapter_train_command(run["imported"], tmp_path / "mounted",
+                                                             "schedule.max_steps=1") if word != "pose_prior=free"]
+    assert cli.main(with_extrinsic) == 0
