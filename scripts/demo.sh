@@ -17,5 +17,7 @@ CKPT=$(ls "$RUN"/checkpoints/step_*.pt | tail -1)
 "$BIN/syndist" evaluate --checkpoint "$CKPT" --data data/demo_test --split all --baselines train \
     --baselines-data data/demo --out "$RUN/metrics.json"
 "$BIN/syndist" predict --checkpoint "$CKPT" --input data/demo_test/rgb_images --out "$RUN/predictions"
+# one held-out front-camera frame as small files (chapter 11's point clouds)
+"$BIN/python" scripts/demo_point_cloud.py "$RUN" --data data/demo_test --frame 00021_FV --out "$RUN/point_cloud"
 "$BIN/python" scripts/learning_curve.py "$RUN" --metrics "$RUN/metrics.json" --predictions "$RUN/predictions" \
     --data data/demo_test

@@ -5,7 +5,8 @@ Writes ``OUT.npz`` (``image`` uint8 3×H×W, ``predicted`` and ``ground_truth`` 
 network's input size) and ``OUT.json`` (the camera as WoodScape calibration JSON, the frame's name, the
 checkpoint's step, this frame's Abs Rel, and the command and commit that made the files).
 
-Run after ``make demo``: ``.venv/bin/python scripts/demo_point_cloud.py runs/demo --data data/demo_test
+``make demo`` runs it into its run folder; by hand, after ``make demo``: ``.venv/bin/python
+scripts/demo_point_cloud.py runs/demo --data data/demo_test
 --frame 00021_FV --out results/demo/point_cloud``.
 """
 

@@ -110,6 +110,9 @@ def main(argv=None) -> int:
         args.results.mkdir(parents=True, exist_ok=True)
         for name in ("learning_curve.csv", "learning_curve.png"):
             shutil.copy(args.run / name, args.results / name)
+        for name in ("point_cloud.npz", "point_cloud.json"):  # scripts/demo_point_cloud.py's, when made
+            if (args.run / name).is_file():
+                shutil.copy(args.run / name, args.results / name)
         if metrics:
             shutil.copy(args.metrics, args.results / "metrics.json")
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
