@@ -1083,7 +1083,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
 
     Args:
         model: a ``SynDistNet`` (put in eval mode here, and back).
-        loader: batches with ``image``, ``distance_gt`` and optionally ``semantic`` and ``moving``.
+        loader: batches with ``image``, ``distance_gt`` (or KITTI's ``depth_gt``: a pinhole network's range is
+            depth, and so is the truth it is compared with) and optionally ``semantic`` and ``moving``.
         max_distance: the cap, metres.
         predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
         median_scaling: scale each image's prediction by ``median_scale`` first (every measure, the
@@ -1103,8 +1104,10 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     images = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
-        if "distance_gt" not in batch:
-            raise ValueError("loader: expected batches with distance_gt (ground truth) to evaluate distance")
+        truth = batch.get("distance_gt", batch.get("depth_gt"))  # KITTI's readers name their truth depth_gt
+        if truth is None:
+            raise ValueError("loader: expected batches with distance_gt (or KITTI's depth_gt), the ground truth "
+                             "to evaluate distance against")
         if predict is None:
             out = model(batch["image"])
             pred = out.get("distance")
@@ -1116,10 +1119,10 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         if pred is None:  # segmentation only
             continue
         if median_scaling:
-            pred = median_scale(pred, batch["distance_gt"], max_distance)
-        distance.update(pred, batch["distance_gt"])
+            pred = median_scale(pred, truth, max_distance)
+        distance.update(pred, truth)
         if "moving" in batch:
-            moving.update(pred, batch["distance_gt"], batch["moving"].unsqueeze(1))
+            moving.update(pred, truth, batch["moving"].unsqueeze(1))
     result = distance.compute() if distance.images else {"images": images}
     if confusion is not None:
         result["miou"] = confusion.compute().miou
