@@ -266,12 +266,25 @@ TABLES = {"contributions": "Table 2: one contribution at a time", "mtl": "Table 
           "robust": "Table 3: the robust loss's shape",
           "scales": "Beyond the paper: the loss and the number of scales, crossed"}
 
+TABLE_REFERENCES: dict[str, dict[str, str]] = {
+    "contributions": {"rmse": "previous"},
+    "mtl": {"rmse": "rl", "miou": "segmentation_only"},
+    "robust": {"rmse": "rl"},
+    "scales": {"rmse": "fisheyedistancenet"},
+}
+"""What each table's relative changes are measured against, per metric: ``"previous"`` (the row above, so
+each row of Table 2 shows what its one added contribution changed, the paper's incremental reading) or a
+row's name: Table 1's single-task baselines (distance only for RMSE, segmentation only for mIoU), Table 3's
+adaptive α (the paper's best row, which each fixed α is set against), the crossed rows' first row."""
+
 
 # %% [markdown]
 # A row becomes a configuration by taking the base (the laptop or the GPU file), the network switches of
 # its row of `ablation_configs()`, its settings and a seed. Contradictions are caught before any
 # training starts: a mask needs predicted semantics, and semantic guidance needs a semantic head (the
-# network's configuration already refuses that one).
+# network's configuration already refuses that one). On the pinhole variant (`data.source = kitti`) a row
+# with a semantic head is refused too, since the KITTI layout has no semantic labels to train it on, and
+# the network must predict depth (`model.range_kind = depth`), as chapter 01's pinhole rays expect.
 
 # %%
 #| export
@@ -310,6 +323,17 @@ def row_config(base, name: str, row: AblationRow, seed: int, out: str | Path):
         raise AblationError(f"row {name!r}: masking.use_masking needs a network with a semantic and a distance "
                             f"head (network {row.network!r} has use_semantic_head={config.model.use_semantic_head}, "
                             f"use_distance_head={config.model.use_distance_head})")
+    if config.data.source == "kitti":
+        if config.model.use_semantic_head or config.masking.use_masking:
+            distance_only = [n for n, r in ABLATION_ROWS.items() if not networks[r.network].use_semantic_head
+                             and not r.settings.get("masking.use_masking")]
+            raise AblationError(f"row {name!r}: network {row.network!r} has a semantic head (and the mask needs "
+                                f"one), but data.source = 'kitti' has no semantic labels: the KITTI layout "
+                                f"writes none, nor motion labels. On KITTI, run the distance-only rows: "
+                                f"{', '.join(distance_only)}")
+        if config.model.range_kind != "depth":
+            raise AblationError(f"row {name!r}: model.range_kind: a pinhole network predicts depth; expected "
+                                f"'depth' with data.source = 'kitti', got {config.model.range_kind!r}")
     return config
 
 
@@ -405,9 +429,12 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
 
 # %% [markdown]
 # The tables: for every metric the mean ± standard deviation over seeds, and for every row the relative
-# change against the first row of its table, ours beside the paper's. The paper's absolute numbers are on
-# another dataset at another resolution after 17 epochs; what can be compared is the direction and the
-# size of each change.
+# change against the row the paper measures it against, ours beside the paper's. In Table 2 that is the
+# row above, so each row shows what its one added contribution changed; in Table 1 the single-task
+# baselines (distance only for RMSE, segmentation only for mIoU, with the paper's mIoU beside ours); in
+# Table 3 the adaptive α, the paper's best row, which each fixed α is set against. The paper's absolute
+# numbers are on another dataset at another resolution after 17 epochs; what can be compared is the
+# direction and the size of each change.
 
 # %%
 #| export
@@ -460,33 +487,67 @@ def relative_change(value: float, reference: float, key: str) -> float:
     return change if LOWER_IS_BETTER[key] else -change
 
 
+def table_reference(table: str, key: str, names: Sequence[str], name: str) -> str | None:
+    """The row that ``name``'s change in ``key`` is measured against in ``table`` (``TABLE_REFERENCES``),
+    among the rows ``names`` of the table, in order; ``None`` for the reference itself, the first row under
+    ``"previous"``, or a reference row that is not in the table."""
+    rule = TABLE_REFERENCES.get(table, {}).get(key)
+    if rule is None:
+        return None
+    if rule == "previous":
+        i = list(names).index(name)
+        return names[i - 1] if i > 0 else None
+    return rule if rule in names and rule != name else None
+
+
+def _change(values: Mapping, reference: Mapping, key: str) -> str:
+    if key not in values or key not in reference:
+        return "–"
+    return f"{relative_change(values[key], reference[key], key):+.1f} %"
+
+
 def markdown_tables(results: Mapping, columns: Sequence[str] = (*METRICS, "moving_abs_rel", "miou")) -> str:
     """The tables (paper Tables 2, 1, 3, and the loss crossed with the scales) as Markdown: mean ± std over
-    seeds, and the RMSE change against each table's first row, ours beside the paper's."""
+    seeds and, for each metric that ``TABLE_REFERENCES`` names for the table, the paper's figure and the
+    relative change (%, positive when better) against the reference row, ours (of the means) beside the
+    paper's (of its figures): Table 2 against the row above, Table 1 against the single-task baselines,
+    Table 3 against the adaptive α."""
     summary, described = results["summary"], results["rows"]
+    order = [n for n in ABLATION_ROWS if n in described] + [n for n in described if n not in ABLATION_ROWS]
     lines = []
-    for table, title in TABLES.items():
-        names = [n for n, r in described.items() if table in r["tables"] and n in summary]
+    for table, title in TABLES.items():  # rows in the paper's order (a results file's keys are sorted)
+        names = [n for n in order if table in described[n]["tables"] and n in summary]
         if not names:
             continue
         shown = [c for c in columns if any(c in summary[n] for n in names)]
-        reference = names[0]
-        lines += [f"### {title}", "", "| row | " + " | ".join(COLUMN_NAMES[c] for c in shown) +
-                  " | RMSE change: ours | paper |", "|" + "---|" * (len(shown) + 3)]
+        changes = [k for k in TABLE_REFERENCES.get(table, {}) if any(k in summary[n] for n in names)]
+        rules = [(k, TABLE_REFERENCES[table][k]) for k in changes]
+        against = "; ".join(f"{COLUMN_NAMES[k]} against " + ("the row above" if rule == "previous" else
+                            described[rule]["label"] if rule in described else rule) for k, rule in rules)
+        header = [COLUMN_NAMES[c] for c in shown]
+        for k in changes:
+            name = COLUMN_NAMES[k]
+            header += [f"{name}: paper", f"{name} change: ours", f"{name} change: paper"]
+        lines += [f"### {title}", "", f"Change: {against} (positive: better).", "",
+                  "| row | " + " | ".join(header) + " |", "|" + "---|" * (len(header) + 1)]
         for n in names:
-            ours = paper = "–"
-            if "rmse" in summary[n] and "rmse" in summary.get(reference, {}):
-                change = relative_change(summary[n]["rmse"]["mean"], summary[reference]["rmse"]["mean"], "rmse")
-                ours = f"{change:+.1f} %"
-            p, pr = described[n]["paper"], described[reference]["paper"]
-            if "rmse" in p and "rmse" in pr:
-                paper = f"{relative_change(p['rmse'], pr['rmse'], 'rmse'):+.1f} %"
-            lines.append(f"| {described[n]['label']} | " + " | ".join(_cell(summary[n], c) for c in shown) +
-                         f" | {ours} | {paper} |")
+            cells = [_cell(summary[n], c) for c in shown]
+            paper = described[n]["paper"]
+            for k in changes:
+                ref = table_reference(table, k, names, n)
+                means = {m: v["mean"] for m, v in summary[n].items()}
+                cells.append(f"{paper[k]:.3f}" if k == "rmse" and k in paper else f"{paper[k]:.1f}" if k in paper
+                             else "–")
+                if ref is None:
+                    cells += ["–", "–"]
+                else:
+                    cells += [_change(means, {m: v["mean"] for m, v in summary[ref].items()}, k),
+                              _change(paper, described[ref]["paper"], k)]
+            lines.append(f"| {described[n]['label']} | " + " | ".join(cells) + " |")
         for b, metrics in results.get("baselines", {}).items():
             stats = {k: {"mean": v, "std": 0.0, "n": 1} for k, v in metrics.items() if k in LOWER_IS_BETTER}
             lines.append(f"| baseline: {b.replace('_', ' ')} | " + " | ".join(_cell(stats, c) for c in shown) +
-                         " | | |")
+                         " |" + " |" * (3 * len(changes)))
         lines.append("")
     return "\n".join(lines)
 
@@ -545,6 +606,96 @@ class AblationConfig:
     split: str = field(default="test", metadata={"help": "split of the benchmark to evaluate on"})
     jobs: int = field(default=1, metadata={"help": "runs trained at once (processes; the cores are shared)"})
     panels: int = field(default=5, metadata={"help": "test frames in each row's qualitative panel"})
+    minutes: float | None = field(default=None, metadata={
+        "help": "wall-clock budget of each run, minutes (schedule.max_minutes; None: the base's). A step limit "
+                "of the base (schedule.max_steps) still applies: whichever comes first ends the run"})
+
+
+def load_base(ablation: AblationConfig):
+    """The base ``TrainConfig`` of ``ablation``: its file, its overrides, then its ``minutes`` budget."""
+    from syndist.train import load_config
+
+    if ablation.minutes is not None and not ablation.minutes > 0:
+        raise AblationError(f"minutes: expected > 0, got {ablation.minutes}")
+    budget = () if ablation.minutes is None else (f"schedule.max_minutes={float(ablation.minutes)!r}",)
+    return load_config(ablation.config, (*ablation.overrides, *budget))
+
+
+def write_row_configs(ablation: AblationConfig, folder: str | Path,
+                      rows: Mapping[str, AblationRow] | None = None) -> list[Path]:
+    """Write each (row, seed)'s complete ``TrainConfig`` to ``folder/ROW_seedK.yaml``, network switches,
+    seed and run folder (``OUT/runs/ROW/seed_K``) included, for ``syndist train`` (one GPU, or several under
+    ``torchrun``) to train exactly that run; ``syndist ablate --report OUT`` then evaluates and tabulates it.
+    Every row is checked first, as ``run_ablation`` does; returns the files written."""
+    import yaml
+
+    from syndist.train import config_to_dict
+
+    base = load_base(ablation)
+    chosen = select_rows(ablation.rows, rows)
+    if not ablation.seeds:
+        raise AblationError("seeds: expected at least one seed")
+    configs = {(name, seed): row_config(base, name, row, seed, run_folder(ablation.out, name, seed))
+               for seed in ablation.seeds for name, row in chosen.items()}
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for (name, seed), config in configs.items():
+        path = folder / f"{name}_seed{seed}.yaml"
+        path.write_text(f"# syndist ablate: row {name!r}, seed {seed}; train it with\n"
+                        f"#   syndist train --config {path}\n"
+                        + yaml.safe_dump(config_to_dict(config), sort_keys=False), encoding="utf-8")
+        written.append(path)
+    return written
+
+
+def _planned_steps(config) -> int:
+    """The updates ``config``'s schedule trains: epochs × batches per epoch, or ``schedule.max_steps`` if sooner."""
+    from syndist.train import build_dataset
+
+    per_epoch = len(build_dataset(config.data, config.data.train_split)) // config.data.batch_size
+    total = config.schedule.epochs * per_epoch
+    return total if config.schedule.max_steps is None else min(total, config.schedule.max_steps)
+
+
+def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, str]:
+    """Evaluate the runs of ``out/runs`` trained outside ``syndist ablate`` (``syndist train`` on a
+    configuration of ``write_row_configs``, on one process or under ``torchrun``).
+
+    A run folder with checkpoints and no ``metrics.json`` whose newest checkpoint has reached the end of
+    its schedule gets its ``metrics.json`` as ``run_one`` writes it (``seconds``: the last training time
+    its log recorded), and ``out/baselines.json`` is fitted if missing. A run short of its schedule's end
+    (interrupted, or stopped by ``schedule.max_minutes``) is left alone: ``syndist ablate`` with its row
+    and seed resumes it, then evaluates it.
+
+    Returns:
+        ``{run folder: what was done}`` for every run folder without ``metrics.json``.
+    """
+    from syndist.train import TrainConfig, config_from_dict, latest_checkpoint, load_checkpoint
+
+    out = Path(out)
+    done = {}
+    for run in sorted(p for p in out.glob("runs/*/seed_*") if p.is_dir()):
+        checkpoint = latest_checkpoint(run)
+        if (run / "metrics.json").is_file() or checkpoint is None:
+            continue
+        state = load_checkpoint(checkpoint)
+        config, step = config_from_dict(TrainConfig, state["config"]), int(state["step"])
+        del state
+        planned = _planned_steps(config)
+        if step < planned:
+            done[str(run)] = f"not finished (step {step} of {planned}): run syndist ablate to resume it"
+            continue
+        metrics = evaluate_run(checkpoint, config, split)
+        log = run / "log.jsonl"
+        lines = log.read_text(encoding="utf-8").splitlines() if log.is_file() else []
+        seconds = [r["seconds"] for r in map(json.loads, lines) if "seconds" in r]
+        metrics.update(step=step, **({"seconds": float(seconds[-1])} if seconds else {}))
+        _write_json(run / "metrics.json", metrics)
+        done[str(run)] = f"evaluated at step {step}"
+        if not (out / "baselines.json").is_file():
+            _write_json(out / "baselines.json", fit_baselines(config, split))
+    return done
 
 
 def _provenance(ablation: AblationConfig, base) -> dict:
@@ -590,9 +741,9 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     Every row's configuration is built first, so a contradiction stops the ablation before any training.
     Returns the results (``collect_results`` with ``meta``).
     """
-    from syndist.train import available_cores, load_config
+    from syndist.train import available_cores
 
-    base = load_config(ablation.config, ablation.overrides)
+    base = load_base(ablation)
     if base.data.root is None or not Path(base.data.root).is_dir():
         raise AblationError(f"{ablation.config}: data.root: expected the benchmark folder "
                             f"(syndist benchmark --out DIR), got {base.data.root}")
@@ -697,44 +848,57 @@ def write_panels(out: str | Path, name: str, seed: int, split: str = "test", cou
 # %% [markdown]
 # ## 4 · The machinery, live
 #
-# A miniature ablation runs here: two rows, one seed, ten updates each on a tiny benchmark (one drive of
-# each split, the front camera, 64×32 images). It shows the folder the real one fills, and that running it
-# again after an interruption resumes instead of starting over.
+# A miniature ablation runs here: two rows, one seed, four updates each on a tiny benchmark (one drive of
+# each split, the front camera, 64×32 images). It shows the folder the real one fills. Then an
+# interruption: the same SynDistNet row in a second folder is stopped after its second update, with its
+# step-2 checkpoint on disk and no metrics, as a killed run leaves it; running the ablation on that folder
+# again must continue from step 2, log steps 3 and 4 only, and end with exactly the metrics of the run that
+# was never interrupted.
 
 # %%
 #| hide
-from syndist.ablation import AblationConfig, run_ablation, run_folder  # noqa: E402
+from syndist.ablation import AblationConfig, load_base, run_ablation, run_folder  # noqa: E402
+from syndist.train import train  # noqa: E402
 
 with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
     _tiny(tmp / "bench", sequences=3, frames=4)
     settings = (f"data.root={tmp / 'bench'}", "data.width=64", "data.height=32", "data.batch_size=2",
-                "data.cameras=[FV]", "schedule.max_steps=10", "run.checkpoint_every=5", "run.log_every=5",
+                "data.cameras=[FV]", "schedule.max_steps=4", "run.checkpoint_every=2", "run.log_every=1",
                 "masking.start_epoch=0", "run.threads=1")
     mini = AblationConfig(config=str(ROOT / "configs" / "ablation_laptop.yaml"), out=str(tmp / "ablation"),
                           rows=("rl", "syndistnet"), seeds=(0,), overrides=settings, panels=2)
     results = run_ablation(mini)
     listing = sorted(str(p.relative_to(tmp / "ablation")) for p in (tmp / "ablation").rglob("*") if p.is_file())
-    # an interruption: remove one run's metrics (as if killed during its evaluation) and run again
-    (run_folder(mini.out, "syndistnet", 0) / "metrics.json").unlink()
-    again = run_ablation(mini)
+    # the interruption: the same row and seed stopped after two updates (schedule.max_steps = 2)
+    cut = dataclasses.replace(mini, out=str(tmp / "interrupted"), rows=("syndistnet",), panels=0)
+    run = run_folder(cut.out, "syndistnet", 0)
+    short = load_base(dataclasses.replace(cut, overrides=(*settings, "schedule.max_steps=2")))
+    train(row_config(short, "syndistnet", ABLATION_ROWS["syndistnet"], 0, run))
+    before = sorted(p.name for p in (run / "checkpoints").glob("*.pt"))
+    again = run_ablation(cut)
+    logged = [r["step"] for r in map(json.loads, (run / "log.jsonl").read_text().splitlines()) if "loss" in r]
 print("\n".join(listing))
-print(f"RMSE after 10 updates: rl {results['summary']['rl']['rmse']['mean']:.2f} m, "
-      f"syndistnet {results['summary']['syndistnet']['rmse']['mean']:.2f} m; resumed: "
-      f"{again['runs']['syndistnet']['0']['rmse']:.2f} m")
+print(f"RMSE after 4 updates: rl {results['summary']['rl']['rmse']['mean']:.3f} m, "
+      f"syndistnet {results['summary']['syndistnet']['rmse']['mean']:.3f} m")
+print("interrupted run:", before, "on disk; steps logged after resuming:", logged,
+      f"| RMSE {again['runs']['syndistnet']['0']['rmse']:.3f} m at step {again['runs']['syndistnet']['0']['step']}")
 check(set(results["runs"]) == {"rl", "syndistnet"}, "both rows must have a finished run")
-compare("resumed RMSE", again["runs"]["syndistnet"]["0"]["rmse"], results["runs"]["syndistnet"]["0"]["rmse"],
-        atol=1e-9, rtol=0)
+check(before == ["step_0000002.pt"] and logged == [1, 2, 3, 4],
+      "the interrupted run continues from its step-2 checkpoint, with no update trained twice")
+straight, resumed = results["runs"]["syndistnet"]["0"], again["runs"]["syndistnet"]["0"]
+check(resumed["step"] == 4 and all(resumed[k] == straight[k] for k in straight if k != "seconds"),
+      "the resumed run's metrics are exactly those of the run that was never interrupted")
 
 # %% [markdown]
 # ## 5 · The tables, measured
 #
-# The committed run trained every row of the three tables, and the two crossed rows, for 400 updates
-# (batch 4, 128×64, the laptop base `configs/ablation_laptop.yaml`) with two seeds, on the laptop
-# benchmark, and evaluated each on its 192 test images (8 drives × 6 frames × 4 cameras, 40 m cap, no
-# median scaling). Two runs of `syndist ablate` on the same folder made it, the rows of the paper's tables
-# and then the crossed rows, two processes of one thread each on a two-core CPU (the time a run took is
-# printed below). Their commands, commits and configuration are in `results/ablation/results.json`;
+# The committed run trained every row of the three tables, and the two crossed rows, with two seeds on
+# the laptop benchmark, from the laptop base `configs/ablation_laptop.yaml`, for the number of updates
+# printed below, and evaluated each on the benchmark's test images (40 m cap, no median scaling). Two
+# runs of `syndist ablate` on the same folder made it, the rows of the paper's tables and then the
+# crossed rows, two processes of one thread each on a two-core CPU (the time a run took is printed
+# below). Their commands, commits and configuration are in `results/ablation/results.json`;
 # `scripts/ablation_results.py` copied the small outputs there. The cell below reads them, checks that the
 # summary is what the runs say, and shows the tables beside the paper's changes.
 
@@ -748,6 +912,18 @@ for call in results["meta"]["invocations"]:
     print("command:", call["command"], "\n  at commit", call["commit"])
 seeds = {name: sorted(runs[name]) for name in runs}
 print({name: len(s) for name, s in seeds.items()}, "seeds per row")
+used = results["meta"]["invocations"][0]["base"]
+steps, batch = used["schedule"]["max_steps"], used["data"]["batch_size"]
+train_samples = (laptop.sequences - laptop.val_sequences - laptop.test_sequences) * laptop.frames * len(laptop.cameras)
+test_images = laptop.test_sequences * laptop.frames * len(laptop.cameras)
+print(f"{steps} updates of batch {batch} at {used['data']['width']}×{used['data']['height']}: "
+      f"{steps * batch / train_samples:.2f} epochs of the {train_samples} training samples; "
+      f"{test_images} test images ({laptop.test_sequences} drives × {laptop.frames} frames × {len(laptop.cameras)} cameras)")
+check(all({k: v for k, v in c["base"][section].items() if k in used[section]} == used[section]
+          for c in results["meta"]["invocations"] for section in ("data", "schedule", "optim", "loss")),
+      "every invocation trained on the same data, schedule, optimiser and loss settings")
+check(all(m["step"] == steps for r in runs.values() for m in r.values()), "every run trained the same updates")
+check(results["baselines"]["constant"]["images"] == test_images, "the test images are the benchmark's test split")
 minutes = [m["seconds"] / 60 for r in runs.values() for m in r.values()]
 print(f"training time of a run: {min(minutes):.1f} to {max(minutes):.1f} min, median {np.median(minutes):.1f} min")
 # the summary again, from the per-seed figures, independently of collect_results
@@ -824,20 +1000,58 @@ plt.show()
 #
 # In the spirit of the paper's Fig. 4: the same test frames (the first column behind a car at the ego
 # speed, then one frame of each camera) for the FisheyeDistanceNet row and for SynDistNet, and for the
-# robust-loss row without and with the mask. Rows are image, predicted distance (0–40 m, dark is near)
-# and predicted semantics; the networks without a semantic head leave the last row empty.
+# "+ RL" and "+ RL + Mask" rows. Rows of each panel are image, predicted distance (0–40 m, dark is near)
+# and predicted semantics; the networks without a semantic head leave the last row empty. Only seed 0's
+# panels are kept with the book, and seed 0 is the seed in which runs diverged (section 7): a run is
+# called diverged here when its δ < 1.25 on the test images is below the constant baseline's, that is,
+# when it places fewer pixels within 25 % of the truth than one distance for every pixel does. The cell
+# below prints that figure for each pictured run; the titles above the panels repeat it.
+
+# %%
+#| hide
+constant_a1 = results["baselines"]["constant"]["a1"]
+pictured = [n for n in ("fisheyedistancenet", "syndistnet", "rl", "rl_mask") if (RESULTS / "panels" / f"{n}_seed0.png").is_file()]
+diverged_pictured = [n for n in pictured if runs[n]["0"]["a1"] < constant_a1]
+for n in pictured:
+    m = runs[n]["0"]
+    print(f"{ABLATION_ROWS[n].label:36s} seed 0: δ<1.25 {m['a1']:.3f} (constant {constant_a1:.3f}, margin "
+          f"{m['a1'] - constant_a1:+.3f}), RMSE {m['rmse']:.2f} m (seed 1: {runs[n]['1']['rmse']:.2f} m)"
+          + ("  diverged" if n in diverged_pictured else ""))
+from syndist.models.syndistnet import ablation_configs  # noqa: E402
+
+networks = ablation_configs()
+pair = {k: (getattr(networks[ABLATION_ROWS["rl"].network], k), getattr(networks[ABLATION_ROWS["rl_mask"].network], k))
+        for k in ("use_attention", "use_semantic_head", "use_semantic_guidance", "num_scales")}
+pair["masking.use_masking"] = (ABLATION_ROWS["rl"].settings["masking.use_masking"],
+                               ABLATION_ROWS["rl_mask"].settings["masking.use_masking"])
+print("+ RL against + RL + Mask, what differs:", {k: v for k, v in pair.items() if v[0] != v[1]})
+check(diverged_pictured == ["syndistnet", "rl"], "the pictured runs that diverged in seed 0 are SynDistNet and + RL")
+check({k for k, v in pair.items() if v[0] != v[1]} == {"use_semantic_head", "masking.use_masking"},
+      "+ RL and + RL + Mask differ by a semantic head and the mask")
 
 # %%
 #| echo: false
-names = [n for n in ("fisheyedistancenet", "syndistnet", "rl", "rl_mask") if (RESULTS / "panels" / f"{n}_seed0.png").is_file()]
-fig, axes = plt.subplots(len(names), 1, figsize=(11, 3.9 * len(names)))
-for ax, n in zip(np.atleast_1d(axes), names):
+fig, axes = plt.subplots(len(pictured), 1, figsize=(11, 4.1 * len(pictured)))
+for ax, n in zip(np.atleast_1d(axes), pictured):
     ax.imshow(plt.imread(RESULTS / "panels" / f"{n}_seed0.png"))
     ax.axis("off")
+    m = runs[n]["0"]
+    verdict = "diverged: below the constant's" if n in diverged_pictured else "above the constant's"
+    ax.set_title(f"seed 0: δ<1.25 = {m['a1']:.3f}, {verdict} {constant_a1:.3f}; RMSE {m['rmse']:.2f} m",
+                 fontsize=9, color="tab:red" if n in diverged_pictured else "k")
 fig.tight_layout()
 plt.show()
 
 # %% [markdown]
+# *Seed 0 of four rows. The SynDistNet panel and the "+ RL" panel picture runs that diverged in this seed
+# (their δ < 1.25 is below the constant baseline's, in red above them; SynDistNet's only just), so they
+# show what a diverged run predicts, not what these rows learn when training goes well: seed 1 of both
+# ended with an RMSE more than 1.5 m lower (printed above). The FisheyeDistanceNet and "+ RL + Mask" runs did not diverge. The last
+# pair is not the mask alone: "+ RL" is the distance-only network, and "+ RL + Mask" adds a semantic head
+# (the mask needs predicted semantics) as well as the mask, so the two panels differ by both, and by one
+# run diverging. Section 7 measures the mask alone on the full network (SynDistNet against "+ RL +
+# Self-Attn + SEM").*
+#
 # ## 7 · What the measurements say
 #
 # Each contribution is measured by the pair of rows that differ by it alone, compared seed by seed (the
@@ -857,7 +1071,9 @@ EFFECTS = [
     ("self-attention (+ Self-Attn)", "rl_mask", "rl_attn_mask"),
     ("semantic guidance (+ SEM)", "rl_attn_mask", "syndistnet"),
     ("the mask alone, on the full network", "rl_attn_sem", "syndistnet"),
+    ("adaptive α against α = 0", "alpha_0", "rl"),
     ("adaptive α against α = 1", "alpha_1", "rl"),
+    ("adaptive α against α = 2", "alpha_2", "rl"),
 ]
 
 
@@ -869,46 +1085,132 @@ def paired(a: str, b: str, key: str = "rmse") -> tuple[float, float, int]:
         (float("nan"), float("nan"), 0)
 
 
-diverged = {(n, seed): m["a1"] < 0.25 for n, r in runs.items() for seed, m in r.items() if "a1" in m}
-print("runs whose δ<1.25 fell below 0.25 (the constant baseline's is "
-      f"{results['baselines']['constant']['a1']:.2f}):", sorted(f"{n}/seed {s}" for (n, s), d in diverged.items() if d))
-verdicts = {}
-print(f"{'change':48s} {'Δ RMSE (m)':>16s} {'Δ Abs Rel moving':>18s}  verdict on RMSE")
+def verdict(mean: float, std: float, n: int) -> str:
+    clear = n > 1 and abs(mean) > 2 * std / np.sqrt(n)
+    return "better" if clear and mean < 0 else "worse" if clear else "noise"
+
+
+def per_seed(a: str, b: str, key: str = "rmse") -> list[float]:
+    """b − a in each seed both rows have."""
+    return [runs[b][s][key] - runs[a][s][key] for s in sorted(set(runs[a]) & set(runs[b]))]
+
+
+verdicts, moving_verdicts = {}, {}
+print(f"{'change':46s} {'Δ RMSE (m)':>15s} {'':7s} {'Δ Abs Rel moving':>17s}")
 for label, a, b in EFFECTS:
     mean, std, n = paired(a, b)
     moving, moving_std, _ = paired(a, b, "moving_abs_rel")
     if n == 0:
         continue
-    clear = n > 1 and abs(mean) > 2 * std / np.sqrt(n)
-    verdicts[label] = "better" if clear and mean < 0 else "worse" if clear else "within the seeds' noise"
-    print(f"{label:48s} {mean:+7.2f} ± {std:5.2f}   {moving:+8.3f} ± {moving_std:5.3f}  {verdicts[label]}")
-miou_gain = [paired("segmentation_only", b, "miou") for b in ("rl_attn_mask", "syndistnet")]
-print("mIoU with distance as a second task, against segmentation alone: " +
-      ", ".join(f"{b} {100 * m:+.1f} ± {100 * sd:.1f} points" for b, (m, sd, _) in zip(("MTL baseline", "SynDistNet"),
-                                                                                       miou_gain)))
+    verdicts[label], moving_verdicts[label] = verdict(mean, std, n), verdict(moving, moving_std, n)
+    print(f"{label:46s} {mean:+6.2f} ± {std:5.2f}  {verdicts[label]:6s}  {moving:+7.3f} ± {moving_std:5.3f}  "
+          f"{moving_verdicts[label]}")
+miou_gain = {b: per_seed("segmentation_only", b, "miou") for b in ("rl_attn_mask", "syndistnet")}
+crossed_gain = {f"{a} → {b}": relative_change(summary[b]["rmse"]["mean"], summary[a]["rmse"]["mean"], "rmse")
+                for a, b in (("l1_one_scale", "rl"), ("fisheyedistancenet", "rl_four_scales"))}
+paper_gain = relative_change(ABLATION_ROWS["rl"].paper["rmse"], ABLATION_ROWS["fisheyedistancenet"].paper["rmse"], "rmse")
+print("RMSE improvement from L1 to the adaptive loss: " + ", ".join(f"{k} {v:+.1f} %" for k, v in crossed_gain.items())
+      + f"; the paper's Table 3, FisheyeDistanceNet → adaptive α: {paper_gain:+.1f} %")
+mask_moving = per_seed("rl_attn_sem", "syndistnet", "moving_abs_rel")
+print("the mask alone on the full network, Δ Abs Rel moving per seed:", [round(d, 3) for d in mask_moving])
+print("mIoU with distance as a second task, against segmentation alone, per seed (points): " +
+      ", ".join(f"{ABLATION_ROWS[b].label} " + " ".join(f"{100 * d:+.1f}" for d in g) for b, g in miou_gain.items()))
+
+# %% [markdown]
+# How the networks compare with the two baselines, and which runs diverged:
+
+# %%
+#| echo: false
+distance_rows = [n for n in summary if "rmse" in summary[n]]
+baseline = results["baselines"]
+for key in ("abs_rel", "a1", "rmse", "moving_abs_rel"):
+    lower = LOWER_IS_BETTER[key]
+    best = min(distance_rows, key=lambda n: summary[n][key]["mean"] * (1 if lower else -1))
+    line = f"{COLUMN_NAMES[key]:15s} best row mean {summary[best][key]['mean']:.3f} ({best});"
+    for b in ("row_median", "constant"):
+        beat = [n for n in distance_rows if (summary[n][key]["mean"] < baseline[b][key]) == lower]
+        line += f" beat the {b.replace('_', ' ')}'s {baseline[b][key]:.3f}: {len(beat)} of {len(distance_rows)} rows"
+        line += f" (not: {', '.join(n for n in distance_rows if n not in beat)});" if 0 < len(beat) < len(distance_rows) else ";"
+    print(line)
+beat_median_rmse = sorted(f"{n}/{s} {m['rmse']:.2f} m" for n in distance_rows for s, m in runs[n].items()
+                          if m["rmse"] < baseline["row_median"]["rmse"])
+print("single runs below the per-row median's RMSE:", beat_median_rmse)
+best_moving_run = min(m["moving_abs_rel"] for n in distance_rows for m in runs[n].values())
+print(f"lowest Abs Rel on moving objects of any run: {best_moving_run:.3f} (constant {baseline['constant']['moving_abs_rel']:.3f})")
+diverged = sorted((n, s) for n in distance_rows for s, m in runs[n].items() if m["a1"] < constant_a1)
+gaps = {n: runs[n][s]["rmse"] - runs[n]["1" if s == "0" else "0"]["rmse"] for n, s in diverged}
+print("diverged (δ<1.25 below the constant's):",
+      ", ".join(f"{n}/seed {s} {runs[n][s]['a1']:.3f} ({runs[n][s]['a1'] - constant_a1:+.3f}; RMSE +{gaps[n]:.1f} m "
+                f"over the other seed)" for n, s in diverged))
+one_scale = [n for n in distance_rows if networks[ABLATION_ROWS[n].network].num_scales == 1]
+multi_task = [n for n in one_scale if networks[ABLATION_ROWS[n].network].use_semantic_head]
+print("one-scale distance-only rows:", [n for n in one_scale if n not in multi_task], "| one-scale multi-task rows:",
+      multi_task)
+# what the text below says, checked on the committed results
+check(not any(summary[n]["rmse"]["mean"] < baseline["row_median"]["rmse"] for n in distance_rows),
+      "no row's mean RMSE beats the per-row median's")
+check(best_moving_run > baseline["constant"]["moving_abs_rel"], "the constant beats every run on moving objects")
+check({s for _, s in diverged} == {"0"} and {n for n, _ in diverged} == set(one_scale) - {"rl_mask", "rl_attn_mask"},
+      "the diverged runs are seed 0 of every one-scale row but + RL + Mask and the MTL baseline")
+check(min(gaps.values()) > 1.5, "every diverged run ended more than 1.5 m of RMSE above its other seed")
+check(all(d < 0 for a, b in (("l1_one_scale", "rl"), ("fisheyedistancenet", "rl_four_scales")) for d in per_seed(a, b)),
+      "the adaptive loss beats L1 in every seed, with one scale and with four")
+check(all(d > 0 for g in miou_gain.values() for d in g), "both multi-task networks beat segmentation alone in every seed")
+check(all(verdicts[k] == "noise" for k in ("self-attention (+ Self-Attn)", "semantic guidance (+ SEM)",
+                                           "the mask alone, on the full network")),
+      "self-attention, semantic guidance and the mask are each within the seeds' noise on RMSE")
+check(all(verdicts[f"adaptive α against α = {a}"] == "noise" for a in (0, 1, 2)),
+      "no fixed α is clearly better or worse than the adaptive one")
+check(all(0 < v < paper_gain for v in crossed_gain.values()), "L1 → adaptive helps, by less than in the paper")
+check(moving_verdicts["the mask alone, on the full network"] == "noise" and all(d < 0 for d in mask_moving),
+      "the mask alone lowers Abs Rel on moving objects in both seeds, within the seeds' noise")
+check(-0.005 < runs["syndistnet"]["0"]["a1"] - constant_a1 < 0, "SynDistNet's seed 0 is below the constant by < 0.005")
+check([k for k, v in moving_verdicts.items() if v != "noise"] == ["self-attention (+ Self-Attn)"]
+      and moving_verdicts["self-attention (+ Self-Attn)"] == "worse",
+      "the one clear change on moving objects: self-attention makes their Abs Rel worse")
+check(all(d > 0 for d in per_seed("rl_mask", "rl_attn_mask", "moving_abs_rel")), "... in both seeds")
+check({n for n in distance_rows if summary[n]["rmse"]["mean"] >= baseline["constant"]["rmse"]}
+      == set(one_scale) - set(multi_task), "the one-scale distance-only rows' mean RMSE is above the constant's")
+for key in ("abs_rel", "a1"):
+    better = [n for n in distance_rows if (summary[n][key]["mean"] < baseline["row_median"][key]) == LOWER_IS_BETTER[key]]
+    check(len(distance_rows) / 2 < len(better) < len(distance_rows),
+          f"most rows, not all, beat the per-row median's {COLUMN_NAMES[key]}")
 
 # %% [markdown]
 # Read against the paper, three findings hold in both seeds:
 #
 # - **The robust loss helps**, with one scale and with four: in the crossed rows RMSE is lower with the
-#   adaptive loss than with L1 in every seed, the direction of the paper's Table 3, and smaller in size.
-#   No fixed α is clearly better or worse than the adaptive one here.
-# - **One scale is fragile at this budget.** In seed 0 every distance-only row with one scale diverged: its
-#   δ < 1.25 fell below the constant baseline's, and its RMSE ended metres above the other seed's. So did
-#   two of the four multi-task rows with one scale; no run with four scales did. The
-#   paper's "+ RL" step changes the loss *and* drops three scales; on this benchmark the second dominates
-#   Table 2's first step, and only the crossed rows tell the two apart.
-# - **Segmentation gains from distance as a second task**: SynDistNet's mIoU is above the
-#   segmentation-only network's in both seeds, the direction of Table 1.
+#   adaptive loss than with L1 in every seed, the direction of the paper's Table 3, and by less than the
+#   paper's change (both printed above). Against a fixed α, the adaptive loss is not clearly better or
+#   worse: each change is within the seeds' noise, and in seed 0 every one of those rows diverged, so
+#   seed 0 compares diverged runs with each other.
+# - **One scale is fragile at this budget.** In seed 0 every distance-only row with one scale diverged:
+#   its δ < 1.25 fell below the constant baseline's, and its RMSE ended more than 1.5 m above the other
+#   seed's (the figures are printed above). So did two of the four multi-task rows with one scale, "+ RL
+#   + Self-Attn + SEM" and SynDistNet, SynDistNet by a margin of only 0.003 in δ < 1.25 (printed above); no
+#   run with four scales did. The paper's "+ RL" step changes the loss *and* drops three scales; on this benchmark the
+#   second dominates Table 2's first step, and only the crossed rows tell the two apart.
+# - **Segmentation gains from distance as a second task**: the mIoU of SynDistNet and of the MTL baseline
+#   is above the segmentation-only network's in both seeds, the direction of Table 1.
 #
 # What does not show: self-attention, semantic guidance and the mask each change RMSE by less than the
-# two seeds differ, and the mask leaves Abs Rel on moving objects where it was. After 400 updates (a little
-# over two epochs of the 720 training samples) the networks predict a smooth street, the ground plane
-# and the façades, with few edges (the panels above): they beat the per-row median in Abs Rel and
-# δ < 1.25 but hardly in RMSE. The contributions the paper measures act on detail the networks have not
-# learnt yet: object boundaries, thin structures, cars that move. What this run says is about the early
-# phase, where the stability of the optimisation decides more than the architecture; the paper's claims
-# about the late phase are what the GPU configuration below tests, on the same benchmark.
+# two seeds differ. On the pixels of moving objects, where the mask should act, the mask alone lowers Abs
+# Rel in both seeds, but within the seeds' noise: by 0.001 in seed 1, where neither run diverged, and by
+# 0.075 in seed 0, where both did. The one clear change on moving objects goes the other way:
+# self-attention raises their Abs Rel, in both seeds.
+#
+# Nor do the networks beat the simplest predictions everywhere. After the updates of section 5 (a little
+# over two epochs of the training samples) they predict a smooth street, the ground plane and the
+# façades, with few edges (the panels above). No row's mean RMSE beats the per-row median's, a
+# ground-plane prior with no network at all; single seed-1 runs do, as printed above, and the five
+# distance-only rows with one scale do not even beat the constant's RMSE on their means. On the pixels of
+# moving objects the constant baseline beats every run: one distance for every pixel is closer, relative
+# to the truth, than any network's prediction for the cars that move. On Abs Rel and δ < 1.25 most rows
+# beat the per-row median, not all (the rows that do not are named above). The contributions the paper
+# measures act on detail the networks have not learnt yet: object boundaries, thin structures, cars that
+# move. What this run says is about the early phase, where the stability of the optimisation decides more
+# than the architecture; the paper's claims about the late phase are what the GPU configuration below
+# tests, on the same benchmark.
 #
 # ## 8 · The full ablation on a GPU
 #
@@ -921,10 +1223,43 @@ print("mIoU with distance as a second task, against segmentation alone: " +
 # syndist ablate --config configs/ablation_gpu.yaml --seeds 0 1 2 --out runs/ablation_gpu
 # ```
 #
-# One row on several GPUs is a training with that row's switches; `syndist ablate --rows syndistnet
-# --seeds 0` runs one row, and `syndist train` takes the row's settings with `--set` under `torchrun`
-# (appendix F). The pinhole rows are the same with `syndist benchmark --layout kitti` and
-# `data.source=kitti`, where the cap is 80 m.
+# A budget in wall-clock minutes instead of the schedule's epochs is `--minutes M` (each run's
+# `schedule.max_minutes`; a step limit of the base still applies, whichever comes first); the runs then
+# train as many updates as their speed allows, and `results.json` records each run's `step`.
+#
+# One row on one GPU, or on several with `torchrun`, is a `syndist train` of that row's complete
+# configuration. `--write-configs DIR` writes it, one file per row and seed, with the row's network
+# switches, its settings, the seed and the run folder inside the ablation folder; `syndist train` then
+# trains exactly that run, and `--report` evaluates every run that reached the end of its schedule and
+# tabulates it with the rest:
+#
+# ```bash
+# syndist ablate --config configs/ablation_gpu.yaml --rows syndistnet --seeds 0 \
+#     --out runs/ablation_gpu --write-configs runs/ablation_gpu/configs
+# torchrun --standalone --nproc_per_node 4 -m syndist.cli train \
+#     --config runs/ablation_gpu/configs/syndistnet_seed0.yaml   # or: syndist train --config … on one GPU
+# syndist ablate --report --out runs/ablation_gpu
+# ```
+#
+# The global batch stays 20 whatever the number of processes (appendix F). A run that stopped before its
+# schedule's end is left for `syndist ablate --config configs/ablation_gpu.yaml --rows syndistnet --seeds 0
+# --out runs/ablation_gpu` to resume and evaluate.
+#
+# **The pinhole variant** renders the same drives through KITTI's camera in KITTI's layout (416×128 for
+# the laptop, KITTI's 1242×375 for the GPU) and trains on them as on KITTI: `data.source=kitti`, the
+# folder as `data.root`, a network that predicts depth (`model.range_kind=depth`, as `configs/kitti.yaml`
+# sets), a size of KITTI's shape (the paper's 640×192 on a GPU, 192×64 on a laptop), distances capped
+# at 80 m. The KITTI layout holds images, depth, poses and speeds but no semantic or motion labels, so
+# only the distance-only rows run there; `syndist ablate` refuses a row with a semantic head, and the
+# mask, mIoU and Abs Rel on moving objects have no meaning on it:
+#
+# ```bash
+# syndist benchmark --layout kitti --out data/benchmark_kitti
+# syndist ablate --config configs/ablation_laptop.yaml \
+#     --rows fisheyedistancenet rl alpha_0 alpha_1 alpha_2 l1_one_scale rl_four_scales \
+#     --set data.source=kitti data.root=data/benchmark_kitti model.range_kind=depth \
+#           data.width=192 data.height=64 --out runs/ablation_kitti
+# ```
 #
 # ## Summary
 #
@@ -932,13 +1267,16 @@ print("mIoU with distance as a second task, against segmentation alone: " +
 #   command renders it, the same bytes every time, with turns and cars at the ego speed in fixed shares.
 # - Each row of Tables 1–3 is a name, a network of `ablation_configs()` and a few configuration switches;
 #   contradictions are refused before anything trains.
-# - `syndist ablate` trains every row and seed under one budget, resumes what an interruption left, and
-#   writes `results.json`, a CSV and Markdown tables with the two baselines and the paper's changes.
+# - `syndist ablate` trains every row and seed under one budget (updates, or `--minutes`), resumes what an
+#   interruption left, and writes `results.json`, a CSV and Markdown tables with the two baselines and
+#   each row's change beside the paper's; `--write-configs` gives each row's complete configuration to
+#   train it with `syndist train` on a GPU or under `torchrun`, and `--report` tabulates those runs.
 # - Compare directions and sizes, not absolute numbers: the paper's are on real fisheye video after 17
 #   epochs at 512×256, ours on a synthetic street after 400 updates at 128×64. There, the robust loss
 #   helps and multi-task learning helps segmentation, as in the paper; one output scale makes early
 #   training fragile, which the paper's "+ RL" row hides; the architectural contributions are within the
-#   noise between seeds.
+#   noise between seeds; and at this budget no row's mean RMSE beats a per-row median, nor any run the
+#   constant on moving objects.
 #
 # ## References
 #

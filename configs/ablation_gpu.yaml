@@ -3,8 +3,13 @@
 # 1e-4 for 12 epochs then 1e-5 for the last 5 of 17, the mask from epoch 12, distances evaluated to 40 m.
 #   syndist benchmark --preset gpu --out data/benchmark_gpu
 #   syndist ablate --config configs/ablation_gpu.yaml --seeds 0 1 2 --out runs/ablation_gpu
-# One row on several GPUs (torchrun) is `syndist train` with that row's switches; `syndist ablate
-# --rows NAME` runs one row. bf16 and channels-last are outside the paper's description, and faster.
+# One row on one GPU or several (torchrun): write its complete configuration, train it, tabulate it:
+#   syndist ablate --config configs/ablation_gpu.yaml --rows syndistnet --seeds 0 --out runs/ablation_gpu \
+#       --write-configs runs/ablation_gpu/configs
+#   torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config runs/ablation_gpu/configs/syndistnet_seed0.yaml
+#   syndist ablate --report --out runs/ablation_gpu
+# A budget in minutes instead of the 17 epochs: --minutes M (schedule.max_minutes).
+# bf16 and channels-last are outside the paper's description, and faster.
 data:
   source: synthetic
   root: data/benchmark_gpu

@@ -135,6 +135,17 @@ TABLES = {"contributions": "Table 2: one contribution at a time", "mtl": "Table 
           "robust": "Table 3: the robust loss's shape",
           "scales": "Beyond the paper: the loss and the number of scales, crossed"}
 
+TABLE_REFERENCES: dict[str, dict[str, str]] = {
+    "contributions": {"rmse": "previous"},
+    "mtl": {"rmse": "rl", "miou": "segmentation_only"},
+    "robust": {"rmse": "rl"},
+    "scales": {"rmse": "fisheyedistancenet"},
+}
+"""What each table's relative changes are measured against, per metric: ``"previous"`` (the row above, so
+each row of Table 2 shows what its one added contribution changed, the paper's incremental reading) or a
+row's name: Table 1's single-task baselines (distance only for RMSE, segmentation only for mIoU), Table 3's
+adaptive α (the paper's best row, which each fixed α is set against), the crossed rows' first row."""
+
 
 # %% book/10_ablations.py, cell 11
 class AblationError(ValueError):
@@ -172,6 +183,17 @@ def row_config(base, name: str, row: AblationRow, seed: int, out: str | Path):
         raise AblationError(f"row {name!r}: masking.use_masking needs a network with a semantic and a distance "
                             f"head (network {row.network!r} has use_semantic_head={config.model.use_semantic_head}, "
                             f"use_distance_head={config.model.use_distance_head})")
+    if config.data.source == "kitti":
+        if config.model.use_semantic_head or config.masking.use_masking:
+            distance_only = [n for n, r in ABLATION_ROWS.items() if not networks[r.network].use_semantic_head
+                             and not r.settings.get("masking.use_masking")]
+            raise AblationError(f"row {name!r}: network {row.network!r} has a semantic head (and the mask needs "
+                                f"one), but data.source = 'kitti' has no semantic labels: the KITTI layout "
+                                f"writes none, nor motion labels. On KITTI, run the distance-only rows: "
+                                f"{', '.join(distance_only)}")
+        if config.model.range_kind != "depth":
+            raise AblationError(f"row {name!r}: model.range_kind: a pinhole network predicts depth; expected "
+                                f"'depth' with data.source = 'kitti', got {config.model.range_kind!r}")
     return config
 
 
@@ -283,33 +305,67 @@ def relative_change(value: float, reference: float, key: str) -> float:
     return change if LOWER_IS_BETTER[key] else -change
 
 
+def table_reference(table: str, key: str, names: Sequence[str], name: str) -> str | None:
+    """The row that ``name``'s change in ``key`` is measured against in ``table`` (``TABLE_REFERENCES``),
+    among the rows ``names`` of the table, in order; ``None`` for the reference itself, the first row under
+    ``"previous"``, or a reference row that is not in the table."""
+    rule = TABLE_REFERENCES.get(table, {}).get(key)
+    if rule is None:
+        return None
+    if rule == "previous":
+        i = list(names).index(name)
+        return names[i - 1] if i > 0 else None
+    return rule if rule in names and rule != name else None
+
+
+def _change(values: Mapping, reference: Mapping, key: str) -> str:
+    if key not in values or key not in reference:
+        return "–"
+    return f"{relative_change(values[key], reference[key], key):+.1f} %"
+
+
 def markdown_tables(results: Mapping, columns: Sequence[str] = (*METRICS, "moving_abs_rel", "miou")) -> str:
     """The tables (paper Tables 2, 1, 3, and the loss crossed with the scales) as Markdown: mean ± std over
-    seeds, and the RMSE change against each table's first row, ours beside the paper's."""
+    seeds and, for each metric that ``TABLE_REFERENCES`` names for the table, the paper's figure and the
+    relative change (%, positive when better) against the reference row, ours (of the means) beside the
+    paper's (of its figures): Table 2 against the row above, Table 1 against the single-task baselines,
+    Table 3 against the adaptive α."""
     summary, described = results["summary"], results["rows"]
+    order = [n for n in ABLATION_ROWS if n in described] + [n for n in described if n not in ABLATION_ROWS]
     lines = []
-    for table, title in TABLES.items():
-        names = [n for n, r in described.items() if table in r["tables"] and n in summary]
+    for table, title in TABLES.items():  # rows in the paper's order (a results file's keys are sorted)
+        names = [n for n in order if table in described[n]["tables"] and n in summary]
         if not names:
             continue
         shown = [c for c in columns if any(c in summary[n] for n in names)]
-        reference = names[0]
-        lines += [f"### {title}", "", "| row | " + " | ".join(COLUMN_NAMES[c] for c in shown) +
-                  " | RMSE change: ours | paper |", "|" + "---|" * (len(shown) + 3)]
+        changes = [k for k in TABLE_REFERENCES.get(table, {}) if any(k in summary[n] for n in names)]
+        rules = [(k, TABLE_REFERENCES[table][k]) for k in changes]
+        against = "; ".join(f"{COLUMN_NAMES[k]} against " + ("the row above" if rule == "previous" else
+                            described[rule]["label"] if rule in described else rule) for k, rule in rules)
+        header = [COLUMN_NAMES[c] for c in shown]
+        for k in changes:
+            name = COLUMN_NAMES[k]
+            header += [f"{name}: paper", f"{name} change: ours", f"{name} change: paper"]
+        lines += [f"### {title}", "", f"Change: {against} (positive: better).", "",
+                  "| row | " + " | ".join(header) + " |", "|" + "---|" * (len(header) + 1)]
         for n in names:
-            ours = paper = "–"
-            if "rmse" in summary[n] and "rmse" in summary.get(reference, {}):
-                change = relative_change(summary[n]["rmse"]["mean"], summary[reference]["rmse"]["mean"], "rmse")
-                ours = f"{change:+.1f} %"
-            p, pr = described[n]["paper"], described[reference]["paper"]
-            if "rmse" in p and "rmse" in pr:
-                paper = f"{relative_change(p['rmse'], pr['rmse'], 'rmse'):+.1f} %"
-            lines.append(f"| {described[n]['label']} | " + " | ".join(_cell(summary[n], c) for c in shown) +
-                         f" | {ours} | {paper} |")
+            cells = [_cell(summary[n], c) for c in shown]
+            paper = described[n]["paper"]
+            for k in changes:
+                ref = table_reference(table, k, names, n)
+                means = {m: v["mean"] for m, v in summary[n].items()}
+                cells.append(f"{paper[k]:.3f}" if k == "rmse" and k in paper else f"{paper[k]:.1f}" if k in paper
+                             else "–")
+                if ref is None:
+                    cells += ["–", "–"]
+                else:
+                    cells += [_change(means, {m: v["mean"] for m, v in summary[ref].items()}, k),
+                              _change(paper, described[ref]["paper"], k)]
+            lines.append(f"| {described[n]['label']} | " + " | ".join(cells) + " |")
         for b, metrics in results.get("baselines", {}).items():
             stats = {k: {"mean": v, "std": 0.0, "n": 1} for k, v in metrics.items() if k in LOWER_IS_BETTER}
             lines.append(f"| baseline: {b.replace('_', ' ')} | " + " | ".join(_cell(stats, c) for c in shown) +
-                         " | | |")
+                         " |" + " |" * (3 * len(changes)))
         lines.append("")
     return "\n".join(lines)
 
@@ -341,6 +397,96 @@ class AblationConfig:
     split: str = field(default="test", metadata={"help": "split of the benchmark to evaluate on"})
     jobs: int = field(default=1, metadata={"help": "runs trained at once (processes; the cores are shared)"})
     panels: int = field(default=5, metadata={"help": "test frames in each row's qualitative panel"})
+    minutes: float | None = field(default=None, metadata={
+        "help": "wall-clock budget of each run, minutes (schedule.max_minutes; None: the base's). A step limit "
+                "of the base (schedule.max_steps) still applies: whichever comes first ends the run"})
+
+
+def load_base(ablation: AblationConfig):
+    """The base ``TrainConfig`` of ``ablation``: its file, its overrides, then its ``minutes`` budget."""
+    from syndist.train import load_config
+
+    if ablation.minutes is not None and not ablation.minutes > 0:
+        raise AblationError(f"minutes: expected > 0, got {ablation.minutes}")
+    budget = () if ablation.minutes is None else (f"schedule.max_minutes={float(ablation.minutes)!r}",)
+    return load_config(ablation.config, (*ablation.overrides, *budget))
+
+
+def write_row_configs(ablation: AblationConfig, folder: str | Path,
+                      rows: Mapping[str, AblationRow] | None = None) -> list[Path]:
+    """Write each (row, seed)'s complete ``TrainConfig`` to ``folder/ROW_seedK.yaml``, network switches,
+    seed and run folder (``OUT/runs/ROW/seed_K``) included, for ``syndist train`` (one GPU, or several under
+    ``torchrun``) to train exactly that run; ``syndist ablate --report OUT`` then evaluates and tabulates it.
+    Every row is checked first, as ``run_ablation`` does; returns the files written."""
+    import yaml
+
+    from syndist.train import config_to_dict
+
+    base = load_base(ablation)
+    chosen = select_rows(ablation.rows, rows)
+    if not ablation.seeds:
+        raise AblationError("seeds: expected at least one seed")
+    configs = {(name, seed): row_config(base, name, row, seed, run_folder(ablation.out, name, seed))
+               for seed in ablation.seeds for name, row in chosen.items()}
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for (name, seed), config in configs.items():
+        path = folder / f"{name}_seed{seed}.yaml"
+        path.write_text(f"# syndist ablate: row {name!r}, seed {seed}; train it with\n"
+                        f"#   syndist train --config {path}\n"
+                        + yaml.safe_dump(config_to_dict(config), sort_keys=False), encoding="utf-8")
+        written.append(path)
+    return written
+
+
+def _planned_steps(config) -> int:
+    """The updates ``config``'s schedule trains: epochs × batches per epoch, or ``schedule.max_steps`` if sooner."""
+    from syndist.train import build_dataset
+
+    per_epoch = len(build_dataset(config.data, config.data.train_split)) // config.data.batch_size
+    total = config.schedule.epochs * per_epoch
+    return total if config.schedule.max_steps is None else min(total, config.schedule.max_steps)
+
+
+def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, str]:
+    """Evaluate the runs of ``out/runs`` trained outside ``syndist ablate`` (``syndist train`` on a
+    configuration of ``write_row_configs``, on one process or under ``torchrun``).
+
+    A run folder with checkpoints and no ``metrics.json`` whose newest checkpoint has reached the end of
+    its schedule gets its ``metrics.json`` as ``run_one`` writes it (``seconds``: the last training time
+    its log recorded), and ``out/baselines.json`` is fitted if missing. A run short of its schedule's end
+    (interrupted, or stopped by ``schedule.max_minutes``) is left alone: ``syndist ablate`` with its row
+    and seed resumes it, then evaluates it.
+
+    Returns:
+        ``{run folder: what was done}`` for every run folder without ``metrics.json``.
+    """
+    from syndist.train import TrainConfig, config_from_dict, latest_checkpoint, load_checkpoint
+
+    out = Path(out)
+    done = {}
+    for run in sorted(p for p in out.glob("runs/*/seed_*") if p.is_dir()):
+        checkpoint = latest_checkpoint(run)
+        if (run / "metrics.json").is_file() or checkpoint is None:
+            continue
+        state = load_checkpoint(checkpoint)
+        config, step = config_from_dict(TrainConfig, state["config"]), int(state["step"])
+        del state
+        planned = _planned_steps(config)
+        if step < planned:
+            done[str(run)] = f"not finished (step {step} of {planned}): run syndist ablate to resume it"
+            continue
+        metrics = evaluate_run(checkpoint, config, split)
+        log = run / "log.jsonl"
+        lines = log.read_text(encoding="utf-8").splitlines() if log.is_file() else []
+        seconds = [r["seconds"] for r in map(json.loads, lines) if "seconds" in r]
+        metrics.update(step=step, **({"seconds": float(seconds[-1])} if seconds else {}))
+        _write_json(run / "metrics.json", metrics)
+        done[str(run)] = f"evaluated at step {step}"
+        if not (out / "baselines.json").is_file():
+            _write_json(out / "baselines.json", fit_baselines(config, split))
+    return done
 
 
 def _provenance(ablation: AblationConfig, base) -> dict:
@@ -386,9 +532,9 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     Every row's configuration is built first, so a contradiction stops the ablation before any training.
     Returns the results (``collect_results`` with ``meta``).
     """
-    from syndist.train import available_cores, load_config
+    from syndist.train import available_cores
 
-    base = load_config(ablation.config, ablation.overrides)
+    base = load_base(ablation)
     if base.data.root is None or not Path(base.data.root).is_dir():
         raise AblationError(f"{ablation.config}: data.root: expected the benchmark folder "
                             f"(syndist benchmark --out DIR), got {base.data.root}")

@@ -9,6 +9,7 @@ Commands::
     syndist predict --checkpoint CKPT --input IMAGE|DIR|VIDEO --out DIR [--point-clouds]
     syndist import / export-onnx      a recording as a dataset, the network as ONNX (syndist.deploy, chapter 11)
     syndist benchmark --out DIR / ablate --config FILE --out DIR   the paper's ablations (syndist.ablation, ch. 10)
+        [--minutes M] [--write-configs DIR] [--report]
 
 Options of a command that takes a configuration are built from that configuration's dataclass, so the
 command line and the code never disagree: each field is an option, its metadata ``help`` the help text.
@@ -440,7 +441,10 @@ def _ablate_parser(sub: argparse._SubParsersAction) -> None:
         description="Train each named row of the paper's ablation tables (syndist.ablation.ABLATION_ROWS) on "
         "the same data and budget for each seed, evaluate it on the test split beside two baselines, and write "
         "OUT/results.json, results.csv and results.md (mean ± std over seeds) and OUT/panels/. Resumable: "
-        "run it again to continue.",
+        "run it again to continue. One row on a GPU or under torchrun: --write-configs DIR writes each row's "
+        "complete training configuration (DIR/ROW_seedK.yaml, its run folder in OUT), then `torchrun "
+        "--standalone --nproc_per_node N -m syndist.cli train --config DIR/ROW_seedK.yaml` (or `syndist train "
+        "--config ...` on one process) trains it and `syndist ablate --report --out OUT` evaluates and tabulates it.",
     )
     parser.add_argument("--config", default=None,
                         help="base training configuration (e.g. configs/ablation_laptop.yaml); needed to train")
@@ -452,7 +456,15 @@ def _ablate_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, as processes (default: 1)")
     parser.add_argument("--panels", type=int, default=5, help="test frames per qualitative panel (default: 5)")
-    parser.add_argument("--report", action="store_true", help="only rewrite the tables from the finished runs")
+    parser.add_argument("--minutes", type=float, default=None, metavar="M",
+                        help="wall-clock budget of each run in minutes (schedule.max_minutes); a step limit of "
+                        "the base (schedule.max_steps) still applies, whichever comes first (default: the base's)")
+    parser.add_argument("--write-configs", default=None, metavar="DIR",
+                        help="write each row and seed's complete training configuration to DIR/ROW_seedK.yaml "
+                        "(network switches, seed, run folder OUT/runs/ROW/seed_K) for syndist train, and exit")
+    parser.add_argument("--report", action="store_true",
+                        help="train nothing: evaluate the runs in OUT/runs that syndist train finished (no "
+                        "metrics.json yet), then rewrite the tables from every finished run")
     parser.add_argument("--list", action="store_true", help="print the rows and exit")
     parser.set_defaults(func=_cmd_ablate)
 
@@ -469,13 +481,23 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         print(f"syndist ablate: {' and '.join(missing)} required", file=sys.stderr)
         return 2
     if args.report:
+        try:
+            for run, done in ablation.evaluate_finished_runs(args.out, args.split).items():
+                print(f"syndist ablate: {run}: {done}", file=sys.stderr)
+        except (train.CheckpointError, ValueError) as error:
+            print(f"syndist ablate: {error}", file=sys.stderr)
+            return 2
         ablation.write_results(args.out)
         print((Path(args.out) / "results.md").read_text(encoding="utf-8"))
         return 0
     config = ablation.AblationConfig(config=args.config, out=args.out, rows=tuple(args.rows), seeds=tuple(args.seeds),
                                      overrides=tuple(args.overrides), split=args.split, jobs=args.jobs,
-                                     panels=args.panels)
+                                     panels=args.panels, minutes=args.minutes)
     try:
+        if args.write_configs is not None:
+            for path in ablation.write_row_configs(config, args.write_configs):
+                print(f"syndist ablate: wrote {path}")
+            return 0
         ablation.run_ablation(config)
     except (ablation.AblationError, train.ConfigError) as error:
         print(f"syndist ablate: {error}", file=sys.stderr)

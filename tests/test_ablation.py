@@ -264,6 +264,134 @@ def test_ablate_tabulates_rows_it_was_given(bench, tmp_path):
     assert "| fixed α = 1.5 |" in (tmp_path / "a" / "results.md").read_text()
 
 
+# -- one row's complete configuration, for syndist train (a GPU, torchrun) ---------------------------------
+
+# The switches of the paper's Table 2 (RL, Self-Attn, SEM, Mask; FisheyeDistanceNet's four scales, L1), by hand.
+PAPER_SWITCHES = {
+    "fisheyedistancenet": dict(use_attention=False, use_semantic_head=False, use_semantic_guidance=False,
+                               use_distance_head=True, num_scales=4, robust="l1", mask=False),
+    "rl_mask": dict(use_attention=False, use_semantic_head=True, use_semantic_guidance=False, use_distance_head=True,
+                    num_scales=1, robust="adaptive", mask=True),
+    "syndistnet": dict(use_attention=True, use_semantic_head=True, use_semantic_guidance=True, use_distance_head=True,
+                       num_scales=1, robust="adaptive", mask=True),
+}
+
+
+def test_written_configs_hold_each_row_s_switches(bench, tmp_path, capsys):
+    out, folder = tmp_path / "ablation", tmp_path / "configs"
+    argv = ["ablate", "--config", str(BASE), "--rows", *PAPER_SWITCHES, "--seeds", "0", "3", "--set",
+            *tiny_settings(bench[0]), "--out", str(out), "--minutes", "2.5", "--write-configs", str(folder)]
+    assert main(argv) == 0
+    assert sorted(p.name for p in folder.iterdir()) == sorted(f"{n}_seed{s}.yaml" for n in PAPER_SWITCHES
+                                                              for s in (0, 3))
+    assert "wrote" in capsys.readouterr().out and not out.exists()  # nothing trained
+    for name, switches in PAPER_SWITCHES.items():
+        for seed in (0, 3):
+            config = load_config(folder / f"{name}_seed{seed}.yaml")
+            got = {k: getattr(config.model, k) for k in switches if k not in ("robust", "mask")}
+            got.update(robust=config.loss.robust, mask=config.masking.use_masking)
+            assert got == switches, name
+            assert (config.run.seed, config.run.out) == (seed, str(out / "runs" / name / f"seed_{seed}"))
+            assert (config.data.width, config.schedule.max_steps, config.schedule.max_minutes) == (64, 4, 2.5)
+
+
+def test_a_written_config_trains_the_run_the_ablation_trains(ablated, tmp_path, capsys):
+    # `syndist train` on the written configuration of rl, seed 0, then `syndist ablate --report`: the same
+    # configuration as the ablation's own run wrote (its config.yaml), the same metrics, and a run short of
+    # its schedule's end is left alone.
+    import yaml
+
+    fixture, settings, _ = ablated
+    out, folder = tmp_path / "ablation", tmp_path / "configs"
+    assert main(["ablate", "--config", str(BASE), "--rows", "rl", "--seeds", "0", "--set", *settings,
+                 "--out", str(out), "--write-configs", str(folder)]) == 0
+    written = yaml.safe_load((folder / "rl_seed0.yaml").read_text())
+    trained = yaml.safe_load((run_folder(fixture, "rl", 0) / "config.yaml").read_text())
+    trained["run"]["out"] = str(run_folder(out, "rl", 0))  # the one difference: where it writes
+    assert written == trained
+    assert main(["train", "--config", str(folder / "rl_seed0.yaml")]) == 0
+    run = run_folder(out, "rl", 0)
+    unfinished = run_folder(out, "rl", 1)  # as if killed after its step-2 checkpoint
+    shutil.copytree(run, unfinished)
+    (unfinished / "checkpoints" / "step_0000004.pt").unlink()
+    capsys.readouterr()
+    assert main(["ablate", "--report", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"{run}: evaluated at step 4" in err and f"{unfinished}: not finished (step 2 of 4)" in err
+    assert not (unfinished / "metrics.json").exists()
+    results = json.loads((out / "results.json").read_text())
+    expected = json.loads((fixture / "results.json").read_text())
+    assert list(results["runs"]) == ["rl"] and list(results["runs"]["rl"]) == ["0"]
+    got, want = metrics_only(results["runs"]["rl"]["0"]), metrics_only(expected["runs"]["rl"]["0"])
+    assert got.keys() == want.keys()
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+    assert results["baselines"] == expected["baselines"]
+    assert ABLATION_ROWS["rl"].label in (out / "results.md").read_text()
+
+
+def test_minutes_budget_reaches_the_trainer(bench, tmp_path):
+    # A budget of 60 µs is over before the first update: the run stops at step 0 (max_steps would allow 4).
+    results = run_ablation(_ablation(bench, tmp_path / "a", rows=("rl",), seeds=(0,), panels=0, minutes=1e-6))
+    assert results["runs"]["rl"]["0"]["step"] == 0
+    assert results["meta"]["invocations"][0]["base"]["schedule"]["max_minutes"] == 1e-6
+    with pytest.raises(AblationError, match="minutes: expected > 0, got -1"):
+        run_ablation(_ablation(bench, tmp_path / "b", rows=("rl",), minutes=-1))
+    assert not (tmp_path / "b").exists()
+
+
+def test_ablate_help_names_the_budget_and_the_configs(capsys):
+    with pytest.raises(SystemExit):
+        main(["ablate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--minutes M" in text and "schedule.max_minutes" in text
+    assert "--write-configs DIR" in text and "torchrun --standalone --nproc_per_node N -m syndist.cli train" in text
+
+
+# -- the pinhole (KITTI-layout) variant ----------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def kitti_bench(module_tmp) -> Path:
+    config = dataclasses.replace(benchmark_config(module_tmp / "kitti" / "bench", layout="kitti"), sequences=4,
+                                 val_sequences=1, test_sequences=1, frames=2, width=128, height=64)
+    return generate_dataset(config)
+
+
+def kitti_settings(root: Path, *extra: str) -> tuple[str, ...]:
+    return tiny_settings(root, "data.source=kitti", "model.range_kind=depth", "schedule.max_steps=2", *extra)
+
+
+def test_kitti_layout_ablates_a_distance_only_row(kitti_bench, tmp_path):
+    assert not list(kitti_bench.rglob("semantic*")) and not list(kitti_bench.rglob("motion*"))  # no such labels
+    results = run_ablation(AblationConfig(config=str(BASE), out=str(tmp_path / "a"), rows=("rl",), seeds=(0,),
+                                          overrides=kitti_settings(kitti_bench), panels=2))
+    metrics = results["runs"]["rl"]["0"]
+    assert metrics["step"] == 2 and metrics["images"] == 2  # the test drive's two samples
+    assert all(math.isfinite(metrics[k]) for k in ("abs_rel", "rmse", "a1"))
+    assert "miou" not in metrics and "moving_abs_rel" not in metrics  # no semantic or motion labels
+    assert set(results["baselines"]) == {"constant", "row_median"}
+    base = results["meta"]["invocations"][0]["base"]
+    assert (base["data"]["source"], base["model"]["range_kind"]) == ("kitti", "depth")
+    assert not (tmp_path / "a" / "panels").exists()  # the panels are the fisheye benchmark's
+    assert ABLATION_ROWS["rl"].label in (tmp_path / "a" / "results.md").read_text()
+
+
+@pytest.mark.parametrize("row", ["syndistnet", "rl_mask", "segmentation_only"])
+def test_kitti_layout_refuses_rows_that_need_semantic_labels(kitti_bench, tmp_path, row):
+    with pytest.raises(AblationError, match=rf"row '{row}': .*data.source = 'kitti' has no semantic labels.*"
+                                            r"distance-only rows: fisheyedistancenet, rl, alpha_0"):
+        run_ablation(AblationConfig(config=str(BASE), out=str(tmp_path / "a"), rows=("rl", row), seeds=(0,),
+                                    overrides=kitti_settings(kitti_bench)))
+    assert not (tmp_path / "a").exists()
+
+
+def test_kitti_layout_refuses_a_distance_network(kitti_bench, tmp_path):
+    with pytest.raises(AblationError, match="model.range_kind: a pinhole network predicts depth; expected 'depth'"):
+        run_ablation(AblationConfig(config=str(BASE), out=str(tmp_path / "a"), rows=("rl",), seeds=(0,),
+                                    overrides=kitti_settings(kitti_bench, "model.range_kind=distance")))
+    assert not (tmp_path / "a").exists()
+
+
 # -- the fixed-α rows ----------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("name", "alpha"), [("alpha_0", 0.0), ("alpha_2", 2.0)])
@@ -288,16 +416,28 @@ def test_fixed_alpha_rows_train_with_finite_loss_and_gradients(bench, tmp_path, 
 # -- the tables ----------------------------------------------------------------------------------------------
 
 def _hand_made(folder: Path) -> dict:
-    """A results folder by hand: 3 seeds of the first row, 2 of "+ RL", 1 of segmentation only, baselines."""
+    """A results folder by hand: 3 seeds of the first row, 2 of "+ RL", 1 each of the MTL baseline, segmentation
+    only and fixed α = 1, and the baselines."""
     runs = {("fisheyedistancenet", 0): {"rmse": 2.0, "a1": 0.8}, ("fisheyedistancenet", 1): {"rmse": 4.0, "a1": 0.7},
             ("fisheyedistancenet", 2): {"rmse": 3.5, "a1": 0.9}, ("rl", 0): {"rmse": 2.5, "a1": 0.85},
-            ("rl", 1): {"rmse": 3.0, "a1": 0.95}, ("segmentation_only", 0): {"miou": 0.5}}
+            ("rl", 1): {"rmse": 3.0, "a1": 0.95}, ("segmentation_only", 0): {"miou": 0.5},
+            ("rl_attn_mask", 0): {"rmse": 2.2, "a1": 0.9, "miou": 0.6}, ("alpha_1", 0): {"rmse": 3.3, "a1": 0.8}}
     for (name, seed), metrics in runs.items():
         path = folder / "runs" / name / f"seed_{seed}" / "metrics.json"
         path.parent.mkdir(parents=True)
         path.write_text(json.dumps(metrics))
     (folder / "baselines.json").write_text(json.dumps({"constant": {"rmse": 9.0, "a1": 0.1}}))
     return runs
+
+
+def _markdown_table(lines: list[str], title: str) -> tuple[list[str], dict[str, dict[str, str]]]:
+    """The header and the rows (by label: {column: cell}) of the Markdown table under ``### title``."""
+    first = next(i for i in range(lines.index(f"### {title}"), len(lines)) if lines[i].startswith("|"))
+    last = next((i for i in range(first, len(lines)) if not lines[i].startswith("|")), len(lines))
+    body = lines[first:last]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in body]
+    header = cells[0]
+    return header, {row[0]: dict(zip(header, row)) for row in cells[2:]}
 
 
 def test_tables_of_a_hand_made_results_folder(tmp_path):
@@ -316,19 +456,47 @@ def test_tables_of_a_hand_made_results_folder(tmp_path):
     assert relative_change(0.72, 0.8, "a1") == pytest.approx(-10.0, rel=1e-12)
     assert relative_change(0.6, 0.5, "miou") > 0
     lines = markdown_tables(results).splitlines()
-    table2 = lines[lines.index("### Table 2: one contribution at a time"):]
-    rl = next(line for line in table2 if line.startswith("| + RL (distance only) |"))
-    ours = 100 * (19 / 6 - 2.75) / (19 / 6)  # 13.2 %
-    paper = 100 * (2.723 - 2.316) / 2.723  # the paper's Table 2: 2.723 m → 2.316 m, 14.9 %
-    assert rl.endswith(f"| +{ours:.1f} % | +{paper:.1f} % |")
-    assert f"| {2.75:.3f} ± {statistics.stdev([2.5, 3.0]):.3f} |" in rl and "| 0.900 ± 0.071 |" in rl
-    fdn = next(line for line in table2 if line.startswith("| FisheyeDistanceNet"))
-    assert fdn.endswith("| +0.0 % | +0.0 % |") and "| 3.167 ± 1.041 |" in fdn
-    assert any(line.startswith("| baseline: constant |") and "| 9.000 |" in line for line in table2)
-    table1 = lines[lines.index("### Table 1: multi-task learning"):]
-    seg = next(line for line in table1 if line.startswith("| Segmentation only |"))
-    assert "| 50.000 |" in seg  # mIoU in percent, one seed: no ±
-    assert "### Table 3: the robust loss's shape" in lines
+    fdn, rl, mtl = (ABLATION_ROWS[n].label for n in ("fisheyedistancenet", "rl", "rl_attn_mask"))
+    pct = "{:+.1f} %".format
+
+    # Table 2, in the paper's row order, each row against the row above (+ RL + Mask is missing: the MTL
+    # baseline is measured against + RL, ours and the paper's alike).
+    header, table2 = _markdown_table(lines, "Table 2: one contribution at a time")
+    assert header == ["row", "RMSE", "δ<1.25", "mIoU", "RMSE: paper", "RMSE change: ours", "RMSE change: paper"]
+    assert list(table2) == [fdn, rl, mtl, "baseline: constant"]
+    assert "Change: RMSE against the row above (positive: better)." in lines
+    assert table2[fdn]["RMSE"] == "3.167 ± 1.041" and table2[fdn]["RMSE: paper"] == "2.723"
+    assert table2[fdn]["RMSE change: ours"] == table2[fdn]["RMSE change: paper"] == "–"  # nothing above it
+    assert table2[rl]["RMSE"] == f"{2.75:.3f} ± {statistics.stdev([2.5, 3.0]):.3f}"
+    assert table2[rl]["δ<1.25"] == "0.900 ± 0.071"
+    assert table2[rl]["RMSE change: ours"] == pct(100 * (19 / 6 - 2.75) / (19 / 6))  # +13.2 %
+    assert table2[rl]["RMSE change: paper"] == pct(100 * (2.723 - 2.316) / 2.723)  # Table 2: 2.723 m → 2.316 m, +14.9 %
+    assert table2[mtl]["RMSE change: ours"] == pct(100 * (2.75 - 2.2) / 2.75) == "+20.0 %"
+    assert table2[mtl]["RMSE change: paper"] == pct(100 * (2.316 - 2.128) / 2.316)  # +8.1 %
+    assert table2["baseline: constant"]["RMSE"] == "9.000" and table2["baseline: constant"]["RMSE change: ours"] == ""
+
+    # Table 1: RMSE against distance only, mIoU against segmentation only, the paper's mIoU beside ours.
+    header, table1 = _markdown_table(lines, "Table 1: multi-task learning")
+    assert header[-6:] == ["RMSE: paper", "RMSE change: ours", "RMSE change: paper", "mIoU: paper",
+                           "mIoU change: ours", "mIoU change: paper"]
+    assert "Change: RMSE against + RL (distance only); mIoU against Segmentation only (positive: better)." in lines
+    seg = table1["Segmentation only"]
+    assert seg["mIoU"] == "50.000" and seg["mIoU: paper"] == "76.8" and seg["mIoU change: ours"] == "–"  # one seed
+    assert table1[mtl]["mIoU"] == "60.000" and table1[mtl]["mIoU: paper"] == "78.3"
+    assert table1[mtl]["mIoU change: ours"] == pct(100 * (0.6 - 0.5) / 0.5) == "+20.0 %"
+    assert table1[mtl]["mIoU change: paper"] == pct(100 * (78.3 - 76.8) / 76.8) == "+2.0 %"
+    assert table1[mtl]["RMSE change: ours"] == "+20.0 %" and table1[mtl]["RMSE change: paper"] == "+8.1 %"
+    assert table1[rl]["RMSE change: ours"] == table1[rl]["mIoU: paper"] == "–"  # the reference; no mIoU
+
+    # Table 3: every row against the adaptive α, as the paper sets its fixed α against it.
+    header, table3 = _markdown_table(lines, "Table 3: the robust loss's shape")
+    assert list(table3)[:3] == [fdn, rl, "fixed α = 1"]
+    alpha1 = table3["fixed α = 1"]
+    assert alpha1["RMSE change: ours"] == pct(100 * (2.75 - 3.3) / 2.75) == "-20.0 %"
+    assert alpha1["RMSE change: paper"] == pct(100 * (2.316 - 2.615) / 2.316) == "-12.9 %"
+    assert table3[fdn]["RMSE change: ours"] == pct(100 * (2.75 - 19 / 6) / 2.75)  # -15.2 %
+    assert table3[fdn]["RMSE change: paper"] == pct(100 * (2.316 - 2.723) / 2.316)  # -17.6 %
+    assert table3[rl]["RMSE change: ours"] == table3[rl]["RMSE change: paper"] == "–"
 
 
 def test_write_csv_one_line_per_row_seed_and_metric(tmp_path):
@@ -406,3 +574,24 @@ def test_cli_without_seeds_is_a_usage_error(bench, tmp_path, capsys):
         main(["ablate", "--config", str(BASE), "--out", str(tmp_path / "a"), "--seeds"])
     assert exit_.value.code == 2 and "--seeds: expected at least one argument" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
+
+
+def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench, tmp_path, capsys):
+    """configs/kitti.yaml on a KITTI-layout folder: the readers name the truth depth_gt, and both the
+    trainer's validation and `syndist evaluate --layout kitti` measure the depth against it (80 m cap)."""
+    from syndist import cli
+
+    run = tmp_path / "run"
+    assert cli.main(["train", "--config", str(BASE.parent / "kitti.yaml"), "--set", f"data.root={kitti_bench}",
+                     "data.width=64", "data.height=32", "data.batch_size=2", "schedule.max_steps=1",
+                     "run.eval_every=1", "run.device=cpu", "run.threads=1", "data.workers=0",
+                     "model.use_attention=false", "--out", str(run)]) == 0
+    logged = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert any(math.isfinite(r["eval"]["abs_rel"]) for r in logged if "eval" in r)
+    out = tmp_path / "metrics.json"
+    assert cli.main(["evaluate", "--checkpoint", str(run / "checkpoints" / "step_0000001.pt"), "--data",
+                     str(kitti_bench), "--layout", "kitti", "--split", "test", "--baselines", "train",
+                     "--out", str(out)]) == 0
+    table = json.loads(out.read_text())
+    assert table["model"]["images"] == table["constant"]["images"] == 2
+    assert all(math.isfinite(table[m]["rmse"]) for m in ("model", "constant", "row_median"))
