@@ -58,7 +58,7 @@ raise NotImplementedError  # your code here
 # from syndist.ablation import ABLATION_ROWS, AblationConfig, run_ablation
 #
 # rows = {**ABLATION_ROWS, "alpha_15": ALPHA_15}
-# run_ablation(AblationConfig(config="configs/ablation_laptop.yaml", out="results/alpha_15",
+# run_ablation(AblationConfig(config="configs/ablation_laptop.yaml", out="runs/alpha_15",
 #                             rows=("alpha_2", "syndistnet", "alpha_15"), seeds=(0, 1, 2)), rows=rows)
 # ```
 #
