@@ -77,10 +77,14 @@ def test_import_frames_folder_without_speed_warns_and_keeps_every_nth(recording,
     folder.mkdir()
     for i, frame in enumerate(recording["frames"]):
         cv2.imwrite(str(folder / f"frame_{i:04d}.png"), frame)
-    with pytest.warns(UserWarning, match="median scaling"):
+    with pytest.warns(UserWarning) as caught:
         summary = import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", frames=folder,
                                    every=2, fps=30.0, progress=False)
     assert summary.samples == len(range(2, FRAMES, 2)) and not summary.metric_scale
+    messages = [str(w.message) for w in caught]
+    assert any("median scaling" in m for m in messages)
+    # pairs (1, 2), (3, 4), (5, 6): the first is of the still frames 0-2
+    assert summary.still_looking == ("00000_FV",) and any("1 of 3 pairs hardly differ" in m for m in messages)
     item = WoodScapeDataset(tmp_path / "out", cameras=("FV",), size=None, crop=False)[0]
     assert torch.equal((item["image"] * 255).round().to(torch.uint8),
                        torch.from_numpy(recording["frames"][2][..., ::-1].copy()).permute(2, 0, 1))
