@@ -880,10 +880,11 @@ ax.legend(handles=handles, loc="lower right", fontsize=8)
 plt.show()
 
 # %% [markdown]
-# Read the cloud by range, as the printed bands do. Between 5 and 15 m the network places the walls and the
-# parked cars within a few percent, and the street's shape is there. Beyond 15 m it bends the walls inwards:
-# far surfaces seen edge-on move little between frames, so the photometric loss says little about them, and
-# ten minutes at 128×64 leave them too close. The nearest points, the side of the van parked at the right
+# Read the cloud by range, as the printed bands do. Between 5 and 15 m the median point lies within 4 to
+# 7 % of its range of the true one, and the street's layout, the walls and the parked cars, is there, if
+# smeared: single points stray by metres. Beyond 15 m the network bends the walls inwards: far surfaces
+# seen edge-on move little between frames, so the photometric loss says little about them, and ten minutes
+# at 128×64 leave them too close. The nearest points, the side of the van parked at the right
 # of the image, 3 to 5 m away and seen through the edge of the lens, are placed worst of all. A
 # self-supervised network trained on a laptop is not a LiDAR; chapter 09's longer schedules are how it gets
 # closer.
