@@ -1109,6 +1109,13 @@ def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float
     return lr
 
 
+def scheduled_steps(schedule: ScheduleConfig, steps_per_epoch: int) -> int:
+    """The updates a run trains: ``epochs × steps_per_epoch``, or ``schedule.max_steps`` if that is sooner
+    (a wall-clock budget, ``max_minutes``, may end it earlier still)."""
+    total = schedule.epochs * steps_per_epoch
+    return total if schedule.max_steps is None else min(total, schedule.max_steps)
+
+
 def build_optimizer(config: OptimConfig, parameters):
     """Ranger (the paper's), RAdam or Adam over ``parameters``."""
     if config.name == "ranger":

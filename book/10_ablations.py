@@ -530,19 +530,15 @@ def markdown_tables(results: Mapping, columns: Sequence[str] = (*METRICS, "movin
             header += [f"{name}: paper", f"{name} change: ours", f"{name} change: paper"]
         lines += [f"### {title}", "", f"Change: {against} (positive: better).", "",
                   "| row | " + " | ".join(header) + " |", "|" + "---|" * (len(header) + 1)]
+        means = {n: {m: v["mean"] for m, v in summary[n].items()} for n in names}
         for n in names:
             cells = [_cell(summary[n], c) for c in shown]
             paper = described[n]["paper"]
             for k in changes:
                 ref = table_reference(table, k, names, n)
-                means = {m: v["mean"] for m, v in summary[n].items()}
-                cells.append(f"{paper[k]:.3f}" if k == "rmse" and k in paper else f"{paper[k]:.1f}" if k in paper
-                             else "–")
-                if ref is None:
-                    cells += ["–", "–"]
-                else:
-                    cells += [_change(means, {m: v["mean"] for m, v in summary[ref].items()}, k),
-                              _change(paper, described[ref]["paper"], k)]
+                cells.append("–" if k not in paper else f"{paper[k]:.3f}" if k == "rmse" else f"{paper[k]:.1f}")
+                cells += ["–", "–"] if ref is None else [_change(means[n], means[ref], k),
+                                                         _change(paper, described[ref]["paper"], k)]
             lines.append(f"| {described[n]['label']} | " + " | ".join(cells) + " |")
         for b, metrics in results.get("baselines", {}).items():
             stats = {k: {"mean": v, "std": 0.0, "n": 1} for k, v in metrics.items() if k in LOWER_IS_BETTER}
@@ -650,12 +646,12 @@ def write_row_configs(ablation: AblationConfig, folder: str | Path,
 
 
 def _planned_steps(config) -> int:
-    """The updates ``config``'s schedule trains: epochs × batches per epoch, or ``schedule.max_steps`` if sooner."""
-    from syndist.train import build_dataset
+    """The updates ``config``'s schedule trains, as the trainer counts them (``GlobalBatchSampler``: whole
+    global batches of the training split per epoch)."""
+    from syndist.train import build_dataset, scheduled_steps
 
-    per_epoch = len(build_dataset(config.data, config.data.train_split)) // config.data.batch_size
-    total = config.schedule.epochs * per_epoch
-    return total if config.schedule.max_steps is None else min(total, config.schedule.max_steps)
+    samples = len(build_dataset(config.data, config.data.train_split))
+    return scheduled_steps(config.schedule, samples // config.data.batch_size)
 
 
 def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, str]:
@@ -663,8 +659,8 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
     configuration of ``write_row_configs``, on one process or under ``torchrun``).
 
     A run folder with checkpoints and no ``metrics.json`` whose newest checkpoint has reached the end of
-    its schedule gets its ``metrics.json`` as ``run_one`` writes it (``seconds``: the last training time
-    its log recorded), and ``out/baselines.json`` is fitted if missing. A run short of its schedule's end
+    its schedule gets its ``metrics.json`` as ``run_one`` writes it (``seconds``: the training time its
+    checkpoint carries), and ``out/baselines.json`` is fitted if missing. A run short of its schedule's end
     (interrupted, or stopped by ``schedule.max_minutes``) is left alone: ``syndist ablate`` with its row
     and seed resumes it, then evaluates it.
 
@@ -681,16 +677,14 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
             continue
         state = load_checkpoint(checkpoint)
         config, step = config_from_dict(TrainConfig, state["config"]), int(state["step"])
+        seconds = state.get("seconds")  # the training's wall-clock time, over every resume
         del state
         planned = _planned_steps(config)
         if step < planned:
             done[str(run)] = f"not finished (step {step} of {planned}): run syndist ablate to resume it"
             continue
         metrics = evaluate_run(checkpoint, config, split)
-        log = run / "log.jsonl"
-        lines = log.read_text(encoding="utf-8").splitlines() if log.is_file() else []
-        seconds = [r["seconds"] for r in map(json.loads, lines) if "seconds" in r]
-        metrics.update(step=step, **({"seconds": float(seconds[-1])} if seconds else {}))
+        metrics.update(step=step, **({} if seconds is None else {"seconds": float(seconds)}))
         _write_json(run / "metrics.json", metrics)
         done[str(run)] = f"evaluated at step {step}"
         if not (out / "baselines.json").is_file():

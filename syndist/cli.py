@@ -209,12 +209,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     train = _optional("syndist.train", "chapter 09")
     try:
-        scaling = args.median_scaling
-        if scaling is None:
-            scaling = args.data is not None and not train.recording_has_metric_scale(args.data)
-            if scaling:
-                print(f"syndist evaluate: {Path(args.data) / 'import.json'} says the recording has no metric "
-                      "scale: every prediction is median-scaled (--no-median-scaling to turn it off)")
+        scaling = train.use_median_scaling(args.data, args.median_scaling)
+        if scaling and args.median_scaling is None:
+            print(f"syndist evaluate: {Path(args.data) / 'import.json'} says the recording has no metric "
+                  "scale: every prediction is median-scaled (--no-median-scaling to turn it off)")
         results = train.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
                                             None if args.split == "all" else args.split, args.baselines,
                                             args.batch_size, args.max_distance, args.device, args.baselines_data,

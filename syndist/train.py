@@ -505,6 +505,13 @@ def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float
     return lr
 
 
+def scheduled_steps(schedule: ScheduleConfig, steps_per_epoch: int) -> int:
+    """The updates a run trains: ``epochs × steps_per_epoch``, or ``schedule.max_steps`` if that is sooner
+    (a wall-clock budget, ``max_minutes``, may end it earlier still)."""
+    total = schedule.epochs * steps_per_epoch
+    return total if schedule.max_steps is None else min(total, schedule.max_steps)
+
+
 def build_optimizer(config: OptimConfig, parameters):
     """Ranger (the paper's), RAdam or Adam over ``parameters``."""
     if config.name == "ranger":
@@ -1478,9 +1485,7 @@ class Trainer:
 
             (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(c), sort_keys=False), encoding="utf-8")
         per_epoch = self.sampler.batches_per_epoch
-        total = c.schedule.epochs * per_epoch
-        if c.schedule.max_steps is not None:
-            total = min(total, c.schedule.max_steps)
+        total = scheduled_steps(c.schedule, per_epoch)
         budget = None if c.schedule.max_minutes is None else 60 * c.schedule.max_minutes
         eval_every = c.run.eval_every or per_epoch
         checkpoint_every = c.run.checkpoint_every or per_epoch
@@ -1637,8 +1642,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
     dataset = build_dataset(data_config, split if split is not None else None)
     loader = make_loader(dataset, batch_size=batch_size)
-    if median_scaling is None:
-        median_scaling = data is not None and not recording_has_metric_scale(data)
+    median_scaling = use_median_scaling(data, median_scaling)
     results = {"model": evaluate_model(model, loader, cap, device, median_scaling=median_scaling)}
     if baselines_split is not None:
         fit_config = data_config if baselines_data is None else \
@@ -1646,6 +1650,14 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
         results.update(evaluate_baselines(build_dataset(fit_config, baselines_split), loader, cap, device,
                                           median_scaling))
     return results
+
+
+def use_median_scaling(data: str | Path | None, requested: bool | None = None) -> bool:
+    """``requested`` when given; otherwise whether ``data`` is a recording without a metric scale
+    (:func:`recording_has_metric_scale`), the one case a network's distances must be median-scaled."""
+    if requested is not None:
+        return requested
+    return data is not None and not recording_has_metric_scale(data)
 
 
 def recording_has_metric_scale(root: str | Path) -> bool:

@@ -392,6 +392,27 @@ def test_kitti_layout_refuses_a_distance_network(kitti_bench, tmp_path):
     assert not (tmp_path / "a").exists()
 
 
+def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench, tmp_path, capsys):
+    """configs/kitti.yaml on a KITTI-layout folder: the readers name the truth depth_gt, and both the
+    trainer's validation and `syndist evaluate --layout kitti` measure the depth against it (80 m cap)."""
+    from syndist import cli
+
+    run = tmp_path / "run"
+    assert cli.main(["train", "--config", str(BASE.parent / "kitti.yaml"), "--set", f"data.root={kitti_bench}",
+                     "data.width=64", "data.height=32", "data.batch_size=2", "schedule.max_steps=1",
+                     "run.eval_every=1", "run.device=cpu", "run.threads=1", "data.workers=0",
+                     "model.use_attention=false", "--out", str(run)]) == 0
+    logged = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert any(math.isfinite(r["eval"]["abs_rel"]) for r in logged if "eval" in r)
+    out = tmp_path / "metrics.json"
+    assert cli.main(["evaluate", "--checkpoint", str(run / "checkpoints" / "step_0000001.pt"), "--data",
+                     str(kitti_bench), "--layout", "kitti", "--split", "test", "--baselines", "train",
+                     "--out", str(out)]) == 0
+    table = json.loads(out.read_text())
+    assert table["model"]["images"] == table["constant"]["images"] == 2
+    assert all(math.isfinite(table[m]["rmse"]) for m in ("model", "constant", "row_median"))
+
+
 # -- the fixed-α rows ----------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("name", "alpha"), [("alpha_0", 0.0), ("alpha_2", 2.0)])
@@ -575,23 +596,3 @@ def test_cli_without_seeds_is_a_usage_error(bench, tmp_path, capsys):
     assert exit_.value.code == 2 and "--seeds: expected at least one argument" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
 
-
-def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench, tmp_path, capsys):
-    """configs/kitti.yaml on a KITTI-layout folder: the readers name the truth depth_gt, and both the
-    trainer's validation and `syndist evaluate --layout kitti` measure the depth against it (80 m cap)."""
-    from syndist import cli
-
-    run = tmp_path / "run"
-    assert cli.main(["train", "--config", str(BASE.parent / "kitti.yaml"), "--set", f"data.root={kitti_bench}",
-                     "data.width=64", "data.height=32", "data.batch_size=2", "schedule.max_steps=1",
-                     "run.eval_every=1", "run.device=cpu", "run.threads=1", "data.workers=0",
-                     "model.use_attention=false", "--out", str(run)]) == 0
-    logged = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
-    assert any(math.isfinite(r["eval"]["abs_rel"]) for r in logged if "eval" in r)
-    out = tmp_path / "metrics.json"
-    assert cli.main(["evaluate", "--checkpoint", str(run / "checkpoints" / "step_0000001.pt"), "--data",
-                     str(kitti_bench), "--layout", "kitti", "--split", "test", "--baselines", "train",
-                     "--out", str(out)]) == 0
-    table = json.loads(out.read_text())
-    assert table["model"]["images"] == table["constant"]["images"] == 2
-    assert all(math.isfinite(table[m]["rmse"]) for m in ("model", "constant", "row_median"))
