@@ -588,6 +588,13 @@ class OptimConfig:
     lookahead_alpha: float = field(default=0.5, metadata={"help": "Lookahead: slow step size α"})
     grad_clip_norm: float | None = field(default=None, metadata={
         "help": "clip the gradients' global norm to this (None: no clipping, the paper's)"})
+    weighting_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the task weights' log σ² (their own parameter group; decays with the "
+                "schedule; None: optim.lr, one rate for everything, as the paper trains). Adam moves a "
+                "parameter by at most about its rate per step, and σ must travel about 2 in log σ²"})
+    robust_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the adaptive robust loss's α (and a learnt c), their own group like "
+                "weighting_lr (None: optim.lr)"})
 
 
 @dataclass(frozen=True)
@@ -680,8 +687,10 @@ class TrainConfig:
                              f"got {d.micro_batch_size}")
         if d.source in ("woodscape", "kitti") and d.root is None:
             raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
-        if not self.optim.lr > 0:
-            raise ValueError(f"optim.lr: expected > 0, got {self.optim.lr}")
+        for name in ("lr", "weighting_lr", "robust_lr"):
+            value = getattr(self.optim, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"optim.{name}: expected > 0, got {value}")
         if self.schedule.epochs < 1:
             raise ValueError(f"schedule.epochs: expected ≥ 1, got {self.schedule.epochs}")
         if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
@@ -876,6 +885,26 @@ def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
     return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
+def shared_initialisation(network: SynDistNet, seed: int) -> None:
+    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
+
+    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
+    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
+    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
+    wherever their networks agree, and their paired difference measures the switched part, not two draws
+    of the initialisation. Parts only ``network`` has keep their own initialisation.
+    """
+    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
+                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        reference = SynDistNet(fullest).state_dict()
+    with torch.no_grad():
+        for name, value in network.state_dict().items():
+            if name in reference and reference[name].shape == value.shape:
+                value.copy_(reference[name])
+
+
 class SynDistObjective(nn.Module):
     """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
 
@@ -887,9 +916,15 @@ class SynDistObjective(nn.Module):
     def __init__(self, config: TrainConfig) -> None:
         super().__init__()
         self.config = config
-        self.depth = SynDistNet(config.model)
-        # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
-        self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
+        seed = config.run.seed
+        with torch.random.fork_rng(devices=[]):  # each part from its own seed: see shared_initialisation
+            torch.manual_seed(seed)
+            self.depth = SynDistNet(config.model)
+            if config.model.pretrained is None:
+                shared_initialisation(self.depth, seed)
+            torch.manual_seed(seed + 1)
+            # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
+            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked
@@ -947,12 +982,14 @@ class SynDistObjective(nn.Module):
             translations[s] = (measured, displacement.to(measured.dtype))
             poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
 
-        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
-        #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
+        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of a source
+        #    frame (t−1, and t+1 where the batch has it) warped into t, is, for the images that
+        #    MovingObjectMasking selects (those whose objects move most).
         keep = None
         if masking is not None and masking.collecting and "semantic" in out:
-            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses[t - 1], camera,
-                                       t, B)
+            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses, camera, t, B)
+            terms["mask_pixels"] = 1 - keep.float().mean()  # the share of the batch's pixels μ removed
+            terms["mask_images"] = (~keep).flatten(1).any(dim=1).float().mean()  # and of its images
 
         # 4. The photometric loss, target t from its sources (and target t−1 from t: backward sequence),
         #    at each scale, with the robust loss, per-pixel minimum, auto-mask, clipping and μ.
@@ -994,6 +1031,7 @@ class SynDistObjective(nn.Module):
             loss = distance_loss
         if self.photometric.adaptive is not None:
             terms["alpha"] = self.photometric.adaptive.alpha()
+            terms["scale"] = self.photometric.adaptive.scale()
         return loss, {k: v.detach() for k, v in terms.items()}
 
     def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
@@ -1030,17 +1068,28 @@ class SynDistObjective(nn.Module):
             T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
         return T, measured
 
-    def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
+    def _static_pixels(self, masking, logits, batch, inputs, distance_t, poses, camera, t, B) -> torch.Tensor:
         """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
-        selects as moving (chapter 07's ``μ``), true elsewhere."""
+        selects as moving (chapter 07's ``μ``, from every source frame in ``poses``), true elsewhere."""
         with torch.no_grad():
             labels = segmentation_labels(logits)  # (F·B)×H×W, frames in the order of `predicted`
-            labels_t = labels[:B]
-            labels_prev = labels[B:2 * B] if len(labels) > B else segmentation_labels(
-                self.depth(inputs[t - 1])["semantic"])
+            predicted = {t: labels[:B]}
+            if len(labels) > B:
+                predicted[t - 1] = labels[B:2 * B]
+            truth = {t: "semantic", t - 1: "semantic_prev", t + 1: "semantic_next"}
+            warped, valid = [], []
+            for s in sorted(poses):  # t−1, then t+1
+                if s not in predicted:  # a source the network did not see in this step: segment it
+                    predicted[s] = segmentation_labels(self.depth(inputs[s])["semantic"])
+                source = predicted[s]
+                if self.config.masking.ground_truth_labels and truth[s] in batch:
+                    source = batch[truth[s]]
+                w, v = warp_labels(source, distance_t.detach(), poses[s].detach(), camera)
+                warped.append(w)
+                valid.append(v)
+            labels_t = predicted[t]
             if self.config.masking.ground_truth_labels and "semantic_prev" in batch:
-                labels_t, labels_prev = batch["semantic"], batch["semantic_prev"]
-            warped, valid = warp_labels(labels_prev, distance_t.detach(), T_prev.detach(), camera)
+                labels_t = batch["semantic"]
             mu = dynamic_mask(labels_t, warped, valid)  # B×1×H×W, true where kept
             selected = masking.select(moving_iou(labels_t, warped, valid))  # B
         return moving_object_mask(mu, selected)
@@ -1099,11 +1148,15 @@ check(planar_error(2.5, 2.6)[0] < 1e-6 and planar_error(2.2, 2.8)[0] < 1e-6,
 
 # %%
 #| export
-def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
-    """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
+    """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up.
+
+    ``base`` is the rate at step 0 of a parameter group with its own (``optim.weighting_lr``,
+    ``optim.robust_lr``); ``None``: ``optim.lr``. Every group follows the same decay and warm-up.
+    """
     s = config.schedule
     epoch = step // max(1, steps_per_epoch)
-    lr = config.optim.lr * s.decay_factor ** sum(epoch >= e for e in s.decay_epochs)
+    lr = (config.optim.lr if base is None else base) * s.decay_factor ** sum(epoch >= e for e in s.decay_epochs)
     if s.warmup_steps:
         lr *= min(1.0, (step + 1) / s.warmup_steps)
     return lr
@@ -1116,8 +1169,32 @@ def scheduled_steps(schedule: ScheduleConfig, steps_per_epoch: int) -> int:
     return total if schedule.max_steps is None else min(total, schedule.max_steps)
 
 
+def parameter_groups(objective: nn.Module, config: OptimConfig) -> list[dict]:
+    """The objective's trainable parameters in three optimiser groups, each with its own rate.
+
+    ``"network"`` (SynDistNet and the pose network) at ``optim.lr``; ``"weighting"`` (the task weights'
+    ``log σ²``) at ``optim.weighting_lr``; ``"robust"`` (the adaptive loss's ``α`` and a learnt ``c``) at
+    ``optim.robust_lr``, neither with weight decay. A group keeps its step-0 rate as ``base_lr``, which the
+    schedule scales (:func:`learning_rate`). Empty groups are left out; a rate of ``None`` is ``optim.lr``.
+
+    Why separate rates: Adam's step moves a parameter by about its learning rate at most, whatever the size
+    of its gradient. At ``1e-4`` a σ needs ten thousand steps to travel from ``log σ² = 0`` to ``−1``, more
+    than the paper's whole schedule; the network's weights need no such travel.
+    """
+    own = {"weighting": getattr(objective, "weighting", None), "robust": getattr(objective, "photometric", None)}
+    taken = {id(p) for module in own.values() if module is not None for p in module.parameters()}
+    groups = [{"name": "network", "params": [p for p in objective.parameters()
+                                             if p.requires_grad and id(p) not in taken], "base_lr": config.lr}]
+    for name, module in own.items():
+        params = [p for p in module.parameters() if p.requires_grad] if module is not None else []
+        rate = getattr(config, f"{name}_lr")
+        rate = config.lr if rate is None else rate
+        groups.append({"name": name, "params": params, "lr": rate, "base_lr": rate, "weight_decay": 0.0})
+    return [g for g in groups if g["params"]]
+
+
 def build_optimizer(config: OptimConfig, parameters):
-    """Ranger (the paper's), RAdam or Adam over ``parameters``."""
+    """Ranger (the paper's), RAdam or Adam over ``parameters`` (tensors, or groups: :func:`parameter_groups`)."""
     if config.name == "ranger":
         return Ranger(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay,
                       k=config.lookahead_k, alpha=config.lookahead_alpha)

@@ -235,7 +235,7 @@ ABLATION_ROWS: dict[str, AblationRow] = {
         "+ RL + Self-Attn + Mask (MTL baseline)", "mtl_baseline", {"loss.robust": "adaptive", **_MASK},
         ("contributions", "mtl"), _paper(0.121, 0.429, 2.128, 0.155, 0.875, 0.980, 0.990, miou=78.3)),
     "rl_attn_sem": AblationRow(
-        "+ RL + Self-Attn + SEM", "syndistnet", {"loss.robust": "adaptive", **_NO_MASK},
+        "+ RL + Self-Attn + SEM, no Mask", "syndistnet", {"loss.robust": "adaptive", **_NO_MASK},
         ("contributions",), _paper(0.105, 0.396, 1.976, 0.143, 0.878, 0.982, 0.992)),
     "syndistnet": AblationRow(
         "SynDistNet (all)", "syndistnet", {"loss.robust": "adaptive", **_MASK},
@@ -410,8 +410,33 @@ def fit_baselines(config, split: str = "test") -> dict[str, dict]:
     return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
 
 
+def lead_split(root: str | Path, split: str = "test") -> str | None:
+    """The name of a split file holding the samples of ``split`` from drives behind a car at the ego speed
+    (``ROOT/{split}_lead.txt``, written from the benchmark's ``synthetic.json`` if missing), or ``None``
+    when the folder has no such drive or no ``synthetic.json``."""
+    root = Path(root)
+    summary_path = root / "synthetic.json"
+    if not summary_path.is_file() or not (root / f"{split}.txt").is_file():
+        return None
+    summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    frames = summary.get("config", {}).get("frames", 1)
+    lead = {d for d in summary.get("splits", {}).get(split, []) if summary["drives"][d] == "lead"}
+    names = [line.strip() for line in (root / f"{split}.txt").read_text(encoding="utf-8").splitlines()]
+    chosen = [n for n in names if n and int(n.split("_")[0]) // frames in lead]
+    if not chosen:
+        return None
+    path = root / f"{split}_lead.txt"
+    if not path.is_file():
+        path.write_text("".join(n + "\n" for n in chosen), encoding="utf-8")
+    return path.stem
+
+
 def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
-    """Train (or resume, or skip) one row and seed, evaluate it, write its ``metrics.json``; returns it."""
+    """Train (or resume, or skip) one row and seed, evaluate it, write its ``metrics.json``; returns it.
+
+    The metrics are ``split``'s, and under ``"lead"`` those of its drives behind a car at the ego speed
+    (:func:`lead_split`), where the dynamic-object mask should matter most.
+    """
     from syndist.train import latest_checkpoint, train
 
     run = run_folder(out, name, seed)
@@ -422,6 +447,9 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
     resume = "auto" if latest_checkpoint(run) is not None else None
     summary = train(config, resume=resume)
     metrics = evaluate_run(latest_checkpoint(run), config, split)
+    lead = lead_split(config.data.root, split) if config.data.root is not None else None
+    if lead is not None:
+        metrics["lead"] = evaluate_run(latest_checkpoint(run), config, lead)
     metrics.update(step=int(summary["step"]), seconds=float(summary["seconds"]))
     _write_json(done, metrics)
     return metrics

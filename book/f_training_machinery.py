@@ -55,6 +55,7 @@ from syndist.train import (
     TrainConfig,
     build_optimizer,
     learning_rate,
+    parameter_groups,
     scheduled_steps,
 )
 from syndist.optim import Ranger
@@ -620,6 +621,64 @@ def load_checkpoint(path: str | Path) -> dict:
     return state
 
 
+def regroup_optimizer_state(saved: Mapping, optimizer, objective: nn.Module) -> dict:
+    """An optimiser state saved with all parameters in one group, cut into ``optimizer``'s groups.
+
+    Checkpoints written before the task weights and the robust loss had their own groups
+    (:func:`parameter_groups`) keep every parameter's state in one group, in the order of
+    ``objective.parameters()``. The state of each parameter moves to its group; the groups' settings are
+    ``optimizer``'s own. Works for a torch optimiser's ``state_dict`` and for Lookahead's (``inner``, ``slow``).
+    """
+    order = {id(p): i for i, p in enumerate(p for p in objective.parameters() if p.requires_grad)}
+    positions = [[order[id(p)] for p in group["params"]] for group in optimizer.param_groups]
+    inner = saved.get("inner", saved)
+    (old,) = inner["param_groups"]
+    ids = old["params"]
+    current = optimizer.state_dict()
+    groups = []
+    for group, taken in zip(current.get("inner", current)["param_groups"], positions):
+        groups.append({**group, "params": [ids[i] for i in taken]})
+    regrouped = {"state": inner["state"], "param_groups": groups}
+    if "inner" not in saved:
+        return regrouped
+    (slow,) = saved["slow"]
+    return {**saved, "inner": regrouped, "slow": [[slow[i] for i in taken] for taken in positions]}
+
+
+def remove_stale_checkpoints(run: str | Path) -> list[Path]:
+    """Delete the temporary files of checkpoints whose writer was killed mid-write (``.step_N.pt.PID.tmp``:
+    a whole checkpoint's size each); the finished checkpoints stay. Returns the files removed."""
+    stale = sorted((Path(run) / "checkpoints").glob(".step_*.pt.*.tmp"))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
+def truncate_log(path: str | Path, step: int) -> int:
+    """Keep the records of ``log.jsonl`` up to ``step`` (the checkpoint a run resumes from), so that the
+    steps a killed run logged after its last checkpoint, which the resumed run trains again, are logged once.
+    A torn last line (a kill mid-write) goes too. Returns the number of records dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            dropped += 1
+            continue
+        if isinstance(record, dict) and int(record.get("step", 0)) <= step:
+            kept.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+        os.replace(temporary, path)
+    return dropped
+
+
 def latest_checkpoint(run: str | Path) -> Path | None:
     """The newest ``checkpoints/step_*.pt`` of a run folder (by step), or ``None``."""
     found = sorted((Path(run) / "checkpoints").glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
@@ -869,12 +928,13 @@ class Trainer:
             self.model = nn.parallel.DistributedDataParallel(self.objective)
         if c.run.compile:
             self.model = torch.compile(self.model)
-        self.optimizer = build_optimizer(c.optim, [p for p in self.objective.parameters() if p.requires_grad])
+        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
         self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
         self.masking = None
         if c.masking.use_masking and c.model.use_semantic_head:
             self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
         self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
         self.history: list[dict] = []
         self.tensorboard = None
@@ -895,6 +955,7 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(),
                 "masking": self.masking.state_dict() if self.masking is not None else None,
                 "step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "mask_sums": dict(self.mask_sums),
                 "seconds": self.seconds(), "random": random_states(), "world_size": self.dist.world_size}
 
     def seconds(self) -> float:
@@ -905,12 +966,16 @@ class Trainer:
 
     def load_state_dict(self, state: Mapping) -> None:
         self.objective.load_state_dict(state["objective"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        optimizer = state["optimizer"]
+        if len(optimizer.get("inner", optimizer)["param_groups"]) < len(self.optimizer.param_groups):
+            optimizer = regroup_optimizer_state(optimizer, self.optimizer, self.objective)  # one group, older
+        self.optimizer.load_state_dict(optimizer)
         self.scaler.load_state_dict(state["scaler"])
         if self.masking is not None and state.get("masking") is not None:
             self.masking.load_state_dict(state["masking"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
+        self.mask_sums = dict(state.get("mask_sums", self.mask_sums))  # checkpoints older than the field: zeros
         self.seconds_before = float(state.get("seconds", 0.0))  # checkpoints older than the field: 0
         set_random_states(state["random"])
 
@@ -950,9 +1015,10 @@ class Trainer:
         """One update from this process's micro-batches: forward, backward (gradients averaged over
         micro-batches and processes), clipping, the optimiser step at the scheduled learning rate."""
         c = self.config
-        lr = learning_rate(c, self.step, self.sampler.batches_per_epoch)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        per_epoch = self.sampler.batches_per_epoch
+        lr = learning_rate(c, self.step, per_epoch)
+        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
+            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
         self.objective.train()
         totals: dict[str, float] = {}
         for i, batch in enumerate(micro_batches):
@@ -1044,8 +1110,9 @@ class Trainer:
             with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
                 file.write(json.dumps(record) + "\n")
             if self.tensorboard is not None:
-                values = record.get("eval", record)
-                prefix = "val/" if "eval" in record else "train/"
+                section = "eval" if "eval" in record else "mask" if "mask" in record else None
+                values = record[section] if section else record
+                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
                 for key, value in values.items():
                     if isinstance(value, (int, float)) and key not in ("step", "epoch"):
                         self.tensorboard.add_scalar(prefix + key, value, record["step"])
@@ -1063,9 +1130,29 @@ class Trainer:
                     yield group
                     group = []
             if self.masking is not None:
+                self._log_mask_epoch()
                 self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
                 self.masking.end_epoch()
             self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+
+    def _count_mask(self, record: Mapping) -> None:
+        """Add one update's share of pixels and images that μ removed to the running epoch's sums."""
+        if self.masking is None or "skipped" in record:
+            return
+        self.mask_sums["pixels"] += record.get("mask_pixels", 0.0)
+        self.mask_sums["images"] += record.get("mask_images", 0.0)
+        self.mask_sums["steps"] += 1
+
+    def _log_mask_epoch(self, partial: bool = False) -> None:
+        """Log what μ removed in the epoch that ends (``partial``: the part of it trained when the run
+        stops): the mean shares of pixels and of images per update (of this process's images), and the IoU
+        threshold that selected them."""
+        steps = max(1, self.mask_sums["steps"])
+        self._log({"step": self.step, "epoch": self.epoch, "mask": {
+            "pixels": self.mask_sums["pixels"] / steps, "images": self.mask_sums["images"] / steps,
+            "active": self.masking.active, "threshold": self.masking.threshold,
+            "updates": self.mask_sums["steps"], "partial": partial}})
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}
 
     def validation_loader(self):
         """This process's share of the validation split (every ``world_size``-th sample; the metrics'
@@ -1099,6 +1186,8 @@ class Trainer:
         c = self.config
         if self.dist.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            remove_stale_checkpoints(self.out)
+            truncate_log(self.out / "log.jsonl", self.step)  # a killed run's steps after its checkpoint: once
             import yaml
 
             (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(c), sort_keys=False), encoding="utf-8")
@@ -1125,6 +1214,7 @@ class Trainer:
                     self.panels.arm()
                 try:
                     record = self.train_step(micro_batches)
+                    self._count_mask(record)
                 except torch.cuda.OutOfMemoryError as error:
                     raise self._out_of_memory("the training step", self.sampler.micro, error) from error
                 if panels:
@@ -1149,6 +1239,8 @@ class Trainer:
                     self.save()
                 if val_loader is not None and self.step % eval_every == 0:
                     self._log({"step": self.step, "eval": self._evaluate(val_loader)})
+        if self.masking is not None and self.mask_sums["steps"]:
+            self._log_mask_epoch(partial=True)
         self.save()
         result = {"step": self.step, "seconds": self.seconds()}
         if val_loader is not None:
@@ -1193,13 +1285,49 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
 
 # %%
 #| export
+def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], shown: int = 3) -> str:
+    """What keeps ``module.load_state_dict(weights)`` from loading strictly: the missing and unexpected keys
+    and the tensors of another shape, the first ``shown`` of each; ``""`` when the weights fit."""
+    from syndist.validation import format_shape
+
+    own = module.state_dict()
+    missing = [k for k in own if k not in weights]
+    unexpected = [k for k in weights if k not in own]
+    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})"
+              for k in own if k in weights and tuple(weights[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
+    return "; ".join(parts)
+
+
 def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
-    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration."""
+    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
+
+    Raises:
+        CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
+            configuration or its weights, or weights that do not fit its configuration (the missing and
+            unexpected keys and the tensors of another shape).
+    """
     state = load_checkpoint(checkpoint)
-    config = config_from_dict(TrainConfig, state["config"])
+    kept = {"config": "the run's configuration", "objective": "the network's weights"}
+    missing = [f"{key!r} ({what})" for key, what in kept.items() if not isinstance(state.get(key), Mapping)]
+    if missing:
+        raise CheckpointError(f"{checkpoint}: no {' and no '.join(missing)}; not a checkpoint written by syndist "
+                              "train")
+    try:
+        config = config_from_dict(TrainConfig, state["config"])
+    except ConfigError as error:
+        raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
     model = SynDistNet(config.model)
     prefix = "depth."
-    model.load_state_dict({k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)})
+    weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
+    mismatch = weights_mismatch(model, weights)
+    if mismatch:
+        raise CheckpointError(f"{checkpoint}: the weights do not fit the checkpoint's configuration: {mismatch}")
+    model.load_state_dict(weights)
     return model.to(device).eval(), config
 
 

@@ -129,6 +129,13 @@ class OptimConfig:
     lookahead_alpha: float = field(default=0.5, metadata={"help": "Lookahead: slow step size α"})
     grad_clip_norm: float | None = field(default=None, metadata={
         "help": "clip the gradients' global norm to this (None: no clipping, the paper's)"})
+    weighting_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the task weights' log σ² (their own parameter group; decays with the "
+                "schedule; None: optim.lr, one rate for everything, as the paper trains). Adam moves a "
+                "parameter by at most about its rate per step, and σ must travel about 2 in log σ²"})
+    robust_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the adaptive robust loss's α (and a learnt c), their own group like "
+                "weighting_lr (None: optim.lr)"})
 
 
 @dataclass(frozen=True)
@@ -221,8 +228,10 @@ class TrainConfig:
                              f"got {d.micro_batch_size}")
         if d.source in ("woodscape", "kitti") and d.root is None:
             raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
-        if not self.optim.lr > 0:
-            raise ValueError(f"optim.lr: expected > 0, got {self.optim.lr}")
+        for name in ("lr", "weighting_lr", "robust_lr"):
+            value = getattr(self.optim, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"optim.{name}: expected > 0, got {value}")
         if self.schedule.epochs < 1:
             raise ValueError(f"schedule.epochs: expected ≥ 1, got {self.schedule.epochs}")
         if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
@@ -309,6 +318,26 @@ def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
     return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
+def shared_initialisation(network: SynDistNet, seed: int) -> None:
+    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
+
+    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
+    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
+    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
+    wherever their networks agree, and their paired difference measures the switched part, not two draws
+    of the initialisation. Parts only ``network`` has keep their own initialisation.
+    """
+    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
+                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        reference = SynDistNet(fullest).state_dict()
+    with torch.no_grad():
+        for name, value in network.state_dict().items():
+            if name in reference and reference[name].shape == value.shape:
+                value.copy_(reference[name])
+
+
 class SynDistObjective(nn.Module):
     """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
 
@@ -320,9 +349,15 @@ class SynDistObjective(nn.Module):
     def __init__(self, config: TrainConfig) -> None:
         super().__init__()
         self.config = config
-        self.depth = SynDistNet(config.model)
-        # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
-        self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
+        seed = config.run.seed
+        with torch.random.fork_rng(devices=[]):  # each part from its own seed: see shared_initialisation
+            torch.manual_seed(seed)
+            self.depth = SynDistNet(config.model)
+            if config.model.pretrained is None:
+                shared_initialisation(self.depth, seed)
+            torch.manual_seed(seed + 1)
+            # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
+            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked
@@ -380,12 +415,14 @@ class SynDistObjective(nn.Module):
             translations[s] = (measured, displacement.to(measured.dtype))
             poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
 
-        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of frame
-        #    t−1 warped into t, is, for the images that MovingObjectMasking selects (those that move most).
+        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of a source
+        #    frame (t−1, and t+1 where the batch has it) warped into t, is, for the images that
+        #    MovingObjectMasking selects (those whose objects move most).
         keep = None
         if masking is not None and masking.collecting and "semantic" in out:
-            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses[t - 1], camera,
-                                       t, B)
+            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses, camera, t, B)
+            terms["mask_pixels"] = 1 - keep.float().mean()  # the share of the batch's pixels μ removed
+            terms["mask_images"] = (~keep).flatten(1).any(dim=1).float().mean()  # and of its images
 
         # 4. The photometric loss, target t from its sources (and target t−1 from t: backward sequence),
         #    at each scale, with the robust loss, per-pixel minimum, auto-mask, clipping and μ.
@@ -427,6 +464,7 @@ class SynDistObjective(nn.Module):
             loss = distance_loss
         if self.photometric.adaptive is not None:
             terms["alpha"] = self.photometric.adaptive.alpha()
+            terms["scale"] = self.photometric.adaptive.scale()
         return loss, {k: v.detach() for k, v in terms.items()}
 
     def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
@@ -463,17 +501,28 @@ class SynDistObjective(nn.Module):
             T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
         return T, measured
 
-    def _static_pixels(self, masking, logits, batch, inputs, distance_t, T_prev, camera, t, B) -> torch.Tensor:
+    def _static_pixels(self, masking, logits, batch, inputs, distance_t, poses, camera, t, B) -> torch.Tensor:
         """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
-        selects as moving (chapter 07's ``μ``), true elsewhere."""
+        selects as moving (chapter 07's ``μ``, from every source frame in ``poses``), true elsewhere."""
         with torch.no_grad():
             labels = segmentation_labels(logits)  # (F·B)×H×W, frames in the order of `predicted`
-            labels_t = labels[:B]
-            labels_prev = labels[B:2 * B] if len(labels) > B else segmentation_labels(
-                self.depth(inputs[t - 1])["semantic"])
+            predicted = {t: labels[:B]}
+            if len(labels) > B:
+                predicted[t - 1] = labels[B:2 * B]
+            truth = {t: "semantic", t - 1: "semantic_prev", t + 1: "semantic_next"}
+            warped, valid = [], []
+            for s in sorted(poses):  # t−1, then t+1
+                if s not in predicted:  # a source the network did not see in this step: segment it
+                    predicted[s] = segmentation_labels(self.depth(inputs[s])["semantic"])
+                source = predicted[s]
+                if self.config.masking.ground_truth_labels and truth[s] in batch:
+                    source = batch[truth[s]]
+                w, v = warp_labels(source, distance_t.detach(), poses[s].detach(), camera)
+                warped.append(w)
+                valid.append(v)
+            labels_t = predicted[t]
             if self.config.masking.ground_truth_labels and "semantic_prev" in batch:
-                labels_t, labels_prev = batch["semantic"], batch["semantic_prev"]
-            warped, valid = warp_labels(labels_prev, distance_t.detach(), T_prev.detach(), camera)
+                labels_t = batch["semantic"]
             mu = dynamic_mask(labels_t, warped, valid)  # B×1×H×W, true where kept
             selected = masking.select(moving_iou(labels_t, warped, valid))  # B
         return moving_object_mask(mu, selected)
@@ -495,11 +544,15 @@ def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
 
 
 # %% book/09_training.py, cell 19
-def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
-    """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up."""
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
+    """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up.
+
+    ``base`` is the rate at step 0 of a parameter group with its own (``optim.weighting_lr``,
+    ``optim.robust_lr``); ``None``: ``optim.lr``. Every group follows the same decay and warm-up.
+    """
     s = config.schedule
     epoch = step // max(1, steps_per_epoch)
-    lr = config.optim.lr * s.decay_factor ** sum(epoch >= e for e in s.decay_epochs)
+    lr = (config.optim.lr if base is None else base) * s.decay_factor ** sum(epoch >= e for e in s.decay_epochs)
     if s.warmup_steps:
         lr *= min(1.0, (step + 1) / s.warmup_steps)
     return lr
@@ -512,8 +565,32 @@ def scheduled_steps(schedule: ScheduleConfig, steps_per_epoch: int) -> int:
     return total if schedule.max_steps is None else min(total, schedule.max_steps)
 
 
+def parameter_groups(objective: nn.Module, config: OptimConfig) -> list[dict]:
+    """The objective's trainable parameters in three optimiser groups, each with its own rate.
+
+    ``"network"`` (SynDistNet and the pose network) at ``optim.lr``; ``"weighting"`` (the task weights'
+    ``log σ²``) at ``optim.weighting_lr``; ``"robust"`` (the adaptive loss's ``α`` and a learnt ``c``) at
+    ``optim.robust_lr``, neither with weight decay. A group keeps its step-0 rate as ``base_lr``, which the
+    schedule scales (:func:`learning_rate`). Empty groups are left out; a rate of ``None`` is ``optim.lr``.
+
+    Why separate rates: Adam's step moves a parameter by about its learning rate at most, whatever the size
+    of its gradient. At ``1e-4`` a σ needs ten thousand steps to travel from ``log σ² = 0`` to ``−1``, more
+    than the paper's whole schedule; the network's weights need no such travel.
+    """
+    own = {"weighting": getattr(objective, "weighting", None), "robust": getattr(objective, "photometric", None)}
+    taken = {id(p) for module in own.values() if module is not None for p in module.parameters()}
+    groups = [{"name": "network", "params": [p for p in objective.parameters()
+                                             if p.requires_grad and id(p) not in taken], "base_lr": config.lr}]
+    for name, module in own.items():
+        params = [p for p in module.parameters() if p.requires_grad] if module is not None else []
+        rate = getattr(config, f"{name}_lr")
+        rate = config.lr if rate is None else rate
+        groups.append({"name": name, "params": params, "lr": rate, "base_lr": rate, "weight_decay": 0.0})
+    return [g for g in groups if g["params"]]
+
+
 def build_optimizer(config: OptimConfig, parameters):
-    """Ranger (the paper's), RAdam or Adam over ``parameters``."""
+    """Ranger (the paper's), RAdam or Adam over ``parameters`` (tensors, or groups: :func:`parameter_groups`)."""
     if config.name == "ranger":
         return Ranger(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay,
                       k=config.lookahead_k, alpha=config.lookahead_alpha)
@@ -1028,6 +1105,64 @@ def load_checkpoint(path: str | Path) -> dict:
     return state
 
 
+def regroup_optimizer_state(saved: Mapping, optimizer, objective: nn.Module) -> dict:
+    """An optimiser state saved with all parameters in one group, cut into ``optimizer``'s groups.
+
+    Checkpoints written before the task weights and the robust loss had their own groups
+    (:func:`parameter_groups`) keep every parameter's state in one group, in the order of
+    ``objective.parameters()``. The state of each parameter moves to its group; the groups' settings are
+    ``optimizer``'s own. Works for a torch optimiser's ``state_dict`` and for Lookahead's (``inner``, ``slow``).
+    """
+    order = {id(p): i for i, p in enumerate(p for p in objective.parameters() if p.requires_grad)}
+    positions = [[order[id(p)] for p in group["params"]] for group in optimizer.param_groups]
+    inner = saved.get("inner", saved)
+    (old,) = inner["param_groups"]
+    ids = old["params"]
+    current = optimizer.state_dict()
+    groups = []
+    for group, taken in zip(current.get("inner", current)["param_groups"], positions):
+        groups.append({**group, "params": [ids[i] for i in taken]})
+    regrouped = {"state": inner["state"], "param_groups": groups}
+    if "inner" not in saved:
+        return regrouped
+    (slow,) = saved["slow"]
+    return {**saved, "inner": regrouped, "slow": [[slow[i] for i in taken] for taken in positions]}
+
+
+def remove_stale_checkpoints(run: str | Path) -> list[Path]:
+    """Delete the temporary files of checkpoints whose writer was killed mid-write (``.step_N.pt.PID.tmp``:
+    a whole checkpoint's size each); the finished checkpoints stay. Returns the files removed."""
+    stale = sorted((Path(run) / "checkpoints").glob(".step_*.pt.*.tmp"))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
+def truncate_log(path: str | Path, step: int) -> int:
+    """Keep the records of ``log.jsonl`` up to ``step`` (the checkpoint a run resumes from), so that the
+    steps a killed run logged after its last checkpoint, which the resumed run trains again, are logged once.
+    A torn last line (a kill mid-write) goes too. Returns the number of records dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            dropped += 1
+            continue
+        if isinstance(record, dict) and int(record.get("step", 0)) <= step:
+            kept.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+        os.replace(temporary, path)
+    return dropped
+
+
 def latest_checkpoint(run: str | Path) -> Path | None:
     """The newest ``checkpoints/step_*.pt`` of a run folder (by step), or ``None``."""
     found = sorted((Path(run) / "checkpoints").glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
@@ -1251,12 +1386,13 @@ class Trainer:
             self.model = nn.parallel.DistributedDataParallel(self.objective)
         if c.run.compile:
             self.model = torch.compile(self.model)
-        self.optimizer = build_optimizer(c.optim, [p for p in self.objective.parameters() if p.requires_grad])
+        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
         self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
         self.masking = None
         if c.masking.use_masking and c.model.use_semantic_head:
             self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
         self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
         self.history: list[dict] = []
         self.tensorboard = None
@@ -1277,6 +1413,7 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(),
                 "masking": self.masking.state_dict() if self.masking is not None else None,
                 "step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "mask_sums": dict(self.mask_sums),
                 "seconds": self.seconds(), "random": random_states(), "world_size": self.dist.world_size}
 
     def seconds(self) -> float:
@@ -1287,12 +1424,16 @@ class Trainer:
 
     def load_state_dict(self, state: Mapping) -> None:
         self.objective.load_state_dict(state["objective"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        optimizer = state["optimizer"]
+        if len(optimizer.get("inner", optimizer)["param_groups"]) < len(self.optimizer.param_groups):
+            optimizer = regroup_optimizer_state(optimizer, self.optimizer, self.objective)  # one group, older
+        self.optimizer.load_state_dict(optimizer)
         self.scaler.load_state_dict(state["scaler"])
         if self.masking is not None and state.get("masking") is not None:
             self.masking.load_state_dict(state["masking"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
+        self.mask_sums = dict(state.get("mask_sums", self.mask_sums))  # checkpoints older than the field: zeros
         self.seconds_before = float(state.get("seconds", 0.0))  # checkpoints older than the field: 0
         set_random_states(state["random"])
 
@@ -1332,9 +1473,10 @@ class Trainer:
         """One update from this process's micro-batches: forward, backward (gradients averaged over
         micro-batches and processes), clipping, the optimiser step at the scheduled learning rate."""
         c = self.config
-        lr = learning_rate(c, self.step, self.sampler.batches_per_epoch)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        per_epoch = self.sampler.batches_per_epoch
+        lr = learning_rate(c, self.step, per_epoch)
+        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
+            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
         self.objective.train()
         totals: dict[str, float] = {}
         for i, batch in enumerate(micro_batches):
@@ -1426,8 +1568,9 @@ class Trainer:
             with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
                 file.write(json.dumps(record) + "\n")
             if self.tensorboard is not None:
-                values = record.get("eval", record)
-                prefix = "val/" if "eval" in record else "train/"
+                section = "eval" if "eval" in record else "mask" if "mask" in record else None
+                values = record[section] if section else record
+                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
                 for key, value in values.items():
                     if isinstance(value, (int, float)) and key not in ("step", "epoch"):
                         self.tensorboard.add_scalar(prefix + key, value, record["step"])
@@ -1445,9 +1588,29 @@ class Trainer:
                     yield group
                     group = []
             if self.masking is not None:
+                self._log_mask_epoch()
                 self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
                 self.masking.end_epoch()
             self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+
+    def _count_mask(self, record: Mapping) -> None:
+        """Add one update's share of pixels and images that μ removed to the running epoch's sums."""
+        if self.masking is None or "skipped" in record:
+            return
+        self.mask_sums["pixels"] += record.get("mask_pixels", 0.0)
+        self.mask_sums["images"] += record.get("mask_images", 0.0)
+        self.mask_sums["steps"] += 1
+
+    def _log_mask_epoch(self, partial: bool = False) -> None:
+        """Log what μ removed in the epoch that ends (``partial``: the part of it trained when the run
+        stops): the mean shares of pixels and of images per update (of this process's images), and the IoU
+        threshold that selected them."""
+        steps = max(1, self.mask_sums["steps"])
+        self._log({"step": self.step, "epoch": self.epoch, "mask": {
+            "pixels": self.mask_sums["pixels"] / steps, "images": self.mask_sums["images"] / steps,
+            "active": self.masking.active, "threshold": self.masking.threshold,
+            "updates": self.mask_sums["steps"], "partial": partial}})
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}
 
     def validation_loader(self):
         """This process's share of the validation split (every ``world_size``-th sample; the metrics'
@@ -1481,6 +1644,8 @@ class Trainer:
         c = self.config
         if self.dist.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            remove_stale_checkpoints(self.out)
+            truncate_log(self.out / "log.jsonl", self.step)  # a killed run's steps after its checkpoint: once
             import yaml
 
             (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(c), sort_keys=False), encoding="utf-8")
@@ -1507,6 +1672,7 @@ class Trainer:
                     self.panels.arm()
                 try:
                     record = self.train_step(micro_batches)
+                    self._count_mask(record)
                 except torch.cuda.OutOfMemoryError as error:
                     raise self._out_of_memory("the training step", self.sampler.micro, error) from error
                 if panels:
@@ -1531,6 +1697,8 @@ class Trainer:
                     self.save()
                 if val_loader is not None and self.step % eval_every == 0:
                     self._log({"step": self.step, "eval": self._evaluate(val_loader)})
+        if self.masking is not None and self.mask_sums["steps"]:
+            self._log_mask_epoch(partial=True)
         self.save()
         result = {"step": self.step, "seconds": self.seconds()}
         if val_loader is not None:
@@ -1564,13 +1732,49 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
 
 
 # %% book/f_training_machinery.py, cell 14
+def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], shown: int = 3) -> str:
+    """What keeps ``module.load_state_dict(weights)`` from loading strictly: the missing and unexpected keys
+    and the tensors of another shape, the first ``shown`` of each; ``""`` when the weights fit."""
+    from syndist.validation import format_shape
+
+    own = module.state_dict()
+    missing = [k for k in own if k not in weights]
+    unexpected = [k for k in weights if k not in own]
+    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})"
+              for k in own if k in weights and tuple(weights[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
+    return "; ".join(parts)
+
+
 def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
-    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration."""
+    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
+
+    Raises:
+        CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
+            configuration or its weights, or weights that do not fit its configuration (the missing and
+            unexpected keys and the tensors of another shape).
+    """
     state = load_checkpoint(checkpoint)
-    config = config_from_dict(TrainConfig, state["config"])
+    kept = {"config": "the run's configuration", "objective": "the network's weights"}
+    missing = [f"{key!r} ({what})" for key, what in kept.items() if not isinstance(state.get(key), Mapping)]
+    if missing:
+        raise CheckpointError(f"{checkpoint}: no {' and no '.join(missing)}; not a checkpoint written by syndist "
+                              "train")
+    try:
+        config = config_from_dict(TrainConfig, state["config"])
+    except ConfigError as error:
+        raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
     model = SynDistNet(config.model)
     prefix = "depth."
-    model.load_state_dict({k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)})
+    weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
+    mismatch = weights_mismatch(model, weights)
+    if mismatch:
+        raise CheckpointError(f"{checkpoint}: the weights do not fit the checkpoint's configuration: {mismatch}")
+    model.load_state_dict(weights)
     return model.to(device).eval(), config
 
 
