@@ -23,7 +23,7 @@
 # Objects") removes such objects from the loss with the semantic segmentation the network predicts anyway.
 # It warps the segmentation $M_{t'}$ of each source frame into the target "using nearest neighbour instead
 # of bilinear sampling", giving $M_{t'\to t}$, and with the set $\mathcal{S}_{\mathrm{DC}}$ of dynamic classes
-# defines the mask (Eq. 8)
+# defines the mask (Eq. 7)
 #
 # $$\mu_{t,ij} = \begin{cases} 1, & M_{t,ij} \notin \mathcal{S}_{\mathrm{DC}} \;\land\;
 #   M_{t'\to t,ij} \notin \mathcal{S}_{\mathrm{DC}} \\ 0, & \text{else,} \end{cases}$$
@@ -264,7 +264,7 @@ def photometric(distance: torch.Tensor, use_mu: bool):
         reconstructed, ok = view_synthesis(image, distance, T, camera)
         reconstructions.append(reconstructed)
         valid.append(ok)
-    if use_mu:  # Eq. 8 with the ground-truth segmentation, warped at the current distance
+    if use_mu:  # Eq. 7 with the ground-truth segmentation, warped at the current distance
         warped = [warp_labels(labels, distance, T, camera) for _, labels, T in sources]
         mask = dynamic_mask(pair.semantic, [w for w, _ in warped], [ok for _, ok in warped])
     return loss_function(pair.image, reconstructions, valid, mask=mask), mask
@@ -332,7 +332,7 @@ print("at the true distance, auto-masking drops " + ", ".join(
 #| default_exp masking
 #| export
 """Dynamic objects in the photometric loss (chapter 07): segmentation warped between frames, SynDistNet's
-dynamic-object mask ``μ`` (Eq. 8), and the detection of *moving* dynamic objects by the IoU of warped and
+dynamic-object mask ``μ`` (Eq. 7), and the detection of *moving* dynamic objects by the IoU of warped and
 target segmentation (Klingner et al., ECCV 2020), applied to the fraction ``ε`` of images that move most.
 
 Conventions (the repository's ``CONTRIBUTING.md``): labels are ``B×H×W`` int64 WoodScape classes 0–9;
@@ -356,7 +356,7 @@ NUM_CLASSES = 10
 8 motorcycle, 9 traffic_sign."""
 
 DYNAMIC_CLASSES: tuple[int, ...] = (4, 5, 6, 7, 8)
-"""The set ``S_DC`` of potentially dynamic classes of the paper's Eq. 8: person, rider, vehicles, bicycle,
+"""The set ``S_DC`` of potentially dynamic classes of the paper's Eq. 7: person, rider, vehicles, bicycle,
 motorcycle (the classes of WoodScape that can move; the same ids as ``syndist.scenes.DYNAMIC_CLASSES``)."""
 
 
@@ -448,7 +448,7 @@ check(agreement >= 0.99, f"true distance and pose: {agreement:.2%} of the static
 # %% [markdown]
 # ## 3 · The mask μ, obvious and vectorised
 #
-# Eq. 8 read literally is a loop over pixels and, inside, a test of each frame's label against the set of
+# Eq. 7 read literally is a loop over pixels and, inside, a test of each frame's label against the set of
 # dynamic classes. The first vectorisation most people write is one comparison per class,
 # `(labels == 4) | (labels == 5) | …`, which reads every label map five times. The good one reads it once: a
 # ten-entry boolean table indexed by the labels, `table[labels]`, one gather whatever the number of classes.
@@ -494,7 +494,7 @@ def _sources(target_labels, warped_labels, valid) -> tuple[list[torch.Tensor], l
 
 def dynamic_mask(target_labels: torch.Tensor, warped_labels, valid=None,
                  classes: Sequence[int] = DYNAMIC_CLASSES) -> torch.Tensor:
-    """SynDistNet's dynamic-object mask ``μ_t`` (paper, Eq. 8): 1 where the pixel is dynamic in no frame.
+    """SynDistNet's dynamic-object mask ``μ_t`` (paper, Eq. 7): 1 where the pixel is dynamic in no frame.
 
     ``μ_t,ij = 1`` if ``M_t,ij ∉ S_DC`` and ``M_{t'→t},ij ∉ S_DC`` for every warped source ``t'``, else 0.
     A warped label where its warp is not ``valid`` (outside the source image or the lens's field of view) is
@@ -560,7 +560,7 @@ def moving_iou(target_labels: torch.Tensor, warped_labels, valid=None,
 
 # %%
 def dynamic_mask_by_loops(target, warped, valid, classes=DYNAMIC_CLASSES) -> torch.Tensor:
-    """Eq. 8 pixel by pixel: the obvious implementation."""
+    """Eq. 7 pixel by pixel: the obvious implementation."""
     B, H, W = target.shape
     mu = torch.ones(B, 1, H, W, dtype=torch.bool)
     for b in range(B):
@@ -587,7 +587,7 @@ warped_next, valid_next = warp_labels(pair.semantic_next, pair.range_map, pair.T
 frames = ([warped_prev, warped_next], [valid_prev, valid_next])
 small = (pair.semantic[:, 40:70, 60:100], [w[:, 40:70, 60:100] for w in frames[0]],
          [v[..., 40:70, 60:100] for v in frames[1]])  # a crop around the car: the loops are slow
-check(torch.equal(dynamic_mask_by_loops(*small), dynamic_mask(*small)), "table lookup = Eq. 8 pixel by pixel")
+check(torch.equal(dynamic_mask_by_loops(*small), dynamic_mask(*small)), "table lookup = Eq. 7 pixel by pixel")
 check(torch.equal(dynamic_mask_per_class(pair.semantic, *frames), dynamic_mask(pair.semantic, *frames)),
       "table lookup = one comparison per class, on the whole image")
 
@@ -609,7 +609,7 @@ print(f"a batch of 8 at 512×256, two sources: one comparison per class {1e3 * t
 # ## 4 · The failure fixed, and the paper's Fig. 3
 #
 # The same optimisation with μ: at every step the segmentations of $t-1$ and $t+1$ are warped at the
-# current distance, Eq. 8 gives μ, and `PhotometricLoss(..., mask=μ)` leaves the masked pixels out (chapter
+# current distance, Eq. 7 gives μ, and `PhotometricLoss(..., mask=μ)` leaves the masked pixels out (chapter
 # 04's `mask` argument). The car's pixels then receive no photometric gradient at all; only the smoothness
 # term reaches them, from their neighbours. Here the segmentation is the ground truth; in training it is
 # the network's own prediction, the argmax of the semantic head without gradient (`segmentation_labels`), with
@@ -1029,7 +1029,7 @@ print(masking.state_dict())
 # - `warp_labels` warps a segmentation through the very projection of the images (`view_synthesis`,
 #   `mode="nearest"`): exact for the identity pose, and the target's own labels on static visible pixels with
 #   the true distance and pose.
-# - `dynamic_mask` is the paper's Eq. 8 over any number of warped sources, with one table lookup per frame;
+# - `dynamic_mask` is the paper's Eq. 7 over any number of warped sources, with one table lookup per frame;
 #   it agrees with a loop over pixels and with one comparison per class. With μ, the car's pixels leave the
 #   loss and keep their distance.
 # - `moving_iou` per image, `MovingObjectMasking` for the ε-quantile of the previous epoch (Klingner et al.):
@@ -1041,7 +1041,7 @@ print(masking.state_dict())
 #
 # - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
 #   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
-#   Driving.* WACV 2021 (Sec. 3.4, Eq. 8, Fig. 3; Table 2, "Mask").
+#   Driving.* WACV 2021 (Sec. 3.4, Eq. 7, Fig. 3; Table 2, "Mask").
 # - M. Klingner, J.-A. Termöhlen, J. Mikolajczyk, T. Fingscheidt. *Self-Supervised Monocular Depth
 #   Estimation: Solving the Dynamic Object Problem by Semantic Guidance* (SGDepth). ECCV 2020 (the IoU-based
 #   detection of moving objects, the fraction ε, masking from a chosen epoch; defaults from its public code,
@@ -1051,5 +1051,5 @@ print(masking.state_dict())
 #
 # ## Exercise
 #
-# `exercises/07_dynamic_objects.py`: write Eq. 8 for one warped source and the IoU of dynamic pixels from
+# `exercises/07_dynamic_objects.py`: write Eq. 7 for one warped source and the IoU of dynamic pixels from
 # scratch, graded against a pixel-by-pixel count.

@@ -752,6 +752,42 @@ check(direct.min() < target / 2, "learning σ itself, Adam overshoots to below h
 check(logvar.min() > 0.95 * target, "learning log σ², σ approaches σ* from above without overshooting")
 
 # %% [markdown]
+# ### A rate of its own
+#
+# The parametrisation settles *where* a step takes σ; the learning rate settles *how far* it can go. Adam
+# divides the running mean of the gradient by the root of its running square, so each step moves a parameter
+# by about its learning rate at most, however large or small the gradient (Kingma and Ba, Sec. 2.1). Added to
+# the network's optimiser in the same group, $s = \log\sigma^2$ therefore moves by at most the *sum of the
+# learning rates* over training. The cell below adds them up along the paper's schedule (chapter 09's
+# `learning_rate`: $10^{-4}$ for 12 epochs, $10^{-5}$ for 5), with WoodScape's roughly 8,000 training images at
+# batch 20, and compares that with the distance $s$ must travel from $\sigma = 1$ to the σ* of a distance
+# loss of 0.04, section 2's value.
+
+# %%
+from syndist.train import TrainConfig, learning_rate, scheduled_steps  # noqa: E402
+
+paper = TrainConfig()  # the paper's optimiser and schedule: lr 1e-4, 17 epochs, × 0.1 after 12
+per_epoch = 8000 // paper.data.batch_size
+total_steps = scheduled_steps(paper.schedule, per_epoch)
+reach_shared = sum(learning_rate(paper, k, per_epoch) for k in range(total_steps))
+reach_own = sum(learning_rate(paper, k, per_epoch, paper.optim.weighting_lr) for k in range(total_steps))
+sigma_star = float(optimal_sigma(0.04, "paper"))
+needed = abs(2 * math.log(sigma_star))
+print(f"{total_steps} steps; |Δ log σ²| needed from σ = 1 to σ* = {sigma_star:.2f}: {needed:.2f}")
+print(f"reachable at the network's rate (one group): {reach_shared:.2f}, i.e. σ down to "
+      f"{math.exp(-reach_shared / 2):.2f} at best; at optim.weighting_lr = {paper.optim.weighting_lr:g}: {reach_own:.0f}")
+check(reach_shared < needed < reach_own,
+      "one shared rate cannot bring σ to σ* within the paper's schedule; σ's own rate can")
+
+# %% [markdown]
+# Even if every one of the paper's steps pushed $s$ the same way, one shared rate would leave σ far above its
+# optimum when training ends: the weighting would still be nearly the plain sum it started as. That is why
+# `syndist.train` gives the weights' $s$ (and the robust loss's α, for the same reason) their own parameter
+# groups, at `optim.weighting_lr` and `optim.robust_lr` ($10^{-2}$ by default; `null` is the paper's single
+# rate), decayed on the same schedule. The toy of section 2 does the same with its `weighting_lr`. Chapter 10
+# plots where σ and α go in the ablation's runs.
+
+# %% [markdown]
 # ## 6 · The module
 #
 # `UncertaintyWeighting(tasks, form, init_sigma)` holds one $s = \log \sigma^2$ per task, initialised to
@@ -950,6 +986,8 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #   $L = 1$), $2\sigma^4 = L(1 + \sigma^2)$ (OmniDet, $\log(1+\sigma^2)$; 1 at $L = 1$). Only Kendall's form
 #   makes the weighted loss independent of units.
 # - Learn $s = \log\sigma^2$: positive $\sigma$ by construction, steps that are relative changes of $\sigma$.
+#   Give it a learning rate of its own: Adam moves it by about the rate per step, and at the network's rate the
+#   paper's whole schedule cannot carry σ to its optimum.
 # - `UncertaintyWeighting(tasks, form, init_sigma)` and `FixedWeighting(weights)` share one interface; in a
 #   two-task run every form ends with $\sigma_1$ (distance) far below $\sigma_2$ (segmentation), as in the
 #   paper, because the distance loss is the smaller number, and ends with a lower distance loss than the plain
@@ -970,6 +1008,8 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #   `omnidet/train_utils/compute_class_weights.py`: the ENet class weights).
 # - A. Paszke, A. Chaurasia, S. Kim, E. Culurciello. *ENet: A Deep Neural Network Architecture for Real-Time
 #   Semantic Segmentation.* arXiv:1606.02147, 2016 (the class weights $1/\ln(c + p)$).
+# - D. P. Kingma, J. Ba. *Adam: A Method for Stochastic Optimization.* ICLR 2015. Sec. 2.1 (the effective
+#   step is bounded by about the learning rate).
 #
 # ## Exercise
 #

@@ -569,7 +569,7 @@ class MTLConfig:
     """How distance and semantic losses are weighted (chapter 08, ``syndist.mtl``)."""
 
     form: Literal["paper", "omnidet", "kendall", "fixed"] = field(default="paper", metadata={
-        "help": "uncertainty weighting's form (paper Eq. 13), or fixed weights"})
+        "help": "uncertainty weighting's form (paper Eq. 8), or fixed weights"})
     init_sigma: float = field(default=1.0, metadata={"help": "initial σ of each task"})
     semantic_weight: float = field(default=1.0, metadata={"help": "weight of the semantic loss for form='fixed'"})
 
@@ -807,7 +807,11 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # rest from it and $d$, in place of `rescale_translation`: the translation's direction is no longer
 # learnt, so no camera of the rig can learn it wrong. It is a prior, and wrong where its assumptions are: on
 # ramps and speed bumps (pitch), when the car reverses, and for a camera with no extrinsic (the KITTI
-# reader's), which the configuration and `SynDistObjective` refuse; keep `free` there. The check below
+# reader's), which the configuration and `SynDistObjective` refuse; keep `free` there. It is this course's
+# addition, not the paper's: SynDistNet, like FisheyeDistanceNet, lets the pose network predict each
+# camera's six numbers and rescales the translation to speed × time. The synthetic world suits the prior
+# exactly — its roads are flat and its cars never slip — so what it gains here is an upper bound of what it
+# would gain on real drives. The check below
 # compares the prior with the synthetic world's own trajectory in a turn, carried into the rear camera by
 # its extrinsic.
 
@@ -1364,8 +1368,8 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # ```
 #
 # `data.batch_size` is the *global* batch: with four processes each computes a quarter, and with
-# `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same (appendix F
-# checks it). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
+# `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same but for
+# BatchNorm, whose statistics are those of each micro-batch (appendix F checks the rest). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
 # holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars and
 # image panels (input, predicted distance, semantics, the dynamic mask μ).
 # `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
@@ -1381,6 +1385,11 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 #   80 m (KITTI) and the prediction clamped to the same range, without median scaling for a scale-aware model.
 # - One configuration holds every switch of the paper's ablations; the laptop's differs in resolution,
 #   output initialisation, optimiser, clipping and the frames through the network, and says why.
+# - The task weights' σ and the robust loss's α learn at rates of their own (`optim.weighting_lr`,
+#   `optim.robust_lr`; chapter 08 shows why the network's rate cannot move them far enough).
+# - `make demo` reads the pose as the car's motion on a flat road (`pose_prior: planar`): the course's
+#   addition, not the paper's, which fits the flat, no-slip synthetic drives exactly and real ones only
+#   approximately; with it the rear camera learns as well as the front.
 # - The training step goes from frames to update in six numbered parts; the tool around it (checkpoints,
 #   `torchrun`, the commands) is in appendix F.
 #

@@ -701,7 +701,8 @@ def latest_checkpoint(run: str | Path) -> Path | None:
 #
 # **Out of GPU memory.** An out-of-memory error in a step or an evaluation ends the run with a message that
 # names the step, the micro-batch size and what to change: a smaller `data.micro_batch_size` (the same global
-# batch, accumulated over more micro-batches: the same update), `run.precision=bf16`, `run.channels_last=true`.
+# batch, accumulated over more micro-batches: the same update but for BatchNorm, whose statistics then come
+# from smaller batches), `run.precision=bf16`, `run.channels_last=true`.
 # Nothing is saved after it, so the newest checkpoint is the last good state and `--resume auto` goes on
 # from it.
 #
@@ -1074,7 +1075,8 @@ class Trainer:
         if smaller:
             each = " per process" if d.enabled else ""
             remedies.append(f"data.micro_batch_size={smaller[0]} (the same global batch of {batch}, in "
-                            f"{batch // (smaller[0] * processes)} accumulated micro-batches{each}: the same update)")
+                            f"{batch // (smaller[0] * processes)} accumulated micro-batches{each}: the same update "
+                            f"but for BatchNorm's statistics, taken over smaller batches)")
         if c.run.precision == "fp32":
             remedies.append("run.precision=bf16 (activations in half the memory)")
         if not c.run.channels_last:

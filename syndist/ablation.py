@@ -11,7 +11,7 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -403,9 +403,18 @@ def write_csv(results: Mapping, path: str | Path) -> Path:
         writer.writerow(["row", "seed", "metric", "value"])
         for name, seeds in sorted(results["runs"].items()):
             for seed, metrics in sorted(seeds.items(), key=lambda kv: int(kv[0])):
-                for key, value in metrics.items():
+                for key, value in _flat_numbers(metrics):
                     writer.writerow([name, seed, key, repr(float(value))])
     return path
+
+
+def _flat_numbers(metrics: Mapping, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """``(key, number)`` of a run's metrics, nested sections as dotted keys (``lead.abs_rel``)."""
+    for key, value in metrics.items():
+        if isinstance(value, Mapping):
+            yield from _flat_numbers(value, f"{prefix}{key}.")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield f"{prefix}{key}", value
 
 
 # %% book/10_ablations.py, cell 20

@@ -4,7 +4,7 @@
 
 # %% book/07_dynamic_objects.py, cell 12
 """Dynamic objects in the photometric loss (chapter 07): segmentation warped between frames, SynDistNet's
-dynamic-object mask ``μ`` (Eq. 8), and the detection of *moving* dynamic objects by the IoU of warped and
+dynamic-object mask ``μ`` (Eq. 7), and the detection of *moving* dynamic objects by the IoU of warped and
 target segmentation (Klingner et al., ECCV 2020), applied to the fraction ``ε`` of images that move most.
 
 Conventions (the repository's ``CONTRIBUTING.md``): labels are ``B×H×W`` int64 WoodScape classes 0–9;
@@ -28,7 +28,7 @@ NUM_CLASSES = 10
 8 motorcycle, 9 traffic_sign."""
 
 DYNAMIC_CLASSES: tuple[int, ...] = (4, 5, 6, 7, 8)
-"""The set ``S_DC`` of potentially dynamic classes of the paper's Eq. 8: person, rider, vehicles, bicycle,
+"""The set ``S_DC`` of potentially dynamic classes of the paper's Eq. 7: person, rider, vehicles, bicycle,
 motorcycle (the classes of WoodScape that can move; the same ids as ``syndist.scenes.DYNAMIC_CLASSES``)."""
 
 
@@ -129,7 +129,7 @@ def _sources(target_labels, warped_labels, valid) -> tuple[list[torch.Tensor], l
 
 def dynamic_mask(target_labels: torch.Tensor, warped_labels, valid=None,
                  classes: Sequence[int] = DYNAMIC_CLASSES) -> torch.Tensor:
-    """SynDistNet's dynamic-object mask ``μ_t`` (paper, Eq. 8): 1 where the pixel is dynamic in no frame.
+    """SynDistNet's dynamic-object mask ``μ_t`` (paper, Eq. 7): 1 where the pixel is dynamic in no frame.
 
     ``μ_t,ij = 1`` if ``M_t,ij ∉ S_DC`` and ``M_{t'→t},ij ∉ S_DC`` for every warped source ``t'``, else 0.
     A warped label where its warp is not ``valid`` (outside the source image or the lens's field of view) is

@@ -110,7 +110,7 @@ class MTLConfig:
     """How distance and semantic losses are weighted (chapter 08, ``syndist.mtl``)."""
 
     form: Literal["paper", "omnidet", "kendall", "fixed"] = field(default="paper", metadata={
-        "help": "uncertainty weighting's form (paper Eq. 13), or fixed weights"})
+        "help": "uncertainty weighting's form (paper Eq. 8), or fixed weights"})
     init_sigma: float = field(default=1.0, metadata={"help": "initial σ of each task"})
     semantic_weight: float = field(default=1.0, metadata={"help": "weight of the semantic loss for form='fixed'"})
 
@@ -1532,7 +1532,8 @@ class Trainer:
         if smaller:
             each = " per process" if d.enabled else ""
             remedies.append(f"data.micro_batch_size={smaller[0]} (the same global batch of {batch}, in "
-                            f"{batch // (smaller[0] * processes)} accumulated micro-batches{each}: the same update)")
+                            f"{batch // (smaller[0] * processes)} accumulated micro-batches{each}: the same update "
+                            f"but for BatchNorm's statistics, taken over smaller batches)")
         if c.run.precision == "fp32":
             remedies.append("run.precision=bf16 (activations in half the memory)")
         if not c.run.channels_last:

@@ -9,6 +9,7 @@ import math
 
 import pytest
 import torch
+from train_helpers import tiny_overrides
 
 from syndist.masking import DYNAMIC_CLASSES, MovingObjectMasking
 from syndist.mtl import optimal_sigma
@@ -21,7 +22,6 @@ from syndist.train import (
     parameter_groups,
     regroup_optimizer_state,
 )
-from train_helpers import tiny_overrides
 
 MTL = ["model.use_semantic_head=true", "loss.robust=adaptive", "loss.learn_scale=true"]
 
