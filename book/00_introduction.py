@@ -224,7 +224,11 @@ check(written <= {prefix for prefix, *_ in COURSE}, "every chapter and appendix 
 #| export
 """Self-grading for the exercises: compare a learner's answer with a reference and say so plainly."""
 
+import contextlib
+import inspect
 import math
+import pkgutil
+import types
 
 import numpy as np
 import torch
@@ -282,6 +286,96 @@ def check(condition: bool, message: str) -> None:
 
 
 # %% [markdown]
+# Some exercises ask you to write by hand what the package already has: a layer's forward pass, a mask, a
+# metric. Calling the package's function would pass the comparison and teach nothing, so their checks call
+# your functions inside `forbid(...)`. While the block runs, each package function it names is replaced by a
+# stand-in that fails with "this exercise asks you to write it yourself" and names the function; when the
+# block ends, however it ends, the functions are themselves again. The function object itself is changed,
+# not a name that points to it, so the refusal holds however your code reaches it: through its module, by a
+# name imported earlier, or, for a layer's `forward`, by calling the layer.
+
+# %%
+#| export
+REFUSAL = "✗ your answer calls {name}: this exercise asks you to write it yourself"
+"""The message of a call refused by :class:`forbid` (``{name}``: the function's dotted name)."""
+
+
+def _resolve(target) -> tuple[str, types.FunctionType]:
+    """The dotted name and the plain Python function behind ``target`` (a dotted name or a function)."""
+    if isinstance(target, str):
+        name, found = target, pkgutil.resolve_name(target)
+    else:
+        found = target
+        name = f"{getattr(found, '__module__', '?')}.{getattr(found, '__qualname__', repr(found))}"
+    found = getattr(found, "__func__", found)  # a classmethod's function
+    if hasattr(found, "cache_info"):
+        raise TypeError(f"forbid: {name} is cached (functools.lru_cache): a cached call would not reach it")
+    function = inspect.unwrap(found)  # through decorators made with functools.wraps
+    if not isinstance(function, types.FunctionType) or function.__code__.co_freevars:
+        raise TypeError(f"forbid: {name} is not a plain Python function (a builtin, a class or a closure "
+                        "cannot be refused)")
+    return name, function
+
+
+def _refusal(function: types.FunctionType, name: str) -> types.CodeType:
+    """The code of a function named like ``function`` whose one statement raises the refusal of ``name``.
+
+    The message is a constant of that code: the refusal runs with ``function``'s globals, so it can look up
+    no name of this module.
+    """
+    source = f"def refused(*args, **kwargs):\n    raise AssertionError({REFUSAL.format(name=name)!r})\n"
+    namespace = {}
+    exec(compile(source, f"<forbid {name}>", "exec"), namespace)
+    return namespace["refused"].__code__.replace(co_name=function.__code__.co_name)
+
+
+class forbid(contextlib.ContextDecorator):
+    """While a block runs, the functions named refuse to be called: ``with forbid("syndist.masking.dynamic_mask"):``.
+
+    Inside the block each function raises ``AssertionError`` with :data:`REFUSAL` ("✗ your answer calls
+    syndist.masking.dynamic_mask: this exercise asks you to write it yourself"); when the block ends, by its
+    last line or by an exception, each is restored. The function's code is swapped, not a name bound to it,
+    so the refusal holds however it is reached: through its module, by a name imported before the block,
+    from inside another package function, or, for a method such as a layer's ``forward``, through the
+    layer's call. One ``forbid`` may guard several blocks, nested or one after the other, and works as a
+    decorator too.
+
+    Args:
+        *functions: dotted names (``"syndist.models.attention.LocalSelfAttention.forward"``) or the
+            functions themselves: plain Python functions or methods (a decorator made with
+            ``functools.wraps``, such as ``torch.no_grad()``, is looked through), not builtins, classes or
+            closures.
+
+    Raises:
+        AttributeError, ModuleNotFoundError: a name that does not exist, when the ``forbid`` is made.
+        TypeError: something that is not a plain Python function, or a cached one, when the ``forbid`` is
+            made.
+    """
+
+    def __init__(self, *functions) -> None:
+        self.names: dict[types.FunctionType, str] = {}
+        for target in functions:
+            name, function = _resolve(target)
+            self.names.setdefault(function, name)
+        self._refusals = {function: _refusal(function, name) for function, name in self.names.items()}
+        self._saved: list[dict[types.FunctionType, types.CodeType]] = []
+
+    def __enter__(self) -> "forbid":
+        self._saved.append({function: function.__code__ for function in self.names})
+        for function, refusal in self._refusals.items():
+            function.__code__ = refusal
+        return self
+
+    def __exit__(self, *exception) -> bool:
+        for function, code in self._saved.pop().items():
+            function.__code__ = code
+        return False
+
+    def __repr__(self) -> str:
+        return f"forbid({', '.join(self.names.values())})"
+
+
+# %% [markdown]
 # A check cell in an exercise looks like this, and so does a check cell in a chapter: it asserts something
 # real, and fails loudly when it does not hold.
 
@@ -294,6 +388,30 @@ except AssertionError as error:
     print("caught:", error)
 else:
     raise RuntimeError("compare accepted a wrong answer")
+
+# %% [markdown]
+# And this is how a check refuses a shortcut: an answer that inverts a pose by calling the package's
+# `invert_pose` fails inside the block, and `invert_pose` works again after it.
+
+# %%
+from syndist.geometry import invert_pose
+
+
+def my_inverse(T: torch.Tensor) -> torch.Tensor:
+    """A learner's answer that calls the package instead of inverting [R t] by hand."""
+    return invert_pose(T)
+
+
+pose = torch.eye(4)[None]
+pose[0, :3, 3] = torch.tensor([1.0, 2.0, 3.0])
+with forbid("syndist.geometry.invert_pose"):
+    try:
+        my_inverse(pose)
+    except AssertionError as error:
+        print("caught:", error)
+    else:
+        raise RuntimeError("forbid let the package's function through")
+compare("invert_pose after the block", my_inverse(pose)[0, :3, 3], [-1.0, -2.0, -3.0], atol=0, rtol=0)
 
 # %% [markdown]
 # ## Summary

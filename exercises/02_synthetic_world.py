@@ -30,7 +30,9 @@
 #
 # **Part 2.** The WoodScape vehicle files hold strings: `timestamp` in microseconds and `ego_speed` in
 # km/h. Write `displacement(previous, current)`: the metres driven between the two frames, from the mean
-# of the two speeds times the time between them (the paper's scale from speed × time).
+# of the two speeds times the time between them (the paper's scale from speed × time). Convert the units
+# yourself: while the check runs your function, the package's `syndist.losses.displacement_from_speed` and
+# `WoodScapeDataset.displacement` refuse to be called.
 
 # %%
 import json
@@ -40,7 +42,7 @@ from pathlib import Path
 import torch
 
 from syndist import scenes
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 MISS = 1e30
 
@@ -88,10 +90,13 @@ scratch = tempfile.TemporaryDirectory()  # removed when the kernel stops
 folder = Path(scratch.name)
 scenes.generate_dataset(scenes.GenerateConfig(out=folder, sequences=1, frames=3, width=48, height=32,
                                               cameras=("FV",), supersample=1, speed_variation=0.2, seed=4))
+no_shortcuts = forbid("syndist.losses.displacement_from_speed", "syndist.data.WoodScapeDataset.displacement")
 for k in range(3):
     name = f"{k:05d}_FV.json"
     previous = json.loads((folder / "vehicle_data" / "previous_images" / name).read_text())
     current = json.loads((folder / "vehicle_data" / "rgb_images" / name).read_text())
     pose = torch.tensor(json.loads((folder / "pose_gt" / name).read_text())["T_prev_from_current"])
-    compare(f"displacement of sample {k}", displacement(previous, current), pose[:3, 3].norm(), atol=0, rtol=1e-4)
+    with no_shortcuts:  # the package's displacement refuses to be called while yours runs
+        driven = displacement(previous, current)
+    compare(f"displacement of sample {k}", driven, pose[:3, 3].norm(), atol=0, rtol=1e-4)
 print("Well done: a sphere for the ray caster, and metric scale from the speedometer.")

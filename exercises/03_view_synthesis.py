@@ -34,6 +34,9 @@
 # `pose_for_previous_frame(axis_angle, translation)`: from the network's output for the pair
 # $(I_{t-1}, I_t)$, the pose that `view_synthesis` needs to reconstruct $I_t$ from $I_{t-1}$. You may use
 # `pose_from_axis_angle` and `invert_pose`.
+#
+# While the check runs your functions, the rest of `syndist.geometry` (`view_synthesis`, `reproject`,
+# `pose_to_neighbour`, …) and the package cameras' `project` and `unproject` refuse to be called.
 
 # %%
 import math
@@ -42,7 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from syndist.geometry import invert_pose, pose_from_axis_angle
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 
 def pinhole_warp(source: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -114,7 +117,13 @@ for b in range(B):
             us, vs = fx * Xs[0] / Xs[2] + cx, fy * Xs[1] / Xs[2] + cy
             outside += not (0 <= us <= W - 1 and 0 <= vs <= H - 1)
             expected[b, :, v, u] = torch.tensor(bilinear_border(image, us, vs))
-got = pinhole_warp(source, depth, T, K)
+no_shortcuts = forbid(*(f"syndist.geometry.{name}" for name in (
+    "back_project", "reproject", "pixels_to_grid", "view_synthesis", "transform_points", "pose_to_neighbour",
+    "range_in_camera", "visible_in_source")), "syndist.camera.PinholeCamera.project",
+    "syndist.camera.PinholeCamera.unproject", "syndist.camera.FisheyeCamera.project",
+    "syndist.camera.FisheyeCamera.unproject")  # refused while your functions run
+with no_shortcuts:
+    got = pinhole_warp(source, depth, T, K)
 check(got.shape == source.shape, f"pinhole_warp returns B×C×H×W, {tuple(source.shape)}")
 check(outside > 20, f"{outside} target pixels land outside the source image: the border is checked too")
 compare("pinhole_warp, pixel by pixel", got, expected, atol=1e-4, rtol=0)
@@ -129,6 +138,7 @@ for b in range(2):
     R, t = T_earlier_to_later[:3, :3], T_earlier_to_later[:3, 3]
     expected_pose[b] = torch.eye(4, dtype=torch.float64)
     expected_pose[b, :3, :3], expected_pose[b, :3, 3] = R.T, -R.T @ t
-compare("T_t→t−1", pose_for_previous_frame(network_axis_angle, network_translation), expected_pose, atol=1e-6,
-        rtol=0)
+with no_shortcuts:
+    pose_previous = pose_for_previous_frame(network_axis_angle, network_translation)
+compare("T_t→t−1", pose_previous, expected_pose, atol=1e-6, rtol=0)
 print("Well done: this is the warp that chapter 04's loss trains through.")

@@ -30,12 +30,16 @@
 # for $|x| \ll c$, linear beyond. Write `charbonnier(x, scale)`, then set `charbonnier_alpha` to the value of
 # $\alpha$ for which Barron's loss (`syndist.losses.general_loss(x, alpha, scale)` in the course) is the
 # Charbonnier loss.
+#
+# Write both functions with torch operations: while the check runs them, `syndist.losses.general_loss` and
+# kornia's `cauchy_loss` and `charbonnier_loss` refuse to be called (outside the check, use `general_loss` as
+# you like to find $\alpha$).
 
 # %%
 import kornia
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 
 def rho_alpha_to_zero(x: torch.Tensor, scale: float) -> torch.Tensor:
@@ -71,11 +75,14 @@ def barron(x: torch.Tensor, alpha: float, scale: float) -> torch.Tensor:
 
 x = torch.linspace(-0.2, 0.2, 401, dtype=torch.float64)
 scale = 0.03
-compare("your α → 0 limit vs kornia's Cauchy loss", rho_alpha_to_zero(x, scale),
+with forbid("syndist.losses.general_loss", "syndist.losses._general_loss_fixed", "kornia.losses.cauchy_loss",
+            "kornia.losses.charbonnier_loss"):  # refused while your functions run
+    limit, yours = rho_alpha_to_zero(x, scale), charbonnier(x, scale)
+compare("your α → 0 limit vs kornia's Cauchy loss", limit,
         kornia.losses.cauchy_loss(x / scale, torch.zeros_like(x)), atol=1e-10, rtol=1e-10)
-gaps = [float((barron(x, a, scale) - rho_alpha_to_zero(x, scale)).abs().max()) for a in (1e-2, 1e-4, 1e-6)]
+gaps = [float((barron(x, a, scale) - limit).abs().max()) for a in (1e-2, 1e-4, 1e-6)]
 check(gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-4, f"ρ(x, α, c) approaches your limit as α → 0: {gaps}")
-compare("your Charbonnier vs kornia's", charbonnier(x, scale),
+compare("your Charbonnier vs kornia's", yours,
         kornia.losses.charbonnier_loss(x / scale, torch.zeros_like(x)), atol=1e-10, rtol=1e-10)
 check(charbonnier_alpha not in (0, 2),
       f"charbonnier_alpha = {charbonnier_alpha} is neither 0 nor 2 (the formula's 0/0)")

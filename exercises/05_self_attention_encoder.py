@@ -30,14 +30,15 @@
 #
 # 1. Write `attend_one_pixel(layer, x, i, j)`, which returns $z_{ij}$ (all heads, a vector of
 #    `layer.out_channels` numbers) for the first image of the batch `x`, using only the layer's weights and
-#    plain tensor operations (no call to the layer, no `F.unfold`).
+#    plain tensor operations (no call to the layer, no `F.unfold`): while the check runs your function, the
+#    layer's `forward` and the functions of `syndist.models.attention` that compute it refuse to be called.
 # 2. How many neighbours does the corner pixel $(0, 0)$ attend to with a 5×5 window? Set
 #    `corner_neighbours`.
 
 # %%
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 from syndist.models.attention import LocalSelfAttention
 
 
@@ -80,10 +81,15 @@ def eq10_by_brute_force(layer: LocalSelfAttention, image: torch.Tensor, i: int, 
 torch.manual_seed(0)
 layer = LocalSelfAttention(6, 8, kernel_size=5, heads=2)
 x = torch.randn(2, 6, 7, 9)
+no_shortcuts = forbid(*(f"syndist.models.attention.{name}" for name in (
+    "LocalSelfAttention.forward", "LocalSelfAttention.forward_unfold", "LocalSelfAttention.attention_weights",
+    "local_attention", "local_attention_unfold", "local_attention_offsets", "attention_logits",
+    "relative_embeddings", "neighbour_mask")), "torch.nn.functional.unfold")  # refused while your function runs
 with torch.no_grad():
     for i, j in [(3, 4), (0, 1), (6, 8), (0, 0)]:
-        compare(f"z at pixel ({i}, {j})", attend_one_pixel(layer, x, i, j), eq10_by_brute_force(layer, x[0], i, j),
-                atol=1e-5, rtol=1e-5)
+        with no_shortcuts:
+            z = attend_one_pixel(layer, x, i, j)
+        compare(f"z at pixel ({i}, {j})", z, eq10_by_brute_force(layer, x[0], i, j), atol=1e-5, rtol=1e-5)
 inside_at_corner = sum(1 for a in range(-2, 3) for b in range(-2, 3) if 0 <= a < 7 and 0 <= b < 9)
 check(corner_neighbours == inside_at_corner,
       f"corner_neighbours = {corner_neighbours}: the in-image neighbours of pixel (0, 0) in a 5×5 window")

@@ -30,13 +30,16 @@
 #    Hints: that polynomial is convex for $\sigma > 0$, so Newton's iteration started to the right of the root
 #    approaches it from the right, never overshooting; find a starting point where the polynomial is
 #    positive, for every $L$. Iterate a fixed number of times (30 is plenty), vectorised over `loss`.
+#
+# While the check runs your functions, the package's `syndist.mtl.optimal_sigma`, `regulariser` and
+# `UncertaintyWeighting` refuse to be called.
 
 # %%
 import math
 
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 
 def paper_total(sigma: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
@@ -61,12 +64,17 @@ def paper_optimal_sigma(loss: torch.Tensor) -> torch.Tensor:
 losses = torch.tensor([1e-3, 0.04, 0.5, 1.0, 2.0, 6.75, 10.0, 300.0], dtype=torch.float64)
 grid = torch.logspace(-3, 3, 60001, dtype=torch.float64)  # σ from 0.001 to 1000, 0.023 % apart
 
+no_shortcuts = forbid("syndist.mtl.optimal_sigma", "syndist.mtl.regulariser",
+                      "syndist.mtl.UncertaintyWeighting.forward")  # refused while your functions run
 sigmas = torch.tensor([0.3, 1.0, 2.5], dtype=torch.float64)
-compare("paper_total", paper_total(sigmas, torch.tensor([0.1, 1.0, 4.0], dtype=torch.float64)),
+with no_shortcuts:
+    total = paper_total(sigmas, torch.tensor([0.1, 1.0, 4.0], dtype=torch.float64))
+compare("paper_total", total,
         torch.tensor([0.1 / 0.18 + math.log(1.3), 0.5 + math.log(2.0), 4.0 / 12.5 + math.log(3.5)],
                      dtype=torch.float64), atol=1e-12)
 
-found = paper_optimal_sigma(losses.clone())
+with no_shortcuts:
+    found = paper_optimal_sigma(losses.clone())
 check(found.shape == losses.shape and found.dtype == torch.float64, "one float64 σ per loss")
 check(bool((found > 0).all()), "every σ is positive")
 s = found.clone().requires_grad_(True)

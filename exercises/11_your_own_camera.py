@@ -28,11 +28,14 @@
 #    $\sum_p w_p\,(\rho(\theta_p) - t_p)^2$ — a weighted linear least-squares problem (no constant term:
 #    $\rho(0) = 0$). Return a float64 array of four numbers. `numpy.linalg.lstsq` is allowed, the library's
 #    `syndist.camera.fit_woodscape_to_opencv` is not.
+#
+# While the check runs your functions, the package's fit (`fit_woodscape_to_opencv`, and the
+# `fisheye_from_opencv` built on it) and its inverse of $\theta_d$ refuse to be called.
 
 # %%
 import numpy as np
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 
 def theta_of_radius(r: np.ndarray, D) -> np.ndarray:
@@ -57,7 +60,10 @@ def fit_rho(theta: np.ndarray, target: np.ndarray, weight: np.ndarray) -> np.nda
 D = (0.0034824, 0.00071503, -0.0020532, 0.00020294)
 rng = np.random.default_rng(0)
 r = np.sort(rng.uniform(0.0, 1.9, 2000))
-theta = theta_of_radius(r.copy(), D)
+no_shortcuts = forbid("syndist.camera.fit_woodscape_to_opencv", "syndist.camera.fisheye_from_opencv",
+                      "syndist.camera._invert_increasing")  # refused while your functions run
+with no_shortcuts:
+    theta = theta_of_radius(r.copy(), D)
 check(theta.shape == r.shape and theta.dtype == np.float64, "one float64 angle per radius")
 back = theta * (1 + D[0] * theta**2 + D[1] * theta**4 + D[2] * theta**6 + D[3] * theta**8)
 compare("θ_d(your θ) − r", back - r, np.zeros_like(r), atol=1e-12, rtol=0)
@@ -66,7 +72,8 @@ f = 190.978
 phi = rng.uniform(0, 2 * np.pi, r.size)
 weight = np.cos(phi) ** 2 + (1.02 * np.sin(phi)) ** 2
 target = f * r
-k = np.asarray(fit_rho(theta, target, weight), dtype=np.float64)
+with no_shortcuts:
+    k = np.asarray(fit_rho(theta, target, weight), dtype=np.float64)
 check(k.shape == (4,), "four coefficients k1..k4 (ρ has no constant term)")
 residual = k[0] * theta + k[1] * theta**2 + k[2] * theta**3 + k[3] * theta**4 - target
 powers = np.stack([theta**i for i in range(1, 5)])

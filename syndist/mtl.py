@@ -268,7 +268,7 @@ def optimal_sigma(loss, form: str = "paper") -> torch.Tensor:
     return torch.where(discriminant > 0, cardano, trigonometric)
 
 
-# %% book/08_multitask_weighting.py, cell 41
+# %% book/08_multitask_weighting.py, cell 44
 class UncertaintyWeighting(nn.Module):
     """Homoscedastic-uncertainty task weighting: ``Σ_i L_i / (2σ_i²) + r(σ_i)`` with a learnt σ per task.
 

@@ -10,6 +10,10 @@ fail it.
   ``block`` counts the solution's ``### BEGIN SOLUTION`` … ``### END SOLUTION`` blocks from 1 in file order
   and ``code`` replaces that block (dedented, then indented like the block's ``BEGIN`` marker); blocks not
   named keep the solution.
+* A wrong answer described as ``"calls the package: …"`` (or ``"calls kornia: …"``) takes the shortcut of
+  calling a library function that does the exercise's work; it must be refused by the check's ``forbid``,
+  with the message "this exercise asks you to write it yourself", not merely fail a comparison. Every
+  exercise has one, except those whose answer the package does not have (``NOTHING_TO_FORBID``).
 
 The notebooks of one exercise run one after another in one kernel, its namespace cleared (``%reset -f``)
 before each: every notebook defines all it uses, and a kernel start costs more than most exercises.
@@ -36,6 +40,19 @@ WRONG_ANSWER_FOLDER = Path(__file__).resolve().parent / "wrong_answers"
 
 BEGIN_SOLUTION = "### BEGIN SOLUTION"
 END_SOLUTION = "### END SOLUTION"
+
+REFUSAL = "this exercise asks you to write it yourself"  # what syndist.grading.forbid says to a refused call
+CALLS_THE_PACKAGE = "calls the package"
+# Exercises whose answer no function of the package computes: nothing for their checks to forbid.
+NOTHING_TO_FORBID = {
+    "00_introduction": "depth from distance and angle is one product; the package has no function for it",
+    "10_ablations": "a new AblationRow is built with the package by design, and no function pairs runs by seed",
+}
+
+
+def refused_by_forbid(description: str) -> bool:
+    """Whether a wrong answer takes a library's shortcut ("calls the package: …", "calls kornia: …")."""
+    return description.startswith((CALLS_THE_PACKAGE, "calls kornia"))
 
 
 def load_wrong_answers(path: Path) -> dict[str, dict[int, str]]:
@@ -140,12 +157,17 @@ def code_cell_of_line(text: str, line: int) -> int:
     return len(starts) - 1
 
 
-def assert_rejected(solution: Path, replacements: dict[int, str], run: Callable[[nbformat.NotebookNode], None]) -> None:
+def assert_rejected(solution: Path, replacements: dict[int, str], run: Callable[[nbformat.NotebookNode], None],
+                    refused: bool = False) -> None:
     """Run ``solution`` with ``replacements`` in place of its blocks (by ``run(notebook)``); it must fail its check.
+
+    With ``refused``, it must fail because the check's ``forbid`` refused a call: the error's message says
+    "this exercise asks you to write it yourself".
 
     Raises:
         AssertionError: the notebook ran through (the check let the answer pass), failed with anything but
-            an ``AssertionError`` (a typo, not the check), or failed before the replaced block.
+            an ``AssertionError`` (a typo, not the check), failed before the replaced block, or, with
+            ``refused``, failed without the refusal's message.
     """
     text, first_line = replace_blocks(solution.read_text(encoding="utf-8"), replacements)
     notebook = jupytext.reads(text, fmt="py:percent")
@@ -155,6 +177,8 @@ def assert_rejected(solution: Path, replacements: dict[int, str], run: Callable[
         assert error.ename == "AssertionError", f"failed with {error.ename}, not in the check: {error.evalue}"
         replaced = code_cell_of_line(text, first_line)
         assert failed_cell(notebook) >= replaced, "failed before the replaced block ran"
+        if refused:
+            assert REFUSAL in error.evalue, f"rejected, but not as a call the exercise forbids: {error.evalue}"
     else:
         raise AssertionError(f"{solution.name}: the check lets this wrong answer pass")
 
@@ -167,7 +191,8 @@ def _cases() -> list:
         cases.append(pytest.param(solution, "template", None, id=f"{solution.stem}: template"))
         wrong = WRONG_ANSWER_FOLDER / solution.name
         for description, replacements in (load_wrong_answers(wrong) if wrong.is_file() else {}).items():
-            cases.append(pytest.param(solution, "wrong", replacements, id=f"{solution.stem}: {description}"))
+            kind = "refused" if refused_by_forbid(description) else "wrong"
+            cases.append(pytest.param(solution, kind, replacements, id=f"{solution.stem}: {description}"))
     return cases
 
 
@@ -184,6 +209,13 @@ def test_every_exercise_has_wrong_answers(solution: Path):
     for description, replacements in answers.items():
         replace_blocks(solution.read_text(encoding="utf-8"), replacements)  # every block it names exists
         assert description.strip(), "a wrong answer needs a description"
+    shortcuts = [d for d in answers if d.startswith(CALLS_THE_PACKAGE)]
+    forbids = "forbid(" in solution.read_text(encoding="utf-8")
+    if solution.stem in NOTHING_TO_FORBID:
+        assert not forbids and not shortcuts, f"{solution.stem} has something to forbid: not NOTHING_TO_FORBID"
+    else:
+        assert shortcuts, f"{path.relative_to(ROOT)}: no wrong answer that {CALLS_THE_PACKAGE} (to be refused)"
+        assert forbids, f"{solution.name}: its check forbids nothing, so it cannot refuse the package's answer"
 
 
 def test_every_wrong_answer_file_has_an_exercise():
@@ -211,7 +243,7 @@ def test_exercise(solution: Path, kind: str, replacements: dict[int, str] | None
         first_todo = next(i for i, c in enumerate(code_cells) if "raise NotImplementedError" in c.source)
         assert failed_cell(notebook) >= first_todo, "the template failed before the learner's first task"
     else:
-        assert_rejected(solution, replacements, run)
+        assert_rejected(solution, replacements, run, refused=kind == "refused")
 
 
 # The machinery itself, on a toy exercise: a check that cannot fail must be caught.
@@ -286,6 +318,56 @@ def test_machinery_fails_when_the_notebook_breaks_before_the_block(tmp_path: Pat
     toy.write_text("# %%\nassert False, 'broken set-up'\n\n" + TOY, encoding="utf-8")
     with pytest.raises(AssertionError, match="before the replaced block"):
         assert_rejected(toy, {1: "return 3 * x"}, run_toy)
+
+
+TOY_FORBID = '''# %% [markdown]
+# # Toy · invert a pose by hand
+
+# %%
+import torch
+
+
+def invert(T):
+    ### BEGIN SOLUTION
+    R, t = T[:, :3, :3], T[:, :3, 3:]
+    out = torch.eye(4).repeat(T.shape[0], 1, 1)
+    out[:, :3, :3], out[:, :3, 3:] = R.transpose(1, 2), -R.transpose(1, 2) @ t
+    return out
+    ### END SOLUTION
+
+
+# %%
+from syndist.grading import compare, forbid
+
+T = torch.eye(4)[None]
+T[0, :3, 3] = torch.tensor([1.0, 2.0, 3.0])
+with forbid("syndist.geometry.invert_pose"):
+    got = invert(T)
+compare("translation of the inverse", got[0, :3, 3], [-1.0, -2.0, -3.0], atol=1e-6, rtol=0)
+'''
+
+
+@pytest.fixture
+def toy_forbid(tmp_path: Path) -> Path:
+    path = tmp_path / "00_toy_forbid.py"
+    path.write_text(TOY_FORBID, encoding="utf-8")
+    return path
+
+
+def test_machinery_refuses_a_call_to_the_package(toy_forbid: Path, run_toy):
+    run_toy(jupytext.read(toy_forbid))  # the solution passes, inside forbid
+    shortcut = "from syndist.geometry import invert_pose\n\nreturn invert_pose(T)\n"
+    assert_rejected(toy_forbid, {1: shortcut}, run_toy, refused=True)
+    # The same shortcut through a name imported before the check: still refused.
+    aliased = TOY_FORBID.replace("import torch\n", "import torch\n\nfrom syndist.geometry import invert_pose as inv\n")
+    toy_forbid.write_text(aliased, encoding="utf-8")
+    assert_rejected(toy_forbid, {1: "return inv(T)\n"}, run_toy, refused=True)
+
+
+def test_machinery_fails_on_a_refusal_for_another_reason(toy_forbid: Path, run_toy):
+    # A plainly wrong inverse is rejected by the comparison, not refused: "refused" must not accept it.
+    with pytest.raises(AssertionError, match="not as a call the exercise forbids"):
+        assert_rejected(toy_forbid, {1: "return T.clone()\n"}, run_toy, refused=True)
 
 
 def test_kernel_forgets_the_previous_notebook(toy: Path, run_toy):

@@ -26,13 +26,16 @@
 # `rho_derivative(theta, k)` (dρ/dθ) and `newton_inverse(r, k, steps)`: start at θ₀ = r/k1 (the equidistant
 # guess) and take `steps` Newton steps θ ← θ − (ρ(θ) − r)/ρ'(θ). Shapes: `r` is (N,) pixels, `k` a list of
 # four numbers. (Chapter 01 explains why this converges on the part of ρ that is increasing.)
+#
+# Write all three yourself: while the check runs your functions, the package's `syndist.camera` projection,
+# `rho_derivative` and inverses of ρ refuse to be called.
 
 # %%
 import math
 
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 K_FV = [339.749, -31.988, 48.275, -7.201]  # the WoodScape front camera
 
@@ -81,6 +84,9 @@ def newton_inverse(r: torch.Tensor, k, steps: int = 5) -> torch.Tensor:
 # checks your derivative against autograd, and your inverse against a bisection that needs no derivative.
 
 # %%
+no_shortcuts = forbid("syndist.camera.fisheye_project", "syndist.camera.fisheye_project_autograd",
+                      "syndist.camera.FisheyeProjection.forward", "syndist.camera.rho_derivative",
+                      "syndist.camera.solve_rho", "syndist.camera.invert_rho")  # refused while your code runs
 generator = torch.Generator().manual_seed(0)
 points = torch.randn(2, 3, 200, generator=generator, dtype=torch.float64) * 5
 points[0, :, 0] = torch.tensor([0.0, 0.0, 2.0])  # a point on the optical axis
@@ -94,10 +100,13 @@ for b in range(2):
         rho_n = f * math.atan2(chi, z)
         expected[b, :, n] = torch.tensor([cx, cy] if chi == 0 else [rho_n * x / chi + cx, rho_n * y / chi + cy],
                                          dtype=torch.float64)
-compare("equidistant projection", equidistant_project(points, f, cx, cy), expected, atol=1e-6, rtol=0)
+with no_shortcuts:
+    projected = equidistant_project(points, f, cx, cy)
+compare("equidistant projection", projected, expected, atol=1e-6, rtol=0)
 
 axis = torch.tensor([[[0.0], [0.0], [2.0]]], dtype=torch.float64, requires_grad=True)
-pixel = equidistant_project(axis, f, cx, cy)
+with no_shortcuts:
+    pixel = equidistant_project(axis, f, cx, cy)
 pixel.sum().backward()
 finite = torch.isfinite(pixel).all() and torch.isfinite(axis.grad).all()
 check(finite, "no NaN on the optical axis, nor in its gradient")
@@ -107,7 +116,8 @@ compare("∂u/∂x on the axis (= f/z)", axis.grad[0, 0, 0], f / 2.0, atol=1e-9,
 # ∂u/∂x = f·(π/2)·y²/χ³, ∂u/∂y = −f·(π/2)·xy/χ³, ∂u/∂z = −f·x/χ² (and v alike, x and y swapped).
 x, y = 3.0, 4.0
 plane = torch.tensor([[[x], [y], [0.0]]], dtype=torch.float64, requires_grad=True)
-pixel = equidistant_project(plane, f, cx, cy)
+with no_shortcuts:
+    pixel = equidistant_project(plane, f, cx, cy)
 half_pi_f = f * math.pi / 2
 by_hand = torch.tensor([cx + half_pi_f * x / 5, cy + half_pi_f * y / 5], dtype=torch.float64)  # χ = 5
 compare("pixel of (3, 4, 0)", pixel.flatten(), by_hand, atol=1e-9, rtol=0)
@@ -118,16 +128,20 @@ compare("∂(u, v)/∂(x, y, z) at (3, 4, 0)", gradients, by_hand, atol=1e-9, rt
 
 theta = torch.linspace(0.0, 1.9, 50, dtype=torch.float64, requires_grad=True)
 (autograd,) = torch.autograd.grad(rho(theta, K_FV).sum(), theta)
-compare("dρ/dθ", rho_derivative(theta.detach(), K_FV), autograd, atol=1e-9, rtol=0)
+with no_shortcuts:
+    slope = rho_derivative(theta.detach(), K_FV)
+compare("dρ/dθ", slope, autograd, atol=1e-9, rtol=0)
 
 radius = torch.linspace(1.0, 800.0, 300, dtype=torch.float64)
 lo, hi = torch.zeros_like(radius), torch.full_like(radius, 2.0)
 for _ in range(60):  # bisection: slow but sure, on [0, 2] where ρ is increasing
     mid = (lo + hi) / 2
     lo, hi = torch.where(rho(mid, K_FV) < radius, mid, lo), torch.where(rho(mid, K_FV) < radius, hi, mid)
-compare("θ = ρ⁻¹(r), 5 Newton steps", newton_inverse(radius, K_FV, steps=5), (lo + hi) / 2, atol=1e-9, rtol=0)
-one_step_error = (newton_inverse(radius, K_FV, steps=1) - (lo + hi) / 2).abs().max().item()
-two_step_error = (newton_inverse(radius, K_FV, steps=2) - (lo + hi) / 2).abs().max().item()
+with no_shortcuts:
+    inverse = {steps: newton_inverse(radius, K_FV, steps=steps) for steps in (1, 2, 5)}
+compare("θ = ρ⁻¹(r), 5 Newton steps", inverse[5], (lo + hi) / 2, atol=1e-9, rtol=0)
+one_step_error = (inverse[1] - (lo + hi) / 2).abs().max().item()
+two_step_error = (inverse[2] - (lo + hi) / 2).abs().max().item()
 check(
     two_step_error < one_step_error**2 * 10,
     "the error is roughly squared at every step (quadratic convergence)",

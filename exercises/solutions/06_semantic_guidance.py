@@ -30,6 +30,9 @@
 # 3. The guide is a one-hot encoding of the semantic labels (ten channels). Two neighbours of different
 #    classes then have $\lVert F_{ij} - F_{ab} \rVert^2 = 2$. Set `sigma_for_one_percent` to the bandwidth
 #    at which such a neighbour gets exactly $K = 0.01$ (below it, a class edge lets less than 1 % through).
+#
+# While the check runs your functions, the package's `adaptive_kernel`, `pixel_adaptive_conv2d` (and its
+# reference and layer) and `F.unfold` refuse to be called.
 
 # %%
 import math
@@ -37,7 +40,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from syndist.grading import compare
+from syndist.grading import compare, forbid
 
 
 def kernel_at_offset(guide: torch.Tensor, sigma: float, dy: int, dx: int) -> torch.Tensor:
@@ -117,21 +120,26 @@ def pac_by_brute_force(x, guide, weight, bias, sigma):
     return out
 
 
+no_shortcuts = forbid(*(f"syndist.models.pac.{name}" for name in (
+    "adaptive_kernel", "pixel_adaptive_conv2d", "pixel_adaptive_conv2d_reference",
+    "PixelAdaptiveConv2dFunction.forward")), "torch.nn.functional.unfold")  # refused while your functions run
 torch.manual_seed(0)
 guide = torch.randn(2, 5, 7, 9)
 reference_kernels = kernel_by_brute_force(guide, 1.3)  # B×3×3×H×W
 for dy in (-1, 0, 1):
     for dx in (-1, 0, 1):
-        compare(f"K at offset ({dy:+d}, {dx:+d})", kernel_at_offset(guide, 1.3, dy, dx),
-                reference_kernels[:, 1 + dy, 1 + dx].unsqueeze(1), atol=1e-6, rtol=1e-5)
+        with no_shortcuts:
+            kernel = kernel_at_offset(guide, 1.3, dy, dx)
+        compare(f"K at offset ({dy:+d}, {dx:+d})", kernel, reference_kernels[:, 1 + dy, 1 + dx].unsqueeze(1),
+                atol=1e-6, rtol=1e-5)
 
 x = torch.randn(2, 4, 7, 9)
 weight, bias = torch.randn(6, 4, 3, 3), torch.randn(6)
-compare("PAC, random guide", pac_by_offsets(x, guide, weight, bias, 1.3),
-        pac_by_brute_force(x, guide, weight, bias, 1.3), atol=1e-5, rtol=1e-5)
 constant = torch.ones(2, 5, 7, 9)
-compare("PAC, constant guide = conv", pac_by_offsets(x, constant, weight, bias, 1.3),
-        F.conv2d(x, weight, bias, padding=1), atol=1e-5, rtol=1e-5)
+with no_shortcuts:
+    out, out_constant = pac_by_offsets(x, guide, weight, bias, 1.3), pac_by_offsets(x, constant, weight, bias, 1.3)
+compare("PAC, random guide", out, pac_by_brute_force(x, guide, weight, bias, 1.3), atol=1e-5, rtol=1e-5)
+compare("PAC, constant guide = conv", out_constant, F.conv2d(x, weight, bias, padding=1), atol=1e-5, rtol=1e-5)
 
 # Two one-hot vectors of different classes are √2 apart, two of the same class 0 apart.
 compare("K across a class edge", math.exp(-2 / (2 * sigma_for_one_percent**2)), 0.01, atol=1e-9, rtol=0)

@@ -14,7 +14,7 @@
 # %% [markdown]
 # # Exercise 07 · the dynamic-object mask and the IoU of moving objects
 #
-# **Part 1.** Write `semantic_mask(target, warped)`, SynDistNet's Eq. 8 for one warped source frame:
+# **Part 1.** Write `semantic_mask(target, warped)`, SynDistNet's Eq. 7 for one warped source frame:
 # $\mu_{ij} = 1$ where neither the target label $M_{t,ij}$ nor the warped source label $M_{t'\to t,ij}$ is a dynamic
 # class (WoodScape's 4 person, 5 rider, 6 vehicles, 7 bicycle, 8 motorcycle), 0 elsewhere.
 #
@@ -23,20 +23,21 @@
 # a dynamic pixel.
 #
 # Shapes: `target` and `warped` are B×H×W int64 labels; return a B×1×H×W bool mask and a (B,) float tensor.
-# Use torch only (not `syndist.masking`).
+# Use torch only (not `syndist.masking`): while the check runs your functions, the package's `dynamic_mask`
+# and `moving_iou` refuse to be called.
 
 # %%
 import math
 
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 DYNAMIC = (4, 5, 6, 7, 8)
 
 
 def semantic_mask(target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-    """Eq. 8 for one warped source: B×1×H×W bool, true where neither label is dynamic."""
+    """Eq. 7 for one warped source: B×1×H×W bool, true where neither label is dynamic."""
     ### BEGIN SOLUTION
     classes = torch.tensor(DYNAMIC)
     dynamic = torch.isin(target, classes) | torch.isin(warped, classes)
@@ -86,9 +87,9 @@ for b in range(B):
             union += a or s
     expected_iou.append(inside / union if union else math.nan)
 
-mask = semantic_mask(target, warped)
+with forbid("syndist.masking.dynamic_mask", "syndist.masking.moving_iou"):  # refused while your functions run
+    mask, iou = semantic_mask(target, warped), dynamic_iou(target, warped)
 check(mask.shape == (B, 1, H, W) and mask.dtype == torch.bool, "the mask is a B×1×H×W bool tensor")
-compare("mask (Eq. 8)", mask, expected_mask, atol=0, rtol=0)
-iou = dynamic_iou(target, warped)
+compare("mask (Eq. 7)", mask, expected_mask, atol=0, rtol=0)
 check(iou.shape == (B,), "one IoU per image")
 compare("IoU of dynamic pixels", iou, torch.tensor(expected_iou, dtype=torch.float64), atol=1e-6, rtol=0)

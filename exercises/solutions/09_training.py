@@ -24,12 +24,14 @@
 #   $\delta_1 = \frac1N\sum [\max(\hat d/d, d/\hat d) < 1.25]$, and the dataset's values are the **mean over
 #   images** (an image with no counted pixel is left out).
 #
-# Write `abs_rel_and_delta(pred, gt, max_distance)` for `B×1×H×W` tensors, returning the two floats.
+# Write `abs_rel_and_delta(pred, gt, max_distance)` for `B×1×H×W` tensors, returning the two floats. Count
+# them yourself: while the check runs your function, the package's `syndist.metrics.distance_metrics` and
+# its helpers refuse to be called.
 
 # %%
 import torch
 
-from syndist.grading import check, compare
+from syndist.grading import check, compare, forbid
 
 
 def abs_rel_and_delta(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> tuple[float, float]:
@@ -73,11 +75,13 @@ def reference(pred, gt, cap):
     return tuple(sum(v[i] for v in per_image) / len(per_image) for i in (0, 1))
 
 
-got = abs_rel_and_delta(pred, gt, 40.0)
+with forbid("syndist.metrics.distance_metrics", "syndist.metrics.per_image_distance_metrics",
+            "syndist.metrics.DistanceAccumulator.update"):  # refused while your function runs
+    got, got80 = abs_rel_and_delta(pred, gt, 40.0), abs_rel_and_delta(pred, gt, 80.0)
 expected = reference(pred, gt, 40.0)
 compare("Abs Rel", got[0], expected[0], atol=1e-6, rtol=1e-6)
 compare("δ < 1.25", got[1], expected[1], atol=1e-6, rtol=1e-6)
-got80, expected80 = abs_rel_and_delta(pred, gt, 80.0), reference(pred, gt, 80.0)
+expected80 = reference(pred, gt, 80.0)
 compare("Abs Rel with an 80 m cap", got80[0], expected80[0], atol=1e-6, rtol=1e-6)
 check(abs(got[0] - got80[0]) > 1e-3, "the cap changes the result, as it should")
 print("Well done: these are the counting rules of the paper's Tables 2-5.")

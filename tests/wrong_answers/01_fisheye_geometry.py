@@ -57,6 +57,24 @@ WRONG_ANSWERS = {
         return theta
         """
     },
+    "calls the package: syndist.camera.fisheye_project with k = (f, 0, 0, 0)": {
+        1: """
+        from syndist.camera import fisheye_project
+
+        B = points.shape[0]
+        k = points.new_tensor([f, 0.0, 0.0, 0.0]).expand(B, 4)
+        ones = points.new_ones(B)
+        pixels, _ = fisheye_project(points, k, cx * ones, cy * ones, ones, math.pi * ones)
+        return pixels
+        """
+    },
+    "calls the package: syndist.camera.rho_derivative": {
+        2: """
+        from syndist.camera import rho_derivative as package_rho_derivative
+
+        return package_rho_derivative(theta[None], torch.tensor([k], dtype=theta.dtype))[0]
+        """
+    },
     "iterates to convergence, ignoring steps": {
         3: """
         theta = r / k[0]

@@ -45,6 +45,15 @@ dt = (float(current["timestamp"]) - float(previous["timestamp"])) * 1e-3
 return 0.5 * (float(current["ego_speed"]) + float(previous["ego_speed"])) / 3.6 * dt
 """
     },
+    "calls the package: syndist.losses.displacement_from_speed": {
+        2: """
+from syndist.losses import displacement_from_speed
+
+seconds = (float(current["timestamp"]) - float(previous["timestamp"])) * 1e-6
+speed = 0.5 * (float(current["ego_speed"]) + float(previous["ego_speed"]))
+return float(displacement_from_speed(torch.tensor(speed), torch.tensor(seconds)))
+"""
+    },
     "the current frame's speed only": {
         2: """
 dt = (float(current["timestamp"]) - float(previous["timestamp"])) * 1e-6

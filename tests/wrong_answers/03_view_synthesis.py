@@ -25,6 +25,22 @@ WRONG_ANSWERS = {
     },
     "zero padding instead of the border": {1: _WARP.replace('padding_mode="border"', 'padding_mode="zeros"')},
     "meshgrid's row index taken for u": {1: _WARP.replace("v, u = torch.meshgrid", "u, v = torch.meshgrid")},
+    "calls the package: syndist.geometry.view_synthesis through a PinholeCamera": {
+        1: """
+from syndist.camera import PinholeCamera
+from syndist.geometry import view_synthesis
+
+camera = PinholeCamera.from_matrix(K, W, H)
+return view_synthesis(source, depth, T, camera)[0]
+"""
+    },
+    "calls the package: syndist.geometry.pose_to_neighbour": {
+        2: """
+from syndist.geometry import pose_to_neighbour
+
+return pose_to_neighbour(axis_angle, translation, -1)
+"""
+    },
     "negates ω and t: the inverse only of a pure translation": {
         2: "return pose_from_axis_angle(-axis_angle, -translation)\n"
     },

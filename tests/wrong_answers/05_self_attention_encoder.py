@@ -63,6 +63,16 @@ return z
         1: _START + _IN_IMAGE + _PER_HEAD.replace("rel_rows[half, a - i + p], layer.rel_cols[half, b - j + p]",
                                                   "rel_rows[half, b - j + p], layer.rel_cols[half, a - i + p]")
     },
+    "calls the package: the layer's own forward": {1: "return layer(x)[0, :, i, j]\n"},
+    "calls the package: the obvious implementation, local_attention_unfold": {
+        1: """
+from syndist.models.attention import local_attention_unfold, relative_embeddings
+
+rel = relative_embeddings(layer.rel_rows, layer.rel_cols, layer.heads)
+z = local_attention_unfold(layer.query(x), layer.key(x), layer.value(x), rel, layer.heads)
+return z[0, :, i, j]
+"""
+    },
     "the whole window at the corner": {2: "corner_neighbours = 25\n"},
     "a 3×3 window's corner": {2: "corner_neighbours = 4\n"},
 }

@@ -39,6 +39,20 @@ WRONG_ANSWERS = {
                         "weight[:, :, 1 - dy : 2 - dy, 1 - dx : 2 - dx]")
     },
     "forgets the bias": {2: _PAC.replace("bias.view(1, -1, 1, 1).expand(B, -1, H, W).clone()", "0")},
+    "calls the package: syndist.models.pac.adaptive_kernel": {
+        1: """
+from syndist.models.pac import adaptive_kernel
+
+return adaptive_kernel(guide, sigma, 3)[:, 1 + dy, 1 + dx].unsqueeze(1)
+"""
+    },
+    "calls the package: syndist.models.pac.pixel_adaptive_conv2d": {
+        2: """
+from syndist.models.pac import pixel_adaptive_conv2d
+
+return pixel_adaptive_conv2d(x, guide, weight, bias, sigma)
+"""
+    },
     "log base 10 instead of the natural log": {3: "sigma_for_one_percent = 1 / math.sqrt(math.log10(100))\n"},
     "‖F_ij − F_ab‖² taken as 1, not 2": {3: "sigma_for_one_percent = 1 / math.sqrt(2 * math.log(100))\n"},
 }

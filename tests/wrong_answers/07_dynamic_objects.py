@@ -8,6 +8,10 @@ WRONG_ANSWERS = {
            "return (torch.isin(target, classes) | torch.isin(warped, classes)).unsqueeze(1)\n"},
     "treats every class from 4 on as dynamic (traffic signs too)": {
         1: "return ~((target >= 4) | (warped >= 4)).unsqueeze(1)\n"},
+    "calls the package: syndist.masking.dynamic_mask": {
+        1: "from syndist.masking import dynamic_mask\n\nreturn dynamic_mask(target, warped)\n"},
+    "calls the package: syndist.masking.moving_iou": {
+        2: "from syndist.masking import moving_iou\n\nreturn moving_iou(target, warped)\n"},
     "divides by the target's dynamic pixels instead of the union": {
         2: "classes = torch.tensor(DYNAMIC)\na, b = torch.isin(target, classes), torch.isin(warped, classes)\n"
            "count = a.sum(dim=(1, 2))\n"

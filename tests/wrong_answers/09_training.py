@@ -1,6 +1,12 @@
 """Typical wrong answers to exercises/09_training.py: tests/test_exercises.py checks that the exercise rejects each."""
 
 WRONG_ANSWERS = {
+    "calls the package: syndist.metrics.distance_metrics": {1: """\
+from syndist.metrics import distance_metrics
+
+metrics = distance_metrics(pred, gt, max_distance)
+return metrics["abs_rel"], metrics["a1"]
+"""},
     "averages over all pixels of the batch, not per image": {1: """\
 valid = (gt > 1e-3) & (gt <= max_distance)
 p, d = pred[valid].clamp(1e-3, max_distance), gt[valid]
