@@ -264,8 +264,10 @@ class MovingObjectMasking:
     objects are detected as mostly moving" (Sec. 3.4). During an epoch ``select`` logs the IoUs it is given
     and compares them with the threshold of the epoch before; ``end_epoch`` turns the log into the next
     threshold, ``np.quantile(log, ε)`` (linear interpolation, as ``np.percentile`` in Klingner et al.'s code).
-    An image is masked when its IoU is *below* the threshold; a NaN IoU (no dynamic pixel) is never logged or
-    masked.
+    An image is masked when its IoU is at or below the threshold: the ε fraction of images that agree least,
+    and every image tied with the last of them. Ties matter at IoU = 0: early in training, or with small
+    objects, more than ε of the images may have no overlap at all, and a strict "below" would then mask
+    none. A NaN IoU (no dynamic pixel) is never logged or masked.
 
     Several processes (DistributedDataParallel): each logs its own images; before ``end_epoch`` every process
     calls ``gather()`` (or gathers ``log`` itself and calls ``merge``), so that all compute the same
@@ -323,16 +325,16 @@ class MovingObjectMasking:
             ious: ``(B,)`` float, ``moving_iou``'s (NaN where an image has no dynamic pixel).
 
         Returns:
-            ``(B,)`` bool on the device of ``ious``: ``IoU < threshold`` from ``start_epoch`` on, else false.
+            ``(B,)`` bool on the device of ``ious``: ``IoU ≤ threshold`` from ``start_epoch`` on, else false.
         """
         check_shape("ious", ious, "B")
         if not ious.is_floating_point():
             raise ValueError(f"ious: expected a floating-point tensor, got {ious.dtype}")
         ious = ious.detach()
         self._log.append(ious.flatten())
-        if not self.active:
+        if not self.active or self.epsilon == 0:  # ε = 0 masks nothing, not the one lowest IoU
             return torch.zeros_like(ious, dtype=torch.bool)
-        return ious < self.threshold  # NaN < x is false: an image without dynamic pixels is never masked
+        return ious <= self.threshold  # NaN ≤ x is false: an image without dynamic pixels is never masked
 
     def merge(self, logs: Sequence[Sequence[float]]) -> None:
         """Replace the running epoch's log by the concatenation of ``logs``: the logs of every process, this

@@ -1,6 +1,6 @@
 """Tests of syndist.masking (chapter 07) against independent references.
 
-References: a per-pixel Python loop over the paper's Eq. 8 for ``μ``; hand counts for the IoU; the camera's
+References: a per-pixel Python loop over the paper's Eq. 7 for ``μ``; hand counts for the IoU; the camera's
 own projection rounded to the nearest pixel for the label warp; the renderer's ground-truth labels of the
 target frame; ``numpy.quantile`` for the threshold; two real processes (``gloo``) for the merged log.
 """
@@ -49,7 +49,7 @@ def test_dynamic_classes_are_woodscapes_movers():
     assert [CLASS_NAMES[c] for c in DYNAMIC_CLASSES] == ["person", "rider", "vehicles", "bicycle", "motorcycle"]
 
 
-# -- μ, the paper's Eq. 8 -------------------------------------------------------------------------------------
+# -- μ, the paper's Eq. 7 -------------------------------------------------------------------------------------
 def eq8_by_loops(target, warped, valid, classes) -> torch.Tensor:
     """μ_t,ij = 1 iff M_t,ij ∉ S_DC and M_t'→t,ij ∉ S_DC for every (valid) warped source: pixel by pixel."""
     B, H, W = target.shape
@@ -222,7 +222,7 @@ def test_select_against_numpy_quantile():
     threshold = masking.end_epoch()
     assert threshold == pytest.approx(float(np.quantile(np.array(logged), 0.1)), abs=1e-12, rel=0)
     ious = torch.tensor([0.0, threshold - 1e-6, threshold, threshold + 1e-6, 1.0, float("nan")])
-    assert masking.select(ious).tolist() == [True, True, False, False, False, False]
+    assert masking.select(ious).tolist() == [True, True, True, False, False, False]  # at or below
     assert masking.active and masking.epoch == 1
 
 
@@ -241,7 +241,7 @@ def test_select_waits_for_the_start_epoch_and_for_a_log():
     assert masking.end_epoch() is None and not masking.select(torch.tensor([0.0])).any()
 
 
-@pytest.mark.parametrize("epsilon, expected", [(0.0, []), (1.0, [True, True, False])])
+@pytest.mark.parametrize("epsilon, expected", [(0.0, []), (1.0, [True, True, True])])  # ε = 1: every image
 def test_select_at_the_ends_of_epsilon(epsilon, expected):
     masking = MovingObjectMasking(epsilon=epsilon, start_epoch=0)
     masking.select(torch.tensor([0.2, 0.5, 0.8]))
@@ -369,3 +369,30 @@ def test_on_the_gpu_everything_stays_on_the_device():
     selected = masking.select(ious)
     assert selected.is_cuda and moving_object_mask(mu, selected).is_cuda
     assert isinstance(masking.state_dict()["log"], torch.Tensor) and not masking.state_dict()["log"].is_cuda
+
+
+def test_bad_arguments_are_named():
+    labels = torch.zeros(1, 4, 4, dtype=torch.int64)
+    with pytest.raises(ValueError, match="^classes: expected a sequence of class ids, got int$"):
+        dynamic_mask(labels, [labels], classes=4)
+    with pytest.raises(ValueError, match="^warped_labels: expected a tensor or a non-empty sequence of tensors, "
+                                         "got list$"):
+        dynamic_mask(labels, [])
+    mu = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+    with pytest.raises(ValueError, match="^mu, selected: expected bool tensors, got torch.bool, torch.float32$"):
+        moving_object_mask(mu, torch.ones(1, dtype=torch.float32))
+    masking = MovingObjectMasking(epsilon=0.1, start_epoch=2)
+    with pytest.raises(ValueError, match=r"^logs: expected a sequence of IoU lists \(one per process\), got float$"):
+        masking.merge(0.5)
+    other = MovingObjectMasking(epsilon=0.2, start_epoch=2).state_dict()
+    with pytest.raises(ValueError, match=r"^state\['epsilon'\]: expected 0.1 \(this object's\), got 0.2$"):
+        masking.load_state_dict(other)
+
+
+def test_ties_at_zero_are_masked():
+    """More than ε of the images without any overlap puts the ε-quantile at 0: those images, the most
+    moving there can be, are masked, not none of them."""
+    masking = MovingObjectMasking(epsilon=0.1, start_epoch=1)
+    masking.select(torch.tensor([0.0, 0.0, 0.0, 0.4, 0.7, 0.9]))
+    assert masking.end_epoch() == 0.0
+    assert masking.select(torch.tensor([0.0, 0.01, 0.5, float("nan")])).tolist() == [True, False, False, False]
