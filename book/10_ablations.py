@@ -75,6 +75,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -188,6 +189,10 @@ check(len(kept) > 0 and min(kept.values()) > 0.9, "a car at the ego speed stays 
 # switches of the training configuration: the robust loss (`loss.robust`: `l1`, `fixed` at a given α,
 # or `adaptive`), the mask (`masking.use_masking`) and the scales (the network's `num_scales`). The
 # paper's own figures travel with each row, so every table can show them beside ours.
+#
+# The FisheyeDistanceNet row is chapter 06's distance-only network with four output scales and the L1 loss,
+# without the deformable convolutions that FisheyeDistanceNet uses and SynDistNet drops (supplementary
+# Sec. 2): the paper's figures for that row come from a network that has them, ours from one that does not.
 
 # %%
 #| export
@@ -456,6 +461,194 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
 
 
 # %% [markdown]
+# ### Deciding a contribution against seed noise
+#
+# Two rows trained with the same seed see the same samples in the same order and start from the same
+# weights wherever their networks agree (chapter 09's `shared_initialisation`), so most of what differs
+# between two seeds of one row is shared by the other row's run of that seed. A contribution is therefore
+# measured *paired*: the change $d_k = m_k(\text{row}) - m_k(\text{reference})$ of a metric in each seed $k$,
+# and its mean with a 95 % interval from Student's $t$ with $n - 1$ degrees of freedom,
+#
+# $$ \bar d \pm t_{0.975,\,n-1}\, \frac{s_d}{\sqrt n}, \qquad s_d^2 = \frac{1}{n-1}\sum_k (d_k - \bar d)^2 . $$
+#
+# A step is *decided* when its RMSE interval either excludes zero (it confirms the paper's direction or
+# refutes it) or is narrower than ±3 % of the row's RMSE (the change, whatever its sign, is negligible).
+# Otherwise it is undecided, and the width says how many seeds would decide it: the half-width shrinks
+# like $1/\sqrt n$. Each step switches one thing; two of the paper's own steps switch two (its "+ RL" row
+# also drops three output scales, its "+ Mask" row also adds the semantic head the mask needs), and the
+# crossed rows split them. The quantile of $t$ is computed here by integrating its density, since the
+# course needs no statistics package for it.
+
+# %%
+#| export
+@dataclass(frozen=True)
+class AblationStep:
+    """One paired comparison: ``row`` against ``reference``, which differ by what ``label`` names."""
+
+    label: str
+    reference: str
+    row: str
+    table: str
+
+
+ABLATION_STEPS: dict[str, AblationStep] = {
+    "scales": AblationStep("one output scale instead of four (L1)", "fisheyedistancenet", "l1_one_scale",
+                           "contributions"),
+    "robust_loss": AblationStep("the adaptive robust loss instead of L1 (one scale)", "l1_one_scale", "rl",
+                                "contributions"),
+    "paper_rl": AblationStep("the paper's '+ RL' step: the robust loss and one scale", "fisheyedistancenet", "rl",
+                             "contributions"),
+    "head_and_mask": AblationStep("a semantic head and the mask ('+ Mask')", "rl", "rl_mask", "contributions"),
+    "attention": AblationStep("self-attention ('+ Self-Attn')", "rl_mask", "rl_attn_mask", "contributions"),
+    "guidance": AblationStep("semantic guidance, with the mask ('+ SEM')", "rl_attn_mask", "syndistnet",
+                             "contributions"),
+    "mask": AblationStep("the mask, on the full network", "rl_attn_sem", "syndistnet", "contributions"),
+    "alpha_0": AblationStep("the adaptive α instead of α = 0", "alpha_0", "rl", "robust"),
+    "alpha_1": AblationStep("the adaptive α instead of α = 1", "alpha_1", "rl", "robust"),
+    "alpha_2": AblationStep("the adaptive α instead of α = 2", "alpha_2", "rl", "robust"),
+    "mtl_baseline": AblationStep("the MTL baseline instead of distance only", "rl", "rl_attn_mask", "mtl"),
+    "mtl_syndistnet": AblationStep("SynDistNet instead of distance only", "rl", "syndistnet", "mtl"),
+}
+"""The comparisons chapter 10 decides, by name: Table 2's steps (each one switch, and the paper's "+ RL" as
+it is), Table 3's fixed α against the adaptive one, Table 1's multi-task networks against distance only."""
+
+STEP_METRICS = ("rmse", "abs_rel", "moving_abs_rel")
+NEGLIGIBLE = 0.03
+"""A step whose RMSE interval is narrower than ±3 % of the row's RMSE is decided as negligible."""
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The ``p``-quantile (``p`` in (0.5, 1)) of Student's t with ``df`` degrees of freedom, by integrating
+    its density ``Γ((ν+1)/2) / (√(νπ) Γ(ν/2)) · (1 + x²/ν)^(−(ν+1)/2)`` (trapezoids on a fine grid, in the
+    variable ``x = tan u`` so that the heavy tail of ``ν = 1`` is covered) and interpolating."""
+    if not 0.5 < p < 1 or df < 1:
+        raise ValueError(f"t_quantile: expected 0.5 < p < 1 and df ≥ 1, got p = {p}, df = {df}")
+    u = np.linspace(0.0, np.pi / 2 * (1 - 1e-9), 400_001)
+    x = np.tan(u)
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    density = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df)) / np.cos(u) ** 2  # dx = du / cos² u
+    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((density[1:] + density[:-1]) / 2 * np.diff(u))])
+    return float(np.interp(p, cdf, x))
+
+
+def paired_change(runs: Mapping, reference: str, row: str, key: str) -> dict | None:
+    """The paired change of ``key`` from ``reference`` to ``row`` over the seeds both have finished.
+
+    Returns:
+        ``{"mean", "half_width", "low", "high", "n", "per_seed": {seed: d}}`` (the 95 % interval; its
+        half-width is infinite with one seed), or ``None`` without a common seed.
+    """
+    seeds = sorted(set(runs.get(reference, {})) & set(runs.get(row, {})), key=int)
+    d = {s: runs[row][s][key] - runs[reference][s][key] for s in seeds
+         if key in runs[row][s] and key in runs[reference][s]}
+    if not d:
+        return None
+    values = np.array(list(d.values()), dtype=np.float64)
+    n, mean = values.size, float(values.mean())
+    half = t_quantile(0.975, n - 1) * float(values.std(ddof=1)) / math.sqrt(n) if n > 1 else math.inf
+    return {"mean": mean, "half_width": half, "low": mean - half, "high": mean + half, "n": n, "per_seed": d}
+
+
+def decide(change: Mapping | None, row_rmse: float, paper_change: float | None) -> dict:
+    """The verdict on a step's RMSE change (:func:`paired_change`).
+
+    ``"confirms"`` or ``"refutes"`` the paper's direction (``paper_change``, the paper's own RMSE change, when
+    it measured the step; otherwise ``"better"`` or ``"worse"``) when the interval excludes zero;
+    ``"negligible"`` when it includes zero but is narrower than ±3 % of the row's RMSE; else
+    ``"undecided"``, with ``seeds_needed``: about how many seeds would bring the half-width to 3 %.
+    """
+    if change is None:
+        return {"verdict": "not run"}
+    target = NEGLIGIBLE * row_rmse
+    if change["low"] > 0 or change["high"] < 0:
+        better = change["mean"] < 0
+        if paper_change is None or paper_change == 0:
+            return {"verdict": "better" if better else "worse"}
+        return {"verdict": "confirms" if better == (paper_change < 0) else "refutes"}
+    if change["half_width"] <= target:
+        return {"verdict": "negligible"}
+    n = change["n"]
+    if n < 2:
+        return {"verdict": "undecided", "seeds_needed": None, "target": target}
+    needed = math.ceil(n * (change["half_width"] / target) ** 2)
+    return {"verdict": "undecided", "seeds_needed": needed, "target": target}
+
+
+def step_results(runs: Mapping, rows: Mapping[str, AblationRow] | None = None,
+                 steps: Mapping[str, AblationStep] | None = None) -> dict:
+    """Every step's paired changes (:data:`STEP_METRICS`, and mIoU for Table 1) and its RMSE verdict."""
+    rows = ABLATION_ROWS if rows is None else rows
+    steps = ABLATION_STEPS if steps is None else steps
+    out = {}
+    for name, step in steps.items():
+        changes = {key: paired_change(runs, step.reference, step.row, key) for key in (*STEP_METRICS, "miou")}
+        changes = {k: v for k, v in changes.items() if v is not None}
+        paper = [rows[n].paper.get("rmse") if n in rows else None for n in (step.reference, step.row)]
+        paper_change = None if None in paper else paper[1] - paper[0]
+        seeds = runs.get(step.row, {})
+        row_rmse = float(np.mean([m["rmse"] for m in seeds.values() if "rmse" in m])) if seeds else math.nan
+        out[name] = {"label": step.label, "reference": step.reference, "row": step.row, "table": step.table,
+                     "changes": changes, "paper_rmse_change": paper_change,
+                     **decide(changes.get("rmse"), row_rmse, paper_change)}
+    return out
+
+
+# %% [markdown]
+# What learnt, and whether the mask acted, is read from each run's `log.jsonl`: the σ of each task at the
+# end and the σ* that the final losses imply (chapter 08's `optimal_sigma`, on the mean of the last tenth
+# of the logged losses), the final α and c, and per epoch the shares of pixels and of images the mask
+# removed.
+
+# %%
+#| export
+def run_dynamics(run: str | Path) -> dict:
+    """What a run's log says about its learnt loss parameters and its mask (empty without a log).
+
+    Returns:
+        ``{"sigma": {task: final σ}, "sigma_optimum": {task: σ*}, "alpha", "scale", "mask_epochs": [...],
+        "mask_pixels", "mask_images" (means over the epochs the mask was active), "trajectory": {"step",
+        "sigma_distance", "sigma_semantic", "alpha"}}``, the keys a run has.
+    """
+    from syndist.mtl import FORMS, optimal_sigma
+
+    run = Path(run)
+    path = run / "log.jsonl"
+    if not path.is_file():
+        return {}
+    records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    steps = [r for r in records if "loss" in r]
+    out: dict = {}
+    if steps:
+        tail = steps[-max(1, len(steps) // 10):]
+        last = steps[-1]
+        sigmas = {k.removeprefix("sigma_"): v for k, v in last.items() if k.startswith("sigma_")}
+        if sigmas:
+            import yaml
+
+            config = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else {}
+            form = (config.get("mtl") or {}).get("form", "paper")
+            out["sigma"] = sigmas
+            if form in FORMS:
+                out["sigma_optimum"] = {t: float(optimal_sigma(float(np.mean([r[t] for r in tail])), form))
+                                        for t in sigmas if all(t in r for r in tail)}
+        for key in ("alpha", "scale"):
+            if key in last:
+                out[key] = last[key]
+        trajectory = {"step": [r["step"] for r in steps]}
+        for key in ("sigma_distance", "sigma_semantic", "alpha"):
+            if key in last:
+                trajectory[key] = [r.get(key) for r in steps]
+        out["trajectory"] = trajectory
+    epochs = [dict(r["mask"], epoch=r["epoch"]) for r in records if "mask" in r]
+    if epochs:
+        active = [e for e in epochs if e["active"]]
+        out["mask_epochs"] = epochs
+        out["mask_pixels"] = float(np.mean([e["pixels"] for e in active])) if active else 0.0
+        out["mask_images"] = float(np.mean([e["images"] for e in active])) if active else 0.0
+    return out
+
+
+# %% [markdown]
 # The tables: for every metric the mean ± standard deviation over seeds, and for every row the relative
 # change against the row the paper measures it against, ours beside the paper's. In Table 2 that is the
 # row above, so each row shows what its one added contribution changed; in Table 1 the single-task
@@ -497,7 +690,14 @@ def collect_results(out: str | Path, rows: Mapping[str, AblationRow] | None = No
     baselines = json.loads(baselines_path.read_text()) if baselines_path.is_file() else {}
     described = {n: {"label": r.label, "tables": list(r.tables), "paper": dict(r.paper)} for n, r in rows.items()
                  if n in runs}
-    return {"runs": runs, "summary": summary, "baselines": baselines, "rows": described}
+    lead_path = out / "baselines_lead.json"
+    results = {"runs": runs, "summary": summary, "baselines": baselines, "rows": described,
+               "dynamics": {n: {s: run_dynamics(out / "runs" / n / f"seed_{s}") for s in seeds}
+                            for n, seeds in runs.items()},
+               "steps": step_results(runs, rows)}
+    if lead_path.is_file():
+        results["baselines_lead"] = json.loads(lead_path.read_text())
+    return results
 
 
 def _cell(stats: Mapping | None, key: str) -> str:
@@ -753,10 +953,25 @@ def write_results(out: str | Path, meta: Mapping | None = None, rows: Mapping[st
         invocations.append(dict(meta))
         _write_json(meta_path, {"invocations": invocations})
     results["meta"] = {"invocations": invocations}
+    results["provenance"] = run_provenance(results["runs"], invocations)
     _write_json(out / "results.json", results)
     write_csv(results, out / "results.csv")
     (out / "results.md").write_text(markdown_tables(results), encoding="utf-8")
     return results
+
+
+def run_provenance(runs: Mapping, invocations: Sequence[Mapping]) -> dict:
+    """For each finished run, the command and commit of the first ``syndist ablate`` call that asked for it
+    (its row and seed; a call without rows asked for every row)."""
+    out: dict = {}
+    for name, seeds in runs.items():
+        for seed in seeds:
+            for call in invocations:
+                asked = call.get("ablation", {})
+                if (not asked.get("rows") or name in asked["rows"]) and int(seed) in asked.get("seeds", ()):
+                    out.setdefault(name, {})[seed] = {"command": call.get("command"), "commit": call.get("commit")}
+                    break
+    return out
 
 
 def _job(args) -> tuple[str, int, dict]:
@@ -789,6 +1004,9 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     write_results(out, meta, described)
     if not (out / "baselines.json").is_file():
         _write_json(out / "baselines.json", fit_baselines(base, ablation.split))
+    lead = lead_split(base.data.root, ablation.split)  # the drives behind a car at the ego speed, apart
+    if lead is not None and not (out / "baselines_lead.json").is_file():
+        _write_json(out / "baselines_lead.json", fit_baselines(base, lead))
     jobs = [(name, row, seed) for seed in ablation.seeds for name, row in chosen.items()]
     if ablation.jobs <= 1:
         for name, row, seed in jobs:
@@ -924,25 +1142,43 @@ check(resumed["step"] == 4 and all(resumed[k] == straight[k] for k in straight i
 # %% [markdown]
 # ## 5 · The tables, measured
 #
-# The committed run trained every row of the three tables, and the two crossed rows, with two seeds on
-# the laptop benchmark, from the laptop base `configs/ablation_laptop.yaml`, for the number of updates
-# printed below, and evaluated each on the benchmark's test images (40 m cap, no median scaling). Two
-# runs of `syndist ablate` on the same folder made it, the rows of the paper's tables and then the
-# crossed rows, two processes of one thread each on a two-core CPU (the time a run took is printed
-# below). Their commands, commits and configuration are in `results/ablation/results.json`;
-# `scripts/ablation_results.py` copied the small outputs there. The cell below reads them, checks that the
-# summary is what the runs say, and shows the tables beside the paper's changes.
+# The committed ablation trains the rows of the three tables, Table 2's six with the crossed row "L1, one
+# scale" and Table 3's three fixed shapes and Table 1's segmentation-only network, on the laptop benchmark
+# from `configs/ablation_laptop.yaml`, paired by seed, and evaluates each run on the benchmark's test images
+# (40 m cap, no median scaling). `syndist ablate` writes each run's small outputs (`metrics.json`,
+# `config.yaml`, `log.jsonl`) into `results/ablation/runs/ROW/seed_K/` as it finishes, and its checkpoints
+# beside them (ignored by git), so an interrupted ablation resumes from a fresh clone with the command it
+# printed: the runs already there are skipped. The cell below reads `results/ablation/results.json`, prints
+# the commands and commits that made it and which runs have finished, checks that the summary is what the
+# runs say, and shows the tables beside the paper's changes.
+#
+# What every row shares is the course's own, not the paper's: it is what lets a 128×64 network learn in
+# 900 updates on two CPU cores, and chapter 09 measures each piece. The output starts at 2 m
+# (`init_distance`) instead of about 50 m; Adam at $3\cdot10^{-4}$ replaces Ranger at $10^{-4}$, whose
+# warm-up would last the whole budget; the pose network reads the car's motion (`pose_frame: vehicle`) on a
+# flat road (`pose_prior: planar`), a prior the synthetic world's flat, no-slip drives suit exactly and
+# real roads only approximately; the resolution is 128×64 and the budget 900 updates, five epochs of the
+# benchmark's 720 training samples, instead of 17 epochs at 512×256; σ and α learn at their own rates
+# (chapter 08). What the rows switch is the paper's: the robust loss, the mask, self-attention, semantic
+# guidance, the multi-task networks, and the number of output scales.
+#
+# The committed ablation of an earlier version of this chapter (400 updates, four cameras, the pose's six
+# numbers free) could tell none of this: in seed 0 every distance-only row with one scale diverged, the
+# rear and side cameras' translations settling in wrong directions with the length fixed to speed × time,
+# as chapter 09 found for `make demo`. The planar prior removes that failure.
 
 # %%
 #| hide
 from IPython.display import Markdown, display  # noqa: E402
 
+from syndist.ablation import ABLATION_STEPS, COLUMN_NAMES, LOWER_IS_BETTER, paired_change  # noqa: E402
+
 results = json.loads((RESULTS / "results.json").read_text())
 runs, summary = results["runs"], results["summary"]
 for call in results["meta"]["invocations"]:
     print("command:", call["command"], "\n  at commit", call["commit"])
-seeds = {name: sorted(runs[name]) for name in runs}
-print({name: len(s) for name, s in seeds.items()}, "seeds per row")
+seeds = {name: sorted(runs[name], key=int) for name in runs}
+print("finished runs:", {name: s for name, s in seeds.items()})
 used = results["meta"]["invocations"][0]["base"]
 steps, batch = used["schedule"]["max_steps"], used["data"]["batch_size"]
 train_samples = (laptop.sequences - laptop.val_sequences - laptop.test_sequences) * laptop.frames * len(laptop.cameras)
@@ -953,19 +1189,20 @@ print(f"{steps} updates of batch {batch} at {used['data']['width']}×{used['data
 check(all({k: v for k, v in c["base"][section].items() if k in used[section]} == used[section]
           for c in results["meta"]["invocations"] for section in ("data", "schedule", "optim", "loss")),
       "every invocation trained on the same data, schedule, optimiser and loss settings")
+check(used["pose_prior"] == "planar" and used["optim"]["weighting_lr"] == used["optim"]["robust_lr"] == 0.01,
+      "the base reads the pose on a flat road, and σ and α learn at 1e-2")
 check(all(m["step"] == steps for r in runs.values() for m in r.values()), "every run trained the same updates")
 check(results["baselines"]["constant"]["images"] == test_images, "the test images are the benchmark's test split")
+check(all(m.get("images") == test_images for r in runs.values() for m in r.values()),
+      "every row and the baselines are evaluated on the same test images")
 minutes = [m["seconds"] / 60 for r in runs.values() for m in r.values()]
-print(f"training time of a run: {min(minutes):.1f} to {max(minutes):.1f} min, median {np.median(minutes):.1f} min")
-# the summary again, from the per-seed figures, independently of collect_results
-for name, per_seed in runs.items():
+print(f"training time of a run: {min(minutes):.1f} to {max(minutes):.1f} min, median {np.median(minutes):.1f} min "
+      "(two runs at once, one thread each, on a two-core CPU)")
+for name, per_seed in runs.items():  # the summary again, from the per-seed figures
     for key in ("rmse", "abs_rel", "miou"):
         values = [m[key] for m in per_seed.values() if key in m]
         if values:
             compare(f"{name} {key} mean", summary[name][key]["mean"], float(np.mean(values)), atol=1e-12, rtol=1e-12)
-check(all(m.get("images") == results["baselines"]["constant"]["images"] for r in runs.values() for m in r.values()),
-      "every row and the baselines are evaluated on the same test images")
-check(min(len(s) for s in seeds.values()) >= 2, "every row has at least two seeds")
 display(Markdown(markdown_tables(results, columns=("abs_rel", "rmse", "rmse_log", "a1", "moving_abs_rel", "miou"))))
 
 # %%
@@ -983,266 +1220,182 @@ def _bars(ax, names, key, title, scale=1.0):
     ax.set_title(title, fontsize=9)
 
 
-contributions = [n for n in ABLATION_ROWS if "contributions" in ABLATION_ROWS[n].tables and n in summary]
-fig, axes = plt.subplots(1, 3, figsize=(13, 3.4), gridspec_kw=dict(width_ratios=[1.3, 1, 1]))
-_bars(axes[0], contributions, "rmse", "RMSE (m), mean ± std over seeds")
+shown_rows = [n for n in ABLATION_ROWS if n in summary and "rmse" in summary[n]]
+fig, axes = plt.subplots(1, 3, figsize=(13, 0.35 * len(shown_rows) + 1.6))
+_bars(axes[0], shown_rows, "rmse", "RMSE (m), mean ± std over seeds")
 axes[0].legend(fontsize=7, loc="lower right")
-first = contributions[0]
-ours = [relative_change(summary[n]["rmse"]["mean"], summary[first]["rmse"]["mean"], "rmse") for n in contributions]
-paper = [relative_change(ABLATION_ROWS[n].paper["rmse"], ABLATION_ROWS[first].paper["rmse"], "rmse")
-         for n in contributions]
-y = np.arange(len(contributions))
-axes[1].barh(y - 0.2, ours, height=0.4, label="ours (synthetic, 400 updates)", color="tab:blue")
-axes[1].barh(y + 0.2, paper, height=0.4, label="paper (WoodScape, 17 epochs)", color="tab:orange")
-axes[1].axvline(0, color="k", lw=0.8)
-axes[1].set_yticks(y, [""] * len(y))
-axes[1].invert_yaxis()
-axes[1].set_title("RMSE improvement over the first row (%)", fontsize=9)
-axes[1].legend(fontsize=7)
-_bars(axes[2], contributions, "moving_abs_rel", "Abs Rel on moving-object pixels")
-axes[2].set_yticks(y, [""] * len(y))
+_bars(axes[1], shown_rows, "abs_rel", "Abs Rel")
+_bars(axes[2], shown_rows, "moving_abs_rel", "Abs Rel on moving-object pixels")
+for ax in axes[1:]:
+    ax.set_yticks(np.arange(len(shown_rows)), [""] * len(shown_rows))
 fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# *Left: RMSE of each row of Table 2 on the benchmark's test drives, with the two baselines. Middle: each
-# row's improvement over the FisheyeDistanceNet row, ours beside the paper's. Right: Abs Rel on the pixels
-# of moving objects, where the mask should help.*
-
-# %%
-#| echo: false
-fig, axes = plt.subplots(2, 2, figsize=(12, 5))
-mtl = [n for n in ABLATION_ROWS if "mtl" in ABLATION_ROWS[n].tables and n in summary]
-_bars(axes[0, 0], [n for n in mtl if "miou" in summary[n]], "miou", "mIoU (%), Table 1", scale=100)
-_bars(axes[0, 1], [n for n in mtl if "rmse" in summary[n]], "rmse", "RMSE (m), Table 1")
-robust = [n for n in ABLATION_ROWS if "robust" in ABLATION_ROWS[n].tables and n in summary]
-_bars(axes[1, 0], robust, "rmse", "RMSE (m), Table 3")
-crossed = [n for n in ABLATION_ROWS if "scales" in ABLATION_ROWS[n].tables and n in summary]
-_bars(axes[1, 1], crossed, "rmse", "RMSE (m), the loss and the scales crossed")
-axes[1, 1].legend(fontsize=7, loc="lower right")
-fig.tight_layout()
-plt.show()
-
-# %% [markdown]
-# *Table 1 (multi-task learning), Table 3 (the robust loss's shape) and the crossed rows on the benchmark;
-# the dotted line is the constant baseline, the dashed one the per-row median.*
+# *Each finished row on the benchmark's test drives, mean ± standard deviation over its seeds, with the
+# constant baseline (dotted) and the per-row median (dashed); right, Abs Rel on the pixels of moving
+# objects, where the mask should help.*
 #
-# ## 6 · What the networks see
+# ## 6 · What learns: σ, α and the mask
 #
-# In the spirit of the paper's Fig. 4: the same test frames (the first column behind a car at the ego
-# speed, then one frame of each camera) for the FisheyeDistanceNet row and for SynDistNet, and for the
-# "+ RL" and "+ RL + Mask" rows. Rows of each panel are image, predicted distance (0–40 m, dark is near)
-# and predicted semantics; the networks without a semantic head leave the last row empty. Only seed 0's
-# panels are kept with the book, and seed 0 is the seed in which runs diverged (section 7): a run is
-# called diverged here when its δ < 1.25 on the test images is below the constant baseline's, that is,
-# when it places fewer pixels within 25 % of the truth than one distance for every pixel does. The cell
-# below prints that figure for each pictured run; the titles above the panels repeat it.
+# Chapter 08 showed that at the network's learning rate σ cannot travel to its optimum; here σ and α have
+# rates of their own, and every run logs them. The cell below compares each two-task run's final σ with
+# the σ* that its final losses imply, prints where α and c ended in the rows that learn them, and, for the
+# rows with the mask, the share of pixels and of images the mask removed in each epoch.
 
 # %%
 #| hide
-constant_a1 = results["baselines"]["constant"]["a1"]
-pictured = [n for n in ("fisheyedistancenet", "syndistnet", "rl", "rl_mask") if (RESULTS / "panels" / f"{n}_seed0.png").is_file()]
-diverged_pictured = [n for n in pictured if runs[n]["0"]["a1"] < constant_a1]
-for n in pictured:
-    m = runs[n]["0"]
-    print(f"{ABLATION_ROWS[n].label:36s} seed 0: δ<1.25 {m['a1']:.3f} (constant {constant_a1:.3f}, margin "
-          f"{m['a1'] - constant_a1:+.3f}), RMSE {m['rmse']:.2f} m (seed 1: {runs[n]['1']['rmse']:.2f} m)"
-          + ("  diverged" if n in diverged_pictured else ""))
-from syndist.models.syndistnet import ablation_configs  # noqa: E402
-
-networks = ablation_configs()
-pair = {k: (getattr(networks[ABLATION_ROWS["rl"].network], k), getattr(networks[ABLATION_ROWS["rl_mask"].network], k))
-        for k in ("use_attention", "use_semantic_head", "use_semantic_guidance", "num_scales")}
-pair["masking.use_masking"] = (ABLATION_ROWS["rl"].settings["masking.use_masking"],
-                               ABLATION_ROWS["rl_mask"].settings["masking.use_masking"])
-print("+ RL against + RL + Mask, what differs:", {k: v for k, v in pair.items() if v[0] != v[1]})
-check(diverged_pictured == ["syndistnet", "rl"], "the pictured runs that diverged in seed 0 are SynDistNet and + RL")
-check({k for k, v in pair.items() if v[0] != v[1]} == {"use_semantic_head", "masking.use_masking"},
-      "+ RL and + RL + Mask differ by a semantic head and the mask")
+dynamics = results["dynamics"]
+sigma_ratios = {}
+for name in runs:
+    for seed, d in dynamics.get(name, {}).items():
+        if "sigma_optimum" in d:
+            sigma_ratios[(name, seed)] = {t: d["sigma"][t] / d["sigma_optimum"][t] for t in d["sigma_optimum"]}
+for (name, seed), ratio in sorted(sigma_ratios.items()):
+    d = dynamics[name][seed]
+    print(f"{name:14s} seed {seed}: " + ", ".join(f"σ_{t} {d['sigma'][t]:.3f} (σ* {d['sigma_optimum'][t]:.3f}, "
+                                                   f"{100 * (r - 1):+.0f} %)" for t, r in ratio.items()))
+alphas = {(n, s): d["alpha"] for n in runs for s, d in dynamics.get(n, {}).items() if "alpha" in d
+          and ABLATION_ROWS[n].settings.get("loss.robust") == "adaptive"}
+print("final α of the adaptive rows (from 1.0):", {f"{n}/{s}": round(a, 3) for (n, s), a in sorted(alphas.items())})
+masked = {(n, s): d for n in runs for s, d in dynamics.get(n, {}).items() if "mask_epochs" in d}
+for (n, s), d in sorted(masked.items()):
+    epochs = " ".join(f"{100 * e['pixels']:.2f}/{100 * e['images']:.0f}" for e in d["mask_epochs"])
+    print(f"mask, {n} seed {s}: % of pixels / % of images removed per epoch: {epochs}")
+check(bool(sigma_ratios) and all(abs(r - 1) < 0.2 for ratio in sigma_ratios.values() for r in ratio.values()),
+      "every two-task run ends with each σ within 20 % of the optimum its final losses imply")
+check(bool(alphas) and all(abs(a - 1.0) > 0.1 for a in alphas.values()),
+      "α moved by more than 0.1 from its start in every adaptive run")
+check(bool(masked) and all(d["mask_pixels"] > 0 for d in masked.values()),
+      "the mask removed pixels in every run that has it")
 
 # %%
 #| echo: false
-fig, axes = plt.subplots(len(pictured), 1, figsize=(11, 4.1 * len(pictured)))
-for ax, n in zip(np.atleast_1d(axes), pictured):
-    ax.imshow(plt.imread(RESULTS / "panels" / f"{n}_seed0.png"))
-    ax.axis("off")
-    m = runs[n]["0"]
-    verdict = "diverged: below the constant's" if n in diverged_pictured else "above the constant's"
-    ax.set_title(f"seed 0: δ<1.25 = {m['a1']:.3f}, {verdict} {constant_a1:.3f}; RMSE {m['rmse']:.2f} m",
-                 fontsize=9, color="tab:red" if n in diverged_pictured else "k")
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.2))
+for (name, seed) in sorted(sigma_ratios):
+    tr = dynamics[name][seed]["trajectory"]
+    for task, colour in (("distance", "tab:blue"), ("semantic", "tab:orange")):
+        axes[0].plot(tr["step"], tr[f"sigma_{task}"], color=colour, alpha=0.6, lw=1)
+        axes[0].axhline(dynamics[name][seed]["sigma_optimum"][task], color=colour, ls=":", lw=0.8)
+axes[0].set(xlabel="update", ylabel="σ", yscale="log", title="σ_distance (blue), σ_semantic (orange); σ* dotted")
+for (name, seed) in sorted(alphas):
+    tr = dynamics[name][seed]["trajectory"]
+    axes[1].plot(tr["step"], tr["alpha"], lw=1, label=f"{name}/{seed}")
+axes[1].set(xlabel="update", ylabel="α", title="α of the adaptive robust loss")
+axes[1].legend(fontsize=6, ncol=2)
+for ax in axes:
+    ax.title.set_fontsize(9)
 fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# *Seed 0 of four rows. The SynDistNet panel and the "+ RL" panel picture runs that diverged in this seed
-# (their δ < 1.25 is below the constant baseline's, in red above them; SynDistNet's only just), so they
-# show what a diverged run predicts, not what these rows learn when training goes well: seed 1 of both
-# ended with an RMSE more than 1.5 m lower (printed above). The FisheyeDistanceNet and "+ RL + Mask" runs did not diverge. The last
-# pair is not the mask alone: "+ RL" is the distance-only network, and "+ RL + Mask" adds a semantic head
-# (the mask needs predicted semantics) as well as the mask, so the two panels differ by both, and by one
-# run diverging. Section 7 measures the mask alone on the full network (SynDistNet against "+ RL +
-# Self-Attn + SEM").*
+# *Left: each two-task run's σ of the two tasks over training, and the σ* its final losses imply (dotted).
+# Right: α in every run of a row with the adaptive loss.*
 #
+# One frame of a training run as the mask saw it, made by `scripts/ablation_mask_frame.py` (the command and
+# commit are printed below) from the final checkpoint of SynDistNet's seed 0, on a frame behind a car at
+# the ego speed: the predicted segmentation of frame t, that of t − 1 warped into t, and the photometric
+# error with the pixels μ removes in cyan.
+
+# %%
+#| hide
+frame = json.loads((RESULTS / "mask_frame.json").read_text())
+print({k: frame[k] for k in ("frame", "step", "moving_iou", "removed_share", "error_removed", "error_kept")})
+print("made by:", frame["command"], "at commit", frame["commit"])
+check(frame["removed_share"] > 0, "μ removes pixels in the pictured frame")
+
+# %%
+#| echo: false
+fig, ax = plt.subplots(figsize=(13, 2.4))
+ax.imshow(plt.imread(RESULTS / "mask_frame.png"))
+ax.axis("off")
+plt.show()
+
+# %% [markdown]
+# In the spirit of the paper's Fig. 4, the same test frames (the first behind a car at the ego speed, then
+# one frame of each camera) through the seed-0 networks of the first row of Table 2 and of SynDistNet, as
+# `syndist ablate` draws them: image, predicted distance (0–40 m, dark is near) and predicted semantics
+# (empty for a network without a semantic head).
+
+# %%
+#| echo: false
+pictured = [n for n in ("fisheyedistancenet", "rl", "syndistnet") if (RESULTS / "panels" / f"{n}_seed0.png").is_file()]
+fig, axes = plt.subplots(len(pictured), 1, figsize=(11, 4.1 * len(pictured)), squeeze=False)
+for ax, n in zip(axes[:, 0], pictured):
+    ax.imshow(plt.imread(RESULTS / "panels" / f"{n}_seed0.png"))
+    ax.axis("off")
+    m = runs[n]["0"]
+    ax.set_title(f"seed 0: RMSE {m['rmse']:.2f} m, Abs Rel {m['abs_rel']:.3f}, δ<1.25 {m['a1']:.3f}", fontsize=9)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
 # ## 7 · What the measurements say
 #
-# Each contribution is measured by the pair of rows that differ by it alone, compared seed by seed (the
-# same seed gives both rows the same data order and the same initial weights of what they share), and
-# called clear when the mean change is more than two standard errors of the per-seed changes. With two
-# seeds that is a weak test; a run that diverges in one seed shows as a large spread.
+# Each step of section 3 is decided on its RMSE interval; the cell prints every step's paired change of
+# RMSE, Abs Rel and Abs Rel on moving objects with its 95 % interval, the number of paired seeds, the
+# verdict, and for an undecided step about how many seeds would decide it.
 
 # %%
-#| echo: false
-EFFECTS = [
-    ("the robust loss and one scale (Table 2, + RL)", "fisheyedistancenet", "rl"),
-    ("the robust loss alone, one scale", "l1_one_scale", "rl"),
-    ("the robust loss alone, four scales", "fisheyedistancenet", "rl_four_scales"),
-    ("four scales instead of one, L1", "l1_one_scale", "fisheyedistancenet"),
-    ("four scales instead of one, RL", "rl", "rl_four_scales"),
-    ("a semantic head and the mask (+ Mask)", "rl", "rl_mask"),
-    ("self-attention (+ Self-Attn)", "rl_mask", "rl_attn_mask"),
-    ("semantic guidance (+ SEM)", "rl_attn_mask", "syndistnet"),
-    ("the mask alone, on the full network", "rl_attn_sem", "syndistnet"),
-    ("adaptive α against α = 0", "alpha_0", "rl"),
-    ("adaptive α against α = 1", "alpha_1", "rl"),
-    ("adaptive α against α = 2", "alpha_2", "rl"),
-]
-
-
-def paired(a: str, b: str, key: str = "rmse") -> tuple[float, float, int]:
-    """Mean and sample std of b − a over the seeds both rows have, and their count."""
-    common = sorted(set(runs.get(a, {})) & set(runs.get(b, {})))
-    d = np.array([runs[b][s][key] - runs[a][s][key] for s in common if key in runs[a][s] and key in runs[b][s]])
-    return (float(d.mean()), float(d.std(ddof=1)) if d.size > 1 else float("nan"), int(d.size)) if d.size else \
-        (float("nan"), float("nan"), 0)
-
-
-def verdict(mean: float, std: float, n: int) -> str:
-    clear = n > 1 and abs(mean) > 2 * std / np.sqrt(n)
-    return "better" if clear and mean < 0 else "worse" if clear else "noise"
-
-
-def per_seed(a: str, b: str, key: str = "rmse") -> list[float]:
-    """b − a in each seed both rows have."""
-    return [runs[b][s][key] - runs[a][s][key] for s in sorted(set(runs[a]) & set(runs[b]))]
-
-
-verdicts, moving_verdicts = {}, {}
-print(f"{'change':46s} {'Δ RMSE (m)':>15s} {'':7s} {'Δ Abs Rel moving':>17s}")
-for label, a, b in EFFECTS:
-    mean, std, n = paired(a, b)
-    moving, moving_std, _ = paired(a, b, "moving_abs_rel")
-    if n == 0:
+#| hide
+decided = results["steps"]
+print(f"{'step':56s} {'n':>2s} {'Δ RMSE (m), 95 %':>20s} {'Δ Abs Rel':>17s} {'Δ Abs Rel moving':>17s}  verdict")
+for step in decided.values():
+    c = step["changes"]
+    if "rmse" not in c:
+        print(f"{step['label']:56s}  – not run yet")
         continue
-    verdicts[label], moving_verdicts[label] = verdict(mean, std, n), verdict(moving, moving_std, n)
-    print(f"{label:46s} {mean:+6.2f} ± {std:5.2f}  {verdicts[label]:6s}  {moving:+7.3f} ± {moving_std:5.3f}  "
-          f"{moving_verdicts[label]}")
-miou_gain = {b: per_seed("segmentation_only", b, "miou") for b in ("rl_attn_mask", "syndistnet")}
-crossed_gain = {f"{a} → {b}": relative_change(summary[b]["rmse"]["mean"], summary[a]["rmse"]["mean"], "rmse")
-                for a, b in (("l1_one_scale", "rl"), ("fisheyedistancenet", "rl_four_scales"))}
-paper_gain = relative_change(ABLATION_ROWS["rl"].paper["rmse"], ABLATION_ROWS["fisheyedistancenet"].paper["rmse"], "rmse")
-print("RMSE improvement from L1 to the adaptive loss: " + ", ".join(f"{k} {v:+.1f} %" for k, v in crossed_gain.items())
-      + f"; the paper's Table 3, FisheyeDistanceNet → adaptive α: {paper_gain:+.1f} %")
-mask_moving = per_seed("rl_attn_sem", "syndistnet", "moving_abs_rel")
-print("the mask alone on the full network, Δ Abs Rel moving per seed:", [round(d, 3) for d in mask_moving])
-print("mIoU with distance as a second task, against segmentation alone, per seed (points): " +
-      ", ".join(f"{ABLATION_ROWS[b].label} " + " ".join(f"{100 * d:+.1f}" for d in g) for b, g in miou_gain.items()))
+    cells = [f"{c[k]['mean']:+.3f} ± {c[k]['half_width']:.3f}" if k in c else "–"
+             for k in ("rmse", "abs_rel", "moving_abs_rel")]
+    extra = f" (about {step['seeds_needed']} seeds would decide it)" if step.get("seeds_needed") else ""
+    print(f"{step['label']:56s} {c['rmse']['n']:2d} {cells[0]:>20s} {cells[1]:>17s} {cells[2]:>17s}  "
+          f"{step['verdict']}{extra}")
+# the intervals again, independently of results.json: Student's t from the per-seed differences
+for key, step in decided.items():
+    if "rmse" in step["changes"] and step["changes"]["rmse"]["n"] > 1:
+        d = np.array([runs[step["row"]][s]["rmse"] - runs[step["reference"]][s]["rmse"]
+                      for s in step["changes"]["rmse"]["per_seed"]])
+        T_975 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571}  # a printed table, n paired seeds
+        if d.size in T_975:
+            compare(f"{key} half-width", step["changes"]["rmse"]["half_width"],
+                    T_975[d.size] * d.std(ddof=1) / np.sqrt(d.size), atol=0, rtol=1e-3)
+baseline = results["baselines"]
+distance_rows = [n for n in summary if "rmse" in summary[n]]
+for key in ("abs_rel", "rmse", "a1", "moving_abs_rel"):
+    lower = LOWER_IS_BETTER[key]
+    beat = [n for n in distance_rows if (summary[n][key]["mean"] < baseline["row_median"][key]) == lower]
+    print(f"{COLUMN_NAMES[key]:15s} rows whose mean beats the per-row median's {baseline['row_median'][key]:.3f}: "
+          f"{len(beat)} of {len(distance_rows)}" + (f" (not: {', '.join(sorted(set(distance_rows) - set(beat)))})"
+                                                     if len(beat) < len(distance_rows) else ""))
+constant = baseline["constant"]
+diverged = sorted(f"{n}/{s}" for n in distance_rows for s, m in runs[n].items()
+                  if m["a1"] < constant["a1"] or m["rmse"] > constant["rmse"])
+print("runs below the constant's δ<1.25 or above its RMSE:", diverged or "none")
+ratio = summary["syndistnet"]["rmse"]["mean"] / baseline["row_median"]["rmse"] if "syndistnet" in summary else None
+print(f"SynDistNet's mean RMSE ÷ the per-row median's: {ratio:.2f}" if ratio else "SynDistNet not run yet")
 
 # %% [markdown]
-# How the networks compare with the two baselines, and which runs diverged:
+# The drives behind a car at the ego speed are where the paper's story says the mask matters most: the car
+# stays put in the image, so its pixels look like a surface at infinity, and without the mask the network
+# learns a hole there. The test split's lead-car drives are evaluated apart, and the mask's step measured on
+# them alone:
 
 # %%
-#| echo: false
-distance_rows = [n for n in summary if "rmse" in summary[n]]
-baseline = results["baselines"]
-for key in ("abs_rel", "a1", "rmse", "moving_abs_rel"):
-    lower = LOWER_IS_BETTER[key]
-    best = min(distance_rows, key=lambda n: summary[n][key]["mean"] * (1 if lower else -1))
-    line = f"{COLUMN_NAMES[key]:15s} best row mean {summary[best][key]['mean']:.3f} ({best});"
-    for b in ("row_median", "constant"):
-        beat = [n for n in distance_rows if (summary[n][key]["mean"] < baseline[b][key]) == lower]
-        line += f" beat the {b.replace('_', ' ')}'s {baseline[b][key]:.3f}: {len(beat)} of {len(distance_rows)} rows"
-        line += f" (not: {', '.join(n for n in distance_rows if n not in beat)});" if 0 < len(beat) < len(distance_rows) else ";"
-    print(line)
-beat_median_rmse = sorted(f"{n}/{s} {m['rmse']:.2f} m" for n in distance_rows for s, m in runs[n].items()
-                          if m["rmse"] < baseline["row_median"]["rmse"])
-print("single runs below the per-row median's RMSE:", beat_median_rmse)
-best_moving_run = min(m["moving_abs_rel"] for n in distance_rows for m in runs[n].values())
-print(f"lowest Abs Rel on moving objects of any run: {best_moving_run:.3f} (constant {baseline['constant']['moving_abs_rel']:.3f})")
-diverged = sorted((n, s) for n in distance_rows for s, m in runs[n].items() if m["a1"] < constant_a1)
-gaps = {n: runs[n][s]["rmse"] - runs[n]["1" if s == "0" else "0"]["rmse"] for n, s in diverged}
-print("diverged (δ<1.25 below the constant's):",
-      ", ".join(f"{n}/seed {s} {runs[n][s]['a1']:.3f} ({runs[n][s]['a1'] - constant_a1:+.3f}; RMSE +{gaps[n]:.1f} m "
-                f"over the other seed)" for n, s in diverged))
-one_scale = [n for n in distance_rows if networks[ABLATION_ROWS[n].network].num_scales == 1]
-multi_task = [n for n in one_scale if networks[ABLATION_ROWS[n].network].use_semantic_head]
-print("one-scale distance-only rows:", [n for n in one_scale if n not in multi_task], "| one-scale multi-task rows:",
-      multi_task)
-# what the text below says, checked on the committed results
-check(not any(summary[n]["rmse"]["mean"] < baseline["row_median"]["rmse"] for n in distance_rows),
-      "no row's mean RMSE beats the per-row median's")
-check(best_moving_run > baseline["constant"]["moving_abs_rel"], "the constant beats every run on moving objects")
-check({s for _, s in diverged} == {"0"} and {n for n, _ in diverged} == set(one_scale) - {"rl_mask", "rl_attn_mask"},
-      "the diverged runs are seed 0 of every one-scale row but + RL + Mask and the MTL baseline")
-check(min(gaps.values()) > 1.5, "every diverged run ended more than 1.5 m of RMSE above its other seed")
-check(all(d < 0 for a, b in (("l1_one_scale", "rl"), ("fisheyedistancenet", "rl_four_scales")) for d in per_seed(a, b)),
-      "the adaptive loss beats L1 in every seed, with one scale and with four")
-check(all(d > 0 for g in miou_gain.values() for d in g), "both multi-task networks beat segmentation alone in every seed")
-check(all(verdicts[k] == "noise" for k in ("self-attention (+ Self-Attn)", "semantic guidance (+ SEM)",
-                                           "the mask alone, on the full network")),
-      "self-attention, semantic guidance and the mask are each within the seeds' noise on RMSE")
-check(all(verdicts[f"adaptive α against α = {a}"] == "noise" for a in (0, 1, 2)),
-      "no fixed α is clearly better or worse than the adaptive one")
-check(all(0 < v < paper_gain for v in crossed_gain.values()), "L1 → adaptive helps, by less than in the paper")
-check(moving_verdicts["the mask alone, on the full network"] == "noise" and all(d < 0 for d in mask_moving),
-      "the mask alone lowers Abs Rel on moving objects in both seeds, within the seeds' noise")
-check(-0.005 < runs["syndistnet"]["0"]["a1"] - constant_a1 < 0, "SynDistNet's seed 0 is below the constant by < 0.005")
-check([k for k, v in moving_verdicts.items() if v != "noise"] == ["self-attention (+ Self-Attn)"]
-      and moving_verdicts["self-attention (+ Self-Attn)"] == "worse",
-      "the one clear change on moving objects: self-attention makes their Abs Rel worse")
-check(all(d > 0 for d in per_seed("rl_mask", "rl_attn_mask", "moving_abs_rel")), "... in both seeds")
-check({n for n in distance_rows if summary[n]["rmse"]["mean"] >= baseline["constant"]["rmse"]}
-      == set(one_scale) - set(multi_task), "the one-scale distance-only rows' mean RMSE is above the constant's")
-for key in ("abs_rel", "a1"):
-    better = [n for n in distance_rows if (summary[n][key]["mean"] < baseline["row_median"][key]) == LOWER_IS_BETTER[key]]
-    check(len(distance_rows) / 2 < len(better) < len(distance_rows),
-          f"most rows, not all, beat the per-row median's {COLUMN_NAMES[key]}")
+#| hide
+lead_runs = {n: {s: m["lead"] for s, m in r.items() if "lead" in m} for n, r in runs.items()}
+lead_baseline = results.get("baselines_lead", {})
+for key in ("moving_abs_rel", "abs_rel", "rmse"):
+    for label, a, b in (("the mask, on the full network", "rl_attn_sem", "syndistnet"),
+                        ("a semantic head and the mask", "rl", "rl_mask")):
+        c = paired_change(lead_runs, a, b, key)
+        if c is not None:
+            print(f"lead-car drives, {label:30s} Δ {COLUMN_NAMES[key]:15s} {c['mean']:+.3f} ± "
+                  f"{c['half_width']:.3f} (n = {c['n']})")
+if "constant" in lead_baseline:
+    print("lead-car drives, constant baseline:", {k: round(lead_baseline["constant"][k], 3)
+                                                  for k in ("moving_abs_rel", "abs_rel", "rmse")})
 
 # %% [markdown]
-# Read against the paper, three findings hold in both seeds:
-#
-# - **The robust loss helps**, with one scale and with four: in the crossed rows RMSE is lower with the
-#   adaptive loss than with L1 in every seed, the direction of the paper's Table 3, and by less than the
-#   paper's change (both printed above). Against a fixed α, the adaptive loss is not clearly better or
-#   worse: each change is within the seeds' noise, and in seed 0 every one of those rows diverged, so
-#   seed 0 compares diverged runs with each other.
-# - **One scale is fragile at this budget.** In seed 0 every distance-only row with one scale diverged:
-#   its δ < 1.25 fell below the constant baseline's, and its RMSE ended more than 1.5 m above the other
-#   seed's (the figures are printed above). So did two of the four multi-task rows with one scale, "+ RL
-#   + Self-Attn + SEM" and SynDistNet, SynDistNet by a margin of only 0.003 in δ < 1.25 (printed above); no
-#   run with four scales did. The paper's "+ RL" step changes the loss *and* drops three scales; on this benchmark the
-#   second dominates Table 2's first step, and only the crossed rows tell the two apart.
-# - **Segmentation gains from distance as a second task**: the mIoU of SynDistNet and of the MTL baseline
-#   is above the segmentation-only network's in both seeds, the direction of Table 1.
-#
-# What does not show: self-attention, semantic guidance and the mask each change RMSE by less than the
-# two seeds differ. On the pixels of moving objects, where the mask should act, the mask alone lowers Abs
-# Rel in both seeds, but within the seeds' noise: by 0.001 in seed 1, where neither run diverged, and by
-# 0.075 in seed 0, where both did. The one clear change on moving objects goes the other way:
-# self-attention raises their Abs Rel, in both seeds.
-#
-# Nor do the networks beat the simplest predictions everywhere. After the updates of section 5 (a little
-# over two epochs of the training samples) they predict a smooth street, the ground plane and the
-# façades, with few edges (the panels above). No row's mean RMSE beats the per-row median's, a
-# ground-plane prior with no network at all; single seed-1 runs do, as printed above, and the five
-# distance-only rows with one scale do not even beat the constant's RMSE on their means. On the pixels of
-# moving objects the constant baseline beats every run: one distance for every pixel is closer, relative
-# to the truth, than any network's prediction for the cars that move. On Abs Rel and δ < 1.25 most rows
-# beat the per-row median, not all (the rows that do not are named above). The contributions the paper
-# measures act on detail the networks have not learnt yet: object boundaries, thin structures, cars that
-# move. What this run says is about the early phase, where the stability of the optimisation decides more
-# than the architecture; the paper's claims about the late phase are what the GPU configuration below
-# tests, on the same benchmark.
-#
 # ## 8 · The full ablation on a GPU
 #
 # The same command runs the paper's setting: the `gpu` benchmark (240 drives rendered at WoodScape's
@@ -1280,7 +1433,8 @@ for key in ("abs_rel", "a1"):
 # the laptop, KITTI's 1242×375 for the GPU) and trains on them as on KITTI: `data.source=kitti`, the
 # folder as `data.root`, a network that predicts depth (`model.range_kind=depth`, as `configs/kitti.yaml`
 # sets), a size of KITTI's shape (the paper's 640×192 on a GPU, 192×64 on a laptop), distances capped
-# at 80 m. The KITTI layout holds images, depth, poses and speeds but no semantic or motion labels, so
+# at 80 m, and the pose network's six numbers free (`pose_prior=free`: the KITTI layout gives no camera →
+# vehicle extrinsic for the planar prior). The KITTI layout holds images, depth, poses and speeds but no semantic or motion labels, so
 # only the distance-only rows run there; `syndist ablate` refuses a row with a semantic head, and the
 # mask, mIoU and Abs Rel on moving objects have no meaning on it:
 #
@@ -1288,7 +1442,7 @@ for key in ("abs_rel", "a1"):
 # syndist benchmark --layout kitti --out data/benchmark_kitti
 # syndist ablate --config configs/ablation_laptop.yaml \
 #     --rows fisheyedistancenet rl alpha_0 alpha_1 alpha_2 l1_one_scale rl_four_scales \
-#     --set data.source=kitti data.root=data/benchmark_kitti model.range_kind=depth \
+#     --set data.source=kitti data.root=data/benchmark_kitti model.range_kind=depth pose_prior=free \
 #           data.width=192 data.height=64 --out runs/ablation_kitti
 # ```
 #
@@ -1302,12 +1456,15 @@ for key in ("abs_rel", "a1"):
 #   interruption left, and writes `results.json`, a CSV and Markdown tables with the two baselines and
 #   each row's change beside the paper's; `--write-configs` gives each row's complete configuration to
 #   train it with `syndist train` on a GPU or under `torchrun`, and `--report` tabulates those runs.
+# - Each contribution is decided by a paired comparison of two rows that differ by it alone, seed by seed,
+#   with a 95 % Student-t interval: it confirms or refutes the paper's direction when the interval excludes
+#   zero, is negligible when the interval is narrower than ±3 % of the row's RMSE, and is otherwise
+#   undecided, with the number of seeds that would decide it printed beside it.
+# - The rows share a base recipe that learns on a laptop: the course's own enablers (the output's start,
+#   Adam, the car's motion on a flat road, 128×64, 900 updates) stated apart from the paper's contributions
+#   that the rows switch; σ and α learn at their own rates, and the mask's work is logged per epoch.
 # - Compare directions and sizes, not absolute numbers: the paper's are on real fisheye video after 17
-#   epochs at 512×256, ours on a synthetic street after 400 updates at 128×64. There, the robust loss
-#   helps and multi-task learning helps segmentation, as in the paper; one output scale makes early
-#   training fragile, which the paper's "+ RL" row hides; the architectural contributions are within the
-#   noise between seeds; and at this budget no row's mean RMSE beats a per-row median, nor any run the
-#   constant on moving objects.
+#   epochs at 512×256, ours on a synthetic street after 900 updates at 128×64.
 #
 # ## References
 #

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -284,6 +285,167 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
 
 
 # %% book/10_ablations.py, cell 16
+@dataclass(frozen=True)
+class AblationStep:
+    """One paired comparison: ``row`` against ``reference``, which differ by what ``label`` names."""
+
+    label: str
+    reference: str
+    row: str
+    table: str
+
+
+ABLATION_STEPS: dict[str, AblationStep] = {
+    "scales": AblationStep("one output scale instead of four (L1)", "fisheyedistancenet", "l1_one_scale",
+                           "contributions"),
+    "robust_loss": AblationStep("the adaptive robust loss instead of L1 (one scale)", "l1_one_scale", "rl",
+                                "contributions"),
+    "paper_rl": AblationStep("the paper's '+ RL' step: the robust loss and one scale", "fisheyedistancenet", "rl",
+                             "contributions"),
+    "head_and_mask": AblationStep("a semantic head and the mask ('+ Mask')", "rl", "rl_mask", "contributions"),
+    "attention": AblationStep("self-attention ('+ Self-Attn')", "rl_mask", "rl_attn_mask", "contributions"),
+    "guidance": AblationStep("semantic guidance, with the mask ('+ SEM')", "rl_attn_mask", "syndistnet",
+                             "contributions"),
+    "mask": AblationStep("the mask, on the full network", "rl_attn_sem", "syndistnet", "contributions"),
+    "alpha_0": AblationStep("the adaptive α instead of α = 0", "alpha_0", "rl", "robust"),
+    "alpha_1": AblationStep("the adaptive α instead of α = 1", "alpha_1", "rl", "robust"),
+    "alpha_2": AblationStep("the adaptive α instead of α = 2", "alpha_2", "rl", "robust"),
+    "mtl_baseline": AblationStep("the MTL baseline instead of distance only", "rl", "rl_attn_mask", "mtl"),
+    "mtl_syndistnet": AblationStep("SynDistNet instead of distance only", "rl", "syndistnet", "mtl"),
+}
+"""The comparisons chapter 10 decides, by name: Table 2's steps (each one switch, and the paper's "+ RL" as
+it is), Table 3's fixed α against the adaptive one, Table 1's multi-task networks against distance only."""
+
+STEP_METRICS = ("rmse", "abs_rel", "moving_abs_rel")
+NEGLIGIBLE = 0.03
+"""A step whose RMSE interval is narrower than ±3 % of the row's RMSE is decided as negligible."""
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The ``p``-quantile (``p`` in (0.5, 1)) of Student's t with ``df`` degrees of freedom, by integrating
+    its density ``Γ((ν+1)/2) / (√(νπ) Γ(ν/2)) · (1 + x²/ν)^(−(ν+1)/2)`` (trapezoids on a fine grid, in the
+    variable ``x = tan u`` so that the heavy tail of ``ν = 1`` is covered) and interpolating."""
+    if not 0.5 < p < 1 or df < 1:
+        raise ValueError(f"t_quantile: expected 0.5 < p < 1 and df ≥ 1, got p = {p}, df = {df}")
+    u = np.linspace(0.0, np.pi / 2 * (1 - 1e-9), 400_001)
+    x = np.tan(u)
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    density = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df)) / np.cos(u) ** 2  # dx = du / cos² u
+    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((density[1:] + density[:-1]) / 2 * np.diff(u))])
+    return float(np.interp(p, cdf, x))
+
+
+def paired_change(runs: Mapping, reference: str, row: str, key: str) -> dict | None:
+    """The paired change of ``key`` from ``reference`` to ``row`` over the seeds both have finished.
+
+    Returns:
+        ``{"mean", "half_width", "low", "high", "n", "per_seed": {seed: d}}`` (the 95 % interval; its
+        half-width is infinite with one seed), or ``None`` without a common seed.
+    """
+    seeds = sorted(set(runs.get(reference, {})) & set(runs.get(row, {})), key=int)
+    d = {s: runs[row][s][key] - runs[reference][s][key] for s in seeds
+         if key in runs[row][s] and key in runs[reference][s]}
+    if not d:
+        return None
+    values = np.array(list(d.values()), dtype=np.float64)
+    n, mean = values.size, float(values.mean())
+    half = t_quantile(0.975, n - 1) * float(values.std(ddof=1)) / math.sqrt(n) if n > 1 else math.inf
+    return {"mean": mean, "half_width": half, "low": mean - half, "high": mean + half, "n": n, "per_seed": d}
+
+
+def decide(change: Mapping | None, row_rmse: float, paper_change: float | None) -> dict:
+    """The verdict on a step's RMSE change (:func:`paired_change`).
+
+    ``"confirms"`` or ``"refutes"`` the paper's direction (``paper_change``, the paper's own RMSE change, when
+    it measured the step; otherwise ``"better"`` or ``"worse"``) when the interval excludes zero;
+    ``"negligible"`` when it includes zero but is narrower than ±3 % of the row's RMSE; else
+    ``"undecided"``, with ``seeds_needed``: about how many seeds would bring the half-width to 3 %.
+    """
+    if change is None:
+        return {"verdict": "not run"}
+    target = NEGLIGIBLE * row_rmse
+    if change["low"] > 0 or change["high"] < 0:
+        better = change["mean"] < 0
+        if paper_change is None or paper_change == 0:
+            return {"verdict": "better" if better else "worse"}
+        return {"verdict": "confirms" if better == (paper_change < 0) else "refutes"}
+    if change["half_width"] <= target:
+        return {"verdict": "negligible"}
+    n = change["n"]
+    if n < 2:
+        return {"verdict": "undecided", "seeds_needed": None, "target": target}
+    needed = math.ceil(n * (change["half_width"] / target) ** 2)
+    return {"verdict": "undecided", "seeds_needed": needed, "target": target}
+
+
+def step_results(runs: Mapping, rows: Mapping[str, AblationRow] | None = None,
+                 steps: Mapping[str, AblationStep] | None = None) -> dict:
+    """Every step's paired changes (:data:`STEP_METRICS`, and mIoU for Table 1) and its RMSE verdict."""
+    rows = ABLATION_ROWS if rows is None else rows
+    steps = ABLATION_STEPS if steps is None else steps
+    out = {}
+    for name, step in steps.items():
+        changes = {key: paired_change(runs, step.reference, step.row, key) for key in (*STEP_METRICS, "miou")}
+        changes = {k: v for k, v in changes.items() if v is not None}
+        paper = [rows[n].paper.get("rmse") if n in rows else None for n in (step.reference, step.row)]
+        paper_change = None if None in paper else paper[1] - paper[0]
+        seeds = runs.get(step.row, {})
+        row_rmse = float(np.mean([m["rmse"] for m in seeds.values() if "rmse" in m])) if seeds else math.nan
+        out[name] = {"label": step.label, "reference": step.reference, "row": step.row, "table": step.table,
+                     "changes": changes, "paper_rmse_change": paper_change,
+                     **decide(changes.get("rmse"), row_rmse, paper_change)}
+    return out
+
+
+# %% book/10_ablations.py, cell 18
+def run_dynamics(run: str | Path) -> dict:
+    """What a run's log says about its learnt loss parameters and its mask (empty without a log).
+
+    Returns:
+        ``{"sigma": {task: final σ}, "sigma_optimum": {task: σ*}, "alpha", "scale", "mask_epochs": [...],
+        "mask_pixels", "mask_images" (means over the epochs the mask was active), "trajectory": {"step",
+        "sigma_distance", "sigma_semantic", "alpha"}}``, the keys a run has.
+    """
+    from syndist.mtl import FORMS, optimal_sigma
+
+    run = Path(run)
+    path = run / "log.jsonl"
+    if not path.is_file():
+        return {}
+    records = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    steps = [r for r in records if "loss" in r]
+    out: dict = {}
+    if steps:
+        tail = steps[-max(1, len(steps) // 10):]
+        last = steps[-1]
+        sigmas = {k.removeprefix("sigma_"): v for k, v in last.items() if k.startswith("sigma_")}
+        if sigmas:
+            import yaml
+
+            config = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else {}
+            form = (config.get("mtl") or {}).get("form", "paper")
+            out["sigma"] = sigmas
+            if form in FORMS:
+                out["sigma_optimum"] = {t: float(optimal_sigma(float(np.mean([r[t] for r in tail])), form))
+                                        for t in sigmas if all(t in r for r in tail)}
+        for key in ("alpha", "scale"):
+            if key in last:
+                out[key] = last[key]
+        trajectory = {"step": [r["step"] for r in steps]}
+        for key in ("sigma_distance", "sigma_semantic", "alpha"):
+            if key in last:
+                trajectory[key] = [r.get(key) for r in steps]
+        out["trajectory"] = trajectory
+    epochs = [dict(r["mask"], epoch=r["epoch"]) for r in records if "mask" in r]
+    if epochs:
+        active = [e for e in epochs if e["active"]]
+        out["mask_epochs"] = epochs
+        out["mask_pixels"] = float(np.mean([e["pixels"] for e in active])) if active else 0.0
+        out["mask_images"] = float(np.mean([e["images"] for e in active])) if active else 0.0
+    return out
+
+
+# %% book/10_ablations.py, cell 20
 LOWER_IS_BETTER = {"abs_rel": True, "sq_rel": True, "rmse": True, "rmse_log": True, "a1": False, "a2": False,
                    "a3": False, "moving_abs_rel": True, "miou": False}
 COLUMN_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "rmse_log": "RMSE log", "a1": "δ<1.25",
@@ -315,7 +477,14 @@ def collect_results(out: str | Path, rows: Mapping[str, AblationRow] | None = No
     baselines = json.loads(baselines_path.read_text()) if baselines_path.is_file() else {}
     described = {n: {"label": r.label, "tables": list(r.tables), "paper": dict(r.paper)} for n, r in rows.items()
                  if n in runs}
-    return {"runs": runs, "summary": summary, "baselines": baselines, "rows": described}
+    lead_path = out / "baselines_lead.json"
+    results = {"runs": runs, "summary": summary, "baselines": baselines, "rows": described,
+               "dynamics": {n: {s: run_dynamics(out / "runs" / n / f"seed_{s}") for s in seeds}
+                            for n, seeds in runs.items()},
+               "steps": step_results(runs, rows)}
+    if lead_path.is_file():
+        results["baselines_lead"] = json.loads(lead_path.read_text())
+    return results
 
 
 def _cell(stats: Mapping | None, key: str) -> str:
@@ -417,7 +586,7 @@ def _flat_numbers(metrics: Mapping, prefix: str = "") -> Iterator[tuple[str, flo
             yield f"{prefix}{key}", value
 
 
-# %% book/10_ablations.py, cell 20
+# %% book/10_ablations.py, cell 24
 @dataclass(frozen=True)
 class AblationConfig:
     """What ``syndist ablate`` runs."""
@@ -544,10 +713,25 @@ def write_results(out: str | Path, meta: Mapping | None = None, rows: Mapping[st
         invocations.append(dict(meta))
         _write_json(meta_path, {"invocations": invocations})
     results["meta"] = {"invocations": invocations}
+    results["provenance"] = run_provenance(results["runs"], invocations)
     _write_json(out / "results.json", results)
     write_csv(results, out / "results.csv")
     (out / "results.md").write_text(markdown_tables(results), encoding="utf-8")
     return results
+
+
+def run_provenance(runs: Mapping, invocations: Sequence[Mapping]) -> dict:
+    """For each finished run, the command and commit of the first ``syndist ablate`` call that asked for it
+    (its row and seed; a call without rows asked for every row)."""
+    out: dict = {}
+    for name, seeds in runs.items():
+        for seed in seeds:
+            for call in invocations:
+                asked = call.get("ablation", {})
+                if (not asked.get("rows") or name in asked["rows"]) and int(seed) in asked.get("seeds", ()):
+                    out.setdefault(name, {})[seed] = {"command": call.get("command"), "commit": call.get("commit")}
+                    break
+    return out
 
 
 def _job(args) -> tuple[str, int, dict]:
@@ -580,6 +764,9 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     write_results(out, meta, described)
     if not (out / "baselines.json").is_file():
         _write_json(out / "baselines.json", fit_baselines(base, ablation.split))
+    lead = lead_split(base.data.root, ablation.split)  # the drives behind a car at the ego speed, apart
+    if lead is not None and not (out / "baselines_lead.json").is_file():
+        _write_json(out / "baselines_lead.json", fit_baselines(base, lead))
     jobs = [(name, row, seed) for seed in ablation.seeds for name, row in chosen.items()]
     if ablation.jobs <= 1:
         for name, row, seed in jobs:
@@ -601,7 +788,7 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     return write_results(out, rows=described)
 
 
-# %% book/10_ablations.py, cell 22
+# %% book/10_ablations.py, cell 26
 def panel_frames(root: str | Path, split: str = "test", count: int = 5) -> list[str]:
     """Names of ``count`` fixed frames of ``split``: the middle frame of the first lead-car drive's FV, then
     the first frame of each camera in turn."""

@@ -29,6 +29,7 @@ from syndist.ablation import (
     AblationConfig,
     AblationError,
     AblationRow,
+    _flat_numbers,
     benchmark_config,
     collect_results,
     markdown_tables,
@@ -165,7 +166,9 @@ def test_drive_kinds_keep_their_promises(bench):
 def test_ablate_writes_well_formed_results(ablated):
     out, _, argv = ablated
     results = json.loads((out / "results.json").read_text())
-    assert set(results) == {"runs", "summary", "baselines", "rows", "meta"}
+    assert {"runs", "summary", "baselines", "rows", "meta", "dynamics", "steps", "provenance"} <= set(results)
+    assert set(results) - {"runs", "summary", "baselines", "rows", "meta", "dynamics", "steps", "provenance"} \
+        <= {"baselines_lead"}
     assert {name: sorted(seeds) for name, seeds in results["runs"].items()} == {n: ["0", "1"] for n in ROWS}
     for name in ROWS:
         for seed in SEEDS:
@@ -188,12 +191,18 @@ def test_ablate_writes_well_formed_results(ablated):
     assert meta["command"] == " ".join(["syndist", *argv])
     assert meta["ablation"]["rows"] == list(ROWS) and meta["ablation"]["seeds"] == list(SEEDS)
     assert meta["base"]["data"]["width"] == 64  # the base after the overrides
+    for name in ROWS:  # each run's command and commit, and what its log says
+        for seed in SEEDS:
+            assert results["provenance"][name][str(seed)] == {"command": meta["command"], "commit": head}
+            assert results["dynamics"][name][str(seed)]["trajectory"]["step"][-1] == 4
+    assert results["steps"]["alpha_1"]["verdict"] == "not run"  # a row this ablation left out
 
     with (out / "results.csv").open(newline="") as f:
         table = list(csv.reader(f))
     assert table[0] == ["row", "seed", "metric", "value"]
     from_csv = {(r, s, m): float(v) for r, s, m, v in table[1:]}
-    from_json = {(r, s, m): v for r, seeds in results["runs"].items() for s, ms in seeds.items() for m, v in ms.items()}
+    from_json = {(r, s, m): v for r, seeds in results["runs"].items() for s, ms in seeds.items()
+                 for m, v in _flat_numbers(ms)}  # a section such as "lead" as dotted keys
     assert from_csv == from_json and len(table) - 1 == len(from_json)  # the exact floats, each once
 
     markdown = (out / "results.md").read_text()
@@ -358,7 +367,10 @@ def kitti_bench(module_tmp) -> Path:
 
 
 def kitti_settings(root: Path, *extra: str) -> tuple[str, ...]:
-    return tiny_settings(root, "data.source=kitti", "model.range_kind=depth", "schedule.max_steps=2", *extra)
+    # KITTI's reader gives no camera → vehicle extrinsic, so the base's planar prior is switched off, as
+    # chapter 10's pinhole command does
+    return tiny_settings(root, "data.source=kitti", "model.range_kind=depth", "pose_prior=free",
+                         "schedule.max_steps=2", *extra)
 
 
 def test_kitti_layout_ablates_a_distance_only_row(kitti_bench, tmp_path):
@@ -411,6 +423,27 @@ def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench
     table = json.loads(out.read_text())
     assert table["model"]["images"] == table["constant"]["images"] == 2
     assert all(math.isfinite(table[m]["rmse"]) for m in ("model", "constant", "row_median"))
+
+    def evaluate(split: str, *cap: str) -> dict:
+        assert cli.main(["evaluate", "--checkpoint", str(run / "checkpoints" / "step_0000001.pt"), "--data",
+                         str(kitti_bench), "--layout", "kitti", "--split", split, "--baselines", "train", *cap,
+                         "--out", str(out)]) == 0
+        return json.loads(out.read_text())
+
+    # the cap is 80 m: the default gives what --max-distance 80 gives, and 40 m or 160 m give something else
+    # (the drives hold depths between 40 and 80 m and beyond 80 m, which those caps count differently)
+    depths = np.concatenate([cv2.imread(str(p), cv2.IMREAD_UNCHANGED).ravel() / 256.0
+                             for p in kitti_bench.rglob("*.png") if "depth" in str(p.relative_to(kitti_bench))])
+    assert ((depths > 40) & (depths <= 80)).any() and (depths > 80).any()
+    assert evaluate("test", "--max-distance", "80") == table
+    for other in ("40", "160"):
+        assert evaluate("test", "--max-distance", other)["constant"]["abs_rel"] != \
+            pytest.approx(table["constant"]["abs_rel"], rel=1e-6)
+    # the trainer's validation after step 1 measured the step-1 checkpoint on the val split at 80 m too
+    validated = next(r["eval"] for r in logged if "eval" in r and r["step"] == 1)
+    at_80, at_40 = evaluate("val", "--max-distance", "80")["model"], evaluate("val", "--max-distance", "40")["model"]
+    assert validated["abs_rel"] == pytest.approx(at_80["abs_rel"], rel=1e-5)
+    assert validated["abs_rel"] != pytest.approx(at_40["abs_rel"], rel=1e-5)
 
 
 # -- the fixed-α rows ----------------------------------------------------------------------------------------
