@@ -16,16 +16,17 @@
 #
 # SynDistNet learns distance from nothing but a video, the camera's calibration and the car's speed
 # (Ravi Kumar et al., WACV 2021, Sec. 3.1: the view synthesis uses "the projection functions from
-# FisheyeDistanceNet", and the scale comes from the vehicle's speed, Sec. 3.3). Nothing in it is tied to
-# WoodScape's cameras — but everything in this course so far has been: the lens model of chapter 01 is
-# WoodScape's fourth-order polynomial, and the readers of chapter 02 read WoodScape's folders. Whoever brings
-# a fisheye camera of their own brings something else: an **OpenCV calibration** (`cv2.fisheye.calibrate`,
-# the Kannala–Brandt model), an **mp4** and, if they are lucky, a log of the car's speed.
+# FisheyeDistanceNet", and the scale comes from "speed and time data captured from the vehicle odometry",
+# Sec. 5). Nothing in it is tied to WoodScape's cameras — but everything in this course so far has been:
+# the lens model of chapter 01 is WoodScape's fourth-order polynomial, and the readers of chapter 02 read
+# WoodScape's folders. Whoever brings a fisheye camera of their own brings something else: an **OpenCV
+# calibration** (`cv2.fisheye.calibrate`, the Kannala–Brandt model), an **mp4** and, if they are lucky, a
+# log of the car's speed.
 #
 # This chapter closes that gap and opens the other end, the use of the distance the network predicts:
 #
 # 1. **The lens.** OpenCV's model has no exact WoodScape form; we fit one by least squares over the pixels
-#    of the image, say how far it misses in pixels, and refuse a lens it cannot follow.
+#    the lens sees, say how far it misses in pixels, and refuse a lens it cannot follow.
 # 2. **The recording.** `syndist import` turns a video (or a folder of frames), a calibration file and a speed
 #    log into a WoodScape-layout dataset that `syndist.data.WoodScapeDataset` reads unchanged.
 # 3. **Point clouds.** Distance × ray is a point; through the extrinsic, a point in the car's frame.
@@ -112,20 +113,46 @@ np.random.seed(0)
 # gives the aspect ratio $a = f_y / f_x$, the same principal point (both put pixel $(0, 0)$ at the centre of
 # the top-left pixel), and a radius to match, $\rho(\theta) \approx f_x\,\theta_d(\theta)$. That last one has
 # no exact solution: $f_x\theta_d$ has the odd powers $\theta, \theta^3, \ldots, \theta^9$, $\rho$ every
-# power up to $\theta^4$. But $\rho$ is *linear* in $k$, so the best $k$ over the image is a least-squares
-# problem. Over which angles, weighted how? We care about pixels, so: every pixel centre $p$ of the image
-# gives its angle $\theta_p$ (inverting $\theta_d$, which increases over the lens's field of view), and a
-# radial miss $\Delta\rho$ moves the pixel by $\Delta\rho\sqrt{\cos^2\varphi + a^2\sin^2\varphi}$. Hence
+# power up to $\theta^4$. But $\rho$ is *linear* in $k$, so the best $k$ is a least-squares problem. Over
+# which pixels, weighted how?
 #
-# $$k^\star = \arg\min_k \sum_{p \in \text{image}} w_p \left(\sum_{i=1}^4 k_i\theta_p^i - f_x\theta_d(\theta_p)\right)^2,
+# **Which pixels: the lens's field of view.** A fisheye lens does not light the whole sensor. It takes rays
+# up to a largest angle of incidence $\theta_{\text{lens}}$ (95° for a 190° lens, such as WoodScape's), and
+# they land inside its *image circle*: with the normalised offsets
+# $m = \big((u - c_x)/f_x,\ (v - c_y)/f_y\big)$, the disc $\lVert m \rVert \le \theta_d(\theta_{\text{lens}})$
+# (an ellipse in pixels when $f_x \ne f_y$). On a sensor wider than that circle the corners get no light at all. The calibration cannot tell: $\theta_d$
+# is a polynomial, and inverting it at a corner gives an angle all the same (115° for the typical lens
+# below, 112° for the wide one after it) that no ray through the lens comes from. Nor did
+# `cv2.fisheye.calibrate` measure anything there: a checkerboard in front of the camera shows it angles below
+# 90°, and beyond those the polynomial, with its $\theta^9$ term, is an extrapolation that grows fast. A fit
+# over the whole rectangle spends its four coefficients on that extrapolation and misses most where it is
+# wildest, at the corners, the pixels that see nothing. So the fit covers the field of view
+#
+# $$\Omega = \{\, p : \theta_p \le \theta_{\text{fov}} \,\}, \qquad
+#   \theta_{\text{fov}} = \min(\theta_{\text{turn}},\ \theta_{\text{lens}},\ 135^\circ),$$
+#
+# where $\theta_{\text{turn}}$ is the first angle at which $\theta_d$ stops increasing (beyond it two angles
+# would share one radius; it plays the part of chapter 01's $\theta_{\max}$, and 135° is that chapter's cap),
+# and $\theta_{\text{lens}}$ is 95° unless you know your lens sees more (`max_angle=`, in radians: a 220° lens
+# passes `math.radians(110)`). Since $\theta_d$ increases on $[0, \theta_{\text{fov}}]$, a pixel is in
+# $\Omega$ when $\lVert m_p \rVert \le \theta_d(\theta_{\text{fov}})$: a test of its radius. The pixels outside
+# are not part of the lens, and the fitted camera says so the way every `FisheyeCamera` marks what lies
+# beyond its field of view: its $\theta_{\max}$ is $\theta_{\text{fov}}$, so `fov_mask()` leaves those pixels
+# out and `project` returns `valid = False` for points beyond $\theta_{\text{fov}}$; the report counts them.
+#
+# **Weighted how: in pixels.** Every pixel centre $p \in \Omega$ gives its angle $\theta_p$ (inverting
+# $\theta_d$ on $[0, \theta_{\text{fov}}]$), and a radial miss $\Delta\rho$ moves the pixel by
+# $\Delta\rho\sqrt{\cos^2\varphi + a^2\sin^2\varphi}$. Hence
+#
+# $$k^\star = \arg\min_k \sum_{p \in \Omega} w_p \left(\sum_{i=1}^4 k_i\theta_p^i - f_x\theta_d(\theta_p)\right)^2,
 #   \qquad w_p = \cos^2\varphi_p + a^2\sin^2\varphi_p,$$
 #
-# the smallest sum of squared reprojection differences over the image, and the report gives the largest
-# one, $\max_p \sqrt{w_p}\,|\rho(\theta_p) - f_x\theta_d(\theta_p)|$ in pixels. A camera whose largest
-# difference exceeds a bound (1 px by default) is refused with an error that says where and by how much.
-# The reverse, $f(\theta + d_1\theta^3 + \cdots + d_4\theta^9) \approx \rho(\theta)$, is linear in
-# $(f, f d_1, \ldots, f d_4)$: the same least squares, for readers who take a WoodScape camera back to
-# OpenCV.
+# the smallest sum of squared reprojection differences over the field of view, and the report gives the
+# largest one, $\max_{p \in \Omega} \sqrt{w_p}\,|\rho(\theta_p) - f_x\theta_d(\theta_p)|$ in pixels. A camera
+# whose largest difference exceeds a bound (1 px by default) is refused with an error that says where and by
+# how much. The reverse, $f(\theta + d_1\theta^3 + \cdots + d_4\theta^9) \approx \rho(\theta)$, is linear in
+# $(f, f d_1, \ldots, f d_4)$: the same least squares over the camera's field of view, for readers who take a
+# WoodScape camera back to OpenCV.
 #
 # These functions extend `syndist.camera`: they are exported into that module from this chapter, and
 # `FisheyeCamera` (appendix C) calls them from its methods `from_opencv_fisheye`, `from_opencv_file` and
@@ -138,7 +165,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from syndist.camera import THETA_CAP, FisheyeCamera, rho, theta_max_of
-from syndist.validation import check_finite, check_size, format_shape
+from syndist.validation import check_finite, check_positive, check_size, format_shape
 
 # %%
 #| export camera
@@ -147,23 +174,32 @@ from typing import NamedTuple
 
 import numpy as np
 
+OPENCV_MAX_ANGLE = math.radians(95.0)
+"""The default field of view of a camera fitted to an OpenCV fisheye calibration: rays up to 95° off the
+optical axis, a 190° lens (WoodScape's). A ``cv2.fisheye`` calibration does not say where its lens's image
+circle ends; the pixels of the image beyond this angle (the corners of a frame wider than the circle) are
+left out of the fit and invalid in the camera. Pass ``max_angle`` for a wider lens."""
+
 
 @dataclass(frozen=True)
 class LensFitReport:
-    """How well one radial lens model follows another over the pixels of an image (see
-    :func:`fisheye_from_opencv`, :meth:`FisheyeCamera.to_opencv_fisheye`).
+    """How well one radial lens model follows another over the pixels of an image within the lens's field of
+    view (see :func:`fisheye_from_opencv`, :meth:`FisheyeCamera.to_opencv_fisheye`).
 
     Attributes:
-        max_error: the largest reprojection difference over the image's pixel centres (pixels): a pixel's ray
-            through the source model, projected by the fitted one, lands this far from the pixel at most.
+        max_error: the largest reprojection difference over the pixel centres within the field of view
+            (pixels): a pixel's ray through the source model, projected by the fitted one, lands this far
+            from the pixel at most.
         rms_error: the root mean square of that difference over the same pixels (pixels).
         worst_pixel: (u, v) of the pixel where ``max_error`` is reached.
-        theta_image: the largest angle of incidence that a pixel of the image sees (rad).
-        pixels: pixel centres the fit used; outside: pixels beyond the source lens's field of view
-            (past the turning point of its radius, or past ``THETA_CAP``), left out.
+        theta_image: the largest angle of incidence that a pixel within the field of view sees (rad).
+        pixels: pixel centres the fit used, those whose ray is within ``max_angle`` of the optical axis;
+            outside: the others (the corners of an image wider than the lens's image circle), left out of
+            the fit and invalid in the fitted camera (outside its ``fov_mask``).
         monotonic: the fitted radius increases over [0, theta_image] (a lens model that turns back inside
             the image would give two angles one radius).
         bound: the largest ``max_error`` accepted (pixels).
+        max_angle: the field of view the fit covers (rad): the largest angle of incidence of a pixel in it.
     """
 
     max_error: float
@@ -174,19 +210,22 @@ class LensFitReport:
     outside: int
     monotonic: bool
     bound: float
+    max_angle: float
 
     @property
     def ok(self) -> bool:
-        """The fit is within ``bound`` everywhere in the image and monotonic."""
+        """The fit is within ``bound`` everywhere in the field of view and monotonic."""
         return self.monotonic and self.max_error <= self.bound
 
     def __str__(self) -> str:
         u, v = self.worst_pixel
+        field = f"θ ≤ {math.degrees(self.max_angle):.1f}°"
+        region = (f"the {self.pixels} pixels within the field of view {field}" if self.outside else
+                  f"{self.pixels} pixels up to θ = {math.degrees(self.theta_image):.1f}° (field of view {field})")
         return (f"largest reprojection difference {self.max_error:.3f} px at pixel ({u:.0f}, {v:.0f}) "
-                f"(RMS {self.rms_error:.3f} px, bound {self.bound:g} px) over {self.pixels} pixels up to "
-                f"θ = {math.degrees(self.theta_image):.1f}°"
+                f"(RMS {self.rms_error:.3f} px, bound {self.bound:g} px) over {region}"
                 + ("" if self.monotonic else "; the fitted radius turns back inside the image")
-                + (f"; {self.outside} pixels beyond the lens's field of view left out" if self.outside else ""))
+                + (f"; {self.outside} pixels beyond it left out (invalid)" if self.outside else ""))
 
 
 class LensFitError(ValueError):
@@ -229,6 +268,22 @@ def _first_turn(slope, cap: float, samples: int = 4096) -> float:
     return float(lo)
 
 
+def kannala_brandt_field_of_view(D, max_angle: float | None = None) -> float:
+    """The field of view of an OpenCV fisheye lens, θ_fov = min(θ_turn, max_angle, ``THETA_CAP``) (rad).
+
+    θ_turn is the first angle where θ_d(θ) = θ(1 + d1·θ² + … + d4·θ⁸) stops increasing (beyond it two
+    angles would share one image radius); ``max_angle`` the lens's own half field of view,
+    :data:`OPENCV_MAX_ANGLE` (95°) if None. A pixel m = ((u − cx)/fx, (v − cy)/fy) is within the field of
+    view when ‖m‖ ≤ θ_d(θ_fov).
+
+    Args:
+        D: the four coefficients d1..d4; max_angle: rad, > 0.
+    """
+    max_angle = OPENCV_MAX_ANGLE if max_angle is None else max_angle
+    check_positive("max_angle", max_angle)
+    return min(_first_turn(lambda t: _kannala_brandt_slope(t, D), math.pi), float(max_angle), THETA_CAP)
+
+
 def _invert_increasing(radius, slope, r: np.ndarray, top: float) -> np.ndarray:
     """θ in [0, top] with radius(θ) = r for an increasing ``radius`` (a table, then three Newton steps)."""
     grid = np.linspace(0.0, top, 8193)
@@ -247,54 +302,68 @@ def _image_offsets(width: int, height: int, cx: float, cy: float, step: int) -> 
 
 
 def _fit_report(residual: np.ndarray, gain: np.ndarray, du, dv, cx, cy, theta, outside: int, monotonic: bool,
-                bound: float) -> LensFitReport:
+                bound: float, max_angle: float) -> LensFitReport:
     """The report of a radial fit whose radius misses by ``residual`` (pixels along the radius); ``gain`` is
     √(cos²φ + a²·sin²φ), the pixel length of a unit radial step in direction φ."""
     error = np.abs(residual) * gain
     worst = int(np.argmax(error))
     return LensFitReport(float(error[worst]), float(np.sqrt(np.mean(error**2))),
                          (float(du[worst] + cx), float(dv[worst] + cy)), float(theta.max()), int(error.size),
-                         outside, monotonic, float(bound))
+                         outside, monotonic, float(bound), float(max_angle))
 
 
-def _opencv_matrices(K, D) -> tuple[np.ndarray, np.ndarray]:
+def _opencv_matrices(K, D, names: tuple[str, str] = ("K", "D")) -> tuple[np.ndarray, np.ndarray]:
+    """K (3×3) and D (4,) as float64 arrays, or a ValueError whose message starts with the name of the one
+    that is wrong: ``names`` (a calibration file's reader passes ``"calib.yaml: K"`` and the like)."""
+    k_name, d_name = names
     K = np.asarray(K, dtype=np.float64)
     D = np.asarray(D, dtype=np.float64)
     if K.shape != (3, 3):
-        raise ValueError(f"K: expected a 3×3 camera matrix, got shape {format_shape(K.shape)}")
+        raise ValueError(f"{k_name}: expected a 3×3 camera matrix, got shape {format_shape(K.shape)}")
     if D.size != 4:
         hint = " (5, 8 or more are cv2's pinhole distortion model, not cv2.fisheye)" if D.size >= 5 else ""
-        raise ValueError(f"D: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}{hint}")
+        raise ValueError(f"{d_name}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}{hint}")
     D = D.reshape(4)
-    check_finite("K", torch.from_numpy(K))
-    check_finite("D", torch.from_numpy(D))
+    check_finite(k_name, torch.from_numpy(K))
+    check_finite(d_name, torch.from_numpy(D))
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError(f"K: expected positive focal lengths fx = K[0][0], fy = K[1][1], got {K[0, 0]}, {K[1, 1]}")
+        raise ValueError(f"{k_name}: expected positive focal lengths fx = K[0][0], fy = K[1][1], got "
+                         f"{K[0, 0]}, {K[1, 1]}")
     if K[0, 1] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise ValueError(f"K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew: WoodScape's model has "
-                         f"none), got {K.tolist()}")
+        raise ValueError(f"{k_name}: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew: WoodScape's model "
+                         f"has none), got {K.tolist()}")
     return K, D
 
 
-def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, step: int = 1):
-    """WoodScape's ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ fitted to an OpenCV fisheye calibration over an image.
+def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, step: int = 1,
+                            max_angle: float | None = None):
+    """WoodScape's ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ fitted to an OpenCV fisheye calibration over the pixels
+    of an image within the lens's field of view.
 
     OpenCV maps a ray at angle θ, azimuth φ to u = cx + fx·θ_d(θ)·cos φ, v = cy + fy·θ_d(θ)·sin φ with
     θ_d = θ(1 + d1·θ² + d2·θ⁴ + d3·θ⁶ + d4·θ⁸); WoodScape to u = cx + ρ(θ)·cos φ, v = cy + a·ρ(θ)·sin φ.
     So a = fy/fx and ρ(θ) ≈ fx·θ_d(θ): no exact match (odd powers to θ⁹ against all powers to θ⁴), but a
-    linear least-squares problem in k. Each pixel centre of the image contributes its θ (from inverting θ_d)
-    with weight cos²φ + a²·sin²φ, so that the fit minimises the sum of squared reprojection differences in
-    pixels over the image. Pixel (0, 0) is the centre of the top-left pixel in both conventions, so cx, cy
-    carry over unchanged.
+    linear least-squares problem in k. Each pixel centre within the field of view θ ≤ θ_fov
+    (:func:`kannala_brandt_field_of_view`) contributes its θ (from inverting θ_d) with weight
+    cos²φ + a²·sin²φ, so that the fit minimises the sum of squared reprojection differences in pixels over
+    those pixels; the others (corners beyond the lens's image circle) are left out and counted. Pixel (0, 0)
+    is the centre of the top-left pixel in both conventions, so cx, cy carry over unchanged.
 
     Args:
         K: 3×3 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew); D: 4 coefficients d1..d4.
         width, height: the image size the calibration is for (pixels).
         bound: the largest reprojection difference (pixels) the report calls acceptable.
         step: use every ``step``-th pixel row and column (and the image's last ones).
+        max_angle: the lens's largest angle of incidence (rad, half its field of view);
+            :data:`OPENCV_MAX_ANGLE` (95°) if None.
 
     Returns:
-        (k, aspect_ratio, cx, cy, report): k a tuple of four floats (pixels), and a :class:`LensFitReport`.
+        (k, aspect_ratio, cx, cy, report): k a tuple of four floats (pixels), and a :class:`LensFitReport`
+        whose ``max_angle`` is θ_fov.
+
+    Raises:
+        ValueError: K or D malformed (see :meth:`FisheyeCamera.from_opencv_fisheye`), no pixel of the image
+            within the field of view.
     """
     K, D = _opencv_matrices(K, D)
     width, height = check_size("width", width), check_size("height", height)
@@ -304,8 +373,11 @@ def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, s
     mx, my = du / fx, dv / fy  # the normalised plane: r_n = θ_d(θ)
     r_n = np.hypot(mx, my)
     slope = lambda t: _kannala_brandt_slope(t, D)
-    top = min(_first_turn(slope, math.pi), THETA_CAP)
+    top = kannala_brandt_field_of_view(D, max_angle)
     inside = r_n <= kannala_brandt_radius(np.array(top), D)
+    if not inside.any():
+        raise ValueError(f"K, D: no pixel of the {width}×{height} image lies within the field of view "
+                         f"θ ≤ {math.degrees(top):.1f}° (cx = {cx:g}, cy = {cy:g})")
     du, dv, r_n, mx, my = du[inside], dv[inside], r_n[inside], mx[inside], my[inside]
     theta = _invert_increasing(lambda t: kannala_brandt_radius(t, D), slope, r_n, top)
     safe = np.maximum(r_n, 1e-300)
@@ -316,28 +388,34 @@ def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, s
     k, *_ = np.linalg.lstsq(A * gain[:, None], target * gain, rcond=None)
     theta_max = float(theta_max_of(torch.tensor(k[None], dtype=torch.float64))[0])
     report = _fit_report(A @ k - target, gain, du, dv, cx, cy, theta, int((~inside).sum()),
-                         theta_max >= float(theta.max()) and k[0] > 0, bound)
+                         theta_max >= float(theta.max()) and k[0] > 0, bound, top)
     return tuple(float(c) for c in k), float(aspect), float(cx), float(cy), report
 
 
 def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
-                        dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+                        dtype: torch.dtype = torch.float32, device=None,
+                        max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
     """A batch of one WoodScape camera fitted to an OpenCV fisheye (Kannala–Brandt) calibration.
 
     ``FisheyeCamera.from_opencv_fisheye(K, D, width, height)``: see :func:`fit_woodscape_to_opencv` for the
-    fit. The camera's ``fit_report`` attribute holds the :class:`LensFitReport`.
+    fit. The camera's ``fit_report`` attribute holds the :class:`LensFitReport`; its ``max_angle`` is the
+    fit's field of view θ_fov, so that pixels beyond it are outside ``camera.fov_mask()`` and points beyond it
+    ``valid = False`` in ``camera.project``.
 
     Args:
         K: 3×3 camera matrix (no skew); D: cv2.fisheye's four coefficients k1..k4 (any shape of 4 numbers).
         width, height: the calibrated image size (pixels).
         extrinsic: 4×4 camera → vehicle transform (ISO 8855 vehicle frame), or None for the identity.
-        max_error: the largest reprojection difference (pixels, over the image) accepted; ``math.inf``
-            accepts any fit (then read ``camera.fit_report``).
+        max_error: the largest reprojection difference (pixels, over the field of view) accepted;
+            ``math.inf`` accepts any fit (then read ``camera.fit_report``).
+        max_angle: the lens's largest angle of incidence (rad, half its field of view);
+            :data:`OPENCV_MAX_ANGLE` (95°, a 190° lens) if None.
 
     Raises:
         LensFitError: the polynomial misses OpenCV's projection by more than ``max_error`` somewhere in the
-            image, or turns back inside it (the message and ``error.report`` say where and by how much).
-        ValueError: K not 3×3 without skew, D not four numbers, a non-positive size.
+            field of view, or turns back inside it (the message and ``error.report`` say where and by how
+            much).
+        ValueError: K not 3×3 without skew, D not four numbers, a non-positive size or ``max_angle``.
 
     Example:
         >>> K = [[190.98, 0, 254.93], [0, 190.97, 256.90], [0, 0, 1]]
@@ -345,12 +423,13 @@ def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_
         >>> camera.fit_report.max_error < 0.5   # pixels
         True
     """
-    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=max_error)
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=max_error, max_angle=max_angle)
     if not report.ok:
         raise LensFitError(f"K, D: WoodScape's 4th-order polynomial cannot follow this calibration: {report}. "
                            "Pass max_error=math.inf to accept it anyway.", report)
     camera = cls(torch.tensor(k, dtype=dtype, device=device), cx, cy, aspect, width, height,
-                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device))
+                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device),
+                 max_angle=report.max_angle)
     camera.fit_report = report
     return camera
 
@@ -368,7 +447,7 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
     """Camera ``index`` as an OpenCV fisheye calibration, ``K, D, report = camera.to_opencv_fisheye()``.
 
     The reverse fit: f·(θ + d1·θ³ + d2·θ⁵ + d3·θ⁷ + d4·θ⁹) ≈ ρ(θ) by linear least squares in
-    (f, f·d1, …, f·d4) over the pixel centres inside the lens (weights as in
+    (f, f·d1, …, f·d4) over the pixel centres inside the lens's field of view, θ ≤ θ_max (weights as in
     :func:`fit_woodscape_to_opencv`), then fx = f, fy = a·f, cx and cy unchanged. Nothing is raised: read
     ``report`` (``report.ok`` against ``bound`` pixels). ``cv2.fisheye.projectPoints`` computes θ with
     atan(χ/z), so it cannot project points at or behind the image plane (θ ≥ 90°) even when the lens sees them.
@@ -393,7 +472,7 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
     f, D = float(c[0]), c[1:] / c[0]
     monotonic = f > 0 and _first_turn(lambda t: _kannala_brandt_slope(t, D), float(theta.max())) >= theta.max()
     report = _fit_report(A @ c - radius(theta), gain, du, dv, cx, cy, theta, int((~inside).sum()), monotonic,
-                         bound)
+                         bound, top)
     K = np.array([[f, 0.0, cx], [0.0, aspect * f, cy], [0.0, 0.0, 1.0]])
     return OpenCVFisheye(K, D.astype(np.float64), report)
 
@@ -409,11 +488,12 @@ from syndist.camera import LensFitError  # noqa: F811
 # and written by `write_opencv_fisheye` ({doc}`appendix I <i_your_own_data>`); `FisheyeCamera.from_opencv_file`
 # does both steps.
 #
-# A typical calibration: a 512×512 fisheye with a focal length of 191 px and mild distortion (the report
-# below gives the widest angle the image sees), the kind of numbers `cv2.fisheye.calibrate` returns for such a lens. The check projects every pixel's ray (of those in
-# front of the camera: `cv2.fisheye.projectPoints` computes $\theta = \operatorname{atan}(\chi/z)$ and so
-# cannot project points at or behind the image plane) with **OpenCV's own projection** and compares it with
-# the pixel the ray came from.
+# A typical calibration: a 512×512 fisheye with a focal length of 191 px and mild distortion, the kind of
+# numbers `cv2.fisheye.calibrate` returns for such a lens. Its image circle of 190° is a little wider than the
+# image, so only the corners lie beyond it, and the report counts them. The check projects the ray of every
+# pixel within the field of view (of those in front of the camera: `cv2.fisheye.projectPoints` computes
+# $\theta = \operatorname{atan}(\chi/z)$ and so cannot project points at or behind the image plane) with
+# **OpenCV's own projection** and compares it with the pixel the ray came from.
 
 # %%
 import cv2
@@ -426,18 +506,23 @@ print(camera.fit_report)
 camera64 = camera.to(dtype=torch.float64)
 rays = camera64.rays().reshape(3, -1).T.numpy()  # (H·W)×3, unit rays of the fitted camera
 pixels = camera64.pixel_grid()[0].T.numpy()  # (H·W)×2
-front = rays[:, 2] > 0.02
+inside = camera.fov_mask().reshape(-1).numpy()  # the pixels within the field of view
+front = inside & (rays[:, 2] > 0.02)
 projected, _ = cv2.fisheye.projectPoints(rays[front][None], np.zeros(3), np.zeros(3), K_TYPICAL, D_TYPICAL)
 difference = np.linalg.norm(projected[0] - pixels[front], axis=1)
 print(f"OpenCV's projection of the fitted rays: largest difference {difference.max():.3f} px over "
-      f"{front.sum()} pixels ({front.mean():.0%} of the image; the rest look at or behind the image plane)")
+      f"{front.sum()} pixels ({front.mean():.0%} of the image; {(~inside).sum()} pixels in the corners lie beyond "
+      "the field of view, the rest look at or behind the image plane)")
 check(difference.max() < 0.5, "the fitted camera is within 0.5 px of OpenCV's projection in front of the lens")
-check(camera.fit_report.max_error < 0.5, "and within 0.5 px everywhere in the image, by the report")
+check(camera.fit_report.max_error < 0.5, "and within 0.5 px everywhere in the field of view, by the report")
+check(not camera.fov_mask()[0, 0, [0, 0, -1, -1], [0, -1, 0, -1]].any(),
+      "the four corner pixels, beyond 95°, are outside the fitted camera's field of view")
 
 # %% [markdown]
-# Where does the fit miss? The residual $\rho(\theta) - f_x\theta_d(\theta)$ over the angles the image sees:
-# the least squares spends its four coefficients where the pixels are (most of them at middle angles) and
-# misses most at the corners, where few pixels are. Beside it, WoodScape's real FV camera taken to OpenCV
+# Where does the fit miss? The residual $\rho(\theta) - f_x\theta_d(\theta)$ over the angles of the field of
+# view that the image sees: the least squares spends its four coefficients where the pixels are (most of
+# them at middle angles) and misses most at the two ends, near the axis and at the edge of the field, where
+# few pixels are. Beside it, WoodScape's real FV camera taken to OpenCV
 # (`to_opencv_fisheye`) and fitted back, and a made-up lens with a strong $\theta^9$ term, which no
 # fourth-order polynomial follows: `from_opencv_fisheye` refuses it.
 
@@ -458,11 +543,12 @@ except LensFitError as error:
 check(refused is not None and refused.max_error > 5, "a lens with a strong θ⁹ term is refused, by several pixels")
 
 
-def radial_residual(K, D, width, height):
-    """θ (degrees) and ρ(θ) − fx·θ_d(θ) (pixels) over the angles the image sees, for the figure (the large
-    images fitted on every second pixel row and column, to save time)."""
+def radial_residual(K, D, width, height, max_angle=None):
+    """θ (degrees) and ρ(θ) − fx·θ_d(θ) (pixels) over the angles of the field of view that the image sees, for
+    the figure (the large images fitted on every second pixel row and column, to save time)."""
     step = 1 if width * height < 5e5 else 2
-    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=math.inf, step=step)
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=math.inf, step=step,
+                                                        max_angle=max_angle)
     theta = np.linspace(0, report.theta_image, 400)
     rho_fit = sum(k[i] * theta ** (i + 1) for i in range(4))
     return np.degrees(theta), rho_fit - K[0, 0] * kannala_brandt_radius(theta, D), report
@@ -482,6 +568,78 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
+# **A wide lens on a large sensor.** A focal length of 420 px at 1280×960, with stronger distortion: its image
+# circle of 190° is wider than the sensor but shorter than its diagonal, and inverting $\theta_d$ at the
+# corners gives 112°. Fitted over the whole rectangle (`max_angle=THETA_CAP`: every pixel where $\theta_d$
+# still increases, up to the 135° cap), the polynomial follows the extrapolation into the corners, misses by
+# more than a pixel there, and the lens is refused; over its field of view it is well within the bound. The
+# check compares the fit with OpenCV's projection again, and finds the edge of the field where the model
+# puts it: OpenCV's formula takes rays 94.5° off the axis to pixels the camera keeps, and rays at 95.5° to
+# pixels it marks invalid.
+
+# %%
+K_WIDE = np.array([[420.0, 0.0, 643.7], [0.0, 421.26, 476.4], [0.0, 0.0, 1.0]])
+D_WIDE = np.array([0.0343, -0.0040, -0.0036, 0.0005])
+circle = 2 * K_WIDE[0, 0] * kannala_brandt_radius(np.array(math.radians(95.0)), D_WIDE)
+print(f"image circle of 190°: {circle:.0f} px across; the sensor: 1280×960, its diagonal {math.hypot(1280, 960):.0f} px")
+try:
+    FisheyeCamera.from_opencv_fisheye(K_WIDE, D_WIDE, 1280, 960, max_angle=THETA_CAP)
+    whole = None
+except LensFitError as error:
+    whole = error.report
+    print("over the whole rectangle, refused:", whole)
+wide = FisheyeCamera.from_opencv_fisheye(K_WIDE, D_WIDE, 1280, 960)
+print("over the field of view:", wide.fit_report)
+
+wide64 = wide.to(dtype=torch.float64)
+rays_wide = wide64.rays().reshape(3, -1).T.numpy()
+pixels_wide = wide64.pixel_grid()[0].T.numpy()
+inside_wide = wide.fov_mask()[0, 0].numpy()  # 960×1280
+front_wide = inside_wide.reshape(-1) & (rays_wide[:, 2] > 0.02)
+projected, _ = cv2.fisheye.projectPoints(rays_wide[front_wide][None], np.zeros(3), np.zeros(3), K_WIDE, D_WIDE)
+difference_wide = np.linalg.norm(projected[0] - pixels_wide[front_wide], axis=1)
+print(f"OpenCV's projection of the fitted rays in front of the lens: largest difference "
+      f"{difference_wide.max():.3f} px over {front_wide.sum()} pixels; {(~inside_wide).sum()} pixels marked invalid")
+
+
+def ring(angle):
+    """The pixels (rounded, those inside the image) where OpenCV's formula puts rays ``angle`` rad off the
+    axis, all around it: u = cx + fx·θ_d·cos φ, v = cy + fy·θ_d·sin φ (``cv2.fisheye.projectPoints`` itself
+    stops at 90°)."""
+    phi = np.linspace(0, 2 * np.pi, 1440, endpoint=False)
+    radius = kannala_brandt_radius(np.array(angle), D_WIDE)
+    u = np.rint(K_WIDE[0, 2] + K_WIDE[0, 0] * radius * np.cos(phi)).astype(int)
+    v = np.rint(K_WIDE[1, 2] + K_WIDE[1, 1] * radius * np.sin(phi)).astype(int)
+    keep = (u >= 0) & (u < 1280) & (v >= 0) & (v < 960)
+    return u[keep], v[keep]
+
+
+(u_in, v_in), (u_out, v_out) = ring(math.radians(94.5)), ring(math.radians(95.5))
+check(whole is not None and whole.max_error > 1, "over the whole rectangle, the corners get the lens refused")
+check(difference_wide.max() < 0.5, "over its field of view, the fit is within 0.5 px of OpenCV's projection")
+check(len(u_out) > 100 and inside_wide[v_in, u_in].all() and not inside_wide[v_out, u_out].any(),
+      "rays at 94.5° land on pixels the camera keeps, rays at 95.5° on pixels it marks invalid")
+
+fig, (ax_mask, ax_fit) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [1.1, 1]})
+ax_mask.imshow(inside_wide, cmap="gray", vmin=-0.6, vmax=1.2)
+ax_mask.plot(u_out, v_out, ".", ms=1, color="tab:orange")
+ax_mask.plot(*whole.worst_pixel, "x", color="tab:red", ms=12, mew=3, clip_on=False,
+             label="worst pixel, whole rectangle")
+ax_mask.plot(*wide.fit_report.worst_pixel, "o", color="tab:blue", ms=8, label="worst pixel, field of view")
+ax_mask.set(title="1280×960: the field of view (light) and rays at 95.5° (orange)", xticks=[], yticks=[])
+ax_mask.legend(loc="lower center", fontsize=8)
+for max_angle, name, colour in ((THETA_CAP, "whole rectangle", "tab:red"), (None, "field of view", "tab:blue")):
+    theta_deg, residual, report = radial_residual(K_WIDE, D_WIDE, 1280, 960, max_angle)
+    ax_fit.plot(theta_deg, residual, lw=2, color=colour, label=f"{name}: largest {report.max_error:.2f} px")
+ax_fit.axvline(95, color="0.4", ls="--", lw=1)
+ax_fit.axhline(0, color="0.6", lw=0.8)
+ax_fit.set(xlabel="angle of incidence θ (degrees)", ylabel="ρ(θ) − fx·θ_d(θ) (pixels)",
+           title="the fit, over the rectangle or the field of view (dashed: 95°)")
+ax_fit.legend(fontsize=8)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
 # ## 2 · Importing a recording
 #
 # `syndist.data.WoodScapeDataset` (chapter 02) reads a folder of a fixed layout: for sample `00012_FV`, the
@@ -490,7 +648,7 @@ plt.show()
 # `vehicle_data/{rgb_images,previous_images}/00012_FV.json` with the `timestamp` in µs and the `ego_speed` in
 # km/h, both as strings. From the two it computes the distance driven between the frames,
 # $\tfrac12(v_0 + v_1)\,\Delta t$, the number that fixes the metric scale of the self-supervised distance
-# (the paper's Sec. 3.3). `import_recording` writes exactly that from a video:
+# (the paper's Sec. 3.1 and 5). `import_recording` writes exactly that from a video:
 #
 # - frames are decoded with OpenCV's `VideoCapture` (or read from a folder of images, at a stated frame rate);
 #   each kept frame becomes a sample whose previous image is the frame just before it; `every=N` keeps every
@@ -562,8 +720,9 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     ``min_speed_kmh`` are skipped (the car stands: no parallax); without a speed log such pairs cannot be
     told for sure, and those whose images hardly differ (:func:`still_looking_pairs`) are listed in
     ``import.json`` and a warning instead, for the user to drop from ``train.txt``. Also written: the
-    calibration JSON per sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and
-    ``import.json``.
+    calibration JSON per sample (``camera.to_woodscape``, with the lens's field of view as
+    ``intrinsic.max_angle``, so that the pixels beyond it stay invalid), all-void semantic labels,
+    ``train.txt`` and ``import.json``.
 
     Args:
         out: the output folder (created).
@@ -577,7 +736,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         min_speed_kmh: pairs slower than this are skipped (with a speed log).
         max_gap: the longest gap (s) accepted between two rows of the speed log; gps_max_gap: between two
             GPS fixes.
-        max_error: the largest reprojection difference (pixels) accepted for the lens fit.
+        max_error: the largest reprojection difference (pixels) accepted for the lens fit, over the lens's
+            field of view (95° off the axis, see ``FisheyeCamera.from_opencv_fisheye``).
         progress: show a tqdm progress bar.
 
     Returns:
@@ -666,7 +826,9 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
-                                                      "rms_error_px": camera.fit_report.rms_error},
+                                                      "rms_error_px": camera.fit_report.rms_error,
+                                                      "max_angle_deg": math.degrees(camera.fit_report.max_angle),
+                                                      "pixels_beyond_field_of_view": camera.fit_report.outside},
         "still_looking": still, "semantic_labels": "none (all void)"})
     return summary
 
@@ -892,10 +1054,11 @@ plt.show()
 # %% [markdown]
 # ## 4 · The network in ONNX
 #
-# The paper closes on deployment: SynDistNet is meant to run "real-time on low-power embedded systems"
-# (Sec. 5). Those run ONNX models, through `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The
-# inference network is the encoder and the two decoders, image in, distance and semantic logits out: the pose
-# network and the losses only train it.
+# The paper chose its ResNet-18 encoder with deployment in mind: it "would also aid in obtaining real-time
+# performance on low-power embedded systems" (supplementary Sec. 2). Those run ONNX models, through
+# `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The inference network is the encoder and
+# the two decoders, image in, distance and semantic logits out: the pose network and the losses only train
+# it.
 #
 # Two of its layers are this course's own, chapter 05's attention and chapter 06's pixel-adaptive
 # convolution, and their fast forms (loops over the $k^2$ offsets writing into preallocated buffers) do not
@@ -996,11 +1159,15 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #
 # - OpenCV's fisheye model (Kannala–Brandt, $r = f\theta(1 + d_1\theta^2 + \cdots + d_4\theta^8)$) and
 #   WoodScape's ($\rho = k_1\theta + \cdots + k_4\theta^4$) are both radial; $a = f_y/f_x$ and the principal
-#   point carry over exactly, and the radius is a weighted linear least-squares fit over the image's pixels,
-#   the weights $\cos^2\varphi + a^2\sin^2\varphi$ making it the sum of squared reprojection differences.
+#   point carry over exactly, and the radius is a weighted linear least-squares fit over the pixels within
+#   the lens's field of view, the weights $\cos^2\varphi + a^2\sin^2\varphi$ making it the sum of squared
+#   reprojection differences. The field of view is 95° off the axis (a 190° lens; `max_angle=` for another),
+#   or less where $\theta_d$ turns back: the corners of a sensor wider than the image circle see nothing,
+#   are left out of the fit and are invalid in the camera (`fov_mask`, `project`'s `valid`).
 #   `FisheyeCamera.from_opencv_fisheye` reports the largest difference in pixels (under 0.5 px for a
-#   typical lens, checked against `cv2.fisheye.projectPoints`) and refuses a lens beyond the bound (1 px by
-#   default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage` files.
+#   typical lens and a wide one, checked against `cv2.fisheye.projectPoints`) and refuses a lens beyond the
+#   bound (1 px by default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage`
+#   files, and names the file and the key of any value it refuses.
 # - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
 #   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
 #   times (or computed from a GPS track, `--gps`), pairs where the car stands skipped; without either, a
@@ -1016,8 +1183,9 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #
 # - V. Ravi Kumar, M. Klingner, S. Yogamani, S. Milz, T. Fingscheidt, P. Mäder. *SynDistNet: Self-Supervised
 #   Monocular Fisheye Camera Distance Estimation Synergized with Semantic Segmentation for Autonomous
-#   Driving.* WACV 2021. Sec. 3.1 (view synthesis through the fisheye projection), Sec. 3.3 (scale from the
-#   vehicle's speed), Sec. 5 (real-time on low-power embedded systems).
+#   Driving.* WACV 2021. Sec. 3.1 (view synthesis through the fisheye projection, FisheyeDistanceNet's
+#   scale recovery), Sec. 5 (scale from the vehicle's speed and time), supplementary Sec. 2 (real-time
+#   performance on low-power embedded systems).
 # - J. Kannala, S. S. Brandt. *A Generic Camera Model and Calibration Method for Conventional, Wide-Angle, and
 #   Fish-Eye Lenses.* IEEE TPAMI 28(8), 2006 (the odd polynomial in θ).
 # - OpenCV, `cv2.fisheye` module documentation: the projection

@@ -599,7 +599,11 @@ compare("float32 table (rad)", theta_table32.double(), reference, atol=1e-6, rto
 #
 # The functions of chapter 01 and of this appendix work on raw tensors. The classes hold a **batch** of
 # cameras: `k` is B×4 and `cx`, `cy`, `aspect_ratio` are (B,), because WoodScape has about twenty distinct
-# calibrations and a batch mixes them. The image size is a pair of Python ints shared by the batch (the
+# calibrations and a batch mixes them. A fisheye camera may also hold `max_angle` (B,), the largest angle of
+# incidence its lens sees: its $\theta_{\max}$ is then the smaller of that and chapter 01's limit, so the
+# pixels beyond it fall outside `fov_mask()` and the points beyond it are invalid (a camera fitted to an
+# OpenCV calibration gets its lens's field of view, [chapter 11](11_your_own_camera.py)); WoodScape's own
+# cameras leave it at the cap. The image size is a pair of Python ints shared by the batch (the
 # images are stacked into one tensor). A camera never stores a batch of *points*, nor a device of its own
 # choosing: it lives where its tensors live, and `to(device, dtype)` returns a moved copy.
 #
@@ -835,10 +839,14 @@ class FisheyeCamera(_Camera):
         aspect_ratio: a number or (B,), > 0 (scales v).
         width, height: image size in pixels, shared by the batch.
         extrinsic: B×4×4 (or 4×4) camera → vehicle transform; identity if omitted.
+        max_angle: a number or (B,), the largest angle of incidence the lens sees (rad, half its field of
+            view), > 0; ``THETA_CAP`` (135°) if omitted. A camera fitted to an OpenCV calibration gets the
+            field of view of the fit (:meth:`from_opencv_fisheye`).
 
     Attributes:
         theta_max: (B,) largest angle of incidence (rad) inside the field of view: the first root of ρ',
-            capped at ``THETA_CAP`` (135°).
+            ``max_angle`` or ``THETA_CAP`` (135°), whichever is smallest. Points beyond it are invalid in
+            :meth:`project`, pixels beyond ρ(θ_max) outside :meth:`fov_mask`.
 
     Example:
         >>> camera = FisheyeCamera.from_woodscape("calibration/00000_FV.json")
@@ -846,10 +854,10 @@ class FisheyeCamera(_Camera):
         >>> points_again = camera.unproject(pixels) * points.norm(dim=1, keepdim=True)
     """
 
-    _fields = ("k", "cx", "cy", "aspect_ratio", "extrinsic")
+    _fields = ("k", "cx", "cy", "aspect_ratio", "extrinsic", "max_angle")
     range_kind = "distance"
 
-    def __init__(self, k, cx, cy, aspect_ratio, width: int, height: int, extrinsic=None):
+    def __init__(self, k, cx, cy, aspect_ratio, width: int, height: int, extrinsic=None, max_angle=None):
         dtype, device = _float_dtype(k, cx, cy, aspect_ratio), _device(k, cx, cy, aspect_ratio)
         k = torch.as_tensor(k, dtype=dtype, device=device)
         if k.dim() == 1:
@@ -863,21 +871,27 @@ class FisheyeCamera(_Camera):
         self.aspect_ratio = _batch_of("aspect_ratio", aspect_ratio, batch, dtype, device)
         check_positive("aspect_ratio", self.aspect_ratio)
         self._init_common(width, height, extrinsic, batch, dtype, device)
-        self.theta_max = theta_max_of(self.k)
+        max_angle = THETA_CAP if max_angle is None else max_angle
+        self.max_angle = _batch_of("max_angle", max_angle, batch, dtype, device)
+        check_positive("max_angle", self.max_angle)
+        self.theta_max = torch.minimum(theta_max_of(self.k), self.max_angle)
         self._inverse_table: InverseRhoTable | None = None
 
     # -- OpenCV's fisheye model (chapter 11 writes the fit, next to its explanation) ------------------------
     @classmethod
     def from_opencv_fisheye(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
-                            dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":
-        """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D``: :func:`fisheye_from_opencv`."""
-        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device)  # noqa: F821
+                            dtype: torch.dtype = torch.float32, device=None,
+                            max_angle: float | None = None) -> "FisheyeCamera":
+        """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D`` over the lens's field of
+        view (``max_angle``, rad; 95° by default): :func:`fisheye_from_opencv`."""
+        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device,  # noqa: F821
+                                   max_angle=max_angle)
 
     @classmethod
     def from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                         device=None) -> "FisheyeCamera":
+                         device=None, max_angle: float | None = None) -> "FisheyeCamera":
         """One camera from an OpenCV FileStorage calibration file: :func:`fisheye_from_opencv_file`."""
-        return fisheye_from_opencv_file(cls, path, max_error, dtype, device)  # noqa: F821
+        return fisheye_from_opencv_file(cls, path, max_error, dtype, device, max_angle=max_angle)  # noqa: F821
 
     def to_opencv_fisheye(self, index: int = 0, bound: float = 1.0, step: int = 1):
         """Camera ``index`` as an OpenCV fisheye calibration (K, D and the fit's report): :func:`fisheye_to_opencv`."""
@@ -892,6 +906,9 @@ class FisheyeCamera(_Camera):
         cx = W/2 − 0.5 + cx_offset, cy = H/2 − 0.5 + cy_offset, and ``extrinsic.quaternion`` (x, y, z, w),
         ``extrinsic.translation`` (metres) as the camera → vehicle transform. ``intrinsic.model``, when
         present, must be ``"radial_poly"`` (and ``intrinsic.poly_order``, when present, 4).
+        ``intrinsic.max_angle`` (rad), when present, is the lens's field of view (``max_angle``): syndist
+        writes it for a camera fitted to an OpenCV calibration (:meth:`to_woodscape`); WoodScape's own
+        files have none.
 
         Raises:
             ValueError: naming the file (or ``calibration dict``) and the key: a missing key, another
@@ -913,6 +930,9 @@ class FisheyeCamera(_Camera):
         check_positive(f"{source}: intrinsic.k1", k[0])
         cx = width / 2 - 0.5 + _number(data, "intrinsic.cx_offset", source)
         cy = height / 2 - 0.5 + _number(data, "intrinsic.cy_offset", source)
+        max_angle = _number(data, "intrinsic.max_angle", source) if "max_angle" in intrinsic else None
+        if max_angle is not None:
+            check_positive(f"{source}: intrinsic.max_angle", max_angle)
         quaternion = _numbers(data, "extrinsic.quaternion", 4, source)
         translation = _numbers(data, "extrinsic.translation", 3, source)
         if math.hypot(*quaternion) == 0:
@@ -930,13 +950,21 @@ class FisheyeCamera(_Camera):
             width,
             height,
             extrinsic.to(dtype=dtype, device=device)[None],
+            max_angle,
         )
 
     def to_woodscape(self, index: int = 0, name: str = "FV") -> dict:
-        """Camera ``index`` as a WoodScape calibration dict (what :meth:`from_woodscape` reads back)."""
+        """Camera ``index`` as a WoodScape calibration dict (what :meth:`from_woodscape` reads back).
+
+        A camera whose ``max_angle`` is below ``THETA_CAP`` (one fitted to an OpenCV calibration) also gets
+        ``intrinsic.max_angle`` (rad), so that the pixels beyond its field of view stay outside
+        :meth:`fov_mask` when the file is read back.
+        """
         one = self.select(index)
         k = one.k[0].double().tolist()
         quaternion = quaternion_from_rotation(one.extrinsic[0, :3, :3].double())
+        limited = bool(one.max_angle[0] < torch.tensor(THETA_CAP, dtype=one.dtype))  # the cap in the same dtype
+        field = {"max_angle": float(one.max_angle[0])} if limited else {}
         return {
             "extrinsic": {
                 "quaternion": quaternion.tolist(),
@@ -951,6 +979,7 @@ class FisheyeCamera(_Camera):
                 "k2": k[1],
                 "k3": k[2],
                 "k4": k[3],
+                **field,
                 "model": "radial_poly",
                 "poly_order": 4,
                 "width": float(self.width),
@@ -1009,7 +1038,8 @@ class FisheyeCamera(_Camera):
         return self._inverse_table
 
     def fov_mask(self) -> torch.Tensor:
-        """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens."""
+        """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens's
+        field of view (θ ≤ θ_max); the others are invalid: their :meth:`unproject` ray is clamped to θ_max."""
         mx = self.pixel_grid()[:, 0] - self.cx[:, None]
         my = (self.pixel_grid()[:, 1] - self.cy[:, None]) / self.aspect_ratio[:, None]
         limit = rho(self.theta_max[:, None], self.k)

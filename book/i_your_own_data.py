@@ -92,7 +92,10 @@ def _node_numbers(node, path: Path, key: str) -> np.ndarray:
         return np.array([v.real() for v in values], dtype=np.float64)
     if node.isReal() or node.isInt():
         return np.array([node.real()], dtype=np.float64)
-    matrix = node.mat()
+    try:
+        matrix = node.mat()
+    except cv2.error:  # OpenCV 5 raises for a node that is no matrix (text, a map); older versions give None
+        matrix = None
     if matrix is None:
         raise ValueError(f"{path}: {key}: expected a matrix or a list of numbers")
     return np.asarray(matrix, dtype=np.float64)
@@ -111,7 +114,8 @@ def read_opencv_fisheye(path) -> dict:
 
     Raises:
         FileNotFoundError: no such file. ValueError: naming the file and the key: unreadable, a key missing,
-            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model).
+            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model), a NaN or
+            infinite value, a K with skew or a non-positive focal length.
     """
     path = Path(path)
     if not path.is_file():
@@ -119,8 +123,12 @@ def read_opencv_fisheye(path) -> dict:
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         opened = storage.isOpened()
-    except cv2.error as error:
-        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {error.msg.strip()}") from None
+    except (cv2.error, SystemError) as error:  # OpenCV 5's binding raises SystemError from the cv2.error
+        reason = error if isinstance(error, cv2.error) else error.__context__
+        if not isinstance(reason, cv2.error):
+            raise
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {reason.msg.strip()}") \
+            from None
     if not opened:
         raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)")
     try:
@@ -137,6 +145,7 @@ def read_opencv_fisheye(path) -> dict:
         if D.size != 4:
             raise ValueError(f"{path}: {key}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}"
                              + (" (that is cv2's pinhole distortion model)" if D.size >= 5 else ""))
+        _opencv_matrices(K.reshape(3, 3), D, (f"{path}: {found['K'][0]}", f"{path}: {key}"))  # finite, no skew
         size = {}
         for field in ("width", "height"):
             key, value = found[field]
@@ -173,15 +182,18 @@ def write_opencv_fisheye(path, K, D, width: int, height: int, extrinsic=None) ->
 
 
 def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                             device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+                             device=None, max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
     """``FisheyeCamera.from_opencv_file(path)``: :func:`read_opencv_fisheye`, then
-    :meth:`FisheyeCamera.from_opencv_fisheye` (errors name the file)."""
+    :meth:`FisheyeCamera.from_opencv_fisheye` over the field of view ``max_angle`` (errors name the file)."""
     calibration = read_opencv_fisheye(path)
     try:
         return cls.from_opencv_fisheye(calibration["K"], calibration["D"], calibration["width"],
-                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device)
+                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device,
+                                       max_angle=max_angle)
     except LensFitError as error:
         raise LensFitError(f"{path}: {error}", error.report) from None
+    except ValueError as error:  # what the file's values are refused for beyond the reader's checks
+        raise ValueError(f"{path}: {error}") from None
 
 
 # %% [markdown]
@@ -709,7 +721,11 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     try:
         model.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as error:
-        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
+        from syndist.train import weights_mismatch  # the keys and shapes that differ, not torch's full list
+
+        tensors = isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())
+        what = weights_mismatch(model, state) if tensors else ""
+        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {what or error}") from None
     return model
 
 
@@ -812,12 +828,12 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
 
 def _input_crop(name: str, config, width: int, height: int):
     """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
-    from syndist.data import WOODSCAPE_CROPS, crop_box
+    from syndist.data import crop_box, crop_boxes, sample_crop
 
-    camera = name.split("_")[-1]
-    if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
-        return crop_box(WOODSCAPE_CROPS[camera], width, height)
-    return None
+    if config.data.source == "kitti":
+        return None
+    box = sample_crop(crop_boxes(config.data.crop, config.data.source == "synthetic"), name)
+    return None if box is None else crop_box(box, width, height)
 
 
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:

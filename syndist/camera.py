@@ -234,23 +234,32 @@ from typing import NamedTuple
 
 import numpy as np
 
+OPENCV_MAX_ANGLE = math.radians(95.0)
+"""The default field of view of a camera fitted to an OpenCV fisheye calibration: rays up to 95° off the
+optical axis, a 190° lens (WoodScape's). A ``cv2.fisheye`` calibration does not say where its lens's image
+circle ends; the pixels of the image beyond this angle (the corners of a frame wider than the circle) are
+left out of the fit and invalid in the camera. Pass ``max_angle`` for a wider lens."""
+
 
 @dataclass(frozen=True)
 class LensFitReport:
-    """How well one radial lens model follows another over the pixels of an image (see
-    :func:`fisheye_from_opencv`, :meth:`FisheyeCamera.to_opencv_fisheye`).
+    """How well one radial lens model follows another over the pixels of an image within the lens's field of
+    view (see :func:`fisheye_from_opencv`, :meth:`FisheyeCamera.to_opencv_fisheye`).
 
     Attributes:
-        max_error: the largest reprojection difference over the image's pixel centres (pixels): a pixel's ray
-            through the source model, projected by the fitted one, lands this far from the pixel at most.
+        max_error: the largest reprojection difference over the pixel centres within the field of view
+            (pixels): a pixel's ray through the source model, projected by the fitted one, lands this far
+            from the pixel at most.
         rms_error: the root mean square of that difference over the same pixels (pixels).
         worst_pixel: (u, v) of the pixel where ``max_error`` is reached.
-        theta_image: the largest angle of incidence that a pixel of the image sees (rad).
-        pixels: pixel centres the fit used; outside: pixels beyond the source lens's field of view
-            (past the turning point of its radius, or past ``THETA_CAP``), left out.
+        theta_image: the largest angle of incidence that a pixel within the field of view sees (rad).
+        pixels: pixel centres the fit used, those whose ray is within ``max_angle`` of the optical axis;
+            outside: the others (the corners of an image wider than the lens's image circle), left out of
+            the fit and invalid in the fitted camera (outside its ``fov_mask``).
         monotonic: the fitted radius increases over [0, theta_image] (a lens model that turns back inside
             the image would give two angles one radius).
         bound: the largest ``max_error`` accepted (pixels).
+        max_angle: the field of view the fit covers (rad): the largest angle of incidence of a pixel in it.
     """
 
     max_error: float
@@ -261,19 +270,22 @@ class LensFitReport:
     outside: int
     monotonic: bool
     bound: float
+    max_angle: float
 
     @property
     def ok(self) -> bool:
-        """The fit is within ``bound`` everywhere in the image and monotonic."""
+        """The fit is within ``bound`` everywhere in the field of view and monotonic."""
         return self.monotonic and self.max_error <= self.bound
 
     def __str__(self) -> str:
         u, v = self.worst_pixel
+        field = f"θ ≤ {math.degrees(self.max_angle):.1f}°"
+        region = (f"the {self.pixels} pixels within the field of view {field}" if self.outside else
+                  f"{self.pixels} pixels up to θ = {math.degrees(self.theta_image):.1f}° (field of view {field})")
         return (f"largest reprojection difference {self.max_error:.3f} px at pixel ({u:.0f}, {v:.0f}) "
-                f"(RMS {self.rms_error:.3f} px, bound {self.bound:g} px) over {self.pixels} pixels up to "
-                f"θ = {math.degrees(self.theta_image):.1f}°"
+                f"(RMS {self.rms_error:.3f} px, bound {self.bound:g} px) over {region}"
                 + ("" if self.monotonic else "; the fitted radius turns back inside the image")
-                + (f"; {self.outside} pixels beyond the lens's field of view left out" if self.outside else ""))
+                + (f"; {self.outside} pixels beyond it left out (invalid)" if self.outside else ""))
 
 
 class LensFitError(ValueError):
@@ -316,6 +328,22 @@ def _first_turn(slope, cap: float, samples: int = 4096) -> float:
     return float(lo)
 
 
+def kannala_brandt_field_of_view(D, max_angle: float | None = None) -> float:
+    """The field of view of an OpenCV fisheye lens, θ_fov = min(θ_turn, max_angle, ``THETA_CAP``) (rad).
+
+    θ_turn is the first angle where θ_d(θ) = θ(1 + d1·θ² + … + d4·θ⁸) stops increasing (beyond it two
+    angles would share one image radius); ``max_angle`` the lens's own half field of view,
+    :data:`OPENCV_MAX_ANGLE` (95°) if None. A pixel m = ((u − cx)/fx, (v − cy)/fy) is within the field of
+    view when ‖m‖ ≤ θ_d(θ_fov).
+
+    Args:
+        D: the four coefficients d1..d4; max_angle: rad, > 0.
+    """
+    max_angle = OPENCV_MAX_ANGLE if max_angle is None else max_angle
+    check_positive("max_angle", max_angle)
+    return min(_first_turn(lambda t: _kannala_brandt_slope(t, D), math.pi), float(max_angle), THETA_CAP)
+
+
 def _invert_increasing(radius, slope, r: np.ndarray, top: float) -> np.ndarray:
     """θ in [0, top] with radius(θ) = r for an increasing ``radius`` (a table, then three Newton steps)."""
     grid = np.linspace(0.0, top, 8193)
@@ -334,54 +362,68 @@ def _image_offsets(width: int, height: int, cx: float, cy: float, step: int) -> 
 
 
 def _fit_report(residual: np.ndarray, gain: np.ndarray, du, dv, cx, cy, theta, outside: int, monotonic: bool,
-                bound: float) -> LensFitReport:
+                bound: float, max_angle: float) -> LensFitReport:
     """The report of a radial fit whose radius misses by ``residual`` (pixels along the radius); ``gain`` is
     √(cos²φ + a²·sin²φ), the pixel length of a unit radial step in direction φ."""
     error = np.abs(residual) * gain
     worst = int(np.argmax(error))
     return LensFitReport(float(error[worst]), float(np.sqrt(np.mean(error**2))),
                          (float(du[worst] + cx), float(dv[worst] + cy)), float(theta.max()), int(error.size),
-                         outside, monotonic, float(bound))
+                         outside, monotonic, float(bound), float(max_angle))
 
 
-def _opencv_matrices(K, D) -> tuple[np.ndarray, np.ndarray]:
+def _opencv_matrices(K, D, names: tuple[str, str] = ("K", "D")) -> tuple[np.ndarray, np.ndarray]:
+    """K (3×3) and D (4,) as float64 arrays, or a ValueError whose message starts with the name of the one
+    that is wrong: ``names`` (a calibration file's reader passes ``"calib.yaml: K"`` and the like)."""
+    k_name, d_name = names
     K = np.asarray(K, dtype=np.float64)
     D = np.asarray(D, dtype=np.float64)
     if K.shape != (3, 3):
-        raise ValueError(f"K: expected a 3×3 camera matrix, got shape {format_shape(K.shape)}")
+        raise ValueError(f"{k_name}: expected a 3×3 camera matrix, got shape {format_shape(K.shape)}")
     if D.size != 4:
         hint = " (5, 8 or more are cv2's pinhole distortion model, not cv2.fisheye)" if D.size >= 5 else ""
-        raise ValueError(f"D: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}{hint}")
+        raise ValueError(f"{d_name}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}{hint}")
     D = D.reshape(4)
-    check_finite("K", torch.from_numpy(K))
-    check_finite("D", torch.from_numpy(D))
+    check_finite(k_name, torch.from_numpy(K))
+    check_finite(d_name, torch.from_numpy(D))
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError(f"K: expected positive focal lengths fx = K[0][0], fy = K[1][1], got {K[0, 0]}, {K[1, 1]}")
+        raise ValueError(f"{k_name}: expected positive focal lengths fx = K[0][0], fy = K[1][1], got "
+                         f"{K[0, 0]}, {K[1, 1]}")
     if K[0, 1] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise ValueError(f"K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew: WoodScape's model has "
-                         f"none), got {K.tolist()}")
+        raise ValueError(f"{k_name}: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew: WoodScape's model "
+                         f"has none), got {K.tolist()}")
     return K, D
 
 
-def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, step: int = 1):
-    """WoodScape's ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ fitted to an OpenCV fisheye calibration over an image.
+def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, step: int = 1,
+                            max_angle: float | None = None):
+    """WoodScape's ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ fitted to an OpenCV fisheye calibration over the pixels
+    of an image within the lens's field of view.
 
     OpenCV maps a ray at angle θ, azimuth φ to u = cx + fx·θ_d(θ)·cos φ, v = cy + fy·θ_d(θ)·sin φ with
     θ_d = θ(1 + d1·θ² + d2·θ⁴ + d3·θ⁶ + d4·θ⁸); WoodScape to u = cx + ρ(θ)·cos φ, v = cy + a·ρ(θ)·sin φ.
     So a = fy/fx and ρ(θ) ≈ fx·θ_d(θ): no exact match (odd powers to θ⁹ against all powers to θ⁴), but a
-    linear least-squares problem in k. Each pixel centre of the image contributes its θ (from inverting θ_d)
-    with weight cos²φ + a²·sin²φ, so that the fit minimises the sum of squared reprojection differences in
-    pixels over the image. Pixel (0, 0) is the centre of the top-left pixel in both conventions, so cx, cy
-    carry over unchanged.
+    linear least-squares problem in k. Each pixel centre within the field of view θ ≤ θ_fov
+    (:func:`kannala_brandt_field_of_view`) contributes its θ (from inverting θ_d) with weight
+    cos²φ + a²·sin²φ, so that the fit minimises the sum of squared reprojection differences in pixels over
+    those pixels; the others (corners beyond the lens's image circle) are left out and counted. Pixel (0, 0)
+    is the centre of the top-left pixel in both conventions, so cx, cy carry over unchanged.
 
     Args:
         K: 3×3 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew); D: 4 coefficients d1..d4.
         width, height: the image size the calibration is for (pixels).
         bound: the largest reprojection difference (pixels) the report calls acceptable.
         step: use every ``step``-th pixel row and column (and the image's last ones).
+        max_angle: the lens's largest angle of incidence (rad, half its field of view);
+            :data:`OPENCV_MAX_ANGLE` (95°) if None.
 
     Returns:
-        (k, aspect_ratio, cx, cy, report): k a tuple of four floats (pixels), and a :class:`LensFitReport`.
+        (k, aspect_ratio, cx, cy, report): k a tuple of four floats (pixels), and a :class:`LensFitReport`
+        whose ``max_angle`` is θ_fov.
+
+    Raises:
+        ValueError: K or D malformed (see :meth:`FisheyeCamera.from_opencv_fisheye`), no pixel of the image
+            within the field of view.
     """
     K, D = _opencv_matrices(K, D)
     width, height = check_size("width", width), check_size("height", height)
@@ -391,8 +433,11 @@ def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, s
     mx, my = du / fx, dv / fy  # the normalised plane: r_n = θ_d(θ)
     r_n = np.hypot(mx, my)
     slope = lambda t: _kannala_brandt_slope(t, D)
-    top = min(_first_turn(slope, math.pi), THETA_CAP)
+    top = kannala_brandt_field_of_view(D, max_angle)
     inside = r_n <= kannala_brandt_radius(np.array(top), D)
+    if not inside.any():
+        raise ValueError(f"K, D: no pixel of the {width}×{height} image lies within the field of view "
+                         f"θ ≤ {math.degrees(top):.1f}° (cx = {cx:g}, cy = {cy:g})")
     du, dv, r_n, mx, my = du[inside], dv[inside], r_n[inside], mx[inside], my[inside]
     theta = _invert_increasing(lambda t: kannala_brandt_radius(t, D), slope, r_n, top)
     safe = np.maximum(r_n, 1e-300)
@@ -403,28 +448,34 @@ def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, s
     k, *_ = np.linalg.lstsq(A * gain[:, None], target * gain, rcond=None)
     theta_max = float(theta_max_of(torch.tensor(k[None], dtype=torch.float64))[0])
     report = _fit_report(A @ k - target, gain, du, dv, cx, cy, theta, int((~inside).sum()),
-                         theta_max >= float(theta.max()) and k[0] > 0, bound)
+                         theta_max >= float(theta.max()) and k[0] > 0, bound, top)
     return tuple(float(c) for c in k), float(aspect), float(cx), float(cy), report
 
 
 def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
-                        dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+                        dtype: torch.dtype = torch.float32, device=None,
+                        max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
     """A batch of one WoodScape camera fitted to an OpenCV fisheye (Kannala–Brandt) calibration.
 
     ``FisheyeCamera.from_opencv_fisheye(K, D, width, height)``: see :func:`fit_woodscape_to_opencv` for the
-    fit. The camera's ``fit_report`` attribute holds the :class:`LensFitReport`.
+    fit. The camera's ``fit_report`` attribute holds the :class:`LensFitReport`; its ``max_angle`` is the
+    fit's field of view θ_fov, so that pixels beyond it are outside ``camera.fov_mask()`` and points beyond it
+    ``valid = False`` in ``camera.project``.
 
     Args:
         K: 3×3 camera matrix (no skew); D: cv2.fisheye's four coefficients k1..k4 (any shape of 4 numbers).
         width, height: the calibrated image size (pixels).
         extrinsic: 4×4 camera → vehicle transform (ISO 8855 vehicle frame), or None for the identity.
-        max_error: the largest reprojection difference (pixels, over the image) accepted; ``math.inf``
-            accepts any fit (then read ``camera.fit_report``).
+        max_error: the largest reprojection difference (pixels, over the field of view) accepted;
+            ``math.inf`` accepts any fit (then read ``camera.fit_report``).
+        max_angle: the lens's largest angle of incidence (rad, half its field of view);
+            :data:`OPENCV_MAX_ANGLE` (95°, a 190° lens) if None.
 
     Raises:
         LensFitError: the polynomial misses OpenCV's projection by more than ``max_error`` somewhere in the
-            image, or turns back inside it (the message and ``error.report`` say where and by how much).
-        ValueError: K not 3×3 without skew, D not four numbers, a non-positive size.
+            field of view, or turns back inside it (the message and ``error.report`` say where and by how
+            much).
+        ValueError: K not 3×3 without skew, D not four numbers, a non-positive size or ``max_angle``.
 
     Example:
         >>> K = [[190.98, 0, 254.93], [0, 190.97, 256.90], [0, 0, 1]]
@@ -432,12 +483,13 @@ def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_
         >>> camera.fit_report.max_error < 0.5   # pixels
         True
     """
-    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=max_error)
+    k, aspect, cx, cy, report = fit_woodscape_to_opencv(K, D, width, height, bound=max_error, max_angle=max_angle)
     if not report.ok:
         raise LensFitError(f"K, D: WoodScape's 4th-order polynomial cannot follow this calibration: {report}. "
                            "Pass max_error=math.inf to accept it anyway.", report)
     camera = cls(torch.tensor(k, dtype=dtype, device=device), cx, cy, aspect, width, height,
-                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device))
+                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device),
+                 max_angle=report.max_angle)
     camera.fit_report = report
     return camera
 
@@ -455,7 +507,7 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
     """Camera ``index`` as an OpenCV fisheye calibration, ``K, D, report = camera.to_opencv_fisheye()``.
 
     The reverse fit: f·(θ + d1·θ³ + d2·θ⁵ + d3·θ⁷ + d4·θ⁹) ≈ ρ(θ) by linear least squares in
-    (f, f·d1, …, f·d4) over the pixel centres inside the lens (weights as in
+    (f, f·d1, …, f·d4) over the pixel centres inside the lens's field of view, θ ≤ θ_max (weights as in
     :func:`fit_woodscape_to_opencv`), then fx = f, fy = a·f, cx and cy unchanged. Nothing is raised: read
     ``report`` (``report.ok`` against ``bound`` pixels). ``cv2.fisheye.projectPoints`` computes θ with
     atan(χ/z), so it cannot project points at or behind the image plane (θ ≥ 90°) even when the lens sees them.
@@ -480,7 +532,7 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
     f, D = float(c[0]), c[1:] / c[0]
     monotonic = f > 0 and _first_turn(lambda t: _kannala_brandt_slope(t, D), float(theta.max())) >= theta.max()
     report = _fit_report(A @ c - radius(theta), gain, du, dv, cx, cy, theta, int((~inside).sum()), monotonic,
-                         bound)
+                         bound, top)
     K = np.array([[f, 0.0, cx], [0.0, aspect * f, cy], [0.0, 0.0, 1.0]])
     return OpenCVFisheye(K, D.astype(np.float64), report)
 
@@ -1101,10 +1153,14 @@ class FisheyeCamera(_Camera):
         aspect_ratio: a number or (B,), > 0 (scales v).
         width, height: image size in pixels, shared by the batch.
         extrinsic: B×4×4 (or 4×4) camera → vehicle transform; identity if omitted.
+        max_angle: a number or (B,), the largest angle of incidence the lens sees (rad, half its field of
+            view), > 0; ``THETA_CAP`` (135°) if omitted. A camera fitted to an OpenCV calibration gets the
+            field of view of the fit (:meth:`from_opencv_fisheye`).
 
     Attributes:
         theta_max: (B,) largest angle of incidence (rad) inside the field of view: the first root of ρ',
-            capped at ``THETA_CAP`` (135°).
+            ``max_angle`` or ``THETA_CAP`` (135°), whichever is smallest. Points beyond it are invalid in
+            :meth:`project`, pixels beyond ρ(θ_max) outside :meth:`fov_mask`.
 
     Example:
         >>> camera = FisheyeCamera.from_woodscape("calibration/00000_FV.json")
@@ -1112,10 +1168,10 @@ class FisheyeCamera(_Camera):
         >>> points_again = camera.unproject(pixels) * points.norm(dim=1, keepdim=True)
     """
 
-    _fields = ("k", "cx", "cy", "aspect_ratio", "extrinsic")
+    _fields = ("k", "cx", "cy", "aspect_ratio", "extrinsic", "max_angle")
     range_kind = "distance"
 
-    def __init__(self, k, cx, cy, aspect_ratio, width: int, height: int, extrinsic=None):
+    def __init__(self, k, cx, cy, aspect_ratio, width: int, height: int, extrinsic=None, max_angle=None):
         dtype, device = _float_dtype(k, cx, cy, aspect_ratio), _device(k, cx, cy, aspect_ratio)
         k = torch.as_tensor(k, dtype=dtype, device=device)
         if k.dim() == 1:
@@ -1129,21 +1185,27 @@ class FisheyeCamera(_Camera):
         self.aspect_ratio = _batch_of("aspect_ratio", aspect_ratio, batch, dtype, device)
         check_positive("aspect_ratio", self.aspect_ratio)
         self._init_common(width, height, extrinsic, batch, dtype, device)
-        self.theta_max = theta_max_of(self.k)
+        max_angle = THETA_CAP if max_angle is None else max_angle
+        self.max_angle = _batch_of("max_angle", max_angle, batch, dtype, device)
+        check_positive("max_angle", self.max_angle)
+        self.theta_max = torch.minimum(theta_max_of(self.k), self.max_angle)
         self._inverse_table: InverseRhoTable | None = None
 
     # -- OpenCV's fisheye model (chapter 11 writes the fit, next to its explanation) ------------------------
     @classmethod
     def from_opencv_fisheye(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
-                            dtype: torch.dtype = torch.float32, device=None) -> "FisheyeCamera":
-        """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D``: :func:`fisheye_from_opencv`."""
-        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device)  # noqa: F821
+                            dtype: torch.dtype = torch.float32, device=None,
+                            max_angle: float | None = None) -> "FisheyeCamera":
+        """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D`` over the lens's field of
+        view (``max_angle``, rad; 95° by default): :func:`fisheye_from_opencv`."""
+        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device,  # noqa: F821
+                                   max_angle=max_angle)
 
     @classmethod
     def from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                         device=None) -> "FisheyeCamera":
+                         device=None, max_angle: float | None = None) -> "FisheyeCamera":
         """One camera from an OpenCV FileStorage calibration file: :func:`fisheye_from_opencv_file`."""
-        return fisheye_from_opencv_file(cls, path, max_error, dtype, device)  # noqa: F821
+        return fisheye_from_opencv_file(cls, path, max_error, dtype, device, max_angle=max_angle)  # noqa: F821
 
     def to_opencv_fisheye(self, index: int = 0, bound: float = 1.0, step: int = 1):
         """Camera ``index`` as an OpenCV fisheye calibration (K, D and the fit's report): :func:`fisheye_to_opencv`."""
@@ -1158,6 +1220,9 @@ class FisheyeCamera(_Camera):
         cx = W/2 − 0.5 + cx_offset, cy = H/2 − 0.5 + cy_offset, and ``extrinsic.quaternion`` (x, y, z, w),
         ``extrinsic.translation`` (metres) as the camera → vehicle transform. ``intrinsic.model``, when
         present, must be ``"radial_poly"`` (and ``intrinsic.poly_order``, when present, 4).
+        ``intrinsic.max_angle`` (rad), when present, is the lens's field of view (``max_angle``): syndist
+        writes it for a camera fitted to an OpenCV calibration (:meth:`to_woodscape`); WoodScape's own
+        files have none.
 
         Raises:
             ValueError: naming the file (or ``calibration dict``) and the key: a missing key, another
@@ -1179,6 +1244,9 @@ class FisheyeCamera(_Camera):
         check_positive(f"{source}: intrinsic.k1", k[0])
         cx = width / 2 - 0.5 + _number(data, "intrinsic.cx_offset", source)
         cy = height / 2 - 0.5 + _number(data, "intrinsic.cy_offset", source)
+        max_angle = _number(data, "intrinsic.max_angle", source) if "max_angle" in intrinsic else None
+        if max_angle is not None:
+            check_positive(f"{source}: intrinsic.max_angle", max_angle)
         quaternion = _numbers(data, "extrinsic.quaternion", 4, source)
         translation = _numbers(data, "extrinsic.translation", 3, source)
         if math.hypot(*quaternion) == 0:
@@ -1196,13 +1264,21 @@ class FisheyeCamera(_Camera):
             width,
             height,
             extrinsic.to(dtype=dtype, device=device)[None],
+            max_angle,
         )
 
     def to_woodscape(self, index: int = 0, name: str = "FV") -> dict:
-        """Camera ``index`` as a WoodScape calibration dict (what :meth:`from_woodscape` reads back)."""
+        """Camera ``index`` as a WoodScape calibration dict (what :meth:`from_woodscape` reads back).
+
+        A camera whose ``max_angle`` is below ``THETA_CAP`` (one fitted to an OpenCV calibration) also gets
+        ``intrinsic.max_angle`` (rad), so that the pixels beyond its field of view stay outside
+        :meth:`fov_mask` when the file is read back.
+        """
         one = self.select(index)
         k = one.k[0].double().tolist()
         quaternion = quaternion_from_rotation(one.extrinsic[0, :3, :3].double())
+        limited = bool(one.max_angle[0] < torch.tensor(THETA_CAP, dtype=one.dtype))  # the cap in the same dtype
+        field = {"max_angle": float(one.max_angle[0])} if limited else {}
         return {
             "extrinsic": {
                 "quaternion": quaternion.tolist(),
@@ -1217,6 +1293,7 @@ class FisheyeCamera(_Camera):
                 "k2": k[1],
                 "k3": k[2],
                 "k4": k[3],
+                **field,
                 "model": "radial_poly",
                 "poly_order": 4,
                 "width": float(self.width),
@@ -1275,7 +1352,8 @@ class FisheyeCamera(_Camera):
         return self._inverse_table
 
     def fov_mask(self) -> torch.Tensor:
-        """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens."""
+        """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens's
+        field of view (θ ≤ θ_max); the others are invalid: their :meth:`unproject` ray is clamped to θ_max."""
         mx = self.pixel_grid()[:, 0] - self.cx[:, None]
         my = (self.pixel_grid()[:, 1] - self.cy[:, None]) / self.aspect_ratio[:, None]
         limit = rho(self.theta_max[:, None], self.k)
@@ -1418,7 +1496,10 @@ def _node_numbers(node, path: Path, key: str) -> np.ndarray:
         return np.array([v.real() for v in values], dtype=np.float64)
     if node.isReal() or node.isInt():
         return np.array([node.real()], dtype=np.float64)
-    matrix = node.mat()
+    try:
+        matrix = node.mat()
+    except cv2.error:  # OpenCV 5 raises for a node that is no matrix (text, a map); older versions give None
+        matrix = None
     if matrix is None:
         raise ValueError(f"{path}: {key}: expected a matrix or a list of numbers")
     return np.asarray(matrix, dtype=np.float64)
@@ -1437,7 +1518,8 @@ def read_opencv_fisheye(path) -> dict:
 
     Raises:
         FileNotFoundError: no such file. ValueError: naming the file and the key: unreadable, a key missing,
-            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model).
+            a matrix of the wrong size (for D: a count other than 4, which is cv2's pinhole model), a NaN or
+            infinite value, a K with skew or a non-positive focal length.
     """
     path = Path(path)
     if not path.is_file():
@@ -1445,8 +1527,12 @@ def read_opencv_fisheye(path) -> dict:
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         opened = storage.isOpened()
-    except cv2.error as error:
-        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {error.msg.strip()}") from None
+    except (cv2.error, SystemError) as error:  # OpenCV 5's binding raises SystemError from the cv2.error
+        reason = error if isinstance(error, cv2.error) else error.__context__
+        if not isinstance(reason, cv2.error):
+            raise
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {reason.msg.strip()}") \
+            from None
     if not opened:
         raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)")
     try:
@@ -1463,6 +1549,7 @@ def read_opencv_fisheye(path) -> dict:
         if D.size != 4:
             raise ValueError(f"{path}: {key}: expected the 4 coefficients k1..k4 of cv2.fisheye, got {D.size}"
                              + (" (that is cv2's pinhole distortion model)" if D.size >= 5 else ""))
+        _opencv_matrices(K.reshape(3, 3), D, (f"{path}: {found['K'][0]}", f"{path}: {key}"))  # finite, no skew
         size = {}
         for field in ("width", "height"):
             key, value = found[field]
@@ -1499,12 +1586,15 @@ def write_opencv_fisheye(path, K, D, width: int, height: int, extrinsic=None) ->
 
 
 def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                             device=None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+                             device=None, max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
     """``FisheyeCamera.from_opencv_file(path)``: :func:`read_opencv_fisheye`, then
-    :meth:`FisheyeCamera.from_opencv_fisheye` (errors name the file)."""
+    :meth:`FisheyeCamera.from_opencv_fisheye` over the field of view ``max_angle`` (errors name the file)."""
     calibration = read_opencv_fisheye(path)
     try:
         return cls.from_opencv_fisheye(calibration["K"], calibration["D"], calibration["width"],
-                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device)
+                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device,
+                                       max_angle=max_angle)
     except LensFitError as error:
         raise LensFitError(f"{path}: {error}", error.report) from None
+    except ValueError as error:  # what the file's values are refused for beyond the reader's checks
+        raise ValueError(f"{path}: {error}") from None

@@ -280,6 +280,64 @@ def test_fov_mask_marks_pixels_beyond_the_lens():
     assert torch.equal(mask, expected)
 
 
+def test_max_angle_limits_the_field_of_view():
+    """An equidistant lens (ρ = 100·θ) told it sees 95° at most: the pixels beyond 100 px × 95° are outside
+    the mask and unproject to the ray at 95°, the points beyond 95° are invalid; the default is the cap."""
+    k = torch.tensor([[100.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    limit = math.radians(95.0)
+    camera = FisheyeCamera(k, 255.5, 127.5, 1.0, 512, 256, max_angle=limit)
+    assert camera.theta_max.item() == pytest.approx(limit, abs=1e-15)
+    assert FisheyeCamera(k, 255.5, 127.5, 1.0, 512, 256).theta_max.item() == pytest.approx(THETA_CAP, abs=1e-12)
+    v, u = torch.meshgrid(torch.arange(256.0, dtype=torch.float64), torch.arange(512.0, dtype=torch.float64),
+                          indexing="ij")
+    radius = torch.hypot(u - 255.5, v - 127.5)
+    assert torch.equal(camera.fov_mask()[0, 0], radius <= 100.0 * limit)
+    theta = torch.atan2(camera.rays()[0, :2].norm(dim=0), camera.rays()[0, 2])
+    torch.testing.assert_close(theta, (radius / 100.0).clamp(max=limit), atol=1e-9, rtol=0)
+    angles = torch.tensor([0.3, limit - 1e-6, limit + 1e-6, 2.0], dtype=torch.float64)
+    _, valid = camera.project(directions(angles, torch.full((4,), 0.4, dtype=torch.float64))[None])
+    assert valid.tolist() == [[True, True, False, False]]
+    # a limit beyond the polynomial's own (the first root of ρ', or the cap) changes nothing
+    wide = FisheyeCamera(torch.tensor([K_FV, [300.0, 0.0, 0.0, -20.0]]), 640.0, 480.0, 1.0, 1280, 966,
+                         max_angle=torch.tensor([3.0, 3.0]))
+    torch.testing.assert_close(wide.theta_max, theta_max_of(wide.k))
+    assert error_message(FisheyeCamera, k, 1.0, 1.0, 1.0, 64, 64, None, 0.0) == (
+        "max_angle: expected > 0, got 0 at index (0,)"
+    )
+    assert error_message(FisheyeCamera, k, 1.0, 1.0, 1.0, 64, 64, None, torch.ones(2)) == (
+        "max_angle: expected B with B=1, got 2"
+    )
+
+
+def test_max_angle_survives_select_cat_to_crop_resize_and_woodscape_files(tmp_path):
+    expected = torch.tensor([math.radians(95.0), math.radians(100.0)], dtype=torch.float64)
+    limited = FisheyeCamera(torch.tensor([K_FV, [330.0, -20.0, 40.0, -6.0]], dtype=torch.float64), 640.0, 480.0,
+                            1.0, 1280, 966, max_angle=expected)
+    both = FisheyeCamera.cat([limited, fv_camera()])
+    torch.testing.assert_close(both.max_angle, torch.cat([expected, torch.tensor([THETA_CAP], dtype=torch.float64)]))
+    torch.testing.assert_close(both.theta_max[:2], expected)
+    torch.testing.assert_close(limited[1].theta_max, expected[1:])
+    torch.testing.assert_close(limited.to(dtype=torch.float32).theta_max, expected.float())
+    for transformed in (limited.resize(320, 240), limited.crop(100, 50, 640, 480)):
+        torch.testing.assert_close(transformed.theta_max, expected)
+    # the mask of a resized camera is the resized mask: the same image circle, in the new pixels
+    small = limited.resize(640, 483)
+    assert abs(int(small.fov_mask().sum()) - int(limited.fov_mask().sum()) / 4) < 0.01 * int(small.fov_mask().sum())
+    # a WoodScape file carries a limited field of view (and only a limited one) back
+    calibration = limited.to_woodscape(1)
+    assert calibration["intrinsic"]["max_angle"] == pytest.approx(math.radians(100.0), abs=1e-15)
+    path = tmp_path / "00000_FV.json"
+    path.write_text(json.dumps(calibration))
+    again = FisheyeCamera.from_woodscape(path, dtype=torch.float64)
+    torch.testing.assert_close(again.theta_max, expected[1:])
+    assert torch.equal(again.fov_mask(), limited[1].fov_mask())
+    assert "max_angle" not in fv_camera().to_woodscape()["intrinsic"]
+    assert "max_angle" not in fv_camera(torch.float32).to_woodscape()["intrinsic"]
+    calibration["intrinsic"]["max_angle"] = -1.0
+    path.write_text(json.dumps(calibration))
+    assert error_message(FisheyeCamera.from_woodscape, path) == f"{path}: intrinsic.max_angle: expected > 0, got -1"
+
+
 # -- differentiability ---------------------------------------------------------------------------------------
 
 
@@ -628,7 +686,7 @@ def calibration_with(change) -> dict:
         ),
         (
             lambda d: d["extrinsic"].update(translation=[1.0, 2.0]),
-            "extrinsic.translation: expected a list of 3",
+            "extrinsic.translation: expected a list of 3 numbers, got [1.0, 2.0]",
         ),
         (
             lambda d: d["extrinsic"].update(translation=[1.0, float("inf"), 0.0]),
@@ -829,3 +887,113 @@ def test_the_papers_crop_and_downscale_keep_the_aspect_ratio():
     assert math.isclose(float(small.cy), (cy - top + 0.5) / 2 - 0.5, abs_tol=1e-12)
     squashed = fv.resize(512, 256)  # the whole image instead: anisotropic, into the aspect ratio
     assert math.isclose(float(squashed.aspect_ratio), (256 / 966) / (512 / 1280), rel_tol=1e-12)
+
+
+# -- the messages of the calibration readers and of select, each triggered -------------------------------------
+def test_opencv_matrices_of_the_wrong_shape_are_named():
+    for K, shape in ((np.zeros((2, 3)), "2×3"), (np.eye(3)[:, :, None], "3×3×1"), (np.ones(9), "9")):
+        assert error_message(FisheyeCamera.from_opencv_fisheye, K, np.zeros(4), 64, 48) == (
+            f"K: expected a 3×3 camera matrix, got shape {shape}"
+        )
+
+
+@pytest.mark.parametrize("name, text, reason", [
+    ("broken.yaml", "K: [1, 2", "Parsing error"),
+    ("empty.yaml", "", "Assertion failed"),
+    ("notes.txt", "a calibration, I promise", "Only collections as YAML streams are supported"),
+])
+def test_a_file_opencv_cannot_read_is_named(tmp_path, name, text, reason):
+    from syndist.camera import read_opencv_fisheye
+
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    message = error_message(read_opencv_fisheye, path)
+    assert message.startswith(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): OpenCV("), message
+    assert reason in message
+
+
+def test_a_storage_opencv_does_not_open_is_named(tmp_path, monkeypatch):
+    """Older OpenCV versions return an unopened storage instead of raising (5.1 raises for every file tried
+    above): the reader says the same."""
+    from syndist.camera import read_opencv_fisheye
+
+    class Unopened:
+        def __init__(self, *args):
+            pass
+
+        def isOpened(self):  # noqa: N802 - OpenCV's name
+            return False
+
+    path = tmp_path / "calibration.yaml"
+    path.write_text("%YAML:1.0\n", encoding="utf-8")
+    monkeypatch.setattr(camera_module.cv2, "FileStorage", Unopened)
+    assert error_message(read_opencv_fisheye, path) == f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)"
+
+
+def test_woodscape_files_that_are_not_an_object_or_hold_a_non_number_are_named(tmp_path):
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]", encoding="utf-8")
+    assert error_message(FisheyeCamera.from_woodscape, listed) == f"{listed}: expected a JSON object, got list"
+    data = calibration_with(lambda d: d["extrinsic"].update(quaternion=[0.5, "0.5", 0.5, 0.5]))
+    assert error_message(FisheyeCamera.from_woodscape, data) == (
+        "calibration dict: extrinsic.quaternion[1]: expected a number, got '0.5'"
+    )
+
+
+def test_an_empty_selection_of_cameras_is_named():
+    batch = mixed_batch()
+    assert error_message(batch.select, []) == (
+        f"index: expected a non-empty selection of {batch.batch_size} cameras, got []"
+    )
+    none = torch.zeros(batch.batch_size, dtype=torch.bool)
+    assert error_message(batch.select, none).startswith(
+        f"index: expected a non-empty selection of {batch.batch_size} cameras, got tensor([False"
+    )
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"K": "[300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0]"},
+     "K: expected a 3×3 camera matrix (9 numbers), got 8 numbers"),
+    ({"K": "[300.0, zero, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]"},
+     "K: expected numbers, got a sequence of something else"),
+    ({"K": "three hundred"}, "K: expected a matrix or a list of numbers"),
+    ({"K": "{ rows: 3 }"}, "K: expected a matrix or a list of numbers"),
+    ({"image_width": "640.5"}, "image_width: expected a positive whole number of pixels, got [640.5]"),
+    ({"image_height": "0"}, "image_height: expected a positive whole number of pixels, got [0.0]"),
+    ({"K": "[-300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]"},
+     "K: expected positive focal lengths fx = K[0][0], fy = K[1][1], got -300.0, 300.0"),
+])
+def test_opencv_calibration_values_are_named_with_file_and_key(tmp_path, change, message):
+    from syndist.camera import read_opencv_fisheye
+
+    values = {"K": "[300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]", "D": "[0.0, 0.0, 0.0, 0.0]",
+              "image_width": "128", "image_height": "96", **change}
+    path = tmp_path / "calibration.yaml"
+    path.write_text("%YAML:1.0\n---\n" + "".join(f"{k}: {v}\n" for k, v in values.items()), encoding="utf-8")
+    assert error_message(read_opencv_fisheye, path) == f"{path}: {message}"
+
+
+def test_an_empty_list_of_cameras_is_named():
+    assert error_message(FisheyeCamera.cat, []) == "cameras: expected at least one camera, got an empty list"
+
+
+def test_a_number_that_is_not_one_is_named():
+    assert error_message(check_positive, "lr", "fast") == "lr: expected a number, got str 'fast'"
+    assert error_message(check_finite, "scale", None) == "scale: expected a number, got NoneType None"
+
+
+def test_an_opencv_file_without_d_or_with_a_bad_extrinsic_is_named(tmp_path):
+    from syndist.camera import read_opencv_fisheye
+
+    head = ("%YAML:1.0\n---\nK: [300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]\n"
+            "image_width: 128\nimage_height: 96\n")
+    without_d = tmp_path / "without_d.yaml"
+    without_d.write_text(head, encoding="utf-8")
+    assert error_message(read_opencv_fisheye, without_d) == (
+        f"{without_d}: missing key 'D' (or 'distortion_coefficients', 'dist_coeffs')"
+    )
+    extrinsic = tmp_path / "extrinsic.yaml"
+    extrinsic.write_text(head + "D: [0.0, 0.0, 0.0, 0.0]\nextrinsic: [1.0, 0.0, 0.0]\n", encoding="utf-8")
+    assert error_message(read_opencv_fisheye, extrinsic) == (
+        f"{extrinsic}: extrinsic: expected a 4×4 matrix, got 3 numbers"
+    )

@@ -214,7 +214,9 @@ def test_predict_errors_name_the_file(run, tmp_path, capsys):
     # a video with point clouds but no calibration
     assert cli.main(["predict", "--checkpoint", str(run["checkpoint"]), "--input", str(run["root"] / "drive.mp4"),
                      "--point-clouds", "--out", str(tmp_path)]) == 1
-    assert "drive.mp4: no calibration" in capsys.readouterr().err
+    assert capsys.readouterr().err.endswith(f"syndist predict: {run['root'] / 'drive.mp4'}: no calibration for the "
+                                            "point cloud (pass calibration: an OpenCV FileStorage file or a WoodScape "
+                                            "JSON)\n")  # after the progress bar
     # the vehicle frame needs an extrinsic
     K, D, _ = run["camera"].to_opencv_fisheye()
     bare = write_opencv_fisheye(tmp_path / "bare.yaml", K, D, *SIZE)
