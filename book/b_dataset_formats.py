@@ -551,6 +551,22 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
 # the *camera* with the image (`FisheyeCamera.crop`, then `.resize`), so intrinsics and pixels stay
 # together (chapter 01 compares these boxes with the paper's 1024×512 crop). Odometry is the speed times the
 # time between the frames, as the paper's scale recovery uses.
+#
+# WoodScape was recorded with **two cars**, and their bodies sit in different places of the images. The
+# loader takes the first car's boxes below frame id 6054 and the second car's from it on, about a quarter
+# of the frames: the second car's rear-camera box ends at row 572 where the first car's ends at row 630, so
+# the first car's box would leave some 58 rows of the second car's body in the image, pixels that never move
+# and that the photometric loss would try to explain with a distance; its front box starts at row 272
+# instead of 110. `crop=True` crops as the loader does (`WOODSCAPE_CAR_CROPS`, keyed `CAM` from frame 0 and
+# `CAM@6054` from frame 6054 on); other boxes are given in the same form (`data.crop` in a run's
+# configuration). The synthetic world's cameras are the first car's, so a `syndist generate` folder is
+# cropped with the first car's boxes whatever its frame ids.
+#
+# Two more facts of the public release: it has **no distance ground truth** (the LiDAR was not published),
+# so a real WoodScape item has no `distance_gt`; and its split files `train.txt`, `val.txt` and `test.txt`
+# ship with the authors' code (`omnidet/data/` in github.com/valeoai/WoodScape), not in the dataset folder:
+# `split` takes their path. Pairs recorded standing still give the photometric loss no parallax;
+# `min_speed_kmh` leaves them out (the loader keeps them).
 
 # %%
 #| default_exp data
@@ -588,7 +604,18 @@ WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR
                    "RV": (186, 203, 1105, 630)}
 """Per-camera crop boxes (left, top, right, bottom) on the 1280×966 originals that remove the ego
 vehicle's bumper and body: OmniDet's values for WoodScape's first car (``woodscape_loader.py`` in
-github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size."""
+github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size. The
+synthetic world's rig is this car's (``syndist.scenes.woodscape_camera``)."""
+WOODSCAPE_SECOND_CAR_CROPS = {"FV": (160, 272, 1030, 677), "MVL": (327, 7, 1096, 410),
+                              "MVR": (175, 4, 935, 404), "RV": (285, 187, 1000, 572)}
+"""The same boxes for WoodScape's second car (``cropped_coords["Car2"]`` of the same loader)."""
+WOODSCAPE_SECOND_CAR_FIRST_FRAME = 6054
+"""The first frame id recorded with the second car: the authors' loader takes ``Car1``'s boxes below it
+(``total_car1_images``), ``Car2``'s from it on."""
+WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FIRST_FRAME}": box
+                                             for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
+"""Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
+frame ``N`` on. What ``crop=True`` means for the real dataset."""
 NUM_CLASSES = 10
 
 
@@ -606,6 +633,25 @@ def read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None or data.size < 8 or not data[-12:].tobytes().endswith(b"IEND\xaeB`\x82"):
         raise DatasetError(f"{path}: unreadable or truncated PNG")
+    if image.ndim == 3:
+        image = np.ascontiguousarray(image[..., ::-1])  # BGR on disk → RGB
+    return image
+
+
+def read_image(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """A PNG or, by its suffix ``.jpg`` or ``.jpeg``, a JPEG as a numpy array (H×W×3 RGB, or H×W), or a
+    :class:`DatasetError` naming the path when it is missing, unreadable or truncated (a JPEG must start with
+    its SOI marker ``FF D8`` and carry its EOI marker ``FF D9`` within its last 64 bytes)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".jpg", ".jpeg"):
+        return read_png(path, flags)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such image")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    whole = data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" in data[-64:].tobytes()
+    image = cv2.imdecode(data, flags) if whole else None
+    if image is None:
+        raise DatasetError(f"{path}: unreadable or truncated JPEG")
     if image.ndim == 3:
         image = np.ascontiguousarray(image[..., ::-1])  # BGR on disk → RGB
     return image
@@ -661,11 +707,65 @@ def _resize(array: np.ndarray, size: tuple[int, int], nearest: bool) -> np.ndarr
         return array
     return cv2.resize(array, tuple(size), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
+
+_WOODSCAPE_NAME = re.compile(r"^(\d+)_(FV|MVL|MVR|RV)(?:\.png)?$")
+_CROP_KEY = re.compile(r"^(FV|MVL|MVR|RV)(?:@(\d+))?$")
+
+
+def crop_boxes(crop: bool | Mapping, synthetic: bool = False, what: str = "crop") -> dict[str, tuple[int, ...]]:
+    """The crop boxes that a crop setting means, checked: ``{key: (left, top, right, bottom)}`` on the
+    1280×966 originals, keys ``CAM`` (from frame 0) or ``CAM@N`` (from frame id ``N`` on).
+
+    Args:
+        crop: ``True`` for WoodScape's boxes (:data:`WOODSCAPE_CAR_CROPS`: the first car's before frame
+            6054, the second car's from it, as the authors' loader crops; with ``synthetic``, the first car's
+            everywhere, :data:`WOODSCAPE_CROPS`), ``False`` for none, or a mapping of boxes.
+        synthetic: the data is the synthetic world's, whose cameras are the first car's.
+        what: the setting's name, for the errors (``data.crop``).
+
+    Raises:
+        ValueError: naming ``what`` and the key: a key that is not ``CAM`` or ``CAM@N``, or a box that is not
+            four whole numbers with ``0 ≤ left < right ≤ 1280`` and ``0 ≤ top < bottom ≤ 966``.
+    """
+    if crop is True:
+        return dict(WOODSCAPE_CROPS if synthetic else WOODSCAPE_CAR_CROPS)
+    if crop is False or crop is None:
+        return {}
+    if not isinstance(crop, Mapping):
+        raise ValueError(f"{what}: expected true, false or a mapping CAM → [left, top, right, bottom], got {crop!r}")
+    boxes = {}
+    W, H = WOODSCAPE_SIZE
+    for key, box in crop.items():
+        if not isinstance(key, str) or _CROP_KEY.match(key) is None:
+            raise ValueError(f"{what}: expected keys CAM or CAM@FIRST_FRAME with CAM one of "
+                             f"{', '.join(WOODSCAPE_CAMERAS)} (e.g. RV@6054), got {key!r}")
+        numbers = tuple(box) if isinstance(box, (list, tuple)) else ()
+        whole = len(numbers) == 4 and all(isinstance(v, int) and not isinstance(v, bool) for v in numbers)
+        if not whole or not (0 <= numbers[0] < numbers[2] <= W and 0 <= numbers[1] < numbers[3] <= H):
+            raise ValueError(f"{what}.{key}: expected [left, top, right, bottom] inside the {W}×{H} image "
+                             f"(0 ≤ left < right ≤ {W}, 0 ≤ top < bottom ≤ {H}), got {box!r}")
+        boxes[key] = numbers
+    return boxes
+
+
+def sample_crop(boxes: Mapping[str, tuple[int, ...]], name: str) -> tuple[int, ...] | None:
+    """The box of a sample ``name`` (``"06054_RV"``, ``"06054_RV.png"``) among :func:`crop_boxes`: the
+    entry of its camera whose first frame is the largest at or below its frame id (``CAM`` is frame 0), or
+    ``None`` (not cropped). A name without a frame id (``"garage_FV"``) counts as frame 0."""
+    stem = Path(name).stem if name.endswith(".png") else name
+    camera = stem.split("_")[-1]
+    match = _WOODSCAPE_NAME.match(stem)
+    frame = int(match[1]) if match else 0
+    best, chosen = -1, None
+    for key, box in boxes.items():
+        found = _CROP_KEY.match(key)
+        first = int(found[2]) if found[2] is not None else 0
+        if found[1] == camera and best < first <= frame:
+            best, chosen = first, box
+    return chosen
+
 # %%
 #| export data
-_WOODSCAPE_NAME = re.compile(r"^(\d+)_(FV|MVL|MVR|RV)(?:\.png)?$")
-
-
 class WoodScapeDataset(torch.utils.data.Dataset):
     """Samples of a WoodScape-layout folder (the real dataset, or ``syndist generate --layout woodscape``).
 
@@ -680,20 +780,32 @@ class WoodScapeDataset(torch.utils.data.Dataset):
     timestamps in µs), ``name`` (``"00012_FV"``), and ``distance_gt`` (1×H×W metres, 0 = none), ``pose_gt``
     (4×4) and ``moving`` (H×W bool) when their files exist. Batch items with :func:`collate`.
 
+    The public WoodScape release has no ``distance_gt`` (its LiDAR was not published): its items have no
+    such key, and a batch of them none either.
+
     Args:
         root: the dataset folder.
-        split: None (every image in ``rgb_images``), a split name (``root/{split}.txt``) or a path to a
-            split file with lines like ``00012_FV.png``.
+        split: None (every image in ``rgb_images``), a split name (``root/{split}.txt``) or the path of a
+            split file anywhere (a name ending in ``.txt``, or an existing file: the authors' ``train.txt``,
+            ``val.txt`` and ``test.txt`` beside their code, ``omnidet/data/``), with lines like
+            ``00012_FV.png``. A line whose image ``rgb_images/{N}_{CAM}.png`` is missing is an error naming
+            the split file, the line and the image (unless ``skip_missing``).
         cameras: which cameras to keep.
         size: (W, H) to resize to after cropping, or None to keep the cropped size.
-        crop: True for WoodScape's per-camera boxes (:data:`WOODSCAPE_CROPS`, scaled to the image), False for
-            none, or a dict camera → (left, top, right, bottom) on the 1280×966 originals.
+        crop: True for WoodScape's per-camera boxes by frame id (:data:`WOODSCAPE_CAR_CROPS`: the first car's
+            before frame 6054, the second car's from it, as the authors' loader crops; for a folder written by
+            ``syndist generate``, which has a ``synthetic.json``, the first car's everywhere), False for none,
+            or a mapping ``CAM`` or ``CAM@FIRST_FRAME`` → (left, top, right, bottom) on the 1280×966 originals
+            (:func:`crop_boxes`), scaled to the image.
         skip_missing: drop, at construction, samples whose required files are missing (otherwise an error).
+        min_speed_kmh: drop, at construction, the pairs whose mean ego speed ½(v_prev + v) is below this
+            (km/h; the vehicle files are read then): a car standing still gives no parallax. The names
+            dropped are in ``stationary``. 0 keeps every pair (the authors' loader).
     """
 
     def __init__(self, root, split: str | Path | None = None, cameras: Sequence[str] = WOODSCAPE_CAMERAS,
                  size: tuple[int, int] | None = (512, 256), crop: bool | Mapping = True,
-                 skip_missing: bool = False) -> None:
+                 skip_missing: bool = False, min_speed_kmh: float = 0.0) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: no such dataset folder")
@@ -702,28 +814,43 @@ class WoodScapeDataset(torch.utils.data.Dataset):
             raise ValueError(f"cameras: expected some of {', '.join(WOODSCAPE_CAMERAS)}, got {list(cameras)}")
         if size is not None and (len(size) != 2 or any(int(s) <= 0 for s in size)):
             raise ValueError(f"size: expected (width, height) > 0, got {size!r}")
+        if not (isinstance(min_speed_kmh, (int, float)) and math.isfinite(min_speed_kmh) and min_speed_kmh >= 0):
+            raise ValueError(f"min_speed_kmh: expected a number ≥ 0, got {min_speed_kmh!r}")
         self.size = None if size is None else (int(size[0]), int(size[1]))
-        self.crops = dict(WOODSCAPE_CROPS) if crop is True else {} if crop is False else dict(crop)
-        names = self._names(split)
-        names = [n for n in names if n.split("_")[1] in cameras]
+        self.crops = crop_boxes(crop, synthetic=(self.root / "synthetic.json").is_file())
+        lines = [(n, line) for n, line in self._names(split) if n.split("_")[1] in cameras]
         if skip_missing:
-            names = [n for n in names if all(p.is_file() for p in self._required(n))]
+            lines = [(n, line) for n, line in lines if all(p.is_file() for p in self._required(n))]
+        elif split is not None:
+            for name, line in lines:
+                image = self._required(name)[0]
+                if not image.is_file():
+                    raise DatasetError(f"{self._split_path(split)}:{line}: {name}.png: no such image {image}")
+        names = [n for n, _ in lines]
         if not names:
             where = self.root / "rgb_images" if split is None else self._split_path(split)
             raise DatasetError(f"{where}: no samples (cameras {', '.join(cameras)})")
-        self.names = names
+        self.min_speed_kmh = float(min_speed_kmh)
+        self.stationary = [n for n in names if min_speed_kmh > 0 and self.speed(n) < min_speed_kmh]
+        if len(self.stationary) == len(names):
+            where = self.root / "rgb_images" if split is None else self._split_path(split)
+            raise DatasetError(f"{where}: every one of its {len(names)} pairs is slower than {min_speed_kmh:g} "
+                               "km/h (min_speed_kmh): no parallax to learn from")
+        dropped = set(self.stationary)
+        self.names = [n for n in names if n not in dropped]
 
     def _split_path(self, split) -> Path:
         path = Path(split)
         return path if path.suffix == ".txt" or path.is_file() else self.root / f"{split}.txt"
 
-    def _names(self, split) -> list[str]:
+    def _names(self, split) -> list[tuple[str, int]]:
+        """The samples of ``split``, each with its line in the split file (0 without one)."""
         if split is None:
             folder = self.root / "rgb_images"
             if not folder.is_dir():
                 raise DatasetError(f"{folder}: no such folder")
             stems = sorted(p.stem for p in folder.glob("*.png"))
-            return [s for s in stems if _WOODSCAPE_NAME.match(s)]
+            return [(s, 0) for s in stems if _WOODSCAPE_NAME.match(s)]
         path = self._split_path(split)
         if not path.is_file():
             raise DatasetError(f"{path}: no such split file")
@@ -735,7 +862,7 @@ class WoodScapeDataset(torch.utils.data.Dataset):
             match = _WOODSCAPE_NAME.match(line)
             if match is None:
                 raise DatasetError(f"{path}:{number}: expected a name like 00012_FV.png, got {line!r}")
-            names.append(f"{match[1]}_{match[2]}")
+            names.append((f"{match[1]}_{match[2]}", number))
         return names
 
     def _required(self, name: str) -> list[Path]:
@@ -749,18 +876,27 @@ class WoodScapeDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.names)
 
-    def displacement(self, name: str) -> float:
-        """Metres driven between the previous and the current frame of ``name``: ½(v₀ + v₁)·(t₁ − t₀)."""
+    def _vehicle(self, name: str) -> tuple[float, float, float, float]:
+        """(t₀, t₁) in µs and (v₀, v₁) in km/h of the previous and the current frame of ``name``."""
         current_path = self.root / "vehicle_data" / "rgb_images" / f"{name}.json"
         previous_path = self.root / "vehicle_data" / "previous_images" / f"{name}.json"
         current, previous = read_json(current_path, "vehicle data"), read_json(previous_path, "vehicle data")
         t1, t0 = _field(current, "timestamp", current_path), _field(previous, "timestamp", previous_path)
         v1, v0 = _field(current, "ego_speed", current_path), _field(previous, "ego_speed", previous_path)
+        return t0, t1, v0, v1
+
+    def speed(self, name: str) -> float:
+        """The mean ego speed ½(v₀ + v₁) of the pair ``name``, km/h."""
+        _, _, v0, v1 = self._vehicle(name)
+        return 0.5 * (v0 + v1)
+
+    def displacement(self, name: str) -> float:
+        """Metres driven between the previous and the current frame of ``name``: ½(v₀ + v₁)·(t₁ − t₀)."""
+        t0, t1, v0, v1 = self._vehicle(name)
         return 0.5 * (v0 + v1) / 3.6 * (t1 - t0) * 1e-6
 
     def __getitem__(self, index: int) -> dict:
         name = self.names[index]
-        camera_name = name.split("_")[1]
         image_path, prev_path, label_path, calib_path = self._required(name)[:4]
         calibration_file = read_json(calib_path, "calibration")
         try:
@@ -788,8 +924,9 @@ class WoodScapeDataset(torch.utils.data.Dataset):
             if array.shape[:2] != expected or array.ndim != 2:
                 raise DatasetError(f"{path}: expected a {camera.width}×{camera.height} single-channel image, "
                                    f"got {array.shape[1]}×{array.shape[0]}")
-        if camera_name in self.crops:
-            l, t, w, h = crop_box(self.crops[camera_name], camera.width, camera.height)
+        box = sample_crop(self.crops, name)
+        if box is not None:
+            l, t, w, h = crop_box(box, camera.width, camera.height)
             camera = camera.crop(l, t, w, h)
             image, image_prev, semantic = (a[t:t + h, l:l + w] for a in (image, image_prev, semantic))
             extras = {k: a[t:t + h, l:l + w] for k, a in extras.items()}
@@ -826,16 +963,23 @@ def _pose(path: Path) -> torch.Tensor:
     return pose
 
 
+FULL_RESOLUTION_KEYS = ("depth_gt_full",)
+"""Item keys that :func:`collate` lists instead of stacking: ground truth at each frame's own resolution
+(``1×Hᵢ×Wᵢ``), which differs between KITTI's recording days, or ``None`` where a frame has none."""
+
+
 def collate(items: Sequence[dict]) -> dict:
     """Batch dataset items: tensors are stacked, cameras joined with ``FisheyeCamera.cat`` /
     ``PinholeCamera.cat`` (a batch may mix intrinsics, not image sizes), other values listed.
 
-    Keys missing from some items (``distance_gt`` of a real sample) are dropped from the batch.
+    Keys missing from some items (``distance_gt`` of a real sample) are dropped from the batch, except those of
+    :data:`FULL_RESOLUTION_KEYS`: they are listed, one entry per item, ``None`` where an item has none.
     """
     if not items:
         raise ValueError("items: expected at least one item, got an empty list")
-    keys = [k for k in items[0] if all(k in item for item in items)]
-    batch = {}
+    keys = [k for k in items[0] if all(k in item for item in items) and k not in FULL_RESOLUTION_KEYS]
+    batch = {key: [item.get(key) for item in items] for key in FULL_RESOLUTION_KEYS
+             if any(key in item for item in items)}
     for key in keys:
         values = [item[key] for item in items]
         if isinstance(values[0], torch.Tensor):
@@ -853,12 +997,33 @@ def collate(items: Sequence[dict]) -> dict:
             batch[key] = values
     return batch
 
+# %% [markdown]
+# KITTI comes as two downloads that unpack side by side. **KITTI raw** holds the drives,
+# `DATE/DATE_drive_NNNN_sync/image_02/data/` (the left colour camera) and `image_03/data/` (the right one),
+# `oxts/` and the date's calibration `DATE/calib_cam_to_cam.txt`; monodepth2's instructions convert its
+# PNGs to JPEG to save space, and the reader takes either. The **annotated depth** of Uhrig et al. (2017),
+# `data_depth_annotated.zip`, unpacks to `train/` and `val/`, each holding drives
+# `DATE_drive_NNNN_sync/proj_depth/groundtruth/image_02/` (and `image_03/`) of uint16 PNGs, metres × 256,
+# 0 = no value, at the image's own size; it starts at frame 5 and ends five frames before a drive does,
+# since each map accumulates eleven laser sweeps. The reader finds a frame's map in the drive itself
+# (`DATE/DRIVE/proj_depth/...`, where `syndist generate` writes it), else under `train/` or `val/` of
+# `depth_root` (by default `root/data_depth_annotated`, then `root`). A split line `DATE/DRIVE FRAME l|r`
+# names the camera: `l` is camera 2, `r` camera 3, each with its own `P_rect_0N`, `S_rect_0N` and ground
+# truth. Besides the depth resized with the images (`depth_gt`), an item carries the map at its own
+# resolution (`depth_gt_full`), which [chapter 09](09_training.py)'s KITTI protocol measures against.
+# `split="eigen_benchmark"` is the 652 frames of Eigen et al.'s test split that have annotated depth.
+
 # %%
 #| export data
 _OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af",
                 "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat",
                 "numsats", "posmode", "velmode", "orimode")
 """The 30 values of a KITTI OXTS line, in order (``vf``: forward velocity, m/s)."""
+KITTI_SIDES = {"l": 2, "r": 3, "2": 2, "3": 3}
+"""The camera of a split line's side letter: ``l`` (or ``2``) the left colour camera ``image_02``, ``r`` (or
+``3``) the right one ``image_03``."""
+KITTI_IMAGE_SUFFIXES = (".png", ".jpg")
+"""KITTI raw's PNGs, or the JPEG copies that monodepth2's instructions make of them (tried in this order)."""
 
 
 def read_kitti_calibration(path: Path) -> dict[str, list[float]]:
@@ -887,67 +1052,126 @@ def _kitti_time(stamp: str, path: Path, number: int) -> float:
                            f"got {stamp!r}") from None
 
 
-class KittiRawDataset(torch.utils.data.Dataset):
-    """Samples of a KITTI raw folder (the real one, or ``syndist generate --layout kitti``): camera 2.
+def kitti_split_lines(name: str) -> list[str]:
+    """The lines ``DATE/DRIVE FRAME l`` of a split that comes with the package (:data:`KITTI_SPLITS`)."""
+    if name not in KITTI_SPLITS:
+        raise ValueError(f"name: expected one of the built-in KITTI splits {', '.join(KITTI_SPLITS)}, got {name!r}")
+    return [f"{drive} {frame} l" for drive, frames in KITTI_SPLITS[name].items() for frame in frames.split()]
 
-    Reads ``DATE/calib_cam_to_cam.txt`` (``P_rect_02``, ``S_rect_02``), ``DATE/DRIVE/image_02/data/*.png``,
-    ``DATE/DRIVE/oxts/data/*.txt`` (forward speed ``vf``, m/s) and ``oxts/timestamps.txt``, and when present
-    the depth annotation ``DATE/DRIVE/proj_depth/groundtruth/image_02/*.png`` (uint16, metres × 256) and
-    ``DATE/DRIVE/pose_gt/*.json``.
+
+class KittiRawDataset(torch.utils.data.Dataset):
+    """Samples of a KITTI raw folder (the real one, or ``syndist generate --layout kitti``): camera 2 or 3.
+
+    Reads ``DATE/calib_cam_to_cam.txt`` (``P_rect_0N``, ``S_rect_0N``), ``DATE/DRIVE/image_0N/data/*.png``
+    (or ``*.jpg``), ``DATE/DRIVE/oxts/data/*.txt`` (forward speed ``vf``, m/s) and ``oxts/timestamps.txt``,
+    and when present the annotated depth of the frame (uint16, metres × 256): in the drive,
+    ``DATE/DRIVE/proj_depth/groundtruth/image_0N/*.png``, else as ``data_depth_annotated.zip`` unpacks,
+    ``DEPTH_ROOT/{train,val}/DRIVE/proj_depth/groundtruth/image_0N/*.png``; and ``DATE/DRIVE/pose_gt/*.json``
+    for camera 2.
 
     Each item: ``image``, ``image_prev``, ``image_next`` (3×H×W float), ``camera`` (a :class:`PinholeCamera`
     batch of one, resized like the images), ``displacement`` and ``displacement_next`` (metres driven from
-    the previous frame and to the next one, ½(v₀ + v₁)·Δt), ``name`` (``"DATE/DRIVE 0000000005"``), and
-    ``depth_gt`` (1×H×W metres, 0 = none) and ``pose_gt`` (4×4, previous ← current) when present.
+    the previous frame and to the next one, ½(v₀ + v₁)·Δt), ``name`` (the split line,
+    ``"DATE/DRIVE 0000000005 l"``), ``depth_gt_full`` (1×H₀×W₀ metres at the annotation's own resolution,
+    the image's before resizing, or ``None`` for a frame without annotated depth), and when the frame is
+    annotated ``depth_gt`` (1×H×W metres, 0 = none, resized with the images, nearest), and ``pose_gt`` (4×4,
+    previous ← current) when present. With ``neighbours=False`` only ``image``, ``camera``, ``name`` and the
+    depth (what evaluation reads). :func:`collate` lists ``depth_gt_full`` instead of stacking it.
 
     Args:
         root: the folder holding the date folders.
-        split: None (every frame that has both neighbours) or a split file (name ``root/{split}.txt`` or a
-            path) with lines ``DATE/DRIVE FRAME [l|r]``.
+        split: None (every frame of camera 2, with both neighbours unless ``neighbours=False``), a split file
+            (``root/{split}.txt`` or a path) with lines ``DATE/DRIVE FRAME [l|r]`` (``#`` starts a comment
+            line), or a built-in split of :data:`KITTI_SPLITS` (``"eigen_benchmark"``) when ``root`` has no file
+            of that name.
         size: (W, H) to resize to, or None.
         skip_missing: drop samples whose files are missing instead of raising.
+        depth_root: the folder ``data_depth_annotated.zip`` was unpacked to (holding ``train/`` and
+            ``val/``); None looks in ``root/data_depth_annotated``, then in ``root``.
+        neighbours: read the previous and the next frame (training); False reads frame t alone.
+
+    Attributes:
+        samples: ``(DATE/DRIVE, frame)`` of each sample; ``sides``: its side letter, ``"l"`` or ``"r"``.
     """
 
     def __init__(self, root, split: str | Path | None = None, size: tuple[int, int] | None = None,
-                 skip_missing: bool = False) -> None:
+                 skip_missing: bool = False, depth_root: str | Path | None = None,
+                 neighbours: bool = True) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: no such dataset folder")
+        if depth_root is not None and not Path(depth_root).is_dir():
+            raise DatasetError(f"{depth_root}: no such annotated-depth folder (where data_depth_annotated.zip "
+                               "was unpacked, holding train/ and val/)")
+        bases = [Path(depth_root)] if depth_root is not None else [self.root / "data_depth_annotated", self.root]
+        self.depth_folders = [b / part for b in bases for part in ("train", "val") if (b / part).is_dir()]
         self.size = None if size is None else (int(size[0]), int(size[1]))
+        self.neighbours = neighbours
+        samples, sides = [], []
         if split is None:
-            samples = []
             for image_folder in sorted(self.root.glob("*/*_sync/image_02/data")):
                 drive = image_folder.parent.parent
-                frames = sorted(int(p.stem) for p in image_folder.glob("*.png") if p.stem.isdigit())
+                frames = sorted({int(p.stem) for p in image_folder.iterdir()
+                                 if p.stem.isdigit() and p.suffix.lower() in KITTI_IMAGE_SUFFIXES})
                 present = set(frames)
                 samples += [(f"{drive.parent.name}/{drive.name}", f) for f in frames
-                            if f - 1 in present and f + 1 in present]
+                            if not neighbours or (f - 1 in present and f + 1 in present)]
+            sides = ["l"] * len(samples)
             where = self.root
         else:
-            path = Path(split)
-            path = path if path.suffix == ".txt" or path.is_file() else self.root / f"{split}.txt"
-            if not path.is_file():
-                raise DatasetError(f"{path}: no such split file")
-            samples = []
-            for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+            lines, where = self._split_lines(split)
+            for number, line in lines:
                 parts = line.split()
-                if not parts:
+                if not parts or parts[0].startswith("#"):
                     continue
-                if len(parts) < 2 or not parts[1].isdigit():
-                    raise DatasetError(f"{path}:{number}: expected 'DATE/DRIVE FRAME [l|r]', got {line!r}")
+                if len(parts) not in (2, 3) or not parts[1].isdigit() or (len(parts) == 3 and
+                                                                          parts[2] not in KITTI_SIDES):
+                    raise DatasetError(f"{where}:{number}: expected 'DATE/DRIVE FRAME [l|r]', got {line!r}")
                 samples.append((parts[0], int(parts[1])))
-            where = path
+                sides.append("r" if len(parts) == 3 and KITTI_SIDES[parts[2]] == 3 else "l")
         if skip_missing:
-            samples = [s for s in samples if all(p.is_file() for p in self._required(*s))]
+            kept = [i for i, (drive, frame) in enumerate(samples)
+                    if all(p.is_file() for p in self._required(drive, frame, sides[i]))]
+            samples, sides = [samples[i] for i in kept], [sides[i] for i in kept]
         if not samples:
             raise DatasetError(f"{where}: no samples (frames with a previous and a next image)")
-        self.samples = samples
+        self.samples, self.sides = samples, sides
 
-    def _required(self, drive: str, frame: int) -> list[Path]:
+    def _split_lines(self, split) -> tuple[list[tuple[int, str]], Path | str]:
+        """The numbered lines of ``split`` and where they come from (a file, or a built-in split)."""
+        path = Path(split)
+        if not (path.suffix == ".txt" or path.is_file()):
+            path = self.root / f"{split}.txt"
+            if not path.is_file() and str(split) in KITTI_SPLITS:
+                return list(enumerate(kitti_split_lines(str(split)), start=1)), f"built-in split {split}"
+        if not path.is_file():
+            raise DatasetError(f"{path}: no such split file (built-in splits: {', '.join(KITTI_SPLITS)})")
+        return list(enumerate(path.read_text(encoding="utf-8").splitlines(), start=1)), path
+
+    def _frames(self, frame: int) -> tuple[int, ...]:
+        return (frame - 1, frame, frame + 1) if self.neighbours else (frame,)
+
+    def image_path(self, drive: str, frame: int, side: str = "l") -> Path:
+        """The image of ``frame``: its PNG, else its JPEG copy (the PNG's path when neither exists)."""
+        folder = self.root / drive / f"image_0{KITTI_SIDES[side]}" / "data"
+        paths = [folder / f"{frame:010d}{suffix}" for suffix in KITTI_IMAGE_SUFFIXES]
+        return next((p for p in paths if p.is_file()), paths[0])
+
+    def depth_path(self, drive: str, frame: int, side: str = "l") -> Path | None:
+        """The annotated depth of ``frame``: in the drive, else in ``train/`` or ``val/`` of the depth root;
+        None when it has none."""
+        relative = Path("proj_depth") / "groundtruth" / f"image_0{KITTI_SIDES[side]}" / f"{frame:010d}.png"
+        candidates = [self.root / drive / relative]
+        candidates += [folder / drive.split("/")[-1] / relative for folder in self.depth_folders]
+        return next((p for p in candidates if p.is_file()), None)
+
+    def _required(self, drive: str, frame: int, side: str = "l") -> list[Path]:
         folder = self.root / drive
-        paths = [folder / "image_02" / "data" / f"{f:010d}.png" for f in (frame - 1, frame, frame + 1)]
-        paths += [folder / "oxts" / "data" / f"{f:010d}.txt" for f in (frame - 1, frame, frame + 1)]
-        return paths + [folder / "oxts" / "timestamps.txt", folder.parent / "calib_cam_to_cam.txt"]
+        paths = [self.image_path(drive, f, side) for f in self._frames(frame)]
+        if self.neighbours:
+            paths += [folder / "oxts" / "data" / f"{f:010d}.txt" for f in self._frames(frame)]
+            paths.append(folder / "oxts" / "timestamps.txt")
+        return paths + [folder.parent / "calib_cam_to_cam.txt"]
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -971,68 +1195,138 @@ class KittiRawDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{path}: missing OXTS timestamps file")
         return path.read_text(encoding="utf-8").splitlines()
 
-    def camera(self, drive: str) -> PinholeCamera:
-        """Camera 2 of ``drive`` from ``P_rect_02`` (at the size ``S_rect_02`` says)."""
+    def camera(self, drive: str, side: str = "l") -> PinholeCamera:
+        """Camera 2 (``side="l"``) or 3 (``"r"``) of ``drive`` from ``P_rect_0N`` (at the size ``S_rect_0N``
+        says)."""
         path = self.root / drive.split("/")[0] / "calib_cam_to_cam.txt"
         calib = read_kitti_calibration(path)
-        if len(calib.get("P_rect_02", [])) != 12:
-            raise DatasetError(f"{path}: missing or malformed P_rect_02 (expected 12 numbers)")
-        if len(calib.get("S_rect_02", [])) != 2:
-            raise DatasetError(f"{path}: missing or malformed S_rect_02 (expected width and height)")
-        P = calib["P_rect_02"]
-        width, height = (int(round(v)) for v in calib["S_rect_02"])
+        n = KITTI_SIDES[side]
+        if len(calib.get(f"P_rect_0{n}", [])) != 12:
+            raise DatasetError(f"{path}: missing or malformed P_rect_0{n} (expected 12 numbers)")
+        if len(calib.get(f"S_rect_0{n}", [])) != 2:
+            raise DatasetError(f"{path}: missing or malformed S_rect_0{n} (expected width and height)")
+        P = calib[f"P_rect_0{n}"]
+        width, height = (int(round(v)) for v in calib[f"S_rect_0{n}"])
         return PinholeCamera(P[0], P[5], P[2], P[6], width, height)
 
     def __getitem__(self, index: int) -> dict:
-        drive, frame = self.samples[index]
-        camera = self.camera(drive)
+        (drive, frame), side = self.samples[index], self.sides[index]
+        camera = self.camera(drive, side)
         calib_path = self.root / drive.split("/")[0] / "calib_cam_to_cam.txt"
         images = []
-        for f in (frame - 1, frame, frame + 1):
-            path = self.root / drive / "image_02" / "data" / f"{f:010d}.png"
-            array = read_png(path, cv2.IMREAD_COLOR)
+        for f in self._frames(frame):
+            path = self.image_path(drive, f, side)
+            array = read_image(path, cv2.IMREAD_COLOR)
             if array.shape[:2] != (camera.height, camera.width):
                 raise DatasetError(f"{path}: image is {array.shape[1]}×{array.shape[0]}, but {calib_path} "
-                                   f"(S_rect_02) says {camera.width}×{camera.height}")
+                                   f"(S_rect_0{KITTI_SIDES[side]}) says {camera.width}×{camera.height}")
             images.append(array)
-        stamps = self._times(drive)
-        stamps_path = self.root / drive / "oxts" / "timestamps.txt"
-        if len(stamps) <= frame + 1:
-            raise DatasetError(f"{stamps_path}: {len(stamps)} timestamps, frame {frame + 1} needs one")
-        times = [_kitti_time(stamps[f], stamps_path, f + 1) for f in (frame - 1, frame, frame + 1)]
-        speeds = [self._speed(drive, f) for f in (frame - 1, frame, frame + 1)]
         extras = {}
-        depth_path = self.root / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png"
-        if depth_path.is_file():
+        depth_path = self.depth_path(drive, frame, side)
+        if depth_path is not None:
             depth = read_png(depth_path)
             if depth.shape != (camera.height, camera.width):
                 raise DatasetError(f"{depth_path}: expected a {camera.width}×{camera.height} depth map, "
                                    f"got {depth.shape[1]}×{depth.shape[0]}")
             extras["depth_gt"] = depth
+        full = {k: decode_range(a) for k, a in extras.items()}
         if self.size is not None:
             camera = camera.resize(*self.size)
             images = [_resize(a, self.size, False) for a in images]
             extras = {k: _resize(a, self.size, True) for k, a in extras.items()}
-        item = {
-            "image_prev": image_tensor(images[0]), "image": image_tensor(images[1]),
-            "image_next": image_tensor(images[2]),
-            "camera": camera, "name": f"{drive} {frame:010d}",
-            "displacement": torch.tensor(0.5 * (speeds[0] + speeds[1]) * (times[1] - times[0])),
-            "displacement_next": torch.tensor(0.5 * (speeds[1] + speeds[2]) * (times[2] - times[1])),
-        }
+        item = {"image": image_tensor(images[len(images) // 2]), "camera": camera,
+                "name": f"{drive} {frame:010d} {side}", "depth_gt_full": full.get("depth_gt")}
+        if self.neighbours:
+            stamps = self._times(drive)
+            stamps_path = self.root / drive / "oxts" / "timestamps.txt"
+            if len(stamps) <= frame + 1:
+                raise DatasetError(f"{stamps_path}: {len(stamps)} timestamps, frame {frame + 1} needs one")
+            times = [_kitti_time(stamps[f], stamps_path, f + 1) for f in self._frames(frame)]
+            speeds = [self._speed(drive, f) for f in self._frames(frame)]
+            item.update({
+                "image_prev": image_tensor(images[0]), "image_next": image_tensor(images[2]),
+                "displacement": torch.tensor(0.5 * (speeds[0] + speeds[1]) * (times[1] - times[0])),
+                "displacement_next": torch.tensor(0.5 * (speeds[1] + speeds[2]) * (times[2] - times[1])),
+            })
         if "depth_gt" in extras:
-            item["depth_gt"] = decode_range(extras["depth_gt"])
+            item["depth_gt"] = decode_range(extras["depth_gt"]) if self.size is not None else full["depth_gt"]
         pose_path = self.root / drive / "pose_gt" / f"{frame:010d}.json"
-        if pose_path.is_file():
+        if side == "l" and pose_path.is_file():
             item["pose_gt"] = _pose(pose_path)
         return item
+
+# %%
+#| export data
+#| hide
+EIGEN_BENCHMARK: dict[str, str] = {
+    "2011_09_26/2011_09_26_drive_0002_sync": "69 54 42 57 30 27 12 36 33 15 39 9 51 60 21 24 45 18 48 6 63",
+    "2011_09_26/2011_09_26_drive_0009_sync": (
+        "16 32 48 64 80 96 112 128 144 160 176 196 212 228 244 260 276 292 308 324 340 356 372 388"),
+    "2011_09_26/2011_09_26_drive_0013_sync": (
+        "90 50 110 115 60 105 125 20 85 70 80 65 95 130 100 10 30 135 40 5 120 45 35"),
+    "2011_09_26/2011_09_26_drive_0020_sync": "69 57 12 72 18 63 15 66 6 48 60 9 33 21 75 27 45 78 36 51 54 42",
+    "2011_09_26/2011_09_26_drive_0023_sync": (
+        "18 90 126 378 36 288 198 450 144 72 252 180 432 396 54 468 306 108 162 342 270 414 216 360 324"),
+    "2011_09_26/2011_09_26_drive_0027_sync": (
+        "77 35 91 112 7 175 42 98 133 161 14 126 168 70 84 140 49 182 147 56 63 21 119 28"),
+    "2011_09_26/2011_09_26_drive_0029_sync": (
+        "380 394 324 268 366 296 14 28 182 168 196 140 84 56 112 352 126 70 310 154 98 408 42 338"),
+    "2011_09_26/2011_09_26_drive_0036_sync": (
+        "128 192 32 352 608 224 576 672 64 448 704 640 512 768 160 416 480 288 544 96 384 256 320"),
+    "2011_09_26/2011_09_26_drive_0046_sync": "5 10 15 20 25 30 35 40 45 50 55 60 65 70 75 80 85 90 95 100 105 110 115",
+    "2011_09_26/2011_09_26_drive_0048_sync": "5 6 7 8 9 10 11 12 13 14 15 16",
+    "2011_09_26/2011_09_26_drive_0052_sync": "46 14 36 28 26 50 40 8 16 44 18 32 42 10 20 48 52 6 30 12 38 22",
+    "2011_09_26/2011_09_26_drive_0056_sync": (
+        "11 33 242 253 286 154 99 220 22 77 187 143 66 176 110 275 264 198 55 88 121 209 165 231 44"),
+    "2011_09_26/2011_09_26_drive_0059_sync": (
+        "56 344 358 316 238 98 112 28 14 330 154 42 302 182 288 140 274 224 196 126 84 210 70"),
+    "2011_09_26/2011_09_26_drive_0064_sync": (
+        "528 308 44 352 66 506 176 22 242 462 418 110 440 396 154 374 88 286 550 264 220 330 484 198"),
+    "2011_09_26/2011_09_26_drive_0084_sync": (
+        "283 361 270 127 205 218 153 335 192 348 101 49 179 140 374 322 309 244 62 257 88 114 75 296 231"),
+    "2011_09_26/2011_09_26_drive_0086_sync": (
+        "7 196 439 169 115 34 304 331 277 520 682 628 88 601 574 223 655 358 412 142 385 61 493 466 250"),
+    "2011_09_26/2011_09_26_drive_0093_sync": (
+        "16 32 48 64 80 96 112 128 144 160 176 192 208 224 240 256 305 321 337 353 369 385 401 417"),
+    "2011_09_26/2011_09_26_drive_0096_sync": (
+        "19 38 57 76 95 114 133 152 171 190 209 228 247 266 285 304 323 342 361 380 399 418 437 456"),
+    "2011_09_26/2011_09_26_drive_0101_sync": (
+        "692 930 760 896 284 148 522 794 624 726 216 318 488 590 454 862 386 352 420 658 828 556 114 182 80"),
+    "2011_09_26/2011_09_26_drive_0106_sync": (
+        "15 35 43 51 59 67 75 83 91 99 107 115 123 131 139 147 155 163 171 179 187 195 203 211 219"),
+    "2011_09_26/2011_09_26_drive_0117_sync": (
+        "312 494 104 130 156 182 598 416 364 26 78 572 468 260 624 234 442 390 546 286 338 208 650 52"),
+    "2011_09_28/2011_09_28_drive_0002_sync": "24 21 36 51 18 33 90 45 54 12 39 9 30 78 60 48 84 81 6 57 72 87 63",
+    "2011_09_29/2011_09_29_drive_0071_sync": (
+        "252 540 36 360 807 879 288 771 216 951 324 432 504 576 108 180 72 612 915 735 144 396 468"),
+    "2011_09_30/2011_09_30_drive_0016_sync": (
+        "132 11 154 22 242 198 176 231 220 88 143 55 33 187 110 44 77 66 165 264 253 209 121"),
+    "2011_09_30/2011_09_30_drive_0018_sync": (
+        "107 2247 1391 535 1819 1177 428 1926 749 1284 2140 1605 1498 642 2740 2419 856 2526 1712 1070 2033 214 963 "
+        "2633"),
+    "2011_09_30/2011_09_30_drive_0027_sync": (
+        "533 1040 82 205 835 451 164 794 328 615 917 369 287 123 876 410 492 958 656 753 574 1081 41 246"),
+    "2011_10_03/2011_10_03_drive_0027_sync": (
+        "2906 2544 362 4535 734 1096 4173 543 1277 4354 1458 1820 3449 3268 915 2363 2725 181 1639 3992 3087 2001 "
+        "3811 3630"),
+    "2011_10_03/2011_10_03_drive_0047_sync": (
+        "96 800 320 576 480 640 32 384 160 704 736 672 64 288 352 512 544 608 128 224 416 192 448 768"),
+}
+"""monodepth2's ``eigen_benchmark`` split (github.com/nianticlabs/monodepth2, ``splits/eigen_benchmark``): the
+652 frames of Eigen et al.'s 697-frame KITTI test split that have annotated depth (Uhrig et al. 2017), camera
+2, in the split's order: ``DATE/DRIVE`` → its frame numbers."""
+KITTI_SPLITS = {"eigen_benchmark": EIGEN_BENCHMARK}
+"""The KITTI splits that come with the package: name → ``{DATE/DRIVE: "frame frame …"}``
+(:func:`kitti_split_lines`)."""
 
 # %% [markdown]
 # Write a tiny dataset in both layouts to a temporary folder, read it back, and batch two cameras with
 # different intrinsics:
 
 # %%
-from syndist.data import WOODSCAPE_CROPS, KittiRawDataset, WoodScapeDataset, collate, crop_box
+from syndist.data import (
+    WOODSCAPE_CROPS, KittiRawDataset, WoodScapeDataset, collate, crop_box, crop_boxes, sample_crop,
+)
 from syndist.scenes import GenerateConfig, generate_dataset
 
 scratch_folder = tempfile.TemporaryDirectory(prefix="syndist_02_")  # removed when the kernel stops
@@ -1076,16 +1370,63 @@ for ax in axes:
 plt.show()
 
 # %% [markdown]
+# The real dataset's boxes come by frame id, the first car's up to frame 6053 and the second car's from 6054
+# on, and a box given by hand is checked against the 1280×966 original before anything is read:
+
+# %%
+real_boxes = crop_boxes(True)
+for name in ("06053_RV", "06054_RV", "06053_FV", "06054_FV"):
+    print(f"{name}: (left, top, right, bottom) = {sample_crop(real_boxes, name)}")
+check(sample_crop(real_boxes, "06053_RV")[3] - sample_crop(real_boxes, "06054_RV")[3] == 58,
+      "from frame 6054 on, the rear camera's box ends 58 rows higher: the second car's body starts there")
+check(sample_crop(crop_boxes(True, synthetic=True), "06054_RV") == WOODSCAPE_CROPS["RV"],
+      "the synthetic world's rig is the first car's, at any frame id")
+try:
+    crop_boxes({"RV": [186, 203, 1105, 1030]}, what="data.crop")
+    refused = ""
+except ValueError as error:
+    refused = str(error)
+print(refused)
+check(refused.startswith("data.crop.RV: "), "a box below the image's last row is refused, naming its key")
+
+# %% [markdown]
+# A KITTI frame read at half its size keeps its annotated depth twice: resized with the image, for training,
+# and at the map's own 416×128, for evaluation; and the benchmark split is there by name:
+
+# %%
+from syndist.data import kitti_split_lines, read_png
+
+kitti_half = KittiRawDataset(kitti_root, size=(208, 64))
+kitti_item = kitti_half[0]
+print(kitti_item["name"], "· depth_gt", tuple(kitti_item["depth_gt"].shape), "· depth_gt_full",
+      tuple(kitti_item["depth_gt_full"].shape))
+drive, frame = kitti_half.samples[0]
+on_disk = read_png(kitti_root / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png") / 256.0
+check(np.array_equal(kitti_item["depth_gt_full"][0].numpy(), on_disk.astype(np.float32)),
+      "depth_gt_full is the annotation as written, at its own resolution")
+benchmark = kitti_split_lines("eigen_benchmark")
+print(len(benchmark), "eigen_benchmark frames, e.g.", benchmark[0])
+
+# %% [markdown]
 # ## Summary
 #
 # - A WoodScape calibration file is a JSON object; `FisheyeCamera.from_woodscape` reads it, checks every key
 #   and names the file and the key when one is wrong, and `to_woodscape` writes it back.
 # - `syndist generate` writes WoodScape and KITTI layouts byte-for-byte reproducibly, with distance (or depth)
 #   ground truth, poses and motion masks beside what the real datasets have.
-# - `syndist.data` reads them and the real datasets, crops WoodScape's body-free boxes together with the
-#   cameras, recovers the displacement from speed × time, and batches mixed intrinsics.
+# - `syndist.data` reads them and the real datasets, crops WoodScape's body-free boxes (each car's, by frame
+#   id) together with the cameras, recovers the displacement from speed × time, leaves out pairs recorded
+#   standing still when asked, and batches mixed intrinsics.
+# - On KITTI it reads PNG or JPEG images, either camera by the split line's `l` or `r`, and the annotated
+#   depth where `data_depth_annotated.zip` unpacks, at its own resolution too (`depth_gt_full`); a frame
+#   without annotation has none, and `eigen_benchmark` is the 652 test frames that all have one.
 #
 # ## References
 #
 # - S. Yogamani et al. *WoodScape*, ICCV 2019; the OmniDet loader's crop boxes, github.com/valeoai/WoodScape.
 # - A. Geiger, P. Lenz, C. Stiller, R. Urtasun. *Vision meets robotics: the KITTI dataset.* IJRR 2013.
+# - J. Uhrig, N. Schneider, L. Schneider, U. Franke, T. Brox, A. Geiger. *Sparsity invariant CNNs*, 3DV 2017
+#   (KITTI's annotated depth).
+# - D. Eigen, C. Puhrsch, R. Fergus. *Depth map prediction from a single image using a multi-scale deep
+#   network*, NeurIPS 2014 (the test split); C. Godard et al., *Digging into self-supervised monocular depth
+#   estimation*, ICCV 2019 (monodepth2, its `eigen_benchmark` list), github.com/nianticlabs/monodepth2.

@@ -58,13 +58,44 @@ torch.manual_seed(0)
 
 # %%
 #| export models.resnet
+IMAGENET_FILES = {18: "resnet18-f37072fd.pth", 50: "resnet50-0676ba61.pth"}
+"""torchvision's ImageNet weights of each depth (``ResNet18_Weights.IMAGENET1K_V1``, ``ResNet50_Weights.
+IMAGENET1K_V1``), from https://download.pytorch.org/models/: syndist never downloads them."""
+
+
 def _load_state_dict(source: str | Path | dict) -> dict[str, torch.Tensor]:
     if isinstance(source, dict):
         return dict(source)
-    state = torch.load(Path(source), map_location="cpu", weights_only=True)
+    path = Path(source)
+    if not path.is_file():
+        raise FileNotFoundError(f"pretrained: {path}: no such file; it names torchvision's ImageNet weights, which "
+                                f"syndist never downloads: fetch {', '.join(IMAGENET_FILES.values())} (by the "
+                                "encoder's depth) from https://download.pytorch.org/models/ once and give its path")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - a pickle with code, a truncated zip, a text file: one message
+        raise ValueError(f"pretrained: {path}: not a state_dict written by torch.save ({type(error).__name__})") \
+            from None
     if not isinstance(state, dict):
         raise ValueError(f"pretrained: expected a file holding a state_dict, got a {type(state).__name__}")
     return dict(state)
+
+
+def _imagenet_mismatch(encoder: ResNetEncoder, state: dict[str, torch.Tensor], skipped: set[str],
+                       shown: int = 3) -> str:
+    """The keys of a torchvision state dict that keep it from loading into ``encoder`` (``skipped``: the
+    encoder's keys that the file is not expected to hold), the first ``shown`` of each kind; ``""`` if none."""
+    own = encoder.state_dict()
+    missing = [k for k in own if k not in state and k not in skipped and not k.endswith("num_batches_tracked")]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} (expected {tuple(own[k].shape)})" for k in own
+              if k in state and isinstance(state[k], torch.Tensor) and tuple(state[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
+    return "; ".join(parts)
 
 
 def stem_for_frames(weight: torch.Tensor, in_frames: int) -> torch.Tensor:
@@ -93,21 +124,28 @@ def load_imagenet_into(encoder: ResNetEncoder, source: str | Path | dict) -> Non
     Checkpoints older than PyTorch 0.4 have no ``num_batches_tracked`` buffers; batch norm fills them in.
 
     Raises:
-        RuntimeError: a key that is neither the encoder's nor ``fc.*``, or a missing one.
+        FileNotFoundError: no such file (naming it, and torchvision's files). ValueError: naming the file: not
+            a state dict, or one of another architecture (its missing and unexpected keys, and the tensors of
+            another shape). RuntimeError: a state dict given as a dict that does not fit.
     """
     state = _load_state_dict(source)
     for name in ("fc.weight", "fc.bias"):
         state.pop(name, None)
-    if encoder.in_frames != 1 and "conv1.weight" in state:
+    if encoder.in_frames != 1 and "conv1.weight" in state and state["conv1.weight"].dim() == 4:
         state["conv1.weight"] = stem_for_frames(state["conv1.weight"], encoder.in_frames)
     attention = encoder.attention_layers()
+    replaced = {name.removesuffix(".attention") + ".weight" for name in attention}
+    own = {f"{name}.{p}" for name, m in attention.items() for p, _ in m.named_parameters()}
+    if not isinstance(source, dict):  # a file: say which, and which keys, before loading anything
+        mismatch = _imagenet_mismatch(encoder, {k: v for k, v in state.items() if k not in replaced}, own)
+        if mismatch:
+            raise ValueError(f"pretrained: {source}: not torchvision's ImageNet ResNet-{encoder.depth} (expected "
+                             f"{IMAGENET_FILES[encoder.depth]} or the same keys): {mismatch}")
     if not attention:
         encoder.load_state_dict(state, strict=True)
         return
-    replaced = {name.removesuffix(".attention") + ".weight" for name in attention}
     for name in replaced:
         state.pop(name, None)
-    own = {f"{name}.{p}" for name, m in attention.items() for p, _ in m.named_parameters()}
     result = encoder.load_state_dict(state, strict=False)
     if set(result.missing_keys) != own or result.unexpected_keys:
         raise RuntimeError(

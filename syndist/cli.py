@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,7 +52,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, config_type: type) 
             kwargs["action"] = argparse.BooleanOptionalAction
         else:
             origin = typing.get_origin(kind)
-            if origin is typing.Union or origin is getattr(__import__("types"), "UnionType", None):
+            if origin is typing.Union or origin is types.UnionType:
                 kind = next(a for a in typing.get_args(kind) if a is not type(None))
             if typing.get_origin(kind) is tuple:
                 item = typing.get_args(kind)[0]
@@ -144,6 +145,16 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _in_config_file(message: str, config: str | None, overrides: Sequence[str]) -> str:
+    """A configuration error's message, prefixed with the configuration file where the key it names came
+    from there (not from a --set override, and not already naming the file)."""
+    key = message.partition(":")[0]
+    set_here = any(key == o.partition("=")[0] or key.startswith(o.partition("=")[0] + ".") for o in overrides)
+    if config is None or set_here or message.startswith((str(config), "--set")):
+        return message
+    return f"{config}: {message}"
+
+
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "train", help="train SynDistNet on WoodScape, KITTI or the synthetic world",
@@ -166,11 +177,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         config = train.load_config(args.config, overrides)
     except train.ConfigError as error:
-        print(f"syndist train: {error}", file=sys.stderr)
+        print(f"syndist train: {_in_config_file(str(error), args.config, overrides)}", file=sys.stderr)
         return 2
     try:
         result = train.train(config, resume=args.resume)
-    except (train.CheckpointError, train.NonFiniteLossError, train.TrainingOutOfMemoryError, ValueError) as error:
+    except (train.CheckpointError, train.NonFiniteLossError, train.TrainingOutOfMemoryError, ValueError,
+            FileNotFoundError) as error:
         print(f"syndist train: {error}", file=sys.stderr)
         return 1
     if result.get("eval"):
@@ -188,7 +200,8 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", default=None, help="dataset folder (omit for the on-the-fly synthetic worlds)")
     parser.add_argument("--layout", choices=["woodscape", "kitti", "synthetic"], default="synthetic",
                         help="the folder's layout; 'synthetic' is a `syndist generate` folder (WoodScape layout)")
-    parser.add_argument("--split", default="val", help="split name (root/NAME.txt); 'all' for every sample")
+    parser.add_argument("--split", default="val", help="split name (root/NAME.txt); 'all' for every sample; "
+                        "KITTI also takes eigen_benchmark, the 652 Eigen test frames with annotated depth")
     parser.add_argument("--baselines", default=None, metavar="SPLIT",
                         help="also evaluate a constant and a per-row median distance fitted on this split")
     parser.add_argument("--baselines-data", default=None, metavar="ROOT",
@@ -198,6 +211,14 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
                         help="scale each prediction by median(ground truth) / median(prediction) of its image "
                         "(for a network trained without a metric scale; default: on for a `syndist import` "
                         "folder made without --speed or --gps, off otherwise)")
+    parser.add_argument("--protocol", choices=["monodepth2", "resized"], default=None,
+                        help="monodepth2: each prediction upsampled to its frame's full-resolution ground truth, "
+                        "Garg's crop, 1e-3 < depth < cap (KITTI's protocol, frames without annotated depth "
+                        "skipped and counted); resized: at the network's resolution (default: monodepth2 for "
+                        "--layout kitti, resized otherwise)")
+    parser.add_argument("--depth-root", default=None, metavar="DIR",
+                        help="KITTI: where data_depth_annotated.zip was unpacked, holding train/ and val/ "
+                        "(default: DATA/data_depth_annotated, then DATA)")
     parser.add_argument("--batch-size", type=int, default=4, help="images per forward pass")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--out", default=None, help="write the metrics as JSON to this file")
@@ -216,11 +237,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         results = train.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
                                             None if args.split == "all" else args.split, args.baselines,
                                             args.batch_size, args.max_distance, args.device, args.baselines_data,
-                                            median_scaling=scaling)
+                                            median_scaling=scaling, protocol=args.protocol,
+                                            depth_root=args.depth_root)
     except (train.CheckpointError, ValueError) as error:
         print(f"syndist evaluate: {error}", file=sys.stderr)
         return 1
     print(("median-scaled\n" if scaling else "") + train.format_table(results))
+    for note in train.evaluation_notes(results):
+        print(f"syndist evaluate: {note}")
+    skipped = results["model"].get("skipped")
+    if skipped is not None:  # the monodepth2 protocol
+        print(f"syndist evaluate: monodepth2's protocol (full resolution, Garg's crop); {results['model']['images']} "
+              f"frames measured, {skipped} without annotated depth skipped")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
@@ -232,14 +260,14 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "predict", help="predict distance and semantics for images or a video; point clouds",
         description="Colourised distance and segmentation PNGs, and the raw distance as a 16-bit PNG (metres × "
-        "256, the datasets' encoding), for one image or every PNG of a folder (syndist.train, chapter 09). "
+        "256, the datasets' encoding), for one image or every PNG or JPEG of a folder (syndist.train, chapter 09). "
         "For a video (decoded by OpenCV's VideoCapture): a video of the predictions, the network's input, "
         "its distance and segmentation side by side (NAME_predictions.mp4, mp4v). With --point-clouds: a "
         "coloured PLY per image or frame, rays × predicted distance through the camera model, in the camera "
         "or the vehicle frame (syndist.deploy, chapter 11).",
     )
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
-    parser.add_argument("--input", required=True, help="a PNG image, a folder of them, or a video file (" +
+    parser.add_argument("--input", required=True, help="a PNG or JPEG image, a folder of them, or a video file (" +
                         ", ".join(_VIDEO_SUFFIXES) + ")")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--max-distance", type=float, default=40.0, help="top of the colour scale, metres")
@@ -263,15 +291,18 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
 
 
 _VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")  # syndist.deploy.VIDEO_SUFFIXES
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # a folder's images: PNG, or JPEG (KITTI's monodepth2 copies)
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     train = _optional("syndist.train", "chapter 09")
     source = Path(args.input)
     is_video = source.suffix.lower() in _VIDEO_SUFFIXES
-    inputs = [source] if is_video else sorted(source.glob("*.png")) if source.is_dir() else [source]
+    inputs = [source] if is_video else sorted(p for p in source.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES) \
+        if source.is_dir() else [source]
     if not inputs or not all(p.is_file() for p in inputs):
-        print(f"syndist predict: {source}: no such image or video, or a folder without PNG images", file=sys.stderr)
+        print(f"syndist predict: {source}: no such image or video, or a folder without PNG or JPEG images",
+              file=sys.stderr)
         return 1
     try:
         if is_video or args.point_clouds:

@@ -7,6 +7,7 @@
 accumulators that sum them over a dataset (and across processes).
 """
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -19,9 +20,9 @@ DISTANCE_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 MIN_DISTANCE = 1e-3
 """Ground truth at or below this (metres) is "no value"; predictions are clamped to at least this."""
 FISHEYE_CAP = 40.0
-"""Metres: WoodScape distances are capped at 40 m for evaluation (paper, Tables 2–4)."""
+"""Metres: WoodScape distances are capped at 40 m for evaluation (paper, Tables 1–3; Table 2 states the cap)."""
 KITTI_CAP = 80.0
-"""Metres: KITTI depths are capped at 80 m (paper, Table 5)."""
+"""Metres: KITTI depths are capped at 80 m (paper, Table 4)."""
 
 
 def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float,
@@ -57,14 +58,19 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
             continue
         if median_scaling:
             p = p * (d.median() / p.median())
-        p = p.clamp(MIN_DISTANCE, max_distance)
-        ratio = torch.maximum(p / d, d / p)
-        rows.append(torch.stack([
-            ((p - d).abs() / d).mean(), ((p - d) ** 2 / d).mean(), ((p - d) ** 2).mean().sqrt(),
-            ((p.log() - d.log()) ** 2).mean().sqrt(), (ratio < 1.25).double().mean(),
-            (ratio < 1.25**2).double().mean(), (ratio < 1.25**3).double().mean()]))
+        rows.append(_measures(p.clamp(MIN_DISTANCE, max_distance), d))
     values = torch.stack(rows)
     return values, ~values[:, 0].isnan()
+
+
+def _measures(p: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """The seven measures (float64, :data:`DISTANCE_METRICS` order) of predictions ``p`` against truths ``d``
+    (1-D, the valid pixels of one image, ``p`` already scaled and clamped)."""
+    ratio = torch.maximum(p / d, d / p)
+    return torch.stack([
+        ((p - d).abs() / d).mean(), ((p - d) ** 2 / d).mean(), ((p - d) ** 2).mean().sqrt(),
+        ((p.log() - d.log()) ** 2).mean().sqrt(), (ratio < 1.25).double().mean(),
+        (ratio < 1.25**2).double().mean(), (ratio < 1.25**3).double().mean()])
 
 
 def distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float, mask: torch.Tensor | None = None,
@@ -150,26 +156,47 @@ class DistanceAccumulator:
 
     Args:
         max_distance, median_scaling: as for :func:`distance_metrics`.
+        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
+            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
+            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
+            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
     """
 
-    def __init__(self, max_distance: float, median_scaling: bool = False) -> None:
-        self.max_distance, self.median_scaling = max_distance, median_scaling
+    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
         self.sums = torch.zeros(7, dtype=torch.float64)
         self.images = 0
+        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
 
-    def update(self, pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
-                                                     None if mask is None else mask.cpu(), self.median_scaling)
+    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
+               mask: torch.Tensor | None = None) -> None:
+        if self.protocol == "monodepth2":
+            if mask is not None:
+                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
+                                 "expected None")
+            gts = [None if g is None else g.detach().cpu() for g in gt]
+            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
+                                                           self.median_scaling)
+            self.skipped += sum(g is None for g in gts)
+        else:
+            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
+                                                         None if mask is None else mask.cpu(), self.median_scaling)
         self.sums += values[counted].sum(dim=0)
         self.images += int(counted.sum())
 
     def compute(self) -> dict[str, float]:
-        """The means over every image seen (in every process of a distributed run)."""
-        total = _all_reduce(torch.cat([self.sums, torch.tensor([float(self.images)], dtype=torch.float64)]))
-        images = int(total[-1])
-        mean = total[:-1] / images if images else torch.full((7,), float("nan"))
+        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
+        protocol also ``skipped``, the frames that had no ground truth."""
+        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
+        total = _all_reduce(torch.cat([self.sums, counts]))
+        images = int(total[7])
+        mean = total[:7] / images if images else torch.full((7,), float("nan"))
         out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
         out["images"] = images
+        if self.protocol == "monodepth2":
+            out["skipped"] = int(total[8])
         return out
 
 
@@ -185,3 +212,100 @@ class ConfusionAccumulator:
 
     def compute(self) -> IoU:
         return iou_from_confusion(_all_reduce(self.confusion.clone()))
+
+
+# %% book/09_training.py, cell 10
+PROTOCOLS = ("resized", "monodepth2")
+"""How the measures meet the ground truth. ``"resized"``: at the network's resolution, against ground truth
+resized to it, valid ``(1e-3, cap]`` (WoodScape, the synthetic world). ``"monodepth2"``: KITTI's protocol,
+the prediction upsampled to each ground truth's own resolution, Garg's crop, valid ``(1e-3, cap)``
+(:func:`per_image_monodepth2_metrics`)."""
+GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+"""Garg et al.'s (ECCV 2016) evaluation crop of KITTI as fractions of the ground truth's height (top, bottom)
+and width (left, right), each bound truncated to a whole pixel as monodepth2's ``evaluate_depth.py`` does:
+rows 153 to 370 and columns 44 to 1196 of a 1242×375 image."""
+
+
+def garg_crop_mask(height: int, width: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """``H×W`` bool: True inside :data:`GARG_CROP`, rows ``⌊0.40810811·H⌋ ≤ v < ⌊0.99189189·H⌋`` and columns
+    ``⌊0.03594771·W⌋ ≤ u < ⌊0.96405229·W⌋``."""
+    top, bottom, left, right = (int(f * n) for f, n in zip(GARG_CROP, (height, height, width, width)))
+    mask = torch.zeros(height, width, dtype=torch.bool, device=device)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``B×1×h×w`` depth (metres) → ``B×1×H×W`` for ``size = (H, W)``, bilinear in inverse depth:
+    ``1 / resize(1 / depth)``.
+
+    The resize is OpenCV's ``INTER_LINEAR`` (pixel centres at half-integers, ``align_corners=False``), which
+    monodepth2 applies to the network's disparity before inverting it; a network predicting
+    ``D = 1/(a·σ + b)`` has disparity ``a·σ + b``, so this is the same operation. Depth is clamped to at least
+    ``1e-3`` m before it is inverted (an epsilon against a zero). Computed in float64.
+    """
+    check_shape("depth", depth, "B×1×H×W")
+    inverse = 1.0 / depth.double().clamp_min(MIN_DISTANCE)
+    if tuple(inverse.shape[-2:]) != tuple(size):
+        inverse = torch.nn.functional.interpolate(inverse, size=tuple(size), mode="bilinear", align_corners=False)
+    return 1.0 / inverse
+
+
+def _median(x: torch.Tensor) -> torch.Tensor:
+    """numpy's median of a 1-D tensor: the mean of the two middle values of an even count (``torch.median``
+    would return the lower one)."""
+    s = x.sort().values
+    return 0.5 * (s[(s.numel() - 1) // 2] + s[s.numel() // 2])
+
+
+def per_image_monodepth2_metrics(pred: torch.Tensor, gts: Sequence[torch.Tensor | None], max_depth: float = KITTI_CAP,
+                                 median_scaling: bool = False, crop: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigen et al.'s seven measures of each image by monodepth2's KITTI protocol (:data:`PROTOCOLS`).
+
+    Each prediction is upsampled to its ground truth's resolution (:func:`upsample_depth`); the valid pixels
+    are ``1e-3 < gt < max_depth`` inside Garg's crop (:func:`garg_crop_mask`); the prediction is multiplied by
+    ``median(gt) / median(pred)`` over them when asked, then clamped to ``[1e-3, max_depth]``.
+
+    Args:
+        pred: ``B×1×h×w`` predicted depth, metres, at the network's resolution.
+        gts: ``B`` ground truths at their own resolution, each ``1×Hᵢ×Wᵢ`` metres (0 = no value), or ``None``
+            for a frame without annotated depth.
+        max_depth: the cap, metres (80 on KITTI).
+        median_scaling: per-image median scaling (for a network without a metric scale).
+        crop: restrict the measures to Garg's crop. (monodepth2's ``evaluate_depth.py`` applies the crop and
+            the range to its ``eigen`` split only, and on ``eigen_benchmark`` counts every pixel with
+            ``gt > 0``; here both apply to either split, and ``crop=False`` drops the crop alone.)
+
+    Returns:
+        ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for a frame
+        without ground truth or without a valid pixel) and ``B`` bool, the frames that had one.
+
+    Example:
+        >>> gt = torch.full((1, 375, 1242), 10.0)
+        >>> per_image_monodepth2_metrics(torch.full((1, 1, 192, 640), 11.0), [gt])[0][0, 0]  # 10 % too far
+        tensor(0.1000, dtype=torch.float64)
+    """
+    check_shape("pred", pred, "B×1×H×W")
+    check_positive("max_depth", max_depth)
+    if len(gts) != len(pred):
+        raise ValueError(f"gts: expected one ground truth (or None) per prediction, {len(pred)}, got {len(gts)}")
+    rows = []
+    for b, gt in enumerate(gts):
+        if gt is None:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        check_shape(f"gts[{b}]", gt, "1×H×W")
+        gt = gt[0].double()
+        valid = (gt > MIN_DISTANCE) & (gt < max_depth)
+        if crop:
+            valid &= garg_crop_mask(*gt.shape, device=gt.device)
+        d = gt[valid]
+        if d.numel() == 0:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        p = upsample_depth(pred[b:b + 1], tuple(gt.shape))[0, 0].to(gt.device)[valid]
+        if median_scaling:
+            p = p * (_median(d) / _median(p))
+        rows.append(_measures(p.clamp(MIN_DISTANCE, max_depth), d))
+    values = torch.stack(rows) if rows else torch.zeros(0, 7, dtype=torch.float64)
+    return values, ~values[:, 0].isnan()

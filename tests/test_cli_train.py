@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from syndist import cli
-from tests.train_helpers import tiny_dataset, tiny_overrides
+from tests.train_helpers import tiny_dataset, tiny_overrides, tiny_weights
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -58,6 +58,24 @@ def test_train_evaluate_predict(tmp_path, capsys):
     assert raw.dtype == np.uint16 and raw.shape == (32, 64) and raw.min() > 0  # metres × 256, 0.1 m at least
     colour = cv2.imread(str(out / "00000_FV_distance.png"))
     assert colour.shape == (32, 64, 3)
+    # the raw PNG is the network's own output: the image cropped as in training (FV's ego-vehicle crop),
+    # resized to the run's 64×32, through the checkpoint's network, rounded to 1/256 m
+    import torch
+
+    from syndist.data import WOODSCAPE_CROPS, crop_box, image_tensor
+    from syndist.train import load_model
+
+    model, config = load_model(checkpoint)
+    image = cv2.imread(str(tiny_dataset() / "rgb_images" / "00000_FV.png"), cv2.IMREAD_COLOR)[..., ::-1]  # RGB
+    left, top, width, height = crop_box(WOODSCAPE_CROPS["FV"], image.shape[1], image.shape[0])
+    image = cv2.resize(np.ascontiguousarray(image[top:top + height, left:left + width]), (64, 32),
+                       interpolation=cv2.INTER_AREA)
+    with torch.no_grad():
+        distance = model(image_tensor(image).unsqueeze(0))["distance"][0, 0].numpy()
+    assert config.data.crop and (width, height) != (96, 72)  # the crop did cut something
+    assert 0.5 < distance.min() and distance.max() < 255  # inside the range the encoding holds
+    np.testing.assert_allclose(raw / 256.0, distance, atol=0.5 / 256 + 1e-5, rtol=0)  # round(metres × 256)
+    assert distance.max() - distance.min() > 10 / 256  # a map, not a constant the encoding would hide errors in
 
 
 def test_resume_auto_continues(tmp_path):
@@ -81,3 +99,72 @@ def test_bad_input_is_a_clear_message(tmp_path, capsys):
     assert cli.main(["predict", "--checkpoint", str(broken), "--input", str(tmp_path / "none.png"),
                      "--out", str(tmp_path)]) == 1
     assert "no such image" in capsys.readouterr().err
+
+
+# -- checkpoints that predict and evaluate cannot use ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def weights():
+    return tiny_weights()
+
+
+def _image(folder):
+    """One 96×72 PNG to predict on: predict reads it before it would notice anything about the checkpoint."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "00000_FV.png"
+    cv2.imwrite(str(path), np.random.default_rng(0).integers(0, 256, (72, 96, 3), dtype=np.uint8))
+    return path
+
+
+def _both_commands_say(checkpoint, tmp_path, capsys, message):
+    """``syndist predict`` and ``syndist evaluate`` on ``checkpoint`` exit 1 with ``message``, no traceback."""
+    image = _image(tmp_path / "in")
+    for argv in (["predict", "--checkpoint", str(checkpoint), "--input", str(image), "--out", str(tmp_path / "out")],
+                 ["evaluate", "--checkpoint", str(checkpoint), "--data", str(tmp_path / "in")]):
+        assert cli.main(argv) == 1, argv[0]
+        captured = capsys.readouterr()
+        assert captured.err.startswith(f"syndist {argv[0]}: {checkpoint}: "), captured.err
+        assert message in captured.err, captured.err
+        assert "Traceback" not in captured.err + captured.out
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_weights_that_do_not_fit_the_configuration_are_named(weights, tmp_path, capsys):
+    import torch
+
+    from syndist.train import save_checkpoint
+
+    config, weights = weights
+    weights = dict(weights)
+    del weights["depth.encoder.conv1.weight"]  # missing
+    weights["depth.semantic_decoder.head.weight"] = torch.zeros(10, 16, 3, 3)  # unexpected: the run had no such head
+    bias = next(k for k in weights if k.endswith("heads.0.bias"))
+    weights[bias] = torch.zeros(2)  # another shape
+    checkpoint = save_checkpoint(tmp_path / "mismatch.pt", {"config": config, "objective": weights})
+    _both_commands_say(checkpoint, tmp_path, capsys,
+                       f"{checkpoint}: the weights do not fit the checkpoint's configuration: "
+                       "missing keys: encoder.conv1.weight; unexpected keys: semantic_decoder.head.weight; "
+                       f"other shapes: {bias[len('depth.'):]} 2 (expected 1)")
+
+
+def test_a_checkpoint_of_another_format_version_is_named(weights, tmp_path, capsys):
+    import torch
+
+    from syndist import train
+
+    config, weights = weights
+    checkpoint = tmp_path / "future.pt"
+    torch.save({"format": train.CHECKPOINT_FORMAT, "version": train.CHECKPOINT_VERSION + 1, "config": config,
+                "objective": weights}, checkpoint)
+    _both_commands_say(checkpoint, tmp_path, capsys,
+                       f"{checkpoint}: checkpoint format version {train.CHECKPOINT_VERSION + 1}, this syndist reads "
+                       f"version {train.CHECKPOINT_VERSION}")
+
+
+def test_a_checkpoint_without_its_configuration_is_named(weights, tmp_path, capsys):
+    from syndist.train import save_checkpoint
+
+    _, weights = weights
+    checkpoint = save_checkpoint(tmp_path / "no_config.pt", {"objective": weights, "step": 3})
+    _both_commands_say(checkpoint, tmp_path, capsys,
+                       f"{checkpoint}: no 'config' (the run's configuration); not a checkpoint written by syndist "
+                       "train")

@@ -2,6 +2,7 @@
 collate for mixed intrinsics, and odometry against the ground-truth poses."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -150,7 +151,7 @@ def test_collate_batches_cameras_with_different_intrinsics(tiny):
     assert not torch.equal(batch["camera"].k[0], batch["camera"].k[1])
     assert torch.equal(batch["camera"].k[1], mvl["camera"].k[0])
     assert batch["name"] == ["00000_FV", "00000_MVL"]
-    with pytest.raises(ValueError, match="items"):
+    with pytest.raises(ValueError, match="^items: expected at least one item, got an empty list$"):
         data.collate([])
 
 
@@ -164,9 +165,14 @@ def test_missing_calibration_is_named(copy):
     path = copy / "calibration_data" / "calibration" / f"{name}.json"
     path.unlink()
     dataset = data.WoodScapeDataset(copy)
-    with pytest.raises(data.DatasetError, match=str(path)):
+    with pytest.raises(data.DatasetError, match=f"^{re.escape(str(path))}: missing calibration file$"):
         dataset[dataset.names.index(name)]
     assert name not in data.WoodScapeDataset(copy, skip_missing=True).names
+    other = next(n for n in dataset.names if n != name)  # a sample with its calibration
+    vehicle = copy / "vehicle_data" / "previous_images" / f"{other}.json"
+    vehicle.unlink()
+    with pytest.raises(data.DatasetError, match=f"^{re.escape(str(vehicle))}: missing vehicle data file$"):
+        dataset[dataset.names.index(other)]
 
 
 def test_missing_vehicle_file_is_named(copy):
@@ -174,7 +180,7 @@ def test_missing_vehicle_file_is_named(copy):
     path = copy / "vehicle_data" / "previous_images" / f"{name}.json"
     path.unlink()
     dataset = data.WoodScapeDataset(copy)
-    with pytest.raises(data.DatasetError, match=str(path)):
+    with pytest.raises(data.DatasetError, match=f"^{re.escape(str(path))}: missing vehicle data file$"):
         dataset[dataset.names.index(name)]
 
 
@@ -183,7 +189,7 @@ def test_vehicle_file_with_a_missing_field_is_named(copy):
     path = copy / "vehicle_data" / "rgb_images" / f"{name}.json"
     path.write_text(json.dumps({"timestamp": "1600000000000000"}))
     dataset = data.WoodScapeDataset(copy)
-    with pytest.raises(data.DatasetError, match=rf"{path}.*ego_speed"):
+    with pytest.raises(data.DatasetError, match=f"^{re.escape(str(path))}: vehicle data: missing field 'ego_speed'$"):
         dataset[dataset.names.index(name)]
 
 
@@ -207,23 +213,31 @@ def test_image_size_disagreeing_with_calibration_is_named(copy):
     calibration["intrinsic"]["width"], calibration["intrinsic"]["height"] = 1280.0, 966.0
     path.write_text(json.dumps(calibration))
     dataset = data.WoodScapeDataset(copy)
-    with pytest.raises(data.DatasetError, match=rf"rgb_images/{name}.png: image is 64×48.*{path}.*1280×966"):
+    with pytest.raises(data.DatasetError, match=rf"rgb_images/{name}.png: image is 64×48, but its calibration "
+                                                rf"{re.escape(str(path))} says 1280×966$"):
         dataset[dataset.names.index(name)]
 
 
 def test_empty_split_and_missing_folders_are_named(copy, tmp_path):
     (copy / "empty.txt").write_text("\n")
-    with pytest.raises(data.DatasetError, match=rf"{copy / 'empty.txt'}: no samples"):
+    empty = re.escape(str(copy / "empty.txt"))
+    with pytest.raises(data.DatasetError, match=rf"^{empty}: no samples \(cameras FV, MVL, MVR, RV\)$"):
         data.WoodScapeDataset(copy, split="empty")
     with pytest.raises(data.DatasetError, match="no such split file"):
         data.WoodScapeDataset(copy, split="nonexistent")
     with pytest.raises(data.DatasetError, match="no such dataset folder"):
         data.WoodScapeDataset(tmp_path / "nowhere")
     (copy / "bad.txt").write_text("00000_FV.png\nnot-a-name\n")
-    with pytest.raises(data.DatasetError, match=r"bad.txt:2"):
+    with pytest.raises(data.DatasetError, match=rf"^{re.escape(str(copy / 'bad.txt'))}:2: expected a name like "
+                                                r"00012_FV.png, got 'not-a-name'$"):
         data.WoodScapeDataset(copy, split="bad")
-    with pytest.raises(ValueError, match="cameras"):
+    with pytest.raises(ValueError, match=r"^cameras: expected some of FV, MVL, MVR, RV, got \['XV'\]$"):
         data.WoodScapeDataset(copy, cameras=("XV",))
+    with pytest.raises(ValueError, match=r"^size: expected \(width, height\) > 0, got \(0, 32\)$"):
+        data.WoodScapeDataset(copy, size=(0, 32))
+    (tmp_path / "bare").mkdir()  # a folder, but without the layout's rgb_images
+    with pytest.raises(data.DatasetError, match=f"^{re.escape(str(tmp_path / 'bare' / 'rgb_images'))}: no such folder"):
+        data.WoodScapeDataset(tmp_path / "bare")
 
 
 def test_kitti_bad_inputs_are_named(tmp_path):
@@ -243,7 +257,8 @@ def test_kitti_bad_inputs_are_named(tmp_path):
     with pytest.raises(data.DatasetError, match=rf"{calib}: missing calibration file"):
         dataset[0]
     (root / "empty.txt").write_text("")
-    with pytest.raises(data.DatasetError, match="no samples"):
+    with pytest.raises(data.DatasetError, match=rf"^{re.escape(str(root / 'empty.txt'))}: no samples \(frames with a "
+                                                r"previous and a next image\)$"):
         data.KittiRawDataset(root, split="empty")
 
 
@@ -382,7 +397,8 @@ def test_kitti_image_of_the_wrong_size_is_named(kitti):
     root, dataset, drive, frame = kitti
     path = root / drive / "image_02" / "data" / f"{frame:010d}.png"
     cv2.imwrite(str(path), np.zeros((20, 30, 3), np.uint8))
-    with pytest.raises(data.DatasetError, match=rf"{path}: image is 30×20, but .*calib_cam_to_cam.txt"):
+    with pytest.raises(data.DatasetError, match=rf"^{re.escape(str(path))}: image is 30×20, but .*calib_cam_to_cam.txt "
+                                                r"\(S_rect_02\) says \d+×\d+$"):
         dataset[0]
 
 

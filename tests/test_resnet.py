@@ -558,14 +558,30 @@ def test_loading_a_checkpoint_without_num_batches_tracked(tmp_path, resnet18_sta
 def test_a_wrong_checkpoint_is_refused(tmp_path, resnet18_state, states):
     path = tmp_path / "resnet50.pth"
     torch.save(states[50], path)
-    with pytest.raises(RuntimeError):
+    # a ResNet-50 file for a ResNet-18: the file named, and the keys that differ
+    expected = (f"pretrained: {path}: not torchvision's ImageNet ResNet-18 (expected resnet18-f37072fd.pth or the "
+                "same keys): unexpected keys: layer1.0.conv3.weight, layer1.0.bn3.weight, layer1.0.bn3.bias and ")
+    with pytest.raises(ValueError) as error:
         ResNetEncoder(18, pretrained=path)
-    with pytest.raises(RuntimeError):
+    assert str(error.value).startswith(expected), str(error.value)
+    assert "other shapes: layer1.0.conv1.weight (64, 64, 1, 1) (expected (64, 64, 3, 3))" in str(error.value)
+    with pytest.raises(ValueError) as error:
         ResNetEncoder(18, attention=True, pretrained=path)
+    assert str(error.value).startswith(expected), str(error.value)
+    r18 = tmp_path / "resnet18.pth"
+    torch.save(resnet18_state, r18)
+    with pytest.raises(ValueError, match=r"^pretrained: .*resnet18.pth: not torchvision's ImageNet ResNet-50 "
+                                         r"\(expected resnet50-0676ba61.pth or the same keys\): missing keys: "):
+        ResNetEncoder(50, pretrained=r18)
     state = dict(resnet18_state)
     state["layer9.weight"] = torch.zeros(1)
-    with pytest.raises(RuntimeError, match="layer9"):
+    with pytest.raises(RuntimeError, match=r"^load_imagenet: the checkpoint does not fit this encoder: missing \[\], "
+                                           r"unexpected \['layer9.weight'\]$"):
         ResNetEncoder(18, attention=True, pretrained=state)
+    tensor = tmp_path / "tensor.pth"
+    torch.save(torch.zeros(3), tensor)  # a tensor, not a state dict
+    with pytest.raises(ValueError, match="^pretrained: expected a file holding a state_dict, got a Tensor$"):
+        ResNetEncoder(18, pretrained=tensor)
 
 
 def test_stem_for_k_frames(resnet18_state):
@@ -634,9 +650,9 @@ def test_encoder_trains_end_to_end():
 def test_input_validation():
     with pytest.raises(ValueError, match=r"x: expected B×6×H×W, got 2×3×32×32"):
         ResNetEncoder(18, in_frames=2)(torch.rand(2, 3, 32, 32))
-    with pytest.raises(ValueError, match="depth"):
+    with pytest.raises(ValueError, match=r"^depth: expected one of \[18, 50\], got 34$"):
         ResNetEncoder(34)
-    with pytest.raises(ValueError, match="stages"):
+    with pytest.raises(ValueError, match=r"^stages: expected numbers among 1, 2, 3, 4, got \(5,\)$"):
         AttentionPlacement(stages=(5,))
     with pytest.raises(ValueError, match="kernel_size: expected an odd number, got 4"):
         AttentionPlacement(kernel_size=4)
