@@ -242,8 +242,8 @@ compare("Ranger, 20 steps on a quadratic", param.detach(), numpy_ranger(theta0, 
 # \end{aligned}$$
 #
 # and the fractions of pixels with $\max(\hat d/d, d/\hat d) < 1.25^n$, $n = 1, 2, 3$ ($\delta_1, \delta_2, \delta_3$).
-# Valid pixels have a ground truth in $(10^{-3}, d_{\max}]$ with $d_{\max}$ = 40 m on WoodScape (Tables 2–4) and
-# 80 m on KITTI (Table 5); the prediction is clamped to the same range. Each image gets its measures, and
+# Valid pixels have a ground truth in $(10^{-3}, d_{\max}]$ with $d_{\max}$ = 40 m on WoodScape (Tables 1–3) and
+# 80 m on KITTI (Table 4); the prediction is clamped to the same range. Each image gets its measures, and
 # the dataset's are their mean over images (as monodepth2 reports KITTI). The paper's own models are
 # *scale-aware* (speed × time): they are evaluated without the per-image median scaling that scale-less
 # methods need, which is an option (`median_scaling=True`). A `mask` restricts the measures to a subset of
@@ -256,6 +256,7 @@ compare("Ranger, 20 steps on a quadratic", param.detach(), numpy_ranger(theta0, 
 accumulators that sum them over a dataset (and across processes).
 """
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -268,9 +269,9 @@ DISTANCE_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 MIN_DISTANCE = 1e-3
 """Ground truth at or below this (metres) is "no value"; predictions are clamped to at least this."""
 FISHEYE_CAP = 40.0
-"""Metres: WoodScape distances are capped at 40 m for evaluation (paper, Tables 2–4)."""
+"""Metres: WoodScape distances are capped at 40 m for evaluation (paper, Tables 1–3; Table 2 states the cap)."""
 KITTI_CAP = 80.0
-"""Metres: KITTI depths are capped at 80 m (paper, Table 5)."""
+"""Metres: KITTI depths are capped at 80 m (paper, Table 4)."""
 
 
 def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float,
@@ -306,14 +307,19 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
             continue
         if median_scaling:
             p = p * (d.median() / p.median())
-        p = p.clamp(MIN_DISTANCE, max_distance)
-        ratio = torch.maximum(p / d, d / p)
-        rows.append(torch.stack([
-            ((p - d).abs() / d).mean(), ((p - d) ** 2 / d).mean(), ((p - d) ** 2).mean().sqrt(),
-            ((p.log() - d.log()) ** 2).mean().sqrt(), (ratio < 1.25).double().mean(),
-            (ratio < 1.25**2).double().mean(), (ratio < 1.25**3).double().mean()]))
+        rows.append(_measures(p.clamp(MIN_DISTANCE, max_distance), d))
     values = torch.stack(rows)
     return values, ~values[:, 0].isnan()
+
+
+def _measures(p: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """The seven measures (float64, :data:`DISTANCE_METRICS` order) of predictions ``p`` against truths ``d``
+    (1-D, the valid pixels of one image, ``p`` already scaled and clamped)."""
+    ratio = torch.maximum(p / d, d / p)
+    return torch.stack([
+        ((p - d).abs() / d).mean(), ((p - d) ** 2 / d).mean(), ((p - d) ** 2).mean().sqrt(),
+        ((p.log() - d.log()) ** 2).mean().sqrt(), (ratio < 1.25).double().mean(),
+        (ratio < 1.25**2).double().mean(), (ratio < 1.25**3).double().mean()])
 
 
 def distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distance: float, mask: torch.Tensor | None = None,
@@ -399,26 +405,47 @@ class DistanceAccumulator:
 
     Args:
         max_distance, median_scaling: as for :func:`distance_metrics`.
+        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
+            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
+            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
+            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
     """
 
-    def __init__(self, max_distance: float, median_scaling: bool = False) -> None:
-        self.max_distance, self.median_scaling = max_distance, median_scaling
+    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
         self.sums = torch.zeros(7, dtype=torch.float64)
         self.images = 0
+        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
 
-    def update(self, pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
-                                                     None if mask is None else mask.cpu(), self.median_scaling)
+    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
+               mask: torch.Tensor | None = None) -> None:
+        if self.protocol == "monodepth2":
+            if mask is not None:
+                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
+                                 "expected None")
+            gts = [None if g is None else g.detach().cpu() for g in gt]
+            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
+                                                           self.median_scaling)
+            self.skipped += sum(g is None for g in gts)
+        else:
+            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
+                                                         None if mask is None else mask.cpu(), self.median_scaling)
         self.sums += values[counted].sum(dim=0)
         self.images += int(counted.sum())
 
     def compute(self) -> dict[str, float]:
-        """The means over every image seen (in every process of a distributed run)."""
-        total = _all_reduce(torch.cat([self.sums, torch.tensor([float(self.images)], dtype=torch.float64)]))
-        images = int(total[-1])
-        mean = total[:-1] / images if images else torch.full((7,), float("nan"))
+        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
+        protocol also ``skipped``, the frames that had no ground truth."""
+        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
+        total = _all_reduce(torch.cat([self.sums, counts]))
+        images = int(total[7])
+        mean = total[:7] / images if images else torch.full((7,), float("nan"))
         out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
         out["images"] = images
+        if self.protocol == "monodepth2":
+            out["skipped"] = int(total[8])
         return out
 
 
@@ -435,6 +462,140 @@ class ConfusionAccumulator:
     def compute(self) -> IoU:
         return iou_from_confusion(_all_reduce(self.confusion.clone()))
 
+
+# %% [markdown]
+# ### KITTI: monodepth2's protocol
+#
+# The numbers of Table 4 can be set beside other methods' only when they are measured as theirs are, and on
+# KITTI that is the protocol of monodepth2 (Godard et al. 2019), on the 652 frames of Eigen et al.'s test
+# split that have the improved annotated depth of Uhrig et al. (2017) (`eigen_benchmark`):
+#
+# - the prediction is **upsampled to the ground truth's own resolution** (1242×375 on most drives), never
+#   the ground truth downsampled to the network's: bilinearly, in inverse depth (monodepth2 resizes the
+#   network's disparity, then inverts it);
+# - only pixels inside **Garg et al.'s crop** count: the rows from $\lfloor 0.40810811\,H \rfloor$ to
+#   $\lfloor 0.99189189\,H \rfloor$ (exclusive) and the columns from $\lfloor 0.03594771\,W \rfloor$ to
+#   $\lfloor 0.96405229\,W \rfloor$, which remove the sky, where the laser sees nothing, and the image's borders;
+# - valid pixels have $10^{-3} < d < 80$ m (strictly), and the prediction, median-scaled first when asked
+#   (with the median of an even count taken as the mean of its two middle values), is clamped to
+#   $[10^{-3}, 80]$;
+# - the seven measures are computed per image and averaged over the images; a frame without annotated depth
+#   is skipped and counted.
+#
+# monodepth2's own script applies the crop and the range to its `eigen` split (the raw laser points as
+# truth) and counts every annotated pixel of `eigen_benchmark`; here both apply to either split, and
+# `crop=False` drops the crop.
+
+# %%
+#| export metrics
+PROTOCOLS = ("resized", "monodepth2")
+"""How the measures meet the ground truth. ``"resized"``: at the network's resolution, against ground truth
+resized to it, valid ``(1e-3, cap]`` (WoodScape, the synthetic world). ``"monodepth2"``: KITTI's protocol,
+the prediction upsampled to each ground truth's own resolution, Garg's crop, valid ``(1e-3, cap)``
+(:func:`per_image_monodepth2_metrics`)."""
+GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+"""Garg et al.'s (ECCV 2016) evaluation crop of KITTI as fractions of the ground truth's height (top, bottom)
+and width (left, right), each bound truncated to a whole pixel as monodepth2's ``evaluate_depth.py`` does:
+rows 153 to 370 and columns 44 to 1196 of a 1242×375 image."""
+
+
+def garg_crop_mask(height: int, width: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """``H×W`` bool: True inside :data:`GARG_CROP`, rows ``⌊0.40810811·H⌋ ≤ v < ⌊0.99189189·H⌋`` and columns
+    ``⌊0.03594771·W⌋ ≤ u < ⌊0.96405229·W⌋``."""
+    top, bottom, left, right = (int(f * n) for f, n in zip(GARG_CROP, (height, height, width, width)))
+    mask = torch.zeros(height, width, dtype=torch.bool, device=device)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``B×1×h×w`` depth (metres) → ``B×1×H×W`` for ``size = (H, W)``, bilinear in inverse depth:
+    ``1 / resize(1 / depth)``.
+
+    The resize is OpenCV's ``INTER_LINEAR`` (pixel centres at half-integers, ``align_corners=False``), which
+    monodepth2 applies to the network's disparity before inverting it; a network predicting
+    ``D = 1/(a·σ + b)`` has disparity ``a·σ + b``, so this is the same operation. Depth is clamped to at least
+    ``1e-3`` m before it is inverted (an epsilon against a zero). Computed in float64.
+    """
+    check_shape("depth", depth, "B×1×H×W")
+    inverse = 1.0 / depth.double().clamp_min(MIN_DISTANCE)
+    if tuple(inverse.shape[-2:]) != tuple(size):
+        inverse = torch.nn.functional.interpolate(inverse, size=tuple(size), mode="bilinear", align_corners=False)
+    return 1.0 / inverse
+
+
+def _median(x: torch.Tensor) -> torch.Tensor:
+    """numpy's median of a 1-D tensor: the mean of the two middle values of an even count (``torch.median``
+    would return the lower one)."""
+    s = x.sort().values
+    return 0.5 * (s[(s.numel() - 1) // 2] + s[s.numel() // 2])
+
+
+def per_image_monodepth2_metrics(pred: torch.Tensor, gts: Sequence[torch.Tensor | None], max_depth: float = KITTI_CAP,
+                                 median_scaling: bool = False, crop: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigen et al.'s seven measures of each image by monodepth2's KITTI protocol (:data:`PROTOCOLS`).
+
+    Each prediction is upsampled to its ground truth's resolution (:func:`upsample_depth`); the valid pixels
+    are ``1e-3 < gt < max_depth`` inside Garg's crop (:func:`garg_crop_mask`); the prediction is multiplied by
+    ``median(gt) / median(pred)`` over them when asked, then clamped to ``[1e-3, max_depth]``.
+
+    Args:
+        pred: ``B×1×h×w`` predicted depth, metres, at the network's resolution.
+        gts: ``B`` ground truths at their own resolution, each ``1×Hᵢ×Wᵢ`` metres (0 = no value), or ``None``
+            for a frame without annotated depth.
+        max_depth: the cap, metres (80 on KITTI).
+        median_scaling: per-image median scaling (for a network without a metric scale).
+        crop: restrict the measures to Garg's crop. (monodepth2's ``evaluate_depth.py`` applies the crop and
+            the range to its ``eigen`` split only, and on ``eigen_benchmark`` counts every pixel with
+            ``gt > 0``; here both apply to either split, and ``crop=False`` drops the crop alone.)
+
+    Returns:
+        ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for a frame
+        without ground truth or without a valid pixel) and ``B`` bool, the frames that had one.
+
+    Example:
+        >>> gt = torch.full((1, 375, 1242), 10.0)
+        >>> per_image_monodepth2_metrics(torch.full((1, 1, 192, 640), 11.0), [gt])[0][0, 0]  # 10 % too far
+        tensor(0.1000, dtype=torch.float64)
+    """
+    check_shape("pred", pred, "B×1×H×W")
+    check_positive("max_depth", max_depth)
+    if len(gts) != len(pred):
+        raise ValueError(f"gts: expected one ground truth (or None) per prediction, {len(pred)}, got {len(gts)}")
+    rows = []
+    for b, gt in enumerate(gts):
+        if gt is None:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        check_shape(f"gts[{b}]", gt, "1×H×W")
+        gt = gt[0].double()
+        valid = (gt > MIN_DISTANCE) & (gt < max_depth)
+        if crop:
+            valid &= garg_crop_mask(*gt.shape, device=gt.device)
+        d = gt[valid]
+        if d.numel() == 0:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        p = upsample_depth(pred[b:b + 1], tuple(gt.shape))[0, 0].to(gt.device)[valid]
+        if median_scaling:
+            p = p * (_median(d) / _median(p))
+        rows.append(_measures(p.clamp(MIN_DISTANCE, max_depth), d))
+    values = torch.stack(rows) if rows else torch.zeros(0, 7, dtype=torch.float64)
+    return values, ~values[:, 0].isnan()
+
+
+# %% [markdown]
+# On a 1242×375 ground truth, Garg's crop is the box that monodepth2's training script hard-codes for its
+# validation (rows 153 to 370, columns 44 to 1196):
+
+# %%
+from syndist.metrics import garg_crop_mask
+
+box = garg_crop_mask(375, 1242)
+crop_rows, crop_columns = box.any(1).nonzero()[:, 0], box.any(0).nonzero()[:, 0]
+check((int(crop_rows[0]), int(crop_rows[-1]), int(crop_columns[0]), int(crop_columns[-1])) == (153, 370, 44, 1196),
+      "Garg's crop of 1242×375: rows 153–370, columns 44–1196")
+print(f"{box.float().mean():.1%} of the pixels are inside the crop")
 
 # %% [markdown]
 # A check against the definition, pixel by pixel in plain Python for one small image:
@@ -478,6 +639,7 @@ Several GPUs on one machine (``torchrun`` sets ``RANK``, ``LOCAL_RANK`` and ``WO
 The same on CPUs (gloo): ``--set run.device=cpu``.
 """
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -485,6 +647,7 @@ import os
 import random
 import sys
 import time
+import types
 import typing
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -536,8 +699,14 @@ class DataConfig:
                 "'woodscape' or 'kitti' (a dataset folder, the readers of chapter 02)"})
     root: str | None = field(default=None, metadata={
         "help": "dataset folder (WoodScape or KITTI layout); for 'synthetic', None renders pairs on the fly"})
-    train_split: str = field(default="train", metadata={"help": "split file of the training samples (root/NAME.txt)"})
-    val_split: str = field(default="val", metadata={"help": "split file of the validation samples"})
+    depth_root: str | None = field(default=None, metadata={
+        "help": "KITTI: the folder data_depth_annotated.zip was unpacked to, holding train/ and val/ (None: "
+                "root/data_depth_annotated, then root; a drive's own proj_depth/ comes first)"})
+    train_split: str = field(default="train", metadata={
+        "help": "split of the training samples: a name (root/NAME.txt) or the path of a split file anywhere "
+                "(WoodScape's are beside the authors' code: omnidet/data/train.txt)"})
+    val_split: str = field(default="val", metadata={
+        "help": "split of the validation samples, a name or a path like train_split (omnidet/data/val.txt)"})
     width: int = field(default=512, metadata={"help": "network input width (pixels, divisible by 32)"})
     height: int = field(default=256, metadata={"help": "network input height (pixels, divisible by 32)"})
     batch_size: int = field(default=20, metadata={
@@ -549,7 +718,15 @@ class DataConfig:
         "help": "DataLoader worker processes (None: chosen so that threads and workers fit the cores)"})
     cameras: tuple[str, ...] = field(default=("FV", "MVL", "MVR", "RV"), metadata={
         "help": "WoodScape cameras to train on"})
-    crop: bool = field(default=True, metadata={"help": "crop WoodScape's ego-vehicle parts before resizing"})
+    crop: bool | dict[str, tuple[int, int, int, int]] = field(default=True, metadata={
+        "help": "crop the ego vehicle's body before resizing: true for WoodScape's boxes by frame id (the first "
+                "car's below frame 6054, the second car's from it, as the authors' loader; a `syndist "
+                "generate` folder: the first car's), false for none, or boxes {CAM: [left, top, right, "
+                "bottom]} on the 1280×966 originals, a key CAM@N for frames from id N on (RV@6054)"})
+    min_speed_kmh: float = field(default=1.0, metadata={
+        "help": "WoodScape layout: leave out of training and validation the pairs whose mean ego speed is "
+                "below this (km/h), recorded standing still, with no parallax (0: keep every pair, the "
+                "authors' loader); the count is reported"})
     synthetic_pairs: int = field(default=2000, metadata={
         "help": "on-the-fly synthetic source: distinct seeded samples per epoch"})
     synthetic_val_pairs: int = field(default=32, metadata={"help": "on-the-fly synthetic source: validation samples"})
@@ -687,6 +864,11 @@ class TrainConfig:
                              f"got {d.micro_batch_size}")
         if d.source in ("woodscape", "kitti") and d.root is None:
             raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
+        from syndist.data import crop_boxes
+
+        crop_boxes(d.crop, what="data.crop")  # each box's key and place, checked before anything is read
+        if not (math.isfinite(d.min_speed_kmh) and d.min_speed_kmh >= 0):
+            raise ValueError(f"data.min_speed_kmh: expected a number ≥ 0, got {d.min_speed_kmh}")
         for name in ("lr", "weighting_lr", "robust_lr"):
             value = getattr(self.optim, name)
             if value is not None and not value > 0:
@@ -1383,6 +1565,8 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 #   ten-minute one.
 # - The metrics are Eigen et al.'s, per image and averaged, the ground truth capped at 40 m (fisheye) or
 #   80 m (KITTI) and the prediction clamped to the same range, without median scaling for a scale-aware model.
+# - On KITTI they follow monodepth2's protocol: each prediction upsampled to its ground truth's own
+#   resolution, Garg's crop, $10^{-3} < d < 80$ m, frames without annotated depth skipped and counted.
 # - One configuration holds every switch of the paper's ablations; the laptop's differs in resolution,
 #   output initialisation, optimiser, clipping and the frames through the network, and says why.
 # - The task weights' σ and the robust loss's α learn at rates of their own (`optim.weighting_lr`,
@@ -1395,13 +1579,16 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 #
 # ## References
 #
-# - V. Ravi Kumar et al., *SynDistNet*, WACV 2021: implementation details, Eq. 1, 4, 8, Tables 2–5.
+# - V. Ravi Kumar et al., *SynDistNet*, WACV 2021: implementation details, Eq. 1, 4, 8, Tables 1–4.
 # - L. Liu et al., *On the Variance of the Adaptive Learning Rate and Beyond* (RAdam), ICLR 2020.
 # - M. Zhang et al., *Lookahead Optimizer: k steps forward, 1 step back*, NeurIPS 2019.
 # - D. Eigen, C. Puhrsch, R. Fergus, *Depth Map Prediction from a Single Image using a Multi-Scale Deep
 #   Network*, NeurIPS 2014 (the error measures).
 # - V. Ravi Kumar et al., *FisheyeDistanceNet*, ICRA 2020 (backward-sequence training, scale from speed).
-# - C. Godard et al., *Digging into Self-Supervised Monocular Depth Estimation* (monodepth2), ICCV 2019.
+# - C. Godard et al., *Digging into Self-Supervised Monocular Depth Estimation* (monodepth2), ICCV 2019; its
+#   KITTI evaluation, `evaluate_depth.py` and `splits/eigen_benchmark` in github.com/nianticlabs/monodepth2.
+# - R. Garg et al., *Unsupervised CNN for Single View Depth Estimation*, ECCV 2016 (the crop); J. Uhrig et al.,
+#   *Sparsity Invariant CNNs*, 3DV 2017 (KITTI's annotated depth).
 #
 # ## Exercise
 #

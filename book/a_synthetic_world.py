@@ -168,6 +168,8 @@ def material_albedo(material: int, size: int, rng: np.random.Generator) -> np.nd
 
     Texel (i, j) covers v ∈ [i, i+1)·tile/size, u ∈ [j, j+1)·tile/size metres (``TILE_METRES``).
     """
+    if not 0 <= material < len(MATERIALS):  # before the lookup: -1 would index the last material
+        raise ValueError(f"material: expected an id in [0, {len(MATERIALS)}), got {material}")
     tile = TILE_METRES[material]
     coords = (np.arange(size) + 0.5) / size * tile
     v, u = np.meshgrid(coords, coords, indexing="ij")
@@ -254,11 +256,9 @@ def material_albedo(material: int, size: int, rng: np.random.Generator) -> np.nd
         out = np.where((radius < 0.34)[..., None], np.array([0.93, 0.93, 0.90]), np.array([0.80, 0.08, 0.07]))
         out = np.where(digits[..., None], np.array([0.05, 0.05, 0.05]), out)
         out = np.where((radius > 0.48)[..., None], np.array([0.5, 0.5, 0.52]), out)
-    elif material == CLOUDS:
+    else:  # CLOUDS
         density = np.clip(1.4 * _fractal(rng, size, (60, 20, 6), gain=0.5) - 0.3, 0, 1.5) / 1.5
         out = np.repeat(density[..., None], 3, axis=-1)
-    else:
-        raise ValueError(f"material: expected an id in [0, {len(MATERIALS)}), got {material}")
     return np.clip(out * grey[..., None], 0.0, 1.0).astype(np.float32)
 
 # %% [markdown]
@@ -622,11 +622,6 @@ for name, t in closed.items():
 
 # %%
 #| export
-def _wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Angles to [−π, π)."""
-    return a - 2 * math.pi * torch.floor((a + math.pi) / (2 * math.pi))
-
-
 def tile_bounds(dx: torch.Tensor, dy: torch.Tensor, dz: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Angular bounds of ray bundles: azimuth centre and half-width, elevation min and max (rad).
 

@@ -23,6 +23,7 @@
 
 # %%
 #| hide
+import contextlib
 import dataclasses
 import json
 import math
@@ -31,6 +32,7 @@ import random
 import sys
 import tempfile
 import time
+import types
 import typing
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -83,7 +85,7 @@ def _type_name(kind) -> str:
 def _convert(key: str, kind, value):
     """``value`` (from YAML, JSON or ``--set``) as the field type ``kind``, or a ``ConfigError`` naming ``key``."""
     origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+    if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
         errors = []
@@ -92,6 +94,8 @@ def _convert(key: str, kind, value):
                 return _convert(key, option, value)
             except ConfigError as error:
                 errors.append(str(error))
+                if isinstance(value, Mapping) and typing.get_origin(option) is dict:
+                    errors.insert(0, errors.pop())  # a mapping's own error says more than "expected true"
         raise ConfigError(errors[0])
     if origin is Literal:
         if value not in args:
@@ -105,6 +109,10 @@ def _convert(key: str, kind, value):
         if len(value) != len(args):
             raise ConfigError(f"{key}: expected a list of {len(args)}, got {value!r}")
         return tuple(_convert(f"{key}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:  # dict[str, V]: a mapping whose keys are strings, each value read as V
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return {_convert(f"{key} key {k!r}", args[0], k): _convert(f"{key}.{k}", args[1], v) for k, v in value.items()}
     if dataclasses.is_dataclass(kind):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key}: expected a mapping of {kind.__name__}'s fields, got {value!r}")
@@ -161,6 +169,8 @@ def config_to_dict(config) -> dict:
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, (tuple, list)):
             return [plain(v) for v in value]
+        if isinstance(value, Mapping):
+            return {k: plain(v) for k, v in value.items()}
         return value
     return plain(config)
 
@@ -356,14 +366,16 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
 
 # %%
 #| export
-def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool = True):
-    """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader."""
-    from syndist.data import WOODSCAPE_CROPS, crop_box
+def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool | Mapping = True):
+    """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader
+    crops a ``syndist generate`` folder (``crop``: ``data.crop``; ``True`` is the first car's box)."""
+    from syndist.data import crop_box, crop_boxes, sample_crop
     from syndist.scenes import woodscape_camera
 
     camera = woodscape_camera(name)
-    if crop:
-        camera = camera.crop(*crop_box(WOODSCAPE_CROPS[name], camera.width, camera.height))
+    box = sample_crop(crop_boxes(crop, synthetic=True), name)
+    if box is not None:
+        camera = camera.crop(*crop_box(box, camera.width, camera.height))
     return camera.resize(width, height)
 
 
@@ -377,7 +389,7 @@ class SyntheticPairs(torch.utils.data.Dataset):
     """
 
     def __init__(self, count: int, width: int, height: int, seed: int = 0, with_next: bool = True,
-                 crop: bool = True) -> None:
+                 crop: bool | Mapping = True) -> None:
         if count < 1:
             raise ValueError(f"count: expected ≥ 1 samples, got {count}")
         self.count, self.seed, self.with_next = count, seed, with_next
@@ -399,15 +411,17 @@ class SyntheticPairs(torch.utils.data.Dataset):
         return item
 
 
-def build_dataset(config: DataConfig, split: str, kind: str = "fisheye"):
-    """The dataset of ``split`` (a split name, or ``"val"`` for the on-the-fly source's validation seeds)."""
+def build_dataset(config: DataConfig, split: str, kind: str = "fisheye", neighbours: bool = True):
+    """The dataset of ``split`` (a split name, or ``"val"`` for the on-the-fly source's validation seeds).
+    ``neighbours=False`` reads KITTI's frame t alone, what evaluation needs (the other sources ignore it)."""
     from syndist.data import KittiRawDataset, WoodScapeDataset
 
     size = (config.width, config.height)
     if config.source == "kitti":
-        return KittiRawDataset(config.root, split, size=size)
+        return KittiRawDataset(config.root, split, size=size, depth_root=config.depth_root, neighbours=neighbours)
     if config.source == "woodscape" or config.root is not None:
-        return WoodScapeDataset(config.root, split, cameras=config.cameras, size=size, crop=config.crop)
+        return WoodScapeDataset(config.root, split, cameras=config.cameras, size=size, crop=config.crop,
+                                min_speed_kmh=config.min_speed_kmh)
     train = split == config.train_split
     count = config.synthetic_pairs if train else config.synthetic_val_pairs
     seed = config.synthetic_seed + (0 if train else 1_000_000)  # validation worlds are never trained on
@@ -458,6 +472,7 @@ class TrainingSamples(torch.utils.data.Dataset):
         item = dict(self.dataset[index])
         if "depth_gt" in item:  # KITTI's name
             item["distance_gt"] = item.pop("depth_gt")
+        item.pop("depth_gt_full", None)  # the truth at full resolution is for evaluation only
         if not self.config.use_next_frame:
             item.pop("image_next", None)
             item.pop("displacement_next", None)
@@ -547,6 +562,11 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
 # configuration and a format version. It is written to a temporary file and renamed over the old one (a crash mid-write leaves the
 # previous checkpoint intact), and it is read with `torch.load(weights_only=True)`: tensors and plain values
 # only, no code runs while loading a file someone sent you.
+#
+# A run that starts from ImageNet weights (`model.pretrained`, the path of torchvision's file) keeps that
+# path in its configuration, as the record of where it started; its checkpoints hold the trained weights.
+# Loading one (`load_model`: `syndist predict`, `evaluate`, `export-onnx`), or resuming from it, builds the
+# networks without the file and never reads it: a checkpoint travels without it.
 
 # %%
 #| export
@@ -706,6 +726,14 @@ def latest_checkpoint(run: str | Path) -> Path | None:
 # Nothing is saved after it, so the newest checkpoint is the last good state and `--resume auto` goes on
 # from it.
 #
+# **Validation.** Every `run.eval_every` steps the validation split is measured: Eigen's distance measures
+# where the data has ground truth, mIoU with a semantic head, and the objective's own photometric term
+# (`photometric_validation`: the training loss's reconstruction error on the validation pairs, without
+# gradient, the networks in eval mode, no dynamic mask). The public WoodScape release has no distance ground
+# truth, so there the photometric term and mIoU are what validation can measure; the log says which images
+# had none (`images_without_distance_gt`). A missing split file means no validation, said once; a split file
+# with a line naming a missing image stops the run before it writes anything.
+#
 # **A non-finite loss.** The default policy is to *stop*: the error names the step and the loss's terms, and
 # since a checkpoint is only written after a good update, the newest checkpoint on disk is the last good
 # state. `run.nan_policy=skip` instead drops the update (no backward, no step, the same decision in every
@@ -763,45 +791,65 @@ def median_scale(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> t
 
 
 def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch.device | str = "cpu",
-                   predict=None, median_scaling: bool = False) -> dict:
+                   predict=None, median_scaling: bool = False, protocol: str | None = None) -> dict:
     """Distance measures (and mIoU, and Abs Rel on moving pixels when the data has them) over ``loader``.
 
     Args:
         model: a ``SynDistNet`` (put in eval mode here, and back).
         loader: batches with ``image``, ``distance_gt`` (or KITTI's ``depth_gt``: a pinhole network's range is
-            depth, and so is the truth it is compared with) and optionally ``semantic`` and ``moving``.
+            depth, and so is the truth it is compared with) and optionally ``semantic`` and ``moving``. A
+            batch without ground truth (the public WoodScape release has none) is measured for mIoU only,
+            and counted in ``images_without_distance_gt``.
         max_distance: the cap, metres.
         predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
         median_scaling: scale each image's prediction by ``median_scale`` first (every measure, the
             moving pixels' included, then sees the same scaled prediction).
+        protocol: how the prediction meets the ground truth (``syndist.metrics.PROTOCOLS``).
+            ``"monodepth2"``, KITTI's: each prediction upsampled to its frame's ``depth_gt_full`` (the ground
+            truth at its own resolution, a list with ``None`` for a frame without one), Garg's crop,
+            ``1e-3 < gt < max_distance``, the median scaling at that resolution; frames without ground truth
+            are skipped and counted in ``skipped``. ``"resized"``: at the network's resolution. ``None``:
+            ``"monodepth2"`` for batches that carry ``depth_gt_full`` (the KITTI reader's), else ``"resized"``.
 
     Returns:
         A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``; a
-        network without a distance head gets ``images`` and ``miou`` only.
+        network without a distance head gets ``images`` and ``miou`` only, and so does a loader without any
+        ground truth, with ``images_without_distance_gt`` (also given when only some batches lack it; the
+        distance measures are then those of the others).
     """
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()
     distance = DistanceAccumulator(max_distance)
     moving = DistanceAccumulator(max_distance)
+    full = DistanceAccumulator(max_distance, median_scaling, protocol="monodepth2")  # KITTI's protocol
     confusion = ConfusionAccumulator(model.config.num_classes) if model is not None and \
         model.config.use_semantic_head else None
-    images = 0
+    images = without_truth = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
         truth = batch.get("distance_gt", batch.get("depth_gt"))  # KITTI's readers name their truth depth_gt
-        if truth is None:
-            raise ValueError("loader: expected batches with distance_gt (or KITTI's depth_gt), the ground truth "
-                             "to evaluate distance against")
+        full_resolution = protocol == "monodepth2" or (protocol is None and "depth_gt_full" in batch)
+        if full_resolution:
+            truth = batch.get("depth_gt_full")
+            if truth is None:
+                raise ValueError("protocol 'monodepth2': expected batches with depth_gt_full, each frame's ground "
+                                 "truth at its own resolution (the KITTI reader's)")
         if predict is None:
             out = model(batch["image"])
             pred = out.get("distance")
             if confusion is not None and "semantic" in batch:
                 confusion.update(out["semantic"].argmax(1), batch["semantic"])
         else:
-            pred = predict(batch)
+            pred = predict(batch) if truth is not None else None
         images += len(batch["image"])
+        if truth is None:  # no ground truth (the public WoodScape release): mIoU only
+            without_truth += len(batch["image"]) if (pred is not None or predict is not None) else 0
+            continue
         if pred is None:  # segmentation only
+            continue
+        if full_resolution:
+            full.update(pred, truth)
             continue
         if median_scaling:
             pred = median_scale(pred, truth, max_distance)
@@ -809,13 +857,60 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
         if "moving" in batch:
             moving.update(pred, truth, batch["moving"].unsqueeze(1))
     result = distance.compute() if distance.images else {"images": images}
+    if full.images or full.skipped:
+        result = full.compute()
     if confusion is not None:
         result["miou"] = confusion.compute().miou
     if moving.images:
         result["moving_abs_rel"] = moving.compute()["abs_rel"]
+    if without_truth:
+        result["images"] = images
+        result["images_without_distance_gt"] = without_truth
     if model is not None:
         model.train(was_training)
     return result
+
+
+@torch.no_grad()
+def photometric_validation(objective: SynDistObjective, loader, device: torch.device | str = "cpu",
+                           seed: int = 0) -> dict:
+    """The training objective's photometric term over ``loader``, without gradients and with the networks in
+    eval mode: what validation measures where no distance ground truth exists (the public WoodScape
+    release). No dynamic mask (it depends on the training epoch); the auto-mask's tie-break noise is seeded
+    by ``seed`` and the batch, and the global random state is left as it was.
+
+    Args:
+        objective: a ``SynDistObjective`` (put in eval mode here, and back).
+        loader: batches with the frames, ``camera`` and ``displacement`` (the WoodScape reader's items).
+
+    Returns:
+        ``{"photometric": mean over images}`` (summed over the processes of a distributed run), or ``{}``
+        for a network without a distance head or batches without a previous frame.
+    """
+    from syndist.metrics import _all_reduce
+
+    if not objective.config.model.use_distance_head:
+        return {}
+    was_training = objective.training
+    objective.eval()
+    total = torch.zeros(2, dtype=torch.float64)
+    device = torch.device(device)
+    try:
+        with torch.random.fork_rng(devices=[]):  # a DataLoader draws its seed from the global generator
+            for index, batch in enumerate(loader):
+                if not all(key in batch for key in ("image_prev", "camera", "displacement")):
+                    return {}
+                if not objective.config.data.use_next_frame:
+                    batch = {k: v for k, v in batch.items() if k not in ("image_next", "displacement_next")}
+                batch = to_device(batch, device)
+                generator = torch.Generator(device).manual_seed(seed * 1_000_003 + index)
+                _, terms = objective(batch, masking=None, generator=generator)
+                count = len(batch["image"])
+                total += torch.tensor([float(terms["photometric"]) * count, count], dtype=torch.float64)
+    finally:
+        objective.train(was_training)
+    total = _all_reduce(total)
+    return {"photometric": float(total[0] / total[1])} if total[1] else {}
 
 
 class TrainingPanels:
@@ -894,12 +989,14 @@ class Trainer:
     ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
     ends it; ``resume(path)`` first continues a checkpoint exactly. ``train_dataset`` and ``val_dataset``
     replace the datasets that ``config.data`` describes (any dataset with the WoodScape reader's items).
+    ``pretrained=False`` builds the networks without ``model.pretrained``'s ImageNet weights, for a
+    checkpoint's to replace (``train`` resuming: the file is then not read).
     The run folder ``run.out`` receives ``config.yaml``, ``log.jsonl`` (one JSON object per log line and
     per evaluation) and ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
     """
 
     def __init__(self, config: TrainConfig, distributed: Distributed | None = None, train_dataset=None,
-                 val_dataset=None) -> None:
+                 val_dataset=None, pretrained: bool = True) -> None:
         self.config = c = config
         self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
@@ -911,6 +1008,7 @@ class Trainer:
         micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
         if train_dataset is None:
             train_dataset = build_dataset(c.data, c.data.train_split)
+        self._report_stationary(train_dataset, "training")
         self.val_dataset = val_dataset
         self.train_set = TrainingSamples(train_dataset, c.data, c.run.seed, train=True)
         self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
@@ -918,7 +1016,9 @@ class Trainer:
         self.accumulation = self.sampler.accumulation
         # The networks and every learnt loss parameter, in one module.
         torch.manual_seed(c.run.seed)  # the same initial weights in every process
-        self.objective = SynDistObjective(c).to(d.device)
+        # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
+        built = c if pretrained else dataclasses.replace(c, model=dataclasses.replace(c.model, pretrained=None))
+        self.objective = SynDistObjective(built).to(d.device)
         torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
         random.seed(c.run.seed + d.rank)
         np.random.seed(c.run.seed + d.rank)
@@ -947,6 +1047,7 @@ class Trainer:
                                    "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
             self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
         self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
+        self.val_loader = self.validation_loader()  # before anything is written: a broken split stops here
 
     # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -1028,7 +1129,7 @@ class Trainer:
             index = self.dist.rank * self.accumulation + i
             generator = torch.Generator(self.dist.device).manual_seed(c.run.seed * 1_000_003 + self.step * 1009 + index)
             last = i == len(micro_batches) - 1
-            sync = self.model.no_sync() if (self.dist.enabled and not last) else _nothing()
+            sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
             with sync:
                 with self._autocast():
                     loss, terms = self.model(batch, masking=self.masking, generator=generator)
@@ -1094,9 +1195,13 @@ class Trainer:
             f"--resume auto. ({reason})")
 
     def _evaluate(self, loader) -> dict:
-        """``evaluate_model`` on the validation loader, with the out-of-memory message of a step."""
+        """``evaluate_model`` on the validation loader (the distance measures where the data has ground
+        truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
+        the out-of-memory message of a step."""
         try:
-            return evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
+            result = evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
+            result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
+            return result
         except torch.cuda.OutOfMemoryError as error:
             raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
 
@@ -1158,16 +1263,30 @@ class Trainer:
 
     def validation_loader(self):
         """This process's share of the validation split (every ``world_size``-th sample; the metrics'
-        accumulators sum the shares), or ``None`` when the data has no such split."""
+        accumulators sum the shares), or ``None`` when the data has no such split file, or no sample in it.
+        Any other problem with the split (a line naming a missing image) is an error."""
+        from syndist.data import DatasetError
+
         data = self.config.data
         dataset = self.val_dataset
         try:
             dataset = dataset if dataset is not None else build_dataset(data, data.val_split)
-        except Exception as error:  # noqa: BLE001 - no validation split is allowed: say so and go on
-            self._print(f"no validation ({error})")
+        except DatasetError as error:
+            if not (str(error).endswith("no such split file") or ": no samples (" in str(error)):
+                raise
+            self._print(f"no validation ({error}; data.val_split names the split)")
             return None
+        self._report_stationary(dataset, "validation")
         share = torch.utils.data.Subset(dataset, range(self.dist.rank, len(dataset), self.dist.world_size))
         return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
+
+    def _report_stationary(self, dataset, split: str) -> None:
+        """Say how many pairs of a WoodScape-layout split were left out as recorded standing still."""
+        stationary = getattr(dataset, "stationary", None)
+        if stationary:
+            total = len(stationary) + len(dataset)
+            self._print(f"{split}: left out {len(stationary)} of {total} pairs slower than "
+                        f"{dataset.min_speed_kmh:g} km/h, standing still (data.min_speed_kmh)")
 
     def fit(self) -> dict:
         """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end.
@@ -1199,7 +1318,7 @@ class Trainer:
         eval_every = c.run.eval_every or per_epoch
         checkpoint_every = c.run.checkpoint_every or per_epoch
         image_every = c.run.image_every or eval_every
-        val_loader = self.validation_loader()
+        val_loader = self.val_loader
         start, images, first = time.perf_counter(), 0, self.step
         self._segment_start = start
         bar = tqdm(total=total if budget is None or c.schedule.max_steps is not None else None,
@@ -1251,21 +1370,14 @@ class Trainer:
         return result
 
 
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
 def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
     """Train with ``config`` (see :class:`Trainer`); ``resume`` a checkpoint path or ``"auto"``.
 
     Returns:
         ``{"step", "seconds", "eval"}`` on rank 0.
     """
-    trainer = Trainer(config)
+    start = latest_checkpoint(config.run.out) if str(resume) == "auto" else resume
+    trainer = Trainer(config, pretrained=start is None)  # a checkpoint replaces the ImageNet weights
     if resume is not None:
         trainer.resume(resume)
     try:
@@ -1282,8 +1394,15 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
 # predictions that need no network, on the same pixels: the median training distance everywhere, and the
 # median of each image row over the training images (in a street, a pixel's distance depends mostly on its
 # height in the image). A model that does not beat the row median has not learnt more than the ground
-# plane. `syndist predict` writes colourised distance and segmentation PNGs and the raw distance in the
+# plane. On a split without distance ground truth (the public WoodScape release) `syndist evaluate` reports
+# mIoU and the photometric term instead, and says which measures it could not give. `syndist predict` writes colourised distance and segmentation PNGs and the raw distance in the
 # datasets' 16-bit encoding.
+#
+# On KITTI (`--layout kitti`) the measures follow monodepth2's protocol ([chapter 09](09_training.py)):
+# the reader gives each frame's annotated depth at its own resolution as well, `evaluate_model` upsamples
+# the prediction to it, and a frame without annotated depth is skipped and counted rather than stopping the
+# run; `--split eigen_benchmark` is the 652-frame test split, and `--protocol resized` measures at the
+# network's resolution instead.
 
 # %%
 #| export
@@ -1308,6 +1427,10 @@ def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], sho
 def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
     """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
 
+    The network is built without its ImageNet initialisation: ``model.pretrained`` in the configuration
+    records what the run started from, and the checkpoint's own weights replace it, so the file it names is
+    never read again (nor needed on this machine).
+
     Raises:
         CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
             configuration or its weights, or weights that do not fit its configuration (the missing and
@@ -1323,7 +1446,7 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tu
         config = config_from_dict(TrainConfig, state["config"])
     except ConfigError as error:
         raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
-    model = SynDistNet(config.model)
+    model = SynDistNet(dataclasses.replace(config.model, pretrained=None))
     prefix = "depth."
     weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
     mismatch = weights_mismatch(model, weights)
@@ -1360,7 +1483,7 @@ def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
 
 def format_table(rows: Mapping[str, Mapping[str, float]]) -> str:
     """A metrics table in the paper's column order, one row per method."""
-    columns = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "miou", "moving_abs_rel"]
+    columns = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "miou", "moving_abs_rel", "photometric"]
     columns = [c for c in columns if any(c in r for r in rows.values())]
     width = max(len(name) for name in rows) + 2
     lines = [" " * width + "".join(f"{c:>15s}" for c in columns)]
@@ -1373,7 +1496,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
                         split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
                         max_distance: float | None = None, device: str = "cpu",
                         baselines_data: str | Path | None = None,
-                        cameras: Sequence[str] | None = None, median_scaling: bool | None = None) -> dict[str, dict]:
+                        cameras: Sequence[str] | None = None, median_scaling: bool | None = None,
+                        protocol: str | None = None, depth_root: str | Path | None = None) -> dict[str, dict]:
     """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
     that split of the same folder, on the same pixels).
 
@@ -1389,26 +1513,79 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
         median_scaling: scale every method's prediction per image by ``median_scale`` (for a network
             trained without a metric scale); ``None``: on where the folder's ``import.json`` (written by
             `syndist import`) says ``"metric_scale": false``, off otherwise.
+        protocol: ``"monodepth2"`` or ``"resized"`` (:func:`evaluate_model`); ``None``: ``"monodepth2"`` for
+            ``layout="kitti"`` (its reader gives each frame's full-resolution ground truth), ``"resized"``
+            otherwise. A KITTI split is read frame by frame (no neighbours): ``split="eigen_benchmark"``.
+        depth_root: KITTI: where ``data_depth_annotated.zip`` was unpacked (default: ``data``'s
+            ``data_depth_annotated/``, or ``data`` itself; ``KittiRawDataset``).
+
+    Every sample of the split is evaluated, pairs recorded standing still included (``data.min_speed_kmh``
+    leaves them out of training only). Where the split has no distance ground truth (the public WoodScape
+    release), the model's metrics are mIoU and the training objective's ``photometric`` term on the split
+    (:func:`photometric_validation`, for a checkpoint that holds the whole objective), with
+    ``images_without_distance_gt``; :func:`evaluation_notes` says what could not be measured.
 
     Returns:
         ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
     """
     model, config = load_model(checkpoint, device)
     source = {"synthetic": "synthetic", "woodscape": "woodscape", "kitti": "kitti"}[layout]
-    data_config = dataclasses.replace(config.data, source=source, root=None if data is None else str(data))
+    data_config = dataclasses.replace(config.data, source=source, root=None if data is None else str(data),
+                                      min_speed_kmh=0.0)
     if cameras is not None:
         data_config = dataclasses.replace(data_config, cameras=tuple(cameras))
+    if source == "kitti":
+        data_config = dataclasses.replace(data_config, depth_root=None if depth_root is None else str(depth_root))
     cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
-    dataset = build_dataset(data_config, split if split is not None else None)
+    dataset = build_dataset(data_config, split if split is not None else None, neighbours=source != "kitti")
     loader = make_loader(dataset, batch_size=batch_size)
     median_scaling = use_median_scaling(data, median_scaling)
-    results = {"model": evaluate_model(model, loader, cap, device, median_scaling=median_scaling)}
+    results = {"model": evaluate_model(model, loader, cap, device, median_scaling=median_scaling, protocol=protocol)}
+    if results["model"].get("images_without_distance_gt") and config.model.use_distance_head:
+        objective = trained_objective(checkpoint, device)
+        if objective is not None:
+            results["model"].update(photometric_validation(objective, loader, device, config.run.seed))
     if baselines_split is not None:
         fit_config = data_config if baselines_data is None else \
             dataclasses.replace(data_config, root=str(baselines_data))
-        results.update(evaluate_baselines(build_dataset(fit_config, baselines_split), loader, cap, device,
-                                          median_scaling))
+        fit_dataset = build_dataset(fit_config, baselines_split, neighbours=source != "kitti")
+        results.update(evaluate_baselines(fit_dataset, loader, cap, device, median_scaling, protocol))
     return results
+
+
+def trained_objective(checkpoint: str | Path, device: str | torch.device = "cpu") -> SynDistObjective | None:
+    """The whole training objective of a checkpoint (network, pose network, learnt loss parameters), built
+    without its ImageNet initialisation like :func:`load_model`, in eval mode; ``None`` for a checkpoint
+    whose weights are the distance network's alone."""
+    state = load_checkpoint(checkpoint)
+    config = config_from_dict(TrainConfig, state["config"])
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, pretrained=None))
+    objective = SynDistObjective(config)
+    if weights_mismatch(objective, state["objective"]):
+        return None
+    objective.load_state_dict(state["objective"])
+    return objective.to(device).eval()
+
+
+def evaluation_notes(results: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """What an evaluation could not measure, one sentence per method: the images without distance ground
+    truth, and which measures stand in for the distance ones."""
+    notes = []
+    for method, metrics in results.items():
+        missing = int(metrics.get("images_without_distance_gt", 0))
+        if not missing:
+            continue
+        images = int(metrics.get("images", missing))
+        if "abs_rel" in metrics:
+            notes.append(f"{method}: {missing} of {images} images have no distance ground truth (distance_gt); "
+                         "the distance measures are those of the others")
+            continue
+        measured = [name for name, present in (("mIoU", "miou" in metrics),
+                                               ("the photometric loss", "photometric" in metrics)) if present]
+        notes.append(f"{method}: none of the {images} images has distance ground truth (distance_gt; the public "
+                     "WoodScape release has none): no distance measure (Abs Rel, RMSE, δ)"
+                     + (f"; measured: {' and '.join(measured)}" if measured else ""))
+    return notes
 
 
 def use_median_scaling(data: str | Path | None, requested: bool | None = None) -> bool:
@@ -1431,14 +1608,15 @@ def recording_has_metric_scale(root: str | Path) -> bool:
 
 
 def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "cpu",
-                       median_scaling: bool = False) -> dict[str, dict]:
-    """The two ``median_baselines`` fitted on ``fit_dataset``, each evaluated over ``loader`` like a model.
+                       median_scaling: bool = False, protocol: str | None = None) -> dict[str, dict]:
+    """The two ``median_baselines`` fitted on ``fit_dataset``, each evaluated over ``loader`` like a model
+    (``protocol`` as for :func:`evaluate_model`: on KITTI the maps are upsampled to each frame's ground truth).
 
     Returns:
         ``{"constant": metrics, "row_median": metrics}`` (``evaluate_model``'s measures).
     """
     fitted = median_baselines(fit_dataset, max_distance)
-    return {name: evaluate_model(None, loader, max_distance, device, median_scaling=median_scaling,
+    return {name: evaluate_model(None, loader, max_distance, device, median_scaling=median_scaling, protocol=protocol,
                                  predict=lambda b, p=prediction: p.to(b["image"].device).expand(
                                      len(b["image"]), -1, -1, -1))
             for name, prediction in fitted.items()}
@@ -1463,8 +1641,9 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
                    max_distance: float = 40.0) -> list[Path]:
     """Distance and segmentation of image files with a trained checkpoint.
 
-    Each image is resized to the run's network size, after WoodScape's ego-vehicle crop when its name ends
-    in a camera (``00012_FV.png``) and the run cropped; for ``NAME.png`` the outputs are
+    Each image is resized to the run's network size, after the run's ego-vehicle crop when its name ends
+    in a camera (``00012_FV.png``; the box of its frame id, see ``syndist.data.sample_crop``) and the run
+    cropped; for ``NAME.png`` (or a JPEG, ``NAME.jpg``) the outputs are
     ``NAME_distance.png`` (colourised, 0 to ``max_distance`` m), ``NAME_semantic.png`` (colours of
     :data:`SEMANTIC_COLOURS`) and ``NAME_distance_raw.png`` (uint16, metres × 256, the datasets' encoding).
 
@@ -1473,19 +1652,19 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     """
     import cv2
 
-    from syndist.data import WOODSCAPE_CROPS, crop_box, image_tensor, read_png
+    from syndist.data import crop_box, crop_boxes, image_tensor, read_image, sample_crop
     from syndist.scenes import encode_range
 
     model, config = load_model(checkpoint, device)
+    boxes = {} if config.data.source == "kitti" else crop_boxes(config.data.crop, config.data.source == "synthetic")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for path in map(Path, inputs):
-        array = read_png(path, cv2.IMREAD_COLOR)
-        camera = path.stem.split("_")[-1]
-        if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
-            # a WoodScape camera's image: the ego-vehicle crop the network was trained with
-            left, top, width, height = crop_box(WOODSCAPE_CROPS[camera], array.shape[1], array.shape[0])
+        array = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
+        box = sample_crop(boxes, path.stem)
+        if box is not None:  # a WoodScape camera's image: the ego-vehicle crop the network was trained with
+            left, top, width, height = crop_box(box, array.shape[1], array.shape[0])
             array = array[top:top + height, left:left + width]
         array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
         result = model(image_tensor(array).unsqueeze(0).to(device))
@@ -1605,6 +1784,9 @@ plt.show()
 # - Complete, atomic checkpoints read with `weights_only=True`; 2 steps + save + resume + 2 steps equals 4.
 # - A non-finite loss stops the run naming the step, the last checkpoint being the last good state.
 # - Running out of GPU memory stops it too, naming the step, the micro-batch size and what to change.
+# - Validation measures what the data allows: distance where there is ground truth, and always mIoU and the
+#   objective's photometric term, the only distance signal the public WoodScape release offers.
+# - ImageNet weights (`model.pretrained`) initialise a run; its checkpoints never need the file again.
 # - TensorBoard (`run.tensorboard=true`): the logged numbers, and panels of input, distance, semantics
 #   and $\mu$ taken from the step itself every `run.image_every` steps.
 #

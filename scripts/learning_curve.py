@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 COLUMNS = ["step", "seconds", "images_per_s", "loss", "photometric", "smoothness", "semantic", "val_abs_rel",
-           "val_rmse", "val_a1", "val_miou"]
+           "val_rmse", "val_a1", "val_miou", "val_photometric"]
 
 
 def read_log(run: Path) -> list[dict]:
@@ -34,7 +34,7 @@ def read_log(run: Path) -> list[dict]:
         record = json.loads(line)
         row = rows.setdefault(record["step"], {"step": record["step"]})
         if "eval" in record:
-            row.update({f"val_{k}": record["eval"].get(k) for k in ("abs_rel", "rmse", "a1", "miou")})
+            row.update({f"val_{k}": record["eval"].get(k) for k in ("abs_rel", "rmse", "a1", "miou", "photometric")})
         else:
             row.update({k: record.get(k) for k in COLUMNS if k in record})
     return [rows[s] for s in sorted(rows)]

@@ -39,7 +39,7 @@ NOMINAL_SPEED_KMH = 36.0
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
-# %% book/11_your_own_camera.py, cell 13
+# %% book/11_your_own_camera.py, cell 15
 class RecordingError(ValueError):
     """A recording, calibration or speed file that cannot be imported; the message names the file."""
 
@@ -86,8 +86,9 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
     ``min_speed_kmh`` are skipped (the car stands: no parallax); without a speed log such pairs cannot be
     told for sure, and those whose images hardly differ (:func:`still_looking_pairs`) are listed in
     ``import.json`` and a warning instead, for the user to drop from ``train.txt``. Also written: the
-    calibration JSON per sample (``camera.to_woodscape``), all-void semantic labels, ``train.txt`` and
-    ``import.json``.
+    calibration JSON per sample (``camera.to_woodscape``, with the lens's field of view as
+    ``intrinsic.max_angle``, so that the pixels beyond it stay invalid), all-void semantic labels,
+    ``train.txt`` and ``import.json``.
 
     Args:
         out: the output folder (created).
@@ -101,7 +102,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         min_speed_kmh: pairs slower than this are skipped (with a speed log).
         max_gap: the longest gap (s) accepted between two rows of the speed log; gps_max_gap: between two
             GPS fixes.
-        max_error: the largest reprojection difference (pixels) accepted for the lens fit.
+        max_error: the largest reprojection difference (pixels) accepted for the lens fit, over the lens's
+            field of view (95° off the axis, see ``FisheyeCamera.from_opencv_fisheye``).
         progress: show a tqdm progress bar.
 
     Returns:
@@ -190,12 +192,14 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
         "metric_scale": log is not None, "lens_fit": {"max_error_px": camera.fit_report.max_error,
-                                                      "rms_error_px": camera.fit_report.rms_error},
+                                                      "rms_error_px": camera.fit_report.rms_error,
+                                                      "max_angle_deg": math.degrees(camera.fit_report.max_angle),
+                                                      "pixels_beyond_field_of_view": camera.fit_report.outside},
         "still_looking": still, "semantic_labels": "none (all void)"})
     return summary
 
 
-# %% book/11_your_own_camera.py, cell 18
+# %% book/11_your_own_camera.py, cell 20
 FRAMES = ("camera", "vehicle")
 
 
@@ -630,7 +634,11 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     try:
         model.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as error:
-        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {error}") from None
+        from syndist.train import weights_mismatch  # the keys and shapes that differ, not torch's full list
+
+        tensors = isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())
+        what = weights_mismatch(model, state) if tensors else ""
+        raise ValueError(f"{path}: not a state dict of SynDistNet({model.config}): {what or error}") from None
     return model
 
 
@@ -682,12 +690,12 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
 
 def _input_crop(name: str, config, width: int, height: int):
     """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
-    from syndist.data import WOODSCAPE_CROPS, crop_box
+    from syndist.data import crop_box, crop_boxes, sample_crop
 
-    camera = name.split("_")[-1]
-    if config.data.crop and config.data.source != "kitti" and camera in WOODSCAPE_CROPS:
-        return crop_box(WOODSCAPE_CROPS[camera], width, height)
-    return None
+    if config.data.source == "kitti":
+        return None
+    box = sample_crop(crop_boxes(config.data.crop, config.data.source == "synthetic"), name)
+    return None if box is None else crop_box(box, width, height)
 
 
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:

@@ -182,9 +182,9 @@ def test_validation():
     layer = LocalSelfAttention(8, 8, kernel_size=3, heads=2)
     with pytest.raises(ValueError, match=r"x: expected B×8×H×W, got 2×3×5×5"):
         layer(torch.randn(2, 3, 5, 5))
-    with pytest.raises(ValueError, match="kernel_size"):
+    with pytest.raises(ValueError, match="^kernel_size: expected an odd number, got 4$"):
         LocalSelfAttention(8, 8, kernel_size=4)
-    with pytest.raises(ValueError, match="out_channels"):
+    with pytest.raises(ValueError, match="^out_channels: expected a multiple of 2·heads = 16, got 12$"):
         LocalSelfAttention(8, 12, heads=8)
     with pytest.raises(ValueError, match=r"out_channels: expected a multiple of 2·heads = 8, got 12"):
         LocalSelfAttention(8, 12, heads=4)  # d = 3: no even split into a row and a column half
@@ -193,6 +193,10 @@ def test_validation():
     q = torch.randn(1, 8, 4, 4)
     with pytest.raises(ValueError, match=r"key: expected B×C×H×W with B=1, C=8, H=4, W=4, got 1×8×4×5"):
         local_attention(q, torch.randn(1, 8, 4, 5), q, torch.randn(8, 3, 3), 2)
+    with pytest.raises(ValueError, match="^rel: expected an odd kernel size, got 4$"):
+        local_attention(q, q, q, torch.randn(8, 4, 4), 2)
+    with pytest.raises(ValueError, match="^heads: expected a divisor of the 8 channels, got 3$"):
+        local_attention(q, q, q, torch.randn(8, 3, 3), 3)
 
 
 def test_runs_under_autocast():

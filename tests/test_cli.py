@@ -95,3 +95,17 @@ def test_generate_rejects_bad_options_with_a_message_and_a_nonzero_status(tmp_pa
     assert result.returncode == 2
     assert message in result.stderr  # the configuration's ValueError, or argparse's usage error
     assert "Traceback" not in result.stderr
+
+
+def test_export_onnx_size_that_is_not_width_x_height_is_named(tmp_path, capsys):
+    for size in ("512by256", "512x", "64x64x3"):
+        assert cli.main(["export-onnx", "--out", str(tmp_path / "m.onnx"), "--size", size]) == 2
+        err = capsys.readouterr().err
+        assert err == f"syndist export-onnx: --size: expected WIDTHxHEIGHT like 512x256, got {size!r}\n", err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_a_command_whose_module_is_not_built_says_which_chapter_builds_it():
+    with pytest.raises(SystemExit, match=r"^syndist: syndist.no_such_module is not built yet \(it is exported by "
+                                         r"chapter 99\)$"):
+        cli._optional("syndist.no_such_module", "chapter 99")

@@ -110,8 +110,15 @@ def test_decoder_errors():
     bad_guides[2] = torch.zeros(2, 64, 8, 8)
     with pytest.raises(ValueError, match=r"guidance\[2\]: expected B×64×16×16 with B=2, got 2×64×8×8"):
         DistanceDecoder(R18, guidance_channels=DECODER_CHANNELS)(features, bad_guides)
-    with pytest.raises(ValueError, match="num_scales"):
+    with pytest.raises(ValueError, match="^num_scales: expected 1 to 5, got 6$"):
         DistanceDecoder(R18, num_scales=6)
+    with pytest.raises(ValueError, match=r"^guidance: expected 5 maps, got 4$"):
+        DistanceDecoder(R18, guidance_channels=DECODER_CHANNELS)(features, bad_guides[:4])
+    with pytest.raises(ValueError, match=r"^encoder_channels: expected 5 positive channel counts, got \(64, 64\)$"):
+        DistanceDecoder((64, 64))
+    with pytest.raises(ValueError, match=r"^channels: expected 5 positive channel counts, got \(16, 0, 64, 128, "
+                                         r"256\)$"):
+        SemanticDecoder(R18, channels=(16, 0, 64, 128, 256))
 
 
 def test_range_from_sigmoid_closed_forms():
@@ -128,7 +135,7 @@ def test_range_from_sigmoid_closed_forms():
 
 
 def test_range_from_sigmoid_errors():
-    with pytest.raises(ValueError, match="range_kind"):
+    with pytest.raises(ValueError, match=r"^range_kind: expected one of \('distance', 'depth'\), got 'disparity'$"):
         range_from_sigmoid(torch.rand(3), "disparity")
     with pytest.raises(ValueError, match="min_range, max_range"):
         range_from_sigmoid(torch.rand(3), "depth", 0.0, 10.0)

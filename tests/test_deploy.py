@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ import torch
 
 from syndist.camera import write_opencv_fisheye
 from syndist.data import WoodScapeDataset
-from syndist.deploy import RecordingError, import_recording, read_speed_log, still_looking_pairs
+from syndist.deploy import RecordingError, import_recording, read_gps_track, read_speed_log, still_looking_pairs
 from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
 
 SIZE = (128, 96)
@@ -103,7 +104,8 @@ def test_cli_import(recording, tmp_path):
 def test_unreadable_video_is_named(recording, tmp_path):
     bad = tmp_path / "broken.mp4"
     bad.write_bytes(b"not a video" * 50)
-    with pytest.raises(RecordingError, match=r"broken.mp4: unreadable video"):
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(bad))}: unreadable video \(OpenCV's VideoCapture "
+                                             r"could not decode a frame\)$"):
         import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", video=bad, progress=False)
 
 
@@ -120,16 +122,18 @@ def test_calibration_with_wrong_coefficient_count_is_named(recording, tmp_path):
 
 
 @pytest.mark.parametrize("rows, message", [
-    (["0.0,10", "0.1,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after"),
-    (["0.0,10", "0.2,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after"),
-    (["0.0,10", "0.1,10", "0.3,-5"], r"speed.csv:4: "),
-    (["0.0,10", "0.1,10", "2.0,10"], r"speed.csv:4: a gap of 1.900 s"),
-    (["0.0,10", "0.1,fast"], r"speed.csv:3: expected numbers"),
+    (["0.0,10", "0.1,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after the previous row's 0.1 \(timestamps"),
+    (["0.0,10", "0.2,10", "0.1,10"], r"speed.csv:4: time_s 0.1 is not after the previous row's 0.2 \(timestamps"),
+    (["0.0,10", "0.1,10", "0.3,-5"], r"speed.csv:4: expected a finite time and a speed ≥ 0, got 0.3, -5.0$"),
+    (["0.0,10", "nan,10"], r"speed.csv:3: expected a finite time and a speed ≥ 0, got nan, 10.0$"),
+    (["0.0,10", "0.1,10", "2.0,10"], r"speed.csv:4: a gap of 1.900 s since the previous row \(at most 0.5 s\)$"),
+    (["0.0,10", "0.1,fast"], r"speed.csv:3: expected numbers in time_s and speed_kmh, got '0.1', 'fast'$"),
+    (["0.0,10"], r"speed.csv: expected at least two rows of readings, got 1$"),
 ])
 def test_bad_speed_files_name_file_and_line(tmp_path, rows, message):
     path = tmp_path / "speed.csv"
     path.write_text("time_s,speed_kmh\n" + "\n".join(rows) + "\n", encoding="utf-8")
-    with pytest.raises(RecordingError, match=message):
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(tmp_path))}/{message}"):
         read_speed_log(path)
 
 
@@ -319,3 +323,190 @@ def test_still_looking_pairs_follow_the_recordings_noise():
     assert still_looking_pairs(names, [4.6, 6.5, 7.9, 5.0, 7.1]) == []
     assert still_looking_pairs(names, [3.0] * 5) == []  # no pair stands out
     assert still_looking_pairs([], []) == []
+
+
+# -- what import, predict and the readers refuse, each by its message ---------------------------------------------
+def _frames_folder(recording, folder, count=3):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, frame in enumerate(recording["frames"][:count]):
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), frame)
+    return folder
+
+
+def test_import_needs_exactly_one_source_and_at_most_one_speed(recording, tmp_path):
+    root = recording["root"]
+    calibration, video = root / "calibration.yaml", root / "drive.mp4"
+    one_source = "^video, frames: expected exactly one of a video file and a folder of frames$"
+    with pytest.raises(ValueError, match=one_source):
+        import_recording(tmp_path / "out", calibration, progress=False)
+    with pytest.raises(ValueError, match=one_source):
+        import_recording(tmp_path / "out", calibration, video=video, frames=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="^speed, gps: expected at most one of a speed log and a GPS track, got both$"):
+        import_recording(tmp_path / "out", calibration, video=video, speed=root / "speed.csv",
+                         gps=root / "speed.csv", progress=False)
+    with pytest.raises(ValueError, match="^camera_name: expected one of FV, MVL, MVR, RV, got 'XV'$"):
+        import_recording(tmp_path / "out", calibration, video=video, camera_name="XV", progress=False)
+    with pytest.raises(ValueError, match="^fps: expected the frame rate of the folder of frames, got None$"):
+        import_recording(tmp_path / "out", calibration, frames=_frames_folder(recording, tmp_path / "f"),
+                         progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_inputs_are_named(recording, tmp_path):
+    calibration = recording["root"] / "calibration.yaml"
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(tmp_path / 'none.mp4'))}: no such video file$"):
+        import_recording(tmp_path / "out", calibration, video=tmp_path / "none.mp4", progress=False)
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(tmp_path / 'none'))}: no such folder of frames$"):
+        import_recording(tmp_path / "out", calibration, frames=tmp_path / "none", fps=30.0, progress=False)
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(tmp_path / 'none.csv'))}: no such speed file$"):
+        read_speed_log(tmp_path / "none.csv")
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(tmp_path / 'none.gpx'))}: no such GPS file$"):
+        read_gps_track(tmp_path / "none.gpx")
+
+
+def test_a_folder_without_images_and_a_corrupt_frame_are_named(recording, tmp_path):
+    calibration = recording["root"] / "calibration.yaml"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("not a frame", encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(empty))}: no image files \(\.png, \.jpg, \.jpeg, "
+                                             r"\.bmp, \.tif, \.tiff\)$"):
+        import_recording(tmp_path / "out", calibration, frames=empty, fps=30.0, progress=False)
+    folder = _frames_folder(recording, tmp_path / "frames")
+    corrupt = folder / "frame_0001.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n" + b"not the rest of a PNG")
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(corrupt))}: unreadable image$"):
+        with pytest.warns(UserWarning, match="no speed log"):
+            import_recording(tmp_path / "out", calibration, frames=folder, fps=30.0, progress=False)
+
+
+def test_a_video_that_states_no_frame_rate_needs_fps(recording, tmp_path, monkeypatch):
+    """A container without a frame rate (OpenCV reports 0): the import asks for ``fps`` instead of guessing."""
+    import syndist.deploy as deploy
+
+    opened = deploy.cv2.VideoCapture
+
+    class WithoutRate:  # the recording's video as OpenCV opens a file whose header has no rate
+        def __init__(self, path):
+            self.capture = opened(path)
+
+        def get(self, prop):
+            return 0.0 if prop == cv2.CAP_PROP_FPS else self.capture.get(prop)
+
+        def __getattr__(self, name):
+            return getattr(self.capture, name)
+
+    monkeypatch.setattr(deploy.cv2, "VideoCapture", WithoutRate)
+    video = recording["root"] / "drive.mp4"
+    with pytest.raises(RecordingError, match=f"^{re.escape(str(video))}: the video states no frame rate; pass fps$"):
+        import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", video=video, progress=False)
+
+
+def test_a_recording_that_gives_no_sample_is_named(recording, tmp_path):
+    root = recording["root"]
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(root / 'drive.mp4'))}: no sample written "
+                                             rf"\({FRAMES} frames, 0 standing pairs skipped, every=10\)$"):
+        import_recording(tmp_path / "out", root / "calibration.yaml", video=root / "drive.mp4",
+                         speed=root / "speed.csv", every=10, progress=False)
+    # a recording where the car stands throughout: every pair is skipped
+    standing = tmp_path / "standing.csv"
+    standing.write_text("time_s,speed_kmh\n0.0,0\n0.25,0\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"\({FRAMES} frames, {FRAMES - 1} standing pairs skipped, every=1\)$"):
+        import_recording(tmp_path / "out", root / "calibration.yaml", video=root / "drive.mp4", speed=standing,
+                         progress=False)
+
+
+def test_an_image_that_cannot_be_written_is_named(recording, tmp_path):
+    root = recording["root"]
+    blocked = tmp_path / "out" / "rgb_images" / "00000_FV.png"
+    blocked.mkdir(parents=True)  # a folder where the first sample's image goes
+    with pytest.raises(OSError, match=f"^{re.escape(str(blocked))}: could not write the image$"):
+        import_recording(tmp_path / "out", root / "calibration.yaml", video=root / "drive.mp4",
+                         speed=root / "speed.csv", progress=False)
+
+
+def test_bad_speed_header_and_gps_tracks_are_named(tmp_path):
+    header = tmp_path / "header.csv"
+    header.write_text("time,speed\n0.0,10\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(header))}:1: expected a header with time_s and "
+                                             r"speed_kmh \(or speed_mps\), got time,speed$"):
+        read_speed_log(header)
+    gap = tmp_path / "gap.csv"
+    gap.write_text("time_s,latitude,longitude\n0.0,48.0,11.0\n0.5,48.0001,11.0\n3.5,48.0002,11.0\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(gap))}:4: a gap of 3.000 s since the previous fix "
+                                             r"\(at most 2.0 s\)$"):
+        read_gps_track(gap)
+    broken = tmp_path / "broken.gpx"
+    broken.write_text('<?xml version="1.0"?>\n<gpx>\n<trk><trkseg>\n<trkpt lat="48" lon="11">\n</gpx>\n',
+                      encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(broken))}:5: not a GPX \(XML\) file: mismatched tag"):
+        read_gps_track(broken)
+    timeless = tmp_path / "timeless.gpx"
+    timeless.write_text('<gpx><trk><trkseg><trkpt lat="48" lon="11"><time>2024-05-01T10:00:00Z</time></trkpt>'
+                        '<trkpt lat="48.0001" lon="11"></trkpt></trkseg></trk></gpx>', encoding="utf-8")
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(timeless))}: track point 2: expected lat, lon "
+                                             r"attributes and an ISO 8601 <time>, got '48.0001', '11', None$"):
+        read_gps_track(timeless)
+
+
+def test_weights_files_that_are_not_a_networks_are_named(tmp_path):
+    from syndist.deploy import load_network, load_state_dict_file
+    from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+
+    with pytest.raises(FileNotFoundError, match=f"^{re.escape(str(tmp_path / 'none.pt'))}: no such weights file$"):
+        load_state_dict_file(tmp_path / "none.pt")
+    with pytest.raises(FileNotFoundError, match=f"^{re.escape(str(tmp_path / 'none.pt'))}: no such checkpoint or "
+                                                "weights file$"):
+        load_network(tmp_path / "none.pt")
+    text = tmp_path / "notes.pt"
+    text.write_text("weights, I promise", encoding="utf-8")
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(text))}: not a file written by torch.save "
+                                         r"\(UnpicklingError\)$"):
+        load_network(text)
+    # the weights of a network without attention, read as the default network (with attention)
+    small = SynDistNetConfig(use_attention=False, use_semantic_head=False, use_semantic_guidance=False)
+    torch.manual_seed(0)
+    weights = tmp_path / "small.pt"
+    torch.save(SynDistNet(small).state_dict(), weights)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(weights))}: not a state dict of "
+                                         r"SynDistNet\(SynDistNetConfig\(depth=18, use_attention=True, .*\)\): "
+                                         r"missing keys: encoder\.layer3\.0\.conv2\.rel_rows, .* and \d+ more; "
+                                         r"unexpected keys: encoder\.layer3\.0\.conv2\.weight, .* and 1 more$"):
+        load_network(weights)  # a state dict: the default SynDistNetConfig builds the network
+    assert load_network(weights, small)[0].config == small  # its own configuration loads it
+
+
+def test_predict_recording_refuses_bad_arguments_and_an_unwritable_video(recording, tmp_path):
+    from syndist.deploy import point_cloud, predict_recording
+    from tests.train_helpers import tiny_checkpoint
+
+    with pytest.raises(ValueError, match="^images, video: expected exactly one of a list of images and a video file$"):
+        predict_recording(tmp_path / "none.pt", tmp_path / "out")
+    expected_frame = "^frame: expected one of camera, vehicle, got 'world'$"
+    with pytest.raises(ValueError, match=expected_frame):
+        predict_recording(tmp_path / "none.pt", tmp_path / "out", video=recording["root"] / "drive.mp4",
+                          frame="world")
+    with pytest.raises(ValueError, match=expected_frame):
+        point_cloud(recording["renders"][0].range_map, recording["camera"], frame="world")
+    checkpoint = tiny_checkpoint(tmp_path / "tiny.pt")
+    image = tmp_path / "folder" / "rgb_images" / "00000_FV.png"  # a WoodScape layout without calibration_data
+    image.parent.mkdir(parents=True)
+    cv2.imwrite(str(image), recording["frames"][0])
+    expected = image.parents[1] / "calibration_data" / "calibration" / "00000_FV.json"
+    with pytest.raises(RecordingError, match=rf"^{re.escape(str(image))}: no calibration for the point cloud: "
+                                             rf"{re.escape(str(expected))} does not exist \(pass calibration\)$"):
+        predict_recording(checkpoint, tmp_path / "out", images=[image], point_clouds=True, progress=False)
+    target = tmp_path / "taken"
+    target.mkdir()  # a folder where the video of the predictions would go
+    with pytest.raises(OSError, match=f"^{re.escape(str(target))}: OpenCV's VideoWriter could not open it \\(mp4v\\)$"):
+        predict_recording(checkpoint, tmp_path / "out", video=recording["root"] / "drive.mp4", video_out=target,
+                          progress=False)
+
+
+def test_export_onnx_without_onnx_says_what_to_install(tmp_path, monkeypatch):
+    from syndist.deploy import export_onnx
+    from syndist.models.syndistnet import SynDistNet
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # as if it were not installed: `import onnx` fails
+    with pytest.raises(ImportError, match=r"^export_onnx needs the onnx package: pip install 'syndist\[onnx\]'$"):
+        export_onnx(SynDistNet(), tmp_path / "m.onnx", width=64, height=64)

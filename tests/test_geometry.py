@@ -542,3 +542,15 @@ def test_pose_is_recovered_from_the_photometric_error_on_the_rendered_street(str
     T_recovered = recover_pose(pair.image_prev, pair.image, pair.range_map, pair.camera)
     translation_cm, rotation_deg = pose_error(T_recovered, pair.T_prev_from_current)
     assert translation_cm < 1.0 and rotation_deg < 0.1, (translation_cm, rotation_deg)
+
+
+def test_bad_camera_batch_and_sampling_mode_are_named():
+    from syndist.geometry import back_project, view_synthesis
+
+    camera = PinholeCamera(torch.tensor([50.0, 50.0]), 50.0, 15.5, 11.5, 32, 24)  # a batch of 2
+    depth = torch.full((3, 1, 24, 32), 4.0)
+    with pytest.raises(ValueError, match=r"^camera: expected a batch of 3 \(or 1\), got 2$"):
+        back_project(depth, camera)
+    one = PinholeCamera(50.0, 50.0, 15.5, 11.5, 32, 24)
+    with pytest.raises(ValueError, match="^mode: expected 'bilinear' or 'nearest', got 'bicubic'$"):
+        view_synthesis(torch.rand(1, 3, 24, 32), depth[:1], torch.eye(4)[None], one, mode="bicubic")

@@ -62,20 +62,25 @@ def test_gpx_track(tmp_path):
 
 
 @pytest.mark.parametrize("rows, message", [
-    ("time_s,lat,lon\n0,48,11\n", ":1: expected a header with time_s, latitude and longitude"),
-    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,x\n", ":3: expected numbers"),
-    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n0.1,48.0002,11\n", ":4: time 0.1 is not after"),
-    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n0.2,48.0002,11\n", ":4: time 0.2 is not after"),
-    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n3.0,48.0002,11\n", ":4: a gap of 2.800 s"),
-    ("time_s,latitude,longitude\n0,48,11\n0.2,91,11\n", ":3: expected a finite time, latitude in"),
-    ("time_s,latitude,longitude\n0,48,11\n", "expected at least two GPS fixes"),
+    ("time_s,lat,lon\n0,48,11\n", ":1: expected a header with time_s, latitude and longitude, got time_s,lat,lon"),
+    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,x\n",
+     ":3: expected numbers in time_s, latitude and longitude, got '0.2', '48.0001', 'x'"),
+    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n0.1,48.0002,11\n",
+     ":4: time 0.1 is not after the previous fix's 0.2 (timestamps must increase)"),
+    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n0.2,48.0002,11\n",
+     ":4: time 0.2 is not after the previous fix's 0.2 (timestamps must increase)"),
+    ("time_s,latitude,longitude\n0,48,11\n0.2,48.0001,11\n3.0,48.0002,11\n",
+     ":4: a gap of 2.800 s since the previous fix (at most 2.0 s)"),
+    ("time_s,latitude,longitude\n0,48,11\n0.2,91,11\n",
+     ":3: expected a finite time, latitude in [−90, 90] and longitude in [−180, 180] degrees, got 0.2, 91.0, 11.0"),
+    ("time_s,latitude,longitude\n0,48,11\n", ": expected at least two GPS fixes, got 1"),
 ])
 def test_bad_gps_files_name_file_and_line(tmp_path, rows, message):
     path = tmp_path / "gps.csv"
     path.write_text(rows, encoding="utf-8")
     with pytest.raises(RecordingError) as error:
         read_gps_track(path)
-    assert str(error.value).startswith(str(path)) and message in str(error.value)
+    assert str(error.value) == f"{path}{message}"
 
 
 def test_import_with_gps_writes_the_speed(tmp_path, capsys):

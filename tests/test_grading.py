@@ -203,7 +203,8 @@ def test_forbid_rejects_what_it_cannot_refuse():
         forbid(torch.nn.Linear)  # a class
     with pytest.raises(TypeError, match="not a plain Python function"):
         forbid(closure_over(1))
-    with pytest.raises(TypeError, match="cached"):
+    with pytest.raises(TypeError, match=r"^forbid: .*\.cached is cached \(functools\.lru_cache\): a cached call would "
+                                        r"not reach it$"):
         forbid(cached)
     with pytest.raises(AttributeError):
         forbid("syndist.masking.no_such_function")

@@ -165,18 +165,24 @@ def test_header_of_a_module_from_many_chapters_stays_within_the_line_length(tmp_
 @pytest.mark.parametrize(
     "body, message",
     [
-        ("# %%\n#| export\nx = 1\n", "'#| export' with no module and no '#| default_exp'"),
-        ("# %%\n#| default_exp a\n# %%\n#| default_exp b\n", "a second '#| default_exp'"),
-        ("# %%\n#| default_exp Bad-Name\n", "needs a module name"),
-        ("# %%\n#| exprot\nx = 1\n", "unknown directive '#| exprot'"),
-        ("# %%\n#| default_exp cli\n#| export\nx = 1\n", "hand-written or reserved"),
+        ("# %%\n#| export\nx = 1\n", ":8: '#| export' with no module and no '#| default_exp'"),
+        ("# %%\n#| default_exp a\n# %%\n#| default_exp b\n", ":10: a second '#| default_exp' (the first named 'a')"),
+        ("# %%\n#| default_exp Bad-Name\n", ":8: '#| default_exp' needs a module name like 'camera', got 'Bad-Name'"),
+        ("# %%\n#| exprot\nx = 1\n", ":8: unknown directive '#| exprot'; expected one of '#| default_exp', "
+                                      "'#| echo', '#| export', '#| hide'"),
+        ("# %%\n#| default_exp cli\n#| export\nx = 1\n",
+         ": module 'cli' is hand-written or reserved; choose another name"),
+        ("# %%\n#| default_exp a\n#| export Bad-Name\nx = 1\n",
+         ":8: '#| export Bad-Name' is not a module name like 'models.pose'"),
+        ("# %%\n#| hide now\nx = 1\n", ":8: '#| hide' takes no argument, got 'now'"),
+        ("# %%\n#| echo: maybe\nx = 1\n", ":8: '#| echo:' takes true or false, got 'maybe'"),
     ],
 )
 def test_bad_directives_name_the_file_and_line(tmp_path, body, message):
     root = make_repo(tmp_path, {"01_bad.py": body})
-    with pytest.raises(literate.ExportError, match="01_bad.py") as error:
+    with pytest.raises(literate.ExportError) as error:
         literate.export(root)
-    assert message in str(error.value)
+    assert str(error.value) == f"{root / 'book' / '01_bad.py'}{message}"
 
 
 SOLUTION = """
@@ -210,15 +216,24 @@ def test_exercise_template_replaces_each_solution(tmp_path):
 @pytest.mark.parametrize(
     "body, message",
     [
-        ("# %%\nx = 1\n", "no '### BEGIN SOLUTION' block"),
-        ("# %%\n### BEGIN SOLUTION\nx = 1\n", "is never closed"),
-        ("# %%\nx = 1\n### END SOLUTION\n", "with no '### BEGIN SOLUTION'"),
+        ("# %%\nx = 1\n", ": no '### BEGIN SOLUTION' block; an exercise needs at least one"),
+        ("# %%\n### BEGIN SOLUTION\nx = 1\n", ":9: '### BEGIN SOLUTION' is never closed"),
+        ("# %%\nx = 1\n### END SOLUTION\n", ":10: '### END SOLUTION' with no '### BEGIN SOLUTION' before it"),
+        ("# %%\n### BEGIN SOLUTION\n### BEGIN SOLUTION\nx = 1\n### END SOLUTION\n",
+         ":10: '### BEGIN SOLUTION' inside the block opened at line 9"),
     ],
 )
 def test_bad_solution_markers(tmp_path, body, message):
     root = make_repo(tmp_path, {"01_toy.py": CHAPTER}, {"01_toy.py": body})
-    with pytest.raises(literate.ExportError, match=message):
+    with pytest.raises(literate.ExportError) as error:
         literate.export(root)
+    assert str(error.value) == f"{root / 'exercises' / 'solutions' / '01_toy.py'}{message}"
+
+
+def test_outside_a_repository_the_root_is_not_found(tmp_path):
+    with pytest.raises(literate.ExportError) as error:
+        literate.find_root(tmp_path)
+    assert str(error.value) == f"no repository root (a folder with book/ and pyproject.toml) at or above {tmp_path}"
 
 
 def test_check_finds_an_edited_exercise_template(tmp_path):

@@ -306,9 +306,13 @@ def test_adaptive_bounds_and_learnt_scale():
     x = torch.randn(10)
     module(x).sum().backward()
     assert torch.isfinite(module.alpha_logit.grad) and torch.isfinite(module.scale_logit.grad)
-    for kwargs, message in [({"alpha_lo": -0.1}, "alpha_lo, alpha_hi"), ({"alpha_hi": 2.5}, "alpha_lo, alpha_hi"),
-                            ({"alpha_init": 1.999}, "alpha_init"), ({"scale_init": 0.0}, "scale_init")]:
-        with pytest.raises(ValueError, match=message):
+    for kwargs, message in [
+        ({"alpha_lo": -0.1}, "alpha_lo, alpha_hi: expected 0 ≤ alpha_lo < alpha_hi ≤ 2, got -0.1, 1.999"),
+        ({"alpha_hi": 2.5}, "alpha_lo, alpha_hi: expected 0 ≤ alpha_lo < alpha_hi ≤ 2, got 0.001, 2.5"),
+        ({"alpha_init": 1.999}, r"alpha_init: expected in \(0.001, 1.999\), got 1.999"),
+        ({"scale_init": 0.0}, "scale_init: expected > scale_lo = 1e-05 ≥ 0, got 0.0"),
+    ]:
+        with pytest.raises(ValueError, match=f"^{message}$"):
             AdaptiveRobustLoss(**kwargs)
 
 
@@ -570,7 +574,7 @@ def test_photometric_magnitudes_and_masks():
 def test_config_validation_and_help():
     with pytest.raises(ValueError, match="robust: expected one of l1, fixed, adaptive, got 'l2'"):
         LossConfig(robust="l2")
-    with pytest.raises(ValueError, match="ssim_weight"):
+    with pytest.raises(ValueError, match=r"^ssim_weight: expected in \[0, 1\], got 1.5$"):
         LossConfig(ssim_weight=1.5)
     with pytest.raises(ValueError, match="alpha_lo, alpha_init, alpha_hi"):
         LossConfig(alpha_init=2.0)
@@ -834,3 +838,19 @@ def test_log_partition_rejects_nan_and_general_loss_propagates_it():
         assert torch.isnan(rho).tolist() == [False, True, False]
     torch.testing.assert_close(general_loss(x, 1.0, 1.0)[[0, 2]], torch.sqrt(x[[0, 2]] ** 2 + 1) - 1,
                                atol=1e-15, rtol=1e-12)
+
+
+def test_bad_loss_settings_are_named():
+    with pytest.raises(ValueError, match=r"^alpha_init: expected in \(0.001, 1.999\), got 2.5$"):
+        AdaptiveRobustLoss(alpha_init=2.5)
+    with pytest.raises(ValueError, match="^scale_init: expected > scale_lo = 0.1 ≥ 0, got 0.01$"):
+        AdaptiveRobustLoss(scale_init=0.01, scale_lo=0.1)
+    with pytest.raises(ValueError, match=r"^ssim_weight: expected in \[0, 1\], got 1.5$"):
+        LossConfig(ssim_weight=1.5)
+    with pytest.raises(ValueError, match="^smoothness_weight: expected ≥ 0, got -0.001$"):
+        LossConfig(smoothness_weight=-1e-3)
+    with pytest.raises(ValueError, match="^errors: expected at least one source, got 0$"):
+        minimum_reprojection([])
+    errors = [torch.rand(1, 1, 4, 4), torch.rand(1, 1, 4, 4)]
+    with pytest.raises(ValueError, match="^valid: expected 2 masks, one per source, got 1$"):
+        minimum_reprojection(errors, [torch.ones(1, 1, 4, 4, dtype=torch.bool)])

@@ -295,7 +295,8 @@ def test_bad_input_is_refused_with_clear_messages():
     good = {"distance": torch.tensor(0.1), "semantic": torch.tensor(1.0)}
     with pytest.raises(ValueError, match="losses: unknown task 'depth', expected the tasks 'distance', 'semantic'"):
         weighting({**good, "depth": torch.tensor(1.0)})
-    with pytest.raises(ValueError, match="losses: missing task 'semantic'"):
+    with pytest.raises(ValueError, match="^losses: missing task 'semantic', expected the tasks 'distance', "
+                                         "'semantic'$"):
         weighting({"distance": torch.tensor(0.1)})
     with pytest.raises(ValueError, match=r"losses\['distance'\]: expected a scalar \(0-dim\) loss, got 2×3"):
         weighting({"distance": torch.ones(2, 3), "semantic": torch.tensor(1.0)})
@@ -322,3 +323,17 @@ def test_bad_input_is_refused_with_clear_messages():
         optimal_sigma(0.0, "paper")
     with pytest.raises(ValueError, match="form: expected one of"):
         optimal_sigma(1.0, "Paper")
+
+
+def test_bad_arguments_are_named():
+    from syndist.mtl import FixedWeighting, UncertaintyWeighting, enet_class_weights
+
+    labels = torch.zeros(1, 4, 4, dtype=torch.int64)
+    with pytest.raises(ValueError, match="^c: expected a number > 1, got 1.0$"):
+        enet_class_weights(labels, 3, c=1.0)
+    with pytest.raises(ValueError, match=r"^tasks: expected task names \(non-empty strings\), got \['distance', ''\]$"):
+        UncertaintyWeighting(["distance", ""])
+    with pytest.raises(ValueError, match="^losses: expected a mapping task → scalar loss, got list$"):
+        UncertaintyWeighting(["distance"])([torch.tensor(1.0)])
+    with pytest.raises(ValueError, match="^weights: expected a mapping task → weight, got list$"):
+        FixedWeighting([1.0, 2.0])

@@ -102,7 +102,8 @@ def test_state_dict_resumes_exactly():
 def test_load_state_dict_rejects_other_shapes():
     opt = Ranger([torch.nn.Parameter(torch.zeros(3))])
     other = Ranger([torch.nn.Parameter(torch.zeros(4))])
-    with pytest.raises(ValueError, match="slow"):
+    with pytest.raises(ValueError, match=r"^state\['slow'\]: expected slow weights of shapes \[\[\(3,\)\]\], "
+                                         r"got \[\[\(4,\)\]\]$"):
         opt.load_state_dict(other.state_dict())
 
 
@@ -110,3 +111,17 @@ def test_load_state_dict_rejects_other_shapes():
 def test_bad_arguments(k, alpha):
     with pytest.raises(ValueError):
         Lookahead(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=0.1), k=k, alpha=alpha)
+
+
+def test_bad_arguments_and_a_foreign_state_are_named():
+    parameter = torch.nn.Parameter(torch.zeros(3))
+    with pytest.raises(ValueError, match="^k: expected an integer ≥ 1, got 0$"):
+        Lookahead(torch.optim.SGD([parameter], lr=0.1), k=0)
+    with pytest.raises(ValueError, match="^alpha: expected 0 < alpha ≤ 1, got 1.5$"):
+        Lookahead(torch.optim.SGD([parameter], lr=0.1), alpha=1.5)
+    with pytest.raises(ValueError, match="^lr: expected > 0, got 0.0$"):
+        Ranger([parameter], lr=0.0)
+    other = Ranger([torch.nn.Parameter(torch.zeros(2, 2))]).state_dict()  # another model's optimiser
+    with pytest.raises(ValueError, match=r"^state\['slow'\]: expected slow weights of shapes \[\[\(3,\)\]\], "
+                                         r"got \[\[\(2, 2\)\]\]$"):
+        Ranger([parameter]).load_state_dict(other)

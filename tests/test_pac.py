@@ -229,10 +229,14 @@ def test_errors_name_the_argument():
         layer(torch.randn(2, 5, 6, 6), torch.randn(2, 4, 6, 6))
     with pytest.raises(ValueError, match=r"guide: expected B×D×H×W with B=2, H=6, W=6, got 2×4×6×7"):
         layer(torch.randn(2, 3, 6, 6), torch.randn(2, 4, 6, 7))
-    with pytest.raises(ValueError, match="kernel_size"):
+    with pytest.raises(ValueError, match="^kernel_size: expected an odd positive integer, got 4$"):
         PixelAdaptiveConv2d(3, 4, kernel_size=4)
-    with pytest.raises(ValueError, match="init_sigma"):
+    with pytest.raises(ValueError, match="^init_sigma: expected a positive bandwidth, got 0.0$"):
         PixelAdaptiveConv2d(3, 4, init_sigma=0.0)
+    with pytest.raises(ValueError, match="^kernel_size: expected an odd positive integer, got 0$"):
+        adaptive_kernel(torch.randn(1, 2, 4, 4), 1.0, kernel_size=0)
+    with pytest.raises(ValueError, match="^sigma: expected one bandwidth, got a tensor of shape 2$"):
+        adaptive_kernel(torch.randn(1, 2, 4, 4), torch.ones(2))
     with pytest.raises(ValueError, match="sigma: expected > 0"):
         pixel_adaptive_conv2d(torch.randn(1, 3, 4, 4), torch.randn(1, 2, 4, 4), torch.randn(4, 3, 3, 3), None, -1.0)
     with pytest.raises(ValueError, match="weight: expected an odd kernel size"):

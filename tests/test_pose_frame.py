@@ -216,7 +216,7 @@ def test_bad_pose_frame_names_the_key(tmp_path):
         load_config(None, ["pose_frame=car"])
     path = tmp_path / "run.yaml"
     path.write_text("pose_frame: 3\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match="pose_frame"):
+    with pytest.raises(ConfigError, match="^pose_frame: expected one of 'camera', 'vehicle', got 3$"):
         load_config(path)
 
 

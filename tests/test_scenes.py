@@ -6,6 +6,7 @@ the curvature of the driven positions × Δt), and the dataset writer's determin
 import filecmp
 import json
 import math
+import re
 
 import cv2
 import numpy as np
@@ -297,7 +298,8 @@ def test_with_next_and_time_keep_the_pair_and_add_frame_t_plus_1():
     late = scenes.sample_pair(camera, seed=2, supersample=1, time=4.0, moving_objects=False)
     assert late.time == 4.0 and math.isclose(float(late.displacement[0]), step, rel_tol=1e-6)
     for bad in (0.0, float("nan"), "1.0", True):
-        with pytest.raises(ValueError, match="time"):
+        with pytest.raises(ValueError, match=rf"^time: expected a number of seconds ≥ 0.033333 \(frame t−1 at ≥ 0\), "
+                                             rf"got {re.escape(repr(bad))}$"):
             scenes.sample_pair(camera, seed=2, time=bad)
 
 
@@ -312,7 +314,7 @@ def test_first_turn_puts_the_arc_where_asked():
     kappa = abs(heading[3] - heading[2]) / 0.9
     assert kappa in (pytest.approx(1 / 7, rel=1e-3), pytest.approx(1 / 9, rel=1e-3))
     for bad in (5.0, 40.0):
-        with pytest.raises(ValueError, match="first_turn"):
+        with pytest.raises(ValueError, match=f"^first_turn: expected 10 ≤ metres ≤ 30, got {bad}$"):
             scenes.World.generate(seed=4, first_turn=bad)
 
 
@@ -398,20 +400,70 @@ def test_file_comparison_reports_a_missing_file(tmp_path):
         _assert_same_files(tmp_path / "a", tmp_path / "b", ["x.txt"])
 
 
-@pytest.mark.parametrize("field, value", [("sequences", 0), ("frames", -1), ("width", 8), ("cameras", ("XV",)),
-                                          ("speed_kmh", 0.0), ("layout", "nuscenes"), ("supersample", 0)])
-def test_generate_config_rejects_bad_values(tmp_path, field, value):
-    with pytest.raises(ValueError, match=field):
-        scenes.GenerateConfig(out=tmp_path, **{field: value}).validate()
+@pytest.mark.parametrize("values, message", [
+    ({"sequences": 0}, "sequences: expected an integer ≥ 1, got 0"),
+    ({"frames": -1}, "frames: expected an integer ≥ 1, got -1"),
+    ({"supersample": 0}, "supersample: expected an integer ≥ 1, got 0"),
+    ({"width": 8}, r"width: expected an integer ≥ 16 \(pixels\), got 8"),
+    ({"cameras": ("XV",)}, r"cameras: expected some of FV, MVL, MVR, RV, got \['XV'\]"),
+    ({"speed_kmh": 0.0}, "speed_kmh: expected > 0, got 0.0"),
+    ({"layout": "nuscenes"}, "layout: expected 'woodscape' or 'kitti', got 'nuscenes'"),
+    ({"speed_variation": 1.0}, "speed_variation: expected 0 ≤ value < 1, got 1.0"),
+    ({"start_time": 0.0}, "start_time: expected > 0 seconds, got 0.0"),
+    ({"first_turn": 5.0}, "first_turn: expected 10 ≤ metres ≤ 30 or None, got 5.0"),
+    ({"lead_share": 1.5}, r"lead_share: expected a fraction in \[0, 1\], got 1.5"),
+    ({"turn_share": 0.6, "lead_share": 0.5}, "turn_share \\+ lead_share: expected at most 1, got 1.1"),
+    ({"test_sequences": -1}, "test_sequences: expected an integer ≥ 0, got -1"),
+])
+def test_generate_config_rejects_bad_values(tmp_path, values, message):
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        scenes.GenerateConfig(out=tmp_path, **values).validate()
 
 
 def test_bad_arguments_are_named():
-    with pytest.raises(ValueError, match="speed_kmh"):
+    with pytest.raises(ValueError, match="^speed_kmh: expected > 0, got -1.0$"):
         scenes.World.generate(speed_kmh=-1.0)
-    with pytest.raises(ValueError, match="supersample"):
+    with pytest.raises(ValueError, match="^duration: expected > 0 seconds, got 0$"):
+        scenes.World.generate(duration=0)
+    with pytest.raises(ValueError, match="^first_turn: expected 10 ≤ metres ≤ 30, got 5.0$"):
+        scenes.World.generate(first_turn=5.0)
+    with pytest.raises(ValueError, match="^supersample: expected an integer ≥ 1, got 0$"):
         scenes.View.of(scenes.woodscape_camera("FV", 32, 24), supersample=0)
-    with pytest.raises(ValueError, match="name"):
+    with pytest.raises(ValueError, match="^camera: expected a FisheyeCamera or PinholeCamera, got str$"):
+        scenes.View.of("FV")
+    with pytest.raises(ValueError, match="^name: expected one of FV, MVL, MVR, RV, got 'XV'$"):
         scenes.woodscape_camera("XV")
+    camera = scenes.woodscape_camera("FV", 32, 24)
+    with pytest.raises(ValueError, match="^speed_kmh: expected > 0, got 0$"):
+        scenes.sample_pair(camera, speed_kmh=0)
+    with pytest.raises(ValueError, match=r"^time: expected a number of seconds ≥ 0.033333 \(frame t−1 at ≥ 0\), "
+                                         r"got 0.01$"):
+        scenes.sample_pair(camera, time=0.01)
+    # the turn's arc is 11 m: at 1000 km/h three frames do not fit on it
+    with pytest.raises(ValueError, match=r"^speed_kmh: expected at most \d+ for curve=True \(three frames on a "
+                                         r"\d+\.\d m arc\), got 1000$"):
+        scenes.sample_pair(camera, speed_kmh=1000, curve=True)
+    world = scenes.World.generate(seed=0, duration=1.0)
+    with pytest.raises(ValueError, match="^ahead: expected ≥ 6 metres, got 5.0$"):
+        scenes.with_lead_vehicle(world, 0.5, ahead=5.0)
+    with pytest.raises(ValueError, match="^speed_ratio: expected ≥ 0, got -1.0$"):
+        scenes.with_lead_vehicle(world, 0.5, speed_ratio=-1.0)
+    with pytest.raises(ValueError, match=r"^time: expected ≥ 0.033333 seconds \(frame t−1 at ≥ 0\), got 0.0$"):
+        scenes.render_pair(world, camera, 0.0)
+    for material in (-1, len(scenes.MATERIALS)):  # -1 would index the last material, 16 past it
+        with pytest.raises(ValueError, match=rf"^material: expected an id in \[0, 16\), got {material}$"):
+            scenes.material_albedo(material, 8, np.random.default_rng(0))
+    grid = np.array([0.0, 60.0])  # one block: no crossing ahead after the first
+    with pytest.raises(ValueError, match="^route: the street grid is too small for the requested length$"):
+        scenes.plan_route(np.random.default_rng(0), grid, grid, 1e4, scenes.StreetLayout(), (0, 0))
+
+
+def test_an_image_that_cannot_be_written_is_named(tmp_path):
+    blocked = tmp_path / "ws" / "rgb_images" / "00000_FV.png"
+    blocked.mkdir(parents=True)  # a folder where the first frame goes
+    with pytest.raises(OSError, match=f"^{re.escape(str(blocked))}: could not write the image$"):
+        scenes.generate_dataset(scenes.GenerateConfig(out=tmp_path / "ws", sequences=1, frames=1, width=32,
+                                                      height=24, cameras=("FV",), supersample=1))
 
 
 def test_generate_first_turn_writes_frames_in_the_turn(tmp_path):
@@ -432,5 +484,5 @@ def test_generate_first_turn_writes_frames_in_the_turn(tmp_path):
     assert expected > 1.0
     assert rotation_degrees(turning) == pytest.approx(expected, rel=0.05)
     assert rotation_degrees(straight) < 0.05
-    with pytest.raises(ValueError, match="first_turn"):
+    with pytest.raises(ValueError, match=r"^first_turn: expected 10 ≤ metres ≤ 30 or None, got 5.0$"):
         scenes.GenerateConfig(out=tmp_path, first_turn=5.0).validate()

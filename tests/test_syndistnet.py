@@ -158,9 +158,18 @@ def test_config_is_frozen_and_validated():
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.use_attention = False
     assert all("help" in f.metadata for f in dataclasses.fields(SynDistNetConfig))
-    for bad in (dict(depth=34), dict(range_kind="disparity"), dict(min_range=0.0),
-                dict(min_range=5.0, max_range=1.0), dict(num_scales=0), dict(use_semantic_head=False)):
-        with pytest.raises(ValueError):
+    for bad, message in ((dict(depth=34), "^depth: expected 18 or 50, got 34$"),
+                         (dict(range_kind="disparity"),
+                          r"^range_kind: expected one of \('distance', 'depth'\), got 'disparity'$"),
+                         (dict(min_range=0.0), "^min_range, max_range: expected 0 < min_range < max_range, got 0.0, "),
+                         (dict(min_range=5.0, max_range=1.0), "got 5.0, 1.0$"),
+                         (dict(num_scales=0), "^num_scales: expected 1 to 5, got 0$"),
+                         (dict(use_distance_head=False, use_semantic_head=False, use_semantic_guidance=False),
+                          "^use_distance_head, use_semantic_head: expected at least one head, got neither$"),
+                         (dict(use_semantic_head=False),
+                          r"^use_semantic_guidance: expected both heads \(the semantic decoder guides the distance "
+                          r"decoder\), got use_distance_head=True, use_semantic_head=False$")):
+        with pytest.raises(ValueError, match=message):
             SynDistNetConfig(**bad)
 
 

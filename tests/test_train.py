@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import pytest
 import torch
@@ -55,22 +56,76 @@ def test_json_file(tmp_path):
     assert c.loss.robust == "l1" and c.schedule.epochs == 3
 
 
-@pytest.mark.parametrize("overrides, key", [
-    (["optim.lrr=1"], "optim.lrr: unknown key"),
-    (["optimiser.lr=1"], "optimiser: unknown key"),
-    (["optim.lr=fast"], "optim.lr: expected a number"),
-    (["data.batch_size=2.5"], "data.batch_size: expected an integer"),
-    (["model.use_attention=maybe"], "model.use_attention: expected true or false"),
-    (["optim.name=sgd"], "optim.name: expected one of"),
-    (["model.depth=34"], "model.depth"),
-    (["loss.robust=l3"], "loss.robust"),
-    (["data.width=100"], "data.width: expected a multiple of 32"),
-    (["optim.betas=[0.9]"], "optim.betas: expected a list of 2"),
-    (["optim.lr"], "expected key=value"),
+@pytest.mark.parametrize("overrides, message", [
+    (["optim.lrr=1"], "optim.lrr: unknown key (expected one of name, lr, betas, "),
+    (["optimiser.lr=1"], "optimiser: unknown key (expected one of data, model, loss, "),
+    (["optim.lr=fast"], "optim.lr: expected a number, got 'fast'"),
+    (["data.batch_size=2.5"], "data.batch_size: expected an integer, got 2.5"),
+    (["model.depth=true"], "model.depth: expected an integer, got True"),
+    (["model.use_attention=maybe"], "model.use_attention: expected true or false, got 'maybe'"),
+    (["data.root=5"], "data.root: expected a string, got 5"),
+    (["optim.name=sgd"], "optim.name: expected one of 'ranger', 'adam', 'radam', got 'sgd'"),
+    (["model.depth=34"], "model.depth: expected 18 or 50, got 34"),
+    (["loss.robust=l3"], "loss.robust: expected one of l1, fixed, adaptive, got 'l3'"),
+    (["data.width=100"], "data.width: expected a multiple of 32, got 100"),
+    (["optim.betas=[0.9]"], "optim.betas: expected a list of 2, got [0.9]"),
+    (["data.cameras=FV"], "data.cameras: expected a list, got 'FV'"),
+    (["model=3"], "model: expected a mapping of SynDistNetConfig's fields, got 3"),
+    (["optim.lr"], "--set 'optim.lr': expected key=value, e.g. optim.lr=3e-4"),
+    (["optim.lr=1", "optim.lr.x=2"], "optim.lr: not a section, cannot set optim.lr.x"),
+    (["data.batch_size=0"], "data.batch_size: expected ≥ 1, got 0"),
+    (["data.batch_size=4", "data.micro_batch_size=5"],
+     "data.micro_batch_size: expected 1 to data.batch_size = 4, got 5"),
+    (["data.source=woodscape"], "data.root: expected the dataset folder for data.source = 'woodscape', got None"),
+    (["schedule.epochs=0"], "schedule.epochs: expected ≥ 1, got 0"),
+    (["optim.lr=-1"], "optim.lr: expected > 0, got -1"),
+    (["optim.weighting_lr=0"], "optim.weighting_lr: expected > 0, got 0"),
+    (["init_distance=500"], "init_distance: expected between model.min_range and model.max_range (0.1, 100.0), "
+                            "got 500.0"),
 ])
-def test_bad_configuration_names_the_key(overrides, key):
-    with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
+def test_bad_configuration_names_the_key(overrides, message):
+    with pytest.raises(ConfigError) as error:
         load_config(None, overrides)
+    assert str(error.value).startswith(message), str(error.value)
+
+
+@pytest.mark.parametrize("name, text, message", [
+    ("run.yaml", "optim: [lr: 1", "not valid YAML (while parsing a flow sequence"),
+    ("run.json", "{\"optim\": ", "not valid JSON (Expecting value: line 1 column 11 (char 10))"),
+    ("run.yaml", "- optim\n- model\n", "expected a mapping of sections, got list"),
+])
+def test_unreadable_configuration_files_are_named(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    assert str(error.value).startswith(f"{path}: {message}"), str(error.value)
+
+
+def test_a_field_of_a_type_the_reader_does_not_know_is_named():
+    @dataclasses.dataclass(frozen=True)
+    class Odd:
+        value: complex = 0j
+
+    with pytest.raises(ConfigError, match="^odd.value: cannot read a value of type complex$"):
+        train.config_from_dict(Odd, {"value": 1}, prefix="odd.")
+
+
+def test_cuda_asked_for_without_cuda_is_named(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(RuntimeError, match=r"^run.device: 'cuda' asked for, but torch.cuda.is_available\(\) is False$"):
+        train.setup_distributed("cuda")
+
+
+def test_evaluation_inputs_without_ground_truth_are_named():
+    batch = {"image": torch.rand(1, 3, 32, 64)}
+    # no ground truth (the public WoodScape release): nothing to measure the distance against, and said so
+    assert train.evaluate_model(None, [batch], 40.0, predict=lambda b: torch.ones(1, 1, 32, 64)) == {
+        "images": 1, "images_without_distance_gt": 1}
+    with pytest.raises(ValueError, match="^dataset: expected samples with distance_gt to fit the baselines$"):
+        train.median_baselines([batch], 40.0)
+    with pytest.raises(ValueError, match="^count: expected ≥ 1 samples, got 0$"):
+        train.SyntheticPairs(0, 64, 32)
 
 
 def test_missing_config_file(tmp_path):
@@ -118,8 +173,11 @@ def test_global_batch_sampler_does_not_depend_on_processes():
 
 
 def test_global_batch_sampler_rejects_uneven_split():
-    with pytest.raises(ValueError, match="data.batch_size"):
+    with pytest.raises(ValueError, match=r"^data.batch_size: expected a multiple of micro_batch_size × processes = "
+                                         r"2 × 2, got 6$"):
         GlobalBatchSampler(20, batch_size=6, micro_batch_size=2, world_size=2)
+    with pytest.raises(ValueError, match="^data.batch_size: expected at most the 3 samples of the split, got 4$"):
+        GlobalBatchSampler(3, batch_size=4, micro_batch_size=2)
 
 
 @pytest.mark.parametrize("cores", [1, 2, 4, 8, 16, 64])
@@ -183,6 +241,21 @@ def test_truncated_and_foreign_checkpoints_are_clear_errors(tmp_path):
         load_checkpoint(foreign)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_a_checkpoint_whose_configuration_does_not_load_is_named(tmp_path):
+    from tests.train_helpers import tiny_weights
+
+    config, weights = tiny_weights()
+    broken = {**config, "model": {**config["model"], "depth": 34}}
+    path = save_checkpoint(tmp_path / "depth34.pt", {"config": broken, "objective": weights})
+    with pytest.raises(CheckpointError, match=f"^{re.escape(str(path))}: its configuration does not load: "
+                                              "model.depth: expected 18 or 50, got 34$"):
+        train.load_model(path)
+    without_weights = save_checkpoint(tmp_path / "no_weights.pt", {"config": config})
+    with pytest.raises(CheckpointError, match=rf"^{re.escape(str(without_weights))}: no 'objective' \(the network's "
+                                              r"weights\); not a checkpoint written by syndist train$"):
+        train.load_model(without_weights)
 
 
 def test_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):

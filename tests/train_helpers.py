@@ -32,3 +32,26 @@ def tiny_dataset() -> Path:
 
 def tiny_overrides(out: Path, *extra: str) -> list[str]:
     return [*TINY, f"data.root={tiny_dataset()}", f"run.out={out}", *extra]
+
+
+@functools.lru_cache(maxsize=1)
+def tiny_weights() -> tuple[dict, dict]:
+    """An untrained network of TINY's configuration: (the configuration as a checkpoint stores it, the weights as
+    the objective's state dict holds them, under "depth."). Seeded; built once per test process."""
+    import torch
+
+    from syndist import train
+    from syndist.models.syndistnet import SynDistNet
+
+    config = train.load_config(None, [*TINY, "run.out=unused"])
+    torch.manual_seed(0)
+    model = SynDistNet(config.model)
+    return train.config_to_dict(config), {f"depth.{k}": v for k, v in model.state_dict().items()}
+
+
+def tiny_checkpoint(path: Path) -> Path:
+    """A checkpoint that predict and evaluate load (``syndist.train.load_model``), written without training."""
+    from syndist.train import save_checkpoint
+
+    config, weights = tiny_weights()
+    return save_checkpoint(path, {"config": config, "objective": weights})
