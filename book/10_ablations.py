@@ -398,23 +398,6 @@ def run_folder(out: str | Path, name: str, seed: int) -> Path:
     return Path(out) / "runs" / name / f"seed_{seed}"
 
 
-def evaluate_run(checkpoint: str | Path, config, split: str = "test") -> dict:
-    """Metrics of a checkpoint on ``split`` of the run's dataset: distance measures (40 m cap fisheye, 80 m
-    pinhole), Abs Rel on moving-object pixels and mIoU, as ``syndist evaluate`` computes them."""
-    from syndist.train import evaluate_checkpoint
-
-    layout = "kitti" if config.data.source == "kitti" else "synthetic"
-    return evaluate_checkpoint(checkpoint, data=config.data.root, layout=layout, split=split)["model"]
-
-
-def fit_baselines(config, split: str = "test") -> dict[str, dict]:
-    """The constant and per-row-median baselines, fitted on the training split, evaluated on ``split``."""
-    from syndist.train import build_dataset, evaluate_baselines, evaluation_cap, make_loader
-
-    loader = make_loader(build_dataset(config.data, split), batch_size=4)
-    return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
-
-
 def lead_split(root: str | Path, split: str = "test") -> str | None:
     """The name of a split file holding the samples of ``split`` from drives behind a car at the ego speed
     (``ROOT/{split}_lead.txt``, written from the benchmark's ``synthetic.json`` if missing), or ``None``
@@ -436,12 +419,32 @@ def lead_split(root: str | Path, split: str = "test") -> str | None:
     return path.stem
 
 
-def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
-    """Train (or resume, or skip) one row and seed, evaluate it, write its ``metrics.json``; returns it.
+def evaluate_run(checkpoint: str | Path, config, split: str = "test", lead: bool = True) -> dict:
+    """Metrics of a checkpoint on ``split`` of the run's dataset: distance measures (40 m cap fisheye, 80 m
+    pinhole), Abs Rel on moving-object pixels and mIoU, as ``syndist evaluate`` computes them; with ``lead``,
+    under ``"lead"`` the same on the split's drives behind a car at the ego speed (:func:`lead_split`),
+    where the dynamic-object mask should matter most, when the dataset has such drives."""
+    from syndist.train import evaluate_checkpoint
 
-    The metrics are ``split``'s, and under ``"lead"`` those of its drives behind a car at the ego speed
-    (:func:`lead_split`), where the dynamic-object mask should matter most.
-    """
+    layout = "kitti" if config.data.source == "kitti" else "synthetic"
+    metrics = evaluate_checkpoint(checkpoint, data=config.data.root, layout=layout, split=split)["model"]
+    lead_name = lead_split(config.data.root, split) if lead and config.data.root is not None else None
+    if lead_name is not None:
+        metrics["lead"] = evaluate_run(checkpoint, config, lead_name, lead=False)
+    return metrics
+
+
+def fit_baselines(config, split: str = "test") -> dict[str, dict]:
+    """The constant and per-row-median baselines, fitted on the training split, evaluated on ``split``."""
+    from syndist.train import build_dataset, evaluate_baselines, evaluation_cap, make_loader
+
+    loader = make_loader(build_dataset(config.data, split), batch_size=4)
+    return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
+
+
+def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
+    """Train (or resume, or skip) one row and seed, evaluate it (:func:`evaluate_run`, with the lead-car
+    drives), write its ``metrics.json``; returns it."""
     from syndist.train import latest_checkpoint, train
 
     run = run_folder(out, name, seed)
@@ -452,9 +455,6 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
     resume = "auto" if latest_checkpoint(run) is not None else None
     summary = train(config, resume=resume)
     metrics = evaluate_run(latest_checkpoint(run), config, split)
-    lead = lead_split(config.data.root, split) if config.data.root is not None else None
-    if lead is not None:
-        metrics["lead"] = evaluate_run(latest_checkpoint(run), config, lead)
     metrics.update(step=int(summary["step"]), seconds=float(summary["seconds"]))
     _write_json(done, metrics)
     return metrics

@@ -163,6 +163,7 @@ def test_drive_kinds_keep_their_promises(bench):
 
 # -- syndist ablate ------------------------------------------------------------------------------------------
 
+@pytest.mark.train
 def test_ablate_writes_well_formed_results(ablated):
     out, _, argv = ablated
     results = json.loads((out / "results.json").read_text())
@@ -215,6 +216,7 @@ def test_ablate_writes_well_formed_results(ablated):
             assert panel is not None and panel.shape[0] > 100 and panel.std() > 1
 
 
+@pytest.mark.train
 def test_ablate_resumes_after_an_interruption(ablated, tmp_path):
     out, settings, _ = ablated
     # A kill during the last two updates of rl, seed 0: its step-4 checkpoint and metrics never written.
@@ -226,14 +228,17 @@ def test_ablate_resumes_after_an_interruption(ablated, tmp_path):
     run = run_folder(resumed, "rl", 0)
     (run / "checkpoints" / "step_0000004.pt").unlink()
     (run / "metrics.json").unlink()
-    logged = len((run / "log.jsonl").read_text().splitlines())
+    kept = (run / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in kept if "loss" in line] == [1, 2, 3, 4]
     untouched = run_folder(resumed, "segmentation_only", 0) / "metrics.json"
     before = untouched.stat().st_mtime_ns
     results = run_ablation(AblationConfig(config=str(BASE), out=str(resumed), rows=ROWS, seeds=SEEDS,
                                           overrides=settings, panels=0))
-    # It went on from step 2 (a restart would log steps 1 to 4 again) and skipped the finished runs.
-    new_lines = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()[logged:]]
-    assert [r["step"] for r in new_lines if "loss" in r] == [3, 4]
+    # It went on from step 2 (a restart would log steps 1 to 4 again), the log cut back to the checkpoint
+    # first so that the replayed steps 3 and 4 are logged once, and skipped the finished runs.
+    lines = (run / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in lines if "loss" in line] == [1, 2, 3, 4]
+    assert lines[:2] == kept[:2] and lines != kept  # steps 1 and 2 kept as they were, 3 and 4 written again
     assert untouched.stat().st_mtime_ns == before
     # The same weights, optimiser moments and metrics as the uninterrupted run.
     straight = torch.load(run_folder(out, "rl", 0) / "checkpoints" / "step_0000004.pt", weights_only=False)
@@ -245,6 +250,7 @@ def test_ablate_resumes_after_an_interruption(ablated, tmp_path):
                                                                                "metrics.json").read_text()))
 
 
+@pytest.mark.train
 @pytest.mark.slow  # tens of seconds: two spawned processes each import torch before they train
 def test_ablate_with_two_jobs_gives_the_same_metrics(ablated, tmp_path):
     # Two worker processes train the two seeds of rl at once; each must match the serial run of the fixture.
@@ -262,6 +268,7 @@ def test_ablate_with_two_jobs_gives_the_same_metrics(ablated, tmp_path):
                 assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), (name, seed, key)
 
 
+@pytest.mark.train
 def test_ablate_tabulates_rows_it_was_given(bench, tmp_path):
     # A row that is not one of the paper's, passed to run_ablation: it is trained and described in the tables.
     row = AblationRow("fixed α = 1.5", "distance_only", {"loss.robust": "fixed", "loss.alpha": 1.5,
@@ -304,6 +311,7 @@ def test_written_configs_hold_each_row_s_switches(bench, tmp_path, capsys):
             assert (config.data.width, config.schedule.max_steps, config.schedule.max_minutes) == (64, 4, 2.5)
 
 
+@pytest.mark.train
 def test_a_written_config_trains_the_run_the_ablation_trains(ablated, tmp_path, capsys):
     # `syndist train` on the written configuration of rl, seed 0, then `syndist ablate --report`: the same
     # configuration as the ablation's own run wrote (its config.yaml), the same metrics, and a run short of
@@ -339,6 +347,7 @@ def test_a_written_config_trains_the_run_the_ablation_trains(ablated, tmp_path, 
     assert ABLATION_ROWS["rl"].label in (out / "results.md").read_text()
 
 
+@pytest.mark.train
 def test_minutes_budget_reaches_the_trainer(bench, tmp_path):
     # A budget of 60 µs is over before the first update: the run stops at step 0 (max_steps would allow 4).
     results = run_ablation(_ablation(bench, tmp_path / "a", rows=("rl",), seeds=(0,), panels=0, minutes=1e-6))
@@ -373,6 +382,7 @@ def kitti_settings(root: Path, *extra: str) -> tuple[str, ...]:
                          "schedule.max_steps=2", *extra)
 
 
+@pytest.mark.train
 def test_kitti_layout_ablates_a_distance_only_row(kitti_bench, tmp_path):
     assert not list(kitti_bench.rglob("semantic*")) and not list(kitti_bench.rglob("motion*"))  # no such labels
     results = run_ablation(AblationConfig(config=str(BASE), out=str(tmp_path / "a"), rows=("rl",), seeds=(0,),
@@ -404,6 +414,7 @@ def test_kitti_layout_refuses_a_distance_network(kitti_bench, tmp_path):
     assert not (tmp_path / "a").exists()
 
 
+@pytest.mark.train
 def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench, tmp_path, capsys):
     """configs/kitti.yaml on a KITTI-layout folder: the readers name the truth depth_gt, and both the
     trainer's validation and `syndist evaluate --layout kitti` measure the depth against it (80 m cap)."""
