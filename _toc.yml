@@ -36,3 +36,4 @@ parts:
       - file: book/g_loss_machinery
       - file: book/h_resnet_details
       - file: book/i_your_own_data
+      - file: book/j_ablation_machinery
