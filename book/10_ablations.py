@@ -753,8 +753,9 @@ plt.show()
 #
 # Chapter 08 showed that at the network's learning rate σ cannot travel to its optimum; here σ and α have
 # rates of their own, and every run logs them. The cell below compares each two-task run's final σ with
-# the σ* that its final losses imply, prints where α and c ended in the rows that learn them, and, for the
-# rows with the mask, the share of pixels and of images the mask removed in each epoch.
+# the σ* that its final losses imply, prints where α ended in the rows that learn it, and, for the rows with
+# the mask, the share of pixels and of images the mask removed in each epoch. The robust loss's scale c is
+# logged too; the paper keeps it fixed (c = 0.01 on intensities in [0, 1]), and so does every row here.
 
 # %%
 #| hide
@@ -771,6 +772,9 @@ for (name, seed), ratio in sorted(sigma_ratios.items()):
 alphas = {(n, s): d["alpha"] for n in runs for s, d in dynamics.get(n, {}).items() if "alpha" in d
           and ABLATION_ROWS[n].settings.get("loss.robust") == "adaptive"}
 print("final α of the adaptive rows (from 1.0):", {f"{n}/{s}": round(a, 3) for (n, s), a in sorted(alphas.items())})
+scales = {d["scale"] for n in runs for d in dynamics.get(n, {}).values() if "scale" in d}
+print("c of the robust loss in every run that has one:", sorted(round(c, 6) for c in scales),
+      "(fixed, as in the paper: loss.learn_scale learns it)")
 masked = {(n, s): d for n in runs for s, d in dynamics.get(n, {}).items() if "mask_epochs" in d}
 for (n, s), d in sorted(masked.items()):
     epochs = " ".join(f"{100 * e['pixels']:.2f}/{100 * e['images']:.0f}" for e in d["mask_epochs"])
@@ -779,6 +783,7 @@ check(bool(sigma_ratios) and all(abs(r - 1) < 0.2 for ratio in sigma_ratios.valu
       "every two-task run ends with each σ within 20 % of the optimum its final losses imply")
 check(bool(alphas) and all(abs(a - 1.0) > 0.1 for a in alphas.values()),
       "α moved by more than 0.1 from its start in every adaptive run")
+check(len(scales) == 1 and not used["loss"].get("learn_scale", False), "c stays where the loss's configuration puts it")
 check(bool(masked) and all(d["mask_pixels"] > 0 for d in masked.values()),
       "the mask removed pixels in every run that has it")
 
