@@ -922,18 +922,18 @@ scenes["our speed"] = pair  # section 1's car
 ious = torch.cat([scene_ious(p) for p in scenes.values()])  # (13,)
 truly_moving = torch.tensor([bool(p.moving.any()) for p in scenes.values()])
 
-masking = MovingObjectMasking(epsilon=0.25, start_epoch=1)
+masking = MovingObjectMasking(epsilon=1 / 6, start_epoch=1)  # the quantile is the third-lowest IoU of 13
 masking.select(ious)  # epoch 0: log only
 threshold = masking.end_epoch()
 selected = masking.select(ious)  # epoch 1: the same images again, against last epoch's threshold
-compare("threshold = np.quantile(log, ε)", threshold, np.quantile(ious[~ious.isnan()].double().numpy(), 0.25),
+compare("threshold = np.quantile(log, ε)", threshold, np.quantile(ious[~ious.isnan()].double().numpy(), 1 / 6),
         atol=1e-12, rtol=0)
 for name, iou, chosen in zip(scenes, ious.tolist(), selected.tolist()):
     print(f"{name:<14s} IoU {iou:.3f}{'  masked' if chosen else ''}")
 far_car = scene_ious(pair, torch.where(moving, MAX_RANGE, pair.range_map)).item()
 print(f"section 1's car believed at 100 m instead of 3 m: IoU {far_car:.3f} instead of {ious[-1]:.3f}")
 check(bool(truly_moving[selected].all()) and int(selected.sum()) == 3,
-      "the three images masked (ε = 1/4 of 13) all contain moving objects")
+      "the three images at or below the quantile (ε = 1/6 of 13 images) all contain moving objects")
 check(bool((ious[~truly_moving] > threshold).all()), "no image with only parked cars and standing people is masked")
 
 # %%
@@ -944,7 +944,7 @@ colours = ["C3" if truly_moving[i] else "C0" for i in order]
 ax.bar(range(len(order)), ious[order].numpy(), color=colours,
        edgecolor=["k" if selected[i] else "none" for i in order], linewidth=1.5)
 ax.axhline(threshold, color="k", ls="--", lw=1)
-ax.text(-0.4, threshold + 0.02, f"ε-quantile, ε = 0.25: {threshold:.2f}", ha="left", va="bottom", fontsize=8)
+ax.text(-0.4, threshold + 0.02, f"ε-quantile, ε = 1/6: {threshold:.2f}", ha="left", va="bottom", fontsize=8)
 ax.set_xticks(range(len(order)), [list(scenes)[i] for i in order], rotation=35, ha="right", fontsize=8)
 ax.set_ylabel("IoU of dynamic pixels")
 ax.set_ylim(0, 1.02)
@@ -1004,7 +1004,7 @@ check(bool(selected_now.all()) and not bool(step.masks.counted[moving].any()),
 # %%
 import io
 
-halves = [MovingObjectMasking(epsilon=0.25, start_epoch=1) for _ in range(2)]
+halves = [MovingObjectMasking(epsilon=masking.epsilon, start_epoch=1) for _ in range(2)]
 halves[0].select(ious[:5])  # what process 0 saw this epoch
 halves[1].select(ious[5:])  # and process 1
 gathered = [h.log for h in halves]  # what all_gather_object hands to every process
@@ -1015,7 +1015,7 @@ check(halves[0].end_epoch() == halves[1].end_epoch() == threshold, "two processe
 buffer = io.BytesIO()
 torch.save({"masking": masking.state_dict()}, buffer)
 buffer.seek(0)
-resumed = MovingObjectMasking(epsilon=0.25, start_epoch=1)
+resumed = MovingObjectMasking(epsilon=masking.epsilon, start_epoch=1)
 resumed.load_state_dict(torch.load(buffer, weights_only=True)["masking"])
 check(torch.equal(resumed.select(ious), selected) and resumed.threshold == threshold,
       "a checkpoint read with weights_only=True restores the threshold and the epoch")
