@@ -879,9 +879,11 @@ for key, step in decided.items():
                     T_975[d.size] * d.std(ddof=1) / np.sqrt(d.size), atol=0, rtol=1e-3)
 baseline = results["baselines"]
 distance_rows = [n for n in summary if "rmse" in summary[n]]
+beaten = {}
 for key in ("abs_rel", "rmse", "a1", "moving_abs_rel"):
     lower = LOWER_IS_BETTER[key]
     beat = [n for n in distance_rows if (summary[n][key]["mean"] < baseline["row_median"][key]) == lower]
+    beaten[key] = set(beat)
     print(f"{COLUMN_NAMES[key]:15s} rows whose mean beats the per-row median's {baseline['row_median'][key]:.3f}: "
           f"{len(beat)} of {len(distance_rows)}" + (f" (not: {', '.join(sorted(set(distance_rows) - set(beat)))})"
                                                      if len(beat) < len(distance_rows) else ""))
@@ -889,6 +891,9 @@ constant = baseline["constant"]
 diverged = sorted(f"{n}/{s}" for n in distance_rows for s, m in runs[n].items()
                   if m["a1"] < constant["a1"] or m["rmse"] > constant["rmse"])
 print("runs below the constant's δ<1.25 or above its RMSE:", diverged or "none")
+check(not diverged, "no run falls below the constant's δ<1.25 or ends above its RMSE: none diverged")
+check(beaten["abs_rel"] == beaten["rmse"] == set(distance_rows),
+      "every row's mean beats the per-row median on Abs Rel and on RMSE")
 ratio = summary["syndistnet"]["rmse"]["mean"] / baseline["row_median"]["rmse"] if "syndistnet" in summary else None
 print(f"SynDistNet's mean RMSE ÷ the per-row median's: {ratio:.2f}" if ratio else "SynDistNet not run yet")
 
