@@ -204,7 +204,6 @@ B×4×4 camera → vehicle transform (ISO 8855 vehicle frame).
 The validation helpers of :mod:`syndist.validation` are re-exported here (``syndist.camera.check_shape``).
 """
 
-import dataclasses
 import json
 import math
 import numbers

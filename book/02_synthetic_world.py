@@ -74,6 +74,7 @@ import functools
 import json
 import math
 import numbers
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,9 +96,16 @@ from syndist.camera import (
 
 CLASS_NAMES = ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle", "motorcycle",
                "traffic_sign")
-"""WoodScape's ten semantic classes, by id; buildings, sidewalks, poles and sky are void."""
-VOID, ROAD, LANEMARKS, CURB, PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE, TRAFFIC_SIGN = range(10)
+"""WoodScape's ten semantic classes, by id; buildings, sidewalks, poles and sky are void. The one table of
+the classes: the dataset readers and the dynamic-object masks import it from here."""
+NUM_CLASSES = len(CLASS_NAMES)
+VOID, ROAD, LANEMARKS, CURB, PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE, TRAFFIC_SIGN = range(NUM_CLASSES)
 DYNAMIC_CLASSES = (PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE)
+"""The classes that can move: the set ``S_DC`` of the paper's Eq. 7 (chapter 07's dynamic-object mask)."""
+CLASS_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 232], [220, 20, 60],
+                          [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
+"""RGB colours of the classes, by id (``NUM_CLASSES×3`` uint8), Cityscapes' where the classes match: the
+book's figures colour segmentations with them, and ``syndist predict`` its predicted ones."""
 FRAME_INTERVAL_US = 33_333
 """Time between frames in microseconds (30 Hz), as the vehicle JSON's integer timestamps write it."""
 FRAME_INTERVAL = FRAME_INTERVAL_US * 1e-6
@@ -241,8 +249,6 @@ plt.show()
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 
-CLASS_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [250, 170, 30], [220, 20, 60],
-                          [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 60, 100], [220, 220, 0]]) / 255
 distance_scale = ScalarMappable(Normalize(0, 40), "turbo")
 fig, axes = plt.subplots(2, 3, figsize=(14, 7.4), layout="constrained")
 for row, b in enumerate((0, 1)):
@@ -251,12 +257,12 @@ for row, b in enumerate((0, 1)):
     coloured = distance_scale.to_rgba(distance)[..., :3]
     axes[row, 0].imshow(image)
     axes[row, 1].imshow(np.where((distance > 0)[..., None], 0.3 * image + 0.7 * coloured, image))
-    axes[row, 2].imshow(0.4 * image + 0.6 * CLASS_COLOURS[frame.semantic[b].numpy()])
+    axes[row, 2].imshow(0.4 * image + 0.6 * CLASS_COLOURS[frame.semantic[b].numpy()] / 255)
     for ax, title in zip(axes[row], ("image", "distance overlay", "class overlay")):
         ax.set_title(f"{WOODSCAPE_CAMERAS[b]}: {title}")
         ax.axis("off")
 fig.colorbar(distance_scale, ax=axes[:, 1], shrink=0.7, label="distance along the ray (m)", location="bottom")
-handles = [Rectangle((0, 0), 1, 1, fc=CLASS_COLOURS[i], ec="0.5") for i in range(10)]
+handles = [Rectangle((0, 0), 1, 1, fc=CLASS_COLOURS[i] / 255, ec="0.5") for i in range(NUM_CLASSES)]
 axes[1, 2].legend(handles, CLASS_NAMES, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=5, fontsize=8)
 plt.show()
 

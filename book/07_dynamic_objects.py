@@ -193,8 +193,7 @@ print(f"the car covers {int(moving.sum())} pixels at {pair.range_map[moving].med
 
 # %%
 #| echo: false
-CLASS_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [250, 170, 30], [220, 20, 60],
-                          [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 60, 100], [220, 220, 0]]) / 255
+from syndist.scenes import CLASS_COLOURS  # chapter 02's colours of the classes, uint8 RGB
 
 
 def as_rgb(image: torch.Tensor) -> np.ndarray:
@@ -349,21 +348,20 @@ import numpy as np
 import torch
 
 from syndist.geometry import view_synthesis
-from syndist.validation import check_shape, check_tensor
 
-NUM_CLASSES = 10
-"""WoodScape's classes: 0 void, 1 road, 2 lanemarks, 3 curb, 4 person, 5 rider, 6 vehicles, 7 bicycle,
-8 motorcycle, 9 traffic_sign."""
-
-DYNAMIC_CLASSES: tuple[int, ...] = (4, 5, 6, 7, 8)
-"""The set ``S_DC`` of potentially dynamic classes of the paper's Eq. 7: person, rider, vehicles, bicycle,
-motorcycle (the classes of WoodScape that can move; the same ids as ``syndist.scenes.DYNAMIC_CLASSES``)."""
+# WoodScape's class table is chapter 02's (syndist.scenes): NUM_CLASSES ids, 0 void, 1 road, 2 lanemarks,
+# 3 curb, 4 person, 5 rider, 6 vehicles, 7 bicycle, 8 motorcycle, 9 traffic_sign; DYNAMIC_CLASSES is the set
+# S_DC of potentially dynamic classes of the paper's Eq. 7, the ones that can move: person, rider, vehicles,
+# bicycle, motorcycle (4 to 8).
+from syndist.scenes import DYNAMIC_CLASSES, NUM_CLASSES
+from syndist.validation import check_shape, check_tensor, value_checks_enabled
 
 
 def check_labels(name: str, labels, sizes: dict[str, int] | None = None) -> dict[str, int]:
     """Require ``B×H×W`` integer labels with ids in ``0 … NUM_CLASSES − 1``; returns the sizes bound.
 
-    The range check reads two numbers back from the device (``min`` and ``max``): one synchronisation.
+    The range check reads two numbers back from the device (``min`` and ``max``): one synchronisation,
+    skipped inside ``syndist.validation.value_checks(False)`` (the training step's).
 
     Raises:
         ValueError: ``"labels: expected an integer tensor of class ids, got torch.float32"``, or
@@ -373,7 +371,7 @@ def check_labels(name: str, labels, sizes: dict[str, int] | None = None) -> dict
     if labels.dtype == torch.bool or labels.is_floating_point() or labels.is_complex():
         raise ValueError(f"{name}: expected an integer tensor of class ids, got {labels.dtype}")
     bound = check_shape(name, labels, "B×H×W", sizes)
-    if labels.numel():
+    if labels.numel() and value_checks_enabled():
         low, high = int(labels.min()), int(labels.max())
         if low < 0 or high >= NUM_CLASSES:
             bad = low if low < 0 else high

@@ -65,7 +65,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_tensor, format_shape
+from syndist.validation import (
+    check_finite,
+    check_floating,
+    check_positive,
+    check_shape,
+    check_tensor,
+    format_shape,
+    value_checks_enabled,
+)
 
 FORMS = ("paper", "omnidet", "kendall")
 """The regularisers of the uncertainty weighting: ``log(1 + σ)``, ``log(1 + σ²)``, ``log σ``."""
@@ -81,10 +89,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from syndist.data import WOODSCAPE_CROPS
+from syndist.data import WOODSCAPE_CROPS, crop_box
 from syndist.grading import check, compare
 from syndist.losses import dssim
-from syndist.scenes import FRAME_INTERVAL, WOODSCAPE_CAMERAS, View, World, render, woodscape_camera
+from syndist.scenes import CLASS_NAMES, FRAME_INTERVAL, WOODSCAPE_CAMERAS, View, World, render, woodscape_camera
 
 chapter_start = time.perf_counter()
 torch.manual_seed(0)
@@ -147,8 +155,8 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: tor
         that a batch without labels adds nothing.
 
     Raises:
-        ValueError: wrong shapes or dtypes, negative weights, or (for CPU labels) a label outside
-            ``[0, S)`` that is not ``ignore_index``.
+        ValueError: wrong shapes or dtypes, negative weights, or (for CPU labels, outside
+            ``syndist.validation.value_checks(False)``) a label outside ``[0, S)`` that is not ``ignore_index``.
 
     Example:
         >>> logits = torch.zeros(1, 10, 4, 4)  # uniform over 10 classes
@@ -162,7 +170,7 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: tor
         raise ValueError(f"labels: expected int64 class ids, got {labels.dtype}")
     S = sizes["S"]
     counted = torch.ones_like(labels, dtype=torch.bool) if ignore_index is None else labels != ignore_index
-    if labels.device.type == "cpu":  # a range check on a GPU would wait for it: there gather reports it
+    if labels.device.type == "cpu" and value_checks_enabled():  # on a GPU it would wait: gather reports it
         outside = counted & ((labels < 0) | (labels >= S))
         if bool(outside.any()):
             bad = int(labels[outside][0])
@@ -244,8 +252,7 @@ def enet_class_weights(labels: torch.Tensor, num_classes: int, c: float = 1.02,
 # %%
 omnidet_enet = torch.tensor([3.25, 2.33, 20.42, 30.59, 38.4, 45.73, 10.76, 34.16, 44.3, 49.19], dtype=torch.float64)
 woodscape_shares = torch.exp(1 / omnidet_enet) - 1.02
-names = ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle", "motorcycle", "sign")
-print("  ".join(f"{n} {100 * p:.1f} %" for n, p in zip(names, woodscape_shares)))
+print("  ".join(f"{n} {100 * p:.1f} %" for n, p in zip(CLASS_NAMES, woodscape_shares)))
 check(abs(float(woodscape_shares.sum()) - 1) < 0.01,
       f"OmniDet's WoodScape weights are ENet weights: the shares they imply sum to {float(woodscape_shares.sum()):.3f}")
 compare("enet_class_weights recovers them", enet_class_weights(
@@ -306,7 +313,8 @@ plt.show()
 # here is an upper bound, the error between two consecutive frames before any warping:
 
 # %%
-drive, front = train_set["world"], View.of(woodscape_camera("FV").crop(114, 110, 1062, 500).resize(96, 48), 1)
+cropped = woodscape_camera("FV").crop(*crop_box(WOODSCAPE_CROPS["FV"], 1280, 966))  # the ego vehicle cut off
+drive, front = train_set["world"], View.of(cropped.resize(96, 48), 1)
 now, before = render(drive, front, 2.0), render(drive, front, 2.0 - FRAME_INTERVAL)
 unwarped_error = 0.85 * dssim(now.image, before.image).mean() + 0.15 * (now.image - before.image).abs().mean()
 print(f"photometric error (Eq. 2, ω = 0.85, L1) between frames t and t−1, unwarped: {float(unwarped_error):.3f}")

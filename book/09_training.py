@@ -684,7 +684,7 @@ from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.optim import Ranger
-from syndist.validation import check_shape
+from syndist.validation import check_shape, value_checks
 
 FRAME_KEYS = ("image_prev", "image", "image_next")
 """The frames of a sample in temporal order (``image_next`` only when the source has it)."""
@@ -806,8 +806,15 @@ class RunConfig:
         "help": "steps between checkpoints (None: each epoch)"})
     keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept in the run folder, newest first"})
     nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
-        "help": "a non-finite loss: 'stop' (error naming the step; the last checkpoint stays) or 'skip' the update"})
+        "help": "a non-finite loss: 'stop' (error naming the step, raised when the step's numbers are read back: "
+                "at the next log line, checkpoint or evaluation, or at once with debug_checks; the last "
+                "checkpoint stays) or 'skip' the update (which reads a flag back after every forward pass)"})
     max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
+    debug_checks: bool = field(default=False, metadata={
+        "help": "check values inside the training step: every input validation of the functions it calls "
+                "(finite, positive, class ids in range: each a read back from the device, a GPU "
+                "synchronisation) and the loss's finiteness after every forward pass; off, the step reads "
+                "nothing back but on log steps (run.log_every)"})
     tensorboard: bool = field(default=False, metadata={
         "help": "also write TensorBoard scalars and image panels to run.out/tensorboard (needs tensorboard)"})
     image_every: int | None = field(default=None, metadata={
@@ -1541,7 +1548,7 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # ```bash
 # syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape --out runs/woodscape
 # syndist train --config configs/woodscape.yaml --set data.root=/data/woodscape run.precision=bf16 \
-#     run.channels_last=true --out runs/woodscape-bf16     # faster on recent GPUs
+#     run.channels_last=true --out runs/woodscape-bf16     # measure first: bench/gpu.py
 # torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml \
 #     --set data.root=/data/woodscape --out runs/woodscape-4gpu
 # syndist evaluate --checkpoint runs/woodscape/checkpoints/step_0007000.pt --data /data/woodscape \
@@ -1555,7 +1562,11 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars and
 # image panels (input, predicted distance, semantics, the dynamic mask μ).
 # `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
-# GPU training in bf16 and inference in fp16.
+# GPU training in bf16 and inference in fp16. `bench/gpu.py` measures on a GPU what to choose
+# `run.precision` and `run.channels_last` by: the training step's and inference's images per second and
+# peak memory in fp32 and bf16, each with and without channels-last, the DataLoader's images per second,
+# and the operations of a step that make the host wait for the GPU, which the step is written to avoid
+# but on log steps (appendix F).
 #
 # ## Summary
 #

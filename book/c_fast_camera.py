@@ -379,7 +379,10 @@ print(
 # rad for interpolation alone, $10^{-12}$ rad with the Newton step). That fails only where $\rho'$ nearly
 # vanishes: for a lens whose $\theta_{\max}$ *is* a root of $\rho'$, $\theta(r)$ behaves near it like
 # $\theta_{\max} - \sqrt{2(\rho_{\max} - r)/|\rho''|}$, a square root no straight line follows. Pixels in
-# such cells are finished by `solve_rho` inside their cell. The WoodScape lenses have none.
+# such cells are finished by `solve_rho` inside their cell. The WoodScape lenses have none. Whether a table
+# has any such cell is read once, when it is built, so that using the table reads nothing back from a GPU.
+# A training batch's table is built on the CPU by the DataLoader, once per set of distinct lenses
+# (`shared_inverse_rho_table`, which keeps the last few sets), and `FisheyeCamera.to` carries it to the GPU.
 #
 # Finally, the gradient. The angle is computed without autograd, then corrected by a term that is zero in
 # value and carries the implicit function theorem's derivative: with $f(\theta, r, k) = \rho(\theta; k) - r$,
@@ -403,6 +406,9 @@ class InverseRhoTable:
         hard_interpolation: B×(S+1) bool, cells where linear interpolation misses by more than 2e-8 rad.
         hard_newton: B×(S+1) bool, cells where interpolation plus one Newton step misses by more than
             1e-12 rad.
+        any_hard_interpolation, any_hard_newton: whether any cell of the batch is flagged, read once when the
+            table is built, so that :func:`invert_rho` need not read the flags back from the device at every
+            call (``True``, the default of a table built by hand: look at the flags).
     """
 
     theta: torch.Tensor
@@ -410,11 +416,26 @@ class InverseRhoTable:
     step: torch.Tensor
     hard_interpolation: torch.Tensor
     hard_newton: torch.Tensor
+    any_hard_interpolation: bool = True
+    any_hard_newton: bool = True
 
-    def expand(self, batch: int, device=None) -> "InverseRhoTable":
+    def _tensors(self) -> tuple[torch.Tensor, ...]:
+        return self.theta, self.delta, self.step, self.hard_interpolation, self.hard_newton
+
+    def expand(self, batch: int, device=None, non_blocking: bool = False) -> "InverseRhoTable":
         """The table for ``batch`` pixel sets (a single camera is repeated), on ``device`` if given."""
-        fields = (getattr(self, f.name) for f in dataclasses.fields(self))
-        return InverseRhoTable(*(t.to(device).expand(batch, *t.shape[1:]) for t in fields))
+        return InverseRhoTable(*(t.to(device, non_blocking=non_blocking).expand(batch, *t.shape[1:])
+                                 for t in self._tensors()), self.any_hard_interpolation, self.any_hard_newton)
+
+    def pin_memory(self) -> "InverseRhoTable":
+        """The table in page-locked host memory (for a copy to a GPU that does not wait: see ``_Camera.pin_memory``)."""
+        return InverseRhoTable(*(t.pin_memory() for t in self._tensors()), self.any_hard_interpolation,
+                               self.any_hard_newton)
+
+    def rows(self, index: torch.Tensor) -> "InverseRhoTable":
+        """The table of the lenses ``index`` (a (B,) tensor of row numbers, every row at least once)."""
+        return InverseRhoTable(*(t[index] for t in self._tensors()), self.any_hard_interpolation,
+                               self.any_hard_newton)
 
 
 def _fast_inverse(r: torch.Tensor, k: torch.Tensor, table: InverseRhoTable, newton: bool):
@@ -467,7 +488,38 @@ def inverse_rho_table(
             )
             for newton, tolerance in ((False, 2e-8), (True, 1e-12))
         ]
-    return InverseRhoTable(theta, delta, step, *flags)
+        anywhere = [bool(flag.any()) for flag in flags]  # read once here, not at every invert_rho
+    return InverseRhoTable(theta, delta, step, *flags, *anywhere)
+
+
+INVERSE_TABLE_CACHE = 16
+"""Tables of distinct lens sets that a cache of :meth:`FisheyeCamera.inverse_table` keeps (the most recent)."""
+
+
+def shared_inverse_rho_table(k: torch.Tensor, theta_max: torch.Tensor, cache: dict) -> "InverseRhoTable":
+    """:func:`inverse_rho_table` of a batch, solved once per distinct lens and kept in ``cache`` for the
+    batches of the same lenses that follow.
+
+    The distinct lenses (rows of ``k`` and ``theta_max``) are solved together and their rows gathered for
+    the batch. The numbers are those of solving the whole batch: :func:`solve_rho` treats every radius
+    alike but for its stopping test, the largest step over the batch, which repeated lenses do not change.
+    ``cache`` (a dict the caller keeps, e.g. a DataLoader's collate function) holds the last
+    :data:`INVERSE_TABLE_CACHE` lens sets. Its keys read the coefficients back: use it on CPU cameras (in a
+    DataLoader worker), not in a GPU's hot path.
+
+    Args:
+        k: B×4; theta_max: (B,); cache: a dict, empty at first.
+    """
+    lenses = torch.cat([k.detach(), theta_max.detach().to(k.dtype)[:, None]], dim=1)  # B×5
+    distinct, index = torch.unique(lenses, dim=0, return_inverse=True)
+    key = (str(lenses.dtype), str(lenses.device), distinct.cpu().numpy().tobytes())
+    table = cache.pop(key, None)
+    if table is None:
+        table = inverse_rho_table(distinct[:, :4].contiguous(), distinct[:, 4].contiguous())
+    cache[key] = table  # the most recently used last
+    while len(cache) > INVERSE_TABLE_CACHE:
+        cache.pop(next(iter(cache)))
+    return table.rows(index)
 
 
 def invert_rho(
@@ -494,7 +546,8 @@ def invert_rho(
     with torch.no_grad():
         theta, lo, delta, cell = _fast_inverse(r.detach(), k.detach(), table, newton)
         hard = table.hard_newton if newton else table.hard_interpolation
-        if bool(hard.any()):  # lenses with ρ' → 0 inside the field of view only
+        flagged = table.any_hard_newton if newton else table.any_hard_interpolation  # read when it was built
+        if flagged:  # lenses with ρ' → 0 inside the field of view only
             refine = hard.gather(1, cell)
             if bool(refine.any()):
                 work = table.theta.dtype
@@ -754,11 +807,22 @@ class _Camera:
         }
         return type(first)(**tensors, width=first.width, height=first.height)
 
-    def to(self, device=None, dtype: torch.dtype | None = None):
-        """A copy on ``device`` and/or in the floating ``dtype``."""
+    def to(self, device=None, dtype: torch.dtype | None = None, non_blocking: bool = False):
+        """A copy on ``device`` and/or in the floating ``dtype`` (``non_blocking``: as ``Tensor.to``'s, for a
+        camera in page-locked memory, :meth:`pin_memory`)."""
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype: expected a floating-point dtype, got {dtype}")
-        return self._rebuild(**{n: t.to(device=device, dtype=dtype) for n, t in self._tensors().items()})
+        return self._rebuild(**{n: t.to(device=device, dtype=dtype, non_blocking=non_blocking)
+                                for n, t in self._tensors().items()})
+
+    def pin_memory(self):
+        """A copy whose tensors (and cached tables) are in page-locked host memory, so that
+        ``to(device, non_blocking=True)`` copies them to a GPU without waiting for the GPU's queue. A
+        ``DataLoader`` with ``pin_memory=True`` calls it on the cameras of its batches (it needs CUDA)."""
+        pinned = object.__new__(type(self))
+        for name, value in vars(self).items():
+            setattr(pinned, name, value.pin_memory() if isinstance(value, (torch.Tensor, InverseRhoTable)) else value)
+        return pinned
 
     # -- rays -----------------------------------------------------------------------------------------------
     def pixel_grid(self) -> torch.Tensor:
@@ -1031,11 +1095,27 @@ class FisheyeCamera(_Camera):
         my = (v[None, :, None] - self.cy[:, None, None]) / self.aspect_ratio[:, None, None]  # B×H×1
         return fisheye_rays(mx, my, self.k, self.theta_max, self.inverse_table())  # B×3×H×W
 
-    def inverse_table(self) -> "InverseRhoTable":
-        """The cached :func:`inverse_rho_table` of the batch (θ at evenly spaced radii), on its device."""
+    def inverse_table(self, cache: dict | None = None) -> "InverseRhoTable":
+        """The cached :func:`inverse_rho_table` of the batch (θ at evenly spaced radii), on its device.
+
+        ``cache``: a dict kept from batch to batch, to solve each set of distinct lenses once
+        (:func:`shared_inverse_rho_table`; for CPU cameras, e.g. in a DataLoader worker).
+        """
         if self._inverse_table is None:
-            self._inverse_table = inverse_rho_table(self.k, self.theta_max)
+            self._inverse_table = inverse_rho_table(self.k, self.theta_max) if cache is None else \
+                shared_inverse_rho_table(self.k, self.theta_max, cache)
         return self._inverse_table
+
+    def to(self, device=None, dtype: torch.dtype | None = None, non_blocking: bool = False) -> "FisheyeCamera":
+        """A copy on ``device`` and/or in the floating ``dtype``. In the same dtype, ``theta_max`` and the
+        inverse table already computed move along: a camera prepared on the CPU (by a DataLoader worker:
+        :meth:`inverse_table`) reaches the GPU with nothing left to solve, and nothing to read back."""
+        moved = super().to(device, dtype, non_blocking)
+        if dtype is None or dtype == self.dtype:
+            moved.theta_max = self.theta_max.to(moved.device, non_blocking=non_blocking)
+            if self._inverse_table is not None:
+                moved._inverse_table = self._inverse_table.expand(self.batch_size, moved.device, non_blocking)
+        return moved
 
     def fov_mask(self) -> torch.Tensor:
         """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens's
@@ -1225,6 +1305,13 @@ plt.show()
 # fixed sizes, letters are free sizes that must agree wherever the same letter appears; `check_shape`
 # returns the sizes it bound, so a second call can insist on the same `B`. This module,
 # `syndist.validation`, is exported from this appendix and used by every chapter.
+#
+# A shape is known on the host; a *value* is not. `check_finite` and `check_positive` on a tensor read one
+# flag back from the device, and on a GPU that read waits for every queued kernel: a synchronisation. A
+# public function called by a person can afford it; the training step, which passes its batch through
+# dozens of them, cannot. So `value_checks(False)` turns the value checks off inside a `with` block (numbers,
+# which live on the host, are still checked, and so is every shape): the trainer runs its step in one,
+# unless `run.debug_checks` asks for them ([appendix F](f_training_machinery.py)).
 
 # %%
 #| export validation
@@ -1242,14 +1329,45 @@ same ones::
     check_shape("valid", valid, "B×N", sizes)   # same B and N as points
 """
 
+import contextlib
+import contextvars
 import math
 import numbers
 import re
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 
 import torch
 
 _SIZE_TOKEN = re.compile(r"^(?:\d+|[A-Za-z][A-Za-z0-9_]*|\*)$")
+
+_VALUE_CHECKS = contextvars.ContextVar("syndist_value_checks", default=True)
+"""Whether the checks that read a tensor's values run (:func:`value_checks`); on unless a block turns them off."""
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool = True) -> Iterator[None]:
+    """Turn the checks that read a tensor's values on or off inside a ``with`` block (and back after it).
+
+    :func:`check_finite` and :func:`check_positive` on a tensor read a flag back from its device: on a GPU, a
+    synchronisation that waits for every queued kernel. A training step, which passes its batch through
+    dozens of them, runs them off (``run.debug_checks`` turns them back on); a function called
+    directly checks as always. Checks of numbers (on the host) and of shapes and dtypes are never turned off.
+    The setting is the calling thread's (a ``contextvars`` variable, like ``torch.no_grad``).
+
+    Example:
+        >>> with value_checks(False):
+        ...     check_finite("x", torch.tensor(float("nan")))   # not read: no error
+    """
+    token = _VALUE_CHECKS.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _VALUE_CHECKS.reset(token)
+
+
+def value_checks_enabled() -> bool:
+    """Whether the checks that read a tensor's values run here (see :func:`value_checks`)."""
+    return _VALUE_CHECKS.get()
 
 
 def format_shape(shape) -> str:
@@ -1340,9 +1458,11 @@ def _as_values(name: str, value) -> torch.Tensor:
 def check_finite(name: str, value) -> None:
     """Require finite values (no NaN, no ±inf): ``"k: expected finite values, got nan at index (0, 2)"``.
 
-    ``value`` is a number or a tensor.
+    ``value`` is a number or a tensor; a tensor is not read inside ``value_checks(False)``.
     """
     values = _as_values(name, value)
+    if isinstance(value, torch.Tensor) and not _VALUE_CHECKS.get():
+        return
     ok = torch.isfinite(values) if values.is_floating_point() else torch.ones_like(values, dtype=torch.bool)
     if not bool(ok.all()):
         raise ValueError(f"{name}: expected finite values, got {_first_failure(values, ok)}")
@@ -1351,9 +1471,11 @@ def check_finite(name: str, value) -> None:
 def check_positive(name: str, value) -> None:
     """Require values > 0 (NaN fails too): ``"aspect_ratio: expected > 0, got -1 at index (1,)"``.
 
-    ``value`` is a number or a tensor.
+    ``value`` is a number or a tensor; a tensor is not read inside ``value_checks(False)``.
     """
     values = _as_values(name, value)
+    if isinstance(value, torch.Tensor) and not _VALUE_CHECKS.get():
+        return
     ok = values > 0
     if not bool(ok.all()):
         raise ValueError(f"{name}: expected > 0, got {_first_failure(values, ok)}")
@@ -1382,7 +1504,7 @@ def check_size(name: str, value) -> int:
 # Checks of the checks: the messages are the contract, so they are asserted word for word.
 
 # %%
-from syndist.validation import check_finite, check_positive, check_shape, check_size
+from syndist.validation import check_finite, check_positive, check_shape, check_size, value_checks
 
 
 def error_of(function, *args):
@@ -1404,6 +1526,12 @@ for got, expected in [
     check(got == expected, f"message {expected!r}")
 check(check_shape("points", torch.zeros(2, 3, 10), "B×3×N") == {"B": 2, "N": 10}, "check_shape returns the sizes")
 check(check_size("width", 1280.0) == 1280, "JSON's 1280.0 is a size")
+with value_checks(False):
+    check_finite("k", torch.tensor(float("nan")))  # not read
+    check(error_of(check_positive, "width", -3) == "width: expected > 0, got -3",
+          "value_checks(False) skips the tensors' values, not the numbers'")
+check(error_of(check_finite, "k", torch.tensor(float("nan"))) == "k: expected finite values, got nan",
+      "after the block, tensors are checked again")
 
 
 # %% [markdown]

@@ -19,7 +19,6 @@ B×4×4 camera → vehicle transform (ISO 8855 vehicle frame).
 The validation helpers of :mod:`syndist.validation` are re-exported here (``syndist.camera.check_shape``).
 """
 
-import dataclasses
 import json
 import math
 import numbers
@@ -768,6 +767,9 @@ class InverseRhoTable:
         hard_interpolation: B×(S+1) bool, cells where linear interpolation misses by more than 2e-8 rad.
         hard_newton: B×(S+1) bool, cells where interpolation plus one Newton step misses by more than
             1e-12 rad.
+        any_hard_interpolation, any_hard_newton: whether any cell of the batch is flagged, read once when the
+            table is built, so that :func:`invert_rho` need not read the flags back from the device at every
+            call (``True``, the default of a table built by hand: look at the flags).
     """
 
     theta: torch.Tensor
@@ -775,11 +777,26 @@ class InverseRhoTable:
     step: torch.Tensor
     hard_interpolation: torch.Tensor
     hard_newton: torch.Tensor
+    any_hard_interpolation: bool = True
+    any_hard_newton: bool = True
 
-    def expand(self, batch: int, device=None) -> "InverseRhoTable":
+    def _tensors(self) -> tuple[torch.Tensor, ...]:
+        return self.theta, self.delta, self.step, self.hard_interpolation, self.hard_newton
+
+    def expand(self, batch: int, device=None, non_blocking: bool = False) -> "InverseRhoTable":
         """The table for ``batch`` pixel sets (a single camera is repeated), on ``device`` if given."""
-        fields = (getattr(self, f.name) for f in dataclasses.fields(self))
-        return InverseRhoTable(*(t.to(device).expand(batch, *t.shape[1:]) for t in fields))
+        return InverseRhoTable(*(t.to(device, non_blocking=non_blocking).expand(batch, *t.shape[1:])
+                                 for t in self._tensors()), self.any_hard_interpolation, self.any_hard_newton)
+
+    def pin_memory(self) -> "InverseRhoTable":
+        """The table in page-locked host memory (for a copy to a GPU that does not wait: see ``_Camera.pin_memory``)."""
+        return InverseRhoTable(*(t.pin_memory() for t in self._tensors()), self.any_hard_interpolation,
+                               self.any_hard_newton)
+
+    def rows(self, index: torch.Tensor) -> "InverseRhoTable":
+        """The table of the lenses ``index`` (a (B,) tensor of row numbers, every row at least once)."""
+        return InverseRhoTable(*(t[index] for t in self._tensors()), self.any_hard_interpolation,
+                               self.any_hard_newton)
 
 
 def _fast_inverse(r: torch.Tensor, k: torch.Tensor, table: InverseRhoTable, newton: bool):
@@ -832,7 +849,38 @@ def inverse_rho_table(
             )
             for newton, tolerance in ((False, 2e-8), (True, 1e-12))
         ]
-    return InverseRhoTable(theta, delta, step, *flags)
+        anywhere = [bool(flag.any()) for flag in flags]  # read once here, not at every invert_rho
+    return InverseRhoTable(theta, delta, step, *flags, *anywhere)
+
+
+INVERSE_TABLE_CACHE = 16
+"""Tables of distinct lens sets that a cache of :meth:`FisheyeCamera.inverse_table` keeps (the most recent)."""
+
+
+def shared_inverse_rho_table(k: torch.Tensor, theta_max: torch.Tensor, cache: dict) -> "InverseRhoTable":
+    """:func:`inverse_rho_table` of a batch, solved once per distinct lens and kept in ``cache`` for the
+    batches of the same lenses that follow.
+
+    The distinct lenses (rows of ``k`` and ``theta_max``) are solved together and their rows gathered for
+    the batch. The numbers are those of solving the whole batch: :func:`solve_rho` treats every radius
+    alike but for its stopping test, the largest step over the batch, which repeated lenses do not change.
+    ``cache`` (a dict the caller keeps, e.g. a DataLoader's collate function) holds the last
+    :data:`INVERSE_TABLE_CACHE` lens sets. Its keys read the coefficients back: use it on CPU cameras (in a
+    DataLoader worker), not in a GPU's hot path.
+
+    Args:
+        k: B×4; theta_max: (B,); cache: a dict, empty at first.
+    """
+    lenses = torch.cat([k.detach(), theta_max.detach().to(k.dtype)[:, None]], dim=1)  # B×5
+    distinct, index = torch.unique(lenses, dim=0, return_inverse=True)
+    key = (str(lenses.dtype), str(lenses.device), distinct.cpu().numpy().tobytes())
+    table = cache.pop(key, None)
+    if table is None:
+        table = inverse_rho_table(distinct[:, :4].contiguous(), distinct[:, 4].contiguous())
+    cache[key] = table  # the most recently used last
+    while len(cache) > INVERSE_TABLE_CACHE:
+        cache.pop(next(iter(cache)))
+    return table.rows(index)
 
 
 def invert_rho(
@@ -859,7 +907,8 @@ def invert_rho(
     with torch.no_grad():
         theta, lo, delta, cell = _fast_inverse(r.detach(), k.detach(), table, newton)
         hard = table.hard_newton if newton else table.hard_interpolation
-        if bool(hard.any()):  # lenses with ρ' → 0 inside the field of view only
+        flagged = table.any_hard_newton if newton else table.any_hard_interpolation  # read when it was built
+        if flagged:  # lenses with ρ' → 0 inside the field of view only
             refine = hard.gather(1, cell)
             if bool(refine.any()):
                 work = table.theta.dtype
@@ -1069,11 +1118,22 @@ class _Camera:
         }
         return type(first)(**tensors, width=first.width, height=first.height)
 
-    def to(self, device=None, dtype: torch.dtype | None = None):
-        """A copy on ``device`` and/or in the floating ``dtype``."""
+    def to(self, device=None, dtype: torch.dtype | None = None, non_blocking: bool = False):
+        """A copy on ``device`` and/or in the floating ``dtype`` (``non_blocking``: as ``Tensor.to``'s, for a
+        camera in page-locked memory, :meth:`pin_memory`)."""
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype: expected a floating-point dtype, got {dtype}")
-        return self._rebuild(**{n: t.to(device=device, dtype=dtype) for n, t in self._tensors().items()})
+        return self._rebuild(**{n: t.to(device=device, dtype=dtype, non_blocking=non_blocking)
+                                for n, t in self._tensors().items()})
+
+    def pin_memory(self):
+        """A copy whose tensors (and cached tables) are in page-locked host memory, so that
+        ``to(device, non_blocking=True)`` copies them to a GPU without waiting for the GPU's queue. A
+        ``DataLoader`` with ``pin_memory=True`` calls it on the cameras of its batches (it needs CUDA)."""
+        pinned = object.__new__(type(self))
+        for name, value in vars(self).items():
+            setattr(pinned, name, value.pin_memory() if isinstance(value, (torch.Tensor, InverseRhoTable)) else value)
+        return pinned
 
     # -- rays -----------------------------------------------------------------------------------------------
     def pixel_grid(self) -> torch.Tensor:
@@ -1345,11 +1405,27 @@ class FisheyeCamera(_Camera):
         my = (v[None, :, None] - self.cy[:, None, None]) / self.aspect_ratio[:, None, None]  # B×H×1
         return fisheye_rays(mx, my, self.k, self.theta_max, self.inverse_table())  # B×3×H×W
 
-    def inverse_table(self) -> "InverseRhoTable":
-        """The cached :func:`inverse_rho_table` of the batch (θ at evenly spaced radii), on its device."""
+    def inverse_table(self, cache: dict | None = None) -> "InverseRhoTable":
+        """The cached :func:`inverse_rho_table` of the batch (θ at evenly spaced radii), on its device.
+
+        ``cache``: a dict kept from batch to batch, to solve each set of distinct lenses once
+        (:func:`shared_inverse_rho_table`; for CPU cameras, e.g. in a DataLoader worker).
+        """
         if self._inverse_table is None:
-            self._inverse_table = inverse_rho_table(self.k, self.theta_max)
+            self._inverse_table = inverse_rho_table(self.k, self.theta_max) if cache is None else \
+                shared_inverse_rho_table(self.k, self.theta_max, cache)
         return self._inverse_table
+
+    def to(self, device=None, dtype: torch.dtype | None = None, non_blocking: bool = False) -> "FisheyeCamera":
+        """A copy on ``device`` and/or in the floating ``dtype``. In the same dtype, ``theta_max`` and the
+        inverse table already computed move along: a camera prepared on the CPU (by a DataLoader worker:
+        :meth:`inverse_table`) reaches the GPU with nothing left to solve, and nothing to read back."""
+        moved = super().to(device, dtype, non_blocking)
+        if dtype is None or dtype == self.dtype:
+            moved.theta_max = self.theta_max.to(moved.device, non_blocking=non_blocking)
+            if self._inverse_table is not None:
+                moved._inverse_table = self._inverse_table.expand(self.batch_size, moved.device, non_blocking)
+        return moved
 
     def fov_mask(self) -> torch.Tensor:
         """B×1×H×W bool: pixels whose image radius is within ρ(θ_max), i.e. whose ray is inside the lens's

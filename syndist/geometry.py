@@ -209,9 +209,11 @@ def pixels_to_grid(pixels: torch.Tensor, width: int, height: int) -> torch.Tenso
     Pixel centre 0 maps to −1 and pixel centre ``W−1`` to +1, in one fused multiply-add. The grid is then
     clamped to ``[−2, 2]`` in place and *without autograd*: a point far outside the image (already marked
     invalid) samples the border (``padding_mode="border"``), and an infinite coordinate never reaches the
-    sampler. The clamp needs no gradient of its own, because outside ``[−1, 1]`` the border-padded
-    ``grid_sample`` already gives the grid a zero gradient; recorded by autograd it would cost a backward pass
-    over the whole grid that changes nothing.
+    sampler, nor a NaN one (it becomes 2: the CPU backward pass of the border-padded bilinear
+    ``grid_sample`` crashes on a NaN coordinate, which a training step whose value checks are off,
+    ``syndist.validation.value_checks``, may meet). The clamp needs no gradient of its own, because outside
+    ``[−1, 1]`` the border-padded ``grid_sample`` already gives the grid a zero gradient; recorded by autograd
+    it would cost a backward pass over the whole grid that changes nothing.
 
     Args:
         pixels: ``B×2×H×W`` coordinates ``(u, v)`` in pixels.
@@ -220,10 +222,13 @@ def pixels_to_grid(pixels: torch.Tensor, width: int, height: int) -> torch.Tenso
     Returns:
         ``B×H×W×2`` normalised grid ``(x, y)``.
     """
-    scale = pixels.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)]).view(1, 2, 1, 1)
-    grid = torch.addcmul(pixels.new_tensor(-1.0), pixels, scale)  # 2u/(W−1) − 1, B×2×H×W
+    # The constants are filled on the pixels' device: new_tensor would copy them from the host, and a GPU
+    # would wait for the copy.
+    scale = pixels.new_full((1, 2, 1, 1), 2.0 / (width - 1))
+    scale[:, 1] = 2.0 / (height - 1)
+    grid = torch.addcmul(pixels.new_full((), -1.0), pixels, scale)  # 2u/(W−1) − 1, B×2×H×W
     with torch.no_grad():
-        grid.clamp_(-2.0, 2.0)
+        grid.clamp_(-2.0, 2.0).nan_to_num_(nan=2.0)
     return grid.permute(0, 2, 3, 1)  # B×H×W×2
 
 

@@ -26,7 +26,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_tensor, format_shape
+from syndist.validation import (
+    check_finite,
+    check_floating,
+    check_positive,
+    check_shape,
+    check_tensor,
+    format_shape,
+    value_checks_enabled,
+)
 
 FORMS = ("paper", "omnidet", "kendall")
 """The regularisers of the uncertainty weighting: ``log(1 + σ)``, ``log(1 + σ²)``, ``log σ``."""
@@ -52,8 +60,8 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: tor
         that a batch without labels adds nothing.
 
     Raises:
-        ValueError: wrong shapes or dtypes, negative weights, or (for CPU labels) a label outside
-            ``[0, S)`` that is not ``ignore_index``.
+        ValueError: wrong shapes or dtypes, negative weights, or (for CPU labels, outside
+            ``syndist.validation.value_checks(False)``) a label outside ``[0, S)`` that is not ``ignore_index``.
 
     Example:
         >>> logits = torch.zeros(1, 10, 4, 4)  # uniform over 10 classes
@@ -67,7 +75,7 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: tor
         raise ValueError(f"labels: expected int64 class ids, got {labels.dtype}")
     S = sizes["S"]
     counted = torch.ones_like(labels, dtype=torch.bool) if ignore_index is None else labels != ignore_index
-    if labels.device.type == "cpu":  # a range check on a GPU would wait for it: there gather reports it
+    if labels.device.type == "cpu" and value_checks_enabled():  # on a GPU it would wait: gather reports it
         outside = counted & ((labels < 0) | (labels >= S))
         if bool(outside.any()):
             bad = int(labels[outside][0])

@@ -30,6 +30,7 @@ import functools
 import json
 import math
 import numbers
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,9 +52,16 @@ from syndist.camera import (
 
 CLASS_NAMES = ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle", "motorcycle",
                "traffic_sign")
-"""WoodScape's ten semantic classes, by id; buildings, sidewalks, poles and sky are void."""
-VOID, ROAD, LANEMARKS, CURB, PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE, TRAFFIC_SIGN = range(10)
+"""WoodScape's ten semantic classes, by id; buildings, sidewalks, poles and sky are void. The one table of
+the classes: the dataset readers and the dynamic-object masks import it from here."""
+NUM_CLASSES = len(CLASS_NAMES)
+VOID, ROAD, LANEMARKS, CURB, PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE, TRAFFIC_SIGN = range(NUM_CLASSES)
 DYNAMIC_CLASSES = (PERSON, RIDER, VEHICLES, BICYCLE, MOTORCYCLE)
+"""The classes that can move: the set ``S_DC`` of the paper's Eq. 7 (chapter 07's dynamic-object mask)."""
+CLASS_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 232], [220, 20, 60],
+                          [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
+"""RGB colours of the classes, by id (``NUM_CLASSES×3`` uint8), Cityscapes' where the classes match: the
+book's figures colour segmentations with them, and ``syndist predict`` its predicted ones."""
 FRAME_INTERVAL_US = 33_333
 """Time between frames in microseconds (30 Hz), as the vehicle JSON's integer timestamps write it."""
 FRAME_INTERVAL = FRAME_INTERVAL_US * 1e-6
@@ -1982,18 +1990,33 @@ class GenerateConfig:
                 raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
 
 
-def _write_png(path: Path, array: np.ndarray) -> None:
-    """Write a PNG (uint8 H×W×3 RGB → BGR on disk, or uint8/uint16 H×W) with fixed settings: same bytes."""
+def write_png(path: Path, array: np.ndarray, bgr: bool = False, compression: int = 6) -> None:
+    """Write a PNG with fixed settings (the same array writes the same bytes), creating its folder.
+
+    Args:
+        path: the file.
+        array: uint8 H×W×3 RGB (written as BGR, OpenCV's order on disk), or uint8/uint16 H×W.
+        bgr: the H×W×3 array is BGR already, as OpenCV decodes frames (``syndist import``).
+        compression: zlib's level, 0 (none) to 9: 6 for the datasets ``syndist generate`` writes, 3 where
+            speed matters more than size (``syndist import`` and ``predict``).
+
+    Raises:
+        OSError: ``"PATH: could not write the image"`` (``cv2.imwrite`` only returns False).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    if array.ndim == 3:
+    if array.ndim == 3 and not bgr:
         array = np.ascontiguousarray(array[..., ::-1])
-    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
+    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
         raise OSError(f"{path}: could not write the image")
 
 
-def _write_json(path: Path, data) -> None:
+def write_json(path: Path, data) -> None:
+    """Write ``data`` as JSON (indented by two, keys sorted, a final newline: the same data, the same bytes),
+    creating its folder; through a temporary file and a rename, so that a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def to_uint8(image: torch.Tensor) -> np.ndarray:
@@ -2093,7 +2116,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
                "drives": [drive_kind(config, s) for s in range(config.sequences)],
                "cameras": "FV is WoodScape's real front calibration; MVL, MVR and RV are synthetic",
                "classes": list(CLASS_NAMES)}
-    _write_json(out / "synthetic.json", summary)
+    write_json(out / "synthetic.json", summary)
     return out
 
 
@@ -2112,18 +2135,18 @@ def _write_woodscape_sequence(config: GenerateConfig, out: Path, sequence: int, 
             vehicle = {"timestamp": str(base_us + offset), "ego_speed": f"{float(world.ego_speed(instant)) * 3.6:.6f}"}
             if previous is not None:
                 stem = f"{sequence * config.frames + k - 1:05d}_{name}"
-                _write_png(out / "rgb_images" / f"{stem}.png", to_uint8(frame.image[0]))
-                _write_png(out / "previous_images" / f"{stem}_prev.png", to_uint8(previous[0].image[0]))
-                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png",
+                write_png(out / "rgb_images" / f"{stem}.png", to_uint8(frame.image[0]))
+                write_png(out / "previous_images" / f"{stem}_prev.png", to_uint8(previous[0].image[0]))
+                write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png",
                            frame.semantic[0].to(torch.uint8).numpy())
-                _write_png(out / "motion_annotations" / "gtLabels" / f"{stem}.png",
+                write_png(out / "motion_annotations" / "gtLabels" / f"{stem}.png",
                            frame.moving[0].to(torch.uint8).numpy())
-                _write_png(out / "distance_gt" / f"{stem}.png", encode_range(frame.range_map[0]))
-                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration)
-                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
-                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                write_png(out / "distance_gt" / f"{stem}.png", encode_range(frame.range_map[0]))
+                write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration)
+                write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 pose = relative_pose(world, camera, instant, previous[2])[0]
-                _write_json(out / "pose_gt" / f"{stem}.json", {"T_prev_from_current": pose.tolist()})
+                write_json(out / "pose_gt" / f"{stem}.json", {"T_prev_from_current": pose.tolist()})
                 lines.append(f"{stem}.png")
             previous = (frame, vehicle, instant)
             bar.update(1)
@@ -2181,8 +2204,8 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
     stamps = []
     for k, (offset, instant) in enumerate(zip(offsets, times)):
         frame = render(world, view, instant)
-        _write_png(root / "image_02" / "data" / f"{k:010d}.png", to_uint8(frame.image[0]))
-        _write_png(root / "proj_depth" / "groundtruth" / "image_02" / f"{k:010d}.png", encode_range(frame.range_map[0]))
+        write_png(root / "image_02" / "data" / f"{k:010d}.png", to_uint8(frame.image[0]))
+        write_png(root / "proj_depth" / "groundtruth" / "image_02" / f"{k:010d}.png", encode_range(frame.range_map[0]))
         s = float(world.arc_length(instant))
         x, y, psi = (float(v) for v in world.route.pose(s))
         speed = float(world.ego_speed(instant))
@@ -2197,7 +2220,7 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
         (root / "oxts" / "data" / f"{k:010d}.txt").write_text(line + "\n", encoding="utf-8")
         if k > 0:
             pose = relative_pose(world, camera, instant, times[k - 1])[0]
-            _write_json(root / "pose_gt" / f"{k:010d}.json", {"T_prev_from_current": pose.tolist()})
+            write_json(root / "pose_gt" / f"{k:010d}.json", {"T_prev_from_current": pose.tolist()})
         stamps.append(_kitti_timestamp(base_ns + offset * 1000))
         bar.update(1)
     for folder in ("oxts", "image_02"):

@@ -64,7 +64,7 @@ from syndist.models.pose import PoseNet
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.optim import Ranger
-from syndist.validation import check_shape
+from syndist.validation import check_shape, value_checks
 
 FRAME_KEYS = ("image_prev", "image", "image_next")
 """The frames of a sample in temporal order (``image_next`` only when the source has it)."""
@@ -186,8 +186,15 @@ class RunConfig:
         "help": "steps between checkpoints (None: each epoch)"})
     keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept in the run folder, newest first"})
     nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
-        "help": "a non-finite loss: 'stop' (error naming the step; the last checkpoint stays) or 'skip' the update"})
+        "help": "a non-finite loss: 'stop' (error naming the step, raised when the step's numbers are read back: "
+                "at the next log line, checkpoint or evaluation, or at once with debug_checks; the last "
+                "checkpoint stays) or 'skip' the update (which reads a flag back after every forward pass)"})
     max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
+    debug_checks: bool = field(default=False, metadata={
+        "help": "check values inside the training step: every input validation of the functions it calls "
+                "(finite, positive, class ids in range: each a read back from the device, a GPU "
+                "synchronisation) and the loss's finiteness after every forward pass; off, the step reads "
+                "nothing back but on log steps (run.log_every)"})
     tensorboard: bool = field(default=False, metadata={
         "help": "also write TensorBoard scalars and image panels to run.out/tensorboard (needs tensorboard)"})
     image_every: int | None = field(default=None, metadata={
@@ -973,7 +980,9 @@ class TrainingSamples(torch.utils.data.Dataset):
     network's inputs ``input_*`` colour-jittered (the losses see the originals).
 
     The jitter of sample ``i`` in epoch ``e`` is seeded by ``(seed, e, i)``: the same in any worker, any
-    process and after a resume.
+    process and after a resume. An index is ``i`` (of the epoch ``self.epoch``) or the pair ``(e, i)``, as
+    :class:`EpochIndices` gives it: a persistent DataLoader worker keeps the copy of this object it started
+    with, and learns the epoch from the index.
     """
 
     def __init__(self, dataset, config: DataConfig, seed: int, train: bool) -> None:
@@ -983,7 +992,8 @@ class TrainingSamples(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.dataset)
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index: int | tuple[int, int]) -> dict:
+        epoch, index = index if isinstance(index, tuple) else (self.epoch, index)
         item = dict(self.dataset[index])
         if "depth_gt" in item:  # KITTI's name
             item["distance_gt"] = item.pop("depth_gt")
@@ -993,7 +1003,7 @@ class TrainingSamples(torch.utils.data.Dataset):
             item.pop("displacement_next", None)
         frames = [k for k in FRAME_KEYS if k in item]
         if self.train and self.config.color_augmentation:
-            seed = int(np.random.SeedSequence([self.seed, self.epoch, index]).generate_state(1)[0])
+            seed = int(np.random.SeedSequence([self.seed, epoch, index]).generate_state(1)[0])
             generator = torch.Generator().manual_seed(seed)
             jittered = color_jitter([item[k] for k in frames], self.config.augmentation_strength, generator)
         else:
@@ -1047,21 +1057,64 @@ class GlobalBatchSampler(torch.utils.data.Sampler):
             yield from (m.tolist() for m in mine)
 
 
+class EpochIndices(torch.utils.data.Sampler):
+    """The micro-batches of a :class:`GlobalBatchSampler`, each index paired with the sampler's epoch:
+    ``[(e, i), …]``, for :class:`TrainingSamples` in persistent workers (which never see ``set_epoch``)."""
+
+    def __init__(self, sampler: GlobalBatchSampler) -> None:
+        self.sampler = sampler
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        epoch = self.sampler.epoch
+        for micro_batch in self.sampler:
+            yield [(epoch, i) for i in micro_batch]
+
+
 def worker_init(worker_id: int) -> None:
     """Each DataLoader worker computes on one thread (``choose_threads`` counts one core per worker)."""
     torch.set_num_threads(1)
 
 
-def _collate(items):
-    from syndist.data import collate
+class BatchCollator:
+    """``syndist.data.collate`` (cameras are joined, not stacked), then the batch camera's inverse table
+    (appendix C) solved here, in the DataLoader's worker on the CPU, once per set of distinct lenses: the
+    camera takes it to the device (``FisheyeCamera.to``), and the training step has nothing to solve and
+    nothing to read back. Each worker keeps its own cache of tables."""
 
-    return collate(items)
+    def __init__(self) -> None:
+        self.tables: dict = {}
+
+    def __call__(self, items: Sequence[Mapping]) -> dict:
+        from syndist.camera import FisheyeCamera
+        from syndist.data import collate
+
+        batch = collate(items)
+        if isinstance(batch.get("camera"), FisheyeCamera):
+            batch["camera"].inverse_table(self.tables)
+        return batch
 
 
-def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int = 0) -> torch.utils.data.DataLoader:
-    """A DataLoader over ``dataset`` with ``syndist.data.collate`` (cameras are joined, not stacked)."""
-    kwargs = dict(num_workers=workers, collate_fn=_collate, worker_init_fn=worker_init if workers else None,
-                  persistent_workers=False, pin_memory=False)
+def loader_options(workers: int = 0, device: torch.device | str | None = None) -> dict:
+    """The DataLoader's settings for ``workers`` worker processes feeding ``device``.
+
+    - ``pin_memory`` on a CUDA device: batches in page-locked memory, so that ``to_device``'s copies
+      (``non_blocking=True``) overlap the GPU's work instead of waiting for it;
+    - ``persistent_workers`` with workers: started once, kept from one epoch to the next (a loader that
+      lives as long as the run, as the trainer's does, pays the start-up once);
+    - one thread per worker (:func:`worker_init`) and :class:`BatchCollator`.
+    """
+    cuda = device is not None and torch.device(device).type == "cuda"
+    return dict(num_workers=workers, collate_fn=BatchCollator(), worker_init_fn=worker_init if workers else None,
+                persistent_workers=workers > 0, pin_memory=cuda)
+
+
+def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int = 0,
+                device: torch.device | str | None = None) -> torch.utils.data.DataLoader:
+    """A DataLoader over ``dataset`` with :func:`loader_options` (``device``: where its batches go)."""
+    kwargs = loader_options(workers, device)
     if batch_sampler is not None:
         return torch.utils.data.DataLoader(dataset, batch_sampler=batch_sampler, **kwargs)
     return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, **kwargs)
@@ -1221,8 +1274,8 @@ def to_device(batch: Mapping, device: torch.device, channels_last: bool = False)
             value = value.to(device, non_blocking=True)
             if channels_last and value.dim() == 4 and value.shape[1] == 3:
                 value = value.contiguous(memory_format=torch.channels_last)
-        elif hasattr(value, "to") and hasattr(value, "rays"):  # a camera
-            value = value.to(device)
+        elif hasattr(value, "to") and hasattr(value, "rays"):  # a camera, with its inverse table (BatchCollator)
+            value = value.to(device, non_blocking=True)
         out[key] = value
     return out
 
@@ -1477,6 +1530,9 @@ class Trainer:
         self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
                                           seed=c.run.seed)
         self.accumulation = self.sampler.accumulation
+        # One loader for the whole run (its workers persist; each epoch only re-seeds the sampler).
+        self.train_loader = make_loader(self.train_set, EpochIndices(self.sampler), workers=self.workers,
+                                        device=d.device)
         # The networks and every learnt loss parameter, in one module.
         torch.manual_seed(c.run.seed)  # the same initial weights in every process
         # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
@@ -1498,6 +1554,7 @@ class Trainer:
         if c.masking.use_masking and c.model.use_semantic_head:
             self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
         self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.unread: list[dict] = []  # the steps whose numbers are still on the device (read_back)
         self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
         self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
         self.history: list[dict] = []
@@ -1515,7 +1572,8 @@ class Trainer:
     # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything to continue exactly: weights (unwrapped), α and σ, optimiser with Lookahead's slow
-        weights, scaler, masking, counters, random states and the configuration."""
+        weights, scaler, masking, counters, random states and the configuration (the mask's sums count the
+        steps read back: :meth:`save` calls :meth:`read_back` first)."""
         return {"config": config_to_dict(self.config), "objective": self.objective.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(),
                 "masking": self.masking.state_dict() if self.masking is not None else None,
@@ -1540,6 +1598,7 @@ class Trainer:
             self.masking.load_state_dict(state["masking"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
+        self.unread = []
         self.mask_sums = dict(state.get("mask_sums", self.mask_sums))  # checkpoints older than the field: zeros
         self.seconds_before = float(state.get("seconds", 0.0))  # checkpoints older than the field: 0
         set_random_states(state["random"])
@@ -1554,7 +1613,10 @@ class Trainer:
         self._print(f"resumed from {path} at step {self.step} (epoch {self.epoch})")
 
     def save(self) -> Path | None:
-        """Write a checkpoint of this step (rank 0), keeping the newest ``run.keep_checkpoints``."""
+        """Write a checkpoint of this step (rank 0), keeping the newest ``run.keep_checkpoints``; first the
+        steps not read yet are read back (every process: :meth:`read_back`), so that a checkpoint is only
+        written after good updates."""
+        self.read_back()
         if not self.dist.is_main:
             return None
         path = save_checkpoint(self.out / "checkpoints" / f"step_{self.step:07d}.pt", self.state_dict())
@@ -1576,49 +1638,99 @@ class Trainer:
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
         return bool(flag.item())
 
-    def train_step(self, micro_batches: Sequence[Mapping]) -> dict:
+    def train_step(self, micro_batches: Sequence[Mapping], read: bool = True) -> dict:
         """One update from this process's micro-batches: forward, backward (gradients averaged over
-        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate."""
+        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate.
+
+        Nothing is read back from the device, so that a GPU never waits for the host: the value checks of
+        the functions the step calls are off (``syndist.validation.value_checks``; ``run.debug_checks``
+        turns them on) and the loss's terms stay on the device until a step with ``read`` (the loop's log
+        steps) or :meth:`read_back` reads them, with those of every step before it, in one go. With
+        ``run.debug_checks`` or ``run.nan_policy=skip`` the loss's finiteness is read after each forward pass,
+        before its backward.
+
+        Returns:
+            ``lr`` and, with ``read``, the loss and its terms averaged over the micro-batches (floats);
+            ``{"skipped": 1.0}`` for an update the NaN policy skipped.
+        """
         c = self.config
         per_epoch = self.sampler.batches_per_epoch
         lr = learning_rate(c, self.step, per_epoch)
         for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
             group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
         self.objective.train()
-        totals: dict[str, float] = {}
-        for i, batch in enumerate(micro_batches):
-            batch = to_device(batch, self.dist.device, c.run.channels_last)
-            # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
-            index = self.dist.rank * self.accumulation + i
-            generator = torch.Generator(self.dist.device).manual_seed(c.run.seed * 1_000_003 + self.step * 1009 + index)
-            last = i == len(micro_batches) - 1
-            sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
-            with sync:
-                with self._autocast():
-                    loss, terms = self.model(batch, masking=self.masking, generator=generator)
-                if not self._all_finite(loss):
-                    return self._non_finite(terms)
-                self.scaler.scale(loss / len(micro_batches)).backward()
-            for key, value in {"loss": loss.detach(), **terms}.items():
-                totals[key] = totals.get(key, 0.0) + float(value) / len(micro_batches)
-        if c.optim.grad_clip_norm is not None:
-            self.scaler.unscale_(self.optimizer)
-            nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        self.optimizer.zero_grad(set_to_none=True)
+        check = c.run.debug_checks or c.run.nan_policy == "skip"
+        terms_of: list[dict[str, torch.Tensor]] = []  # each micro-batch's loss and terms, on the device
+        with value_checks(c.run.debug_checks):
+            for i, batch in enumerate(micro_batches):
+                batch = to_device(batch, self.dist.device, c.run.channels_last)
+                # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
+                index = self.dist.rank * self.accumulation + i
+                seed = c.run.seed * 1_000_003 + self.step * 1009 + index
+                generator = torch.Generator(self.dist.device).manual_seed(seed)
+                last = i == len(micro_batches) - 1
+                sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
+                with sync:
+                    with self._autocast():
+                        loss, terms = self.model(batch, masking=self.masking, generator=generator)
+                    if check and not self._all_finite(loss):
+                        return self._non_finite(terms)
+                    self.scaler.scale(loss / len(micro_batches)).backward()
+                terms_of.append({"loss": loss.detach(), **terms})
+            if c.optim.grad_clip_norm is not None:
+                self.scaler.unscale_(self.optimizer)
+                nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.unread.append({"step": self.step, "lr": lr, "terms": terms_of})
         self.step += 1
         self.skipped = 0
-        return {"lr": lr, **totals}
+        return self.read_back()[-1] if read else {"lr": lr}
 
-    def _non_finite(self, terms: Mapping) -> dict:
+    def read_back(self) -> list[dict]:
+        """Read the numbers of the steps not read yet back from the device, all in one transfer (a
+        synchronisation), and return their records, oldest first: ``lr`` and the loss and its terms
+        averaged over the micro-batches.
+
+        Each step's share of pixels and images that μ removed joins the epoch's sums. A step whose loss was
+        not finite (in any process: one all-reduce) stops the run (:meth:`_non_finite`), named, with the
+        steps before it counted; its update was made, so the weights in memory are not good, but no
+        checkpoint was written after it. Every process must call it at the same steps (the loop does).
+        """
+        unread, self.unread = self.unread, []
+        if not unread:
+            return []
+        losses = [terms["loss"] for record in unread for terms in record["terms"]]
+        finite = torch.stack([torch.isfinite(loss).all() for loss in losses]).float()
+        if self.dist.enabled:
+            dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+        values = [v.detach().reshape(()).double() for record in unread for terms in record["terms"]
+                  for v in terms.values()]
+        numbers = torch.cat([finite.double(), torch.stack(values)]).tolist()  # the one read
+        flags, numbers = iter(numbers[:len(losses)]), iter(numbers[len(losses):])
+        records = []
+        for step in unread:
+            totals: dict[str, float] = {}
+            for terms in step["terms"]:
+                if not next(flags):
+                    self._non_finite({k: v for k, v in terms.items() if k != "loss"}, step["step"])
+                for key in terms:
+                    totals[key] = totals.get(key, 0.0) + next(numbers) / len(step["terms"])
+            record = {"lr": step["lr"], **totals}
+            self._count_mask(record)
+            records.append(record)
+        return records
+
+    def _non_finite(self, terms: Mapping, step: int | None = None) -> dict:
         """The NaN policy: 'stop' raises (the last checkpoint on disk is the last good state); 'skip'
-        drops this update, counts it, and stops after ``run.max_skipped`` in a row."""
+        drops this update, counts it, and stops after ``run.max_skipped`` in a row. ``step``: the step of a
+        loss read back later (:meth:`read_back`; that update was made, so only 'stop' applies)."""
         self.optimizer.zero_grad(set_to_none=True)
         described = ", ".join(f"{k} = {float(v):.4g}" for k, v in terms.items())
-        message = f"step {self.step}: the loss is not finite ({described})"
+        message = f"step {self.step if step is None else step}: the loss is not finite ({described})"
         self.skipped += 1
-        if self.config.run.nan_policy == "stop" or self.skipped > self.config.run.max_skipped:
+        if self.config.run.nan_policy == "stop" or step is not None or self.skipped > self.config.run.max_skipped:
             last = latest_checkpoint(self.out)
             raise NonFiniteLossError(f"{message}; the last checkpoint is {last or 'none (none written yet)'}")
         self._print(f"{message}: update skipped ({self.skipped} in a row)")
@@ -1660,7 +1772,8 @@ class Trainer:
     def _evaluate(self, loader) -> dict:
         """``evaluate_model`` on the validation loader (the distance measures where the data has ground
         truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
-        the out-of-memory message of a step."""
+        the out-of-memory message of a step. The steps not read yet are read back first."""
+        self.read_back()
         try:
             result = evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
             result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
@@ -1688,13 +1801,13 @@ class Trainer:
                         self.tensorboard.add_scalar(prefix + key, value, record["step"])
 
     def batches(self) -> Iterator[list[dict]]:
-        """This process's micro-batches of each update, epoch after epoch, from the current position."""
+        """This process's micro-batches of each update, epoch after epoch, from the current position, from
+        the one loader of the run (``train_loader``: the sampler is set to each epoch in turn)."""
         while self.epoch < self.config.schedule.epochs:
             self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
             self.train_set.epoch = self.epoch
-            loader = make_loader(self.train_set, self.sampler, workers=self.workers)
             group = []
-            for batch in loader:
+            for batch in self.train_loader:
                 group.append(batch)
                 if len(group) == self.accumulation:
                     yield group
@@ -1716,7 +1829,8 @@ class Trainer:
     def _log_mask_epoch(self, partial: bool = False) -> None:
         """Log what μ removed in the epoch that ends (``partial``: the part of it trained when the run
         stops): the mean shares of pixels and of images per update (of this process's images), and the IoU
-        threshold that selected them."""
+        threshold that selected them. The steps not read yet are read back first."""
+        self.read_back()
         steps = max(1, self.mask_sums["steps"])
         self._log({"step": self.step, "epoch": self.epoch, "mask": {
             "pixels": self.mask_sums["pixels"] / steps, "images": self.mask_sums["images"] / steps,
@@ -1741,7 +1855,8 @@ class Trainer:
             return None
         self._report_stationary(dataset, "validation")
         share = torch.utils.data.Subset(dataset, range(self.dist.rank, len(dataset), self.dist.world_size))
-        return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers)
+        return make_loader(share, batch_size=max(1, data.micro_batch_size or data.batch_size), workers=self.workers,
+                           device=self.dist.device)
 
     def _report_stationary(self, dataset, split: str) -> None:
         """Say how many pairs of a WoodScape-layout split were left out as recorded standing still."""
@@ -1782,7 +1897,7 @@ class Trainer:
         checkpoint_every = c.run.checkpoint_every or per_epoch
         image_every = c.run.image_every or eval_every
         val_loader = self.val_loader
-        start, images, first = time.perf_counter(), 0, self.step
+        start, images, first, shown = time.perf_counter(), 0, self.step, float("nan")
         self._segment_start = start
         bar = tqdm(total=total if budget is None or c.schedule.max_steps is not None else None,
                    initial=self.step, desc="syndist train", unit="step", disable=not self.dist.is_main)
@@ -1796,9 +1911,9 @@ class Trainer:
                 panels = self.panels is not None and (self.step == 0 or (self.step + 1) % image_every == 0)
                 if panels:
                     self.panels.arm()
+                logged = (self.step + 1) % c.run.log_every == 0 or self.step + 1 == 1
                 try:
-                    record = self.train_step(micro_batches)
-                    self._count_mask(record)
+                    record = self.train_step(micro_batches, read=logged)  # floats on log steps only
                 except torch.cuda.OutOfMemoryError as error:
                     raise self._out_of_memory("the training step", self.sampler.micro, error) from error
                 if panels:
@@ -1809,20 +1924,23 @@ class Trainer:
                 elapsed = time.perf_counter() - start
                 rate, spent = images / elapsed, self.seconds()
                 bar.update(1)
-                postfix = {"loss": f"{record.get('loss', float('nan')):.4f}", "img_s": f"{rate:.1f}"}
+                if "loss" in record or "skipped" in record:  # read back: the bar shows the last loss read
+                    shown = record.get("loss", float("nan"))
+                postfix = {"loss": f"{shown:.4f}", "img_s": f"{rate:.1f}"}
                 if budget is not None:  # the time left: the budget's, or the remaining steps' if sooner
                     left = budget - spent
                     if bar.total is not None:
                         left = min(left, (bar.total - self.step) * elapsed / (self.step - first))
                     postfix["eta"] = tqdm.format_interval(max(0.0, left))
                 bar.set_postfix(postfix)
-                if self.step % c.run.log_every == 0 or self.step == 1:
+                if logged:
                     self._log({"step": self.step, "epoch": self.epoch, "images_per_s": rate,
                                "seconds": spent, **record})
                 if self.step % checkpoint_every == 0:
                     self.save()
                 if val_loader is not None and self.step % eval_every == 0:
                     self._log({"step": self.step, "eval": self._evaluate(val_loader)})
+        self.read_back()  # the steps since the last read (a budget's end)
         if self.masking is not None and self.mask_sums["steps"]:
             self._log_mask_epoch(partial=True)
         self.save()

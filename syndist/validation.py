@@ -17,14 +17,45 @@ same ones::
     check_shape("valid", valid, "B×N", sizes)   # same B and N as points
 """
 
+import contextlib
+import contextvars
 import math
 import numbers
 import re
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 
 import torch
 
 _SIZE_TOKEN = re.compile(r"^(?:\d+|[A-Za-z][A-Za-z0-9_]*|\*)$")
+
+_VALUE_CHECKS = contextvars.ContextVar("syndist_value_checks", default=True)
+"""Whether the checks that read a tensor's values run (:func:`value_checks`); on unless a block turns them off."""
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool = True) -> Iterator[None]:
+    """Turn the checks that read a tensor's values on or off inside a ``with`` block (and back after it).
+
+    :func:`check_finite` and :func:`check_positive` on a tensor read a flag back from its device: on a GPU, a
+    synchronisation that waits for every queued kernel. A training step, which passes its batch through
+    dozens of them, runs them off (``run.debug_checks`` turns them back on); a function called
+    directly checks as always. Checks of numbers (on the host) and of shapes and dtypes are never turned off.
+    The setting is the calling thread's (a ``contextvars`` variable, like ``torch.no_grad``).
+
+    Example:
+        >>> with value_checks(False):
+        ...     check_finite("x", torch.tensor(float("nan")))   # not read: no error
+    """
+    token = _VALUE_CHECKS.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _VALUE_CHECKS.reset(token)
+
+
+def value_checks_enabled() -> bool:
+    """Whether the checks that read a tensor's values run here (see :func:`value_checks`)."""
+    return _VALUE_CHECKS.get()
 
 
 def format_shape(shape) -> str:
@@ -115,9 +146,11 @@ def _as_values(name: str, value) -> torch.Tensor:
 def check_finite(name: str, value) -> None:
     """Require finite values (no NaN, no ±inf): ``"k: expected finite values, got nan at index (0, 2)"``.
 
-    ``value`` is a number or a tensor.
+    ``value`` is a number or a tensor; a tensor is not read inside ``value_checks(False)``.
     """
     values = _as_values(name, value)
+    if isinstance(value, torch.Tensor) and not _VALUE_CHECKS.get():
+        return
     ok = torch.isfinite(values) if values.is_floating_point() else torch.ones_like(values, dtype=torch.bool)
     if not bool(ok.all()):
         raise ValueError(f"{name}: expected finite values, got {_first_failure(values, ok)}")
@@ -126,9 +159,11 @@ def check_finite(name: str, value) -> None:
 def check_positive(name: str, value) -> None:
     """Require values > 0 (NaN fails too): ``"aspect_ratio: expected > 0, got -1 at index (1,)"``.
 
-    ``value`` is a number or a tensor.
+    ``value`` is a number or a tensor; a tensor is not read inside ``value_checks(False)``.
     """
     values = _as_values(name, value)
+    if isinstance(value, torch.Tensor) and not _VALUE_CHECKS.get():
+        return
     ok = values > 0
     if not bool(ok.all()):
         raise ValueError(f"{name}: expected > 0, got {_first_failure(values, ok)}")
