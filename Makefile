@@ -11,8 +11,9 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 .PHONY: help install test unit notebooks book lab export check lint bench demo clean
 
 help:
-	@echo "make test   export check, ruff, pytest (package, exercises, chapters under nbval, the book build and"
-	@echo "            its pages in headless Chromium, screenshots in _build/screenshots)"
+	@echo "make test   export check, ruff, pytest: every test, the exercises, the book build (every chapter executed"
+	@echo "            once, failing on a failing cell) and its pages in headless Chromium (_build/screenshots)"
+	@echo "make unit   the fast tier: every test that neither trains, runs a command end to end nor builds the book"
 	@echo "make book   the rendered Jupyter Book in _build/html"
 	@echo "make browser  the pages of the book that make book built, checked in headless Chromium"
 	@echo "make lab    JupyterLab on the repository (book/*.py open as notebooks)"
@@ -38,22 +39,26 @@ check: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check syndist tests bench book exercises/solutions scripts
 
-# Chapters and exercise solutions as notebooks for nbval (it reads .ipynb only; they carry no outputs, so
-# the chapters' own assert cells are what is checked).
+# Chapters and exercise solutions as notebooks, to run one under nbval while working on it (nbval reads .ipynb
+# only; they carry no outputs, so the chapters' own check cells are what is checked). make test does not use
+# them: its book build executes every chapter once and fails on a failing cell.
 notebooks: $(STAMP)
 	rm -rf $(NB)
 	$(BIN)/python -m syndist.literate notebooks $(NB)
 
 # Every temporary file of the tests and the chapters' kernels goes to $(TESTTMP), emptied before and removed
-# after a passing run: nothing is left in /tmp from one run to the next.
+# after a passing run: nothing is left in /tmp from one run to the next. The chapters run once, in the book
+# build of tests/conftest.py (book_html), which fails naming the chapter and the cell.
 TESTTMP := _build/tmp
-test: check lint notebooks
+test: check lint
 	rm -rf $(TESTTMP) && mkdir -p $(TESTTMP)
-	TMPDIR=$(abspath $(TESTTMP)) $(BIN)/python -m pytest tests $(NB)/book --nbval-lax --nbval-current-env --nbval-cell-timeout=600 -p no:cacheprovider
+	TMPDIR=$(abspath $(TESTTMP)) $(BIN)/python -m pytest tests -p no:cacheprovider
 	rm -rf $(TESTTMP)
 
+# The fast tier: leaves out the tests marked slow (the book build, the browser) and train (training runs,
+# commands run end to end); see pyproject.toml's markers.
 unit: $(STAMP)
-	$(BIN)/python -m pytest tests -m "not slow" -p no:cacheprovider
+	$(BIN)/python -m pytest tests -m "not slow and not train" -p no:cacheprovider
 
 book: $(STAMP)
 	$(BIN)/jupyter-book build --all .

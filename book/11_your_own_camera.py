@@ -68,6 +68,7 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera
+from syndist.scenes import write_json, write_png  # appendix B's writers: an error naming the path, fixed bytes
 from syndist.validation import check_positive, check_shape, check_size
 
 NOMINAL_SPEED_KMH = 36.0
@@ -800,12 +801,13 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                 standing += 1
             else:
                 stem = f"{len(names):05d}_{camera_name}"
-                _write_png(out / "rgb_images" / f"{stem}.png", frame)
-                _write_png(out / "previous_images" / f"{stem}_prev.png", previous[0])
-                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels)
-                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
-                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
-                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                write_png(out / "rgb_images" / f"{stem}.png", frame, bgr=True, compression=3)
+                write_png(out / "previous_images" / f"{stem}_prev.png", previous[0], bgr=True,
+                          compression=3)
+                write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels, compression=3)
+                write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
+                write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 names.append(stem)
                 differences.append(float(np.abs(frame.astype(np.int16) - previous[0].astype(np.int16)).mean()))
         previous = (frame, vehicle)
@@ -821,7 +823,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                       stacklevel=2)
     summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error,
                             tuple(still))
-    _write_json(out / "import.json", {
+    write_json(out / "import.json", {
         "source": str(source), "calibration": str(calibration_path),
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
@@ -834,8 +836,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
 
 # %%
 #| hide
-from syndist.deploy import (  # appendix I: the speed log, the GPS track, the frame readers, the writers
-    SpeedLog, _folder_frames, _video_frames, _write_json, _write_png, read_gps_track, read_speed_log)
+from syndist.deploy import (  # appendix I: the speed log, the GPS track, the frame readers
+    SpeedLog, _folder_frames, _video_frames, read_gps_track, read_speed_log)
 
 # %% [markdown]
 # A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import math
 import numbers
+import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -309,18 +310,33 @@ class GenerateConfig:
                 raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
 
 
-def _write_png(path: Path, array: np.ndarray) -> None:
-    """Write a PNG (uint8 H×W×3 RGB → BGR on disk, or uint8/uint16 H×W) with fixed settings: same bytes."""
+def write_png(path: Path, array: np.ndarray, bgr: bool = False, compression: int = 6) -> None:
+    """Write a PNG with fixed settings (the same array writes the same bytes), creating its folder.
+
+    Args:
+        path: the file.
+        array: uint8 H×W×3 RGB (written as BGR, OpenCV's order on disk), or uint8/uint16 H×W.
+        bgr: the H×W×3 array is BGR already, as OpenCV decodes frames (``syndist import``).
+        compression: zlib's level, 0 (none) to 9: 6 for the datasets ``syndist generate`` writes, 3 where
+            speed matters more than size (``syndist import`` and ``predict``).
+
+    Raises:
+        OSError: ``"PATH: could not write the image"`` (``cv2.imwrite`` only returns False).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    if array.ndim == 3:
+    if array.ndim == 3 and not bgr:
         array = np.ascontiguousarray(array[..., ::-1])
-    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
+    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
         raise OSError(f"{path}: could not write the image")
 
 
-def _write_json(path: Path, data) -> None:
+def write_json(path: Path, data) -> None:
+    """Write ``data`` as JSON (indented by two, keys sorted, a final newline: the same data, the same bytes),
+    creating its folder; through a temporary file and a rename, so that a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def to_uint8(image: torch.Tensor) -> np.ndarray:
@@ -420,7 +436,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
                "drives": [drive_kind(config, s) for s in range(config.sequences)],
                "cameras": "FV is WoodScape's real front calibration; MVL, MVR and RV are synthetic",
                "classes": list(CLASS_NAMES)}
-    _write_json(out / "synthetic.json", summary)
+    write_json(out / "synthetic.json", summary)
     return out
 
 
@@ -439,18 +455,18 @@ def _write_woodscape_sequence(config: GenerateConfig, out: Path, sequence: int, 
             vehicle = {"timestamp": str(base_us + offset), "ego_speed": f"{float(world.ego_speed(instant)) * 3.6:.6f}"}
             if previous is not None:
                 stem = f"{sequence * config.frames + k - 1:05d}_{name}"
-                _write_png(out / "rgb_images" / f"{stem}.png", to_uint8(frame.image[0]))
-                _write_png(out / "previous_images" / f"{stem}_prev.png", to_uint8(previous[0].image[0]))
-                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png",
+                write_png(out / "rgb_images" / f"{stem}.png", to_uint8(frame.image[0]))
+                write_png(out / "previous_images" / f"{stem}_prev.png", to_uint8(previous[0].image[0]))
+                write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png",
                            frame.semantic[0].to(torch.uint8).numpy())
-                _write_png(out / "motion_annotations" / "gtLabels" / f"{stem}.png",
+                write_png(out / "motion_annotations" / "gtLabels" / f"{stem}.png",
                            frame.moving[0].to(torch.uint8).numpy())
-                _write_png(out / "distance_gt" / f"{stem}.png", encode_range(frame.range_map[0]))
-                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration)
-                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
-                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                write_png(out / "distance_gt" / f"{stem}.png", encode_range(frame.range_map[0]))
+                write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration)
+                write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 pose = relative_pose(world, camera, instant, previous[2])[0]
-                _write_json(out / "pose_gt" / f"{stem}.json", {"T_prev_from_current": pose.tolist()})
+                write_json(out / "pose_gt" / f"{stem}.json", {"T_prev_from_current": pose.tolist()})
                 lines.append(f"{stem}.png")
             previous = (frame, vehicle, instant)
             bar.update(1)
@@ -515,8 +531,8 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
     stamps = []
     for k, (offset, instant) in enumerate(zip(offsets, times)):
         frame = render(world, view, instant)
-        _write_png(root / "image_02" / "data" / f"{k:010d}.png", to_uint8(frame.image[0]))
-        _write_png(root / "proj_depth" / "groundtruth" / "image_02" / f"{k:010d}.png", encode_range(frame.range_map[0]))
+        write_png(root / "image_02" / "data" / f"{k:010d}.png", to_uint8(frame.image[0]))
+        write_png(root / "proj_depth" / "groundtruth" / "image_02" / f"{k:010d}.png", encode_range(frame.range_map[0]))
         s = float(world.arc_length(instant))
         x, y, psi = (float(v) for v in world.route.pose(s))
         speed = float(world.ego_speed(instant))
@@ -531,7 +547,7 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
         (root / "oxts" / "data" / f"{k:010d}.txt").write_text(line + "\n", encoding="utf-8")
         if k > 0:
             pose = relative_pose(world, camera, instant, times[k - 1])[0]
-            _write_json(root / "pose_gt" / f"{k:010d}.json", {"T_prev_from_current": pose.tolist()})
+            write_json(root / "pose_gt" / f"{k:010d}.json", {"T_prev_from_current": pose.tolist()})
         stamps.append(_kitti_timestamp(base_ns + offset * 1000))
         bar.update(1)
     for folder in ("oxts", "image_02"):
@@ -597,8 +613,8 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera, PinholeCamera
+from syndist.scenes import NUM_CLASSES, WOODSCAPE_CAMERAS  # chapter 02's tables of the classes and cameras
 
-WOODSCAPE_CAMERAS = ("FV", "MVL", "MVR", "RV")
 WOODSCAPE_SIZE = (1280, 966)
 WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
                    "RV": (186, 203, 1105, 630)}
@@ -616,7 +632,6 @@ WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FI
                                              for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
 """Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
 frame ``N`` on. What ``crop=True`` means for the real dataset."""
-NUM_CLASSES = 10
 
 
 class DatasetError(ValueError):
@@ -763,6 +778,25 @@ def sample_crop(boxes: Mapping[str, tuple[int, ...]], name: str) -> tuple[int, .
         if found[1] == camera and best < first <= frame:
             best, chosen = first, box
     return chosen
+
+
+def image_crop(name: str, width: int, height: int, crop: bool | Mapping,
+               source: str) -> tuple[int, int, int, int] | None:
+    """The crop that a run reads an image called ``name`` with: its box among :func:`crop_boxes` (see
+    :func:`sample_crop`), scaled to the image's ``width``×``height`` by :func:`crop_box`, as
+    ``(left, top, width, height)`` in pixels, or ``None`` (no box; KITTI is never cropped).
+
+    Args:
+        name: the image's name (``"06054_RV"``, ``"06054_RV.png"``).
+        width, height: the image's size in pixels.
+        crop: the run's ``data.crop`` (``True``, ``False`` or a mapping of boxes).
+        source: the run's ``data.source``: ``"woodscape"``, ``"synthetic"`` (the first car's boxes
+            throughout) or ``"kitti"``.
+    """
+    if source == "kitti":
+        return None
+    box = sample_crop(crop_boxes(crop, synthetic=source == "synthetic"), name)
+    return None if box is None else crop_box(box, width, height)
 
 # %%
 #| export data

@@ -21,7 +21,7 @@
 # 1. the **calibration files**: `cv2.FileStorage`'s YAML, XML and JSON, read and written, every error naming
 #    the file and the key;
 # 2. the **recording import's validation**: the speed log (a CSV checked line by line and interpolated at
-#    the frames' times) or a GPS track, the frame readers (a video, a folder of images) and the writers;
+#    the frames' times) or a GPS track, and the frame readers (a video, a folder of images);
 # 3. the **ONNX export's plumbing**: the attention and pixel-adaptive layers swapped for forms made of
 #    standard operators, the export itself, and loading a checkpoint for `syndist export-onnx`;
 # 4. **predictions out**: what `syndist predict` writes for a camera of one's own, a point cloud per frame
@@ -50,6 +50,7 @@ import torch
 from syndist.camera import FisheyeCamera, LensFitError, _opencv_matrices
 from syndist.deploy import FRAME_SUFFIXES, FRAMES, RecordingError, point_cloud, write_ply
 from syndist.grading import check, compare
+from syndist.scenes import write_png  # appendix B's writer
 from syndist.validation import check_size
 
 torch.manual_seed(0)
@@ -264,8 +265,10 @@ for path, words in [(folder / "pinhole.yaml", "pinhole"), (missing, "missing key
 #   + \cos\varphi_1\cos\varphi_2\sin^2\frac{\Delta\lambda}{2}}, \qquad v = \frac{d}{\Delta t},$$
 #
 # placed at the interval's middle and checked fix by fix like the speed log. The **frames** come from
-# OpenCV's `VideoCapture`, whose frame rate must be stated, or from a folder of images in name order. The **writers** raise an error naming the path rather than returning
-# `False` as `cv2.imwrite` does.
+# OpenCV's `VideoCapture`, whose frame rate must be stated, or from a folder of images in name order. They
+# are written by the writers of `syndist generate` ([appendix B](b_dataset_formats.py): `write_png`, here
+# with the frames in OpenCV's BGR order and a faster compression, and `write_json`), which raise an error
+# naming the path rather than returning `False` as `cv2.imwrite` does.
 
 # %%
 #| export deploy
@@ -468,18 +471,6 @@ def _folder_frames(folder: Path):
             yield path, frame
 
     return len(paths), frames()
-
-
-def _write_png(path: Path, array: np.ndarray) -> None:
-    """Write a PNG (BGR or single-channel, as OpenCV holds it), or an OSError naming the path."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise OSError(f"{path}: could not write the image")
-
-
-def _write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
 # %% [markdown]
@@ -827,13 +818,11 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
 
 
 def _input_crop(name: str, config, width: int, height: int):
-    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
-    from syndist.data import crop_box, crop_boxes, sample_crop
+    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or
+    None: the run's, ``syndist.data.image_crop`` of its ``data.crop`` and ``data.source``."""
+    from syndist.data import image_crop
 
-    if config.data.source == "kitti":
-        return None
-    box = sample_crop(crop_boxes(config.data.crop, config.data.source == "synthetic"), name)
-    return None if box is None else crop_box(box, width, height)
+    return image_crop(name, width, height, config.data.crop, config.data.source)
 
 
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
@@ -955,7 +944,7 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
             if video is None:
                 for suffix, picture in pictures.items():
                     target = out / f"{name}_{suffix}.png"
-                    _write_png(target, picture[..., ::-1] if picture.ndim == 3 else picture)
+                    write_png(target, picture, compression=3)
                     written.append(target)
             elif write_video:
                 panel = np.concatenate([(image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)]

@@ -256,7 +256,22 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _predict_parser(sub: argparse._SubParsersAction) -> None:
+def _video_suffixes() -> tuple[str, ...]:
+    """The suffixes that ``predict`` reads as a video, ``syndist.deploy.VIDEO_SUFFIXES`` (chapter 11), imported
+    only when ``predict`` is the command; none while chapter 11's module is not built."""
+    try:
+        from syndist.deploy import VIDEO_SUFFIXES
+    except ModuleNotFoundError as error:
+        if error.name != "syndist.deploy":
+            raise
+        return ()
+    return VIDEO_SUFFIXES
+
+
+def _predict_parser(sub: argparse._SubParsersAction, with_videos: bool) -> None:
+    """The ``predict`` command; with ``with_videos`` (``predict`` is the command), its help lists the video
+    suffixes, which ``syndist.deploy`` holds (imported only then: it imports torch)."""
+    videos = _video_suffixes() if with_videos else ()
     parser = sub.add_parser(
         "predict", help="predict distance and semantics for images or a video; point clouds",
         description="Colourised distance and segmentation PNGs, and the raw distance as a 16-bit PNG (metres × "
@@ -267,8 +282,8 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
         "or the vehicle frame (syndist.deploy, chapter 11).",
     )
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
-    parser.add_argument("--input", required=True, help="a PNG or JPEG image, a folder of them, or a video file (" +
-                        ", ".join(_VIDEO_SUFFIXES) + ")")
+    parser.add_argument("--input", required=True, help="a PNG or JPEG image, a folder of them, or a video file" +
+                        (f" ({', '.join(videos)})" if videos else ""))
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--max-distance", type=float, default=40.0, help="top of the colour scale, metres")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -290,14 +305,13 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_cmd_predict)
 
 
-_VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")  # syndist.deploy.VIDEO_SUFFIXES
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # a folder's images: PNG, or JPEG (KITTI's monodepth2 copies)
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     train = _optional("syndist.train", "chapter 09")
     source = Path(args.input)
-    is_video = source.suffix.lower() in _VIDEO_SUFFIXES
+    is_video = source.suffix.lower() in _video_suffixes()
     inputs = [source] if is_video else sorted(p for p in source.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES) \
         if source.is_dir() else [source]
     if not inputs or not all(p.is_file() for p in inputs):
@@ -554,7 +568,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _generate_parser(sub, with_options=command == "generate")
     _train_parser(sub)
     _evaluate_parser(sub)
-    _predict_parser(sub)
+    _predict_parser(sub, with_videos=command == "predict")
     _import_parser(sub)
     _export_onnx_parser(sub, with_options=command == "export-onnx")
     _benchmark_parser(sub)

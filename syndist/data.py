@@ -29,8 +29,8 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera, PinholeCamera
+from syndist.scenes import NUM_CLASSES, WOODSCAPE_CAMERAS  # chapter 02's tables of the classes and cameras
 
-WOODSCAPE_CAMERAS = ("FV", "MVL", "MVR", "RV")
 WOODSCAPE_SIZE = (1280, 966)
 WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
                    "RV": (186, 203, 1105, 630)}
@@ -48,7 +48,6 @@ WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FI
                                              for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
 """Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
 frame ``N`` on. What ``crop=True`` means for the real dataset."""
-NUM_CLASSES = 10
 
 
 class DatasetError(ValueError):
@@ -195,6 +194,25 @@ def sample_crop(boxes: Mapping[str, tuple[int, ...]], name: str) -> tuple[int, .
         if found[1] == camera and best < first <= frame:
             best, chosen = first, box
     return chosen
+
+
+def image_crop(name: str, width: int, height: int, crop: bool | Mapping,
+               source: str) -> tuple[int, int, int, int] | None:
+    """The crop that a run reads an image called ``name`` with: its box among :func:`crop_boxes` (see
+    :func:`sample_crop`), scaled to the image's ``width``×``height`` by :func:`crop_box`, as
+    ``(left, top, width, height)`` in pixels, or ``None`` (no box; KITTI is never cropped).
+
+    Args:
+        name: the image's name (``"06054_RV"``, ``"06054_RV.png"``).
+        width, height: the image's size in pixels.
+        crop: the run's ``data.crop`` (``True``, ``False`` or a mapping of boxes).
+        source: the run's ``data.source``: ``"woodscape"``, ``"synthetic"`` (the first car's boxes
+            throughout) or ``"kitti"``.
+    """
+    if source == "kitti":
+        return None
+    box = sample_crop(crop_boxes(crop, synthetic=source == "synthetic"), name)
+    return None if box is None else crop_box(box, width, height)
 
 
 # %% book/b_dataset_formats.py, cell 13

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera
+from syndist.scenes import write_json, write_png  # appendix B's writers: an error naming the path, fixed bytes
 from syndist.validation import check_positive, check_shape, check_size
 
 NOMINAL_SPEED_KMH = 36.0
@@ -166,12 +167,13 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                 standing += 1
             else:
                 stem = f"{len(names):05d}_{camera_name}"
-                _write_png(out / "rgb_images" / f"{stem}.png", frame)
-                _write_png(out / "previous_images" / f"{stem}_prev.png", previous[0])
-                _write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels)
-                _write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
-                _write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
-                _write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
+                write_png(out / "rgb_images" / f"{stem}.png", frame, bgr=True, compression=3)
+                write_png(out / "previous_images" / f"{stem}_prev.png", previous[0], bgr=True,
+                          compression=3)
+                write_png(out / "semantic_annotations" / "gtLabels" / f"{stem}.png", labels, compression=3)
+                write_json(out / "calibration_data" / "calibration" / f"{stem}.json", calibration_json)
+                write_json(out / "vehicle_data" / "rgb_images" / f"{stem}.json", vehicle)
+                write_json(out / "vehicle_data" / "previous_images" / f"{stem}.json", previous[1])
                 names.append(stem)
                 differences.append(float(np.abs(frame.astype(np.int16) - previous[0].astype(np.int16)).mean()))
         previous = (frame, vehicle)
@@ -187,7 +189,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
                       stacklevel=2)
     summary = ImportSummary(out, decoded_frames, len(names), standing, log is not None, camera.fit_report.max_error,
                             tuple(still))
-    _write_json(out / "import.json", {
+    write_json(out / "import.json", {
         "source": str(source), "calibration": str(calibration_path),
         "speed": None if log_path is None else str(log_path), "speed_from": "gps" if gps is not None else "log",
         "fps": fps, "every": every, "frames": decoded_frames, "samples": len(names), "standing_skipped": standing,
@@ -467,18 +469,6 @@ def _folder_frames(folder: Path):
     return len(paths), frames()
 
 
-def _write_png(path: Path, array: np.ndarray) -> None:
-    """Write a PNG (BGR or single-channel, as OpenCV holds it), or an OSError naming the path."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), array, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise OSError(f"{path}: could not write the image")
-
-
-def _write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-
-
 # %% book/i_your_own_data.py, cell 15
 import contextlib
 import io
@@ -689,13 +679,11 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
 
 
 def _input_crop(name: str, config, width: int, height: int):
-    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or None."""
-    from syndist.data import crop_box, crop_boxes, sample_crop
+    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or
+    None: the run's, ``syndist.data.image_crop`` of its ``data.crop`` and ``data.source``."""
+    from syndist.data import image_crop
 
-    if config.data.source == "kitti":
-        return None
-    box = sample_crop(crop_boxes(config.data.crop, config.data.source == "synthetic"), name)
-    return None if box is None else crop_box(box, width, height)
+    return image_crop(name, width, height, config.data.crop, config.data.source)
 
 
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
@@ -817,7 +805,7 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
             if video is None:
                 for suffix, picture in pictures.items():
                     target = out / f"{name}_{suffix}.png"
-                    _write_png(target, picture[..., ::-1] if picture.ndim == 3 else picture)
+                    write_png(target, picture, compression=3)
                     written.append(target)
             elif write_video:
                 panel = np.concatenate([(image[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)]

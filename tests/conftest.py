@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from book_build import build_book, failure_message
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,10 +40,11 @@ def module_tmp(tmp_path_factory, request) -> Path:
 def book_html() -> Path:
     """The rendered book, built once per test session and shared by every test that reads it.
 
-    The build executes every chapter (what `make book` does, into the same `_build/html`), failing on any
-    failing cell; it takes minutes, so tests/test_book.py and tests/test_browser.py read one build.
-    `SYNDIST_BOOK_HTML=path/to/html` reads a book built beforehand instead (to rerun the page checks
-    without executing the chapters again).
+    The build executes every chapter (what `make book` does, into the same `_build/html`), failing on the
+    first failing cell: it is the one run of the chapters in `make test`, and its failure names the chapter
+    and the cell (tests/book_build.py). It takes minutes, so tests/test_book.py and tests/test_browser.py
+    read one build. `SYNDIST_BOOK_HTML=path/to/html` reads a book built beforehand instead (to rerun the page
+    checks without executing the chapters again).
 
     Returns:
         The folder holding `index.html`.
@@ -54,13 +54,7 @@ def book_html() -> Path:
         html = Path(prebuilt).resolve()
         assert (html / "index.html").is_file(), f"SYNDIST_BOOK_HTML={prebuilt}: no index.html there"
         return html
-    jupyter_book = Path(sys.executable).with_name("jupyter-book")
-    # A kernel started with MPLBACKEND=Agg (as scripts and nbval runs often set it) shows no figure at all.
-    env = {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
-    result = subprocess.run(
-        [str(jupyter_book), "build", "--all", str(ROOT), "--path-output", str(ROOT)],
-        capture_output=True, text=True, timeout=1800, env=env,
-    )
+    result = build_book(ROOT)
     if result.returncode != 0:
-        pytest.fail("the book does not build:\n" + result.stdout[-4000:] + result.stderr[-4000:], pytrace=False)
+        pytest.fail(failure_message(result.stdout + result.stderr, ROOT), pytrace=False)
     return ROOT / "_build" / "html"

@@ -1,7 +1,8 @@
 """The book builds from the chapters, failing on any failing cell, and every chapter page shows figures.
 
 The build (the `book_html` fixture in tests/conftest.py) executes every chapter as `make book` does, once
-per session: tests/test_browser.py reads the same build.
+per session: tests/test_browser.py reads the same build. It is the one run of the chapters in `make test`,
+so it must fail on a failing cell and say which (tests/book_build.py).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import re
 from pathlib import Path
 
 import pytest
+import yaml
+from book_build import build_book, failure_message
 
 from syndist.literate import chapter_files, read_chapter_file
 
@@ -25,6 +28,88 @@ def toc_files() -> list[str]:
 def test_every_chapter_is_in_the_toc():
     chapters = {f"book/{p.stem}" for p in chapter_files(ROOT)}
     assert chapters == set(toc_files())
+
+
+def test_the_build_executes_every_chapter_and_stops_at_a_failing_cell():
+    """The book build is what runs the chapters' check cells in `make test`: it must execute every page on
+    every build (no cache that skips a chapter) and fail on an error (the default only warns)."""
+    execute = yaml.safe_load((ROOT / "_config.yml").read_text(encoding="utf-8"))["execute"]
+    assert execute["execute_notebooks"] == "force"
+    assert execute["raise_on_error"] is True and execute["allow_errors"] is False
+
+
+TOY_CHAPTERS = {
+    "00_intro.py": "# %% [markdown]\n# # Intro\n\n# %%\nprint('hello')\n",
+    "01_bad.py": ("# %% [markdown]\n# # Bad\n\n# %%\nx = 1\n\n# %%\n#| hide\nfrom syndist.grading import check\n"
+                  "check(x == 2, 'x is two')\n\n# %%\nprint('never run')\n"),
+}
+
+
+def toy_book(root: Path) -> Path:
+    """A two-page book under `root` read and executed with the book's own settings (`_config.yml`'s
+    `execute` and reader); its second chapter's cell 3 (line 7) fails a check."""
+    config = yaml.safe_load((ROOT / "_config.yml").read_text(encoding="utf-8"))
+    sphinx = {k: config["sphinx"]["config"][k] for k in ("nb_custom_formats", "nb_execution_show_tb")}
+    toy = {"title": "toy", "only_build_toc_files": True, "execute": config["execute"], "sphinx": {"config": sphinx}}
+    (root / "_config.yml").write_text(yaml.safe_dump(toy), encoding="utf-8")
+    (root / "_toc.yml").write_text("format: jb-book\nroot: book/00_intro\nchapters:\n  - file: book/01_bad\n")
+    (root / "book").mkdir()
+    for name, text in TOY_CHAPTERS.items():
+        (root / "book" / name).write_text(text, encoding="utf-8")
+    return root
+
+
+# What jupyter-book 1.0 prints when a cell fails (colours and most of Sphinx's traceback left out).
+FAILED_BUILD = """\
+\x1b[91mException occurred:\x1b[39;49;00m
+myst_nb.core.execute.base.ExecutionError: {chapter}
+Traceback (most recent call last):
+  File "nbclient/client.py", line 918, in _check_raise_for_error
+    raise CellExecutionError.from_cell_and_msg(cell, exec_reply_content)
+nbclient.exceptions.CellExecutionError: An error occurred while executing the following cell:
+------------------
+from syndist.grading import check
+check(x == 2, 'x is two')
+------------------
+
+
+\x1b[31m---------------------------------------------------------------------------\x1b[39m
+\x1b[31mAssertionError\x1b[39m                            Traceback (most recent call last)
+Cell In[2], line 2
+      1 from syndist.grading import check
+----> 2 check(x == 2, 'x is two')
+
+\x1b[31mAssertionError\x1b[39m: ✗ x is two
+
+
+The above exception was the direct cause of the following exception:
+
+Traceback (most recent call last):
+myst_nb.core.execute.base.ExecutionError: {chapter}
+RuntimeError: There was an error in building your book. Look above for the cause.
+"""
+
+
+def test_a_failed_build_names_the_chapter_and_the_cell(tmp_path):
+    root = toy_book(tmp_path)
+    message = failure_message(FAILED_BUILD.format(chapter=root / "book" / "01_bad.py"), root)
+    assert message.startswith("book/01_bad.py, cell 3 (line 7) fails: AssertionError: ✗ x is two\n"), message
+    assert "check(x == 2, 'x is two')" in message and "\x1b" not in message
+    timed_out = (f"myst_nb.core.execute.base.ExecutionError: {root / 'book' / '01_bad.py'}\nTraceback:\n"
+                 "nbclient.exceptions.CellTimeoutError: A cell timed out while it was being executed, after 600 s.\n")
+    assert failure_message(timed_out, root) == ("book/01_bad.py does not execute: nbclient.exceptions."
+                                                "CellTimeoutError: A cell timed out while it was being executed, "
+                                                "after 600 s.")
+    assert failure_message("Extension error: no such extension", root).startswith("the book does not build:\n")
+
+
+@pytest.mark.slow  # ten seconds or more: two kernels
+def test_a_failing_cell_fails_the_build_naming_its_chapter_and_cell(tmp_path):
+    root = toy_book(tmp_path)
+    result = build_book(root, timeout=600)
+    assert result.returncode != 0, "a failing check cell did not fail the build"
+    message = failure_message(result.stdout + result.stderr, root)
+    assert message.startswith("book/01_bad.py, cell 3 (line 7) fails: AssertionError: ✗ x is two\n"), message
 
 
 @pytest.mark.slow

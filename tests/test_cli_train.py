@@ -23,6 +23,7 @@ def test_help(command, capsys):
     assert "--checkpoint" in capsys.readouterr().out or command == "train"
 
 
+@pytest.mark.train
 def test_train_evaluate_predict(tmp_path, capsys):
     run = tmp_path / "run"
     overrides = [o for o in tiny_overrides(run, "schedule.max_steps=2") if not o.startswith("run.out=")]
@@ -78,6 +79,7 @@ def test_train_evaluate_predict(tmp_path, capsys):
     assert distance.max() - distance.min() > 10 / 256  # a map, not a constant the encoding would hide errors in
 
 
+@pytest.mark.train
 def test_resume_auto_continues(tmp_path):
     run = tmp_path / "run"
     overrides = [o for o in tiny_overrides(run, "schedule.max_steps=1") if not o.startswith("run.out=")]

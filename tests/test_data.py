@@ -458,3 +458,15 @@ def test_kitti_pose_gt_is_validated(kitti):
     path.write_text(json.dumps({"T_prev_from_current": [[0.0] * 3] * 4}))
     with pytest.raises(data.DatasetError, match=rf"{path}: T_prev_from_current: expected a 4×4 list"):
         dataset[0]
+
+
+def test_image_crop_is_the_runs_box_scaled_to_the_image():
+    """The box of the image's camera and frame id (the second car's from frame 6054, the first car's for the
+    synthetic world), scaled from 1280×966; none for KITTI or without cropping."""
+    assert data.image_crop("06054_RV", 1280, 966, True, "woodscape") == (285, 187, 715, 385)  # the second car's
+    assert data.image_crop("06054_RV.png", 1280, 966, True, "synthetic") == (186, 203, 919, 427)  # the first car's
+    assert data.image_crop("00012_FV", 640, 483, True, "woodscape") == (57, 55, 531, 250)  # half of 114, 110, …
+    assert data.image_crop("00012_FV", 640, 483, {"RV": (0, 0, 640, 483)}, "woodscape") is None  # no FV box
+    assert data.image_crop("00012_RV", 640, 483, {"RV": (0, 0, 640, 484)}, "woodscape") == (0, 0, 320, 242)
+    assert data.image_crop("00012_FV", 640, 483, False, "woodscape") is None
+    assert data.image_crop("0000000012", 640, 192, True, "kitti") is None

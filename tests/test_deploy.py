@@ -252,6 +252,7 @@ def test_exportable_layers_give_the_same_values_and_are_undone():
     torch.testing.assert_close(reference["semantic"], fast["semantic"], atol=1e-4, rtol=1e-5)
 
 
+@pytest.mark.slow  # about a minute: the full network exported, then run by onnxruntime
 def test_onnx_export_runs_in_onnxruntime_to_the_same_outputs(tmp_path):
     pytest.importorskip("onnxscript", reason="the ONNX exporter needs onnxscript (pip install 'syndist[onnx]')")
     ort = pytest.importorskip("onnxruntime", reason="needs onnxruntime (pip install 'syndist[onnx]')")

@@ -50,6 +50,7 @@ def _overrides(out: Path) -> list[str]:
                           "run.eval_every=100000")
 
 
+@pytest.mark.train
 def test_sigkill_mid_checkpoint_then_resume_leaves_nothing_behind_and_logs_each_step_once(tmp_path):
     out, marker = tmp_path / "run", tmp_path / "writing"
     script = tmp_path / "child.py"

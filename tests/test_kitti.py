@@ -139,6 +139,7 @@ def test_a_truncated_jpeg_is_named(release, tmp_path):
         data.read_image(path.with_name("0000000009.jpg"))
 
 
+@pytest.mark.train
 def test_train_evaluate_predict_through_the_cli(release, tmp_path, capsys):
     """configs/kitti.yaml on the release: training validates on a split with a frame without depth (it
     is skipped and counted, not a crash), `syndist evaluate --layout kitti` measures by monodepth2's protocol

@@ -45,7 +45,7 @@ def random_labels(generator: torch.Generator, B: int = 2, H: int = 7, W: int = 9
 
 
 def test_dynamic_classes_are_woodscapes_movers():
-    assert DYNAMIC_CLASSES == SCENE_DYNAMIC_CLASSES
+    assert DYNAMIC_CLASSES is SCENE_DYNAMIC_CLASSES  # one table of the classes, chapter 02's
     assert [CLASS_NAMES[c] for c in DYNAMIC_CLASSES] == ["person", "rider", "vehicles", "bicycle", "motorcycle"]
 
 
@@ -68,7 +68,7 @@ def eq8_by_loops(target, warped, valid, classes) -> torch.Tensor:
 
 @pytest.mark.parametrize("sources", [1, 2, 3])
 @pytest.mark.parametrize("with_valid", [False, True])
-def test_dynamic_mask_is_eq8_pixel_by_pixel(sources, with_valid):
+def test_dynamic_mask_is_eq7_pixel_by_pixel(sources, with_valid):
     g = torch.Generator().manual_seed(10 * sources + with_valid)
     target = random_labels(g)
     warped = [random_labels(g) for _ in range(sources)]

@@ -19,7 +19,7 @@ from syndist.camera import FisheyeCamera, write_opencv_fisheye
 from syndist.scenes import FRAME_INTERVAL, LANEMARKS, ROAD, World, render, trace, woodscape_camera
 from tests.train_helpers import TINY
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.train]  # every test reads a run that trained
 
 SIZE = (128, 96)  # the recording
 NETWORK = (64, 32)  # the network (TINY's data.width, data.height)

@@ -23,6 +23,7 @@ def imagenet_file(tmp_path):
     return path, state
 
 
+@pytest.mark.train
 def test_pretrained_initialises_and_is_never_read_again(imagenet_file, tmp_path, capsys):
     path, state = imagenet_file
     run = tmp_path / "run"

@@ -486,3 +486,41 @@ def test_generate_first_turn_writes_frames_in_the_turn(tmp_path):
     assert rotation_degrees(straight) < 0.05
     with pytest.raises(ValueError, match=r"^first_turn: expected 10 ≤ metres ≤ 30 or None, got 5.0$"):
         scenes.GenerateConfig(out=tmp_path, first_turn=5.0).validate()
+
+
+def test_the_class_table_is_woodscapes_and_held_once():
+    """The ten classes of CONTRIBUTING.md, by id, with one colour each; the readers and the masks use this
+    very table (the same objects), not copies of it."""
+    from syndist import data, masking
+
+    assert scenes.CLASS_NAMES == ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle",
+                                  "motorcycle", "traffic_sign")
+    assert scenes.NUM_CLASSES == 10 and scenes.DYNAMIC_CLASSES == (4, 5, 6, 7, 8)
+    colours = scenes.CLASS_COLOURS
+    assert colours.shape == (10, 3) and colours.dtype == np.uint8
+    assert len({tuple(c) for c in colours}) == 10  # a colour tells its class
+    assert masking.DYNAMIC_CLASSES is scenes.DYNAMIC_CLASSES
+    assert masking.NUM_CLASSES is data.NUM_CLASSES is scenes.NUM_CLASSES
+    assert data.WOODSCAPE_CAMERAS is scenes.WOODSCAPE_CAMERAS
+
+
+def test_writers_keep_channels_and_bytes(tmp_path):
+    """`write_png` writes an RGB array as RGB (OpenCV reads it back as BGR), a BGR one with `bgr=True` as is,
+    at the zlib level asked for; `write_json` writes sorted, indented JSON with a final newline, leaving no
+    temporary file."""
+    rgb = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    scenes.write_png(tmp_path / "a" / "rgb.png", rgb)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "a" / "rgb.png"))[..., ::-1], rgb)
+    scenes.write_png(tmp_path / "bgr.png", rgb, bgr=True, compression=3)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "bgr.png")), rgb)
+    ok, expected = cv2.imencode(".png", rgb, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    assert ok and (tmp_path / "bgr.png").read_bytes() == expected.tobytes()
+    ok, expected = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    assert ok and (tmp_path / "a" / "rgb.png").read_bytes() == expected.tobytes()
+    depth = np.arange(35, dtype=np.uint16).reshape(5, 7) * 1000
+    scenes.write_png(tmp_path / "depth.png", depth)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "depth.png"), cv2.IMREAD_UNCHANGED), depth)
+    scenes.write_json(tmp_path / "b" / "x.json", {"b": [1, 2], "a": "1"})
+    written = (tmp_path / "b" / "x.json").read_text(encoding="utf-8")
+    assert written == '{\n  "a": "1",\n  "b": [\n    1,\n    2\n  ]\n}\n'
+    assert [p.name for p in (tmp_path / "b").iterdir()] == ["x.json"]

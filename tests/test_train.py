@@ -277,6 +277,7 @@ def _trainer(out, *extra):
     return Trainer(load_config(None, tiny_overrides(out, *extra)))
 
 
+@pytest.mark.train
 def test_two_steps_save_resume_two_steps_equals_four_steps(tmp_path):
     straight = _trainer(tmp_path / "straight", "schedule.max_steps=4")
     straight.fit()
@@ -298,6 +299,7 @@ def test_two_steps_save_resume_two_steps_equals_four_steps(tmp_path):
     assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
 
 
+@pytest.mark.train
 def test_wall_clock_budget_counts_the_time_before_a_resume(tmp_path):
     """A resumed run's ``schedule.max_minutes`` is the whole training's: the checkpoint carries its time on."""
     first = _trainer(tmp_path, "schedule.max_steps=2")
@@ -318,6 +320,7 @@ def test_wall_clock_budget_counts_the_time_before_a_resume(tmp_path):
     assert spent < load_checkpoint(train.latest_checkpoint(tmp_path))["seconds"] <= result["seconds"]
 
 
+@pytest.mark.train
 def test_nan_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
     trainer = _trainer(tmp_path, "schedule.max_steps=3", "run.checkpoint_every=1")
     calls = {"n": 0}

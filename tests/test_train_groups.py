@@ -94,6 +94,7 @@ def test_one_group_state_is_regrouped_exactly(tmp_path, name):
                 assert torch.equal(phi, slow_old[id(p)])
 
 
+@pytest.mark.train
 def test_resume_keeps_the_groups_and_their_rates(tmp_path):
     overrides = tiny_overrides(tmp_path / "run", *MTL, "schedule.max_steps=2", "optim.weighting_lr=0.05",
                                "run.checkpoint_every=1")
@@ -144,6 +145,7 @@ def _train_sigma_alone(tmp_path, weighting_lr, steps: int) -> dict[str, float]:
     return {k: float(v) for k, v in weighting.sigmas().items()}
 
 
+@pytest.mark.train
 def test_sigma_reaches_its_optimum_with_its_own_rate_and_not_with_the_networks(tmp_path):
     optimum = {k: float(optimal_sigma(torch.tensor(v), "paper")) for k, v in FIXED_LOSSES.items()}
     own = _train_sigma_alone(tmp_path / "own", 1e-2, 300)  # the default optim.weighting_lr
@@ -192,6 +194,7 @@ def test_static_pixels_mask_objects_warped_from_both_sources(tmp_path, monkeypat
                 assert bool(keep[b, 0, i, j]) == (not moving), (b, i, j)
 
 
+@pytest.mark.train
 def test_the_log_says_what_the_mask_removed_each_epoch(tmp_path):
     overrides = tiny_overrides(tmp_path, *MTL, "masking.use_masking=true", "masking.start_epoch=1",
                                "masking.epsilon=1.0", "masking.ground_truth_labels=true", "schedule.max_steps=10",

@@ -44,6 +44,7 @@ def _panels(folder) -> dict[str, list[tuple[int, np.ndarray]]]:
     return out, events.Tags()["scalars"]
 
 
+@pytest.mark.train
 def test_tensorboard_writes_scalars_and_image_panels(tmp_path):
     # Two steps, panels at each; every pixel predicted "vehicles" and every image selected as moving: the
     # semantics panel is the vehicles' colour everywhere and μ removes every pixel.
@@ -75,6 +76,7 @@ def test_tensorboard_writes_scalars_and_image_panels(tmp_path):
     assert nearest.max() <= 12  # every pixel is a colour of the distance map's scale
 
 
+@pytest.mark.train
 def test_image_panels_follow_the_evaluations_by_default(tmp_path):
     # run.image_every unset: at step 1 and at each evaluation (run.eval_every); no μ without masking.
     trainer = _trainer(tmp_path, "schedule.max_steps=3", "run.tensorboard=true", "run.eval_every=2")
@@ -122,6 +124,7 @@ def _out_of_memory_on_call(monkeypatch, n):
     return calls
 
 
+@pytest.mark.train
 def test_out_of_memory_names_the_step_and_the_remedies_and_keeps_the_checkpoint(tmp_path, monkeypatch):
     # Batches of 4 in micro-batches of 2: the second micro-batch of step 2 fails after the first's backward.
     trainer = _trainer(tmp_path, "data.batch_size=4", "data.micro_batch_size=2", "schedule.max_steps=3",
@@ -142,6 +145,7 @@ def test_out_of_memory_names_the_step_and_the_remedies_and_keeps_the_checkpoint(
     assert all(p.grad is None for p in trainer.objective.parameters())  # the half-accumulated gradients freed
 
 
+@pytest.mark.train
 def test_out_of_memory_in_the_command_is_a_message_and_exit_status_1(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
     overrides = [o for o in tiny_overrides(run, "schedule.max_steps=1", "run.precision=bf16") if "run.out=" not in o]
@@ -153,6 +157,7 @@ def test_out_of_memory_in_the_command_is_a_message_and_exit_status_1(tmp_path, m
     assert not (run / "checkpoints").exists()
 
 
+@pytest.mark.train
 def test_out_of_memory_in_the_evaluation_is_named(tmp_path, monkeypatch):
     trainer = _trainer(tmp_path, "schedule.max_steps=2", "run.eval_every=1", "run.checkpoint_every=1")
 
@@ -166,6 +171,7 @@ def test_out_of_memory_in_the_evaluation_is_named(tmp_path, monkeypatch):
 
 
 # -- the progress bar ------------------------------------------------------------------------------------
+@pytest.mark.train
 def test_progress_bar_shows_step_loss_images_per_second_and_time_left(tmp_path, capsys):
     # With a wall-clock budget the bar's total is not the whole schedule: the time left is its own field.
     _trainer(tmp_path, "schedule.max_steps=2", "schedule.max_minutes=30").fit()
@@ -174,6 +180,7 @@ def test_progress_bar_shows_step_loss_images_per_second_and_time_left(tmp_path, 
 
 
 # -- bad input: what the other test files leave out -------------------------------------------------------
+@pytest.mark.train
 def test_nan_skip_counts_and_stops_after_max_skipped_in_a_row(tmp_path, monkeypatch):
     # Non-finite losses at updates 0, 2 and 3 with run.max_skipped=1: 0 is skipped, 1 trains (the count
     # starts again), 2 is skipped, 3 is the second in a row and stops the run naming it.

@@ -205,6 +205,7 @@ def test_photometric_validation_leaves_the_run_as_it_was(release):
     assert train.photometric_validation(objective, loader, seed=7) == first  # seeded: the same every time
 
 
+@pytest.mark.train
 def test_train_resume_evaluate_predict_on_the_release(release, tmp_path, capsys):
     """`syndist train` with the authors' split files validates (photometric loss and mIoU) where the old code
     stopped at the first evaluation; `--resume auto` goes on past the next; `evaluate` reports the same
@@ -273,6 +274,7 @@ def test_bad_input_stops_the_run_before_anything_is_written(release, tmp_path, c
     assert not run.exists()
 
 
+@pytest.mark.train
 def test_a_missing_validation_split_is_said_and_training_goes_on(release, tmp_path, capsys):
     """Without val.txt (the release has none in its folder) the run trains without validation and says so."""
     root = tmp_path / "woodscape"
