@@ -654,15 +654,17 @@ def run_dynamics(run: str | Path) -> dict:
 # %% [markdown]
 # ## 4 · The tables, measured
 #
-# The committed ablation trains the rows of the three tables, Table 2's six with the crossed row "L1, one
-# scale" and Table 3's three fixed shapes and Table 1's segmentation-only network, on the laptop benchmark
+# The ablation's command (README) trains the rows of the three tables, Table 2's six with the crossed row "L1,
+# one scale" and Table 3's three fixed shapes and Table 1's segmentation-only network, on the laptop benchmark
 # from `configs/ablation_laptop.yaml`, paired by seed, and evaluates each run on the benchmark's test images
-# (40 m cap, no median scaling). `syndist ablate` writes each run's small outputs (`metrics.json`,
-# `config.yaml`, `log.jsonl`) into `results/ablation/runs/ROW/seed_K/` as it finishes, and its checkpoints
-# beside them (ignored by git), so an interrupted ablation resumes from a fresh clone with the command it
-# printed: the runs already there are skipped. The cell below reads `results/ablation/results.json`, prints
-# the commands and commits that made it and which runs have finished, checks that the summary is what the
-# runs say, and shows the tables beside the paper's changes.
+# (40 m cap, no median scaling). The rows that decide the most run first (SynDistNet, the distance-only
+# network with the robust loss, SynDistNet without the mask, the fixed α = 1), then the rest. `syndist ablate`
+# writes each run's small outputs (`metrics.json`, `config.yaml`, `log.jsonl`) into
+# `results/ablation/runs/ROW/seed_K/` as it finishes, and its checkpoints beside them (ignored by git), so an
+# interrupted ablation resumes from a fresh clone with the command it printed: the runs already there are
+# skipped. The cell below reads `results/ablation/results.json`, prints the commands and commits that made it
+# and which runs have finished, checks that the summary is what the runs say, and shows the tables beside the
+# paper's changes.
 #
 # What every row shares is the course's own, not the paper's: it is what lets a 128×64 network learn in
 # 900 updates on two CPU cores, and chapter 09 measures each piece. The output starts at 2 m
@@ -774,7 +776,7 @@ alphas = {(n, s): d["alpha"] for n in runs for s, d in dynamics.get(n, {}).items
 print("final α of the adaptive rows (from 1.0):", {f"{n}/{s}": round(a, 3) for (n, s), a in sorted(alphas.items())})
 scales = {d["scale"] for n in runs for d in dynamics.get(n, {}).values() if "scale" in d}
 print("c of the robust loss in every run that has one:", sorted(round(c, 6) for c in scales),
-      "(fixed, as in the paper: loss.learn_scale learns it)")
+      "(fixed, as in the paper; loss.learn_scale=true would learn it)")
 masked = {(n, s): d for n in runs for s, d in dynamics.get(n, {}).items() if "mask_epochs" in d}
 for (n, s), d in sorted(masked.items()):
     epochs = " ".join(f"{100 * e['pixels']:.2f}/{100 * e['images']:.0f}" for e in d["mask_epochs"])
@@ -914,9 +916,32 @@ for key in ("moving_abs_rel", "abs_rel", "rmse"):
         if c is not None:
             print(f"lead-car drives, {label:30s} Δ {COLUMN_NAMES[key]:15s} {c['mean']:+.3f} ± "
                   f"{c['half_width']:.3f} (n = {c['n']})")
-if "constant" in lead_baseline:
-    print("lead-car drives, constant baseline:", {k: round(lead_baseline["constant"][k], 3)
-                                                  for k in ("moving_abs_rel", "abs_rel", "rmse")})
+for name, per_seed in lead_runs.items():
+    if per_seed:
+        print(f"lead-car drives, {ABLATION_ROWS[name].label:30s} mean over {len(per_seed)} seeds:",
+              {k: round(float(np.mean([m[k] for m in per_seed.values()])), 3) for k in ("moving_abs_rel", "abs_rel", "rmse")})
+for b in ("constant", "row_median"):
+    if b in lead_baseline:
+        print(f"lead-car drives, {b.replace('_', ' ')} baseline:",
+              {k: round(lead_baseline[b][k], 3) for k in ("moving_abs_rel", "abs_rel", "rmse")})
+
+# %% [markdown]
+# How to read these cells. A step whose interval excludes zero in the paper's direction *confirms* it on
+# this benchmark and budget; one whose interval excludes zero the other way *refutes* it here, which says
+# something about a synthetic street after 900 updates at 128×64, not about WoodScape after 17 epochs; one
+# whose interval lies within ±3 % of the row's RMSE is *negligible* here; anything else is *undecided*,
+# and the number of seeds printed beside it is what the spread between seeds so far says would decide
+# it. Every verdict, every interval and every count of seeds above is computed from the committed runs;
+# the ablation's commands continue the missing ones, and the cells reread them. What does not depend on
+# the number of seeds is checked rather than read: every run learnt (none below the constant, every row
+# beating the per-row median), the σ's ended near the optima their final losses imply, α left 1, and the
+# mask removed pixels, so the paper's three learnable parts are seen to act in every run that has them.
+#
+# The lead-car drives are the paper's strongest case for the mask, and the prediction is a large drop of
+# Abs Rel on moving pixels with the mask. Two things stand against a large effect here: after 900 updates
+# the network's moving-pixel error is of the order of the constant baseline's on those drives (printed
+# above), and the mask removes the selected images' dynamic pixels only, a small share of an epoch's pixels
+# (section 5). The printed change with its interval is what the runs show.
 
 # %% [markdown]
 # ## 7 · The full ablation on a GPU
