@@ -141,7 +141,8 @@ COURSE = [
     ("08", "08 · multi-task weighting", "the semantic loss, homoscedastic uncertainty", "`syndist.mtl`"),
     ("09", "09 · training", "Ranger, the training step, metrics, checkpoints, the commands, several GPUs",
      "`syndist.optim`, `.metrics`, `.train`"),
-    ("10", "10 · results", "the paper's ablations re-run on the synthetic benchmark", "—"),
+    ("10", "10 · the ablations", "the paper's ablations re-run on the synthetic benchmark, decided against "
+     "seed noise", "`syndist.ablation`"),
     ("11", "11 · your own camera", "an OpenCV calibration, a recording imported, ONNX export, point clouds",
      "`syndist.camera`, `syndist.data`, `syndist.deploy`"),
     ("a", "A · building the synthetic world", "ray casting, textures, agents, supersampling", "`syndist.scenes`"),
@@ -158,6 +159,8 @@ COURSE = [
      "the k-frame stem", "`syndist.models.resnet`"),
     ("i", "I · your own data: file formats and export plumbing", "OpenCV calibration files, the recording "
      "import's validation, the ONNX export's plumbing", "`syndist.camera`, `syndist.deploy`"),
+    ("j", "J · the ablation's machinery", "tables from finished runs, the runner behind `syndist ablate`, the "
+     "panels, a miniature ablation interrupted and resumed", "`syndist.ablation`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]
