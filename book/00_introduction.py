@@ -140,7 +140,7 @@ COURSE = [
     ("07", "07 · dynamic objects", "warping labels, the dynamic mask μ, moving-object detection", "`syndist.masking`"),
     ("08", "08 · multi-task weighting", "the semantic loss, homoscedastic uncertainty", "`syndist.mtl`"),
     ("09", "09 · training", "Ranger, the training step, metrics, checkpoints, the commands, several GPUs",
-     "`syndist.optim`, `.metrics`, `.train`"),
+     "`syndist.optim`, `.metrics`, `.config`, `.objective`, `.train`"),
     ("10", "10 · the ablations", "the paper's ablations re-run on the synthetic benchmark, decided against "
      "seed noise", "`syndist.ablation`"),
     ("11", "11 · your own camera", "an OpenCV calibration, a recording imported, ONNX export, point clouds",
@@ -152,7 +152,7 @@ COURSE = [
     ("e", "E · fast layers", "self-attention and pixel-adaptive convolution at training speed",
      "`syndist.models.attention`, `.pac`"),
     ("f", "F · the training machinery", "configuration files, processes and threads, checkpoints that resume exactly, "
-     "the loop, evaluation and prediction", "`syndist.train`"),
+     "the loop, evaluation and prediction", "`syndist.config`, `.pipeline`, `.checkpoint`, `.train`"),
     ("g", "G · the objective's machinery", "the loss's configuration, containers and validation; several scales; "
      "the velocity alternative", "`syndist.losses`"),
     ("h", "H · the ResNet in detail", "the classifier with torchvision's names, ImageNet weights loaded strictly, "

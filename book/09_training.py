@@ -28,7 +28,8 @@
 # makes it a tool (configuration files, checkpoints that resume exactly, the `syndist train`, `evaluate`
 # and `predict` commands, several processes with `torchrun`) is in appendix F, *The training machinery*.
 #
-# It exports `syndist.optim`, `syndist.metrics` and `syndist.train` (with appendix F).
+# It exports `syndist.optim`, `syndist.metrics`, `syndist.config` (the configuration), `syndist.objective` (the
+# training step's loss) and `syndist.train` (the loop, with appendix F).
 
 # %%
 #| hide
@@ -286,7 +287,9 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
             clamped to ``[1e-3, max_distance]``.
         mask: optional ``B×1×H×W`` bool, the pixels to measure (e.g. moving objects).
         median_scaling: multiply each prediction by ``median(gt) / median(pred)`` over its valid pixels
-            (for scale-less methods), before clamping.
+            (for scale-less methods), before clamping; in float64, the medians those of the pixels measured
+            (the ``mask``'s, with one). ``syndist.train.median_scale`` is the evaluation's other median
+            scaling: one factor per image, from all its valid pixels, applied to the whole map first.
 
     Returns:
         ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for an image
@@ -623,68 +626,24 @@ compare("δ<1.25 against a loop", got["a1"], a1, atol=1e-12, rtol=1e-12)
 
 # %%
 #| default_exp train
-#| export
-"""Training SynDistNet (chapter 09): the configuration, the data, the training step, checkpoints, the loop,
-evaluation and prediction, on one process or several (``torchrun``).
-
-One process on the CPU::
-
-    syndist train --config configs/laptop.yaml --out runs/laptop
-
-Several GPUs on one machine (``torchrun`` sets ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``; the global batch
-``data.batch_size`` stays the same whatever the number of processes)::
-
-    torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml --out runs/ws
-
-The same on CPUs (gloo): ``--set run.device=cpu``.
+#| export config
+"""The configuration of a training run (chapter 09 and appendix F): its frozen dataclasses, with a ``help``
+in each field's metadata, the YAML or JSON files that hold them and the ``--set`` overrides.
 """
 
-import contextlib
 import dataclasses
 import json
 import math
-import os
-import random
-import sys
-import time
 import types
 import typing
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
-import torch
-import torch.distributed as dist
-import torch.nn as nn
-
-from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis
-from syndist.losses import (
-    LossConfig,
-    PhotometricLoss,
-    distance_consistency_loss,
-    multiscale_smoothness_loss,
-    rescale_translation,
-    total_loss,
-    velocity_loss,
-)
-from syndist.masking import (
-    MaskingConfig,
-    MovingObjectMasking,
-    dynamic_mask,
-    moving_iou,
-    moving_object_mask,
-    segmentation_labels,
-    warp_labels,
-)
-from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
-from syndist.models.decoders import range_from_sigmoid
-from syndist.models.pose import PoseNet
-from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
-from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
-from syndist.optim import Ranger
-from syndist.validation import check_shape, value_checks
+from syndist.losses import LossConfig
+from syndist.masking import MaskingConfig
+from syndist.models.syndistnet import SynDistNetConfig
 
 FRAME_KEYS = ("image_prev", "image", "image_next")
 """The frames of a sample in temporal order (``image_next`` only when the source has it)."""
@@ -1005,7 +964,42 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # its extrinsic.
 
 # %%
-#| export
+#| export objective
+"""The training step's loss (chapter 09): ``SynDistObjective``, which holds every trainable part of
+SynDistNet's training, the pose priors (the vehicle's frame, its planar motion) and the shared
+initialisation of an ablation's rows.
+"""
+
+import dataclasses
+import math
+from collections.abc import Mapping
+
+import torch
+import torch.nn as nn
+
+from syndist.config import FRAME_KEYS, TrainConfig
+from syndist.geometry import invert_pose, pose_from_axis_angle, pose_to_neighbour, view_synthesis
+from syndist.losses import (
+    PhotometricLoss,
+    distance_consistency_loss,
+    multiscale_smoothness_loss,
+    recover_scale,
+    total_loss,
+)
+from syndist.masking import (
+    dynamic_mask,
+    moving_iou,
+    moving_object_mask,
+    segmentation_labels,
+    warp_labels,
+)
+from syndist.models.decoders import range_from_sigmoid
+from syndist.models.pose import PoseNet
+from syndist.models.syndistnet import SynDistNet
+from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
+from syndist.validation import check_shape
+
+
 def init_output_distance(model: SynDistNet, distance: float) -> None:
     """Start every pixel's prediction at ``distance`` metres: zero the distance heads' weights' mean effect
     by setting their bias to the sigmoid's pre-image of ``distance``.
@@ -1165,15 +1159,15 @@ class SynDistObjective(nn.Module):
         #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
         #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic;
         #    with pose_prior "planar" only its yaw is kept, and the translation is the arc's chord.
-        poses, translations = {}, {}
+        poses, velocities = {}, []
         for s in (t - 1, t + 1):
             if not 0 <= s < len(frames):
                 continue
             earlier, later = min(s, t), max(s, t)
             displacement = batch["displacement" if s < t else "displacement_next"]
-            T, measured = self.camera_motion(inputs[earlier], inputs[later], displacement, camera)
-            translations[s] = (measured, displacement.to(measured.dtype))
-            poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
+            poses[s], velocity = self.camera_motion(inputs[earlier], inputs[later], displacement, camera, s - t)
+            if velocity is not None:  # loss.scale_recovery "velocity"
+                velocities.append(velocity)
 
         # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of a source
         #    frame (t−1, and t+1 where the batch has it) warped into t, is, for the images that
@@ -1209,8 +1203,8 @@ class SynDistObjective(nn.Module):
             consistency = distance_consistency_loss(distances[t], distances[t - 1], poses[t - 1], camera)
             terms["consistency"] = consistency
         velocity = None
-        if lc.scale_recovery == "velocity":
-            velocity = torch.stack([velocity_loss(tr, d) for tr, d in translations.values()]).mean()
+        if velocities:
+            velocity = torch.stack(velocities).mean()
             terms["velocity"] = velocity
         distance_loss = total_loss(terms["photometric"], terms["smoothness"], consistency, velocity, lc)
         terms["distance"] = distance_loss
@@ -1228,21 +1222,25 @@ class SynDistObjective(nn.Module):
         return loss, {k: v.detach() for k, v in terms.items()}
 
     def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
-                      camera) -> tuple[torch.Tensor, torch.Tensor]:
-        """The camera's motion between two frames as the training step warps with it.
+                      camera, offset: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The pose of a neighbouring frame as the training step warps with it, and its velocity loss.
 
-        The pose network's six numbers for the ordered pair, with ``pose_prior`` applied, the translation
-        rescaled to ``displacement`` (``loss.scale_recovery: rescale``) and, with ``pose_frame: vehicle``,
-        turned into the camera's frame by its extrinsic.
+        The pose network's six numbers for the ordered pair, with ``pose_prior`` applied; the scale recovered
+        by ``recover_scale`` (chapter 04's speed × time, in appendix G; ``loss.scale_recovery``; with
+        ``pose_prior: planar`` and ``rescale`` the chord already has the length driven); the pose ``T_t→t'``
+        by chapter 03's ``pose_to_neighbour``. With ``pose_frame: vehicle`` the vehicle's motion
+        ``T^v_earlier→later`` is first turned into the camera's by its extrinsic, ``C⁻¹·T^v·C``, and that pose
+        is inverted for the previous frame.
 
         Args:
             earlier, later: ``B×3×H×W`` the two frames in temporal order.
             displacement: ``B`` metres driven between them (speed × time).
             camera: the batch's camera (its ``extrinsic``, camera → vehicle).
+            offset: ``−1`` (``later`` is the target ``t``) or ``+1`` (``earlier`` is).
 
         Returns:
-            ``T^c_earlier→later`` (``B×4×4``) and the translation the velocity loss measures (``B×3``, metres,
-            in the frame ``pose_frame`` names, before any rescaling).
+            ``T_t→t'`` (``B×4×4``), and the velocity loss of the pair (with ``loss.scale_recovery: velocity``,
+            on the translation in the frame ``pose_frame`` names) or ``None``.
         """
         config, lc = self.config, self.config.loss
         axis_angle, translation = self.pose.motion(earlier, later)
@@ -1253,13 +1251,14 @@ class SynDistObjective(nn.Module):
                 self._vehicle_frame_checked = True
             axis_angle, translation = planar_vehicle_motion(
                 axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
-        measured = translation
-        if lc.scale_recovery == "rescale" and config.pose_prior == "free":
-            translation = rescale_translation(translation, displacement)
-        T = pose_from_axis_angle(axis_angle, translation)
-        if config.pose_frame == "vehicle":
-            T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
-        return T, measured
+        velocity = None
+        if config.pose_prior == "free" or lc.scale_recovery != "rescale":
+            translation, velocity = recover_scale(translation, displacement, lc)
+        if config.pose_frame == "camera":
+            return pose_to_neighbour(axis_angle, translation, offset), velocity
+        # Conjugated, then inverted for t−1: the same pose as C⁻¹·(T^v)⁻¹·C, which rounds differently.
+        T = camera_pose_from_vehicle(pose_from_axis_angle(axis_angle, translation), camera.extrinsic)
+        return (T if offset == 1 else invert_pose(T)), velocity
 
     def _static_pixels(self, masking, logits, batch, inputs, distance_t, poses, camera, t, B) -> torch.Tensor:
         """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
@@ -1341,6 +1340,120 @@ check(planar_error(2.5, 2.6)[0] < 1e-6 and planar_error(2.2, 2.8)[0] < 1e-6,
 
 # %%
 #| export
+"""Training SynDistNet (chapter 09 and appendix F): the optimiser and its schedule, the processes, the loop
+(``Trainer``), evaluation and prediction, on one process or several (``torchrun``).
+
+One process on the CPU::
+
+    syndist train --config configs/laptop.yaml --out runs/laptop
+
+Several GPUs on one machine (``torchrun`` sets ``RANK``, ``LOCAL_RANK`` and ``WORLD_SIZE``; the global batch
+``data.batch_size`` stays the same whatever the number of processes)::
+
+    torchrun --standalone --nproc_per_node 4 -m syndist.cli train --config configs/woodscape.yaml --out runs/ws
+
+The same on CPUs (gloo): ``--set run.device=cpu``.
+"""
+
+import contextlib
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+# The configuration, the training step's objective, the data pipeline and the checkpoints have modules of
+# their own (syndist.config, syndist.objective, syndist.pipeline, syndist.checkpoint). Every name they
+# define, and every name of another module that the training step uses, is importable from syndist.train as
+# well (the imports marked "re-exported"), for the code that imports it from here.
+from syndist.checkpoint import (  # noqa: F401 (re-exported)
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    random_states,
+    regroup_optimizer_state,
+    remove_stale_checkpoints,
+    save_checkpoint,
+    set_random_states,
+    truncate_log,
+)
+from syndist.config import (  # noqa: F401 (re-exported)
+    FRAME_KEYS,
+    ConfigError,
+    DataConfig,
+    MTLConfig,
+    OptimConfig,
+    RunConfig,
+    ScheduleConfig,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+)
+from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis  # noqa: F401 (re-exported)
+from syndist.losses import (  # noqa: F401 (re-exported)
+    LossConfig,
+    PhotometricLoss,
+    distance_consistency_loss,
+    multiscale_smoothness_loss,
+    rescale_translation,
+    total_loss,
+    velocity_loss,
+)
+from syndist.masking import (  # noqa: F401 (re-exported)
+    MaskingConfig,
+    MovingObjectMasking,
+    dynamic_mask,
+    moving_iou,
+    moving_object_mask,
+    segmentation_labels,
+    warp_labels,
+)
+from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
+from syndist.models.decoders import range_from_sigmoid  # noqa: F401 (re-exported)
+from syndist.models.pose import PoseNet  # noqa: F401 (re-exported)
+from syndist.models.syndistnet import (
+    SynDistNet,
+    SynDistNetConfig,  # noqa: F401 (re-exported)
+)
+from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss  # noqa: F401 (re-exported)
+from syndist.objective import (  # noqa: F401 (re-exported)
+    SynDistObjective,
+    camera_pose_from_vehicle,
+    init_output_distance,
+    planar_vehicle_motion,
+    shared_initialisation,
+)
+from syndist.optim import Ranger
+from syndist.pipeline import (  # noqa: F401 (re-exported)
+    BatchCollator,
+    EpochIndices,
+    GlobalBatchSampler,
+    SyntheticPairs,
+    TrainingSamples,
+    build_dataset,
+    color_jitter,
+    loader_options,
+    make_loader,
+    synthetic_camera,
+    worker_init,
+)
+from syndist.scenes import CLASS_COLOURS
+from syndist.validation import check_shape, value_checks
+
+
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
     """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up.
 

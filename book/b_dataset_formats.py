@@ -1043,8 +1043,8 @@ def collate(items: Sequence[dict]) -> dict:
 # (`DATE/DRIVE/proj_depth/...`, where `syndist generate` writes it), else under `train/` or `val/` of
 # `depth_root` (by default `root/data_depth_annotated`, then `root`). A split line `DATE/DRIVE FRAME l|r`
 # names the camera: `l` is camera 2, `r` camera 3, each with its own `P_rect_0N`, `S_rect_0N` and ground
-# truth. Besides the depth resized with the images (`depth_gt`), an item carries the map at its own
-# resolution (`depth_gt_full`), which [chapter 09](09_training.py)'s KITTI protocol measures against.
+# truth. Besides the depth resized with the images (`distance_gt`, the key of every reader's range ground
+# truth: a pinhole camera's range is depth), an item carries the map at its own resolution (`depth_gt_full`), which [chapter 09](09_training.py)'s KITTI protocol measures against.
 # `split="eigen_benchmark"` is the 652 frames of Eigen et al.'s test split that have annotated depth.
 
 # %%
@@ -1108,7 +1108,8 @@ class KittiRawDataset(torch.utils.data.Dataset):
     the previous frame and to the next one, ½(v₀ + v₁)·Δt), ``name`` (the split line,
     ``"DATE/DRIVE 0000000005 l"``), ``depth_gt_full`` (1×H₀×W₀ metres at the annotation's own resolution,
     the image's before resizing, or ``None`` for a frame without annotated depth), and when the frame is
-    annotated ``depth_gt`` (1×H×W metres, 0 = none, resized with the images, nearest), and ``pose_gt`` (4×4,
+    annotated ``distance_gt`` (1×H×W metres, 0 = none, resized with the images, nearest: the depth, under
+    the key of every reader's range ground truth), and ``pose_gt`` (4×4,
     previous ← current) when present. With ``neighbours=False`` only ``image``, ``camera``, ``name`` and the
     depth (what evaluation reads). :func:`collate` lists ``depth_gt_full`` instead of stacking it.
 
@@ -1282,8 +1283,8 @@ class KittiRawDataset(torch.utils.data.Dataset):
                 "displacement": torch.tensor(0.5 * (speeds[0] + speeds[1]) * (times[1] - times[0])),
                 "displacement_next": torch.tensor(0.5 * (speeds[1] + speeds[2]) * (times[2] - times[1])),
             })
-        if "depth_gt" in extras:
-            item["depth_gt"] = decode_range(extras["depth_gt"]) if self.size is not None else full["depth_gt"]
+        if "depth_gt" in extras:  # a pinhole camera's range is depth: the range ground truth, distance_gt
+            item["distance_gt"] = decode_range(extras["depth_gt"]) if self.size is not None else full["depth_gt"]
         pose_path = self.root / drive / "pose_gt" / f"{frame:010d}.json"
         if side == "l" and pose_path.is_file():
             item["pose_gt"] = _pose(pose_path)
@@ -1432,7 +1433,7 @@ from syndist.data import kitti_split_lines, read_png
 
 kitti_half = KittiRawDataset(kitti_root, size=(208, 64))
 kitti_item = kitti_half[0]
-print(kitti_item["name"], "· depth_gt", tuple(kitti_item["depth_gt"].shape), "· depth_gt_full",
+print(kitti_item["name"], "· distance_gt", tuple(kitti_item["distance_gt"].shape), "· depth_gt_full",
       tuple(kitti_item["depth_gt_full"].shape))
 drive, frame = kitti_half.samples[0]
 on_disk = read_png(kitti_root / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png") / 256.0

@@ -15,11 +15,12 @@
 # # F · The training machinery
 #
 # Chapter 09 writes the training step and runs it. Around that step, a tool needs the parts this appendix
-# holds, all exported into `syndist.train` after the chapter's cells: configuration files with overrides
-# that fail loudly, processes and threads that share the machine without fighting over it, a data order
-# that does not depend on the number of processes, checkpoints that resume *exactly*, the loop with its
-# logs and its policy for a non-finite loss, and the evaluation, baselines and prediction behind
-# `syndist evaluate` and `syndist predict`.
+# holds: configuration files with overrides that fail loudly, processes and threads that share the machine
+# without fighting over it, a data order that does not depend on the number of processes, checkpoints that
+# resume *exactly*, the loop with its logs and its policy for a non-finite loss, and the evaluation,
+# baselines and prediction behind `syndist evaluate` and `syndist predict`. They are exported into
+# `syndist.config` and `syndist.train` after the chapter's cells, and into two modules of their own,
+# `syndist.pipeline` (the data as the trainer reads it) and `syndist.checkpoint`.
 
 # %%
 #| hide
@@ -49,17 +50,10 @@ from syndist.grading import check, compare
 from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
 from syndist.models.syndistnet import SynDistNet
 from syndist.masking import MovingObjectMasking
-from syndist.train import (
-    FRAME_KEYS,
-    DataConfig,
-    OptimConfig,
-    SynDistObjective,
-    TrainConfig,
-    build_optimizer,
-    learning_rate,
-    parameter_groups,
-    scheduled_steps,
-)
+from syndist.config import FRAME_KEYS, DataConfig, OptimConfig, TrainConfig
+from syndist.objective import SynDistObjective
+from syndist.scenes import CLASS_COLOURS
+from syndist.train import build_optimizer, learning_rate, parameter_groups, scheduled_steps
 from syndist.optim import Ranger
 from syndist.validation import check_shape, value_checks
 
@@ -73,7 +67,7 @@ from syndist.validation import check_shape, value_checks
 
 # %%
 #| default_exp train
-#| export
+#| export config
 class ConfigError(ValueError):
     """A configuration file or override that does not fit ``TrainConfig``; the message names the key."""
 
@@ -372,17 +366,30 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
 # distinct lenses (`BatchCollator`), so that the training step has none to solve.
 
 # %%
-#| export
+#| export pipeline
+"""The data as the trainer reads it (appendix F): synthetic frame triples rendered on demand, the datasets of
+a run, colour jitter, the samples of an epoch, the global-batch sampler and the loader.
+"""
+
+import math
+from collections.abc import Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from syndist.config import FRAME_KEYS, DataConfig
+
+
 def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool | Mapping = True):
     """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader
     crops a ``syndist generate`` folder (``crop``: ``data.crop``; ``True`` is the first car's box)."""
-    from syndist.data import crop_box, crop_boxes, sample_crop
+    from syndist.data import image_crop
     from syndist.scenes import woodscape_camera
 
     camera = woodscape_camera(name)
-    box = sample_crop(crop_boxes(crop, synthetic=True), name)
+    box = image_crop(name, camera.width, camera.height, crop, "synthetic")
     if box is not None:
-        camera = camera.crop(*crop_box(box, camera.width, camera.height))
+        camera = camera.crop(*box)
     return camera.resize(width, height)
 
 
@@ -480,8 +487,6 @@ class TrainingSamples(torch.utils.data.Dataset):
     def __getitem__(self, index: int | tuple[int, int]) -> dict:
         epoch, index = index if isinstance(index, tuple) else (self.epoch, index)
         item = dict(self.dataset[index])
-        if "depth_gt" in item:  # KITTI's name
-            item["distance_gt"] = item.pop("depth_gt")
         item.pop("depth_gt_full", None)  # the truth at full resolution is for evaluation only
         if not self.config.use_next_frame:
             item.pop("image_next", None)
@@ -622,7 +627,21 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
 # networks without the file and never reads it: a checkpoint travels without it.
 
 # %%
-#| export
+#| export checkpoint
+"""Checkpoints (appendix F): a run's state saved and loaded, its random states, its optimiser's state
+regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed.
+"""
+
+import json
+import os
+import random
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
 CHECKPOINT_FORMAT = "syndist-checkpoint"
 CHECKPOINT_VERSION = 1
 
@@ -846,6 +865,11 @@ def median_scale(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> t
     """``pred`` times ``median(gt) / median(pred)`` of each image, over its valid pixels (``gt`` in
     ``(1e-3, max_distance]``): the usual evaluation of a network whose scale is unknown.
 
+    One factor per image, computed in the prediction's dtype and applied to the whole map, so that every
+    measure taken afterwards (the moving pixels' Abs Rel too) sees one scaled prediction. That is what
+    :func:`evaluate_model` needs; ``syndist.metrics.distance_metrics(median_scaling=True)`` instead scales
+    the pixels it measures by their own medians (of the ``mask``'s pixels when it has one), in float64.
+
     Args:
         pred, gt: ``B×1×H×W`` metres. An image without a valid pixel keeps its prediction.
 
@@ -866,8 +890,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
 
     Args:
         model: a ``SynDistNet`` (put in eval mode here, and back).
-        loader: batches with ``image``, ``distance_gt`` (or KITTI's ``depth_gt``: a pinhole network's range is
-            depth, and so is the truth it is compared with) and optionally ``semantic`` and ``moving``. A
+        loader: batches with ``image``, ``distance_gt`` (the range ground truth: on KITTI, whose pinhole
+            network's range is depth, the reader's depth) and optionally ``semantic`` and ``moving``. A
             batch without ground truth (the public WoodScape release has none) is measured for mIoU only,
             and counted in ``images_without_distance_gt``.
         max_distance: the cap, metres.
@@ -898,7 +922,7 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     images = without_truth = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
-        truth = batch.get("distance_gt", batch.get("depth_gt"))  # KITTI's readers name their truth depth_gt
+        truth = batch.get("distance_gt")
         full_resolution = protocol == "monodepth2" or (protocol is None and "depth_gt_full" in batch)
         if full_resolution:
             truth = batch.get("depth_gt_full")
@@ -1603,7 +1627,7 @@ def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
     """
     values = []
     for i in range(len(dataset)):
-        gt = dataset[i].get("distance_gt", dataset[i].get("depth_gt"))
+        gt = dataset[i].get("distance_gt")
         if gt is None:
             raise ValueError("dataset: expected samples with distance_gt to fit the baselines")
         values.append(gt[0])
@@ -1765,10 +1789,9 @@ def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax
     return (matplotlib.colormaps[cmap](normalised)[..., :3] * 255).astype(np.uint8)
 
 
-SEMANTIC_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 232], [220, 20, 60],
-                             [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
+SEMANTIC_COLOURS = CLASS_COLOURS
 """RGB colours of WoodScape's ten classes (void, road, lanemarks, curb, person, rider, vehicles, bicycle,
-motorcycle, traffic sign), Cityscapes' where the classes match."""
+motorcycle, traffic sign): ``syndist.scenes.CLASS_COLOURS`` (chapter 02's table), the same array."""
 
 
 @torch.no_grad()
@@ -1787,19 +1810,18 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     """
     import cv2
 
-    from syndist.data import crop_box, crop_boxes, image_tensor, read_image, sample_crop
+    from syndist.data import image_crop, image_tensor, read_image
     from syndist.scenes import encode_range
 
     model, config = load_model(checkpoint, device)
-    boxes = {} if config.data.source == "kitti" else crop_boxes(config.data.crop, config.data.source == "synthetic")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for path in map(Path, inputs):
         array = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
-        box = sample_crop(boxes, path.stem)
+        box = image_crop(path.stem, array.shape[1], array.shape[0], config.data.crop, config.data.source)
         if box is not None:  # a WoodScape camera's image: the ego-vehicle crop the network was trained with
-            left, top, width, height = crop_box(box, array.shape[1], array.shape[0])
+            left, top, width, height = box
             array = array[top:top + height, left:left + width]
         array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
         result = model(image_tensor(array).unsqueeze(0).to(device))

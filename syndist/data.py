@@ -508,7 +508,8 @@ class KittiRawDataset(torch.utils.data.Dataset):
     the previous frame and to the next one, ½(v₀ + v₁)·Δt), ``name`` (the split line,
     ``"DATE/DRIVE 0000000005 l"``), ``depth_gt_full`` (1×H₀×W₀ metres at the annotation's own resolution,
     the image's before resizing, or ``None`` for a frame without annotated depth), and when the frame is
-    annotated ``depth_gt`` (1×H×W metres, 0 = none, resized with the images, nearest), and ``pose_gt`` (4×4,
+    annotated ``distance_gt`` (1×H×W metres, 0 = none, resized with the images, nearest: the depth, under
+    the key of every reader's range ground truth), and ``pose_gt`` (4×4,
     previous ← current) when present. With ``neighbours=False`` only ``image``, ``camera``, ``name`` and the
     depth (what evaluation reads). :func:`collate` lists ``depth_gt_full`` instead of stacking it.
 
@@ -682,8 +683,8 @@ class KittiRawDataset(torch.utils.data.Dataset):
                 "displacement": torch.tensor(0.5 * (speeds[0] + speeds[1]) * (times[1] - times[0])),
                 "displacement_next": torch.tensor(0.5 * (speeds[1] + speeds[2]) * (times[2] - times[1])),
             })
-        if "depth_gt" in extras:
-            item["depth_gt"] = decode_range(extras["depth_gt"]) if self.size is not None else full["depth_gt"]
+        if "depth_gt" in extras:  # a pinhole camera's range is depth: the range ground truth, distance_gt
+            item["distance_gt"] = decode_range(extras["depth_gt"]) if self.size is not None else full["depth_gt"]
         pose_path = self.root / drive / "pose_gt" / f"{frame:010d}.json"
         if side == "l" and pose_path.is_file():
             item["pose_gt"] = _pose(pose_path)

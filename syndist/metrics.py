@@ -37,7 +37,9 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
             clamped to ``[1e-3, max_distance]``.
         mask: optional ``B×1×H×W`` bool, the pixels to measure (e.g. moving objects).
         median_scaling: multiply each prediction by ``median(gt) / median(pred)`` over its valid pixels
-            (for scale-less methods), before clamping.
+            (for scale-less methods), before clamping; in float64, the medians those of the pixels measured
+            (the ``mask``'s, with one). ``syndist.train.median_scale`` is the evaluation's other median
+            scaling: one factor per image, from all its valid pixels, applied to the whole map first.
 
     Returns:
         ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for an image

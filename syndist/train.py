@@ -3,9 +3,9 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/09_training.py, cell 16
-"""Training SynDistNet (chapter 09): the configuration, the data, the training step, checkpoints, the loop,
-evaluation and prediction, on one process or several (``torchrun``).
+# %% book/09_training.py, cell 23
+"""Training SynDistNet (chapter 09 and appendix F): the optimiser and its schedule, the processes, the loop
+(``Trainer``), evaluation and prediction, on one process or several (``torchrun``).
 
 One process on the CPU::
 
@@ -22,25 +22,52 @@ The same on CPUs (gloo): ``--set run.device=cpu``.
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import random
 import sys
 import time
-import types
-import typing
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis
-from syndist.losses import (
+# The configuration, the training step's objective, the data pipeline and the checkpoints have modules of
+# their own (syndist.config, syndist.objective, syndist.pipeline, syndist.checkpoint). Every name they
+# define, and every name of another module that the training step uses, is importable from syndist.train as
+# well (the imports marked "re-exported"), for the code that imports it from here.
+from syndist.checkpoint import (  # noqa: F401 (re-exported)
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    random_states,
+    regroup_optimizer_state,
+    remove_stale_checkpoints,
+    save_checkpoint,
+    set_random_states,
+    truncate_log,
+)
+from syndist.config import (  # noqa: F401 (re-exported)
+    FRAME_KEYS,
+    ConfigError,
+    DataConfig,
+    MTLConfig,
+    OptimConfig,
+    RunConfig,
+    ScheduleConfig,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+)
+from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis  # noqa: F401 (re-exported)
+from syndist.losses import (  # noqa: F401 (re-exported)
     LossConfig,
     PhotometricLoss,
     distance_consistency_loss,
@@ -49,7 +76,7 @@ from syndist.losses import (
     total_loss,
     velocity_loss,
 )
-from syndist.masking import (
+from syndist.masking import (  # noqa: F401 (re-exported)
     MaskingConfig,
     MovingObjectMasking,
     dynamic_mask,
@@ -59,519 +86,38 @@ from syndist.masking import (
     warp_labels,
 )
 from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
-from syndist.models.decoders import range_from_sigmoid
-from syndist.models.pose import PoseNet
-from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
-from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
+from syndist.models.decoders import range_from_sigmoid  # noqa: F401 (re-exported)
+from syndist.models.pose import PoseNet  # noqa: F401 (re-exported)
+from syndist.models.syndistnet import (
+    SynDistNet,
+    SynDistNetConfig,  # noqa: F401 (re-exported)
+)
+from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss  # noqa: F401 (re-exported)
+from syndist.objective import (  # noqa: F401 (re-exported)
+    SynDistObjective,
+    camera_pose_from_vehicle,
+    init_output_distance,
+    planar_vehicle_motion,
+    shared_initialisation,
+)
 from syndist.optim import Ranger
+from syndist.pipeline import (  # noqa: F401 (re-exported)
+    BatchCollator,
+    EpochIndices,
+    GlobalBatchSampler,
+    SyntheticPairs,
+    TrainingSamples,
+    build_dataset,
+    color_jitter,
+    loader_options,
+    make_loader,
+    synthetic_camera,
+    worker_init,
+)
+from syndist.scenes import CLASS_COLOURS
 from syndist.validation import check_shape, value_checks
 
-FRAME_KEYS = ("image_prev", "image", "image_next")
-"""The frames of a sample in temporal order (``image_next`` only when the source has it)."""
 
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where the frames come from and how they are batched."""
-
-    source: Literal["synthetic", "woodscape", "kitti"] = field(default="synthetic", metadata={
-        "help": "'synthetic' (rendered on the fly, or a `syndist generate` folder given as root), "
-                "'woodscape' or 'kitti' (a dataset folder, the readers of chapter 02)"})
-    root: str | None = field(default=None, metadata={
-        "help": "dataset folder (WoodScape or KITTI layout); for 'synthetic', None renders pairs on the fly"})
-    depth_root: str | None = field(default=None, metadata={
-        "help": "KITTI: the folder data_depth_annotated.zip was unpacked to, holding train/ and val/ (None: "
-                "root/data_depth_annotated, then root; a drive's own proj_depth/ comes first)"})
-    train_split: str = field(default="train", metadata={
-        "help": "split of the training samples: a name (root/NAME.txt) or the path of a split file anywhere "
-                "(WoodScape's are beside the authors' code: omnidet/data/train.txt)"})
-    val_split: str = field(default="val", metadata={
-        "help": "split of the validation samples, a name or a path like train_split (omnidet/data/val.txt)"})
-    width: int = field(default=512, metadata={"help": "network input width (pixels, divisible by 32)"})
-    height: int = field(default=256, metadata={"help": "network input height (pixels, divisible by 32)"})
-    batch_size: int = field(default=20, metadata={
-        "help": "global batch: images per update, summed over processes and accumulation steps"})
-    micro_batch_size: int | None = field(default=None, metadata={
-        "help": "images per forward pass and process (None: the global batch over the process count); "
-                "the rest is gradient accumulation"})
-    workers: int | None = field(default=None, metadata={
-        "help": "DataLoader worker processes (None: chosen so that threads and workers fit the cores)"})
-    cameras: tuple[str, ...] = field(default=("FV", "MVL", "MVR", "RV"), metadata={
-        "help": "WoodScape cameras to train on"})
-    crop: bool | dict[str, tuple[int, int, int, int]] = field(default=True, metadata={
-        "help": "crop the ego vehicle's body before resizing: true for WoodScape's boxes by frame id (the first "
-                "car's below frame 6054, the second car's from it, as the authors' loader; a `syndist "
-                "generate` folder: the first car's), false for none, or boxes {CAM: [left, top, right, "
-                "bottom]} on the 1280×966 originals, a key CAM@N for frames from id N on (RV@6054)"})
-    min_speed_kmh: float = field(default=1.0, metadata={
-        "help": "WoodScape layout: leave out of training and validation the pairs whose mean ego speed is "
-                "below this (km/h), recorded standing still, with no parallax (0: keep every pair, the "
-                "authors' loader); the count is reported"})
-    synthetic_pairs: int = field(default=2000, metadata={
-        "help": "on-the-fly synthetic source: distinct seeded samples per epoch"})
-    synthetic_val_pairs: int = field(default=32, metadata={"help": "on-the-fly synthetic source: validation samples"})
-    synthetic_seed: int = field(default=0, metadata={"help": "seed of the first on-the-fly synthetic world"})
-    use_next_frame: bool = field(default=True, metadata={
-        "help": "use frame t+1 as a second source when the data has it (KITTI, on-the-fly synthetic)"})
-    color_augmentation: bool = field(default=True, metadata={
-        "help": "jitter brightness, contrast, saturation and hue of the network's inputs (losses see the originals)"})
-    augmentation_strength: float = field(default=0.2, metadata={
-        "help": "jitter range: factors in [1 − s, 1 + s], hue shifts in [−s/4, s/4] turns"})
-    max_distance: float | None = field(default=None, metadata={
-        "help": "evaluation cap, metres (None: 40 fisheye, 80 KITTI, as in the paper)"})
-
-
-@dataclass(frozen=True)
-class MTLConfig:
-    """How distance and semantic losses are weighted (chapter 08, ``syndist.mtl``)."""
-
-    form: Literal["paper", "omnidet", "kendall", "fixed"] = field(default="paper", metadata={
-        "help": "uncertainty weighting's form (paper Eq. 8), or fixed weights"})
-    init_sigma: float = field(default=1.0, metadata={"help": "initial σ of each task"})
-    semantic_weight: float = field(default=1.0, metadata={"help": "weight of the semantic loss for form='fixed'"})
-
-
-@dataclass(frozen=True)
-class OptimConfig:
-    """The optimiser: Ranger by default (paper, implementation details)."""
-
-    name: Literal["ranger", "adam", "radam"] = field(default="ranger", metadata={
-        "help": "'ranger' (RAdam inside Lookahead, the paper's), 'radam' or 'adam'"})
-    lr: float = field(default=1e-4, metadata={"help": "initial learning rate (paper: 1e-4)"})
-    betas: tuple[float, float] = field(default=(0.95, 0.999), metadata={"help": "(β₁, β₂); Ranger's 0.95, 0.999"})
-    eps: float = field(default=1e-5, metadata={"help": "ε of the second moment"})
-    weight_decay: float = field(default=0.0, metadata={"help": "L2 weight decay"})
-    lookahead_k: int = field(default=6, metadata={"help": "Lookahead: fast steps per synchronisation"})
-    lookahead_alpha: float = field(default=0.5, metadata={"help": "Lookahead: slow step size α"})
-    grad_clip_norm: float | None = field(default=None, metadata={
-        "help": "clip the gradients' global norm to this (None: no clipping, the paper's)"})
-    weighting_lr: float | None = field(default=1e-2, metadata={
-        "help": "learning rate of the task weights' log σ² (their own parameter group; decays with the "
-                "schedule; None: optim.lr, one rate for everything, as the paper trains). Adam moves a "
-                "parameter by at most about its rate per step, and σ must travel about 2 in log σ²"})
-    robust_lr: float | None = field(default=1e-2, metadata={
-        "help": "learning rate of the adaptive robust loss's α (and a learnt c), their own group like "
-                "weighting_lr (None: optim.lr)"})
-
-
-@dataclass(frozen=True)
-class ScheduleConfig:
-    """How long, and the learning rate over time."""
-
-    epochs: int = field(default=17, metadata={"help": "epochs (paper: 17)"})
-    decay_epochs: tuple[int, ...] = field(default=(12,), metadata={
-        "help": "epochs after which the learning rate is multiplied by decay_factor (paper: 12)"})
-    decay_factor: float = field(default=0.1, metadata={"help": "the factor (paper: 1e-4 → 1e-5)"})
-    warmup_steps: int = field(default=0, metadata={"help": "linear warm-up steps (RAdam needs none)"})
-    max_steps: int | None = field(default=None, metadata={"help": "stop after this many updates"})
-    max_minutes: float | None = field(default=None, metadata={"help": "stop after this much wall-clock time"})
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Where the run writes, on what it runs, and how often it reports."""
-
-    out: str = field(default="runs/syndist", metadata={"help": "run folder: config, log, checkpoints, figures"})
-    device: Literal["auto", "cpu", "cuda"] = field(default="auto", metadata={"help": "'auto': CUDA when present"})
-    precision: Literal["fp32", "bf16", "fp16"] = field(default="fp32", metadata={
-        "help": "autocast precision on the GPU (fp16 with a gradient scaler)"})
-    channels_last: bool = field(default=False, metadata={"help": "channels-last memory format (faster on GPUs)"})
-    compile: bool = field(default=False, metadata={"help": "torch.compile the networks"})
-    seed: int = field(default=0, metadata={"help": "seed of everything (each process adds its rank)"})
-    threads: int | None = field(default=None, metadata={
-        "help": "intra-op threads per process (None: the cores left over by the DataLoader workers)"})
-    log_every: int = field(default=10, metadata={"help": "steps between log lines"})
-    eval_every: int | None = field(default=None, metadata={"help": "steps between evaluations (None: each epoch)"})
-    checkpoint_every: int | None = field(default=None, metadata={
-        "help": "steps between checkpoints (None: each epoch)"})
-    keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept in the run folder, newest first"})
-    nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
-        "help": "a non-finite loss: 'stop' (error naming the step, raised when the step's numbers are read back: "
-                "at the next log line, checkpoint or evaluation, or at once with debug_checks; the last "
-                "checkpoint stays) or 'skip' the update (which reads a flag back after every forward pass)"})
-    max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
-    debug_checks: bool = field(default=False, metadata={
-        "help": "check values inside the training step: every input validation of the functions it calls "
-                "(finite, positive, class ids in range: each a read back from the device, a GPU "
-                "synchronisation) and the loss's finiteness after every forward pass; off, the step reads "
-                "nothing back but on log steps (run.log_every)"})
-    tensorboard: bool = field(default=False, metadata={
-        "help": "also write TensorBoard scalars and image panels to run.out/tensorboard (needs tensorboard)"})
-    image_every: int | None = field(default=None, metadata={
-        "help": "steps between TensorBoard image panels (None: every evaluation, run.eval_every; and step 1)"})
-
-    def __post_init__(self) -> None:
-        for name in ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints", "image_every"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"run.{name}: expected ≥ 1, got {value}")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run needs; saved in the run folder and in every checkpoint, never mutated.
-
-    Every switch of the paper's ablations is a field: the robust loss (``loss.robust``), attention
-    (``model.use_attention``), semantic guidance (``model.use_semantic_guidance``), masking
-    (``masking.use_masking``), the MTL form (``mtl.form``), single or multi-scale (``model.num_scales``).
-    """
-
-    data: DataConfig = field(default_factory=DataConfig)
-    model: SynDistNetConfig = field(default_factory=SynDistNetConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    masking: MaskingConfig = field(default_factory=MaskingConfig)
-    mtl: MTLConfig = field(default_factory=MTLConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
-    run: RunConfig = field(default_factory=RunConfig)
-    init_distance: float | None = field(default=None, metadata={
-        "help": "start every pixel's prediction at this distance (metres) through the last layers' bias "
-                "(None: PyTorch's initialisation, σ ≈ 0.5, about 50 m)"})
-    backward_sequence: bool = field(default=True, metadata={
-        "help": "also reconstruct frame t−1 from frame t (FisheyeDistanceNet's backward-sequence training)"})
-    pose_frame: Literal["camera", "vehicle"] = field(default="camera", metadata={
-        "help": "the frame the pose network's motion is read in: 'camera' (each camera's own motion, the "
-                "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
-                "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
-                "is its own vehicle frame, so 'vehicle' there is 'camera')"})
-    pose_prior: Literal["free", "planar"] = field(default="free", metadata={
-        "help": "'free': the pose network's six numbers as they are; 'planar' (with pose_frame 'vehicle'): "
-                "a car driving forward on a flat road without side-slip, so only the yaw θ is learnt and the "
-                "translation runs along the chord of the arc, at θ/2 from the heading (planar_vehicle_motion)"})
-
-    def __post_init__(self) -> None:
-        d = self.data
-        for name in ("width", "height"):
-            if getattr(d, name) % 32 or getattr(d, name) < 32:
-                raise ValueError(f"data.{name}: expected a multiple of 32, got {getattr(d, name)}")
-        if d.batch_size < 1:
-            raise ValueError(f"data.batch_size: expected ≥ 1, got {d.batch_size}")
-        if d.micro_batch_size is not None and not 1 <= d.micro_batch_size <= d.batch_size:
-            raise ValueError(f"data.micro_batch_size: expected 1 to data.batch_size = {d.batch_size}, "
-                             f"got {d.micro_batch_size}")
-        if d.source in ("woodscape", "kitti") and d.root is None:
-            raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
-        from syndist.data import crop_boxes
-
-        crop_boxes(d.crop, what="data.crop")  # each box's key and place, checked before anything is read
-        if not (math.isfinite(d.min_speed_kmh) and d.min_speed_kmh >= 0):
-            raise ValueError(f"data.min_speed_kmh: expected a number ≥ 0, got {d.min_speed_kmh}")
-        for name in ("lr", "weighting_lr", "robust_lr"):
-            value = getattr(self.optim, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"optim.{name}: expected > 0, got {value}")
-        if self.schedule.epochs < 1:
-            raise ValueError(f"schedule.epochs: expected ≥ 1, got {self.schedule.epochs}")
-        if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
-            raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
-                             f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
-        if self.pose_prior == "planar" and self.pose_frame != "vehicle":
-            raise ValueError(f"pose_prior: 'planar' constrains the vehicle's motion; expected pose_frame = "
-                             f"'vehicle', got {self.pose_frame!r}")
-        if self.pose_prior == "planar" and d.source == "kitti":
-            raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → vehicle), which the "
-                             "KITTI reader does not give; expected pose_prior = 'free' with data.source = 'kitti'")
-
-
-# %% book/09_training.py, cell 20
-def init_output_distance(model: SynDistNet, distance: float) -> None:
-    """Start every pixel's prediction at ``distance`` metres: zero the distance heads' weights' mean effect
-    by setting their bias to the sigmoid's pre-image of ``distance``.
-
-    ``D = a·σ + b`` (fisheye) gives ``σ = (D − b)/a``; ``D = 1/(a·σ + b)`` (pinhole) gives ``σ = (1/D − b)/a``;
-    the bias is ``logit(σ)``. PyTorch's default bias gives ``σ ≈ 0.5``, about 50 m on the paper's
-    0.1–100 m range: far from a street's typical few metres, where the loss gives little signal.
-    """
-    c = model.config
-    if c.range_kind == "distance":
-        sigma = (distance - c.min_range) / (c.max_range - c.min_range)
-    else:
-        sigma = (1 / distance - 1 / c.max_range) / (1 / c.min_range - 1 / c.max_range)
-    with torch.no_grad():
-        for head in model.distance_decoder.heads:
-            head.bias.fill_(math.log(sigma / (1 - sigma)))
-
-
-def camera_pose_from_vehicle(T_vehicle: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
-    """A camera's relative pose from the vehicle's: ``T^c = C⁻¹ · T^v · C``.
-
-    A point ``X`` in camera ``t``'s frame is ``C·X`` in vehicle ``t``'s, ``T^v·C·X`` in vehicle ``s``'s and
-    ``C⁻¹·T^v·C·X`` in camera ``s``'s: the camera rides on the vehicle with a fixed extrinsic ``C``.
-
-    Args:
-        T_vehicle: ``B×4×4`` ``T^v_t→s``, points in the vehicle frame at ``t`` into the vehicle frame at ``s``.
-        extrinsic: ``B×4×4`` (or ``1×4×4``, shared) ``C``, camera → vehicle (``camera.extrinsic``).
-
-    Returns:
-        ``B×4×4`` ``T^c_t→s``, points in camera ``t``'s frame into camera ``s``'s. For a rear camera
-        (``C`` turned 180° about the vertical) a vehicle moving forward gives a camera moving backward.
-    """
-    sizes = check_shape("T_vehicle", T_vehicle, "B×4×4")
-    shared = extrinsic.ndim == 3 and extrinsic.shape[0] == 1  # one camera for the whole batch
-    check_shape("extrinsic", extrinsic, "1×4×4" if shared else "B×4×4", sizes)
-    C = extrinsic.to(T_vehicle.dtype)
-    return invert_pose(C) @ T_vehicle @ C
-
-
-def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
-                          displacement: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The vehicle's motion ``T^v_earlier→later`` of a car on a flat road without side-slip, from a pose
-    network's six numbers: a yaw ``θ`` about the vehicle's up axis and a translation along the chord.
-
-    The vehicle frame is ISO 8855's (x forward, y left, z up). Between two frames a car drives an arc of
-    constant curvature; its chord leaves the heading at half the turn. Written as ``T_earlier→later``
-    (points of the earlier frame into the later one) the rotation is ``R_z(θ)`` and the translation is
-    ``−L·(cos θ/2, sin θ/2, 0)`` for a chord of length ``L`` driven forward. An arc of length ``d`` has the
-    chord ``L = d·sin(θ/2)/(θ/2)``.
-
-    Args:
-        axis_angle: ``B×3`` predicted rotation vectors (radians); only the z component ``θ`` is kept.
-        translation: ``B×3`` predicted translations (metres); with ``displacement`` only ignored.
-        displacement: ``B`` distances driven forward along the arc (metres, speed × time); ``None`` keeps
-            the prediction's component along the chord instead (its sign and length).
-
-    Returns:
-        ``(axis_angle, translation)``, ``B×3`` each: ``(0, 0, θ)`` and the chord.
-    """
-    sizes = check_shape("axis_angle", axis_angle, "B×3")
-    check_shape("translation", translation, "B×3", sizes)
-    theta = axis_angle[:, 2]
-    zero = torch.zeros_like(theta)
-    chord = torch.stack([torch.cos(theta / 2), torch.sin(theta / 2), zero], dim=1)  # B×3, unit
-    if displacement is None:
-        length = -(translation * chord).sum(dim=1)  # forward is a positive length
-    else:
-        check_shape("displacement", displacement, "B", sizes)
-        length = displacement.to(chord.dtype) * torch.sinc(theta / (2 * math.pi))  # d·sin(θ/2)/(θ/2)
-    return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
-
-
-def shared_initialisation(network: SynDistNet, seed: int) -> None:
-    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
-
-    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
-    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
-    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
-    wherever their networks agree, and their paired difference measures the switched part, not two draws
-    of the initialisation. Parts only ``network`` has keep their own initialisation.
-    """
-    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
-                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        reference = SynDistNet(fullest).state_dict()
-    with torch.no_grad():
-        for name, value in network.state_dict().items():
-            if name in reference and reference[name].shape == value.shape:
-                value.copy_(reference[name])
-
-
-class SynDistObjective(nn.Module):
-    """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
-
-    Holds the network (``depth``: ``SynDistNet``), the pose network, the photometric loss (with the
-    adaptive robust loss's α) and the multi-task weighting (with its σ), so that one optimiser, one
-    ``DistributedDataParallel`` and one checkpoint cover them all.
-    """
-
-    def __init__(self, config: TrainConfig) -> None:
-        super().__init__()
-        self.config = config
-        seed = config.run.seed
-        with torch.random.fork_rng(devices=[]):  # each part from its own seed: see shared_initialisation
-            torch.manual_seed(seed)
-            self.depth = SynDistNet(config.model)
-            if config.model.pretrained is None:
-                shared_initialisation(self.depth, seed)
-            torch.manual_seed(seed + 1)
-            # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
-            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
-        self.photometric = PhotometricLoss(config.loss)
-        self.weighting = None
-        self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked
-        if config.model.use_semantic_head and config.model.use_distance_head:
-            if config.mtl.form == "fixed":
-                self.weighting = FixedWeighting({"distance": 1.0, "semantic": config.mtl.semantic_weight})
-            else:
-                self.weighting = UncertaintyWeighting(("distance", "semantic"), form=config.mtl.form,
-                                                      init_sigma=config.mtl.init_sigma)
-        if config.init_distance is not None and self.depth.distance_decoder is not None:
-            init_output_distance(self.depth, config.init_distance)
-
-    def forward(self, batch: Mapping, masking=None,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """The training loss of one (micro-)batch, and its terms (detached) for the log.
-
-        Args:
-            batch: ``image_prev``, ``image`` (and ``image_next``) ``B×3×H×W`` frames in [0, 1], the network's
-                inputs ``input_*`` (colour-jittered), ``camera``, ``displacement`` (``B`` metres; and
-                ``displacement_next``), ``semantic`` ``B×H×W`` labels of frame t.
-            masking: chapter 07's ``MovingObjectMasking`` (which images to mask), or ``None`` for no mask.
-            generator: the tie-break noise of the auto-mask.
-
-        Returns:
-            ``(loss, terms)``.
-        """
-        config, lc = self.config, self.config.loss
-        if not config.model.use_distance_head:  # segmentation only (the paper's Table 1): no geometry at all
-            loss = semantic_loss(self.depth(batch.get("input_image", batch["image"]))["semantic"], batch["semantic"])
-            return loss, {"semantic": loss.detach()}
-        # 1. The frames, t−1, t (and t+1), through SynDistNet at once: B×3×H×W each → (F·B)×3×H×W.
-        keys = [k for k in FRAME_KEYS if k in batch]
-        frames = [batch[k] for k in keys]
-        inputs = [batch.get(f"input_{k}", batch[k]) for k in keys]
-        B = frames[0].shape[0]
-        camera = batch["camera"]
-        t = keys.index("image")
-        predicted = [t, t - 1] if (config.backward_sequence or lc.consistency_weight > 0) else [t]
-        out = self.depth(torch.cat([inputs[i] for i in predicted]))
-        distances = dict(zip(predicted, out["distance"].split(B)))  # frame index → B×1×H×W metres
-        scales = [dict(zip(predicted, d.split(B))) for d in out["distance_scales"]]
-        terms: dict[str, torch.Tensor] = {}
-
-        # 2. The pose of each neighbour, frames in temporal order (chapter 03's convention), translation
-        #    rescaled to the distance driven (speed × time: metric scale, chapter 04). With pose_frame
-        #    "vehicle" the prediction is the vehicle's motion, conjugated into the camera's by its extrinsic;
-        #    with pose_prior "planar" only its yaw is kept, and the translation is the arc's chord.
-        poses, translations = {}, {}
-        for s in (t - 1, t + 1):
-            if not 0 <= s < len(frames):
-                continue
-            earlier, later = min(s, t), max(s, t)
-            displacement = batch["displacement" if s < t else "displacement_next"]
-            T, measured = self.camera_motion(inputs[earlier], inputs[later], displacement, camera)
-            translations[s] = (measured, displacement.to(measured.dtype))
-            poses[s] = T if s > t else invert_pose(T)  # T_t→s, B×4×4
-
-        # 3. The dynamic mask μ (chapter 07): no loss where a predicted dynamic object of frame t, or of a source
-        #    frame (t−1, and t+1 where the batch has it) warped into t, is, for the images that
-        #    MovingObjectMasking selects (those whose objects move most).
-        keep = None
-        if masking is not None and masking.collecting and "semantic" in out:
-            keep = self._static_pixels(masking, out["semantic"], batch, inputs, distances[t], poses, camera, t, B)
-            terms["mask_pixels"] = 1 - keep.float().mean()  # the share of the batch's pixels μ removed
-            terms["mask_images"] = (~keep).flatten(1).any(dim=1).float().mean()  # and of its images
-
-        # 4. The photometric loss, target t from its sources (and target t−1 from t: backward sequence),
-        #    at each scale, with the robust loss, per-pixel minimum, auto-mask, clipping and μ.
-        photometric = []
-        for scale in scales:
-            targets = [(t, [s for s in poses], keep)]
-            if config.backward_sequence:
-                targets.append((t - 1, [t], None))
-            for target, sources, mask in targets:
-                T = {s: poses[s] for s in sources} if target == t else {t: invert_pose(poses[t - 1])}
-                warped = [view_synthesis(frames[s], scale[target], T[s], camera) for s in sources]
-                result = self.photometric(frames[target], [w[0] for w in warped], [w[1] for w in warped],
-                                          sources=[frames[s] for s in sources], mask=mask, generator=generator)
-                photometric.append(result.loss)
-        terms["photometric"] = torch.stack(photometric).mean()
-
-        # 5. Smoothness of each predicted frame, and the distance consistency between t and t−1.
-        sigmoid_scales = [dict(zip(predicted, s.split(B))) for s in out["sigmoid_scales"]]
-        smooth = [multiscale_smoothness_loss([_range(self.depth, s[i]) for s in sigmoid_scales], frames[i],
-                                             lc.smoothness_decay) for i in predicted]
-        terms["smoothness"] = torch.stack(smooth).mean()
-        consistency = None
-        if lc.consistency_weight > 0:
-            consistency = distance_consistency_loss(distances[t], distances[t - 1], poses[t - 1], camera)
-            terms["consistency"] = consistency
-        velocity = None
-        if lc.scale_recovery == "velocity":
-            velocity = torch.stack([velocity_loss(tr, d) for tr, d in translations.values()]).mean()
-            terms["velocity"] = velocity
-        distance_loss = total_loss(terms["photometric"], terms["smoothness"], consistency, velocity, lc)
-        terms["distance"] = distance_loss
-
-        # 6. The semantic loss on frame t, and the two tasks weighted by their learnt uncertainty.
-        if "semantic" in out and "semantic" in batch:
-            terms["semantic"] = semantic_loss(out["semantic"].split(B)[0], batch["semantic"])
-            loss = self.weighting({"distance": distance_loss, "semantic": terms["semantic"]})
-            terms.update({f"sigma_{task}": sigma for task, sigma in self.weighting.sigmas().items()})
-        else:
-            loss = distance_loss
-        if self.photometric.adaptive is not None:
-            terms["alpha"] = self.photometric.adaptive.alpha()
-            terms["scale"] = self.photometric.adaptive.scale()
-        return loss, {k: v.detach() for k, v in terms.items()}
-
-    def camera_motion(self, earlier: torch.Tensor, later: torch.Tensor, displacement: torch.Tensor,
-                      camera) -> tuple[torch.Tensor, torch.Tensor]:
-        """The camera's motion between two frames as the training step warps with it.
-
-        The pose network's six numbers for the ordered pair, with ``pose_prior`` applied, the translation
-        rescaled to ``displacement`` (``loss.scale_recovery: rescale``) and, with ``pose_frame: vehicle``,
-        turned into the camera's frame by its extrinsic.
-
-        Args:
-            earlier, later: ``B×3×H×W`` the two frames in temporal order.
-            displacement: ``B`` metres driven between them (speed × time).
-            camera: the batch's camera (its ``extrinsic``, camera → vehicle).
-
-        Returns:
-            ``T^c_earlier→later`` (``B×4×4``) and the translation the velocity loss measures (``B×3``, metres,
-            in the frame ``pose_frame`` names, before any rescaling).
-        """
-        config, lc = self.config, self.config.loss
-        axis_angle, translation = self.pose.motion(earlier, later)
-        displacement = displacement.to(translation.dtype)
-        if config.pose_prior == "planar":  # the car's yaw, and a chord driven forward
-            if not self._vehicle_frame_checked:  # once: the check reads the extrinsic back from the device
-                _check_vehicle_frame(camera)
-                self._vehicle_frame_checked = True
-            axis_angle, translation = planar_vehicle_motion(
-                axis_angle, translation, displacement if lc.scale_recovery == "rescale" else None)
-        measured = translation
-        if lc.scale_recovery == "rescale" and config.pose_prior == "free":
-            translation = rescale_translation(translation, displacement)
-        T = pose_from_axis_angle(axis_angle, translation)
-        if config.pose_frame == "vehicle":
-            T = camera_pose_from_vehicle(T, camera.extrinsic)  # C⁻¹·T^v·C
-        return T, measured
-
-    def _static_pixels(self, masking, logits, batch, inputs, distance_t, poses, camera, t, B) -> torch.Tensor:
-        """``B×1×H×W`` bool for the photometric loss: false on the dynamic objects of the images ``masking``
-        selects as moving (chapter 07's ``μ``, from every source frame in ``poses``), true elsewhere."""
-        with torch.no_grad():
-            labels = segmentation_labels(logits)  # (F·B)×H×W, frames in the order of `predicted`
-            predicted = {t: labels[:B]}
-            if len(labels) > B:
-                predicted[t - 1] = labels[B:2 * B]
-            truth = {t: "semantic", t - 1: "semantic_prev", t + 1: "semantic_next"}
-            warped, valid = [], []
-            for s in sorted(poses):  # t−1, then t+1
-                if s not in predicted:  # a source the network did not see in this step: segment it
-                    predicted[s] = segmentation_labels(self.depth(inputs[s])["semantic"])
-                source = predicted[s]
-                if self.config.masking.ground_truth_labels and truth[s] in batch:
-                    source = batch[truth[s]]
-                w, v = warp_labels(source, distance_t.detach(), poses[s].detach(), camera)
-                warped.append(w)
-                valid.append(v)
-            labels_t = predicted[t]
-            if self.config.masking.ground_truth_labels and "semantic_prev" in batch:
-                labels_t = batch["semantic"]
-            mu = dynamic_mask(labels_t, warped, valid)  # B×1×H×W, true where kept
-            selected = masking.select(moving_iou(labels_t, warped, valid))  # B
-        return moving_object_mask(mu, selected)
-
-
-def _check_vehicle_frame(camera) -> None:
-    """``pose_prior: planar`` reads the motion in ISO 8855's vehicle frame: refuse a camera whose extrinsic
-    is the identity (no extrinsic given), whose own frame (y down, z forward) it would then be."""
-    eye = torch.eye(4, dtype=camera.extrinsic.dtype, device=camera.extrinsic.device)
-    if bool((camera.extrinsic == eye).all(dim=(1, 2)).any()):
-        raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → ISO 8855 vehicle frame, "
-                         "x forward, z up); the batch's camera.extrinsic is the identity (none was given); "
-                         "give the rig's calibration or set pose_prior=free")
-
-
-def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
-    c = model.config
-    return range_from_sigmoid(sigmoid, c.range_kind, c.min_range, c.max_range)
-
-
-# %% book/09_training.py, cell 23
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
     """The paper's step schedule: ``lr · decay_factor^(number of decay epochs passed)``, after a linear warm-up.
 
@@ -624,171 +170,6 @@ def build_optimizer(config: OptimConfig, parameters):
                       k=config.lookahead_k, alpha=config.lookahead_alpha)
     kind = torch.optim.RAdam if config.name == "radam" else torch.optim.Adam
     return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
-
-
-# %% book/f_training_machinery.py, cell 4
-class ConfigError(ValueError):
-    """A configuration file or override that does not fit ``TrainConfig``; the message names the key."""
-
-
-def _type_name(kind) -> str:
-    return getattr(kind, "__name__", None) or str(kind).replace("typing.", "")
-
-
-def _convert(key: str, kind, value):
-    """``value`` (from YAML, JSON or ``--set``) as the field type ``kind``, or a ``ConfigError`` naming ``key``."""
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for option in (a for a in args if a is not type(None)):
-            try:
-                return _convert(key, option, value)
-            except ConfigError as error:
-                errors.append(str(error))
-                if isinstance(value, Mapping) and typing.get_origin(option) is dict:
-                    errors.insert(0, errors.pop())  # a mapping's own error says more than "expected true"
-        raise ConfigError(errors[0])
-    if origin is Literal:
-        if value not in args:
-            raise ConfigError(f"{key}: expected one of {', '.join(map(repr, args))}, got {value!r}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(f"{key}[{i}]", args[0], v) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{key}: expected a list of {len(args)}, got {value!r}")
-        return tuple(_convert(f"{key}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
-    if origin is dict:  # dict[str, V]: a mapping whose keys are strings, each value read as V
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
-        return {_convert(f"{key} key {k!r}", args[0], k): _convert(f"{key}.{k}", args[1], v) for k, v in value.items()}
-    if dataclasses.is_dataclass(kind):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{key}: expected a mapping of {kind.__name__}'s fields, got {value!r}")
-        return config_from_dict(kind, value, prefix=f"{key}.")
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        return float(value)
-    if kind is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{key}: cannot read a value of type {_type_name(kind)}")
-
-
-def config_from_dict(config_type: type = None, data: Mapping | None = None, prefix: str = ""):
-    """Build a (nested) configuration dataclass from a mapping; missing keys keep their defaults.
-
-    Raises:
-        ConfigError: an unknown key, a value of the wrong type, or a value the dataclass rejects, the
-            message beginning with the dotted key (``optim.lr: expected a number, got 'fast'``).
-    """
-    config_type = config_type or TrainConfig
-    data = data or {}
-    hints = typing.get_type_hints(config_type)
-    names = [f.name for f in dataclasses.fields(config_type) if f.init]
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key (expected one of {', '.join(names)})")
-    values = {name: _convert(prefix + name, hints[name], data[name]) for name in names if name in data}
-    try:
-        return config_type(**values)
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as error:
-        message = str(error)
-        if prefix and not message.startswith(prefix):
-            message = prefix + message
-        raise ConfigError(message) from None
-
-
-def config_to_dict(config) -> dict:
-    """The configuration as plain dicts, lists, numbers and strings (for YAML, JSON and checkpoints)."""
-    def plain(value):
-        if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-        if isinstance(value, (tuple, list)):
-            return [plain(v) for v in value]
-        if isinstance(value, Mapping):
-            return {k: plain(v) for k, v in value.items()}
-        return value
-    return plain(config)
-
-
-def _parse_value(text: str):
-    """A ``--set`` value: YAML's reading of it (``1e-4``, ``true``, ``null``, ``[1, 2]``), else the string."""
-    import yaml
-
-    try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-    if isinstance(value, str):
-        try:
-            return float(value)  # YAML 1.1 reads "1e-4" as a string
-        except ValueError:
-            return value
-    return value
-
-
-def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
-    """Apply ``key.sub=value`` overrides to a nested dict (a copy); the value is read as YAML."""
-    data = json.loads(json.dumps(data))
-    for item in overrides:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected key=value, e.g. optim.lr=3e-4")
-        *parents, last = key.split(".")
-        node = data
-        for i, part in enumerate(parents):
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"{'.'.join(parents[:i + 1])}: not a section, cannot set {key}")
-        node[last] = _parse_value(text)
-    return data
-
-
-def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Read a ``TrainConfig`` from a YAML or JSON file (or the defaults), then apply ``--set`` overrides.
-
-    Args:
-        path: a ``.yaml``/``.yml`` or ``.json`` file whose sections are ``TrainConfig``'s fields, or ``None``.
-        overrides: ``"section.key=value"`` strings, e.g. ``"optim.lr=3e-4"``.
-
-    Raises:
-        ConfigError: an unreadable file, an unknown key or a wrong type, naming the key.
-    """
-    data = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such configuration file")
-        text = path.read_text(encoding="utf-8")
-        try:
-            if path.suffix == ".json":
-                data = json.loads(text)
-            else:
-                import yaml
-
-                data = yaml.safe_load(text) or {}
-        except Exception as error:  # noqa: BLE001 - any parser error becomes one message naming the file
-            raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({error})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
-    return config_from_dict(TrainConfig, apply_overrides(data, overrides))
 
 
 # %% book/f_training_machinery.py, cell 6
@@ -887,375 +268,6 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
     return threads, workers
 
 
-# %% book/f_training_machinery.py, cell 8
-def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool | Mapping = True):
-    """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader
-    crops a ``syndist generate`` folder (``crop``: ``data.crop``; ``True`` is the first car's box)."""
-    from syndist.data import crop_box, crop_boxes, sample_crop
-    from syndist.scenes import woodscape_camera
-
-    camera = woodscape_camera(name)
-    box = sample_crop(crop_boxes(crop, synthetic=True), name)
-    if box is not None:
-        camera = camera.crop(*crop_box(box, camera.width, camera.height))
-    return camera.resize(width, height)
-
-
-class SyntheticPairs(torch.utils.data.Dataset):
-    """Seeded frame triples of the synthetic world, rendered on demand: sample ``i`` is world
-    ``seed + i`` (``scenes.sample_pair``), so any process or worker renders the same sample for the same ``i``.
-
-    Items are dicts like the WoodScape reader's (``image``, ``image_prev``, ``semantic``, ``camera``,
-    ``displacement``, ``distance_gt``, ``moving``), plus ``image_next`` and ``displacement_next`` with
-    ``with_next=True``.
-    """
-
-    def __init__(self, count: int, width: int, height: int, seed: int = 0, with_next: bool = True,
-                 crop: bool | Mapping = True) -> None:
-        if count < 1:
-            raise ValueError(f"count: expected ≥ 1 samples, got {count}")
-        self.count, self.seed, self.with_next = count, seed, with_next
-        self.camera = synthetic_camera(width, height, crop=crop)
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> dict:
-        from syndist.scenes import sample_pair
-
-        pair = sample_pair(self.camera, seed=self.seed + index, with_next=self.with_next, supersample=1)
-        item = {"image": pair.image[0], "image_prev": pair.image_prev[0], "semantic": pair.semantic[0],
-                "semantic_prev": pair.semantic_prev[0],
-                "camera": pair.camera, "displacement": pair.displacement[0].float(),
-                "distance_gt": pair.range_map[0], "moving": pair.moving[0], "name": f"synthetic_{self.seed + index}"}
-        if self.with_next:
-            item.update(image_next=pair.image_next[0], displacement_next=pair.displacement_next[0].float())
-        return item
-
-
-def build_dataset(config: DataConfig, split: str, kind: str = "fisheye", neighbours: bool = True):
-    """The dataset of ``split`` (a split name, or ``"val"`` for the on-the-fly source's validation seeds).
-    ``neighbours=False`` reads KITTI's frame t alone, what evaluation needs (the other sources ignore it)."""
-    from syndist.data import KittiRawDataset, WoodScapeDataset
-
-    size = (config.width, config.height)
-    if config.source == "kitti":
-        return KittiRawDataset(config.root, split, size=size, depth_root=config.depth_root, neighbours=neighbours)
-    if config.source == "woodscape" or config.root is not None:
-        return WoodScapeDataset(config.root, split, cameras=config.cameras, size=size, crop=config.crop,
-                                min_speed_kmh=config.min_speed_kmh)
-    train = split == config.train_split
-    count = config.synthetic_pairs if train else config.synthetic_val_pairs
-    seed = config.synthetic_seed + (0 if train else 1_000_000)  # validation worlds are never trained on
-    return SyntheticPairs(count, config.width, config.height, seed, config.use_next_frame, config.crop)
-
-
-def color_jitter(images: Sequence[torch.Tensor], strength: float, generator: torch.Generator) -> list[torch.Tensor]:
-    """The same random brightness, contrast, saturation and hue change applied to every frame of a sample.
-
-    Factors are drawn uniformly in ``[1 − s, 1 + s]`` and the hue shift in ``[−s/4, s/4]`` of a turn, from
-    ``generator``; kornia's ``adjust_*`` functions apply them. One draw for all frames: the photometric loss
-    compares the frames, and a change between them would be an error no distance explains.
-
-    Args:
-        images: ``3×H×W`` frames in [0, 1]. strength: ``s``. generator: a seeded CPU generator.
-    """
-    import kornia.enhance as K
-
-    u = torch.rand(4, generator=generator, dtype=torch.float64)
-    brightness, contrast, saturation = (1 - strength + 2 * strength * u[:3]).tolist()
-    hue = float((u[3] - 0.5) * strength / 2 * 2 * math.pi)  # radians
-    out = []
-    for image in images:
-        x = K.adjust_brightness(image, brightness - 1, clip_output=True)  # additive shift in kornia
-        x = K.adjust_contrast(x, contrast, clip_output=True)
-        x = K.adjust_saturation(x, saturation)
-        x = K.adjust_hue(x, hue).clamp(0, 1)
-        out.append(x)
-    return out
-
-
-class TrainingSamples(torch.utils.data.Dataset):
-    """A dataset's samples as the training step wants them: only the frames the step uses, and the
-    network's inputs ``input_*`` colour-jittered (the losses see the originals).
-
-    The jitter of sample ``i`` in epoch ``e`` is seeded by ``(seed, e, i)``: the same in any worker, any
-    process and after a resume. An index is ``i`` (of the epoch ``self.epoch``) or the pair ``(e, i)``, as
-    :class:`EpochIndices` gives it: a persistent DataLoader worker keeps the copy of this object it started
-    with, and learns the epoch from the index.
-    """
-
-    def __init__(self, dataset, config: DataConfig, seed: int, train: bool) -> None:
-        self.dataset, self.config, self.seed, self.train = dataset, config, seed, train
-        self.epoch = 0
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index: int | tuple[int, int]) -> dict:
-        epoch, index = index if isinstance(index, tuple) else (self.epoch, index)
-        item = dict(self.dataset[index])
-        if "depth_gt" in item:  # KITTI's name
-            item["distance_gt"] = item.pop("depth_gt")
-        item.pop("depth_gt_full", None)  # the truth at full resolution is for evaluation only
-        if not self.config.use_next_frame:
-            item.pop("image_next", None)
-            item.pop("displacement_next", None)
-        frames = [k for k in FRAME_KEYS if k in item]
-        if self.train and self.config.color_augmentation:
-            seed = int(np.random.SeedSequence([self.seed, epoch, index]).generate_state(1)[0])
-            generator = torch.Generator().manual_seed(seed)
-            jittered = color_jitter([item[k] for k in frames], self.config.augmentation_strength, generator)
-        else:
-            jittered = [item[k] for k in frames]
-        item.update({f"input_{k}": x for k, x in zip(frames, jittered)})
-        return item
-
-
-class GlobalBatchSampler(torch.utils.data.Sampler):
-    """Micro-batches of a seeded shuffle, so that the global batch does not depend on the process count.
-
-    Epoch ``e``'s order is a permutation seeded by ``(seed, e)``; each global batch of ``batch_size``
-    indices is cut into ``world_size × accumulation`` micro-batches, and process ``rank`` takes its
-    ``accumulation`` consecutive ones. One process with ``accumulation = 2`` therefore sees exactly the
-    micro-batches that two processes see with ``accumulation = 1`` (what ``DistributedSampler`` cannot
-    promise, and what makes batch norm's statistics, and so the update, the same). The last partial batch
-    is dropped; ``start`` skips the batches of an epoch already trained (resuming).
-    """
-
-    def __init__(self, size: int, batch_size: int, micro_batch_size: int, rank: int = 0, world_size: int = 1,
-                 seed: int = 0, shuffle: bool = True) -> None:
-        if batch_size % (micro_batch_size * world_size):
-            raise ValueError(f"data.batch_size: expected a multiple of micro_batch_size × processes = "
-                             f"{micro_batch_size} × {world_size}, got {batch_size}")
-        if size < batch_size:
-            raise ValueError(f"data.batch_size: expected at most the {size} samples of the split, got {batch_size}")
-        self.size, self.batch_size, self.micro = size, batch_size, micro_batch_size
-        self.rank, self.world_size, self.seed, self.shuffle = rank, world_size, seed, shuffle
-        self.accumulation = batch_size // (micro_batch_size * world_size)
-        self.epoch, self.start = 0, 0
-
-    @property
-    def batches_per_epoch(self) -> int:
-        return self.size // self.batch_size
-
-    def set_epoch(self, epoch: int, start: int = 0) -> None:
-        self.epoch, self.start = epoch, start
-
-    def __len__(self) -> int:
-        return (self.batches_per_epoch - self.start) * self.accumulation
-
-    def __iter__(self) -> Iterator[list[int]]:
-        if self.shuffle:
-            generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            order = torch.randperm(self.size, generator=generator)
-        else:
-            order = torch.arange(self.size)
-        for b in range(self.start, self.batches_per_epoch):
-            batch = order[b * self.batch_size:(b + 1) * self.batch_size]
-            mine = batch.view(self.world_size, self.accumulation, self.micro)[self.rank]  # accumulation×micro
-            yield from (m.tolist() for m in mine)
-
-
-class EpochIndices(torch.utils.data.Sampler):
-    """The micro-batches of a :class:`GlobalBatchSampler`, each index paired with the sampler's epoch:
-    ``[(e, i), …]``, for :class:`TrainingSamples` in persistent workers (which never see ``set_epoch``)."""
-
-    def __init__(self, sampler: GlobalBatchSampler) -> None:
-        self.sampler = sampler
-
-    def __len__(self) -> int:
-        return len(self.sampler)
-
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        epoch = self.sampler.epoch
-        for micro_batch in self.sampler:
-            yield [(epoch, i) for i in micro_batch]
-
-
-def worker_init(worker_id: int) -> None:
-    """Each DataLoader worker computes on one thread (``choose_threads`` counts one core per worker)."""
-    torch.set_num_threads(1)
-
-
-class BatchCollator:
-    """``syndist.data.collate`` (cameras are joined, not stacked), then the batch camera's inverse table
-    (appendix C) solved here, in the DataLoader's worker on the CPU, once per set of distinct lenses: the
-    camera takes it to the device (``FisheyeCamera.to``), and the training step has nothing to solve and
-    nothing to read back. Each worker keeps its own cache of tables."""
-
-    def __init__(self) -> None:
-        self.tables: dict = {}
-
-    def __call__(self, items: Sequence[Mapping]) -> dict:
-        from syndist.camera import FisheyeCamera
-        from syndist.data import collate
-
-        batch = collate(items)
-        if isinstance(batch.get("camera"), FisheyeCamera):
-            batch["camera"].inverse_table(self.tables)
-        return batch
-
-
-def loader_options(workers: int = 0, device: torch.device | str | None = None) -> dict:
-    """The DataLoader's settings for ``workers`` worker processes feeding ``device``.
-
-    - ``pin_memory`` on a CUDA device: batches in page-locked memory, so that ``to_device``'s copies
-      (``non_blocking=True``) overlap the GPU's work instead of waiting for it;
-    - ``persistent_workers`` with workers: started once, kept from one epoch to the next (a loader that
-      lives as long as the run, as the trainer's does, pays the start-up once);
-    - one thread per worker (:func:`worker_init`) and :class:`BatchCollator`.
-    """
-    cuda = device is not None and torch.device(device).type == "cuda"
-    return dict(num_workers=workers, collate_fn=BatchCollator(), worker_init_fn=worker_init if workers else None,
-                persistent_workers=workers > 0, pin_memory=cuda)
-
-
-def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int = 0,
-                device: torch.device | str | None = None) -> torch.utils.data.DataLoader:
-    """A DataLoader over ``dataset`` with :func:`loader_options` (``device``: where its batches go)."""
-    kwargs = loader_options(workers, device)
-    if batch_sampler is not None:
-        return torch.utils.data.DataLoader(dataset, batch_sampler=batch_sampler, **kwargs)
-    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, **kwargs)
-
-
-# %% book/f_training_machinery.py, cell 10
-CHECKPOINT_FORMAT = "syndist-checkpoint"
-CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file that is missing, truncated, foreign or of another version; the message names it."""
-
-
-def random_states() -> dict:
-    """Python's, numpy's and torch's (CPU and CUDA) random states, as tensors and numbers only."""
-    kind, keys, position, has_gauss, cached = np.random.get_state()
-    states = {"python": random.getstate(), "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)),
-                                                    "position": position, "has_gauss": has_gauss, "cached": cached},
-              "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def set_random_states(states: Mapping) -> None:
-    version, internal, gauss = states["python"]
-    random.setstate((version, tuple(internal), gauss))
-    n = states["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["position"], n["has_gauss"], n["cached"]))
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def save_checkpoint(path: str | Path, state: Mapping) -> Path:
-    """Write ``state`` atomically: to a temporary file beside ``path``, flushed, then renamed over it.
-
-    A crash while writing leaves the previous file (and any other checkpoint) as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as file:
-            torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return path
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint with ``torch.load(weights_only=True)`` (tensors and plain values only: no code runs).
-
-    Raises:
-        CheckpointError: the file is missing, truncated or unreadable, not a syndist checkpoint, or of an
-            unknown format version.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - a truncated zip, a pickle, a text file: one clear message
-        raise CheckpointError(f"{path}: not a readable checkpoint (truncated, or not written by torch.save): "
-                              f"{type(error).__name__}: {str(error)[:200]}") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a syndist checkpoint (no format '{CHECKPOINT_FORMAT}')")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {state.get('version')}, this syndist reads "
-                              f"version {CHECKPOINT_VERSION}")
-    return state
-
-
-def regroup_optimizer_state(saved: Mapping, optimizer, objective: nn.Module) -> dict:
-    """An optimiser state saved with all parameters in one group, cut into ``optimizer``'s groups.
-
-    Checkpoints written before the task weights and the robust loss had their own groups
-    (:func:`parameter_groups`) keep every parameter's state in one group, in the order of
-    ``objective.parameters()``. The state of each parameter moves to its group; the groups' settings are
-    ``optimizer``'s own. Works for a torch optimiser's ``state_dict`` and for Lookahead's (``inner``, ``slow``).
-    """
-    order = {id(p): i for i, p in enumerate(p for p in objective.parameters() if p.requires_grad)}
-    positions = [[order[id(p)] for p in group["params"]] for group in optimizer.param_groups]
-    inner = saved.get("inner", saved)
-    (old,) = inner["param_groups"]
-    ids = old["params"]
-    current = optimizer.state_dict()
-    groups = []
-    for group, taken in zip(current.get("inner", current)["param_groups"], positions):
-        groups.append({**group, "params": [ids[i] for i in taken]})
-    regrouped = {"state": inner["state"], "param_groups": groups}
-    if "inner" not in saved:
-        return regrouped
-    (slow,) = saved["slow"]
-    return {**saved, "inner": regrouped, "slow": [[slow[i] for i in taken] for taken in positions]}
-
-
-def remove_stale_checkpoints(run: str | Path) -> list[Path]:
-    """Delete the temporary files of checkpoints whose writer was killed mid-write (``.step_N.pt.PID.tmp``:
-    a whole checkpoint's size each); the finished checkpoints stay. Returns the files removed."""
-    stale = sorted((Path(run) / "checkpoints").glob(".step_*.pt.*.tmp"))
-    for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
-
-
-def truncate_log(path: str | Path, step: int) -> int:
-    """Keep the records of ``log.jsonl`` up to ``step`` (the checkpoint a run resumes from), so that the
-    steps a killed run logged after its last checkpoint, which the resumed run trains again, are logged once.
-    A torn last line (a kill mid-write) goes too. Returns the number of records dropped."""
-    path = Path(path)
-    if not path.is_file():
-        return 0
-    kept, dropped = [], 0
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            dropped += 1
-            continue
-        if isinstance(record, dict) and int(record.get("step", 0)) <= step:
-            kept.append(line)
-        else:
-            dropped += 1
-    if dropped:
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
-        os.replace(temporary, path)
-    return dropped
-
-
-def latest_checkpoint(run: str | Path) -> Path | None:
-    """The newest ``checkpoints/step_*.pt`` of a run folder (by step), or ``None``."""
-    found = sorted((Path(run) / "checkpoints").glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    return found[-1] if found else None
-
-
 # %% book/f_training_machinery.py, cell 12
 class NonFiniteLossError(FloatingPointError):
     """The loss was NaN or infinite; the message names the step and the terms."""
@@ -1292,6 +304,11 @@ def median_scale(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> t
     """``pred`` times ``median(gt) / median(pred)`` of each image, over its valid pixels (``gt`` in
     ``(1e-3, max_distance]``): the usual evaluation of a network whose scale is unknown.
 
+    One factor per image, computed in the prediction's dtype and applied to the whole map, so that every
+    measure taken afterwards (the moving pixels' Abs Rel too) sees one scaled prediction. That is what
+    :func:`evaluate_model` needs; ``syndist.metrics.distance_metrics(median_scaling=True)`` instead scales
+    the pixels it measures by their own medians (of the ``mask``'s pixels when it has one), in float64.
+
     Args:
         pred, gt: ``B×1×H×W`` metres. An image without a valid pixel keeps its prediction.
 
@@ -1312,8 +329,8 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
 
     Args:
         model: a ``SynDistNet`` (put in eval mode here, and back).
-        loader: batches with ``image``, ``distance_gt`` (or KITTI's ``depth_gt``: a pinhole network's range is
-            depth, and so is the truth it is compared with) and optionally ``semantic`` and ``moving``. A
+        loader: batches with ``image``, ``distance_gt`` (the range ground truth: on KITTI, whose pinhole
+            network's range is depth, the reader's depth) and optionally ``semantic`` and ``moving``. A
             batch without ground truth (the public WoodScape release has none) is measured for mIoU only,
             and counted in ``images_without_distance_gt``.
         max_distance: the cap, metres.
@@ -1344,7 +361,7 @@ def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch
     images = without_truth = 0
     for batch in loader:
         batch = to_device(batch, torch.device(device))
-        truth = batch.get("distance_gt", batch.get("depth_gt"))  # KITTI's readers name their truth depth_gt
+        truth = batch.get("distance_gt")
         full_resolution = protocol == "monodepth2" or (protocol is None and "depth_gt_full" in batch)
         if full_resolution:
             truth = batch.get("depth_gt_full")
@@ -2031,7 +1048,7 @@ def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
     """
     values = []
     for i in range(len(dataset)):
-        gt = dataset[i].get("distance_gt", dataset[i].get("depth_gt"))
+        gt = dataset[i].get("distance_gt")
         if gt is None:
             raise ValueError("dataset: expected samples with distance_gt to fit the baselines")
         values.append(gt[0])
@@ -2193,10 +1210,9 @@ def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax
     return (matplotlib.colormaps[cmap](normalised)[..., :3] * 255).astype(np.uint8)
 
 
-SEMANTIC_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 232], [220, 20, 60],
-                             [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
+SEMANTIC_COLOURS = CLASS_COLOURS
 """RGB colours of WoodScape's ten classes (void, road, lanemarks, curb, person, rider, vehicles, bicycle,
-motorcycle, traffic sign), Cityscapes' where the classes match."""
+motorcycle, traffic sign): ``syndist.scenes.CLASS_COLOURS`` (chapter 02's table), the same array."""
 
 
 @torch.no_grad()
@@ -2215,19 +1231,18 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     """
     import cv2
 
-    from syndist.data import crop_box, crop_boxes, image_tensor, read_image, sample_crop
+    from syndist.data import image_crop, image_tensor, read_image
     from syndist.scenes import encode_range
 
     model, config = load_model(checkpoint, device)
-    boxes = {} if config.data.source == "kitti" else crop_boxes(config.data.crop, config.data.source == "synthetic")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for path in map(Path, inputs):
         array = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
-        box = sample_crop(boxes, path.stem)
+        box = image_crop(path.stem, array.shape[1], array.shape[0], config.data.crop, config.data.source)
         if box is not None:  # a WoodScape camera's image: the ego-vehicle crop the network was trained with
-            left, top, width, height = crop_box(box, array.shape[1], array.shape[0])
+            left, top, width, height = box
             array = array[top:top + height, left:left + width]
         array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
         result = model(image_tensor(array).unsqueeze(0).to(device))

@@ -416,7 +416,7 @@ def test_kitti_layout_refuses_a_distance_network(kitti_bench, tmp_path):
 
 @pytest.mark.train
 def test_kitti_config_trains_validates_and_evaluates_through_the_cli(kitti_bench, tmp_path, capsys):
-    """configs/kitti.yaml on a KITTI-layout folder: the readers name the truth depth_gt, and both the
+    """configs/kitti.yaml on a KITTI-layout folder: the reader gives the depth as distance_gt, and both the
     trainer's validation and `syndist evaluate --layout kitti` measure the depth against it (80 m cap)."""
     from syndist import cli
 

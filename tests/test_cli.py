@@ -82,7 +82,7 @@ def test_generate_writes_a_kitti_dataset(tmp_path):
                        "--height", "16", "--supersample", "1")
     assert result.returncode == 0, result.stderr
     item = KittiRawDataset(out)[0]
-    assert item["image"].shape == (3, 16, 32) and item["depth_gt"].shape == (1, 16, 32)
+    assert item["image"].shape == (3, 16, 32) and item["distance_gt"].shape == (1, 16, 32)
 
 
 @pytest.mark.parametrize("options, message", [

@@ -103,7 +103,7 @@ def test_kitti_reader_loads_data_samples_with_its_defaults():
     item = dataset[0]
     for key in ("image", "image_prev", "image_next"):
         assert item[key].shape[0] == 3
-    assert item["depth_gt"].shape[1:] == item["image"].shape[1:]
+    assert item["distance_gt"].shape[1:] == item["image"].shape[1:]
     assert item["camera"].range_kind == "depth"
     assert 0.1 < float(item["displacement"]) < 1.0 and 0.1 < float(item["displacement_next"]) < 1.0
     assert len(data.KittiRawDataset(SAMPLES / "kitti", split="train")) == len(dataset)
@@ -271,7 +271,7 @@ def test_kitti_displacement_agrees_with_pose_gt(tmp_path):
         item = dataset[i]
         travelled = float(item["pose_gt"][:3, 3].norm())
         assert abs(float(item["displacement"]) - travelled) < 0.01 * travelled
-        assert (item["depth_gt"] > 0).float().mean() > 0.3  # sky and > 256 m are 0
+        assert (item["distance_gt"] > 0).float().mean() > 0.3  # sky and > 256 m are 0
 
 
 # -- bad input: the branches above leave out ---------------------------------------------------------------------

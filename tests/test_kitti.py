@@ -59,18 +59,18 @@ def test_reader_reads_jpeg_and_the_annotated_depth_where_it_unpacks(release):
             expected = cv2.resize(_jpeg(release, "test", f), (64, 32), interpolation=cv2.INTER_AREA) / 255.0
             np.testing.assert_allclose(item[key].permute(1, 2, 0).numpy(), expected, atol=1e-6, rtol=1e-6)
         if frame == WITHOUT_DEPTH["test"]:
-            assert "depth_gt" not in item and item["depth_gt_full"] is None
+            assert "distance_gt" not in item and item["depth_gt_full"] is None
             continue
         full = cv2.imread(str(_annotated(release, "test", frame)), cv2.IMREAD_UNCHANGED) / 256.0
-        assert item["depth_gt_full"].shape == (1, 48, 96) and item["depth_gt"].shape == (1, 32, 64)
+        assert item["depth_gt_full"].shape == (1, 48, 96) and item["distance_gt"].shape == (1, 32, 64)
         np.testing.assert_array_equal(item["depth_gt_full"][0].numpy(), full.astype(np.float32))
         nearest = cv2.resize(full, (64, 32), interpolation=cv2.INTER_NEAREST)
-        np.testing.assert_array_equal(item["depth_gt"][0].numpy(), nearest.astype(np.float32))
+        np.testing.assert_array_equal(item["distance_gt"][0].numpy(), nearest.astype(np.float32))
     batch = data.collate(items)
-    assert "depth_gt" not in batch  # not every frame has it
+    assert "distance_gt" not in batch  # not every frame has it
     assert [t is None for t in batch["depth_gt_full"]] == [False, True, False]
     alone = data.KittiRawDataset(release, "test", size=(64, 32), neighbours=False)[0]
-    assert set(alone) == {"image", "camera", "name", "depth_gt", "depth_gt_full"}
+    assert set(alone) == {"image", "camera", "name", "distance_gt", "depth_gt_full"}
     torch.testing.assert_close(alone["image"], items[0]["image"], atol=0, rtol=0)
 
 

@@ -239,7 +239,7 @@ def test_evaluate_model_uses_the_full_resolution_truth_and_refuses_batches_witho
                     axis=0)
     np.testing.assert_allclose([got[k] for k in DISTANCE_METRICS], means, atol=1e-6, rtol=1e-6)
     assert (got["images"], got["skipped"]) == (2, 1)
-    resized = {"image": batch["image"], "depth_gt": torch.full((3, 1, 16, 48), 10.0)}
+    resized = {"image": batch["image"], "distance_gt": torch.full((3, 1, 16, 48), 10.0)}
     assert "skipped" not in evaluate_model(None, [resized], 80.0, predict=lambda b: fixed)
     with pytest.raises(ValueError, match=r"protocol 'monodepth2': expected batches with depth_gt_full, each "
                                          r"frame's ground truth at its own resolution"):

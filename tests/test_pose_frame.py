@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from syndist import train
+from syndist import objective as objective_module
 from syndist.camera import FisheyeCamera
 from syndist.geometry import pose_from_axis_angle
 from syndist.scenes import World, relative_pose, woodscape_camera
@@ -26,7 +26,7 @@ from syndist.train import (
 from tests.train_helpers import TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-_VIEW_SYNTHESIS = train.view_synthesis
+_VIEW_SYNTHESIS = objective_module.view_synthesis
 
 
 # -- the conjugation against the world's trajectory ------------------------------------------------------
@@ -76,7 +76,7 @@ def _warp_poses(pose_frame: str, camera, monkeypatch, translation=(-2.0, 0.0, 0.
     monkeypatch.setattr(objective.pose, "motion", lambda earlier, later: (
         torch.tensor(axis_angle).expand(B, 3).clone(), torch.tensor(translation).expand(B, 3).clone()))
     seen = []
-    monkeypatch.setattr(train, "view_synthesis", lambda source, range_map, T, cam: (
+    monkeypatch.setattr(objective_module, "view_synthesis", lambda source, range_map, T, cam: (
         seen.append(T.detach().clone()) or _VIEW_SYNTHESIS(source, range_map, T, cam)))
     batch = {"image_prev": torch.rand(B, 3, 32, 64), "image": torch.rand(B, 3, 32, 64), "camera": camera,
              "displacement": torch.full((B,), displacement)}

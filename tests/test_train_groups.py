@@ -160,7 +160,7 @@ def test_sigma_reaches_its_optimum_with_its_own_rate_and_not_with_the_networks(t
 def test_static_pixels_mask_objects_warped_from_both_sources(tmp_path, monkeypatch):
     """The training step's μ against a brute-force loop over pixels and sources: a pixel is kept when it is
     dynamic in the target and in no valid warped source (t−1 and t+1)."""
-    import syndist.train as train_module
+    import syndist.objective as objective_module
 
     config = load_config(None, tiny_overrides(tmp_path, *MTL))
     objective = SynDistObjective(config)
@@ -175,8 +175,8 @@ def test_static_pixels_mask_objects_warped_from_both_sources(tmp_path, monkeypat
         calls.append(key)
         return labels[key], valid[key]
 
-    monkeypatch.setattr(train_module, "warp_labels", fake_warp)
-    monkeypatch.setattr(train_module, "segmentation_labels", lambda logits: logits)
+    monkeypatch.setattr(objective_module, "warp_labels", fake_warp)
+    monkeypatch.setattr(objective_module, "segmentation_labels", lambda logits: logits)
     poses = {0: torch.eye(4).expand(B, 4, 4).clone(), 2: 2 * torch.eye(4).expand(B, 4, 4)}
     masking = MovingObjectMasking(epsilon=1.0, start_epoch=0)
     masking.threshold = 2.0  # every image with a dynamic pixel is selected

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from syndist import cli, data, train
+from syndist import config as config_module
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
 from tests.train_helpers import tiny_dataset
 from tests.woodscape_release import CAMERAS, STATIONARY, TRAIN_IDS, VAL_IDS, write_release
@@ -116,7 +117,7 @@ def test_crop_settings_that_are_not_boxes():
     with pytest.raises(ValueError, match=r"^crop.FV: expected \[left, top, right, bottom\] inside the 1280×966"):
         data.crop_boxes({"FV": [0.5, 0, 100, 100]})  # whole pixels only
     with pytest.raises(train.ConfigError, match=r"^x: expected a mapping, got \[1\]$"):
-        train._convert("x", dict[str, int], [1])
+        config_module._convert("x", dict[str, int], [1])
     assert data.sample_crop(data.crop_boxes(True), "garage_FV.png") == CAR1["FV"]  # no frame id: frame 0
     assert data.sample_crop(data.crop_boxes(True), "06054_MVL") == (327, 7, 1096, 410)
     assert data.sample_crop(data.crop_boxes(False), "06054_RV") is None
