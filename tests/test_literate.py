@@ -231,9 +231,11 @@ def test_bad_solution_markers(tmp_path, body, message):
 
 
 def test_outside_a_repository_the_root_is_not_found(tmp_path):
+    # The file system's root: tmp_path itself may lie inside the repository (make test's TMPDIR is _build/tmp).
+    outside = Path(tmp_path.anchor)
     with pytest.raises(literate.ExportError) as error:
-        literate.find_root(tmp_path)
-    assert str(error.value) == f"no repository root (a folder with book/ and pyproject.toml) at or above {tmp_path}"
+        literate.find_root(outside)
+    assert str(error.value) == f"no repository root (a folder with book/ and pyproject.toml) at or above {outside}"
 
 
 def test_check_finds_an_edited_exercise_template(tmp_path):
