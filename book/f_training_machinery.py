@@ -55,11 +55,249 @@ from syndist.objective import SynDistObjective
 from syndist.scenes import CLASS_COLOURS
 from syndist.train import build_optimizer, learning_rate, parameter_groups, scheduled_steps
 from syndist.optim import Ranger
-from syndist.validation import check_shape, value_checks
+from syndist.validation import check_positive, check_shape, value_checks
+from syndist.metrics import _measures  # chapter 09
 
 # %% [markdown]
-# ## 1 · Configuration files and overrides
+# ## 1 · The configuration: its dataclasses, files and overrides
 #
+# Chapter 09 describes a run by one frozen `TrainConfig`. Its sections are dataclasses whose fields each
+# carry a `help` in their metadata, which the command line and the configuration files' errors print; the
+# defaults are the paper's.
+
+# %%
+#| export config
+"""The configuration of a training run (chapter 09 and appendix F): its frozen dataclasses, with a ``help``
+in each field's metadata, the YAML or JSON files that hold them and the ``--set`` overrides.
+"""
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from syndist.losses import LossConfig
+from syndist.masking import MaskingConfig
+from syndist.models.syndistnet import SynDistNetConfig
+
+FRAME_KEYS = ("image_prev", "image", "image_next")
+"""The frames of a sample in temporal order (``image_next`` only when the source has it)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the frames come from and how they are batched."""
+
+    source: Literal["synthetic", "woodscape", "kitti"] = field(default="synthetic", metadata={
+        "help": "'synthetic' (rendered on the fly, or a `syndist generate` folder given as root), "
+                "'woodscape' or 'kitti' (a dataset folder, the readers of chapter 02)"})
+    root: str | None = field(default=None, metadata={
+        "help": "dataset folder (WoodScape or KITTI layout); for 'synthetic', None renders pairs on the fly"})
+    depth_root: str | None = field(default=None, metadata={
+        "help": "KITTI: the folder data_depth_annotated.zip was unpacked to, holding train/ and val/ (None: "
+                "root/data_depth_annotated, then root; a drive's own proj_depth/ comes first)"})
+    train_split: str = field(default="train", metadata={
+        "help": "split of the training samples: a name (root/NAME.txt) or the path of a split file anywhere "
+                "(WoodScape's are beside the authors' code: omnidet/data/train.txt)"})
+    val_split: str = field(default="val", metadata={
+        "help": "split of the validation samples, a name or a path like train_split (omnidet/data/val.txt)"})
+    width: int = field(default=512, metadata={"help": "network input width (pixels, divisible by 32)"})
+    height: int = field(default=256, metadata={"help": "network input height (pixels, divisible by 32)"})
+    batch_size: int = field(default=20, metadata={
+        "help": "global batch: images per update, summed over processes and accumulation steps"})
+    micro_batch_size: int | None = field(default=None, metadata={
+        "help": "images per forward pass and process (None: the global batch over the process count); "
+                "the rest is gradient accumulation"})
+    workers: int | None = field(default=None, metadata={
+        "help": "DataLoader worker processes (None: chosen so that threads and workers fit the cores)"})
+    cameras: tuple[str, ...] = field(default=("FV", "MVL", "MVR", "RV"), metadata={
+        "help": "WoodScape cameras to train on"})
+    crop: bool | dict[str, tuple[int, int, int, int]] = field(default=True, metadata={
+        "help": "crop the ego vehicle's body before resizing: true for WoodScape's boxes by frame id (the first "
+                "car's below frame 6054, the second car's from it, as the authors' loader; a `syndist "
+                "generate` folder: the first car's), false for none, or boxes {CAM: [left, top, right, "
+                "bottom]} on the 1280×966 originals, a key CAM@N for frames from id N on (RV@6054)"})
+    min_speed_kmh: float = field(default=1.0, metadata={
+        "help": "WoodScape layout: leave out of training and validation the pairs whose mean ego speed is "
+                "below this (km/h), recorded standing still, with no parallax (0: keep every pair, the "
+                "authors' loader); the count is reported"})
+    synthetic_pairs: int = field(default=2000, metadata={
+        "help": "on-the-fly synthetic source: distinct seeded samples per epoch"})
+    synthetic_val_pairs: int = field(default=32, metadata={"help": "on-the-fly synthetic source: validation samples"})
+    synthetic_seed: int = field(default=0, metadata={"help": "seed of the first on-the-fly synthetic world"})
+    use_next_frame: bool = field(default=True, metadata={
+        "help": "use frame t+1 as a second source when the data has it (KITTI, on-the-fly synthetic)"})
+    color_augmentation: bool = field(default=True, metadata={
+        "help": "jitter brightness, contrast, saturation and hue of the network's inputs (losses see the originals)"})
+    augmentation_strength: float = field(default=0.2, metadata={
+        "help": "jitter range: factors in [1 − s, 1 + s], hue shifts in [−s/4, s/4] turns"})
+    max_distance: float | None = field(default=None, metadata={
+        "help": "evaluation cap, metres (None: 40 fisheye, 80 KITTI, as in the paper)"})
+
+
+@dataclass(frozen=True)
+class MTLConfig:
+    """How distance and semantic losses are weighted (chapter 08, ``syndist.mtl``)."""
+
+    form: Literal["paper", "omnidet", "kendall", "fixed"] = field(default="paper", metadata={
+        "help": "uncertainty weighting's form (paper Eq. 8), or fixed weights"})
+    init_sigma: float = field(default=1.0, metadata={"help": "initial σ of each task"})
+    semantic_weight: float = field(default=1.0, metadata={"help": "weight of the semantic loss for form='fixed'"})
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """The optimiser: Ranger by default (paper, implementation details)."""
+
+    name: Literal["ranger", "adam", "radam"] = field(default="ranger", metadata={
+        "help": "'ranger' (RAdam inside Lookahead, the paper's), 'radam' or 'adam'"})
+    lr: float = field(default=1e-4, metadata={"help": "initial learning rate (paper: 1e-4)"})
+    betas: tuple[float, float] = field(default=(0.95, 0.999), metadata={"help": "(β₁, β₂); Ranger's 0.95, 0.999"})
+    eps: float = field(default=1e-5, metadata={"help": "ε of the second moment"})
+    weight_decay: float = field(default=0.0, metadata={"help": "L2 weight decay"})
+    lookahead_k: int = field(default=6, metadata={"help": "Lookahead: fast steps per synchronisation"})
+    lookahead_alpha: float = field(default=0.5, metadata={"help": "Lookahead: slow step size α"})
+    grad_clip_norm: float | None = field(default=None, metadata={
+        "help": "clip the gradients' global norm to this (None: no clipping, the paper's)"})
+    weighting_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the task weights' log σ² (their own parameter group; decays with the "
+                "schedule; None: optim.lr, one rate for everything, as the paper trains). Adam moves a "
+                "parameter by at most about its rate per step, and σ must travel about 2 in log σ²"})
+    robust_lr: float | None = field(default=1e-2, metadata={
+        "help": "learning rate of the adaptive robust loss's α (and a learnt c), their own group like "
+                "weighting_lr (None: optim.lr)"})
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """How long, and the learning rate over time."""
+
+    epochs: int = field(default=17, metadata={"help": "epochs (paper: 17)"})
+    decay_epochs: tuple[int, ...] = field(default=(12,), metadata={
+        "help": "epochs after which the learning rate is multiplied by decay_factor (paper: 12)"})
+    decay_factor: float = field(default=0.1, metadata={"help": "the factor (paper: 1e-4 → 1e-5)"})
+    warmup_steps: int = field(default=0, metadata={"help": "linear warm-up steps (RAdam needs none)"})
+    max_steps: int | None = field(default=None, metadata={"help": "stop after this many updates"})
+    max_minutes: float | None = field(default=None, metadata={"help": "stop after this much wall-clock time"})
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Where the run writes, on what it runs, and how often it reports."""
+
+    out: str = field(default="runs/syndist", metadata={"help": "run folder: config, log, checkpoints, figures"})
+    device: Literal["auto", "cpu", "cuda"] = field(default="auto", metadata={"help": "'auto': CUDA when present"})
+    precision: Literal["fp32", "bf16", "fp16"] = field(default="fp32", metadata={
+        "help": "autocast precision on the GPU (fp16 with a gradient scaler)"})
+    channels_last: bool = field(default=False, metadata={"help": "channels-last memory format (faster on GPUs)"})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the networks"})
+    seed: int = field(default=0, metadata={"help": "seed of everything (each process adds its rank)"})
+    threads: int | None = field(default=None, metadata={
+        "help": "intra-op threads per process (None: the cores left over by the DataLoader workers)"})
+    log_every: int = field(default=10, metadata={"help": "steps between log lines"})
+    eval_every: int | None = field(default=None, metadata={"help": "steps between evaluations (None: each epoch)"})
+    checkpoint_every: int | None = field(default=None, metadata={
+        "help": "steps between checkpoints (None: each epoch)"})
+    keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept in the run folder, newest first"})
+    nan_policy: Literal["stop", "skip"] = field(default="stop", metadata={
+        "help": "a non-finite loss: 'stop' (error naming the step, raised when the step's numbers are read back: "
+                "at the next log line, checkpoint or evaluation, or at once with debug_checks; the last "
+                "checkpoint stays) or 'skip' the update (which reads a flag back after every forward pass)"})
+    max_skipped: int = field(default=10, metadata={"help": "'skip': stop after this many skipped updates in a row"})
+    debug_checks: bool = field(default=False, metadata={
+        "help": "check values inside the training step: every input validation of the functions it calls "
+                "(finite, positive, class ids in range: each a read back from the device, a GPU "
+                "synchronisation) and the loss's finiteness after every forward pass; off, the step reads "
+                "nothing back but on log steps (run.log_every)"})
+    tensorboard: bool = field(default=False, metadata={
+        "help": "also write TensorBoard scalars and image panels to run.out/tensorboard (needs tensorboard)"})
+    image_every: int | None = field(default=None, metadata={
+        "help": "steps between TensorBoard image panels (None: every evaluation, run.eval_every; and step 1)"})
+
+    def __post_init__(self) -> None:
+        for name in ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints", "image_every"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"run.{name}: expected ≥ 1, got {value}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; saved in the run folder and in every checkpoint, never mutated.
+
+    Every switch of the paper's ablations is a field: the robust loss (``loss.robust``), attention
+    (``model.use_attention``), semantic guidance (``model.use_semantic_guidance``), masking
+    (``masking.use_masking``), the MTL form (``mtl.form``), single or multi-scale (``model.num_scales``).
+    """
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: SynDistNetConfig = field(default_factory=SynDistNetConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    mtl: MTLConfig = field(default_factory=MTLConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    init_distance: float | None = field(default=None, metadata={
+        "help": "start every pixel's prediction at this distance (metres) through the last layers' bias "
+                "(None: PyTorch's initialisation, σ ≈ 0.5, about 50 m)"})
+    backward_sequence: bool = field(default=True, metadata={
+        "help": "also reconstruct frame t−1 from frame t (FisheyeDistanceNet's backward-sequence training)"})
+    pose_frame: Literal["camera", "vehicle"] = field(default="camera", metadata={
+        "help": "the frame the pose network's motion is read in: 'camera' (each camera's own motion, the "
+                "paper's) or 'vehicle' (the car's motion, turned into each camera's by its extrinsic, "
+                "T_cam = C⁻¹·T_veh·C; one motion for every camera of a rig; a camera without an extrinsic "
+                "is its own vehicle frame, so 'vehicle' there is 'camera')"})
+    pose_prior: Literal["free", "planar"] = field(default="free", metadata={
+        "help": "'free': the pose network's six numbers as they are; 'planar' (with pose_frame 'vehicle'): "
+                "a car driving forward on a flat road without side-slip, so only the yaw θ is learnt and the "
+                "translation runs along the chord of the arc, at θ/2 from the heading (planar_vehicle_motion)"})
+
+    def __post_init__(self) -> None:
+        d = self.data
+        for name in ("width", "height"):
+            if getattr(d, name) % 32 or getattr(d, name) < 32:
+                raise ValueError(f"data.{name}: expected a multiple of 32, got {getattr(d, name)}")
+        if d.batch_size < 1:
+            raise ValueError(f"data.batch_size: expected ≥ 1, got {d.batch_size}")
+        if d.micro_batch_size is not None and not 1 <= d.micro_batch_size <= d.batch_size:
+            raise ValueError(f"data.micro_batch_size: expected 1 to data.batch_size = {d.batch_size}, "
+                             f"got {d.micro_batch_size}")
+        if d.source in ("woodscape", "kitti") and d.root is None:
+            raise ValueError(f"data.root: expected the dataset folder for data.source = {d.source!r}, got None")
+        from syndist.data import crop_boxes
+
+        crop_boxes(d.crop, what="data.crop")  # each box's key and place, checked before anything is read
+        if not (math.isfinite(d.min_speed_kmh) and d.min_speed_kmh >= 0):
+            raise ValueError(f"data.min_speed_kmh: expected a number ≥ 0, got {d.min_speed_kmh}")
+        for name in ("lr", "weighting_lr", "robust_lr"):
+            value = getattr(self.optim, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"optim.{name}: expected > 0, got {value}")
+        if self.schedule.epochs < 1:
+            raise ValueError(f"schedule.epochs: expected ≥ 1, got {self.schedule.epochs}")
+        if self.init_distance is not None and not self.model.min_range < self.init_distance < self.model.max_range:
+            raise ValueError(f"init_distance: expected between model.min_range and model.max_range "
+                             f"({self.model.min_range}, {self.model.max_range}), got {self.init_distance}")
+        if self.pose_prior == "planar" and self.pose_frame != "vehicle":
+            raise ValueError(f"pose_prior: 'planar' constrains the vehicle's motion; expected pose_frame = "
+                             f"'vehicle', got {self.pose_frame!r}")
+        if self.pose_prior == "planar" and d.source == "kitti":
+            raise ValueError("pose_prior: 'planar' needs each camera's extrinsic (camera → vehicle), which the "
+                             "KITTI reader does not give; expected pose_prior = 'free' with data.source = 'kitti'")
+
+
+# %%
+#| hide
+# From here on the package's classes, which the package's own functions build and compare against.
+from syndist.config import (DataConfig, FRAME_KEYS, MTLConfig, OptimConfig, RunConfig, ScheduleConfig, TrainConfig)  # noqa: E402
+
+# %% [markdown]
 # A run's `TrainConfig` (chapter 09) is read from YAML or JSON, whose sections are its fields, and changed
 # by `--set section.key=value` overrides whose values are read as YAML (`1e-4`, `true`, `[FV, RV]`). Every
 # value is checked against the field's type before the dataclass sees it, so that a typo is an error that
@@ -1557,11 +1795,145 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
 # mIoU and the photometric term instead, and says which measures it could not give. `syndist predict` writes colourised distance and segmentation PNGs and the raw distance in the
 # datasets' 16-bit encoding.
 #
-# On KITTI (`--layout kitti`) the measures follow monodepth2's protocol ([chapter 09](09_training.py)):
+# On KITTI (`--layout kitti`) the measures follow monodepth2's protocol (below):
 # the reader gives each frame's annotated depth at its own resolution as well, `evaluate_model` upsamples
 # the prediction to it, and a frame without annotated depth is skipped and counted rather than stopping the
 # run; `--split eigen_benchmark` is the 652-frame test split, and `--protocol resized` measures at the
 # network's resolution instead.
+
+# %% [markdown]
+# ### KITTI: monodepth2's protocol
+#
+# The numbers of Table 4 can be set beside other methods' only when they are measured as theirs are, and on
+# KITTI that is the protocol of monodepth2 (Godard et al. 2019), on the 652 frames of Eigen et al.'s test
+# split that have the improved annotated depth of Uhrig et al. (2017) (`eigen_benchmark`):
+#
+# - the prediction is **upsampled to the ground truth's own resolution** (1242×375 on most drives), never
+#   the ground truth downsampled to the network's: bilinearly, in inverse depth (monodepth2 resizes the
+#   network's disparity, then inverts it);
+# - only pixels inside **Garg et al.'s crop** count: the rows from $\lfloor 0.40810811\,H \rfloor$ to
+#   $\lfloor 0.99189189\,H \rfloor$ (exclusive) and the columns from $\lfloor 0.03594771\,W \rfloor$ to
+#   $\lfloor 0.96405229\,W \rfloor$, which remove the sky, where the laser sees nothing, and the image's borders;
+# - valid pixels have $10^{-3} < d < 80$ m (strictly), and the prediction, median-scaled first when asked
+#   (with the median of an even count taken as the mean of its two middle values), is clamped to
+#   $[10^{-3}, 80]$;
+# - the seven measures are computed per image and averaged over the images; a frame without annotated depth
+#   is skipped and counted.
+#
+# monodepth2's own script applies the crop and the range to its `eigen` split (the raw laser points as
+# truth) and counts every annotated pixel of `eigen_benchmark`; here both apply to either split, and
+# `crop=False` drops the crop.
+
+# %%
+#| export metrics
+PROTOCOLS = ("resized", "monodepth2")
+"""How the measures meet the ground truth. ``"resized"``: at the network's resolution, against ground truth
+resized to it, valid ``(1e-3, cap]`` (WoodScape, the synthetic world). ``"monodepth2"``: KITTI's protocol,
+the prediction upsampled to each ground truth's own resolution, Garg's crop, valid ``(1e-3, cap)``
+(:func:`per_image_monodepth2_metrics`)."""
+GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+"""Garg et al.'s (ECCV 2016) evaluation crop of KITTI as fractions of the ground truth's height (top, bottom)
+and width (left, right), each bound truncated to a whole pixel as monodepth2's ``evaluate_depth.py`` does:
+rows 153 to 370 and columns 44 to 1196 of a 1242×375 image."""
+
+
+def garg_crop_mask(height: int, width: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """``H×W`` bool: True inside :data:`GARG_CROP`, rows ``⌊0.40810811·H⌋ ≤ v < ⌊0.99189189·H⌋`` and columns
+    ``⌊0.03594771·W⌋ ≤ u < ⌊0.96405229·W⌋``."""
+    top, bottom, left, right = (int(f * n) for f, n in zip(GARG_CROP, (height, height, width, width)))
+    mask = torch.zeros(height, width, dtype=torch.bool, device=device)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``B×1×h×w`` depth (metres) → ``B×1×H×W`` for ``size = (H, W)``, bilinear in inverse depth:
+    ``1 / resize(1 / depth)``.
+
+    The resize is OpenCV's ``INTER_LINEAR`` (pixel centres at half-integers, ``align_corners=False``), which
+    monodepth2 applies to the network's disparity before inverting it; a network predicting
+    ``D = 1/(a·σ + b)`` has disparity ``a·σ + b``, so this is the same operation. Depth is clamped to at least
+    ``1e-3`` m before it is inverted (an epsilon against a zero). Computed in float64.
+    """
+    check_shape("depth", depth, "B×1×H×W")
+    inverse = 1.0 / depth.double().clamp_min(MIN_DISTANCE)
+    if tuple(inverse.shape[-2:]) != tuple(size):
+        inverse = torch.nn.functional.interpolate(inverse, size=tuple(size), mode="bilinear", align_corners=False)
+    return 1.0 / inverse
+
+
+def _median(x: torch.Tensor) -> torch.Tensor:
+    """numpy's median of a 1-D tensor: the mean of the two middle values of an even count (``torch.median``
+    would return the lower one)."""
+    s = x.sort().values
+    return 0.5 * (s[(s.numel() - 1) // 2] + s[s.numel() // 2])
+
+
+def per_image_monodepth2_metrics(pred: torch.Tensor, gts: Sequence[torch.Tensor | None], max_depth: float = KITTI_CAP,
+                                 median_scaling: bool = False, crop: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigen et al.'s seven measures of each image by monodepth2's KITTI protocol (:data:`PROTOCOLS`).
+
+    Each prediction is upsampled to its ground truth's resolution (:func:`upsample_depth`); the valid pixels
+    are ``1e-3 < gt < max_depth`` inside Garg's crop (:func:`garg_crop_mask`); the prediction is multiplied by
+    ``median(gt) / median(pred)`` over them when asked, then clamped to ``[1e-3, max_depth]``.
+
+    Args:
+        pred: ``B×1×h×w`` predicted depth, metres, at the network's resolution.
+        gts: ``B`` ground truths at their own resolution, each ``1×Hᵢ×Wᵢ`` metres (0 = no value), or ``None``
+            for a frame without annotated depth.
+        max_depth: the cap, metres (80 on KITTI).
+        median_scaling: per-image median scaling (for a network without a metric scale).
+        crop: restrict the measures to Garg's crop. (monodepth2's ``evaluate_depth.py`` applies the crop and
+            the range to its ``eigen`` split only, and on ``eigen_benchmark`` counts every pixel with
+            ``gt > 0``; here both apply to either split, and ``crop=False`` drops the crop alone.)
+
+    Returns:
+        ``(values, counted)``: ``B×7`` float64 measures in :data:`DISTANCE_METRICS` order (NaN for a frame
+        without ground truth or without a valid pixel) and ``B`` bool, the frames that had one.
+
+    Example:
+        >>> gt = torch.full((1, 375, 1242), 10.0)
+        >>> per_image_monodepth2_metrics(torch.full((1, 1, 192, 640), 11.0), [gt])[0][0, 0]  # 10 % too far
+        tensor(0.1000, dtype=torch.float64)
+    """
+    check_shape("pred", pred, "B×1×H×W")
+    check_positive("max_depth", max_depth)
+    if len(gts) != len(pred):
+        raise ValueError(f"gts: expected one ground truth (or None) per prediction, {len(pred)}, got {len(gts)}")
+    rows = []
+    for b, gt in enumerate(gts):
+        if gt is None:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        check_shape(f"gts[{b}]", gt, "1×H×W")
+        gt = gt[0].double()
+        valid = (gt > MIN_DISTANCE) & (gt < max_depth)
+        if crop:
+            valid &= garg_crop_mask(*gt.shape, device=gt.device)
+        d = gt[valid]
+        if d.numel() == 0:
+            rows.append(torch.full((7,), float("nan"), dtype=torch.float64))
+            continue
+        p = upsample_depth(pred[b:b + 1], tuple(gt.shape))[0, 0].to(gt.device)[valid]
+        if median_scaling:
+            p = p * (_median(d) / _median(p))
+        rows.append(_measures(p.clamp(MIN_DISTANCE, max_depth), d))
+    values = torch.stack(rows) if rows else torch.zeros(0, 7, dtype=torch.float64)
+    return values, ~values[:, 0].isnan()
+
+
+# %% [markdown]
+# On a 1242×375 ground truth, Garg's crop is the box that monodepth2's training script hard-codes for its
+# validation (rows 153 to 370, columns 44 to 1196):
+
+# %%
+from syndist.metrics import garg_crop_mask
+
+box = garg_crop_mask(375, 1242)
+crop_rows, crop_columns = box.any(1).nonzero()[:, 0], box.any(0).nonzero()[:, 0]
+check((int(crop_rows[0]), int(crop_rows[-1]), int(crop_columns[0]), int(crop_columns[-1])) == (153, 370, 44, 1196),
+      "Garg's crop of 1242×375: rows 153–370, columns 44–1196")
+print(f"{box.float().mean():.1%} of the pixels are inside the crop")
 
 # %%
 #| export

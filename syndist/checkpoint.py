@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/f_training_machinery.py, cell 10
+# %% book/f_training_machinery.py, cell 13
 """Checkpoints (appendix F): a run's state saved and loaded, its random states, its optimiser's state
 regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed.
 """

@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/09_training.py, cell 20
+# %% book/09_training.py, cell 19
 """The training step's loss (chapter 09): ``SynDistObjective``, which holds every trainable part of
 SynDistNet's training, the pose priors (the vehicle's frame, its planar motion) and the shared
 initialisation of an ablation's rows.

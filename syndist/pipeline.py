@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/f_training_machinery.py, cell 8
+# %% book/f_training_machinery.py, cell 11
 """The data as the trainer reads it (appendix F): synthetic frame triples rendered on demand, the datasets of
 a run, colour jitter, the samples of an epoch, the global-batch sampler and the loader.
 """

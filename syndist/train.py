@@ -3,7 +3,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/09_training.py, cell 23
+# %% book/09_training.py, cell 22
 """Training SynDistNet (chapter 09 and appendix F): the optimiser and its schedule, the processes, the loop
 (``Trainer``), evaluation and prediction, on one process or several (``torchrun``).
 
@@ -172,7 +172,7 @@ def build_optimizer(config: OptimConfig, parameters):
     return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
 
 
-# %% book/f_training_machinery.py, cell 6
+# %% book/f_training_machinery.py, cell 9
 @dataclass(frozen=True)
 class Distributed:
     """This process's place in a ``torchrun`` job (or a job of one).
@@ -268,7 +268,7 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
     return threads, workers
 
 
-# %% book/f_training_machinery.py, cell 12
+# %% book/f_training_machinery.py, cell 15
 class NonFiniteLossError(FloatingPointError):
     """The loss was NaN or infinite; the message names the step and the terms."""
 
@@ -985,7 +985,7 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
             dist.destroy_process_group()
 
 
-# %% book/f_training_machinery.py, cell 14
+# %% book/f_training_machinery.py, cell 21
 def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], shown: int = 3) -> str:
     """What keeps ``module.load_state_dict(weights)`` from loading strictly: the missing and unexpected keys
     and the tensors of another shape, the first ``shown`` of each; ``""`` when the weights fit."""
