@@ -163,7 +163,7 @@ def inference(args, device: torch.device, batches: list[dict]) -> None:
     for name, (precision, channels_last) in VARIANTS.items():
         with tempfile.TemporaryDirectory() as out:
             trainer = Trainer(load_config(None, settings(args, Path(out), precision, channels_last)))
-        network = trainer.objective.depth.eval()
+        network = trainer.objective.network.eval()
         x = image.contiguous(memory_format=torch.channels_last) if channels_last else image
         half = precision == "bf16"
 

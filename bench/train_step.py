@@ -47,7 +47,7 @@ def networks_function(objective, batch):
     frames = torch.cat([batch["image"], batch["image_prev"]])
 
     def networks():
-        out = objective.depth(frames)
+        out = objective.network(frames)
         axis_angle, translation = objective.pose.motion(batch["image_prev"], batch["image"])
         loss = out["distance"].mean() + axis_angle.sum() + translation.sum()
         if "semantic" in out:
@@ -98,7 +98,7 @@ def cuda_section(batch: int, repeats: int) -> None:
 
     def inference():
         with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16):
-            objective.depth(data["image"])
+            objective.network(data["image"])
 
     for name, f, images in (("train bf16", train_step, batch), ("inference fp16", inference, batch)):
         f()

@@ -948,7 +948,28 @@ def load_checkpoint(path: str | Path) -> dict:
     if state.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {state.get('version')}, this syndist reads "
                               f"version {CHECKPOINT_VERSION}")
+    if isinstance(state.get("objective"), Mapping):
+        state["objective"] = renamed_weights(state["objective"])
     return state
+
+
+RENAMED_PREFIXES = (("depth.", "network."),)
+"""Prefixes of the objective's weights that an earlier version of syndist wrote under another name, as
+``(old, new)``: ``SynDistObjective.depth`` is ``SynDistObjective.network`` (it predicts distance and
+semantics)."""
+
+
+def renamed_weights(weights: Mapping) -> dict:
+    """The objective's weights with the prefixes of :data:`RENAMED_PREFIXES` renamed, so that a checkpoint
+    of an earlier version loads; a key under neither name is kept as it is."""
+    out = {}
+    for key, value in weights.items():
+        for before, after in RENAMED_PREFIXES:
+            if key.startswith(before):
+                key = after + key[len(before):]
+                break
+        out[key] = value
+    return out
 
 
 def regroup_optimizer_state(saved: Mapping, optimizer, objective: nn.Module) -> dict:
@@ -1262,7 +1283,7 @@ class TrainingPanels:
     def __init__(self, objective: SynDistObjective, count: int = 4) -> None:
         self.count, self.armed, self.captured = count, False, {}
         self.hooks = [objective.register_forward_pre_hook(self._batch, with_kwargs=True),
-                      objective.depth.register_forward_hook(self._network),
+                      objective.network.register_forward_hook(self._network),
                       objective.photometric.register_forward_pre_hook(self._loss, with_kwargs=True)]
 
     def arm(self) -> None:
@@ -1591,7 +1612,7 @@ class Trainer:
         the out-of-memory message of a step. The steps not read yet are read back first."""
         self.read_back()
         try:
-            result = evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
+            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
             result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
             return result
         except torch.cuda.OutOfMemoryError as error:
@@ -1978,7 +1999,7 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tu
     except ConfigError as error:
         raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
     model = SynDistNet(dataclasses.replace(config.model, pretrained=None))
-    prefix = "depth."
+    prefix = "network."
     weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
     mismatch = weights_mismatch(model, weights)
     if mismatch:

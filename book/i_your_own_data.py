@@ -996,7 +996,7 @@ config = TrainConfig(data=dataclasses.replace(TrainConfig().data, width=64, heig
 torch.manual_seed(0)
 untrained = SynDistNet(config.model)
 checkpoint = save_checkpoint(folder / "step_0000000.pt", {"config": config_to_dict(config), "objective": {
-    f"depth.{key}": value for key, value in untrained.state_dict().items()}})
+    f"network.{key}": value for key, value in untrained.state_dict().items()}})
 
 camera = woodscape_camera("FV", 128, 96)
 world = World.generate(seed=2, duration=1.0, speed_kmh=30.0)

@@ -55,7 +55,7 @@ def mask_frame(run: Path, frame: str | None, split: str = "train") -> tuple[dict
     dataset = build_dataset(config.data, split)
     batch = collate([dataset[dataset.names.index(frame)]])
     with torch.no_grad():
-        out = objective.depth(torch.cat([batch["image"], batch["image_prev"]]))
+        out = objective.network(torch.cat([batch["image"], batch["image_prev"]]))
         labels = segmentation_labels(out["semantic"])
         labels_t, labels_prev = labels[:1], labels[1:]
         distance = out["distance"][:1]

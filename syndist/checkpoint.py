@@ -85,7 +85,28 @@ def load_checkpoint(path: str | Path) -> dict:
     if state.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {state.get('version')}, this syndist reads "
                               f"version {CHECKPOINT_VERSION}")
+    if isinstance(state.get("objective"), Mapping):
+        state["objective"] = renamed_weights(state["objective"])
     return state
+
+
+RENAMED_PREFIXES = (("depth.", "network."),)
+"""Prefixes of the objective's weights that an earlier version of syndist wrote under another name, as
+``(old, new)``: ``SynDistObjective.depth`` is ``SynDistObjective.network`` (it predicts distance and
+semantics)."""
+
+
+def renamed_weights(weights: Mapping) -> dict:
+    """The objective's weights with the prefixes of :data:`RENAMED_PREFIXES` renamed, so that a checkpoint
+    of an earlier version loads; a key under neither name is kept as it is."""
+    out = {}
+    for key, value in weights.items():
+        for before, after in RENAMED_PREFIXES:
+            if key.startswith(before):
+                key = after + key[len(before):]
+                break
+        out[key] = value
+    return out
 
 
 def regroup_optimizer_state(saved: Mapping, optimizer, objective: nn.Module) -> dict:

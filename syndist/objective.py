@@ -144,9 +144,9 @@ class SynDistObjective(nn.Module):
         seed = config.run.seed
         with torch.random.fork_rng(devices=[]):  # each part from its own seed: see shared_initialisation
             torch.manual_seed(seed)
-            self.depth = SynDistNet(config.model)
+            self.network = SynDistNet(config.model)
             if config.model.pretrained is None:
-                shared_initialisation(self.depth, seed)
+                shared_initialisation(self.network, seed)
             torch.manual_seed(seed + 1)
             # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
             self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
@@ -159,8 +159,8 @@ class SynDistObjective(nn.Module):
             else:
                 self.weighting = UncertaintyWeighting(("distance", "semantic"), form=config.mtl.form,
                                                       init_sigma=config.mtl.init_sigma)
-        if config.init_distance is not None and self.depth.distance_decoder is not None:
-            init_output_distance(self.depth, config.init_distance)
+        if config.init_distance is not None and self.network.distance_decoder is not None:
+            init_output_distance(self.network, config.init_distance)
 
     def forward(self, batch: Mapping, masking=None,
                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -178,7 +178,7 @@ class SynDistObjective(nn.Module):
         """
         config, lc = self.config, self.config.loss
         if not config.model.use_distance_head:  # segmentation only (the paper's Table 1): no geometry at all
-            loss = semantic_loss(self.depth(batch.get("input_image", batch["image"]))["semantic"], batch["semantic"])
+            loss = semantic_loss(self.network(batch.get("input_image", batch["image"]))["semantic"], batch["semantic"])
             return loss, {"semantic": loss.detach()}
         # 1. The frames, t−1, t (and t+1), through SynDistNet at once: B×3×H×W each → (F·B)×3×H×W.
         keys = [k for k in FRAME_KEYS if k in batch]
@@ -188,7 +188,7 @@ class SynDistObjective(nn.Module):
         camera = batch["camera"]
         t = keys.index("image")
         predicted = [t, t - 1] if (config.backward_sequence or lc.consistency_weight > 0) else [t]
-        out = self.depth(torch.cat([inputs[i] for i in predicted]))
+        out = self.network(torch.cat([inputs[i] for i in predicted]))
         distances = dict(zip(predicted, out["distance"].split(B)))  # frame index → B×1×H×W metres
         scales = [dict(zip(predicted, d.split(B))) for d in out["distance_scales"]]
         terms: dict[str, torch.Tensor] = {}
@@ -233,7 +233,7 @@ class SynDistObjective(nn.Module):
 
         # 5. Smoothness of each predicted frame, and the distance consistency between t and t−1.
         sigmoid_scales = [dict(zip(predicted, s.split(B))) for s in out["sigmoid_scales"]]
-        smooth = [multiscale_smoothness_loss([_range(self.depth, s[i]) for s in sigmoid_scales], frames[i],
+        smooth = [multiscale_smoothness_loss([_range(self.network, s[i]) for s in sigmoid_scales], frames[i],
                                              lc.smoothness_decay) for i in predicted]
         terms["smoothness"] = torch.stack(smooth).mean()
         consistency = None
@@ -310,7 +310,7 @@ class SynDistObjective(nn.Module):
             warped, valid = [], []
             for s in sorted(poses):  # t−1, then t+1
                 if s not in predicted:  # a source the network did not see in this step: segment it
-                    predicted[s] = segmentation_labels(self.depth(inputs[s])["semantic"])
+                    predicted[s] = segmentation_labels(self.network(inputs[s])["semantic"])
                 source = predicted[s]
                 if self.config.masking.ground_truth_labels and truth[s] in batch:
                     source = batch[truth[s]]

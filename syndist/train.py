@@ -463,7 +463,7 @@ class TrainingPanels:
     def __init__(self, objective: SynDistObjective, count: int = 4) -> None:
         self.count, self.armed, self.captured = count, False, {}
         self.hooks = [objective.register_forward_pre_hook(self._batch, with_kwargs=True),
-                      objective.depth.register_forward_hook(self._network),
+                      objective.network.register_forward_hook(self._network),
                       objective.photometric.register_forward_pre_hook(self._loss, with_kwargs=True)]
 
     def arm(self) -> None:
@@ -792,7 +792,7 @@ class Trainer:
         the out-of-memory message of a step. The steps not read yet are read back first."""
         self.read_back()
         try:
-            result = evaluate_model(self.objective.depth, loader, evaluation_cap(self.config), self.dist.device)
+            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
             result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
             return result
         except torch.cuda.OutOfMemoryError as error:
@@ -1027,7 +1027,7 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tu
     except ConfigError as error:
         raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
     model = SynDistNet(dataclasses.replace(config.model, pretrained=None))
-    prefix = "depth."
+    prefix = "network."
     weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
     mismatch = weights_mismatch(model, weights)
     if mismatch:

@@ -469,7 +469,7 @@ def test_fixed_alpha_rows_train_with_finite_loss_and_gradients(bench, tmp_path, 
     (batch,) = next(trainer.batches())
     loss, _ = trainer.objective(to_device(batch, torch.device("cpu")), generator=torch.Generator().manual_seed(0))
     loss.backward()
-    grads = [p.grad for p in trainer.objective.depth.parameters() if p.grad is not None]
+    grads = [p.grad for p in trainer.objective.network.parameters() if p.grad is not None]
     assert torch.isfinite(loss) and grads and all(torch.isfinite(g).all() for g in grads)
     assert any(g.abs().sum() > 0 for g in grads)
     trainer.optimizer.zero_grad(set_to_none=True)

@@ -137,15 +137,15 @@ def test_weights_that_do_not_fit_the_configuration_are_named(weights, tmp_path, 
 
     config, weights = weights
     weights = dict(weights)
-    del weights["depth.encoder.conv1.weight"]  # missing
-    weights["depth.semantic_decoder.head.weight"] = torch.zeros(10, 16, 3, 3)  # unexpected: the run had no such head
+    del weights["network.encoder.conv1.weight"]  # missing
+    weights["network.semantic_decoder.head.weight"] = torch.zeros(10, 16, 3, 3)  # unexpected: the run had no such head
     bias = next(k for k in weights if k.endswith("heads.0.bias"))
     weights[bias] = torch.zeros(2)  # another shape
     checkpoint = save_checkpoint(tmp_path / "mismatch.pt", {"config": config, "objective": weights})
     _both_commands_say(checkpoint, tmp_path, capsys,
                        f"{checkpoint}: the weights do not fit the checkpoint's configuration: "
                        "missing keys: encoder.conv1.weight; unexpected keys: semantic_decoder.head.weight; "
-                       f"other shapes: {bias[len('depth.'):]} 2 (expected 1)")
+                       f"other shapes: {bias.removeprefix('network.')} 2 (expected 1)")
 
 
 def test_a_checkpoint_of_another_format_version_is_named(weights, tmp_path, capsys):

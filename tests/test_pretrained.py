@@ -29,7 +29,7 @@ def test_pretrained_initialises_and_is_never_read_again(imagenet_file, tmp_path,
     run = tmp_path / "run"
     overrides = tiny_overrides(run, "schedule.max_steps=1", f"model.pretrained={path}")
     trainer = train.Trainer(train.load_config(None, overrides))
-    encoder, pose = trainer.objective.depth.encoder, trainer.objective.pose.encoder
+    encoder, pose = trainer.objective.network.encoder, trainer.objective.pose.encoder
     assert torch.equal(encoder.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
     assert torch.equal(encoder.bn1.running_var, state["bn1.running_var"])
     w = state["conv1.weight"]  # the pose network's stem takes two frames: the kernel twice, halved
@@ -42,7 +42,7 @@ def test_pretrained_initialises_and_is_never_read_again(imagenet_file, tmp_path,
     model, config = train.load_model(checkpoint)
     assert config.model.pretrained == str(path)  # the record of what the run started from
     saved = torch.load(checkpoint, weights_only=True)["objective"]
-    assert all(torch.equal(v, saved[f"depth.{k}"]) for k, v in model.state_dict().items())
+    assert all(torch.equal(v, saved[f"network.{k}"]) for k, v in model.state_dict().items())
     assert deploy.load_network(checkpoint)[1] == config  # what `syndist export-onnx` loads
     assert cli.main(["predict", "--checkpoint", str(checkpoint), "--input", str(tiny_dataset() / "rgb_images"),
                      "--out", str(tmp_path / "predictions")]) == 0

@@ -69,3 +69,20 @@ def test_replacing_the_taught_functions_changes_the_step(monkeypatch):
     with torch.no_grad():
         other, _ = objective.camera_motion(earlier, later, driven, None, 1)
     assert calls[-1] == "pose_to_neighbour" and not torch.allclose(other, doubled)
+
+
+def test_a_checkpoint_of_an_earlier_version_loads_under_the_new_name(tmp_path):
+    # Checkpoints written while the objective called its network `depth` hold "depth.*" weights.
+    from syndist.checkpoint import load_checkpoint, renamed_weights, save_checkpoint
+    from syndist.train import load_model
+    from tests.train_helpers import tiny_weights
+
+    config, weights = tiny_weights()
+    old = {"depth." + k.removeprefix("network."): v for k, v in weights.items()}
+    path = save_checkpoint(tmp_path / "old.pt", {"config": config, "objective": {**old, "pose.scale": torch.ones(1)}})
+    state = load_checkpoint(path)
+    assert set(state["objective"]) == set(weights) | {"pose.scale"}
+    assert all(torch.equal(state["objective"][k], v) for k, v in weights.items())
+    model, _ = load_model(path)
+    assert all(torch.equal(v, weights["network." + k]) for k, v in model.state_dict().items())
+    assert renamed_weights({"network.a": 1, "other": 2}) == {"network.a": 1, "other": 2}

@@ -387,7 +387,7 @@ def test_dynamic_mask_reaches_the_photometric_loss(tmp_path, monkeypatch):
     monkeypatch.setattr(train.PhotometricLoss, "forward",
                         lambda self, *a, **k: masks.append(k.get("mask")) or forward(self, *a, **k))
     with torch.no_grad():
-        head = trainer.objective.depth.semantic_decoder.classifier
+        head = trainer.objective.network.semantic_decoder.classifier
         head.bias.copy_(torch.arange(10.0) * 0 - 100)
         head.bias[6] = 100.0  # every pixel predicted "vehicles"
     masking = trainer.masking

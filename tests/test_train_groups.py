@@ -180,7 +180,7 @@ def test_static_pixels_mask_objects_warped_from_both_sources(tmp_path, monkeypat
     poses = {0: torch.eye(4).expand(B, 4, 4).clone(), 2: 2 * torch.eye(4).expand(B, 4, 4)}
     masking = MovingObjectMasking(epsilon=1.0, start_epoch=0)
     masking.threshold = 2.0  # every image with a dynamic pixel is selected
-    objective.depth.forward = lambda x: {"semantic": labels["next"]}  # frame t+1's segmentation
+    objective.network.forward = lambda x: {"semantic": labels["next"]}  # frame t+1's segmentation
     keep = objective._static_pixels(masking, torch.cat([labels["t"], labels["prev"]]), {}, [None] * 3,
                                     torch.ones(B, 1, H, W), poses, None, 1, B)
     assert calls == ["prev", "next"]

@@ -51,7 +51,7 @@ def test_tensorboard_writes_scalars_and_image_panels(tmp_path):
     trainer = _trainer(tmp_path, "schedule.max_steps=2", "run.tensorboard=true", "run.image_every=1",
                        "model.use_semantic_head=true", "masking.use_masking=true", "masking.start_epoch=0")
     with torch.no_grad():
-        head = trainer.objective.depth.semantic_decoder.classifier
+        head = trainer.objective.network.semantic_decoder.classifier
         head.bias.fill_(-100.0)
         head.bias[6] = 100.0
     trainer.masking.threshold = 2.0  # active from epoch 0; every finite IoU is below 2
@@ -92,7 +92,7 @@ def test_image_panels_follow_the_evaluations_by_default(tmp_path):
 def test_no_tensorboard_no_hooks(tmp_path):
     trainer = _trainer(tmp_path)
     assert trainer.tensorboard is None and trainer.panels is None
-    assert not trainer.objective._forward_pre_hooks and not trainer.objective.depth._forward_hooks
+    assert not trainer.objective._forward_pre_hooks and not trainer.objective.network._forward_hooks
 
 
 def test_tensorboard_missing_is_a_clear_error(tmp_path, monkeypatch):

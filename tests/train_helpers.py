@@ -37,7 +37,7 @@ def tiny_overrides(out: Path, *extra: str) -> list[str]:
 @functools.lru_cache(maxsize=1)
 def tiny_weights() -> tuple[dict, dict]:
     """An untrained network of TINY's configuration: (the configuration as a checkpoint stores it, the weights as
-    the objective's state dict holds them, under "depth."). Seeded; built once per test process."""
+    the objective's state dict holds them, under "network."). Seeded; built once per test process."""
     import torch
 
     from syndist import train
@@ -46,7 +46,7 @@ def tiny_weights() -> tuple[dict, dict]:
     config = train.load_config(None, [*TINY, "run.out=unused"])
     torch.manual_seed(0)
     model = SynDistNet(config.model)
-    return train.config_to_dict(config), {f"depth.{k}": v for k, v in model.state_dict().items()}
+    return train.config_to_dict(config), {f"network.{k}": v for k, v in model.state_dict().items()}
 
 
 def tiny_checkpoint(path: Path) -> Path:
