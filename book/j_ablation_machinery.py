@@ -40,6 +40,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
@@ -537,6 +538,7 @@ with tempfile.TemporaryDirectory() as tmp:
     mini = AblationConfig(config=str(ROOT / "configs" / "ablation_laptop.yaml"), out=str(tmp / "ablation"),
                           rows=("rl", "syndistnet"), seeds=(0,), overrides=settings, panels=2)
     results = run_ablation(mini)
+    panel = plt.imread(tmp / "ablation" / "panels" / "syndistnet_seed0.png")  # read before the folder goes
     listing = sorted(str(p.relative_to(tmp / "ablation")) for p in (tmp / "ablation").rglob("*") if p.is_file())
     # the interruption: the same row and seed stopped after two updates (schedule.max_steps = 2)
     cut = dataclasses.replace(mini, out=str(tmp / "interrupted"), rows=("syndistnet",), panels=0)
@@ -557,6 +559,19 @@ check(before == ["step_0000002.pt"] and logged == [1, 2, 3, 4],
 straight, resumed = results["runs"]["syndistnet"]["0"], again["runs"]["syndistnet"]["0"]
 check(resumed["step"] == 4 and all(resumed[k] == straight[k] for k in straight if k != "seconds"),
       "the resumed run's metrics are exactly those of the run that was never interrupted")
+
+# %%
+#| echo: false
+fig, ax = plt.subplots(figsize=(11, 3.2))
+ax.imshow(panel)
+ax.axis("off")
+ax.set_title("the miniature ablation's panel of SynDistNet after four updates: image, distance, semantics", fontsize=9)
+plt.show()
+
+# %% [markdown]
+# *The panels `syndist ablate` writes for each row and seed, here after four updates on the tiny benchmark:
+# the fixed frames, their predicted distance and their predicted semantics; chapter 10 shows those of the
+# committed ablation.*
 
 # %% [markdown]
 # ## Summary
