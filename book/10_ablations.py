@@ -558,7 +558,9 @@ def decide(change: Mapping | None, row_rmse: float, paper_change: float | None) 
     ``"confirms"`` or ``"refutes"`` the paper's direction (``paper_change``, the paper's own RMSE change, when
     it measured the step; otherwise ``"better"`` or ``"worse"``) when the interval excludes zero;
     ``"negligible"`` when it includes zero but is narrower than ±3 % of the row's RMSE; else
-    ``"undecided"``, with ``seeds_needed``: about how many seeds would bring the half-width to 3 %.
+    ``"undecided"``, with ``seeds_needed``: how many paired seeds would decide it if the mean and the spread
+    of the per-seed differences stayed as measured, the interval then narrower than ±3 % of the row's RMSE
+    or than the mean change (and so excluding zero); ``None`` beyond a thousand.
     """
     if change is None:
         return {"verdict": "not run"}
@@ -573,7 +575,9 @@ def decide(change: Mapping | None, row_rmse: float, paper_change: float | None) 
     n = change["n"]
     if n < 2:
         return {"verdict": "undecided", "seeds_needed": None, "target": target}
-    needed = math.ceil(n * (change["half_width"] / target) ** 2)
+    spread = change["half_width"] * math.sqrt(n) / t_quantile(0.975, n - 1)  # the differences' std
+    goal = max(target, abs(change["mean"]))
+    needed = next((m for m in range(n + 1, 1001) if t_quantile(0.975, m - 1) * spread / math.sqrt(m) <= goal), None)
     return {"verdict": "undecided", "seeds_needed": needed, "target": target}
 
 

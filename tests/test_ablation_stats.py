@@ -75,9 +75,16 @@ def test_decide(row, paper, verdict):
     change = paired_change(_runs(reference, row), "a", "b", "rmse")
     decided = decide(change, float(np.mean(row)), paper)
     assert decided["verdict"] == verdict
-    if verdict == "undecided":
+    if verdict == "undecided":  # the fewest seeds whose interval, at today's mean and spread, decides it
         target = 0.03 * float(np.mean(row))
-        assert decided["seeds_needed"] == math.ceil(3 * (change["half_width"] / target) ** 2)
+        differences = np.subtract(row, reference)
+        spread, goal = differences.std(ddof=1), max(target, abs(differences.mean()))
+        m = decided["seeds_needed"]
+
+        def half_width(k):
+            return t_quantile(0.975, k - 1) * spread / math.sqrt(k)  # checked against T_TABLE above
+
+        assert half_width(m) <= goal < half_width(m - 1), (m, half_width(m), goal)
 
 
 def test_every_step_names_rows_that_exist():
