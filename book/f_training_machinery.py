@@ -1981,7 +1981,7 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tu
 
     The network is built without its ImageNet initialisation: ``model.pretrained`` in the configuration
     records what the run started from, and the checkpoint's own weights replace it, so the file it names is
-    never read again (nor needed on this machine).
+    never read again, and need not exist where the checkpoint is loaded.
 
     Raises:
         CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
