@@ -11,7 +11,8 @@ against both plain networks.
 ``--parts`` times the parts of SynDistNet-R18 and of the plain network alone instead (forward + backward
 of each, its inputs as leaves that require gradients, interleaved like the networks): the encoder with and
 without attention, the semantic decoder, the distance decoder with and without its pixel-adaptive layers.
-Their shares of SynDistNet-R18's forward + backward say where its time goes.
+Their shares of SynDistNet-R18's forward + backward say where its time goes, and the last line gives the
+distance decoder with guidance ÷ the plain one.
 
 Times are medians of ``--repeats`` runs after a warm-up, the networks' runs interleaved so that a change of
 load hits all alike: *forward* in ``eval()`` mode under ``torch.no_grad()`` (inference), *forward + backward*
@@ -132,6 +133,8 @@ def print_parts(medians: dict[str, float], condition: str) -> None:
     pac = medians["distance decoder, PAC"] - medians["distance decoder, plain"]
     print(f"extra over the plain network: semantic decoder {medians['semantic decoder'] / plain:.2f}×, "
           f"attention {attention / plain:+.2f}×, pixel-adaptive layers {pac / plain:+.2f}×")
+    print(f"distance decoder with guidance ÷ plain distance decoder: "
+          f"{medians['distance decoder, PAC'] / medians['distance decoder, plain']:.2f}×")
 
 
 def main() -> None:

@@ -8,7 +8,14 @@ trivial loss: what the step would cost if everything around the networks were fr
 share of the step, is the time spent outside the networks (warps, losses, optimiser); data loading is not
 in either (a rendered sample is reused).
 
-Times are medians of ``--repeats`` interleaved runs after a warm-up (``bench/_timing.py``), at 256×128 and
+Beside them, an estimate of the step's **FLOP limit**: the floating-point operations of one full step,
+forward and backward (matrix products and convolutions, counted by ``torch.utils.flop_counter``; the
+element-wise work is not counted, so the limit is optimistic), and the rate at which this CPU runs a large
+3×3 convolution (forward, 256 → 256 channels at 64×64, batch 4, channels-last, at the benchmark's thread
+count): their quotient is the images per second the step would reach if all its arithmetic ran at that
+rate and nothing else took time. The last column is the step's share of that limit.
+
+Times are medians of ``--repeats`` interleaved runs after a warm-up (``bench/_timing.py``), at 128×64 and
 512×256 by default. With CUDA present, a GPU section times training at 512×256 in bf16 with channels-last,
 and inference in fp16.
 
@@ -22,6 +29,8 @@ import statistics
 import time
 
 import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 from syndist.data import collate
 from syndist.train import SynDistObjective, SyntheticPairs, build_optimizer, load_config
@@ -57,8 +66,40 @@ def networks_function(objective, batch):
     return networks
 
 
+def step_flops(objective, batch) -> int:
+    """Floating-point operations of one full step's forward and backward passes (matrix products and
+    convolutions), counted by ``FlopCounterMode`` on one thread (work on helper threads would escape it)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with FlopCounterMode(display=False) as counter:
+            loss, _ = objective(batch)
+            loss.backward()
+    finally:
+        torch.set_num_threads(threads)
+    objective.zero_grad(set_to_none=True)
+    return counter.get_total_flops()
+
+
+def convolution_rate(repeats: int) -> float:
+    """FLOP/s of a large 3×3 convolution's forward pass (256 → 256 channels, 64×64, batch 4, channels-last)."""
+    x = torch.randn(4, 256, 64, 64).contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(256, 256, 3, 3)
+    flops = 2 * 4 * 64 * 64 * 256 * 256 * 9
+    F.conv2d(x, weight, padding=1)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        F.conv2d(x, weight, padding=1)
+        times.append(time.perf_counter() - start)
+    return flops / statistics.median(times)
+
+
 def cpu_section(sizes, batch: int, repeats: int) -> None:
-    print(f"{'size':>9s} {'full step':>12s} {'networks':>12s} {'img/s step':>11s} {'img/s nets':>11s} {'outside':>8s}")
+    rate = convolution_rate(repeats)
+    print(f"a large 3×3 convolution runs at {rate / 1e9:.0f} GFLOP/s: the rate of the FLOP limit")
+    print(f"{'size':>9s} {'full step':>12s} {'networks':>12s} {'img/s step':>11s} {'img/s nets':>11s} {'outside':>8s} "
+          f"{'GFLOP/step':>11s} {'img/s limit':>12s} {'of limit':>9s}")
     for width, height in sizes:
         config = load_config(None, [f"data.width={width}", f"data.height={height}", "model.num_scales=1",
                                     "loss.scale_recovery=rescale", "masking.use_masking=false", "run.device=cpu"])
@@ -76,8 +117,11 @@ def cpu_section(sizes, batch: int, repeats: int) -> None:
                 f()
                 times[name].append(time.perf_counter() - start)
         step, nets = (statistics.median(times[k]) for k in ("step", "nets"))
+        flops = step_flops(objective, data)
+        limit = rate * batch / flops  # images/s if every FLOP ran at the convolution's rate
         print(f"{width}×{height:<5d} {step * 1e3:10.0f}ms {nets * 1e3:10.0f}ms {batch / step:11.2f} "
-              f"{batch / nets:11.2f} {1 - nets / step:8.0%}")
+              f"{batch / nets:11.2f} {1 - nets / step:8.0%} {flops / 1e9:11.1f} {limit:12.2f} "
+              f"{batch / step / limit:9.0%}")
 
 
 def cuda_section(batch: int, repeats: int) -> None:
@@ -117,7 +161,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: PyTorch's)")
-    parser.add_argument("--sizes", nargs="+", default=["256x128", "512x256"])
+    parser.add_argument("--sizes", nargs="+", default=["128x64", "512x256"])
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -265,12 +265,14 @@ check(edges[4.0].min() > 0.6, "σ = 4: K > 0.6 everywhere in the window (almost 
 # $$x' = B + \sum_{r} W_{r}\,(K^{r} \odot x^{r}) = B + \sum_r K^r \odot (W_r\, x^r),$$
 #
 # where $x^r$ is the image shifted by $r$ and $W_r$ the `O×C` slice of the weights at that offset, so
-# $W_r x^r$ is a 1×1 convolution, one matrix product. `pixel_adaptive_conv2d` computes exactly this, with
-# every shifted image a plain slice of one flattened, padded buffer, the two kernels of a mirrored pair of
-# offsets from one computation ($K$ is symmetric), and a hand-written backward pass that keeps only one
-# squared feature distance per pixel and pair of offsets, not $k^2$ copies of the input.
-# {doc}`Appendix E <e_fast_layers>` derives it, its backward pass and its speed; here we check it against
-# the unfold version, values and all five gradients, on an odd-sized image with a 5×5 kernel.
+# $W_r x^r$ is a 1×1 convolution, one matrix product. {doc}`Appendix E <e_fast_layers>` builds two fast
+# PACs on this equation, each with a hand-written backward pass that keeps one squared feature distance per
+# pixel and pair of mirrored offsets ($K$ is symmetric), not $k^2$ copies of the input: a loop over the
+# offsets, with every shifted image a plain slice of one flattened, padded buffer
+# (`pixel_adaptive_conv2d_offsets`), and the one the layer uses, `pixel_adaptive_conv2d`, where every
+# matrix product is a 1×1 convolution on channels-last bands of rows, run by the same kernels as
+# `nn.Conv2d`. Here we check the latter against the unfold version, values and all five gradients, on an
+# odd-sized image with a 5×5 kernel.
 
 # %%
 #| hide
@@ -558,7 +560,8 @@ class DistanceDecoder(nn.Module):
     Guided (``guidance_channels`` given), the fusing convolution of level ``l`` is a 3×3
     ``PixelAdaptiveConv2d`` whose guide is the semantic decoder's level-``l`` features ``F^(l)``
     (``B×guidance_channels[l]×H/2^l×W/2^l``); unguided, it is a plain 3×3 convolution, which is what the
-    guided decoder computes for a constant guide.
+    guided decoder computes for a constant guide. Guided or not, the ladder runs in the channels-last memory
+    format, in which the PAC layers compute (appendix E); the one-channel outputs are contiguous either way.
 
     Args:
         encoder_channels: channels of the encoder's five levels.
@@ -615,11 +618,12 @@ class DistanceDecoder(nn.Module):
                 scale = 2 ** (5 - level)  # level l is at stride 2^l, the coarsest encoder map at 32
                 check_shape(f"guidance[{level}]", guide, f"B×{d}×{h * scale}×{w * scale}", {"B": B})
         outputs: list[torch.Tensor] = []
-        x = features[4]
+        last = torch.channels_last  # the ladder runs channels last, as the PAC layers compute (appendix E)
+        x = features[4].contiguous(memory_format=last)
         for level in range(4, -1, -1):
             x = upsample(self.reduce[level](x))
             if level > 0:
-                x = torch.cat([x, features[level - 1]], dim=1)
+                x = torch.cat([x, features[level - 1].contiguous(memory_format=last)], dim=1)
             x = self.fuse[level](x) if guidance is None else self.fuse[level](x, guidance[level])
             if level < self.num_scales:
                 outputs.append(torch.sigmoid(self.heads[level](x)))
@@ -966,11 +970,23 @@ for gradients in (True, False):
 # parameters.) `python bench/network.py --parts` times the encoder and the decoders alone and prints each
 # one's share of SynDistNet-R18's forward + backward: the semantic decoder costs about what the distance
 # decoder of the plain network costs, so a network with both decoders is well over the plain one before
-# any attention or guidance is added. On a 2-core AMD EPYC CPU with one thread, quiet (three runs of
-# `python bench/network.py --threads 1 --load quiet --repeats 5`, torch 2.13), forward + backward took,
-# against the plain network: 1.47–1.53× with both decoders, 1.79–1.87× for SynDistNet-R18, which is
-# 1.18–1.24× the plain network with both decoders. With two threads the ratios were higher (SynDistNet-R18
-# 2.2–2.3× the plain network in two runs): the pixel-adaptive layers run on one thread (appendix E says why).
+# any attention or guidance is added. On a 2-core AMD EPYC CPU (torch 2.13), one run of
+# `python bench/network.py --threads 1,2 --load quiet --repeats 9` gave, forward + backward, against the
+# plain network:
+#
+# | network | 1 thread | 2 threads |
+# | --- | --- | --- |
+# | plain R18, both decoders | 1.46× | 1.02× |
+# | MTL baseline (attention, both decoders) | 1.47× | 1.22× |
+# | SynDistNet without attention | 1.72× | 1.25× |
+# | SynDistNet-R18 | 1.77× | 1.42× |
+#
+# In that run SynDistNet-R18 took 1.21× the plain network with both decoders on one thread and 1.38× on
+# two (the forward pass alone: 1.33× and 1.31×); the two columns are separate measurements, so compare the
+# ratios within a column. The distance decoder alone, with guidance against without (`python bench/pac.py`,
+# one run on the same CPU), took 1.9× on one thread and 1.5× on two: its pixel-adaptive layers turn every
+# matrix product into a 1×1 convolution and share bands of rows among the threads
+# ({doc}`appendix E <e_fast_layers>`, which also says what separates them from a convolution still).
 # `python bench/inference.py` gives the forward-only latency, eager and compiled.
 
 # %% [markdown]
@@ -1052,11 +1068,11 @@ plt.show()
 # - A **pixel-adaptive convolution** multiplies each tap of a convolution by a Gaussian kernel of the guidance
 #   features, $K = \exp(-\lVert F_{ij} - F_{ab}\rVert^2 / 2\sigma^2)$: across a semantic edge the taps switch
 #   off; with a constant guide it is the convolution.
-# - The obvious implementation unfolds input and guide, $k^2$ copies of each. The fast one loops over the
-#   $k^2$ offsets with shifted views, accumulates 1×1 convolutions, and has a hand-derived backward pass
-#   that recomputes the kernels from one squared feature distance per pixel and pair of offsets: same values
-#   and gradients (checked against the unfold version here, by `gradcheck` in
-#   {doc}`appendix E <e_fast_layers>`), and none of unfold's $k^2$ copies of the input.
+# - The obvious implementation unfolds input and guide, $k^2$ copies of each. The fast one applies $K$
+#   after the weights, makes every matrix product a 1×1 convolution on channels-last bands of rows, and has
+#   a hand-derived backward pass that recomputes the kernels from one squared feature distance per pixel
+#   and pair of offsets: same values and gradients (checked against the unfold version here, by `gradcheck`
+#   in {doc}`appendix E <e_fast_layers>`), and none of unfold's $k^2$ copies of the input.
 # - `SemanticDecoder` and `DistanceDecoder` are monodepth2-style ladders; the distance decoder's fusing
 #   convolutions are PAC layers guided by the semantic decoder's features at the same scale, both decoders
 #   in one forward pass (one-stage training). The sigmoid becomes metres by $D = a\sigma + b$ (fisheye

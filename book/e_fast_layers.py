@@ -23,14 +23,17 @@
 #    backward pass, the most frugal in memory;
 # 2. the pixel-adaptive convolution offset by offset, on a flattened padded layout where every shifted
 #    image is a plain slice, with its own backward pass;
-# 3. why a loop over offsets, fast on a quiet CPU, collapses when the CPU is also busy with other work, and
+# 3. the pixel-adaptive convolution the layer uses: every matrix product a 1×1 convolution, on
+#    channels-last bands of rows shared among the threads;
+# 4. why a loop over offsets, fast on a quiet CPU, collapses when the CPU is also busy with other work, and
 #    what the package uses instead: fewer, larger operators.
 #
-# Both fast versions export into the modules of their chapters (`syndist.models.attention`,
+# The fast versions export into the modules of their chapters (`syndist.models.attention`,
 # `syndist.models.pac`) and are tested against the unfold versions and against brute-force loops.
 
 # %%
 #| hide
+import math
 import time
 
 import matplotlib.pyplot as plt
@@ -529,9 +532,9 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
     one exponential of them again in the backward pass, so memory grows with ``k²`` only by those scalar
     maps. The temporaries live in buffers allocated once per call (on the CPU a fresh large tensor costs page
     faults every time).
-    Under autocast (any device) ``pixel_adaptive_conv2d`` calls it in float32 with autocast off (squared
-    feature distances and the exponential are not safe in half precision), and the backward pass runs with
-    autocast off too. First-order gradients only.
+    Under autocast (any device) ``_apply`` calls it in float32 with autocast off (squared feature distances
+    and the exponential are not safe in half precision), and the backward pass runs with autocast off too.
+    First-order gradients only.
     """
 
     @staticmethod
@@ -651,16 +654,35 @@ class PixelAdaptiveConv2dFunction(torch.autograd.Function):
         return grad_x, grad_guide, grad_weight, grad_bias, grad_sigma
 
 
-def pixel_adaptive_conv2d(
+def _apply(function, x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+           sigma) -> torch.Tensor:
+    """Validate the arguments, cast them to ``x``'s dtype and call ``function.apply`` (a PAC autograd function).
+
+    Under autocast (mixed precision, any device) the layer computes in float32 with autocast off: squared
+    feature distances and the exponential are not safe in half precision.
+    """
+    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    device = x.device.type
+    if torch.is_autocast_enabled(device):
+        with torch.autocast(device, enabled=False):
+            return _apply(function, x.float(), guide.float(), weight.float(),
+                          None if bias is None else bias.float(), sigma.float())
+    guide, weight, sigma = guide.to(x.dtype), weight.to(x.dtype), sigma.to(x.dtype)
+    bias = None if bias is None else bias.to(x.dtype)
+    return function.apply(x, guide, weight, bias, sigma)
+
+
+def pixel_adaptive_conv2d_offsets(
     x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, sigma
 ) -> torch.Tensor:
-    """Pixel-adaptive convolution, ``x'_ij = Σ_ab K(F_ij, F_ab) · W[a−i, b−j] · x_ab + B``, fast.
+    """Pixel-adaptive convolution, ``x'_ij = Σ_ab K(F_ij, F_ab) · W[a−i, b−j] · x_ab + B``, offset by offset.
 
     ``K(F_ij, F_ab) = exp(−½ ‖F_ij − F_ab‖² / σ²)``; zero padding (neighbours outside the image contribute
     nothing); stride 1, output the size of the input. Equal, in values and gradients, to
     ``pixel_adaptive_conv2d_reference``, but loops over the ``k²`` offsets with shifted views and keeps, for
     its own backward pass, one squared feature distance per pixel and pair of offsets instead of ``k²``
-    copies of ``x``.
+    copies of ``x``. The layer uses ``pixel_adaptive_conv2d`` (section 3), which computes the same with
+    fewer, larger operators; this one is its second reference in the tests.
 
     Args:
         x: ``B×C×H×W`` input.
@@ -676,15 +698,7 @@ def pixel_adaptive_conv2d(
         With ``guide = torch.zeros(B, 1, H, W)`` every ``K`` is 1 and the result is
         ``F.conv2d(x, weight, bias, padding=k // 2)``.
     """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
-    device = x.device.type
-    if torch.is_autocast_enabled(device):  # mixed precision: this layer computes in float32, autocast off
-        with torch.autocast(device, enabled=False):
-            return pixel_adaptive_conv2d(x.float(), guide.float(), weight.float(),
-                                         None if bias is None else bias.float(), sigma.float())
-    guide, weight, sigma = guide.to(x.dtype), weight.to(x.dtype), sigma.to(x.dtype)
-    bias = None if bias is None else bias.to(x.dtype)
-    return PixelAdaptiveConv2dFunction.apply(x, guide, weight, bias, sigma)
+    return _apply(PixelAdaptiveConv2dFunction, x, guide, weight, bias, sigma)
 
 
 # %% [markdown]
@@ -700,12 +714,13 @@ flat = {"x": torch.randn(2, 3, 1, 6, dtype=torch.float64, generator=generator),
         "guide": torch.randn(2, 4, 1, 6, dtype=torch.float64, generator=generator),
         "weight": torch.randn(5, 3, 3, 3, dtype=torch.float64, generator=generator),
         "bias": torch.randn(5, dtype=torch.float64, generator=generator), "sigma": 0.8}
-compare("fast PAC on a 1-pixel-high image", pixel_adaptive_conv2d(**flat), pixel_adaptive_conv2d_reference(**flat),
+compare("offset-by-offset PAC on a 1-pixel-high image", pixel_adaptive_conv2d_offsets(**flat),
+        pixel_adaptive_conv2d_reference(**flat),
         atol=1e-12, rtol=1e-12)
 tiny = [torch.randn(shape, dtype=torch.float64, generator=generator).requires_grad_()
         for shape in [(2, 2, 4, 5), (2, 3, 4, 5), (2, 2, 3, 3), (2,)]]
 tiny.append(torch.tensor(0.9, dtype=torch.float64, requires_grad=True))
-check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck of the hand-written backward pass")
+check(torch.autograd.gradcheck(pixel_adaptive_conv2d_offsets, tuple(tiny)), "gradcheck of the hand-written backward pass")
 
 # %% [markdown]
 # And the matrix products of the backward pass, counted by `torch.profiler`: $2k^2$ with $\kappa$ taken from
@@ -714,8 +729,8 @@ check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck o
 
 # %%
 def backward_matrix_products(*inputs) -> int:
-    """Calls of ``mm``, ``bmm`` and ``baddbmm(_)`` in the backward pass of one ``pixel_adaptive_conv2d``."""
-    out = pixel_adaptive_conv2d(*inputs)
+    """Calls of ``mm``, ``bmm`` and ``baddbmm(_)`` in the backward pass of one ``pixel_adaptive_conv2d_offsets``."""
+    out = pixel_adaptive_conv2d_offsets(*inputs)
     with profile() as prof:
         out.backward(torch.ones_like(out))
     return sum(e.count for e in prof.key_averages()
@@ -729,7 +744,572 @@ check(products == 2 * 3**2, "the backward pass makes 2k² matrix products")
 check(torch.get_num_threads() == threads_before, "the caller's intra-op thread count is restored")
 
 # %% [markdown]
-# ## 3 · Fast on a quiet CPU, slow on a busy one
+# ## 3 · At a convolution's cost: every product a 1×1 convolution
+#
+# The offset loop does a convolution's multiply-adds plus the kernels, yet it takes four to five times as
+# long as `F.conv2d` at the same size on one thread (`python bench/pac.py` prints the layers beside
+# `F.conv2d`, and the distance decoder with and without guidance; figures at the end of section 4). Three
+# things make up the difference:
+#
+# - **Its matrix products are thin and go to another library.** The loop makes $3k^2$ products of an `O×C`
+#   slice of the weights by a `C×N` image ($k^2$ forward, $2k^2$ backward), with $C$ and $O$ as small as 16,
+#   through `torch.bmm` and `torch.mm`, that is BLAS (MKL in PyTorch's wheels). `nn.Conv2d` runs on oneDNN,
+#   whose convolution kernels block taps, channels and pixels for the registers and the caches. On some
+#   CPUs, AMD's for one (MKL's fastest code paths are written for Intel processors), the same multiply-adds
+#   take BLAS about twice as long.
+# - **Every offset passes over `O×N` planes several times** (the product, the kernel, the accumulation),
+#   where a convolution reads its input once.
+# - **Its buffers are megabytes, allocated at every call.** On the CPU a fresh buffer is fresh memory, which
+#   the operating system maps in page by page when it is first written.
+#
+# `pixel_adaptive_conv2d`, which the layer calls, makes every matrix product a **1×1 convolution**, run by
+# the oneDNN kernels of `nn.Conv2d`, and arranges the rest around them
+# (`PixelAdaptiveConv2dPointwise`):
+#
+# 1. **Channels last.** A band of rows of $x$ is copied, zero-padded, as `rows×W_p×C`: a pixel's channels
+#    are contiguous, the $k \times k$ windows of the band are one strided view, and a 1×1 convolution reads
+#    the band as a matrix with one row per pixel.
+# 2. **Forward: the modulated columns.** For a band of rows, the columns $K^r \odot x^r$ of all $k^2$ taps
+#    ($k^2 C$ numbers per pixel, written one tap at a time) times the weights as one `O×k²C` matrix: a 1×1
+#    convolution with the multiply-adds of the 3×3 one.
+# 3. **Backward: the upstream gradient placed where each tap reads.** With $g = \partial L/\partial x'$, let
+#    $G_r[m] = K^r[m - r]\, g[m - r]$ at every padded position $m$ ($k^2 O$ numbers per position). Then
+#
+#    $$\frac{\partial L}{\partial x} = \sum_r W_r^\top G_r, \qquad
+#      \frac{\partial L}{\partial W_r} = \sum_m G_r[m]\, x[m]^\top$$
+#
+#    are one 1×1 convolution from $k^2 O$ channels to $C$ and its weight gradient, and the kernel's share of
+#    section 2,
+#
+#    $$\kappa^r[n] = \sum_o G_{r,o}[n + r]\,(W_r x)_o[n + r],$$
+#
+#    needs the products $W_r x$ at every position: one more 1×1 convolution, to $k^2 O$ channels. Four
+#    convolutions' multiply-adds where `nn.Conv2d` has three. On the coarse levels, where the products take
+#    at most 16 MiB (`_KEEP_PRODUCTS_BYTES`), the forward pass computes the products instead of the columns,
+#    sums them tap by tap with the kernels and keeps them for the backward pass: three.
+# 4. **Bands of rows.** Every pass works on bands of rows whose temporaries take about 4 MiB each
+#    (`_CHUNK_FLOATS`), so that they stay in the CPU's last-level cache, and the temporaries are kept from
+#    call to call (`_scratch`, per thread, up to 16 MiB each) rather than allocated again.
+# 5. **Threads.** The bands are shared among the caller's intra-op threads, each running its operators on
+#    one thread (`_share`): a thread takes the next band when it has finished its last, so one that another
+#    program keeps from its core takes fewer, and the threads wait for each other once per pass instead of
+#    once per operator (section 4 says why that matters).
+#
+# The kernels $K$ and the guide's gradient stay on section 2's flat layout, a mirrored pair of taps sharing
+# one distance map, cut into pieces that the threads share in the same way. Two details are worth knowing.
+# An elementwise product of the overlapping windows by the kernels in one broadcast is slower than nine,
+# one per tap, and a reduction into a strided `out=` slower than one into a contiguous buffer followed by a
+# copy. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path
+# built on its matrix product (BLAS) and every other convolution to oneDNN; a dilation of 2, which changes
+# nothing for a 1×1 kernel, keeps the layer's convolutions on oneDNN whatever the thread count
+# (`_pointwise`). The layer's output has its input's memory format, which is why `DistanceDecoder`
+# (chapter 06) runs its ladder channels last.
+#
+# For its backward pass the layer keeps $x$ and the guide themselves, the weights, $\sigma$, the
+# $(k^2-1)/2$ distance maps and, on the coarse levels, the products.
+
+# %%
+#| export models.pac
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+_CHUNK_FLOATS = 2**20
+"""Floats in one band's largest temporary on the CPU (4 MiB of float32): a band's few temporaries stay in the
+CPU's last-level cache, and its matrix products are still large enough to run at full speed."""
+
+_KEEP_PRODUCTS_BYTES = 16 * 2**20
+"""The products ``W_r x`` are kept for the backward pass when they take at most this (the coarse levels)."""
+
+_SCRATCH_BYTES = 16 * 2**20
+"""A temporary up to this size is reused from call to call (per thread, on the CPU); a larger one is not."""
+
+_scratch_buffers = threading.local()
+
+
+def _scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """An uninitialised temporary of ``shape`` (``like``'s dtype and device), reused from call to call.
+
+    On the CPU a fresh large tensor is fresh memory, and the operating system maps it in page by page on its
+    first write, every call: the buffer named ``name`` is kept per thread instead (up to ``_SCRATCH_BYTES``;
+    a larger request gets a fresh tensor, and so does any other device). Never returned or saved: the next
+    call overwrites it.
+    """
+    numel = math.prod(shape)
+    if like.device.type != "cpu" or numel * like.element_size() > _SCRATCH_BYTES:
+        return like.new_empty(shape)
+    buffers = _scratch_buffers.__dict__.setdefault("buffers", {})
+    buffer = buffers.get((name, like.dtype))
+    if buffer is None or buffer.numel() < numel:
+        buffer = buffers[(name, like.dtype)] = like.new_empty(numel)
+    return buffer[:numel].view(shape)
+
+
+_helpers: dict[str, object] = {"pool": None, "pid": None, "size": 0}
+_helpers_lock = threading.Lock()
+
+
+def _share(work, items, threads: int) -> list:
+    """``[work(item) for item in items]``, computed by this thread and ``threads − 1`` helper threads.
+
+    Each thread takes the next item when it has finished its last one, so a thread that another process
+    keeps from its core simply takes fewer items; the threads wait for each other once, at the end, where an
+    intra-op parallel operator waits at every operator (section 4). Every thread runs with one intra-op
+    thread and gradients off (the caller is a ``torch.autograd.Function``, whose passes run without them).
+    """
+    items = list(items)
+    threads = min(threads, len(items))
+    if threads <= 1:
+        return [work(item) for item in items]
+    with _helpers_lock:
+        if _helpers["pool"] is None or _helpers["pid"] != os.getpid() or _helpers["size"] < threads - 1:
+            if _helpers["pool"] is not None and _helpers["pid"] == os.getpid():
+                _helpers["pool"].shutdown(wait=False)  # too small: replaced
+            _helpers.update(pool=ThreadPoolExecutor(threads - 1, thread_name_prefix="syndist-pac"),
+                            pid=os.getpid(), size=threads - 1)  # a fork's child has no threads: a new pool
+    order, lock, results = iter(range(len(items))), threading.Lock(), [None] * len(items)
+
+    def take_items() -> None:
+        torch.set_num_threads(1)  # a helper keeps the count of its first call; this is that call's
+        with torch.no_grad():
+            while True:
+                with lock:
+                    index = next(order, None)
+                if index is None:
+                    return
+                results[index] = work(items[index])
+
+    started = [_helpers["pool"].submit(take_items) for _ in range(threads - 1)]
+    take_items()
+    for helper in started:
+        helper.result()  # re-raises a helper's exception here
+    return results
+
+
+def _pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """The 1×1 convolution ``weight · x`` of a channels-last image: ``B×K×h×w`` by ``O×K`` → ``B×O×h×w``.
+
+    On the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path built on
+    its matrix product (BLAS), and every other convolution to oneDNN, whose kernels ``nn.Conv2d`` uses: a
+    dilation of 2, which changes nothing for a 1×1 kernel, puts it on the oneDNN path whatever the thread
+    count.
+    """
+    dilation = 2 if x.device.type == "cpu" else 1
+    return F.conv2d(x, weight[:, :, None, None], bias, dilation=dilation)
+
+
+def _pointwise_weight_grad(x: torch.Tensor, grad: torch.Tensor, out_channels: int) -> torch.Tensor:
+    """``Σ_positions grad xᵀ``, the weight gradient of ``_pointwise``: ``O×K``."""
+    dilation = 2 if x.device.type == "cpu" else 1
+    return torch.nn.grad.conv2d_weight(x, (out_channels, x.shape[1], 1, 1), grad, dilation=dilation)[:, :, 0, 0]
+
+
+def _as_image(t: torch.Tensor, rows: int, width: int) -> torch.Tensor:
+    """``B×(rows·width)×…`` (or ``B×rows×width×…``), positions then channels, as a channels-last image."""
+    return t.reshape(t.shape[0], rows, width, -1).permute(0, 3, 1, 2)
+
+
+def _padded_band(x_last: torch.Tensor, b0: int, b1: int, top: int, rows: int, p: int, name: str) -> torch.Tensor:
+    """Rows ``top … top + rows − 1`` of ``x_last`` (``B×H×W×C``), zero-padded by ``p`` columns on each side
+    and zero where a row is outside the image: a ``(b1 − b0)×rows×(W + 2p)×C`` temporary (``_scratch``).
+
+    A band's padded copy instead of a padded copy of the whole image: it stays in the cache, and the large
+    buffer is not allocated at every call.
+    """
+    _, H, W, C = x_last.shape
+    band = _scratch(name, (b1 - b0, rows, W + 2 * p, C), x_last)
+    lo, hi = max(top, 0), min(top + rows, H)  # the rows inside the image
+    band[:, : lo - top].zero_()
+    band[:, hi - top :].zero_()
+    band[:, lo - top : hi - top, :p].zero_()
+    band[:, lo - top : hi - top, p + W :].zero_()
+    band[:, lo - top : hi - top, p : p + W] = x_last[b0:b1, lo:hi]
+    return band
+
+
+def _row_chunks(B: int, H: int, row_floats: int, budget: int) -> list[tuple[int, int, int, int]]:
+    """``(b0, b1, i0, rows)``: images ``b0:b1``, rows ``i0:i0 + rows``, about ``budget`` floats each.
+
+    Whole images are grouped while they fit; a larger image is cut into bands of rows.
+    """
+    if H * row_floats <= budget:
+        per = max(1, budget // (H * row_floats))
+        return [(b, min(b + per, B), 0, H) for b in range(0, B, per)]
+    rows = max(1, budget // row_floats)
+    return [(b, b + 1, i, min(rows, H - i)) for b in range(B) for i in range(0, H, rows)]
+
+
+def _taps(k: int, row: int) -> dict[tuple[int, int], tuple[int, int]]:
+    """Every tap but the centre, ``(dy, dx) → (pair, start)``: its kernel at flat output position ``n`` is
+    entry ``start + n`` of its mirrored pair's map (``_pair_distances``)."""
+    taps = {}
+    for i, (dy, dx, mirror_dy, mirror_dx, delta) in enumerate(_mirrored_offsets(k, row)):
+        taps[(dy, dx)], taps[(mirror_dy, mirror_dx)] = (i, delta), (i, 0)
+    return taps
+
+
+def _flat_padded_scratch(guide: torch.Tensor, p: int) -> torch.Tensor:
+    """``_flat_padded(guide, p)`` written into a temporary (``_scratch``) instead of a fresh buffer."""
+    B, D, H, W = guide.shape
+    padded = _scratch("flat guide", (B, D, H + 2 * p + 1, W + 2 * p), guide)
+    padded[:, :, :p].zero_()
+    padded[:, :, p + H :].zero_()
+    padded[:, :, p : p + H, :p].zero_()
+    padded[:, :, p : p + H, p + W :].zero_()
+    padded[:, :, p : p + H, p : p + W] = guide
+    return padded.view(B, D, -1)
+
+
+def _tap_kernels(kernels: torch.Tensor, out: torch.Tensor, k: int, row: int) -> torch.Tensor:
+    """Every tap's kernel into ``out[..., dy, dx]`` (``B×rows×cols×k×k``, output pixel ``(i, j)`` at flat
+    position ``i·row + j``, ``cols ≤ row``) from the pair maps ``kernels`` (``P×B×(N + 2c)``); the centre
+    tap's is 1."""
+    B, rows, cols = out.shape[:3]
+    capacity = kernels.shape[-1]
+    for (dy, dx), (i, start) in _taps(k, row).items():
+        out[..., dy, dx] = kernels[i].as_strided((B, rows, cols), (capacity, row, 1),
+                                                 kernels[i].storage_offset() + start)
+    out[..., k // 2, k // 2] = 1.0
+    return out
+
+
+def _pair_distances(guide_flat: torch.Tensor, k: int, row: int, N: int, threads: int) -> torch.Tensor:
+    """``‖F[m] − F[m + δ]‖²`` of each mirrored pair of offsets (``_pair_kernel``), ``P×B×(N + 2c)``, 0 beyond
+    each pair's ``N + δ`` positions; ``guide_flat`` is the ``B×D×L`` flat padded guide (``_flat_padded``)."""
+    B, D, _ = guide_flat.shape
+    centre = (k // 2) * row + k // 2
+    pairs = _mirrored_offsets(k, row)
+    distances = guide_flat.new_zeros(len(pairs), B, N + 2 * centre)
+    span = max(1, _CHUNK_FLOATS // (B * D))
+    pieces = [(i, a, min(a + span, N + pair[4])) for i, pair in enumerate(pairs) for a in range(0, N + pair[4], span)]
+
+    def piece(where: tuple[int, int, int]) -> None:
+        i, a, b = where
+        low = centre - pairs[i][4]
+        difference = torch.sub(guide_flat[:, :, low + a : low + b], guide_flat[:, :, centre + a : centre + b],
+                               out=_scratch("difference", (B, D, b - a), guide_flat))
+        torch.sum(difference.square_(), 1, out=distances[i, :, a:b])
+
+    _share(piece, pieces, threads)
+    return distances
+
+
+class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
+    """``x' = B + Σ_r K^r ⊙ (W_r x^r)`` with every matrix product a 1×1 convolution, channels last.
+
+    Forward: the modulated columns ``K^r ⊙ x^r`` of a band of rows (``k²·C`` numbers per pixel, one tap at
+    a time) and one 1×1 convolution by the ``O×k²C`` weights; on coarse levels, where they are small, the
+    products ``W_r x`` of every position instead (one 1×1 convolution to ``k²·O`` channels), summed tap by
+    tap with the kernels and kept for the backward pass. Backward, on bands of padded positions ``m``: the
+    upstream gradient placed where each tap reads, ``G_r[m] = K^r[m − r] g[m − r]`` (``k²·O`` numbers per
+    position), from which ``∂L/∂x = Σ_r W_rᵀ G_r`` and ``∂L/∂W`` are one 1×1 convolution and its weight
+    gradient, and ``κ^r = Σ_o G_r · (W_r x)`` the guide's and σ's share, with the products recomputed by one
+    more 1×1 convolution unless they were kept. The guide's gradient follows from ``κ`` on the flat layout of
+    ``_pair_distances``, as in ``PixelAdaptiveConv2dFunction``. Bands of ``_CHUNK_FLOATS`` are shared among
+    the caller's intra-op threads (``_share``); temporaries, a band's padded copy of ``x`` among them, are
+    reused (``_scratch``). Saves ``x``, the guide, the weights, ``σ``, the pair distances and, when kept,
+    the products. First-order gradients only; autocast is handled by ``pixel_adaptive_conv2d``.
+    """
+
+    @staticmethod
+    def forward(ctx, x, guide, weight, bias, sigma):
+        threads = _one_thread_each(x)
+        try:
+            return PixelAdaptiveConv2dPointwise._forward(ctx, x, guide, weight, bias, sigma, threads)
+        finally:
+            if x.device.type == "cpu":
+                torch.set_num_threads(threads)
+
+    @staticmethod
+    def _forward(ctx, x, guide, weight, bias, sigma, threads):
+        B, C, H, W = x.shape
+        O, _, k, _ = weight.shape
+        p, kk = k // 2, k * k
+        Wp = W + 2 * p
+        N = H * Wp  # flat output positions, row length Wp (the last 2p of each row are dropped)
+        budget = max(_CHUNK_FLOATS, 8 * weight.numel()) if x.device.type == "cpu" else 2**62
+        x_last = x.permute(0, 2, 3, 1)  # B×H×W×C: a view when x is channels last
+        guide_flat = _flat_padded_scratch(guide, p)  # B×D×L
+        distances = _pair_distances(guide_flat, k, Wp, N, threads)
+        kernels = torch.mul(distances, -0.5 / sigma**2).exp_()
+        K = _tap_kernels(kernels, _scratch("kernels", (B, H, W, k, k), x), k, Wp)  # each pixel's k×k kernel
+        out = x.new_empty(B, H, W, O)
+        keep = (ctx.needs_input_grad[1] or ctx.needs_input_grad[4]) and \
+            B * (H + 2 * p) * Wp * kk * O * x.element_size() <= _KEEP_PRODUCTS_BYTES
+        products = None
+        if keep:  # coarse levels: the products W_r x of every position, taps in reverse order (as in backward)
+            products = x.new_zeros(B, H + 2 * p, Wp, k, k, O)
+            weight_reversed = weight.flip(2, 3).permute(2, 3, 0, 1).reshape(kk * O, C).contiguous()
+
+            def multiply(chunk):
+                b0, b1, i0, rows = chunk
+                x_band = _as_image(_padded_band(x_last, b0, b1, i0, rows, p, "x band"), rows, Wp)
+                y = _pointwise(x_band, weight_reversed)
+                products[b0:b1, p + i0 : p + i0 + rows] = y.permute(0, 2, 3, 1).view(b1 - b0, rows, Wp, k, k, O)
+
+            def modulate(chunk):
+                b0, b1, i0, rows = chunk
+                band = out[b0:b1, i0 : i0 + rows]
+                band.copy_(products[b0:b1, i0 + p : i0 + p + rows, p : p + W, p, p])  # the centre: K = 1
+                for ty in range(k):
+                    for tx in range(k):
+                        if (ty, tx) != (p, p):
+                            tap = products[b0:b1, i0 + ty : i0 + ty + rows, tx : tx + W, k - 1 - ty, k - 1 - tx]
+                            band.addcmul_(tap, K[b0:b1, i0 : i0 + rows, :, ty, tx, None])
+                if bias is not None:
+                    band.add_(bias)
+
+            _share(multiply, _row_chunks(B, H, Wp * kk * O, budget), threads)
+            _share(modulate, _row_chunks(B, H, W * kk * O, budget), threads)
+        else:  # the modulated columns of a band of rows and one 1×1 convolution
+            weight_columns = weight.permute(0, 2, 3, 1).reshape(O, kk * C).contiguous()  # o × (dy, dx, c)
+
+            def columns(chunk):
+                b0, b1, i0, rows = chunk
+                shape = (b1 - b0, rows, W, k, k, C)
+                x_band = _padded_band(x_last, b0, b1, i0 - p, rows + 2 * p, p, "x band")
+                sb, sh, sw, sc = x_band.stride()
+                windows = x_band.as_strided(shape, (sb, sh, sw, sh, sw, sc), x_band.storage_offset())
+                cols = _scratch("columns", shape, x)
+                for ty in range(k):  # one tap at a time: one broadcast over the overlapping windows is slower
+                    for tx in range(k):
+                        torch.mul(windows[:, :, :, ty, tx], K[b0:b1, i0 : i0 + rows, :, ty, tx, None],
+                                  out=cols[:, :, :, ty, tx])
+                y = _pointwise(_as_image(cols, rows, W), weight_columns, bias)
+                out[b0:b1, i0 : i0 + rows] = y.permute(0, 2, 3, 1)
+
+            _share(columns, _row_chunks(B, H, W * kk * C, budget), threads)
+        ctx.save_for_backward(x, guide, weight, sigma, distances, products)
+        ctx.has_bias = bias is not None
+        out = out.permute(0, 3, 1, 2)  # B×O×H×W, channels last
+        return out if _is_channels_last(x) else out.contiguous()
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        with torch.autocast(grad_out.device.type, enabled=False):
+            grad_out = grad_out.to(ctx.saved_tensors[0].dtype)
+            threads = _one_thread_each(grad_out)
+            try:
+                return PixelAdaptiveConv2dPointwise._backward(ctx, grad_out, threads)
+            finally:
+                if grad_out.device.type == "cpu":
+                    torch.set_num_threads(threads)
+
+    @staticmethod
+    def _backward(ctx, grad_out, threads):
+        x, guide, weight, sigma, distances, products = ctx.saved_tensors
+        need_x, need_guide, need_weight, need_bias, need_sigma = ctx.needs_input_grad
+        need_kappa = need_guide or need_sigma
+        B, _, H, W = grad_out.shape
+        O, C, k, _ = weight.shape
+        p, kk = k // 2, k * k
+        Wp = W + 2 * p
+        N, reach = H * Wp, 2 * p * Wp + 2 * p
+        margin = 2 * p + 1  # rows of zeros before and after the output rows, so that every tap reads inside
+        front, extended = margin * Wp, (H + 2 * margin) * Wp
+        budget = max(_CHUNK_FLOATS, 8 * weight.numel()) if grad_out.device.type == "cpu" else 2**62
+        scale = -0.5 / sigma**2
+        g = _scratch("upstream", (B, H + 2 * margin, Wp, O), grad_out)  # ∂L/∂x', flat, zero around
+        g[:, :margin].zero_()
+        g[:, margin + H :].zero_()
+        g[:, margin : margin + H, W:].zero_()
+        g[:, margin : margin + H, :W] = grad_out.permute(0, 2, 3, 1)
+        g = g.view(B, extended, O)
+        kernels = torch.mul(distances, scale, out=_scratch("pair kernels", distances.shape, distances)).exp_()
+        K = _scratch("kernels", (B, H + 2 * margin, Wp, k, k), grad_out)  # each tap's K, extended positions
+        K[:, :margin].zero_()
+        K[:, margin + H :].zero_()
+        _tap_kernels(kernels, K[:, margin : margin + H], k, Wp)
+        K = K.view(B, extended, kk)
+        kappa = _scratch("kappa", (B, extended, kk), grad_out).zero_() if need_kappa else None
+        weight_reversed = weight.flip(2, 3).permute(2, 3, 0, 1).reshape(kk * O, C).contiguous()  # (r', o) × c
+        weight_reversed_t = weight_reversed.t().contiguous()
+        grad_x = x.new_empty(B, H, W, C) if need_x else None
+        x_last = x.permute(0, 2, 3, 1)
+
+        def reversed_taps(t: torch.Tensor, b0: int, b1: int, first: int, M: int) -> torch.Tensor:
+            """``t`` (``B×extended×k²``, taps in order) at the position each of M positions' taps read, taps in
+            reverse order: ``[b, m, ty, tx] = t[b0 + b, first + m + ty·Wp + tx, (k−1−ty)·k + k−1−tx]``."""
+            return t.as_strided((b1 - b0, M, k, k), (extended * kk, kk, Wp * kk - k, kk - 1),
+                                t.storage_offset() + (b0 * extended + first) * kk + kk - 1)
+
+        def band(chunk):  # padded rows p + i0 … p + i0 + rows − 1 of images b0:b1
+            b0, b1, i0, rows = chunk
+            nb, m0, M = b1 - b0, (i0 + p) * Wp, rows * Wp
+            first = front + m0 - reach  # the extended output position that position m0's last tap reads
+            G = _scratch("placed upstream", (nb, M, k, k, O), grad_out)  # taps in reverse order
+            for ty in range(k):  # one tap at a time: faster than one broadcast over overlapping views
+                for tx in range(k):
+                    n0, tap = first + ty * Wp + tx, (k - 1 - ty) * k + k - 1 - tx
+                    torch.mul(g[b0:b1, n0 : n0 + M], K[b0:b1, n0 : n0 + M, tap, None], out=G[:, :, ty, tx])
+            G_image = _as_image(G, rows, Wp)
+            x_image = _as_image(_padded_band(x_last, b0, b1, i0, rows, p, "x band"), rows, Wp)
+            if need_kappa:
+                if products is None:
+                    kept = _pointwise(x_image, weight_reversed).permute(0, 2, 3, 1).reshape(nb, M, k, k, O)
+                    kept.mul_(G)
+                else:
+                    kept = torch.mul(products[b0:b1, p + i0 : p + i0 + rows].reshape(nb, M, k, k, O), G,
+                                     out=_scratch("product", (nb, M, k, k, O), grad_out))
+                sums = torch.sum(kept, -1, out=_scratch("kappa band", (nb, M, k, k), grad_out))  # a strided
+                reversed_taps(kappa, b0, b1, first, M).copy_(sums)  # out= would make the reduction slow
+            if need_x:
+                band_grad = _pointwise(G_image, weight_reversed_t).permute(0, 2, 3, 1)  # nb×rows×Wp×C
+                grad_x[b0:b1, i0 : i0 + rows] = band_grad[:, :, p : p + W]
+            return _pointwise_weight_grad(x_image, G_image, kk * O) if need_weight else None
+
+        partial = _share(band, _row_chunks(B, H, Wp * kk * O, budget), threads)
+        grad_guide = grad_sigma = None
+        if need_kappa:
+            gamma = _scratch("gamma", distances.shape, distances).zero_()  # Σ κ of a pair's two taps, per position
+            for (ty, tx), (i, start) in _taps(k, Wp).items():
+                gamma[i, :, start : start + N] += kappa[:, front : front + N, ty * k + tx]
+            if need_sigma:  # ∂L/∂σ = Σ κ^r d^r / σ³
+                grad_sigma = ((gamma * distances).sum() / sigma**3).reshape(sigma.shape)
+            if need_guide:
+                guide_flat = _flat_padded_scratch(guide, p)
+                grad_guide = _guide_gradient(guide_flat, gamma.mul_(2.0 * scale), k, Wp, N, threads)
+                grad_guide = grad_guide.view(B, -1, H + 2 * p + 1, Wp)[:, :, p : p + H, p : p + W]
+        grad_weight = None
+        if need_weight:
+            total = partial[0]
+            for more in partial[1:]:
+                total = total + more
+            grad_weight = total.view(k, k, O, C).permute(2, 3, 0, 1).flip(2, 3)
+        grad_bias = grad_out.sum((0, 2, 3)) if (need_bias and ctx.has_bias) else None
+        grad_x = grad_x.permute(0, 3, 1, 2) if need_x else None
+        return grad_x, grad_guide, grad_weight, grad_bias, grad_sigma
+
+
+def _guide_gradient(guide_flat: torch.Tensor, coefficients: torch.Tensor, k: int, row: int, N: int,
+                    threads: int) -> torch.Tensor:
+    """``∂L/∂F`` on the flat padded layout from ``a = 2 ∂L/∂d`` of each mirrored pair (``P×B×(N + 2c)``).
+
+    Each pair adds ``a_m (F[m] − F[m + δ])`` at ``m`` and subtracts it at ``m + δ`` (section 2); the flat
+    positions are cut into pieces, each computed whole by one thread, so no two threads write one place.
+    """
+    B, D, L = guide_flat.shape
+    centre = (k // 2) * row + k // 2
+    pairs = _mirrored_offsets(k, row)
+    grad = guide_flat.new_empty(B, D, L)
+    span = max(1, _CHUNK_FLOATS // (B * D))
+
+    def piece(a: int) -> None:
+        b = min(a + span, L)
+        out = grad[:, :, a:b].zero_()
+        diagonal = _scratch("diagonal", (B, 1, b - a), guide_flat).zero_()
+        for i, (_, _, _, _, delta) in enumerate(pairs):
+            length, low = N + delta, centre - delta
+            for start, other in ((low, centre), (centre, low)):  # the two ends of each difference
+                lo, hi = max(a, start), min(b, start + length)
+                if lo < hi:
+                    c = coefficients[i, :, lo - start : hi - start].unsqueeze(1)
+                    diagonal[:, :, lo - a : hi - a] += c
+                    out[:, :, lo - a : hi - a].addcmul_(guide_flat[:, :, lo - start + other : hi - start + other], c,
+                                                        value=-1.0)
+        out.addcmul_(guide_flat[:, :, a:b], diagonal)
+
+    _share(piece, range(0, L, span), threads)
+    return grad
+
+
+def _is_channels_last(t: torch.Tensor) -> bool:
+    return t.is_contiguous(memory_format=torch.channels_last) and not t.is_contiguous()
+
+
+def _one_thread_each(like: torch.Tensor) -> int:
+    """The caller's intra-op thread count (1 off the CPU); on the CPU the count is set to 1 until restored."""
+    if like.device.type != "cpu":
+        return 1
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    return threads
+
+
+def pixel_adaptive_conv2d(
+    x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, sigma
+) -> torch.Tensor:
+    """Pixel-adaptive convolution, ``x'_ij = Σ_ab K(F_ij, F_ab) · W[a−i, b−j] · x_ab + B``, fast.
+
+    ``K(F_ij, F_ab) = exp(−½ ‖F_ij − F_ab‖² / σ²)``; zero padding (neighbours outside the image contribute
+    nothing); stride 1, output the size of the input. Equal, in values and gradients, to
+    ``pixel_adaptive_conv2d_reference`` and ``pixel_adaptive_conv2d_offsets``; its matrix products are 1×1
+    convolutions on channels-last bands of rows (``PixelAdaptiveConv2dPointwise``), shared among the
+    caller's intra-op threads. The output has ``x``'s memory format (channels last or contiguous).
+
+    Args:
+        x: ``B×C×H×W`` input (contiguous or channels last).
+        guide: ``B×D×H×W`` guidance features ``F`` (any ``D``).
+        weight: ``O×C×k×k`` weights (``k`` odd).
+        bias: ``O`` biases, or ``None``.
+        sigma: bandwidth ``σ > 0``: a number or a 0-dim tensor (differentiable).
+
+    Returns:
+        ``B×O×H×W``.
+
+    Example:
+        With ``guide = torch.zeros(B, 1, H, W)`` every ``K`` is 1 and the result is
+        ``F.conv2d(x, weight, bias, padding=k // 2)``.
+    """
+    return _apply(PixelAdaptiveConv2dPointwise, x, guide, weight, bias, sigma)
+
+
+# %% [markdown]
+# ### Check: the pointwise PAC against the unfold PAC and the offset loop
+#
+# Values and all five gradients against both references, in float64, on three shapes (a 5×5 kernel; images
+# one pixel high, where every tap but the centre row reads padding), each on whole images with one thread,
+# in bands of a row or two on two threads, and with the products kept; `torch.autograd.gradcheck` of its
+# backward pass; and the memory format.
+
+# %%
+generator = torch.Generator().manual_seed(1)
+cases = {  # B, C, D, O, H, W, k
+    "3×3 kernel, 2 images of 7×9": (2, 5, 4, 6, 7, 9, 3),
+    "5×5 kernel, 2 images of 6×7": (2, 3, 2, 4, 6, 7, 5),
+    "3×3 kernel, images one pixel high": (2, 3, 4, 5, 1, 6, 3),
+}
+settings = {  # _CHUNK_FLOATS, _KEEP_PRODUCTS_BYTES, threads
+    "whole images, one thread": (2**20, 0, 1),
+    "bands of a row or two, two threads": (64, 0, 2),
+    "products kept, bands, two threads": (64, 2**30, 2),
+}
+defaults, threads_before = (_CHUNK_FLOATS, _KEEP_PRODUCTS_BYTES), torch.get_num_threads()
+worst = {"unfold": 0.0, "offsets": 0.0}
+try:
+    for _CHUNK_FLOATS, _KEEP_PRODUCTS_BYTES, threads in settings.values():
+        torch.set_num_threads(threads)
+        for B, C, D, O, H, W, k in cases.values():
+            tensors = {"x": torch.randn(B, C, H, W, dtype=torch.float64, generator=generator),
+                       "guide": torch.randn(B, D, H, W, dtype=torch.float64, generator=generator),
+                       "weight": torch.randn(O, C, k, k, dtype=torch.float64, generator=generator),
+                       "bias": torch.randn(O, dtype=torch.float64, generator=generator),
+                       "sigma": torch.tensor(1.3, dtype=torch.float64)}
+            upstream = torch.randn(B, O, H, W, dtype=torch.float64, generator=generator)
+            results = {}
+            for name, function in [("pointwise", pixel_adaptive_conv2d), ("offsets", pixel_adaptive_conv2d_offsets),
+                                   ("unfold", pixel_adaptive_conv2d_reference)]:
+                leaves = {key: value.clone().requires_grad_() for key, value in tensors.items()}
+                out = function(**leaves)
+                results[name] = [out.detach(), *torch.autograd.grad(out, list(leaves.values()), upstream)]
+            for other in worst:  # the output, then ∂L/∂x, ∂L/∂guide, ∂L/∂weight, ∂L/∂bias, ∂L/∂σ
+                worst[other] = max([worst[other]] + [float((a - b).abs().max())
+                                                     for a, b in zip(results["pointwise"], results[other])])
+finally:
+    _CHUNK_FLOATS, _KEEP_PRODUCTS_BYTES = defaults
+    torch.set_num_threads(threads_before)
+print(f"largest difference over {len(cases)} shapes × {len(settings)} settings, output and five gradients: "
+      f"{worst['unfold']:.1e} to unfold, {worst['offsets']:.1e} to the offset loop")
+check(max(worst.values()) < 1e-11, "the pointwise PAC equals both, in float64")
+check(torch.autograd.gradcheck(pixel_adaptive_conv2d, tuple(tiny)), "gradcheck of its backward pass")
+check(torch.get_num_threads() == threads_before, "the caller's intra-op thread count is restored")
+x_last = tensors["x"].contiguous(memory_format=torch.channels_last)
+check(pixel_adaptive_conv2d(x_last, *list(tensors.values())[1:]).is_contiguous(memory_format=torch.channels_last),
+      "a channels-last input gives a channels-last output")
+
+# %% [markdown]
+# ## 4 · Fast on a quiet CPU, slow on a busy one
 #
 # On a quiet 2-core CPU both offset loops beat their unfold versions several times over (`bench/attention.py`
 # and `bench/pac.py` print the figures). Run the same benchmarks beside another job that keeps both cores
@@ -758,25 +1338,35 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 #
 # The PAC's offset loop has the same weakness: with $k = 3$ it runs about two hundred operators per step,
 # and beside a busy job, with two threads, it fell to about the unfold version's speed. Two ways to fewer,
-# larger operators did not pay. Batching its offsets a row at a time, with strided views and one matrix
-# product per row: `einsum` and the strided views brought their own copies, and the operator count fell by
-# only a quarter while the work per step doubled. Tiles of rows, each unfolded (`F.unfold`) and multiplied
-# by all the weights at once, with `F.fold` for the input's gradient and $\kappa$ from it as above, some
-# seventy operators per step: gradients equal to float rounding, but on one thread about 1.8× slower than
-# the loop (unfold, fold and the element-wise work over $C k^2$ channels cost what the saved operators had),
-# and beside a busy job no faster than the loop.
+# larger operators did not pay at first. Batching its offsets a row at a time, with strided views and one
+# matrix product per row: `einsum` and the strided views brought their own copies, and the operator count
+# fell by only a quarter while the work per step doubled. Tiles of rows, each unfolded (`F.unfold`) and
+# multiplied by all the weights at once with `torch.matmul`, with `F.fold` for the input's gradient and
+# $\kappa$ from it as above: gradients equal to float rounding, but on one thread about 1.8× slower than
+# the loop, because unfold, fold and the element-wise work over $C k^2$ channels, in the default memory
+# format, cost what the saved operators had, and the products stayed on BLAS. Section 3's layer is that
+# idea done differently: channels last, the taps written one at a time into a band's columns, the products
+# as oneDNN convolutions, and $\kappa$ from the products $W_r x$ rather than from the input's gradient.
 #
-# What did pay is to keep the loop and take away the barrier: `PixelAdaptiveConv2dFunction` runs its forward
-# and backward passes with **one intra-op thread** on the CPU (`_on_one_thread`, which puts the thread
-# count back afterwards; on a GPU nothing changes). The loop loses the second core's share of its
-# multiply-adds and no longer waits a time slice at each of its operators. `python bench/pac.py --load both`
-# (batch 4, 64 → 64 channels, 64×128, $k = 3$, forward + backward) on a 2-core x86 CPU gave, in one run,
-# the fast PAC against unfold at PyTorch's default of two threads 3.4× faster quiet and 6.1× faster beside
-# the competing job, and with one thread 5.6× and 4.7×; unfold's peak allocation was 4.7× the fast PAC's
-# (the κ saving needs one `C×N` buffer, which takes the place of the $W_r x^r$ one).
-# The choice has a limit: a CPU with many idle cores would run unfold's few large operators on all of them
-# and the loop on one, so there the ratio shrinks, and a GPU or a fused kernel through a compiler is the
-# better route.
+# Against the barrier the offset loop simply runs its forward and backward passes with **one intra-op
+# thread** on the CPU (`_on_one_thread`, which puts the thread count back afterwards; on a GPU nothing
+# changes): it loses the second core's share of its multiply-adds and no longer waits a time slice at each
+# of its operators. Section 3's layer keeps the second core: its bands are shared among threads that each
+# run one intra-op thread (`_share`), so a pass waits once, at its end, for the last band of the slowest
+# thread, and a thread that another job keeps from its core takes fewer bands.
+#
+# One run of `python bench/pac.py --load both` on a 2-core AMD EPYC CPU (torch 2.13; the layer at batch 4,
+# 64 → 64 channels, 64×128, $k = 3$, channels-last, forward + backward) gave, against `F.conv2d` on one
+# thread, 4.6× for the offset loop and 2.5× for the pointwise layer (5.2× and 3.1× beside the competing
+# job), and on two threads 3.2× and 1.6× (3.7× and 1.7×); unfold took 13–16× throughout. SynDistNet-R18's
+# distance decoder at 512×256 with guidance took 1.9× the plain one on one thread and 1.5× on two, with and
+# without the competing job. Peak allocations in one step: unfold 337 MiB, the offset loop 72 MiB, the
+# pointwise layer 24 MiB (not counting its temporaries kept from call to call). What separates the
+# pointwise layer from a convolution is the fourth convolution, for the products behind $\kappa$ on the
+# fine levels, and the element-wise passes over $k^2$ numbers per pixel: the columns, the placed gradient
+# and the kernels, which a kernel fused with the matrix products (a compiler's, or a GPU's) would never
+# write to memory. A CPU with many idle cores would also run unfold's few large operators on all of them,
+# and the ratios shrink there.
 #
 # The cell below counts the operators of one forward and backward pass of each version with
 # `torch.profiler` (the count does not depend on the machine), and the figure puts them beside the memory
@@ -822,10 +1412,16 @@ plt.show()
 #   and pair of offsets for its own backward pass instead of $k^2$ copies of the input, and takes $\kappa^r$
 #   from the input's gradient instead of a matrix product of its own. On the CPU it runs on one intra-op
 #   thread, which keeps it ahead of unfold when other work shares the cores.
+# - The PAC the layer uses makes every matrix product a 1×1 convolution on channels-last bands of rows:
+#   the modulated columns of all taps times the weights forward; backward, the upstream gradient placed
+#   where each tap reads, one convolution for the input's gradient, its weight gradient, and the products
+#   $W_r x$ (recomputed, or kept on the coarse levels) for $\kappa$. Bands stay in the cache, their
+#   temporaries are reused, and the threads share them, each on one intra-op thread. Its values and
+#   gradients equal the unfold PAC's and the offset loop's.
 # - On a CPU busy with other work each parallel operator costs about a scheduler time slice: count
 #   operators, not only multiply-adds. `bench/attention.py`, `bench/pac.py` and `bench/network.py` print
 #   quiet and loaded figures side by side.
-# - Under mixed precision (autocast) the two hand-written layers compute in float32; the tiled attention is
+# - Under mixed precision (autocast) the hand-written layers compute in float32; the tiled attention is
 #   made of standard operators, which autocast handles itself.
 #
 # ## References

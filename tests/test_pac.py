@@ -1,23 +1,30 @@
 """Pixel-adaptive convolution: against a brute-force loop over the paper's equation, against nn.Conv2d for a
-constant guide, fast against unfold (values and all five gradients), gradcheck, and the layer's contract."""
+constant guide, the fast layer (pointwise) and the offset loop against unfold and against each other (values
+and all five gradients, in bands of rows, on several threads, with the products kept or not), gradcheck, and
+the layer's contract."""
 
 from __future__ import annotations
 
 import math
+import threading
 
 import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import syndist.models.pac as pac
 from syndist.models.pac import (
     PixelAdaptiveConv2d,
     adaptive_kernel,
     pixel_adaptive_conv2d,
+    pixel_adaptive_conv2d_offsets,
     pixel_adaptive_conv2d_reference,
 )
 
-FUNCTIONS = {"fast": pixel_adaptive_conv2d, "unfold": pixel_adaptive_conv2d_reference}
+FUNCTIONS = {"fast": pixel_adaptive_conv2d, "offsets": pixel_adaptive_conv2d_offsets,
+             "unfold": pixel_adaptive_conv2d_reference}
+FAST = ("fast", "offsets")
 
 
 def brute_force(x, guide, weight, bias, sigma):
@@ -97,13 +104,15 @@ def test_fast_matches_unfold_values_and_gradients(batch, height, width, k, with_
         out = function(**{**inputs, **copies})
         gradients = torch.autograd.grad(out, list(copies.values()), upstream)
         results[name] = (out, dict(zip(copies, gradients)))
-    assert torch.allclose(results["fast"][0], results["unfold"][0], atol=1e-12, rtol=1e-12)
-    for key in leaves:
-        assert torch.allclose(results["fast"][1][key], results["unfold"][1][key], atol=1e-10, rtol=1e-10), key
+    for name in FAST:
+        assert torch.allclose(results[name][0], results["unfold"][0], atol=1e-12, rtol=1e-12), name
+        for key in leaves:
+            assert torch.allclose(results[name][1][key], results["unfold"][1][key], atol=1e-10, rtol=1e-10), (name, key)
 
 
 def test_fast_pac_on_several_threads_matches_and_restores_the_thread_count():
-    """On the CPU the fast PAC runs on one intra-op thread; the caller's count is back after both passes."""
+    """On the CPU the fast PACs run their operators on one intra-op thread each; the caller's count is back
+    after both passes."""
     inputs = random_inputs(2, 3, 4, 2, 5, 6, 3)
     upstream = torch.randn(2, 2, 5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     before = torch.get_num_threads()
@@ -118,8 +127,9 @@ def test_fast_pac_on_several_threads_matches_and_restores_the_thread_count():
             assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
-    for fast, unfold in zip(*results):
+    for fast, offsets, unfold in zip(*results):
         assert torch.allclose(fast, unfold, atol=1e-10, rtol=1e-10)
+        assert torch.allclose(offsets, unfold, atol=1e-10, rtol=1e-10)
 
 
 @pytest.mark.parametrize("requires", ["x", "guide", "weight", "sigma", "x+sigma", "weight+guide"])
@@ -132,15 +142,97 @@ def test_partial_gradients_match(requires):
         copies = {key: value.clone().requires_grad_(key in wanted) for key, value in inputs.items()}
         out = function(**copies)
         results.append(torch.autograd.grad(out.square().sum(), [copies[key] for key in wanted]))
-    for fast, unfold in zip(*results):
+    for fast, offsets, unfold in zip(*results):
         assert torch.allclose(fast, unfold, atol=1e-10, rtol=1e-10)
+        assert torch.allclose(offsets, unfold, atol=1e-10, rtol=1e-10)
 
 
 def test_float32_at_decoder_size():
     inputs = random_inputs(2, 16, 8, 16, 32, 48, 3, dtype=torch.float32)
     inputs["sigma"] = torch.tensor(3.0)
-    assert torch.allclose(pixel_adaptive_conv2d(**inputs), pixel_adaptive_conv2d_reference(**inputs),
-                          atol=1e-4, rtol=1e-5)
+    for function in (pixel_adaptive_conv2d, pixel_adaptive_conv2d_offsets):
+        assert torch.allclose(function(**inputs), pixel_adaptive_conv2d_reference(**inputs), atol=1e-4, rtol=1e-5)
+
+
+def all_results(function, inputs, upstream):
+    """The output and the five gradients (x, guide, weight, bias, σ) of one call."""
+    copies = {key: value.clone().requires_grad_() for key, value in inputs.items()}
+    out = function(**copies)
+    return [out.detach(), *torch.autograd.grad(out, list(copies.values()), upstream)]
+
+
+# bands of one or a few rows (a band smaller than a row is one row), whole images; the products W_r x kept
+# for the backward pass or recomputed; one thread and two; x contiguous and channels last
+@pytest.mark.parametrize("chunk_floats", [1, 200, 2**20])
+@pytest.mark.parametrize("keep_bytes", [0, 2**30])
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_pointwise_in_bands_on_threads_equals_the_offset_loop(monkeypatch, chunk_floats, keep_bytes, threads,
+                                                               channels_last):
+    monkeypatch.setattr(pac, "_CHUNK_FLOATS", chunk_floats)
+    monkeypatch.setattr(pac, "_KEEP_PRODUCTS_BYTES", keep_bytes)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        for batch, height, width, k in [(3, 6, 7, 3), (2, 5, 4, 5), (2, 1, 6, 3), (1, 4, 1, 3)]:
+            inputs = random_inputs(batch, 5, 3, 4, height, width, k, seed=height + width)
+            if channels_last:
+                inputs["x"] = inputs["x"].contiguous(memory_format=torch.channels_last)
+            upstream = torch.randn(batch, 4, height, width, dtype=torch.float64,
+                                   generator=torch.Generator().manual_seed(k))
+            fast = all_results(pixel_adaptive_conv2d, inputs, upstream)
+            offsets = all_results(pixel_adaptive_conv2d_offsets, inputs, upstream)
+            for name, a, b in zip(["out", "x", "guide", "weight", "bias", "sigma"], fast, offsets):
+                assert torch.allclose(a, b, atol=1e-11, rtol=1e-11), (name, batch, height, width, k)
+        assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_pointwise_gradcheck_in_bands_with_products_kept(monkeypatch):
+    monkeypatch.setattr(pac, "_CHUNK_FLOATS", 30)
+    monkeypatch.setattr(pac, "_KEEP_PRODUCTS_BYTES", 2**30)
+    inputs = random_inputs(2, 2, 3, 3, 4, 5, 3, seed=11)
+    leaves = tuple(v.requires_grad_() for v in inputs.values())
+    assert torch.autograd.gradcheck(pixel_adaptive_conv2d, leaves)
+
+
+def test_pointwise_output_has_the_input_memory_format():
+    inputs = random_inputs(2, 3, 2, 4, 5, 6, 3)
+    assert pixel_adaptive_conv2d(**inputs).is_contiguous()
+    last = {**inputs, "x": inputs["x"].contiguous(memory_format=torch.channels_last)}
+    out = pixel_adaptive_conv2d(**last)
+    assert out.is_contiguous(memory_format=torch.channels_last) and not out.is_contiguous()
+    assert torch.allclose(out, pixel_adaptive_conv2d(**inputs), atol=1e-12, rtol=0)
+
+
+def test_pointwise_reused_temporaries_across_shapes_and_in_inference():
+    """Temporaries kept from call to call: a large call, then smaller and other-shaped ones, must not see them."""
+    for batch, channels, height, width in [(2, 6, 12, 15), (1, 3, 4, 5), (3, 6, 7, 2), (2, 6, 12, 15)]:
+        inputs = random_inputs(batch, channels, 4, 5, height, width, 3, seed=channels)
+        with torch.no_grad():
+            got = pixel_adaptive_conv2d(**inputs)
+        assert torch.allclose(got, pixel_adaptive_conv2d_reference(**inputs), atol=1e-12, rtol=1e-12)
+
+
+def test_share_computes_every_item_once_on_the_threads_and_reraises():
+    seen, names = [], set()
+
+    def work(item):
+        seen.append(item)
+        names.add(threading.current_thread().name)
+        return item * item
+
+    assert pac._share(work, range(40), 3) == [i * i for i in range(40)]
+    assert sorted(seen) == list(range(40)) and names <= {threading.current_thread().name} | {
+        t.name for t in threading.enumerate() if t.name.startswith("syndist-pac")}
+
+    def failing(item):
+        if item == 5:
+            raise RuntimeError("item 5")
+
+    with pytest.raises(RuntimeError, match="^item 5$"):
+        pac._share(failing, range(10), 2)
 
 
 @pytest.mark.parametrize("with_bias", [True, False])

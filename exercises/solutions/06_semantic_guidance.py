@@ -32,7 +32,7 @@
 #    at which such a neighbour gets exactly $K = 0.01$ (below it, a class edge lets less than 1 % through).
 #
 # While the check runs your functions, the package's `adaptive_kernel`, `pixel_adaptive_conv2d` (and its
-# reference and layer) and `F.unfold` refuse to be called.
+# two references, and the layer built on it) and `F.unfold` refuse to be called.
 
 # %%
 import math
@@ -121,8 +121,9 @@ def pac_by_brute_force(x, guide, weight, bias, sigma):
 
 
 no_shortcuts = forbid(*(f"syndist.models.pac.{name}" for name in (
-    "adaptive_kernel", "pixel_adaptive_conv2d", "pixel_adaptive_conv2d_reference",
-    "PixelAdaptiveConv2dFunction.forward")), "torch.nn.functional.unfold")  # refused while your functions run
+    "adaptive_kernel", "pixel_adaptive_conv2d", "pixel_adaptive_conv2d_reference", "pixel_adaptive_conv2d_offsets",
+    "PixelAdaptiveConv2dFunction.forward", "PixelAdaptiveConv2dPointwise.forward")),
+    "torch.nn.functional.unfold")  # refused while your functions run
 torch.manual_seed(0)
 guide = torch.randn(2, 5, 7, 9)
 reference_kernels = kernel_by_brute_force(guide, 1.3)  # B×3×3×H×W

@@ -141,7 +141,8 @@ class DistanceDecoder(nn.Module):
     Guided (``guidance_channels`` given), the fusing convolution of level ``l`` is a 3×3
     ``PixelAdaptiveConv2d`` whose guide is the semantic decoder's level-``l`` features ``F^(l)``
     (``B×guidance_channels[l]×H/2^l×W/2^l``); unguided, it is a plain 3×3 convolution, which is what the
-    guided decoder computes for a constant guide.
+    guided decoder computes for a constant guide. Guided or not, the ladder runs in the channels-last memory
+    format, in which the PAC layers compute (appendix E); the one-channel outputs are contiguous either way.
 
     Args:
         encoder_channels: channels of the encoder's five levels.
@@ -198,11 +199,12 @@ class DistanceDecoder(nn.Module):
                 scale = 2 ** (5 - level)  # level l is at stride 2^l, the coarsest encoder map at 32
                 check_shape(f"guidance[{level}]", guide, f"B×{d}×{h * scale}×{w * scale}", {"B": B})
         outputs: list[torch.Tensor] = []
-        x = features[4]
+        last = torch.channels_last  # the ladder runs channels last, as the PAC layers compute (appendix E)
+        x = features[4].contiguous(memory_format=last)
         for level in range(4, -1, -1):
             x = upsample(self.reduce[level](x))
             if level > 0:
-                x = torch.cat([x, features[level - 1]], dim=1)
+                x = torch.cat([x, features[level - 1].contiguous(memory_format=last)], dim=1)
             x = self.fuse[level](x) if guidance is None else self.fuse[level](x, guidance[level])
             if level < self.num_scales:
                 outputs.append(torch.sigmoid(self.heads[level](x)))
