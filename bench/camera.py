@@ -24,15 +24,8 @@ import statistics
 import torch
 from _timing import wall_times
 
-from syndist.camera import (
-    FisheyeCamera,
-    PinholeCamera,
-    fisheye_project,
-    fisheye_project_autograd,
-    rho,
-    rho_derivative,
-    solve_rho,
-)
+from syndist.camera import FisheyeCamera, PinholeCamera, fisheye_project, rho
+from syndist.lens import fisheye_project_autograd, rho_derivative, solve_rho
 
 K_FV = [339.749, -31.988, 48.275, -7.201]
 ACCURACY = 1e-6

@@ -43,7 +43,8 @@ from pathlib import Path
 
 import torch
 
-from syndist.train import Trainer, load_config
+from syndist.config import load_config
+from syndist.train import Trainer
 
 VARIANTS = {"fp32": ("fp32", False), "fp32 + channels-last": ("fp32", True),
             "bf16": ("bf16", False), "bf16 + channels-last": ("bf16", True)}
@@ -183,7 +184,7 @@ def inference(args, device: torch.device, batches: list[dict]) -> None:
 
 def data_loading(args, device: torch.device, trainer: Trainer, step_rate: float | None) -> None:
     """Section 4: images/s of the trainer's DataLoader, batches to the device included."""
-    from syndist.train import to_device
+    from syndist.pipeline import to_device
 
     loader = trainer.train_loader
     print(f"4. data loading: {trainer.workers} worker(s), pin_memory={loader.pin_memory}, "

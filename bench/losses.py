@@ -29,7 +29,8 @@ from collections.abc import Callable
 import kornia
 import torch
 
-from syndist.losses import LossConfig, PhotometricLoss, dssim, general_loss, ssim
+from syndist.losses import LossConfig, PhotometricLoss, dssim, ssim
+from syndist.robust_loss import general_loss
 
 BATCH, HEIGHT, WIDTH = 4, 128, 256
 

@@ -42,7 +42,7 @@ from syndist.models.syndistnet import SynDistNet, SynDistNetConfig, ablation_con
 
 
 def networks() -> dict[str, SynDistNetConfig]:
-    rows = ablation_configs(depth=18)
+    rows = ablation_configs(encoder_depth=18)
     return {
         "plain R18 encoder-decoder": rows["distance_only"],
         "plain R18, both decoders": rows["distance_with_semantic_head"],

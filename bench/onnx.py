@@ -8,7 +8,7 @@ after a warm-up, the variants alternating so that load from other processes hits
 * **PyTorch eager, fast layers**: the network as it trains (``torch.no_grad``, eval mode);
 * **PyTorch eager, exportable layers**: the same with attention and PAC in their unfold forms, the graph
   that is exported;
-* **onnxruntime**: the exported ONNX model (``syndist.deploy.export_onnx``), CPU execution provider, all
+* **onnxruntime**: the exported ONNX model (``syndist.onnx_export.export_onnx``), CPU execution provider, all
   graph optimisations.
 
 Every variant runs on ``--threads`` intra-op threads (PyTorch's ``torch.set_num_threads``, onnxruntime's
@@ -36,8 +36,8 @@ import time
 import numpy as np
 import torch
 
-from syndist.deploy import export_onnx, exportable_layers
 from syndist.models.syndistnet import SynDistNet
+from syndist.onnx_export import export_onnx, exportable_layers
 
 
 def main() -> None:

@@ -32,8 +32,11 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
+from syndist.config import load_config
 from syndist.data import collate
-from syndist.train import SynDistObjective, SyntheticPairs, build_optimizer, load_config
+from syndist.objective import SynDistObjective
+from syndist.pipeline import SyntheticPairs
+from syndist.train import build_optimizer
 
 
 def make_batch(width: int, height: int, batch: int) -> dict:

@@ -23,8 +23,9 @@ import time
 import torch
 import torch.nn.functional as F
 
-from syndist.camera import FisheyeCamera, PinholeCamera, fisheye_project_autograd
+from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.geometry import pose_from_axis_angle, view_synthesis
+from syndist.lens import fisheye_project_autograd
 
 WOODSCAPE_K = (339.749, -31.988, 48.275, -7.201)  # WoodScape's front camera (chapter 01), for 1280 px
 

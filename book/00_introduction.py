@@ -127,9 +127,9 @@ from syndist.literate import chapter_files, find_root
 COURSE = [
     ("00", "00 · introduction", "the problem, this map, how to run the course", "`syndist.grading`"),
     ("01", "01 · fisheye geometry", "WoodScape's radial-polynomial lens, projection, unprojection, pinhole, crop and resize",
-     "`syndist.camera`"),
+     "`syndist.lens`, `syndist.camera`"),
     ("02", "02 · a synthetic fisheye world", "frame pairs with exact distance, semantics and poses; where moving objects break the method",
-     "`syndist.scenes`, `syndist.data`"),
+     "`syndist.scenes`, `syndist.woodscape`, `syndist.world.rig`"),
     ("03", "03 · view synthesis", "SE(3), back-projection along rays, reprojection, sampling", "`syndist.geometry`"),
     ("04", "04 · photometric losses", "SSIM, Barron's adaptive robust loss, minimum reprojection, auto-masking, smoothness, scale",
      "`syndist.losses`"),
@@ -140,27 +140,32 @@ COURSE = [
     ("07", "07 · dynamic objects", "warping labels, the dynamic mask μ, moving-object detection", "`syndist.masking`"),
     ("08", "08 · multi-task weighting", "the semantic loss, homoscedastic uncertainty", "`syndist.mtl`"),
     ("09", "09 · training", "Ranger, the training step, metrics, checkpoints, the commands, several GPUs",
-     "`syndist.optim`, `.metrics`, `.config`, `.objective`, `.train`"),
+     "`syndist.optim`, `.metrics`, `.objective`, `.train`"),
     ("10", "10 · the ablations", "the paper's ablations re-run on the synthetic benchmark, decided against "
      "seed noise", "`syndist.ablation`"),
     ("11", "11 · your own camera", "an OpenCV calibration, a recording imported, ONNX export, point clouds",
-     "`syndist.camera`, `syndist.data`, `syndist.deploy`"),
-    ("a", "A · building the synthetic world", "ray casting, textures, agents, supersampling", "`syndist.scenes`"),
-    ("b", "B · dataset formats on disk", "WoodScape and KITTI layouts, writers and readers", "`syndist.data`"),
-    ("c", "C · a fast camera", "the backward pass by hand, inverse tables, batching", "`syndist.camera`"),
-    ("d", "D · computing log Z(α)", "the adaptive loss's partition function and its numerics", "`syndist.losses`"),
+     "`syndist.camera_opencv`, `syndist.recording`, `syndist.deploy`"),
+    ("a", "A · building the synthetic world", "ray casting, textures, agents, supersampling",
+     "`syndist.world`: `.city`, `.textures`, `.raycast`, `.renderer`"),
+    ("b", "B · dataset formats on disk", "WoodScape and KITTI layouts, writers and readers", "`syndist.writers`, `syndist.data`"),
+    ("c", "C · a fast camera", "the backward pass by hand, inverse tables, batching",
+     "`syndist.lens`, `syndist.camera`, `syndist.validation`"),
+    ("d", "D · computing log Z(α)", "the adaptive loss's partition function and its numerics", "`syndist.robust_loss`"),
     ("e", "E · fast layers", "self-attention and pixel-adaptive convolution at training speed",
      "`syndist.models.attention`, `.pac`"),
     ("f", "F · the training machinery", "configuration files, processes and threads, checkpoints that resume exactly, "
-     "the loop, evaluation and prediction", "`syndist.config`, `.pipeline`, `.checkpoint`, `.train`"),
+     "the loop, evaluation and prediction",
+     "`syndist.config`, `.pipeline`, `.checkpoint`, `.evaluation`, `.predict`, `.train`, `.moved`"),
     ("g", "G · the objective's machinery", "the loss's configuration, containers and validation; several scales; "
      "the velocity alternative", "`syndist.losses`"),
     ("h", "H · the ResNet in detail", "the classifier with torchvision's names, ImageNet weights loaded strictly, "
      "the k-frame stem", "`syndist.models.resnet`"),
     ("i", "I · your own data: file formats and export plumbing", "OpenCV calibration files, the recording "
-     "import's validation, the ONNX export's plumbing", "`syndist.camera`, `syndist.deploy`"),
+     "import's validation, the ONNX export's plumbing",
+     "`syndist.camera_opencv`, `syndist.recording`, `syndist.onnx_export`, `syndist.predict`, `syndist.deploy`"),
     ("j", "J · the ablation's machinery", "tables from finished runs, the runner behind `syndist ablate`, the "
-     "panels, a miniature ablation interrupted and resumed", "`syndist.ablation`"),
+     "panels, a miniature ablation interrupted and resumed",
+     "`syndist.ablation`, `syndist.models.syndistnet`"),
 ]
 written = {path.stem.split("_")[0] for path in chapter_files(find_root())}
 rows = ["| chapter | teaches | exports |", "| --- | --- | --- |"]

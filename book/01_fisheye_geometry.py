@@ -23,7 +23,7 @@
 #
 # Those projection functions are the subject of this chapter: WoodScape's radial-polynomial fisheye model,
 # its projection (3D point → pixel) and its unprojection (pixel → ray), which has no closed form. We build,
-# test and export `syndist.camera`:
+# test and export `syndist.lens` (the lens polynomial and its inverse) and `syndist.camera`:
 #
 # - `FisheyeCamera`, with `project`, `unproject`, `rays()` (one ray per pixel), `crop`, `resize` and
 #   `from_woodscape`;
@@ -188,40 +188,20 @@ except ZeroDivisionError as error:
 
 # %%
 #| default_exp camera
-#| export
-"""Fisheye and pinhole cameras behind one batched, differentiable interface.
+#| export lens
+"""WoodScape's fisheye lens model: the radial polynomial ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ (pixels), its
+largest usable angle θ_max, its inverse θ(r), and the projection u = ρ·x/χ + cx, v = ρ·y/χ·aspect + cy
+(χ = √(x² + y²), θ = atan2(χ, z)) with its analytic backward pass.
 
-* :class:`FisheyeCamera`: WoodScape's radial polynomial ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ (pixels),
-  u = ρ·x/χ + cx, v = ρ·y/χ·aspect + cy with χ = √(x² + y²), θ = atan2(χ, z). Range is *distance*.
-* :class:`PinholeCamera`: u = fx·x/z + cx, v = fy·y/z + cy. Range is *depth*.
-
-Both are batches (one camera per sample, intrinsics may differ, the image size is shared), with
-``project(points B×3×N) -> (pixels B×2×N, valid B×N)``, ``unproject(pixels B×2×N) -> rays B×3×N``,
-``rays() -> B×3×H×W`` (cached), ``crop``, ``resize``, ``to``, ``cat``, ``select``. Pixel (0, 0) is the centre
-of the top-left pixel; camera axes are OpenCV's (x right, y down, z forward); ``extrinsic`` is the
-B×4×4 camera → vehicle transform (ISO 8855 vehicle frame).
-
-The validation helpers of :mod:`syndist.validation` are re-exported here (``syndist.camera.check_shape``).
+Functions of tensors, one camera per batch row (``k`` is B×4); :class:`syndist.camera.FisheyeCamera` holds a
+batch of such lenses and calls them. Chapter 01 derives them, appendix C makes them fast.
 """
 
-import json
 import math
-import numbers
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch.autograd.function import once_differentiable
-
-from syndist.validation import (
-    check_finite,
-    check_floating,
-    check_positive,
-    check_shape,
-    check_size,
-    format_shape,
-)
 
 THETA_CAP = math.radians(135.0)
 """Largest angle of incidence (rad) any fisheye camera accepts as inside its field of view.
@@ -327,7 +307,7 @@ def fisheye_project_autograd(
 
 
 # %%
-#| export
+#| export lens
 def theta_max_of(
     k: torch.Tensor, cap: float = THETA_CAP, samples: int = 1024, bisections: int = 40
 ) -> torch.Tensor:
@@ -402,7 +382,7 @@ def invert_rho_bisection(r, k, theta_max, iterations=41):
 
 
 # %%
-#| export
+#| export lens
 def solve_rho(
     r: torch.Tensor,
     k: torch.Tensor,
@@ -455,7 +435,8 @@ def solve_rho(
 # [appendix C](c_fast_camera). On every fourth pixel of the FV image, in float64, the three agree:
 
 # %%
-from syndist.camera import invert_rho, rho, solve_rho, theta_max_of
+from syndist.lens import invert_rho, solve_rho
+from syndist.camera import rho, theta_max_of
 
 k64 = torch.tensor([k_fv], dtype=torch.float64)
 tmax = theta_max_of(k64)
@@ -690,6 +671,51 @@ plt.show()
 
 # %%
 #| export
+"""Fisheye and pinhole cameras behind one batched, differentiable interface.
+
+* :class:`FisheyeCamera`: WoodScape's radial polynomial ρ(θ) = k1·θ + k2·θ² + k3·θ³ + k4·θ⁴ (pixels),
+  u = ρ·x/χ + cx, v = ρ·y/χ·aspect + cy with χ = √(x² + y²), θ = atan2(χ, z) (the lens functions of
+  :mod:`syndist.lens`). Range is *distance*.
+* :class:`PinholeCamera`: u = fx·x/z + cx, v = fy·y/z + cy. Range is *depth*.
+
+Both are batches (one camera per sample, intrinsics may differ, the image size is shared), with
+``project(points B×3×N) -> (pixels B×2×N, valid B×N)``, ``unproject(pixels B×2×N) -> rays B×3×N``,
+``rays() -> B×3×H×W`` (cached), ``crop``, ``resize``, ``to``, ``cat``, ``select``. Pixel (0, 0) is the centre
+of the top-left pixel; camera axes are OpenCV's (x right, y down, z forward); ``extrinsic`` is the
+B×4×4 camera → vehicle transform (ISO 8855 vehicle frame).
+
+The validation helpers of :mod:`syndist.validation` are re-exported here (``syndist.camera.check_shape``).
+"""
+
+import json
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+
+from syndist.lens import (
+    THETA_CAP,
+    InverseRhoTable,
+    fisheye_project,
+    fisheye_rays,
+    fisheye_unproject,
+    inverse_rho_table,
+    rho,
+    shared_inverse_rho_table,
+    theta_max_of,
+)
+from syndist.validation import (
+    check_finite,
+    check_floating,
+    check_positive,
+    check_shape,
+    check_size,
+    format_shape,
+)
+
+
 def mount_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> torch.Tensor:
     """Camera → vehicle rotation, 3×3 float64, of a camera whose optical axis has azimuth ``yaw_deg``
     (0 = forward, 90 = left) and looks ``pitch_deg`` below the horizon, its x axis level, then rolled by
@@ -720,7 +746,7 @@ SYNTHETIC_MOUNTS: dict[str, tuple[float, float, tuple[float, float, float]]] = {
 }
 """The synthetic mounts of WoodScape's MVL, MVR and RV cameras: (yaw°, pitch° below the horizon, position
 (x, y, z) in metres in the vehicle frame). Not WoodScape's published values; the FV mount is the real one.
-Used by ``syndist.scenes.WOODSCAPE_CALIBRATIONS``, so that every synthetic rig is this one."""
+Used by ``syndist.woodscape.WOODSCAPE_CALIBRATIONS``, so that every synthetic rig is this one."""
 
 
 # %%
@@ -824,9 +850,10 @@ check(best.reshape(xs.shape)[120, 200] == 0 and best.reshape(xs.shape)[120, 20] 
 #   predict distance or depth, and `points = rays * range` holds for both.
 # - One synthetic rig, `SYNTHETIC_MOUNTS`, places the MVL, MVR and RV cameras for the whole course.
 #
-# Exported: `syndist.camera` (`FisheyeCamera`, `PinholeCamera`, `rho`, `fisheye_project_autograd`,
-# `theta_max_of`, `solve_rho`, `mount_rotation`, `SYNTHETIC_MOUNTS`, …; appendix C adds `fisheye_project`,
-# `invert_rho` and `syndist.validation`, appendix B the calibration reader).
+# Exported: `syndist.lens` (`rho`, `rho_derivative`, `fisheye_project_autograd`, `theta_max_of`,
+# `solve_rho`; appendix C adds `fisheye_project` and `invert_rho`) and `syndist.camera` (`FisheyeCamera`,
+# `PinholeCamera`, `mount_rotation`, `SYNTHETIC_MOUNTS`, …; appendix C adds `syndist.validation`,
+# appendix B the calibration reader).
 # Chapter 02 renders synthetic fisheye streets through these cameras; chapter 03 uses `rays()` and `project`
 # for view synthesis.
 #

@@ -43,24 +43,23 @@
 # [appendix A](a_synthetic_world); how it is written to disk in WoodScape's and KITTI's layouts and read
 # back by `syndist.data` is [appendix B](b_dataset_formats).
 #
-# Everything below marked `#| export` becomes `syndist.scenes`.
+# Everything below marked `#| export` becomes `syndist.scenes` (the frame pairs), `syndist.woodscape`
+# (WoodScape's classes and cameras) or `syndist.world.rig` (how a camera sits on the car), as each cell
+# says.
 
 # %%
 #| default_exp scenes
 #| export
-"""A procedural street world, ray-cast through any :mod:`syndist.camera` camera (chapter 02, appendices A, B).
+"""Frame pairs of a procedural street world, with exact ground truth (chapters 02 and 07).
 
-The world is a seeded grid of streets: asphalt with lane paint, raised sidewalks whose edges are curbs,
-building facades, lamp posts and traffic signs, parked cars, and moving cars, pedestrians, cyclists and
-motorcyclists. Every surface has an albedo defined in its own (world or object) coordinates, shaded by a
-Lambertian model with a fixed sun, so a static point looks the same from every frame: the photometric
-assumption of view synthesis holds exactly where nothing moves. The ego vehicle drives a route of straight
-stretches and quarter-circle turns at ~30 Hz with four WoodScape-like fisheye cameras.
+:func:`sample_pair` renders consecutive frames t−1, t (and t+1) of a seeded drive through any
+:mod:`syndist.camera` camera: per pixel the colour, the range along the pixel-centre ray (distance for a
+fisheye camera, depth for a pinhole one), the WoodScape semantic id and whether a moving object was hit, and
+the poses between the frames (:class:`FramePair`). :func:`with_lead_vehicle` adds a car ahead of the ego
+vehicle at its speed (chapter 07), and :func:`render_pair` renders such a world built by hand the same way.
 
-Rendering is vectorised ray casting in torch: per pixel the colour (mip-mapped textures, and the mean of
-``s×s`` sub-pixel rays wherever the pixel straddles two surfaces), the range along the pixel-centre ray
-(distance for a fisheye camera, depth for a pinhole one: the ray parameter along ``camera.rays()``), the
-WoodScape semantic id and whether a moving object was hit.
+The world and its ray caster are :mod:`syndist.world` (appendix A), WoodScape's classes and cameras
+:mod:`syndist.woodscape`, the writers of the WoodScape and KITTI layouts :mod:`syndist.writers` (appendix B).
 
 Conventions (the repository's ``CONTRIBUTING.md``): world frame z up, ground at z = 0; vehicle frame
 ISO 8855 (x forward, y left, z up, origin on the ground under the rear axle); camera frames OpenCV's; a
@@ -70,29 +69,37 @@ range of 0 means "no value" (sky, or beyond ``max_range``).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import json
 import math
 import numbers
-import os
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Literal
 
-import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from syndist.camera import (
-    SYNTHETIC_MOUNTS,
-    FisheyeCamera,
-    PinholeCamera,
-    mount_rotation,
-    pose_from_quaternion,
-    quaternion_from_rotation,
-)
+from syndist.camera import FisheyeCamera, PinholeCamera
+from syndist.world.city import CAR_COLOURS, Agents, StreetLayout, _add_car
+from syndist.world.raycast import PrimitiveBuilder, Primitives
+from syndist.world.renderer import View, World, render
+from syndist.world.rig import FRAME_INTERVAL
+
+# %%
+#| export woodscape
+"""WoodScape's facts, in one place: its ten semantic classes, its four cameras and the crop boxes that cut
+the ego vehicle out of its images (chapter 02, appendix B).
+
+The class table (names, ids, the dynamic classes, colours) is the one the renderer labels pixels with, the
+readers check labels against and the dynamic-object masks use. The calibrations are the rig the synthetic
+world renders through: FV WoodScape's real front camera, MVL, MVR and RV synthetic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from syndist.camera import SYNTHETIC_MOUNTS, FisheyeCamera, mount_rotation, quaternion_from_rotation
 
 CLASS_NAMES = ("void", "road", "lanemarks", "curb", "person", "rider", "vehicles", "bicycle", "motorcycle",
                "traffic_sign")
@@ -106,9 +113,6 @@ CLASS_COLOURS = np.array([[0, 0, 0], [128, 64, 128], [255, 255, 255], [244, 35, 
                           [255, 0, 0], [0, 0, 142], [119, 11, 32], [0, 0, 230], [220, 220, 0]], dtype=np.uint8)
 """RGB colours of the classes, by id (``NUM_CLASSES×3`` uint8), Cityscapes' where the classes match: the
 book's figures colour segmentations with them, and ``syndist predict`` its predicted ones."""
-FRAME_INTERVAL_US = 33_333
-"""Time between frames in microseconds (30 Hz), as the vehicle JSON's integer timestamps write it."""
-FRAME_INTERVAL = FRAME_INTERVAL_US * 1e-6
 
 # %%
 #| hide
@@ -123,7 +127,9 @@ from matplotlib.patches import Polygon, Rectangle
 
 from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.grading import check, compare
-from syndist.scenes import BOX, StreetLayout, View, World, render, trace  # appendix A
+from syndist.world.city import StreetLayout  # appendix A
+from syndist.world.raycast import BOX, trace
+from syndist.world.renderer import View, World, render
 
 torch.manual_seed(0)
 
@@ -139,7 +145,7 @@ torch.manual_seed(0)
 # too: a camera built without an extrinsic is mounted like FV (fisheye) or like KITTI's camera 2 (pinhole).
 
 # %%
-#| export
+#| export woodscape
 def _calibration(name: str, k: Sequence[float], offset: Sequence[float], rotation: torch.Tensor | None,
                  quaternion: Sequence[float] | None, translation: Sequence[float]) -> dict:
     if quaternion is None:
@@ -170,14 +176,6 @@ WOODSCAPE_CALIBRATIONS = {
 }
 """WoodScape calibration dicts (at 1280×966) of the four cameras, FV real, the others synthetic."""
 
-KITTI_P_RECT_02 = ((721.5377, 0.0, 609.5593, 44.85728), (0.0, 721.5377, 172.854, 0.2163791),
-                   (0.0, 0.0, 1.0, 0.002745884))
-"""KITTI's rectified camera 2 projection matrix (2011_09_26, 1242×375), for the pinhole path."""
-KITTI_SIZE = (1242, 375)
-KITTI_MOUNT = (1.7, 0.06, 1.65)
-"""Camera 2 position in the ISO vehicle frame (metres, approximate), looking straight ahead."""
-
-
 def woodscape_camera(name: str, width: int = 1280, height: int = 966) -> FisheyeCamera:
     """One of :data:`WOODSCAPE_CAMERAS` as a :class:`FisheyeCamera` resized to ``width``×``height``."""
     if name not in WOODSCAPE_CALIBRATIONS:
@@ -185,12 +183,34 @@ def woodscape_camera(name: str, width: int = 1280, height: int = 966) -> Fisheye
     camera = FisheyeCamera.from_woodscape(WOODSCAPE_CALIBRATIONS[name])
     return camera if (width, height) == (1280, 966) else camera.resize(width, height)
 
+# %% [markdown]
+# The renderer mounts each camera on the ego vehicle by its extrinsic; a camera without one (the identity)
+# sits where FV does, or where KITTI's camera 2 does for a pinhole lens. The cameras take a frame every
+# 1/30 s:
 
-def kitti_camera(width: int = 1242, height: int = 375) -> PinholeCamera:
-    """KITTI's camera 2 (``KITTI_P_RECT_02``) resized to ``width``×``height``, mounted at ``KITTI_MOUNT``."""
-    P = KITTI_P_RECT_02
-    camera = PinholeCamera(P[0][0], P[1][1], P[0][2], P[1][2], *KITTI_SIZE, extrinsic=_DEFAULT_PINHOLE_MOUNT.float())
-    return camera if (width, height) == KITTI_SIZE else camera.resize(width, height)
+# %%
+#| export world.rig
+"""How the synthetic ego vehicle carries its cameras (chapter 02): the mounts a camera is rendered with,
+KITTI's camera 2 for the pinhole path, and the time between frames.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from syndist.camera import PinholeCamera, mount_rotation, pose_from_quaternion
+from syndist.woodscape import WOODSCAPE_CALIBRATIONS
+
+FRAME_INTERVAL_US = 33_333
+"""Time between frames in microseconds (30 Hz), as the vehicle JSON's integer timestamps write it."""
+FRAME_INTERVAL = FRAME_INTERVAL_US * 1e-6
+
+KITTI_P_RECT_02 = ((721.5377, 0.0, 609.5593, 44.85728), (0.0, 721.5377, 172.854, 0.2163791),
+                   (0.0, 0.0, 1.0, 0.002745884))
+"""KITTI's rectified camera 2 projection matrix (2011_09_26, 1242×375), for the pinhole path."""
+KITTI_SIZE = (1242, 375)
+KITTI_MOUNT = (1.7, 0.06, 1.65)
+"""Camera 2 position in the ISO vehicle frame (metres, approximate), looking straight ahead."""
 
 
 def _mount(calibration: dict) -> torch.Tensor:
@@ -203,6 +223,13 @@ _DEFAULT_FISHEYE_MOUNT = _mount(WOODSCAPE_CALIBRATIONS["FV"])
 _DEFAULT_PINHOLE_MOUNT = torch.eye(4, dtype=torch.float64)
 _DEFAULT_PINHOLE_MOUNT[:3, :3] = mount_rotation(0.0, 0.0)
 _DEFAULT_PINHOLE_MOUNT[:3, 3] = torch.tensor(KITTI_MOUNT, dtype=torch.float64)
+
+
+def kitti_camera(width: int = 1242, height: int = 375) -> PinholeCamera:
+    """KITTI's camera 2 (``KITTI_P_RECT_02``) resized to ``width``×``height``, mounted at ``KITTI_MOUNT``."""
+    P = KITTI_P_RECT_02
+    camera = PinholeCamera(P[0][0], P[1][1], P[0][2], P[1][2], *KITTI_SIZE, extrinsic=_DEFAULT_PINHOLE_MOUNT.float())
+    return camera if (width, height) == KITTI_SIZE else camera.resize(width, height)
 
 
 def vehicle_from_camera(camera) -> torch.Tensor:

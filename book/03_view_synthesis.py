@@ -60,7 +60,9 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from syndist.camera import FisheyeCamera
 from syndist.grading import check, compare
-from syndist.scenes import kitti_camera, sample_pair, woodscape_camera
+from syndist.scenes import sample_pair
+from syndist.woodscape import woodscape_camera
+from syndist.world.rig import kitti_camera
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small tensors (≤ 150 k elements) in long loops: a second thread only adds overhead

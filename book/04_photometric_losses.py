@@ -94,9 +94,10 @@ def ssim_by_windows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 # %%
 #| default_exp losses
 #| export
-"""The self-supervised objective of SynDistNet (chapter 04): SSIM, Barron's general and adaptive robust loss
-with its partition function, the photometric term with per-pixel minimum reprojection, auto-masking and
-clipping, edge-aware smoothness, cross-sequence distance consistency, and scale recovery from odometry.
+"""The self-supervised objective of SynDistNet (chapter 04): SSIM, the photometric term with Barron's adaptive
+robust loss, per-pixel minimum reprojection, auto-masking and clipping, edge-aware smoothness,
+cross-sequence distance consistency, and scale recovery from odometry. Barron's loss itself, ``general_loss``,
+``log_partition`` and ``AdaptiveRobustLoss``, lives in ``syndist.robust_loss`` (appendix D) and is imported here.
 
 Conventions (the repository's ``CONTRIBUTING.md``): images float RGB in [0, 1], ``B×3×H×W``; range maps
 ``B×1×H×W`` metres; poses ``T_t→s`` ``B×4×4``. Every function takes any batch size.
@@ -119,6 +120,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from syndist.geometry import back_project, invert_pose, range_in_camera, transform_points, view_synthesis
+from syndist.robust_loss import (  # noqa: F401 (log_partition: a name of this module too)
+    PARTITION_ALPHA_MAX,
+    AdaptiveRobustLoss,
+    general_loss,
+    log_partition,
+)
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, check_tensor
 
 SSIM_C1 = 0.01**2
@@ -276,7 +283,7 @@ print(f"L2 (α → 2):            {(0.5 * x**2).tolist()}")
 
 # %%
 #| hide
-from syndist.losses import general_loss, general_loss_derivative, log_partition  # appendix D: ρ and log Z(α)
+from syndist.robust_loss import general_loss, general_loss_derivative, log_partition  # appendix D: ρ, log Z(α)
 
 # %% [markdown]
 # The special values against kornia's robust losses, which are Barron's at $c = 1$ (kornia 0.9 documents
@@ -431,7 +438,7 @@ check(best["normal (α = 2)"] >= 1.9 and 0.8 <= best["α = 1 density"] <= 1.2 an
 # creeps towards the upper bound, which a sigmoid approaches only slowly.
 
 # %%
-from syndist.losses import AdaptiveRobustLoss
+from syndist.robust_loss import AdaptiveRobustLoss
 
 fitted = {}
 for name, sample in samples.items():
@@ -859,7 +866,8 @@ compare("L_tot = L_r + β·L_s + γ·L_dc", total_loss(*terms), 0.2 + 1e-3 * 3.0
 # %%
 from syndist.geometry import view_synthesis
 from syndist.losses import velocity_loss
-from syndist.scenes import sample_pair, woodscape_camera
+from syndist.scenes import sample_pair
+from syndist.woodscape import woodscape_camera
 
 camera = woodscape_camera("FV", 256, 192)
 pair = sample_pair(camera, seed=3, with_next=True)

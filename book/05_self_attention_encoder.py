@@ -489,7 +489,7 @@ import torch
 from torch import nn
 
 from syndist.models.attention import LocalSelfAttention
-from syndist.validation import check_shape, check_size
+from syndist.validation import check_shape, check_size, weights_mismatch
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -85,10 +85,14 @@ def _as_sigma(sigma, like: torch.Tensor) -> torch.Tensor:
     return sigma.reshape(()).to(dtype=like.dtype, device=like.device)
 
 
-def _check_pac_inputs(
+def check_pac_inputs(
     x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, sigma
 ) -> torch.Tensor:
-    """Validate the arguments of a pixel-adaptive convolution; return ``sigma`` as a 0-dim tensor like ``x``."""
+    """Validate the arguments of a pixel-adaptive convolution; return ``sigma`` as a 0-dim tensor like ``x``.
+
+    For every implementation of the layer (the reference, the fast one, the exportable one of appendix I):
+    ``x`` B×C×H×W, ``guide`` B×D×H×W, ``weight`` O×C×k×k with k odd, ``bias`` O or None, ``sigma`` > 0.
+    """
     sizes = check_shape("x", x, "B×C×H×W")
     check_shape("guide", guide, "B×D×H×W", {name: sizes[name] for name in "BHW"})
     sizes = check_shape("weight", weight, "O×C×k×k", {"C": sizes["C"]})
@@ -97,6 +101,8 @@ def _check_pac_inputs(
     if bias is not None:
         check_shape("bias", bias, "O", {"O": sizes["O"]})
     return _as_sigma(sigma, x)
+
+
 
 
 # %% [markdown]
@@ -156,7 +162,7 @@ def pixel_adaptive_conv2d_reference(
     Returns:
         ``B×O×H×W``.
     """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    sigma = check_pac_inputs(x, guide, weight, bias, sigma)
     B, C, H, W = x.shape
     O, _, k, _ = weight.shape
     columns = F.unfold(x, k, padding=k // 2).view(B, C, k * k, H, W)  # x_ab: k² copies of x
@@ -763,7 +769,9 @@ self-attention, a semantic decoder, and a distance decoder guided by the semanti
 pixel-adaptive convolutions; configured by ``SynDistNetConfig``, with a switch for every ablation row.
 """
 
+import warnings
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import torch
 import torch.nn as nn
@@ -776,9 +784,16 @@ from syndist.validation import check_shape, format_shape
 
 @dataclass(frozen=True)
 class SynDistNetConfig:
-    """The network's configuration; every field is a switch of the paper's ablations or a size."""
+    """The network's configuration; every field is a switch of the paper's ablations or a size.
 
-    depth: int = field(default=18, metadata={"help": "ResNet encoder depth, 18 or 50"})
+    ``encoder_depth`` was called ``depth``: configuration files and checkpoints that say ``model.depth``
+    are read with a ``DeprecationWarning`` (``RENAMED_FIELDS``), and ``config.depth`` still answers.
+    """
+
+    RENAMED_FIELDS: ClassVar[dict[str, str]] = {"depth": "encoder_depth"}
+    """Old field names that a configuration file or checkpoint may still use, ``{old: new}``."""
+
+    encoder_depth: int = field(default=18, metadata={"help": "ResNet encoder depth, 18 or 50"})
     use_attention: bool = field(default=True, metadata={
         "help": "local self-attention in the encoder (chapter 05's default placement: stages 3 and 4)"})
     use_distance_head: bool = field(default=True, metadata={"help": "predict distance (or depth)"})
@@ -805,9 +820,16 @@ class SynDistNetConfig:
     init_sigma: float = field(default=1.0, metadata={
         "help": "initial PAC bandwidth, in units of the root of the guide's channel count"})
 
+    @property
+    def depth(self) -> int:
+        """The old name of :attr:`encoder_depth`, answered for one release with a ``DeprecationWarning``."""
+        warnings.warn("SynDistNetConfig.depth is now SynDistNetConfig.encoder_depth; the old name is kept for one "
+                      "release", DeprecationWarning, stacklevel=2)
+        return self.encoder_depth
+
     def __post_init__(self):
-        if self.depth not in (18, 50):
-            raise ValueError(f"depth: expected 18 or 50, got {self.depth}")
+        if self.encoder_depth not in (18, 50):
+            raise ValueError(f"encoder_depth: expected 18 or 50, got {self.encoder_depth}")
         if not (self.use_distance_head or self.use_semantic_head):
             raise ValueError("use_distance_head, use_semantic_head: expected at least one head, got neither")
         if self.use_semantic_guidance and not (self.use_distance_head and self.use_semantic_head):
@@ -825,7 +847,7 @@ class SynDistNetConfig:
 
 def ablation_configs(**overrides) -> dict[str, SynDistNetConfig]:
     """The network of each row of the paper's ablations (Tables 1 and 2), by name; ``overrides`` (e.g.
-    ``depth=50``, ``range_kind="depth"``) apply to all of them.
+    ``encoder_depth=50``, ``range_kind="depth"``) apply to all of them.
 
     ``fisheyedistancenet`` (Table 2's first row: FisheyeDistanceNet's network, the distance-only network
     predicting at four scales; its deformable convolutions are not reproduced, and its L1 loss is a switch of
@@ -870,7 +892,7 @@ class SynDistNet(nn.Module):
     def __init__(self, config: SynDistNetConfig | None = None):
         super().__init__()
         self.config = config = config or SynDistNetConfig()
-        self.encoder = ResNetEncoder(config.depth, in_frames=config.in_frames, attention=config.use_attention,
+        self.encoder = ResNetEncoder(config.encoder_depth, in_frames=config.in_frames, attention=config.use_attention,
                                      pretrained=config.pretrained)
         channels = self.encoder.channels
         self.semantic_decoder = (
@@ -1016,7 +1038,8 @@ def principal_colours(features: torch.Tensor) -> torch.Tensor:
 
 
 # %%
-from syndist.scenes import sample_pair, woodscape_camera
+from syndist.scenes import sample_pair
+from syndist.woodscape import woodscape_camera
 
 camera = woodscape_camera("FV").crop(128, 110, 1024, 512).resize(512, 256)  # the paper's crop and scale
 frame = sample_pair(camera, seed=0, supersample=1)

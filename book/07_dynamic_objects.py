@@ -52,7 +52,9 @@ from matplotlib.patches import Patch
 from syndist.geometry import view_synthesis, visible_in_source
 from syndist.grading import check, compare
 from syndist.losses import LossConfig, PhotometricLoss, smoothness_loss
-from syndist.scenes import World, sample_pair, woodscape_camera
+from syndist.scenes import sample_pair
+from syndist.woodscape import woodscape_camera
+from syndist.world.renderer import World
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small tensors: a second thread only waits for the scheduler
@@ -71,19 +73,11 @@ torch.set_num_threads(1)  # small tensors: a second thread only waits for the sc
 import dataclasses
 import math
 
-from syndist.scenes import (
-    CAR_COLOURS,
-    FRAME_INTERVAL,
-    Agents,
-    FramePair,
-    PrimitiveBuilder,
-    Primitives,
-    View,
-    World,
-    _add_car,
-    relative_pose,
-    render,
-)
+from syndist.scenes import FramePair, relative_pose
+from syndist.world.city import CAR_COLOURS, Agents, _add_car
+from syndist.world.raycast import PrimitiveBuilder, Primitives
+from syndist.world.renderer import View, World, render
+from syndist.world.rig import FRAME_INTERVAL
 
 
 # %%
@@ -193,7 +187,7 @@ print(f"the car covers {int(moving.sum())} pixels at {pair.range_map[moving].med
 
 # %%
 #| echo: false
-from syndist.scenes import CLASS_COLOURS  # chapter 02's colours of the classes, uint8 RGB
+from syndist.woodscape import CLASS_COLOURS  # chapter 02's colours of the classes, uint8 RGB
 
 
 def as_rgb(image: torch.Tensor) -> np.ndarray:
@@ -348,13 +342,13 @@ import numpy as np
 import torch
 
 from syndist.geometry import view_synthesis
+from syndist.validation import check_shape, check_tensor, value_checks_enabled
 
-# WoodScape's class table is chapter 02's (syndist.scenes): NUM_CLASSES ids, 0 void, 1 road, 2 lanemarks,
+# WoodScape's class table is chapter 02's (syndist.woodscape): NUM_CLASSES ids, 0 void, 1 road, 2 lanemarks,
 # 3 curb, 4 person, 5 rider, 6 vehicles, 7 bicycle, 8 motorcycle, 9 traffic_sign; DYNAMIC_CLASSES is the set
 # S_DC of potentially dynamic classes of the paper's Eq. 7, the ones that can move: person, rider, vehicles,
 # bicycle, motorcycle (4 to 8).
-from syndist.scenes import DYNAMIC_CLASSES, NUM_CLASSES
-from syndist.validation import check_shape, check_tensor, value_checks_enabled
+from syndist.woodscape import DYNAMIC_CLASSES, NUM_CLASSES
 
 
 def check_labels(name: str, labels, sizes: dict[str, int] | None = None) -> dict[str, int]:

@@ -89,10 +89,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from syndist.data import WOODSCAPE_CROPS, crop_box
+from syndist.data import crop_box
 from syndist.grading import check, compare
 from syndist.losses import dssim
-from syndist.scenes import CLASS_NAMES, FRAME_INTERVAL, WOODSCAPE_CAMERAS, View, World, render, woodscape_camera
+from syndist.woodscape import CLASS_NAMES, WOODSCAPE_CAMERAS, WOODSCAPE_CROPS, woodscape_camera
+from syndist.world.renderer import View, World, render
+from syndist.world.rig import FRAME_INTERVAL
 
 chapter_start = time.perf_counter()
 torch.manual_seed(0)
@@ -772,7 +774,8 @@ check(logvar.min() > 0.95 * target, "learning log σ², σ approaches σ* from a
 # loss of 0.04, section 2's value.
 
 # %%
-from syndist.train import TrainConfig, learning_rate, scheduled_steps  # noqa: E402
+from syndist.config import TrainConfig
+from syndist.train import learning_rate, scheduled_steps
 
 paper = TrainConfig()  # the paper's optimiser and schedule: lr 1e-4, 17 epochs, × 0.1 after 12
 per_epoch = 8000 // paper.data.batch_size

@@ -28,8 +28,8 @@
 # makes it a tool (configuration files, checkpoints that resume exactly, the `syndist train`, `evaluate`
 # and `predict` commands, several processes with `torchrun`) is in appendix F, *The training machinery*.
 #
-# It exports `syndist.optim`, `syndist.metrics`, `syndist.config` (the configuration), `syndist.objective` (the
-# training step's loss) and `syndist.train` (the loop, with appendix F).
+# It exports `syndist.optim`, `syndist.metrics`, `syndist.objective` (the training step's loss) and
+# `syndist.train` (the loop, with appendix F, which writes `syndist.config`, `.evaluation` and `.predict`).
 
 # %%
 #| hide
@@ -399,87 +399,13 @@ def mean_iou(pred: torch.Tensor, gt: torch.Tensor, num_classes: int, ignore_inde
     return iou_from_confusion(confusion_matrix(pred, gt, num_classes, ignore_index))
 
 
-def _all_reduce(tensor: torch.Tensor) -> torch.Tensor:
-    """Sum a CPU tensor over the processes of a ``torch.distributed`` run (itself when there is none)."""
-    if not (dist.is_available() and dist.is_initialized()):
-        return tensor
-    moved = tensor.to("cuda" if dist.get_backend() == "nccl" else "cpu")
-    dist.all_reduce(moved)
-    return moved.cpu()
-
-
-class DistanceAccumulator:
-    """Sums per-image distance measures over a dataset; :meth:`compute` gives their means.
-
-    Args:
-        max_distance, median_scaling: as for :func:`distance_metrics`.
-        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
-            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
-            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
-            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
-    """
-
-    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
-        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
-        self.sums = torch.zeros(7, dtype=torch.float64)
-        self.images = 0
-        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
-
-    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
-               mask: torch.Tensor | None = None) -> None:
-        if self.protocol == "monodepth2":
-            if mask is not None:
-                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
-                                 "expected None")
-            gts = [None if g is None else g.detach().cpu() for g in gt]
-            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
-                                                           self.median_scaling)
-            self.skipped += sum(g is None for g in gts)
-        else:
-            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
-                                                         None if mask is None else mask.cpu(), self.median_scaling)
-        self.sums += values[counted].sum(dim=0)
-        self.images += int(counted.sum())
-
-    def compute(self) -> dict[str, float]:
-        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
-        protocol also ``skipped``, the frames that had no ground truth."""
-        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
-        total = _all_reduce(torch.cat([self.sums, counts]))
-        images = int(total[7])
-        mean = total[:7] / images if images else torch.full((7,), float("nan"))
-        out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
-        out["images"] = images
-        if self.protocol == "monodepth2":
-            out["skipped"] = int(total[8])
-        return out
-
-
-class ConfusionAccumulator:
-    """Sums the confusion matrix over a dataset; :meth:`compute` gives the :class:`IoU`."""
-
-    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
-        self.num_classes, self.ignore_index = num_classes, ignore_index
-        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.int64)
-
-    def update(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
-        self.confusion += confusion_matrix(pred.detach(), gt.detach(), self.num_classes, self.ignore_index)
-
-    def compute(self) -> IoU:
-        return iou_from_confusion(_all_reduce(self.confusion.clone()))
-
-
 # %% [markdown]
 # ### KITTI: monodepth2's protocol
 #
-# Table 4's numbers on KITTI can be set beside other methods' only when they are measured as theirs are:
-# monodepth2's protocol (Godard et al. 2019), on the 652 frames of Eigen et al.'s test split with annotated
-# depth (`eigen_benchmark`). The prediction is upsampled to the ground truth's own resolution, only pixels
-# inside Garg et al.'s crop with $10^{-3} < d < 80$ m count, and the measures are averaged per image.
-# [Appendix F](f_training_machinery.py) writes the protocol out (`syndist.metrics.PROTOCOLS`) and checks it
-# against an independent re-implementation.
+# Table 4's KITTI numbers compare with other methods' only when measured as theirs are: by monodepth2's
+# protocol (Godard et al. 2019) on the 652 annotated frames of Eigen's test split (`eigen_benchmark`), the
+# prediction upsampled to the ground truth's resolution, only pixels in Garg's crop with $10^{-3} < d < 80$ m
+# counted, averaged per image. [Appendix F](f_training_machinery.py) writes it out and checks it.
 
 # %% [markdown]
 # A check against the definition, pixel by pixel in plain Python for one small image:
@@ -505,21 +431,7 @@ compare("δ<1.25 against a loop", got["a1"], a1, atol=1e-12, rtol=1e-12)
 # `SynDistNetConfig`), the objective (chapter 04's `LossConfig`), the mask, the multi-task weighting, the
 # optimiser, the schedule and the run itself. Each field carries its reason in its `help`, and the defaults
 # are the paper's. Appendix F writes the dataclasses out field by field and reads them from YAML files with
-# `--set` overrides; here are the sections, and how many settings each holds.
-
-# %%
-#| hide
-import dataclasses
-
-from syndist.config import (FRAME_KEYS, DataConfig, MTLConfig, OptimConfig, RunConfig,  # appendix F
-                            ScheduleConfig, TrainConfig)
-
-# %%
-for section in dataclasses.fields(TrainConfig):
-    kind = section.type if isinstance(section.type, str) else getattr(section.type, "__name__", section.type)
-    count = len(dataclasses.fields(section.default_factory())) if section.default_factory is not dataclasses.MISSING else 1
-    print(f"{section.name:12s} {str(kind):18s} {count:3d} setting{'s' if count > 1 else ''}")
-check(all(f.metadata.get("help") for f in dataclasses.fields(DataConfig)), "every data setting says what it is for")
+# `--set` overrides.
 
 # %% [markdown]
 # The paper's run and the laptop's differ in a handful of fields; `configs/` holds both (and KITTI's). The
@@ -527,7 +439,8 @@ check(all(f.metadata.get("help") for f in dataclasses.fields(DataConfig)), "ever
 
 # %%
 from syndist.literate import find_root
-from syndist.train import config_to_dict, load_config
+from syndist.config import config_to_dict
+from syndist.config import load_config
 
 ROOT = find_root()
 
@@ -587,17 +500,14 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 #
 # **Whose motion does the pose network predict?** Read as each camera's own motion (`pose_frame: camera`,
 # the paper's setting), a pose network shared by a rig must tell from the image which way that camera
-# moves: when the car drives forward, the front camera moves forward along its optical axis and the rear
-# camera backward along its own. On the demo's front and rear cameras it did not learn to: after a ten-minute
-# run in the camera frame, its translations for the front camera pointed against the true $T_{t\to t-1}$'s
-# (cosine −1 on every held-out image: the convention's sign, since it predicts $T_{t-1\to t}$) and those for
-# the rear camera along them (cosine +1 on every image: the wrong way). With the length fixed to speed ×
-# time, no positive distance explains the rear camera's warp but a very far one (no parallax); the auto-mask
-# then drops those pixels, since the unwarped source matches as well, and the pose gets no gradient to turn
-# round: a local minimum. Reading the
-# prediction as the **vehicle's** motion $T^{v}$ (`pose_frame: vehicle`) gives every camera of the rig one
-# motion to learn, "the car drove forward", and the known extrinsic $C$ (camera → vehicle) turns it into
-# each camera's:
+# moves: forward along its optical axis for the front camera, backward along its own for the rear one. On
+# the demo's front and rear cameras it did not learn to: after a ten-minute run its translations for the
+# rear camera pointed the wrong way on every held-out image (cosine +1 against the true $T_{t\to t-1}$, where
+# the front camera's gave −1, the convention's sign). With the length fixed to speed × time, no positive
+# distance explains the rear camera's warp but a very far one; the auto-mask then drops those pixels, and
+# the pose gets no gradient to turn round: a local minimum. Reading the prediction as the **vehicle's**
+# motion $T^{v}$ (`pose_frame: vehicle`) gives every camera of the rig one motion to learn, "the car drove
+# forward", and the known extrinsic $C$ (camera → vehicle) turns it into each camera's:
 #
 # $$
 # T^{c}_{t\to s} = C^{-1}\, T^{v}_{t\to s}\, C .
@@ -628,18 +538,15 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 # addition, not the paper's: SynDistNet, like FisheyeDistanceNet, lets the pose network predict each
 # camera's six numbers and rescales the translation to speed × time. The synthetic world suits the prior
 # exactly — its roads are flat and its cars never slip — so what it gains here is an upper bound of what it
-# would gain on real drives. The check below
-# compares the prior with the synthetic world's own trajectory in a turn, carried into the rear camera by
-# its extrinsic.
+# would gain on real drives. The check below compares the prior with the synthetic world's own trajectory
+# in a turn, carried into the rear camera by its extrinsic.
 
 # %%
 #| export objective
 """The training step's loss (chapter 09): ``SynDistObjective``, which holds every trainable part of
-SynDistNet's training, the pose priors (the vehicle's frame, its planar motion) and the shared
-initialisation of an ablation's rows.
+SynDistNet's training, and the pose priors (the vehicle's frame, its planar motion).
 """
 
-import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -664,7 +571,7 @@ from syndist.masking import (
 )
 from syndist.models.decoders import range_from_sigmoid
 from syndist.models.pose import PoseNet
-from syndist.models.syndistnet import SynDistNet
+from syndist.models.syndistnet import SynDistNet, shared_initialisation
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.validation import check_shape
 
@@ -741,30 +648,10 @@ def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
     return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
-def shared_initialisation(network: SynDistNet, seed: int) -> None:
-    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
-
-    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
-    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
-    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
-    wherever their networks agree, and their paired difference measures the switched part, not two draws
-    of the initialisation. Parts only ``network`` has keep their own initialisation.
-    """
-    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
-                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        reference = SynDistNet(fullest).state_dict()
-    with torch.no_grad():
-        for name, value in network.state_dict().items():
-            if name in reference and reference[name].shape == value.shape:
-                value.copy_(reference[name])
-
-
 class SynDistObjective(nn.Module):
     """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
 
-    Holds the network (``depth``: ``SynDistNet``), the pose network, the photometric loss (with the
+    Holds the network (``network``: ``SynDistNet``), the pose network, the photometric loss (with the
     adaptive robust loss's α) and the multi-task weighting (with its σ), so that one optimiser, one
     ``DistributedDataParallel`` and one checkpoint cover them all.
     """
@@ -780,7 +667,7 @@ class SynDistObjective(nn.Module):
                 shared_initialisation(self.network, seed)
             torch.manual_seed(seed + 1)
             # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
-            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
+            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.encoder_depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked
@@ -973,8 +860,10 @@ def _range(model: SynDistNet, sigmoid: torch.Tensor) -> torch.Tensor:
 
 # %%
 from syndist.geometry import pose_from_axis_angle
-from syndist.scenes import World, relative_pose, woodscape_camera
-from syndist.train import camera_pose_from_vehicle, planar_vehicle_motion
+from syndist.scenes import relative_pose
+from syndist.woodscape import woodscape_camera
+from syndist.world.renderer import World
+from syndist.objective import camera_pose_from_vehicle, planar_vehicle_motion
 
 turning = World.generate(seed=3, duration=4.0, first_turn=15.0, agents=0)  # the arc begins 1.8 s in
 rear = woodscape_camera("RV")
@@ -1040,14 +929,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-# The configuration, the training step's objective, the data pipeline and the checkpoints have modules of
-# their own (syndist.config, syndist.objective, syndist.pipeline, syndist.checkpoint). Every name they
-# define, and every name of another module that the training step uses, is importable from syndist.train as
-# well (the imports marked "re-exported"), for the code that imports it from here.
-from syndist.checkpoint import (  # noqa: F401 (re-exported)
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    CheckpointError,
+from syndist.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     random_states,
@@ -1057,70 +939,14 @@ from syndist.checkpoint import (  # noqa: F401 (re-exported)
     set_random_states,
     truncate_log,
 )
-from syndist.config import (  # noqa: F401 (re-exported)
-    FRAME_KEYS,
-    ConfigError,
-    DataConfig,
-    MTLConfig,
-    OptimConfig,
-    RunConfig,
-    ScheduleConfig,
-    TrainConfig,
-    apply_overrides,
-    config_from_dict,
-    config_to_dict,
-    load_config,
-)
-from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis  # noqa: F401 (re-exported)
-from syndist.losses import (  # noqa: F401 (re-exported)
-    LossConfig,
-    PhotometricLoss,
-    distance_consistency_loss,
-    multiscale_smoothness_loss,
-    rescale_translation,
-    total_loss,
-    velocity_loss,
-)
-from syndist.masking import (  # noqa: F401 (re-exported)
-    MaskingConfig,
-    MovingObjectMasking,
-    dynamic_mask,
-    moving_iou,
-    moving_object_mask,
-    segmentation_labels,
-    warp_labels,
-)
-from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
-from syndist.models.decoders import range_from_sigmoid  # noqa: F401 (re-exported)
-from syndist.models.pose import PoseNet  # noqa: F401 (re-exported)
-from syndist.models.syndistnet import (
-    SynDistNet,
-    SynDistNetConfig,  # noqa: F401 (re-exported)
-)
-from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss  # noqa: F401 (re-exported)
-from syndist.objective import (  # noqa: F401 (re-exported)
-    SynDistObjective,
-    camera_pose_from_vehicle,
-    init_output_distance,
-    planar_vehicle_motion,
-    shared_initialisation,
-)
+from syndist.config import OptimConfig, ScheduleConfig, TrainConfig, config_to_dict
+from syndist.evaluation import evaluate_model, evaluation_cap, photometric_validation
+from syndist.masking import MovingObjectMasking
+from syndist.objective import SynDistObjective
 from syndist.optim import Ranger
-from syndist.pipeline import (  # noqa: F401 (re-exported)
-    BatchCollator,
-    EpochIndices,
-    GlobalBatchSampler,
-    SyntheticPairs,
-    TrainingSamples,
-    build_dataset,
-    color_jitter,
-    loader_options,
-    make_loader,
-    synthetic_camera,
-    worker_init,
-)
-from syndist.scenes import CLASS_COLOURS
-from syndist.validation import check_shape, value_checks
+from syndist.pipeline import EpochIndices, GlobalBatchSampler, TrainingSamples, build_dataset, make_loader, to_device
+from syndist.predict import SEMANTIC_COLOURS, colourise
+from syndist.validation import value_checks
 
 
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
@@ -1179,18 +1005,15 @@ def build_optimizer(config: OptimConfig, parameters):
 
 # %% [markdown]
 # The paper's schedule is `learning_rate`: $10^{-4}$ for 12 epochs, $10^{-5}$ for the last 5 of 17. On top of
-# it, RAdam's rectifier $r_t$ and Lookahead's averaging scale the steps actually taken. The figure shows
-# $r_t$: with $\beta_2 = 0.999$ it needs about two thousand steps to approach 1. On the paper's schedule,
-# 17 epochs of a dataset of 8,000 images at batch 20 are about 7,000 steps, and the warm-up is an early part
-# of them; in the laptop's ten minutes (a few hundred steps at most) it would be all of them, with steps
-# a fifth of their nominal size, and Lookahead halves what a consistent direction gains. That is why the
-# laptop configuration uses Adam at $3\cdot10^{-4}$.
+# it, RAdam's rectifier $r_t$ (right) needs about two thousand steps to approach 1 at $\beta_2 = 0.999$: an
+# early part of the paper's ≈7,000 steps (17 epochs of 8,000 images at batch 20), but all of a laptop's ten
+# minutes, with steps a fifth of their nominal size, while Lookahead halves what a consistent direction
+# gains. That is why the laptop configuration uses Adam at $3\cdot10^{-4}$.
 
 # %%
 #| echo: false
 steps = np.arange(1, 3001)
 fig, (ax_lr, ax_r) = plt.subplots(1, 2, figsize=(10, 3.2))
-from syndist.train import TrainConfig, learning_rate
 
 per_epoch = 400  # a dataset of 8,000 images at batch 20
 epochs = np.arange(17 * per_epoch)
@@ -1212,8 +1035,8 @@ plt.show()
 # The real thing, small: SynDistNet with the laptop's settings on the four training samples of the
 # repository's `data_samples/woodscape` (a `syndist generate` folder), batch 2, for at most 30 steps or
 # a minute and a half. The semantic loss falls fast, the photometric loss slowly; the prediction of one
-# sample before and after shows the distance leaving its initial 2 m.
-# (Four samples are not a dataset: this shows the machinery learning, not a model that generalises.)
+# sample before and after shows the distance leaving its initial 2 m. (Four samples are not a dataset: this
+# shows the machinery learning, not a model that generalises.)
 
 # %%
 import tempfile
@@ -1284,7 +1107,7 @@ metrics = json.loads((demo / "metrics.json").read_text())
 provenance = json.loads((demo / "provenance.json").read_text())
 print(f"{provenance['command']} at {provenance['commit'][:10]}: {provenance['steps']} steps in "
       f"{provenance['seconds'] / 60:.1f} min")
-from syndist.train import format_table
+from syndist.evaluation import format_table
 
 print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["constant"],
                     "per-row median": metrics["row_median"]}))
@@ -1312,16 +1135,11 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # moving objects is no better than the constant baseline's; a car driving ahead at the ego speed shows no
 # parallax (chapter 07), and the demo trains without the dynamic mask.
 #
-# The rear camera learns because of the two choices of section 4. Read as each camera's own motion, the
-# pose network learnt "forward" for both cameras, and the rear camera's distance never recovered from the
-# reversed translation. Read as the vehicle's motion with six free numbers (`pose_frame: vehicle`,
-# `pose_prior: free`), a ten-minute run ended with the rear camera's translations almost perpendicular to
-# the true ones (cosine near 0) and its distance worse than the constant baseline's: with the length fixed
-# to speed × time, a sideways motion explains the frames with no right distance, and the auto-mask drops
-# what it cannot explain. The planar prior leaves the pose network only the yaw, and the translation's
-# direction is right by construction. `scripts/pose_direction.py` (the command in its docstring) measures
-# both directions and the rotation's error; `TRAIN_SET=pose_prior=free make demo` repeats the run without
-# the prior.
+# The rear camera learns because of the two choices of section 4: read as each camera's own motion, or as
+# the vehicle's with six free numbers, a ten-minute run left the rear camera's translations wrong (reversed,
+# or almost perpendicular to the true ones) and its distance worse than the constant baseline's.
+# `scripts/pose_direction.py` (the command in its docstring) measures both directions and the rotation's
+# error; `TRAIN_SET=pose_prior=free make demo` repeats the run without the prior.
 #
 # ## 7 · On a GPU, and on several
 #
@@ -1338,17 +1156,10 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # syndist predict --checkpoint runs/woodscape/checkpoints/step_0007000.pt --input my_images/ --out predictions/
 # ```
 #
-# `data.batch_size` is the *global* batch: with four processes each computes a quarter, and with
-# `data.micro_batch_size` smaller than that, gradients are accumulated; the update is the same but for
-# BatchNorm, whose statistics are those of each micro-batch (appendix F checks the rest). `--resume auto` continues the newest checkpoint of the run folder exactly. The run folder
-# holds `config.yaml`, `log.jsonl` and `checkpoints/`; `run.tensorboard=true` adds TensorBoard scalars and
-# image panels (input, predicted distance, semantics, the dynamic mask μ).
-# `bench/train_step.py` measures images per second of the full step beside the networks alone, and on a
-# GPU training in bf16 and inference in fp16. `bench/gpu.py` measures on a GPU what to choose
-# `run.precision` and `run.channels_last` by: the training step's and inference's images per second and
-# peak memory in fp32 and bf16, each with and without channels-last, the DataLoader's images per second,
-# and the operations of a step that make the host wait for the GPU, which the step is written to avoid
-# but on log steps (appendix F).
+# `data.batch_size` is the *global* batch, whatever the number of processes; `--resume auto` continues the
+# newest checkpoint of the run folder exactly; `bench/gpu.py` measures what to choose `run.precision` and
+# `run.channels_last` by. Appendix F explains each, with gradient accumulation (and what it changes for
+# BatchNorm), the run folder, TensorBoard's panels and the reads that make a GPU wait.
 #
 # ## Summary
 #

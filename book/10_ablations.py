@@ -87,7 +87,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from syndist.scenes import GenerateConfig, generate_dataset
+from syndist.writers import GenerateConfig, generate_dataset
 
 BENCHMARK_PRESETS: dict[str, dict] = {
     "laptop": dict(sequences=40, val_sequences=2, test_sequences=8, frames=6, width=256, height=192,
@@ -131,7 +131,7 @@ def generate_benchmark(out: str | Path, preset: str = "laptop", layout: str = "w
 # %%
 #| hide
 from syndist.ablation import benchmark_config, generate_benchmark  # noqa: E402
-from syndist.scenes import drive_kind  # noqa: E402
+from syndist.writers import drive_kind  # noqa: E402
 
 laptop = benchmark_config("data/benchmark")
 kinds = [drive_kind(laptop, s) for s in range(laptop.sequences)]
@@ -150,7 +150,7 @@ import filecmp  # noqa: E402
 
 import cv2  # noqa: E402
 
-from syndist.scenes import generate_dataset  # noqa: E402
+from syndist.writers import generate_dataset  # noqa: E402
 
 
 def _tiny(out, sequences: int = 6, frames: int = 2):
@@ -310,8 +310,8 @@ def row_config(base, name: str, row: AblationRow, seed: int, out: str | Path):
         AblationError: an unknown network, a setting that is not a configuration key, or switches that
             contradict each other.
     """
+    from syndist.config import ConfigError, TrainConfig, apply_overrides, config_from_dict, config_to_dict
     from syndist.models.syndistnet import ablation_configs
-    from syndist.train import ConfigError, TrainConfig, apply_overrides, config_from_dict, config_to_dict
 
     networks = ablation_configs()
     if row.network not in networks:
@@ -357,7 +357,7 @@ def select_rows(names: Sequence[str] | None, rows: Mapping[str, AblationRow] | N
 # %%
 #| hide
 from syndist.ablation import ABLATION_ROWS, AblationError, row_config, select_rows  # noqa: E402
-from syndist.train import TrainConfig, load_config  # noqa: E402
+from syndist.config import TrainConfig, load_config
 
 base = load_config(ROOT / "configs" / "ablation_laptop.yaml")
 for name, row in ABLATION_ROWS.items():
@@ -427,7 +427,7 @@ def evaluate_run(checkpoint: str | Path, config, split: str = "test", lead: bool
     pinhole), Abs Rel on moving-object pixels and mIoU, as ``syndist evaluate`` computes them; with ``lead``,
     under ``"lead"`` the same on the split's drives behind a car at the ego speed (:func:`lead_split`),
     where the dynamic-object mask should matter most, when the dataset has such drives."""
-    from syndist.train import evaluate_checkpoint
+    from syndist.evaluation import evaluate_checkpoint
 
     layout = "kitti" if config.data.source == "kitti" else "synthetic"
     metrics = evaluate_checkpoint(checkpoint, data=config.data.root, layout=layout, split=split)["model"]
@@ -439,7 +439,8 @@ def evaluate_run(checkpoint: str | Path, config, split: str = "test", lead: bool
 
 def fit_baselines(config, split: str = "test") -> dict[str, dict]:
     """The constant and per-row-median baselines, fitted on the training split, evaluated on ``split``."""
-    from syndist.train import build_dataset, evaluate_baselines, evaluation_cap, make_loader
+    from syndist.evaluation import evaluate_baselines, evaluation_cap
+    from syndist.pipeline import build_dataset, make_loader
 
     loader = make_loader(build_dataset(config.data, split), batch_size=4)
     return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
@@ -448,7 +449,8 @@ def fit_baselines(config, split: str = "test") -> dict[str, dict]:
 def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
     """Train (or resume, or skip) one row and seed, evaluate it (:func:`evaluate_run`, with the lead-car
     drives), write its ``metrics.json``; returns it."""
-    from syndist.train import latest_checkpoint, train
+    from syndist.checkpoint import latest_checkpoint
+    from syndist.train import train
 
     run = run_folder(out, name, seed)
     done = run / "metrics.json"
@@ -467,7 +469,7 @@ def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split
 # ### Deciding a contribution against seed noise
 #
 # Two rows trained with the same seed see the same samples in the same order and start from the same
-# weights wherever their networks agree (chapter 09's `shared_initialisation`), so most of what differs
+# weights wherever their networks agree (appendix J's `shared_initialisation`), so most of what differs
 # between two seeds of one row is shared by the other row's run of that seed. A contribution is therefore
 # measured *paired*: the change $d_k = m_k(\text{row}) - m_k(\text{reference})$ of a metric in each seed $k$,
 # and its mean with a 95 % interval from Student's $t$ with $n - 1$ degrees of freedom,
@@ -689,8 +691,7 @@ def run_dynamics(run: str | Path) -> dict:
 #| hide
 from IPython.display import Markdown, display  # noqa: E402
 
-from syndist.ablation import (ABLATION_STEPS, COLUMN_NAMES, LOWER_IS_BETTER, markdown_tables,  # noqa: E402
-                               paired_change)
+from syndist.ablation import ABLATION_STEPS, COLUMN_NAMES, LOWER_IS_BETTER, markdown_tables, paired_change  # noqa: E402
 
 results = json.loads((RESULTS / "results.json").read_text())
 runs, summary = results["runs"], results["summary"]

@@ -39,24 +39,20 @@
 # {doc}`appendix I <i_your_own_data>`.
 
 # %%
-#| default_exp deploy
+#| default_exp recording
 #| export
-"""Your own camera (chapter 11): a recording imported into the WoodScape layout, point clouds, ONNX export.
+"""Your own recording (chapter 11, appendix I): a video or a folder of frames in the WoodScape layout.
 
-* :func:`import_recording` (``syndist import``): a video or a folder of frames, an OpenCV fisheye calibration
-  file and an optional speed log → a WoodScape-layout folder that :class:`syndist.data.WoodScapeDataset`
-  reads.
-* :func:`point_cloud` and :func:`write_ply`: distance maps as 3D points, in the camera or the vehicle frame.
-* :func:`export_onnx` (``syndist export-onnx``): the inference network in standard ONNX operators.
+* :func:`import_recording` (``syndist import``): the frames, an OpenCV fisheye calibration file and an optional
+  speed log or GPS track → a WoodScape-layout folder that :class:`syndist.data.WoodScapeDataset` reads.
+* :func:`read_speed_log`, :func:`read_gps_track`: the car's speed at the frames' times (appendix I).
 
-The OpenCV calibration itself is handled by ``syndist.camera`` (``FisheyeCamera.from_opencv_fisheye``,
-``FisheyeCamera.to_opencv_fisheye``, ``read_opencv_fisheye``), exported from the same chapter.
+The calibration is read by ``FisheyeCamera.from_opencv_file`` (``syndist.camera_opencv``).
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import warnings
 from collections.abc import Sequence
@@ -68,8 +64,8 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera
-from syndist.scenes import write_json, write_png  # appendix B's writers: an error naming the path, fixed bytes
-from syndist.validation import check_positive, check_shape, check_size
+from syndist.validation import check_positive, check_size
+from syndist.writers import write_json, write_png  # appendix B's: an error naming the path, fixed bytes
 
 NOMINAL_SPEED_KMH = 36.0
 """The constant speed written when a recording has no speed log (10 m/s): a scale, not a measurement."""
@@ -155,25 +151,31 @@ np.random.seed(0)
 # $(f, f d_1, \ldots, f d_4)$: the same least squares over the camera's field of view, for readers who take a
 # WoodScape camera back to OpenCV.
 #
-# These functions extend `syndist.camera`: they are exported into that module from this chapter, and
+# These functions make the module `syndist.camera_opencv`, exported from this chapter and appendix I, and
 # `FisheyeCamera` (appendix C) calls them from its methods `from_opencv_fisheye`, `from_opencv_file` and
 # `to_opencv_fisheye`, so the class stays defined in one place and its conversions are explained here,
 # where they are needed.
 # %%
-#| hide
-# what the exported cells below use from syndist.camera (in the package they live in that module)
+#| export camera_opencv
+"""OpenCV's fisheye calibrations: Kannala–Brandt, fitted by WoodScape's polynomial and back, and the
+``cv2.FileStorage`` calibration files (chapter 11, appendix I).
+
+``FisheyeCamera.from_opencv_fisheye``, ``FisheyeCamera.from_opencv_file`` and
+``FisheyeCamera.to_opencv_fisheye`` call the functions of this module.
+"""
+
+from __future__ import annotations
+
+import math
 from dataclasses import dataclass
 from pathlib import Path
-
-from syndist.camera import THETA_CAP, FisheyeCamera, rho, theta_max_of
-from syndist.validation import check_finite, check_positive, check_size, format_shape
-
-# %%
-#| export camera
-# OpenCV's fisheye calibrations (chapter 11): Kannala–Brandt, fitted by the WoodScape polynomial and back.
 from typing import NamedTuple
 
 import numpy as np
+import torch
+
+from syndist.camera import THETA_CAP, FisheyeCamera, rho, theta_max_of
+from syndist.validation import check_finite, check_positive, check_size, format_shape
 
 OPENCV_MAX_ANGLE = math.radians(95.0)
 """The default field of view of a camera fitted to an OpenCV fisheye calibration: rays up to 95° off the
@@ -393,9 +395,9 @@ def fit_woodscape_to_opencv(K, D, width: int, height: int, bound: float = 1.0, s
     return tuple(float(c) for c in k), float(aspect), float(cx), float(cy), report
 
 
-def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
+def fisheye_from_opencv(K, D, width: int, height: int, extrinsic=None, max_error: float = 1.0,
                         dtype: torch.dtype = torch.float32, device=None,
-                        max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+                        max_angle: float | None = None) -> FisheyeCamera:
     """A batch of one WoodScape camera fitted to an OpenCV fisheye (Kannala–Brandt) calibration.
 
     ``FisheyeCamera.from_opencv_fisheye(K, D, width, height)``: see :func:`fit_woodscape_to_opencv` for the
@@ -428,9 +430,9 @@ def fisheye_from_opencv(cls, K, D, width: int, height: int, extrinsic=None, max_
     if not report.ok:
         raise LensFitError(f"K, D: WoodScape's 4th-order polynomial cannot follow this calibration: {report}. "
                            "Pass max_error=math.inf to accept it anyway.", report)
-    camera = cls(torch.tensor(k, dtype=dtype, device=device), cx, cy, aspect, width, height,
-                 None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device),
-                 max_angle=report.max_angle)
+    camera = FisheyeCamera(torch.tensor(k, dtype=dtype, device=device), cx, cy, aspect, width, height,
+                           None if extrinsic is None else torch.as_tensor(extrinsic, dtype=dtype, device=device),
+                           max_angle=report.max_angle)
     camera.fit_report = report
     return camera
 
@@ -444,8 +446,9 @@ class OpenCVFisheye(NamedTuple):
     report: LensFitReport | None = None
 
 
-def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -> OpenCVFisheye:
-    """Camera ``index`` as an OpenCV fisheye calibration, ``K, D, report = camera.to_opencv_fisheye()``.
+def fisheye_to_opencv(camera: FisheyeCamera, index: int = 0, bound: float = 1.0, step: int = 1) -> OpenCVFisheye:
+    """Camera ``index`` of ``camera`` as an OpenCV fisheye calibration,
+    ``K, D, report = camera.to_opencv_fisheye()``.
 
     The reverse fit: f·(θ + d1·θ³ + d2·θ⁵ + d3·θ⁷ + d4·θ⁹) ≈ ρ(θ) by linear least squares in
     (f, f·d1, …, f·d4) over the pixel centres inside the lens's field of view, θ ≤ θ_max (weights as in
@@ -453,10 +456,10 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
     ``report`` (``report.ok`` against ``bound`` pixels). ``cv2.fisheye.projectPoints`` computes θ with
     atan(χ/z), so it cannot project points at or behind the image plane (θ ≥ 90°) even when the lens sees them.
     """
-    one = self.select(index).to(dtype=torch.float64)
+    one = camera.select(index).to(dtype=torch.float64)
     k = one.k[0].numpy()
     cx, cy, aspect = float(one.cx[0]), float(one.cy[0]), float(one.aspect_ratio[0])
-    du, dv = _image_offsets(self.width, self.height, cx, cy, step)
+    du, dv = _image_offsets(camera.width, camera.height, cx, cy, step)
     mx, my = du, dv / aspect
     r = np.hypot(mx, my)
     top = float(one.theta_max[0])
@@ -482,7 +485,7 @@ def fisheye_to_opencv(self, index: int = 0, bound: float = 1.0, step: int = 1) -
 # %%
 #| hide
 # FisheyeCamera's methods raise the package's LensFitError: the one the cells below catch
-from syndist.camera import LensFitError  # noqa: F811
+from syndist.camera_opencv import LensFitError  # noqa: F811
 
 # %% [markdown]
 # Calibration files, as `cv2.FileStorage` saves them (YAML, XML or JSON), are read by `read_opencv_fisheye`
@@ -528,8 +531,8 @@ check(not camera.fov_mask()[0, 0, [0, 0, -1, -1], [0, -1, 0, -1]].any(),
 # fourth-order polynomial follows: `from_opencv_fisheye` refuses it.
 
 # %%
-from syndist.scenes import woodscape_camera
-from syndist.camera import write_opencv_fisheye
+from syndist.woodscape import woodscape_camera
+from syndist.camera_opencv import write_opencv_fisheye
 
 fv = woodscape_camera("FV")
 K_fv, D_fv, report_fv = fv.to_opencv_fisheye(step=2)
@@ -654,24 +657,21 @@ plt.show()
 # - frames are decoded with OpenCV's `VideoCapture` (or read from a folder of images, at a stated frame rate);
 #   each kept frame becomes a sample whose previous image is the frame just before it; `every=N` keeps every
 #   N-th frame;
-# - the speed log is a CSV with a header, `time_s` (seconds from the first frame) and `speed_kmh` (or
-#   `speed_mps`), increasing in time and without gaps longer than `max_gap` seconds; it is interpolated
-#   linearly at each frame's time; or, for a car with a GPS receiver and no speed log, a **GPS track**
-#   (`--gps`: a CSV of `time_s,latitude,longitude`, or a GPX file), whose speed is the great-circle
+# - the speed log is a CSV of `time_s` (seconds from the first frame) and `speed_kmh` (or `speed_mps`),
+#   interpolated linearly at each frame's time; a car with a GPS receiver and no speed log gives a **GPS track**
+#   instead (`--gps`: a CSV of `time_s,latitude,longitude`, or a GPX file), whose speed is the great-circle
 #   (haversine) distance between consecutive fixes over their time step;
 # - frames where the car stands still (speed below `min_speed_kmh`) have no parallax to learn from, and are
 #   skipped and counted;
-# - **without a speed log** the scale is unknown. The import says so (a warning, and `"metric_scale": false`
-#   in `import.json`), writes a nominal constant speed, marked `"ego_speed_source": "nominal"` in each vehicle
-#   file, so that the layout stays readable, and cannot tell standing frames for sure. It lists the pairs
-#   whose images hardly differ (`still_looking` in `import.json`: at the floor of the recording's image
-#   differences, which a camera's noise sets) and warns, so that you can drop them from `train.txt`. A
-#   network trained on it gives distances up to an unknown factor: it is evaluated with **median scaling**
-#   (each prediction multiplied by median(ground truth) / median(prediction)), which `syndist evaluate`
-#   applies by itself to such a folder.
-#
-# The recording has no semantic labels: `semantic_annotations/gtLabels/` gets all-void (0) images, so that
-# the reader's layout is complete. Every error names the file, and where it helps the line or the frame.
+# - **without a speed log** the scale is unknown. The import says so (a warning, `"metric_scale": false` in
+#   `import.json`), writes a nominal constant speed (`"ego_speed_source": "nominal"`) so that the layout stays
+#   readable, and lists the pairs whose images hardly differ (`still_looking`: at the floor of the recording's
+#   image differences, which a camera's noise sets), which you may drop from `train.txt`: it cannot tell
+#   standing frames for sure. A network trained on it gives distances up to an unknown factor, evaluated with
+#   **median scaling** (each prediction times median(ground truth) / median(prediction)), which `syndist
+#   evaluate` applies by itself to such a folder;
+# - the recording has no semantic labels: `semantic_annotations/gtLabels/` gets all-void (0) images, so that
+#   the layout is complete. Every error names the file, and where it helps the line or the frame.
 
 # %%
 #| export
@@ -694,21 +694,6 @@ class ImportSummary:
     still_looking: tuple[str, ...] = ()
 
 
-def still_looking_pairs(names: Sequence[str], differences: Sequence[float], fraction: float = 0.2) -> list[str]:
-    """The samples whose two images hardly differ: with no speed log, the pairs where the car probably stood.
-
-    A pair's difference is its mean absolute image difference (grey levels); a camera's sensor noise gives
-    every pair a floor, the smallest difference seen. A pair looks still when it is within ``fraction`` of
-    the way from that floor to the recording's median, and under half the median (so that in a recording
-    where the car never stops, the slowest pairs are not taken for standing ones).
-    """
-    if not differences:
-        return []
-    floor, median = float(np.min(differences)), float(np.median(differences))
-    threshold = min(floor + fraction * (median - floor), 0.5 * median)
-    return [name for name, difference in zip(names, differences) if difference <= threshold and difference < median]
-
-
 def import_recording(out, calibration, video=None, frames=None, speed=None, every: int = 1,
                      fps: float | None = None, camera_name: str = "FV", min_speed_kmh: float = 1.0,
                      max_gap: float = 0.5, max_error: float = 1.0, progress: bool = True, gps=None,
@@ -727,7 +712,7 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
 
     Args:
         out: the output folder (created).
-        calibration: an OpenCV fisheye calibration file (:func:`syndist.camera.read_opencv_fisheye`).
+        calibration: an OpenCV fisheye calibration file (:func:`syndist.camera_opencv.read_opencv_fisheye`).
         video: a video file (OpenCV's VideoCapture), or ``frames``: a folder of images (name order).
         speed: a speed CSV (:func:`read_speed_log`), or gps: a GPS track (:func:`read_gps_track`: CSV or
             GPX), or neither: scale-ambiguous (a warning, a nominal speed).
@@ -836,8 +821,8 @@ def import_recording(out, calibration, video=None, frames=None, speed=None, ever
 
 # %%
 #| hide
-from syndist.deploy import (  # appendix I: the speed log, the GPS track, the frame readers
-    SpeedLog, _folder_frames, _video_frames, read_gps_track, read_speed_log)
+from syndist.recording import (  # appendix I: the speed log, the GPS track, the frame readers, the still pairs
+    SpeedLog, _folder_frames, _video_frames, read_gps_track, read_speed_log, still_looking_pairs)
 
 # %% [markdown]
 # A recording to import. We drive the synthetic street of chapter 02 with a small front camera, write what it
@@ -847,7 +832,8 @@ from syndist.deploy import (  # appendix I: the speed log, the GPS track, the fr
 
 # %%
 from syndist.data import WoodScapeDataset
-from syndist.scenes import FRAME_INTERVAL, World, render
+from syndist.world.renderer import World, render
+from syndist.world.rig import FRAME_INTERVAL
 
 import tempfile
 
@@ -886,9 +872,9 @@ compare("image read back (mp4 is lossy)", (item["image"] - renders[-1].image[0])
         torch.tensor(0.0), atol=0.03, rtol=0)
 
 # %% [markdown]
-# The import works for any fisheye that OpenCV calibrated. Two things to know when training on it: the
-# reader's default crop boxes (`crop=True`) are WoodScape's, cut for the bumper of WoodScape's car; for your
-# own camera pass `crop=False` or your own boxes. And the labels are all void: train the distance alone (the
+# The import works for any fisheye that OpenCV calibrated. Two things to know when training on it: the reader's
+# default crop boxes (`crop=True`) are WoodScape's, cut for the bumper of WoodScape's car; for your own camera
+# pass `crop=False` or your own boxes. And the labels are all void: train the distance alone (the
 # `distance_only` row of chapter 06's ablations) or bring labels of your own.
 #
 # ## 3 · Point clouds
@@ -902,7 +888,21 @@ compare("image read back (mp4 is lossy)", (item["image"] - renders[-1].image[0])
 # CloudCompare or Open3D open.
 
 # %%
-#| export
+#| export deploy
+"""Point clouds (chapter 11): the points a distance map sees, in the camera or the vehicle frame, as PLY files.
+
+The recording import, the ONNX export and ``syndist predict``'s point clouds are in ``syndist.recording``,
+``syndist.onnx_export`` and ``syndist.predict``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from syndist.validation import check_shape
+
 FRAMES = ("camera", "vehicle")
 
 
@@ -968,12 +968,12 @@ def write_ply(path, points: torch.Tensor, colours: torch.Tensor | None = None) -
     return path
 
 # %% [markdown]
-# The check uses the world's own geometry: the road and its markings are the plane $z = 0$ of the vehicle
-# frame (the car drives on a flat street), so the ground-truth distance of the frame we imported, turned
-# into points, must put every road pixel on it.
+# The check uses the world's own geometry: the road and its markings are the plane $z = 0$ of the vehicle frame
+# (the car drives on a flat street), so the ground-truth distance of the frame we imported, turned into points,
+# must put every road pixel on it.
 
 # %%
-from syndist.scenes import LANEMARKS, ROAD
+from syndist.woodscape import LANEMARKS, ROAD
 
 frame_render = renders[-1]
 points, colours, valid = point_cloud(frame_render.range_map, synthetic, frame_render.image, frame="vehicle")
@@ -986,13 +986,13 @@ ply = write_ply(recording / "frame.ply", points[0][:, valid[0]], colours[0][:, v
 print(f"wrote {ply.name}: {ply.stat().st_size / 1e6:.2f} MB")
 
 # %% [markdown]
-# What a trained network's point cloud looks like beside the truth: one held-out front-camera frame of
-# `make demo` (chapter 09's ten-minute laptop run, on drives it never saw), the network's predicted distance
-# and the rendered ground truth at the network's 128×64 input, both through the same camera into the
-# vehicle frame. The files are that run's small outputs (`results/demo/point_cloud.npz` and `.json`, written
-# by `scripts/demo_point_cloud.py`; the JSON holds the command, the commit and the camera; the run's own
-# provenance is `results/demo/provenance.json`). The frame is a typical one: its Abs Rel is close to the
-# front camera's over the whole test set. Points within 25 m and above the road, seen from above.
+# What a trained network's point cloud looks like beside the truth: one held-out front-camera frame of `make
+# demo` (chapter 09's ten-minute laptop run, on drives it never saw), the network's predicted distance and the
+# rendered ground truth at the network's 128×64 input, both through the same camera into the vehicle frame. The
+# files are that run's small outputs (`results/demo/point_cloud.npz` and `.json`, written by
+# `scripts/demo_point_cloud.py`; the JSON holds the command, the commit and the camera; the run's own provenance
+# is `results/demo/provenance.json`). The frame is a typical one: its Abs Rel is close to the front camera's
+# over the whole test set. Points within 25 m and above the road, seen from above.
 
 # %%
 import json
@@ -1044,37 +1044,35 @@ ax.legend(handles=handles, loc="lower right", fontsize=8)
 plt.show()
 
 # %% [markdown]
-# Read the cloud by range, as the printed bands do. Between 5 and 15 m the median point lies within 4 to
-# 7 % of its range of the true one, and the street's layout, the walls and the parked cars, is there, if
-# smeared: single points stray by metres. Beyond 15 m the network bends the walls inwards: far surfaces
-# seen edge-on move little between frames, so the photometric loss says little about them, and ten minutes
-# at 128×64 leave them too close. The nearest points, the side of the van parked at the right
-# of the image, 3 to 5 m away and seen through the edge of the lens, are placed worst of all. A
-# self-supervised network trained on a laptop is not a LiDAR; chapter 09's longer schedules are how it gets
-# closer.
+# Read the cloud by range, as the printed bands do. Between 5 and 15 m the median point lies within 4 to 7 % of
+# its range of the true one, and the street's layout, the walls and the parked cars, is there, if smeared:
+# single points stray by metres. Beyond 15 m the network bends the walls inwards: far surfaces seen edge-on move
+# little between frames, so the photometric loss says little about them, and ten minutes at 128×64 leave them
+# too close. The nearest points, the side of the van parked at the right of the image, 3 to 5 m away and seen
+# through the edge of the lens, are placed worst of all. A self-supervised network trained on a laptop is not a
+# LiDAR; chapter 09's longer schedules are how it gets closer.
 
 # %% [markdown]
 # ## 4 · The network in ONNX
 #
-# The paper chose its ResNet-18 encoder with deployment in mind: it "would also aid in obtaining real-time
-# performance on low-power embedded systems" (supplementary Sec. 2). Those run ONNX models, through
-# `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The inference network is the encoder and
-# the two decoders, image in, distance and semantic logits out: the pose network and the losses only train
-# it.
+# The paper chose ResNet-18 as its encoder because larger ones improved the distance little, and adds that it
+# "would also aid in obtaining real-time performance on low-power embedded systems" (supplementary Sec. 2).
+# Those run ONNX models, through `onnxruntime`, TensorRT or a vendor's compiler, not PyTorch. The inference
+# network is the encoder and the two decoders, image in, distance and semantic logits out: the pose network and
+# the losses only train it.
 #
-# Two of its layers are this course's own, chapter 05's attention and chapter 06's pixel-adaptive
-# convolution, and their fast forms (loops over the $k^2$ offsets writing into preallocated buffers) do not
-# trace into ONNX in reasonable time. `export_onnx` (`syndist export-onnx`) therefore swaps in forms made of
-# standard operators only, with the same values, and exports with PyTorch's own `torch.onnx.export`
-# (`dynamo=True`; the `onnx` extra); how, is {doc}`appendix I <i_your_own_data>`.
+# Two of its layers are this course's own, chapter 05's attention and chapter 06's pixel-adaptive convolution,
+# and their fast forms (loops over the $k^2$ offsets writing into preallocated buffers) do not trace into ONNX
+# in reasonable time. `export_onnx` (`syndist export-onnx`) therefore swaps in forms made of standard operators
+# only, with the same values, and exports with PyTorch's own `torch.onnx.export` (`dynamo=True`; the `onnx`
+# extra); how, is {doc}`appendix I <i_your_own_data>`.
 #
-# The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives
-# the same distance and semantics on an image of the synthetic street. A network with random weights would
-# do for the check; we use an untrained one here and the same function exports a trained one:
-# `syndist export-onnx --checkpoint RUN/checkpoints/step_0001000.pt --out model.onnx` takes a checkpoint of
-# `syndist train` (the network built from the run's configuration, at the run's size unless `--size` says
-# otherwise) or a file saved with `torch.save(model.state_dict(), path)`.
-# The latency of each, on this page's CPU, is measured in the same cell, a few interleaved runs each.
+# The export, and the check that matters: `onnxruntime`, a runtime that shares no code with PyTorch, gives the
+# same distance and semantics on an image of the synthetic street. An untrained network does for the check, and
+# the same function exports a trained one: `syndist export-onnx --checkpoint RUN/checkpoints/step_0001000.pt
+# --out model.onnx` takes a checkpoint of `syndist train` (the network built from the run's configuration, at
+# the run's size unless `--size` says otherwise) or a file saved with `torch.save(model.state_dict(), path)`.
+# The same cell measures the latency of each on this page's CPU, a few interleaved runs each.
 
 # %%
 import statistics
@@ -1082,7 +1080,7 @@ import tempfile
 
 import onnxruntime
 
-from syndist.deploy import export_onnx
+from syndist.onnx_export import export_onnx
 from syndist.models.syndistnet import SynDistNet
 
 torch.manual_seed(0)
@@ -1115,14 +1113,13 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
 # %% [markdown]
 # Read the ratio before celebrating: what onnxruntime runs is not quite the network PyTorch runs, but the one
 # with the exportable layers. `bench/onnx.py` separates the two effects by timing a third variant, PyTorch
-# running the exportable layers (the exported graph, run eagerly), at the paper's 512×256, and prints the
-# ratios measured in one run: `python bench/onnx.py --size 512x256 --threads 1`.
+# running the exportable layers (the exported graph, run eagerly), at the paper's 512×256, and prints the ratios
+# measured in one run: `python bench/onnx.py --size 512x256 --threads 1`.
 #
 # ## 5 · Your recording, end to end
 #
 # The whole path for a recording of one's own, in four commands (a car with a GPS receiver and no speed log
-# passes `--gps track.csv` or `--gps track.gpx` instead of `--speed`: appendix I computes the speed from the
-# fixes):
+# passes `--gps track.csv` or `--gps track.gpx` instead of `--speed`):
 #
 # ```bash
 # syndist import --video drive.mp4 --calibration opencv.yaml --speed speed.csv --out data/mine
@@ -1136,21 +1133,20 @@ print(f"256×128, batch 1, {torch.get_num_threads()} thread(s): PyTorch eager {e
 # ```
 #
 # The imported folder has no semantic labels, hence a distance-only network, and no ego-vehicle crop of
-# WoodScape's. A calibration from `cv2.fisheye.calibrate` says how the lens projects, not where the camera
-# sits on the car, so the pose network predicts the camera's own motion in six free numbers
-# (`pose_prior=free`): chapter 09's planar prior reads the motion in the car's frame and needs the camera's
-# mounting. Where the calibration file has it (an `extrinsic`, the 4×4 camera → vehicle transform, x forward
-# and z up, as WoodScape's files give it), leave `pose_prior=free` out, and `--frame vehicle` puts the point
-# clouds in the car's frame. Without a speed log (or a GPS track) the distance comes out in an unknown unit:
-# `syndist evaluate` on such a folder median-scales every prediction (it reads `import.json`;
-# `--no-median-scaling` turns that off), which is all a scale-less network can be measured by.
+# WoodScape's. A calibration from `cv2.fisheye.calibrate` says how the lens projects, not where the camera sits
+# on the car, so the pose network predicts the camera's own motion in six free numbers (`pose_prior=free`):
+# chapter 09's planar prior reads the motion in the car's frame and needs the camera's mounting. Where the
+# calibration file has it (an `extrinsic`, the 4×4 camera → vehicle transform, x forward and z up, as
+# WoodScape's files give it), leave `pose_prior=free` out, and `--frame vehicle` puts the point clouds in the
+# car's frame. Without a speed log (or a GPS track) the distance comes out in an unknown unit: `syndist
+# evaluate` on such a folder median-scales every prediction (it reads `import.json`; `--no-median-scaling` turns
+# that off), which is all a scale-less network can be measured by.
 #
-# `syndist predict` on a video writes `drive_predictions.mp4` (the network's input beside its distance)
-# and, with `--point-clouds`, one coloured `drive_00012.ply` per frame: `point_cloud` above, with the
-# calibration resized to the network's input. Given the imported folder's `rgb_images/` instead of the
-# video, it finds each image's calibration in the folder. `tests/test_own_camera_roundtrip.py` runs these
-# four steps on a synthetic recording, small enough to take seconds, with and without the extrinsic, and
-# checks the clouds against the camera's rays and the world's ray-traced geometry.
+# `syndist predict` on a video writes `drive_predictions.mp4` (the network's input beside its distance) and,
+# with `--point-clouds`, one coloured `drive_00012.ply` per frame (`point_cloud` above, the calibration resized
+# to the network's input; appendix I); given the imported `rgb_images/`, it finds each image's calibration in
+# the folder. `tests/test_own_camera_roundtrip.py` runs the four steps on a small synthetic recording, with and
+# without the extrinsic, and checks the clouds against the camera's rays and the world's ray-traced geometry.
 
 # %%
 #| hide
@@ -1161,22 +1157,20 @@ print(f"chapter ran in {time.perf_counter() - chapter_start:.0f} s")
 #
 # - OpenCV's fisheye model (Kannala–Brandt, $r = f\theta(1 + d_1\theta^2 + \cdots + d_4\theta^8)$) and
 #   WoodScape's ($\rho = k_1\theta + \cdots + k_4\theta^4$) are both radial; $a = f_y/f_x$ and the principal
-#   point carry over exactly, and the radius is a weighted linear least-squares fit over the pixels within
-#   the lens's field of view, the weights $\cos^2\varphi + a^2\sin^2\varphi$ making it the sum of squared
-#   reprojection differences. The field of view is 95° off the axis (a 190° lens; `max_angle=` for another),
-#   or less where $\theta_d$ turns back: the corners of a sensor wider than the image circle see nothing,
-#   are left out of the fit and are invalid in the camera (`fov_mask`, `project`'s `valid`).
-#   `FisheyeCamera.from_opencv_fisheye` reports the largest difference in pixels (under 0.5 px for a
-#   typical lens and a wide one, checked against `cv2.fisheye.projectPoints`) and refuses a lens beyond the
-#   bound (1 px by default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage`
-#   files, and names the file and the key of any value it refuses.
+#   point carry over exactly, and the radius is a least-squares fit over the pixels within the lens's field of
+#   view (95° off the axis by default, `max_angle=`), weighted by $\cos^2\varphi + a^2\sin^2\varphi$ to sum
+#   squared reprojection differences; the corners beyond it are invalid in the camera (`fov_mask`, `project`'s
+#   `valid`). `FisheyeCamera.from_opencv_fisheye` reports the largest difference in pixels (under 0.5 px for a
+#   typical lens and a wide one, against `cv2.fisheye.projectPoints`) and refuses a lens beyond the bound (1 px
+#   by default); `to_opencv_fisheye` goes back; `read_opencv_fisheye` reads `cv2.FileStorage` files.
 # - `syndist import --video drive.mp4 --calibration calib.yaml --speed speed.csv --out DIR` writes the
 #   WoodScape layout that `WoodScapeDataset` reads: frames decoded by OpenCV, speeds interpolated at the frame
 #   times (or computed from a GPS track, `--gps`), pairs where the car stands skipped; without either, a
 #   warning: the scale is unknown, and `syndist evaluate` median-scales the predictions on that folder.
 # - `point_cloud(distance, camera, image, frame)` is rays × range, in the camera frame or, through the
-#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ within
-#   the millimetre the check allows. `syndist predict --point-clouds` writes one per frame, and a video of a video's predictions.
+#   extrinsic, the vehicle's; `write_ply` writes it. The ground truth's road points lie on $z = 0$ within the
+#   millimetre the check allows. `syndist predict --point-clouds` writes one per frame, and a video of a video's
+#   predictions.
 # - `export_onnx` (`syndist export-onnx`) exports the inference network with the attention and PAC layers in
 #   standard operators (attention by `unfold`, PAC as $k^2$ shifted 1×1 convolutions), which the fast loops are
 #   not; `onnxruntime` gives the same outputs to float32 rounding.

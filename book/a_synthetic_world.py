@@ -28,7 +28,10 @@
 # 6. rendering: surfaces, classes and motion flags, and adaptive supersampling at edges;
 # 7. the obvious ray caster against the bundled one, and supersampling every pixel against the adaptive one.
 #
-# Everything marked `#| export` goes to `syndist.scenes`, after chapter 02's cells.
+# Everything marked `#| export` goes to a module of the sub-package `syndist.world`, the one each cell
+# names: the street layout, the drive, the city and its agents to `syndist.world.city`, the textures to
+# `syndist.world.textures`, the primitives and the ray caster to `syndist.world.raycast`, the world and
+# its rendering to `syndist.world.renderer`.
 
 # %%
 #| hide
@@ -50,10 +53,11 @@ import torch.nn.functional as F
 
 from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.grading import check, compare
-from syndist.scenes import (
-    BICYCLE, CLASS_NAMES, CURB, DYNAMIC_CLASSES, FRAME_INTERVAL, LANEMARKS, MOTORCYCLE, PERSON, RIDER, ROAD,
-    TRAFFIC_SIGN, VEHICLES, VOID, WOODSCAPE_CAMERAS, vehicle_from_camera, woodscape_camera,
+from syndist.woodscape import (
+    BICYCLE, CLASS_NAMES, CURB, DYNAMIC_CLASSES, LANEMARKS, MOTORCYCLE, PERSON, RIDER, ROAD, TRAFFIC_SIGN,
+    VEHICLES, VOID, WOODSCAPE_CAMERAS, woodscape_camera,
 )
+from syndist.world.rig import FRAME_INTERVAL, vehicle_from_camera
 
 torch.manual_seed(0)
 
@@ -67,8 +71,44 @@ torch.manual_seed(0)
 # layout.
 
 # %%
-#| default_exp scenes
-#| export
+#| export world.city
+"""The synthetic world's streets, the ego vehicle's route through them, and the city and the agents built
+along it (appendix A).
+
+The world is a seeded grid of streets (:class:`StreetLayout`): asphalt with lane paint, raised sidewalks
+whose edges are curbs, building facades, lamp posts and traffic signs, parked cars, and moving cars,
+pedestrians, cyclists and motorcyclists (:class:`Agents`). The ego vehicle drives a route of straight
+stretches and quarter-circle turns on the right-hand lane (:class:`Route`, :func:`plan_route`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from syndist.woodscape import BICYCLE, CURB, MOTORCYCLE, PERSON, RIDER, TRAFFIC_SIGN, VEHICLES, VOID
+from syndist.world.raycast import BOX, CYLINDER_Y, CYLINDER_Z, PrimitiveBuilder, Primitives
+from syndist.world.textures import (
+    BRICK,
+    CAR_PAINT,
+    CURB_STONE,
+    FABRIC,
+    GLASS,
+    METAL,
+    OFFICE,
+    PAVING,
+    PLASTER,
+    ROOF,
+    RUBBER,
+    SIGN,
+    SKIN,
+)
+
+
 @dataclass(frozen=True)
 class StreetLayout:
     """Dimensions of the street grid (metres). Traffic drives on the right.
@@ -120,7 +160,24 @@ class StreetLayout:
 # around for free) plus patterns: bricks with mortar, paving joints, windows, lane paint wear.
 
 # %%
-#| export
+#| export world.textures
+"""Albedo textures of the synthetic world's materials, and their mip-mapped atlas (appendix A).
+
+Every surface has an albedo defined in its own (world or object) coordinates: a tileable texture for each
+material, drawn from seeded noise (:func:`material_albedo`), sampled trilinearly from one atlas of mip levels
+(:class:`TextureAtlas`) so that a texture is never sampled finer than a pixel's footprint on the surface.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
 MATERIALS = ("asphalt", "paint", "paving", "curb", "brick", "plaster", "office", "roof", "car_paint", "glass",
              "rubber", "fabric", "skin", "metal", "sign", "clouds")
 """Material names; a material's id is its index. Each is a tileable albedo texture (RGB in [0, 1])."""
@@ -269,7 +326,7 @@ def material_albedo(material: int, size: int, rng: np.random.Generator) -> np.nd
 # atlas image, so texturing every ray is two `grid_sample` calls.
 
 # %%
-#| export
+#| export world.textures
 @dataclass(frozen=True)
 class TextureAtlas:
     """Every material's texture and its mip levels in one image, for a single ``grid_sample`` per level.
@@ -374,7 +431,28 @@ plt.show()
 # the course's networks predict is, in both cases, exactly the ray parameter of the first hit.
 
 # %%
-#| export
+#| export world.raycast
+"""The synthetic world's primitives, and the ray caster that finds each ray's first hit (appendix A).
+
+Boxes and cylinders, turned about the vertical, in one table (:class:`Primitives`); closed-form, branch-free
+intersections (the slab test for boxes); bundles of neighbouring rays culled against the primitives by angle;
+and the nearest hit of each ray from one ``scatter_reduce`` over packed (distance, index) keys
+(:func:`trace`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from syndist.woodscape import VOID
+from syndist.world.textures import ASPHALT
+
 BOX, CYLINDER_Z, CYLINDER_Y = 0, 1, 2
 """Primitive kinds: an oriented box, a cylinder with a vertical axis, a cylinder with its axis along the
 primitive's own y (a wheel). All are turned about the vertical by a yaw."""
@@ -468,7 +546,7 @@ class PrimitiveBuilder:
 # as a huge $t$ through `clamp` and `add`, which keeps every ray in one vectorised expression.
 
 # %%
-#| export
+#| export world.raycast
 MISS = 1e30
 """Ray parameter standing for "no hit" (finite, so that arithmetic on it never makes NaN)."""
 _TINY = 1e-20  # added to direction components so that an exactly axis-parallel ray never divides by zero
@@ -621,7 +699,7 @@ for name, t in closed.items():
 # pairs. This is the idea of a bounding-volume hierarchy with one level, in directions rather than space.
 
 # %%
-#| export
+#| export world.raycast
 def tile_bounds(dx: torch.Tensor, dy: torch.Tensor, dz: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Angular bounds of ray bundles: azimuth centre and half-width, elevation min and max (rad).
 
@@ -701,7 +779,7 @@ def candidate_pairs(tiles: tuple[torch.Tensor, ...], prims: tuple[torch.Tensor, 
 # every ray; what hits nothing is sky.
 
 # %%
-#| export
+#| export world.raycast
 GROUND = -2
 SKY = -1
 """Hit codes beside primitive indices: the ground plane z = 0, and nothing (the sky)."""
@@ -805,7 +883,7 @@ def trace(prims: Primitives, origins: torch.Tensor, directions: torch.Tensor,
 # integrates in closed form to $s(t)$.
 
 # %%
-#| export
+#| export world.city
 @dataclass(frozen=True)
 class Route:
     """The ego vehicle's path: straight pieces and circular arcs, continuous in position and heading.
@@ -927,7 +1005,7 @@ def plan_route(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, length:
 # own frame and textured there (`anchor`), so their texture moves with them.
 
 # %%
-#| export
+#| export world.city
 FACADES = (BRICK, PLASTER, OFFICE)
 CAR_COLOURS = ((0.75, 0.05, 0.05), (0.05, 0.15, 0.55), (0.9, 0.9, 0.9), (0.12, 0.12, 0.13), (0.55, 0.57, 0.6),
                (0.85, 0.75, 0.2), (0.1, 0.4, 0.2), (0.6, 0.3, 0.1))
@@ -1018,7 +1096,7 @@ def _add_two_wheeler(builder: PrimitiveBuilder, rng: np.random.Generator, motor:
 # distance encoding can hold.
 
 # %%
-#| export
+#| export world.city
 def _build_city(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, bounds: tuple[float, float, float, float],
                 route_points: np.ndarray, layout: StreetLayout, detail_radius: float) -> Primitives:
     """The static world inside ``bounds`` = (x0, x1, y0, y1): sidewalk slabs, buildings, street furniture,
@@ -1137,7 +1215,7 @@ def _furnish_side(builder: PrimitiveBuilder, rng: np.random.Generator, along_x: 
 # instant of the drive is rejected.
 
 # %%
-#| export
+#| export world.city
 @dataclass(frozen=True)
 class Agents:
     """Objects that may move: their primitives in their own frames and their straight-line motion.
@@ -1285,7 +1363,49 @@ def _spawn_agents(rng: np.random.Generator, route: Route, arc_length, times: np.
 # decided on the ground, from the hit point's position relative to the nearest streets.
 
 # %%
-#| export
+#| export world.renderer
+"""The synthetic world and its rendering through any :mod:`syndist.camera` camera (appendix A).
+
+A :class:`World` is a seeded street world and the ego vehicle's drive through it. Every surface has an
+albedo defined in its own (world or object) coordinates, shaded by a Lambertian model with a fixed sun
+(:func:`shade`), so a static point looks the same from every frame: the photometric assumption of view
+synthesis holds exactly where nothing moves.
+
+:func:`render` is vectorised ray casting in torch: per pixel the colour (mip-mapped textures, and the mean
+of ``s×s`` sub-pixel rays wherever the pixel straddles two surfaces), the range along the pixel-centre ray
+(distance for a fisheye camera, depth for a pinhole one: the ray parameter along ``camera.rays()``), the
+WoodScape semantic id and whether a moving object was hit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from syndist.camera import FisheyeCamera, PinholeCamera
+from syndist.woodscape import CURB, LANEMARKS, ROAD, VOID
+from syndist.world.city import Agents, Route, StreetLayout, _build_city, _spawn_agents, _street_grid, plan_route
+from syndist.world.raycast import (
+    BOX,
+    CYLINDER_Y,
+    CYLINDER_Z,
+    GROUND,
+    SKY,
+    PrimitiveBuilder,
+    Primitives,
+    _rotate,
+    bundle_side,
+    trace,
+    trace_bundles,
+)
+from syndist.world.rig import FRAME_INTERVAL, vehicle_from_camera
+from syndist.world.textures import ASPHALT, CLOUDS, CURB_STONE, MATERIALS, PAINT, TINTED, TextureAtlas
+
 SUN = (0.45, 0.3, 0.84)
 """Direction towards the sun (world, normalised when used): high in the south-east."""
 AMBIENT = 0.38
@@ -1355,7 +1475,7 @@ def _angular_spacing(rays: torch.Tensor) -> torch.Tensor:
 # from one seed.
 
 # %%
-#| export
+#| export world.renderer
 @dataclass(frozen=True)
 class World:
     """A seeded street world and the ego vehicle's drive through it.
@@ -1386,7 +1506,7 @@ class World:
 
     @staticmethod
     def generate(seed: int = 0, duration: float = 4.0, speed_kmh: float = 30.0, speed_variation: float = 0.0,
-                 moving_objects: bool = True, agents: int = 14, layout: StreetLayout = StreetLayout(),
+                 moving_objects: bool = True, agents: int = 14, layout: StreetLayout = StreetLayout(),  # noqa: B008 (frozen)
                  focus_time: float | None = None, texture_seed: int = 0, first_turn: float | None = None) -> World:
         """A world for a drive of ``duration`` seconds at ``speed_kmh`` (mean), everything from ``seed``.
 
@@ -1466,7 +1586,7 @@ class World:
 # and the material and class of that face. Each kind of surface is handled on the rays that hit it only.
 
 # %%
-#| export
+#| export world.renderer
 def surface(world: World, prims: Primitives, t: torch.Tensor, index: torch.Tensor, origin: torch.Tensor,
             direction: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> dict[str, torch.Tensor]:
     """What R rays hit: normal, texture coordinates, material, tint, class, motion.
@@ -1600,7 +1720,7 @@ def shade(world: World, hit: dict[str, torch.Tensor], t: torch.Tensor,
 # face), and supersample those (adaptive supersampling, Whitted 1980).
 
 # %%
-#| export
+#| export world.renderer
 @dataclass(frozen=True)
 class View:
     """A camera prepared for rendering: its pixel-centre rays, its sub-pixel rays and their spacing.
@@ -1835,6 +1955,38 @@ difference = (adaptive_frame.image - full_frame.image).abs()
 print(f"adaptive {adaptive_time:.2f} s, every pixel {full_time:.2f} s; mean |difference| {difference.mean():.4f}, "
       f"99th percentile {difference.flatten().quantile(0.99):.3f}")
 check(difference.mean() < 0.01, "adaptive supersampling within 0.01 of supersampling every pixel, on average")
+
+# %% [markdown]
+# The parts above are the modules of `syndist.world`: `city` (the street layout, the route, the city and
+# its agents), `textures`, `raycast` (the primitives and the ray caster) and `renderer` (the world, its
+# shading and `render`); chapter 02 adds `rig`, how the cameras sit on the car. Earlier versions of the
+# package kept all of them, with WoodScape's tables (now `syndist.woodscape`) and the dataset writers (now
+# `syndist.writers`, appendix B), in `syndist.scenes`. Their old names still answer there for one release,
+# with a `DeprecationWarning` saying where each went (appendix F, §8).
+
+# %%
+#| export scenes
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.scenes", {
+    **dict.fromkeys(("CLASS_NAMES", "NUM_CLASSES", "VOID", "ROAD", "LANEMARKS", "CURB", "PERSON", "RIDER",
+                     "VEHICLES", "BICYCLE", "MOTORCYCLE", "TRAFFIC_SIGN", "DYNAMIC_CLASSES", "CLASS_COLOURS",
+                     "WOODSCAPE_CAMERAS", "WOODSCAPE_CALIBRATIONS", "woodscape_camera"), "syndist.woodscape"),
+    **dict.fromkeys(("FRAME_INTERVAL_US", "KITTI_P_RECT_02", "KITTI_SIZE", "KITTI_MOUNT", "kitti_camera",
+                     "vehicle_from_camera"), "syndist.world.rig"),
+    **dict.fromkeys(("MATERIALS", "ASPHALT", "PAINT", "PAVING", "CURB_STONE", "BRICK", "PLASTER", "OFFICE",
+                     "ROOF", "CAR_PAINT", "GLASS", "RUBBER", "FABRIC", "SKIN", "METAL", "SIGN", "CLOUDS",
+                     "TINTED", "TILE_METRES", "material_albedo", "TextureAtlas"), "syndist.world.textures"),
+    **dict.fromkeys(("BOX", "CYLINDER_Z", "CYLINDER_Y", "MISS", "box_hits", "cylinder_hits", "primitive_hits",
+                     "tile_bounds", "primitive_bounds", "candidate_pairs", "GROUND", "SKY", "trace_bundles",
+                     "bundle_side", "trace"), "syndist.world.raycast"),
+    **dict.fromkeys(("Route", "plan_route", "FACADES", "CLOTHES"), "syndist.world.city"),
+    **dict.fromkeys(("SUN", "AMBIENT", "Render", "street_paint", "surface", "shade", "edge_pixels"),
+                    "syndist.world.renderer"),
+    **dict.fromkeys(("GenerateConfig", "write_png", "write_json", "to_uint8", "encode_range", "drive_kind",
+                     "drive_world", "generate_dataset", "KITTI_DATE", "KITTI_ORIGIN", "latlon_of"),
+                    "syndist.writers"),
+})
 
 # %% [markdown]
 # ## Summary

@@ -19,7 +19,7 @@
 # **KITTI raw**'s, one pinhole camera with OXTS odometry. This appendix has
 #
 # 1. the WoodScape calibration file, read into a `FisheyeCamera` (`syndist.camera`);
-# 2. the writers behind `syndist generate` (`syndist.scenes`), which add what the public WoodScape release
+# 2. the writers behind `syndist generate` (`syndist.writers`), which add what the public WoodScape release
 #    lacks: distance ground truth, poses and motion masks;
 # 3. the readers (`syndist.data`), strict about every file, which crop the images and the cameras together
 #    and batch cameras with different intrinsics.
@@ -47,12 +47,14 @@ from matplotlib.patches import Rectangle
 
 from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.grading import check, compare
-from syndist.scenes import (  # chapter 02 and appendix A
-    CLASS_NAMES, FRAME_INTERVAL, FRAME_INTERVAL_US, KITTI_MOUNT, KITTI_P_RECT_02, KITTI_SIZE, WOODSCAPE_CAMERAS, View, World,
-    kitti_camera, relative_pose, render, sample_pair, vehicle_from_camera, with_lead_vehicle,
-    woodscape_camera,
-)
+from syndist.scenes import relative_pose, sample_pair, with_lead_vehicle  # chapters 02 and 07
 from syndist.validation import check_finite
+from syndist.woodscape import CLASS_NAMES, WOODSCAPE_CAMERAS, woodscape_camera  # chapter 02
+from syndist.world.renderer import View, World, render  # appendix A
+from syndist.world.rig import (  # chapter 02
+    FRAME_INTERVAL, FRAME_INTERVAL_US, KITTI_MOUNT, KITTI_P_RECT_02, KITTI_SIZE, kitti_camera,
+    vehicle_from_camera,
+)
 
 torch.manual_seed(0)
 FV = {
@@ -242,7 +244,35 @@ check(message == "calibration dict: intrinsic.k1: expected finite values, got na
 # 30 km/h the turn's arc begins 1.2 s in).
 
 # %%
-#| export scenes
+#| export writers
+"""The writers behind ``syndist generate``: synthetic drives in WoodScape's layout and in KITTI raw's
+(appendix B).
+
+Besides what the real datasets have, they write what the public WoodScape release lacks: distance (or depth)
+ground truth, poses and motion masks. The same configuration writes the same bytes (seeded worlds, fixed PNG
+settings, JSON with sorted keys). :mod:`syndist.data` reads what they write.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+
+from syndist.scenes import relative_pose, with_lead_vehicle
+from syndist.woodscape import CLASS_NAMES, WOODSCAPE_CAMERAS, woodscape_camera
+from syndist.world.renderer import View, World, render
+from syndist.world.rig import FRAME_INTERVAL, FRAME_INTERVAL_US, kitti_camera
+
+
 @dataclass(frozen=True)
 class GenerateConfig:
     """What ``syndist generate`` renders; every field is a command-line option (``--kebab-case``)."""
@@ -431,7 +461,7 @@ def generate_dataset(config: GenerateConfig) -> Path:
         (out / f"{split}.txt").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
     summary = {"config": {k: (list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Path) else v)
                           for k, v in dataclasses.asdict(config).items() if k != "out"},
-               "generator": "syndist.scenes.generate_dataset", "frame_interval_us": FRAME_INTERVAL_US,
+               "generator": "syndist.writers.generate_dataset", "frame_interval_us": FRAME_INTERVAL_US,
                "splits": splits,
                "drives": [drive_kind(config, s) for s in range(config.sequences)],
                "cameras": "FV is WoodScape's real front calibration; MVL, MVR and RV are synthetic",
@@ -480,7 +510,7 @@ def _write_woodscape_sequence(config: GenerateConfig, out: Path, sequence: int, 
 # `DATE/DRIVE FRAME l`, as in the Eigen split files.
 
 # %%
-#| export scenes
+#| export writers
 KITTI_DATE = "2011_09_26"
 """The date folder of synthetic KITTI drives (KITTI's own first recording day)."""
 KITTI_ORIGIN = (49.011, 8.4236)
@@ -519,7 +549,7 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
     P = camera.K[0].double()
     P_rect = [float(P[0, 0]), 0.0, float(P[0, 2]), 0.0, 0.0, float(P[1, 1]), float(P[1, 2]), 0.0, 0.0, 0.0, 1.0, 0.0]
     calib = [
-        "calib_time: 01-Jan-2026 00:00:00 (synthetic: syndist.scenes.kitti_camera)",
+        "calib_time: 01-Jan-2026 00:00:00 (synthetic: syndist.world.rig.kitti_camera)",
         "corner_dist: 9.950000e-02",
         f"S_rect_02: {config.width:.6e} {config.height:.6e}",
         "R_rect_02: " + " ".join(f"{v:.6e}" for v in (1, 0, 0, 0, 1, 0, 0, 0, 1)),
@@ -584,6 +614,32 @@ def _write_kitti_sequence(config: GenerateConfig, out: Path, sequence: int, bar)
 # `split` takes their path. Pairs recorded standing still give the photometric loss no parallax;
 # `min_speed_kmh` leaves them out (the loader keeps them).
 
+# %% [markdown]
+# The boxes are facts of the dataset, so they live beside its classes and cameras, in `syndist.woodscape`:
+
+# %%
+#| export woodscape
+WOODSCAPE_SIZE = (1280, 966)
+WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
+                   "RV": (186, 203, 1105, 630)}
+"""Per-camera crop boxes (left, top, right, bottom) on the 1280×966 originals that remove the ego
+vehicle's bumper and body: OmniDet's values for WoodScape's first car (``woodscape_loader.py`` in
+github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size. The
+synthetic world's rig is this car's (:func:`woodscape_camera`)."""
+WOODSCAPE_SECOND_CAR_CROPS = {"FV": (160, 272, 1030, 677), "MVL": (327, 7, 1096, 410),
+                              "MVR": (175, 4, 935, 404), "RV": (285, 187, 1000, 572)}
+"""The same boxes for WoodScape's second car (``cropped_coords["Car2"]`` of the same loader)."""
+WOODSCAPE_SECOND_CAR_FIRST_FRAME = 6054
+"""The first frame id recorded with the second car: the authors' loader takes ``Car1``'s boxes below it
+(``total_car1_images``), ``Car2``'s from it on."""
+WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FIRST_FRAME}": box
+                                             for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
+"""Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
+frame ``N`` on. What ``crop=True`` means for the real dataset."""
+
+# %% [markdown]
+# The readers crop with them:
+
 # %%
 #| default_exp data
 #| export data
@@ -613,25 +669,13 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera, PinholeCamera
-from syndist.scenes import NUM_CLASSES, WOODSCAPE_CAMERAS  # chapter 02's tables of the classes and cameras
-
-WOODSCAPE_SIZE = (1280, 966)
-WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
-                   "RV": (186, 203, 1105, 630)}
-"""Per-camera crop boxes (left, top, right, bottom) on the 1280×966 originals that remove the ego
-vehicle's bumper and body: OmniDet's values for WoodScape's first car (``woodscape_loader.py`` in
-github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size. The
-synthetic world's rig is this car's (``syndist.scenes.woodscape_camera``)."""
-WOODSCAPE_SECOND_CAR_CROPS = {"FV": (160, 272, 1030, 677), "MVL": (327, 7, 1096, 410),
-                              "MVR": (175, 4, 935, 404), "RV": (285, 187, 1000, 572)}
-"""The same boxes for WoodScape's second car (``cropped_coords["Car2"]`` of the same loader)."""
-WOODSCAPE_SECOND_CAR_FIRST_FRAME = 6054
-"""The first frame id recorded with the second car: the authors' loader takes ``Car1``'s boxes below it
-(``total_car1_images``), ``Car2``'s from it on."""
-WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FIRST_FRAME}": box
-                                             for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
-"""Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
-frame ``N`` on. What ``crop=True`` means for the real dataset."""
+from syndist.woodscape import (  # WoodScape's facts: chapter 02's classes and cameras, and the crops
+    NUM_CLASSES,
+    WOODSCAPE_CAMERAS,
+    WOODSCAPE_CAR_CROPS,
+    WOODSCAPE_CROPS,
+    WOODSCAPE_SIZE,
+)
 
 
 class DatasetError(ValueError):
@@ -1355,14 +1399,24 @@ KITTI_SPLITS = {"eigen_benchmark": EIGEN_BENCHMARK}
 (:func:`kitti_split_lines`)."""
 
 # %% [markdown]
+# Earlier versions of the package kept WoodScape's crop boxes in `syndist.data`; the names that moved to
+# `syndist.woodscape` still answer there for one release, with a `DeprecationWarning` (appendix F, §8).
+
+# %%
+#| export data
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.data", dict.fromkeys(
+    ("WOODSCAPE_SECOND_CAR_CROPS", "WOODSCAPE_SECOND_CAR_FIRST_FRAME"), "syndist.woodscape"))
+
+# %% [markdown]
 # Write a tiny dataset in both layouts to a temporary folder, read it back, and batch two cameras with
 # different intrinsics:
 
 # %%
-from syndist.data import (
-    WOODSCAPE_CROPS, KittiRawDataset, WoodScapeDataset, collate, crop_box, crop_boxes, sample_crop,
-)
-from syndist.scenes import GenerateConfig, generate_dataset
+from syndist.data import KittiRawDataset, WoodScapeDataset, collate, crop_box, crop_boxes, sample_crop
+from syndist.woodscape import WOODSCAPE_CROPS
+from syndist.writers import GenerateConfig, generate_dataset
 
 scratch_folder = tempfile.TemporaryDirectory(prefix="syndist_02_")  # removed when the kernel stops
 scratch = Path(scratch_folder.name)

@@ -47,20 +47,11 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
-from syndist.camera import (  # chapter 01 and appendix B
-    THETA_CAP,
-    _coefficients,
-    _lookup,
-    _number,
-    _numbers,
-    _read_calibration,
-    pose_from_quaternion,
-    quaternion_from_rotation,
-    rho,
-    rho_derivative,
-    solve_rho,
-    theta_max_of,
+from syndist.camera import (
+    THETA_CAP, _lookup, _number, _numbers, _read_calibration, pose_from_quaternion, quaternion_from_rotation,
+    rho, theta_max_of,
 )
+from syndist.lens import _coefficients, rho_derivative, solve_rho
 from syndist.grading import check, compare
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, format_shape
 
@@ -165,7 +156,7 @@ def invert_rho_bisection(r, k, theta_max, iterations):
 
 # %%
 #| default_exp camera
-#| export
+#| export lens
 def _chi_floor(dtype: torch.dtype) -> float:
     """ε = tiny^(1/4), the floor of χ in :class:`FisheyeProjection` (3e-10 in float32, 1e-77 in float64)."""
     return torch.finfo(dtype).tiny ** 0.25
@@ -280,7 +271,8 @@ def fisheye_project(
 # fused one. Then the race, forward and backward on a million points.
 
 # %%
-from syndist.camera import fisheye_project, fisheye_project_autograd
+from syndist.camera import fisheye_project
+from syndist.lens import fisheye_project_autograd
 
 generator = torch.Generator().manual_seed(0)
 k_pair = torch.tensor([k_fv, [300.0, 0.0, 0.0, -20.0]], dtype=torch.float64)  # FV, a lens with θ_max < 90°
@@ -390,7 +382,7 @@ print(
 # No loop is back-propagated through.
 
 # %%
-#| export
+#| export lens
 INVERSE_TABLE_SIZE = 16384
 """Number of intervals of the per-camera table of θ(r) = ρ⁻¹(r) that :func:`invert_rho` interpolates."""
 
@@ -624,7 +616,7 @@ def fisheye_unproject(
 # own rounding:
 
 # %%
-from syndist.camera import invert_rho, solve_rho
+from syndist.lens import invert_rho, solve_rho
 
 k64 = torch.tensor([k_fv], dtype=torch.float64)
 tmax = theta_max_of(k64)
@@ -947,19 +939,26 @@ class FisheyeCamera(_Camera):
                             dtype: torch.dtype = torch.float32, device=None,
                             max_angle: float | None = None) -> "FisheyeCamera":
         """One camera fitted to an OpenCV (Kannala–Brandt) calibration ``K``, ``D`` over the lens's field of
-        view (``max_angle``, rad; 95° by default): :func:`fisheye_from_opencv`."""
-        return fisheye_from_opencv(cls, K, D, width, height, extrinsic, max_error, dtype, device,  # noqa: F821
-                                   max_angle=max_angle)
+        view (``max_angle``, rad; 95° by default): :func:`syndist.camera_opencv.fisheye_from_opencv`."""
+        from syndist.camera_opencv import fisheye_from_opencv  # the fit is written in chapter 11
+
+        return fisheye_from_opencv(K, D, width, height, extrinsic, max_error, dtype, device, max_angle=max_angle)
 
     @classmethod
     def from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
                          device=None, max_angle: float | None = None) -> "FisheyeCamera":
-        """One camera from an OpenCV FileStorage calibration file: :func:`fisheye_from_opencv_file`."""
-        return fisheye_from_opencv_file(cls, path, max_error, dtype, device, max_angle=max_angle)  # noqa: F821
+        """One camera from an OpenCV FileStorage calibration file:
+        :func:`syndist.camera_opencv.fisheye_from_opencv_file`."""
+        from syndist.camera_opencv import fisheye_from_opencv_file  # appendix I
+
+        return fisheye_from_opencv_file(path, max_error, dtype, device, max_angle=max_angle)
 
     def to_opencv_fisheye(self, index: int = 0, bound: float = 1.0, step: int = 1):
-        """Camera ``index`` as an OpenCV fisheye calibration (K, D and the fit's report): :func:`fisheye_to_opencv`."""
-        return fisheye_to_opencv(self, index, bound, step)  # noqa: F821
+        """Camera ``index`` as an OpenCV fisheye calibration (K, D and the fit's report):
+        :func:`syndist.camera_opencv.fisheye_to_opencv`."""
+        from syndist.camera_opencv import fisheye_to_opencv  # chapter 11
+
+        return fisheye_to_opencv(self, index, bound, step)
 
     # -- WoodScape ------------------------------------------------------------------------------------------
     @classmethod
@@ -1237,6 +1236,27 @@ class PinholeCamera(_Camera):
 
 
 # %% [markdown]
+# The lens functions (the cells above that work on ρ and its inverse, and chapter 01's) make the module
+# `syndist.lens`, which the classes call. The OpenCV lens fit and the calibration files that the classes'
+# `from_opencv_fisheye`, `from_opencv_file` and `to_opencv_fisheye` call live in `syndist.camera_opencv`
+# (chapter 11, appendix I). Names of either that `syndist.camera` held in earlier versions still answer
+# there, with a `DeprecationWarning` saying where they went (appendix F, §8).
+
+# %%
+#| export
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.camera", {
+    **dict.fromkeys(("rho_derivative", "fisheye_project_autograd", "solve_rho", "FisheyeProjection",
+                     "INVERSE_TABLE_SIZE", "INVERSE_TABLE_CACHE", "invert_rho"), "syndist.lens"),
+    **dict.fromkeys(("OPENCV_MAX_ANGLE", "LensFitReport", "LensFitError", "kannala_brandt_radius",
+                     "kannala_brandt_field_of_view", "fit_woodscape_to_opencv", "fisheye_from_opencv",
+                     "OpenCVFisheye", "fisheye_to_opencv", "read_opencv_fisheye", "write_opencv_fisheye",
+                     "fisheye_from_opencv_file"), "syndist.camera_opencv"),
+})
+
+
+# %% [markdown]
 # ## C.4 · How accurate is the unprojection?
 #
 # The map on the left is the angle between `rays()` of the float32 FV camera (what training uses) and a
@@ -1498,6 +1518,33 @@ def check_size(name: str, value) -> int:
     if not integral or int(value) <= 0:
         raise ValueError(f"{name}: expected an integer > 0, got {value!r}")
     return int(value)
+
+
+def weights_mismatch(expected, weights: Mapping, shown: int = 3, optional=frozenset()) -> str:
+    """What keeps ``weights`` from loading strictly where ``expected`` is: ``""`` when they fit.
+
+    Args:
+        expected: a module, or the state dict it would load (``module.state_dict()``).
+        weights: the state dict offered, ``{key: tensor}``.
+        shown: how many keys of each kind the text names (the rest are counted).
+        optional: keys of ``expected`` that ``weights`` may lack.
+
+    Returns:
+        ``"missing keys: a, b; unexpected keys: c; other shapes: d 2×3 (expected 3×3)"``, the parts that
+        apply, for the message of an error that names the file the weights came from.
+    """
+    own = expected.state_dict() if hasattr(expected, "state_dict") else expected
+    missing = [k for k in own if k not in weights and k not in optional]
+    unexpected = [k for k in weights if k not in own]
+    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})" for k in own
+              if k in weights and isinstance(weights[k], torch.Tensor)
+              and tuple(weights[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
+    return "; ".join(parts)
 
 
 # %% [markdown]

@@ -86,8 +86,30 @@ def general_loss_naive(x: torch.Tensor, alpha: float, scale: float) -> torch.Ten
 # operations instead of some forty.
 
 # %%
-#| default_exp losses
+#| default_exp robust_loss
 #| export
+"""Barron's general and adaptive robust loss (appendix D, for chapter 04's photometric term).
+
+* :func:`general_loss`: ``ρ(x, α, c)``, accurate in value and in its gradient in ``α`` for every ``α``,
+  including near 0 and 2; :func:`general_loss_derivative`: ``∂ρ/∂x``.
+* :func:`log_partition`: ``log Z(α)`` for ``α ∈ [0, 2]``, a spline through a table computed once by quadrature
+  (:func:`make_partition_table`) and stored here.
+* :class:`AdaptiveRobustLoss`: the negative log-likelihood ``ρ + log c + log Z(α)`` with a learnt ``α``.
+
+``syndist.losses`` imports ``general_loss``, ``log_partition`` and ``AdaptiveRobustLoss`` from here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from syndist.validation import check_floating, check_positive, check_shape
+
 # φ(u) = (e^u − 1)/u = Σ_k u^k / (k+1)!, k = 0..8: 1/1!, 1/2!, …, 1/9!.
 _EXPM1_RATIO_SERIES = tuple(1.0 / math.factorial(k + 1) for k in range(9))
 
@@ -285,7 +307,7 @@ compare("growth per decade vs ln(10)/4", torch.tensor(per_decade), torch.full((2
 # $\int (1 + x^2/2)^{-1} dx$), $Z(1) = 2e\,K_1(1)$ (a modified Bessel function) and $Z(2) = \sqrt{2\pi}$. Barron
 # tabulates it once, by numerical integration, and interpolates with a cubic spline at run time; so do we, and
 # the table is produced by the code below (`make_partition_table`) and stored in the package as
-# literal numbers, so that importing `syndist.losses` integrates nothing.
+# literal numbers, so that importing `syndist.robust_loss` integrates nothing.
 #
 # **The integral.** The integrand is even, and for small $\alpha$ its tails fall off only like $2/x^2$: a grid in
 # $x$ would need to reach $10^{16}$. The substitution $x = \sinh s$ turns those tails into $4e^{-s}$, so that
@@ -623,24 +645,24 @@ def log_partition(alpha) -> torch.Tensor:
 # $e^{-\mathrm{NLL}}$ it defines integrates to 1, by another quadrature than the table's.
 
 # %%
-from syndist import losses
+from syndist import robust_loss
 
 start = time.perf_counter()
-recomputed = losses.make_partition_table()
+recomputed = robust_loss.make_partition_table()
 print(f"make_partition_table: {time.perf_counter() - start:.2f} s for {len(recomputed)} knots")
-compare("stored table vs recomputed", torch.tensor(losses._PARTITION_TABLE), torch.tensor(recomputed), atol=1e-12, rtol=0)
+compare("stored table vs recomputed", torch.tensor(robust_loss._PARTITION_TABLE), torch.tensor(recomputed), atol=1e-12, rtol=0)
 
 BESSEL_K1_OF_1 = 0.60190723019723457474  # mpmath.besselk(1, 1), 20 digits
 closed_forms = torch.tensor([math.log(math.pi * math.sqrt(2)), math.log(2 * math.e * BESSEL_K1_OF_1),
                              0.5 * math.log(2 * math.pi)], dtype=torch.float64)
-compare("log Z at α = 0, 1, 2 (closed forms)", losses.log_partition(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)),
+compare("log Z at α = 0, 1, 2 (closed forms)", robust_loss.log_partition(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)),
         closed_forms, atol=1e-10, rtol=0)
 
 between = torch.cat([torch.linspace(0.0005, 1.9995, 97, dtype=torch.float64),
                      2 - torch.logspace(-8, -2, 7, dtype=torch.float64)])
-direct, direct_slope = losses.integrate_log_partition(between)
+direct, direct_slope = robust_loss.integrate_log_partition(between)
 alpha_probe = between.clone().requires_grad_(True)
-spline = losses.log_partition(alpha_probe)
+spline = robust_loss.log_partition(alpha_probe)
 (spline_slope,) = torch.autograd.grad(spline.sum(), alpha_probe)
 compare("log Z: spline vs quadrature", spline.detach(), direct, atol=1e-7, rtol=0)
 compare("d log Z/dα: spline vs quadrature", spline_slope, direct_slope, atol=2e-3, rtol=0)
@@ -769,7 +791,7 @@ class AdaptiveRobustLoss(nn.Module):
 # state dict holds.
 
 # %%
-from syndist.losses import AdaptiveRobustLoss, _inverse_softplus
+from syndist.robust_loss import AdaptiveRobustLoss, _inverse_softplus
 
 residual = torch.linspace(-0.05, 0.05, 11, dtype=torch.float64)
 charbonnier_nll = torch.sqrt((residual / 0.01) ** 2 + 1) - 1 + math.log(0.01) + math.log(2 * math.e * BESSEL_K1_OF_1)

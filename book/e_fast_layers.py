@@ -50,7 +50,7 @@ from syndist.models.attention import (
     local_attention_unfold,
     relative_embeddings,
 )
-from syndist.models.pac import _check_pac_inputs, pixel_adaptive_conv2d_reference
+from syndist.models.pac import check_pac_inputs, pixel_adaptive_conv2d_reference
 from syndist.models.resnet import AttentionPlacement, ResNetEncoder
 
 torch.manual_seed(0)
@@ -661,7 +661,7 @@ def _apply(function, x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
     Under autocast (mixed precision, any device) the layer computes in float32 with autocast off: squared
     feature distances and the exponential are not safe in half precision.
     """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    sigma = check_pac_inputs(x, guide, weight, bias, sigma)
     device = x.device.type
     if torch.is_autocast_enabled(device):
         with torch.autocast(device, enabled=False):

@@ -52,7 +52,7 @@ from syndist.models.syndistnet import SynDistNet
 from syndist.masking import MovingObjectMasking
 from syndist.config import FRAME_KEYS, DataConfig, OptimConfig, TrainConfig
 from syndist.objective import SynDistObjective
-from syndist.scenes import CLASS_COLOURS
+from syndist.woodscape import CLASS_COLOURS
 from syndist.train import build_optimizer, learning_rate, parameter_groups, scheduled_steps
 from syndist.optim import Ranger
 from syndist.validation import check_positive, check_shape, value_checks
@@ -76,6 +76,7 @@ import json
 import math
 import types
 import typing
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -368,6 +369,19 @@ def _convert(key: str, kind, value):
     raise ConfigError(f"{key}: cannot read a value of type {_type_name(kind)}")
 
 
+def _renamed_keys(config_type: type, data: Mapping, prefix: str) -> Mapping:
+    """``data`` with the old keys of ``config_type.RENAMED_FIELDS`` (``{old: new}``) read as the new ones,
+    each with a ``DeprecationWarning``; both names at once are a :class:`ConfigError`."""
+    for old, new in getattr(config_type, "RENAMED_FIELDS", {}).items():
+        if old in data:
+            if new in data:
+                raise ConfigError(f"{prefix}{old}: the old name of {prefix}{new}, given beside it; keep {prefix}{new}")
+            warnings.warn(f"{prefix}{old} is now {prefix}{new}; the old key is read for one release",
+                          DeprecationWarning, stacklevel=3)
+            data = {(new if key == old else key): value for key, value in data.items()}
+    return data
+
+
 def config_from_dict(config_type: type = None, data: Mapping | None = None, prefix: str = ""):
     """Build a (nested) configuration dataclass from a mapping; missing keys keep their defaults.
 
@@ -376,7 +390,7 @@ def config_from_dict(config_type: type = None, data: Mapping | None = None, pref
             message beginning with the dotted key (``optim.lr: expected a number, got 'fast'``).
     """
     config_type = config_type or TrainConfig
-    data = data or {}
+    data = _renamed_keys(config_type, data or {}, prefix)
     hints = typing.get_type_hints(config_type)
     names = [f.name for f in dataclasses.fields(config_type) if f.init]
     unknown = [k for k in data if k not in names]
@@ -468,6 +482,17 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
     return config_from_dict(TrainConfig, apply_overrides(data, overrides))
+
+
+# %% [markdown]
+# The sections of a `TrainConfig`, and how many settings each holds:
+
+# %%
+for section in dataclasses.fields(TrainConfig):
+    kind = section.type if isinstance(section.type, str) else getattr(section.type, "__name__", section.type)
+    count = len(dataclasses.fields(section.default_factory())) if section.default_factory is not dataclasses.MISSING else 1
+    print(f"{section.name:12s} {str(kind):18s} {count:3d} setting{'s' if count > 1 else ''}")
+check(all(f.metadata.get("help") for f in dataclasses.fields(DataConfig)), "every data setting says what it is for")
 
 
 # %% [markdown]
@@ -622,7 +647,7 @@ def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool | Map
     """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader
     crops a ``syndist generate`` folder (``crop``: ``data.crop``; ``True`` is the first car's box)."""
     from syndist.data import image_crop
-    from syndist.scenes import woodscape_camera
+    from syndist.woodscape import woodscape_camera
 
     camera = woodscape_camera(name)
     box = image_crop(name, camera.width, camera.height, crop, "synthetic")
@@ -867,9 +892,11 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
 # %%
 #| export checkpoint
 """Checkpoints (appendix F): a run's state saved and loaded, its random states, its optimiser's state
-regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed.
+regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed, and
+the trained network (and objective) of a checkpoint loaded back.
 """
 
+import dataclasses
 import json
 import os
 import random
@@ -879,6 +906,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+
+from syndist.config import ConfigError, TrainConfig, config_from_dict
+from syndist.models.syndistnet import SynDistNet
+from syndist.objective import SynDistObjective
+from syndist.validation import weights_mismatch
 
 CHECKPOINT_FORMAT = "syndist-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -1098,6 +1130,8 @@ class TrainingOutOfMemoryError(RuntimeError):
     micro-batch size and what to change."""
 
 
+# %%
+#| export pipeline
 def to_device(batch: Mapping, device: torch.device, channels_last: bool = False) -> dict:
     """Tensors and cameras of a batch on ``device`` (images channels-last when asked)."""
     out = {}
@@ -1110,6 +1144,35 @@ def to_device(batch: Mapping, device: torch.device, channels_last: bool = False)
             value = value.to(device, non_blocking=True)
         out[key] = value
     return out
+
+
+# %% [markdown]
+# The validation's measures (the paragraph above) make a module of their own, `syndist.evaluation`, with
+# the evaluation of a checkpoint and the baselines of section 6.
+
+# %%
+#| export evaluation
+"""Measuring a network (appendix F): Eigen's distance measures and mIoU over a loader, the objective's
+photometric term on validation pairs, the evaluation of a checkpoint against the row-median and constant
+baselines, on one process or several.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+
+from syndist.checkpoint import load_model, trained_objective
+from syndist.config import TrainConfig
+from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator, _all_reduce
+from syndist.models.syndistnet import SynDistNet
+from syndist.objective import SynDistObjective
+from syndist.pipeline import build_dataset, make_loader, to_device
+from syndist.validation import check_shape
 
 
 def evaluation_cap(config: TrainConfig) -> float:
@@ -1240,7 +1303,6 @@ def photometric_validation(objective: SynDistObjective, loader, device: torch.de
         ``{"photometric": mean over images}`` (summed over the processes of a distributed run), or ``{}``
         for a network without a distance head or batches without a previous frame.
     """
-    from syndist.metrics import _all_reduce
 
     if not objective.config.model.use_distance_head:
         return {}
@@ -1266,6 +1328,11 @@ def photometric_validation(objective: SynDistObjective, loader, device: torch.de
     return {"photometric": float(total[0] / total[1])} if total[1] else {}
 
 
+# %% [markdown]
+# TensorBoard's panels (the paragraph on TensorBoard above) come from hooks on the step's own modules.
+
+# %%
+#| export
 class TrainingPanels:
     """What TensorBoard's image panels show of one training step, kept while the step runs.
 
@@ -1336,77 +1403,17 @@ class TrainingPanels:
         return list(panels)
 
 
-class Trainer:
-    """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
+# %% [markdown]
+# A run's state (section 4's checkpoints, from the trainer's side): `state_dict` holds everything that
+# continues a run exactly, `save` writes it after reading back the steps not yet checked, and `resume`
+# restores it, cutting the log back to the checkpoint's step.
 
-    ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
-    ends it; ``resume(path)`` first continues a checkpoint exactly. ``train_dataset`` and ``val_dataset``
-    replace the datasets that ``config.data`` describes (any dataset with the WoodScape reader's items).
-    ``pretrained=False`` builds the networks without ``model.pretrained``'s ImageNet weights, for a
-    checkpoint's to replace (``train`` resuming: the file is then not read).
-    The run folder ``run.out`` receives ``config.yaml``, ``log.jsonl`` (one JSON object per log line and
-    per evaluation) and ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
-    """
+# %%
+#| export
+class _Checkpointing:
+    """The part of :class:`Trainer` that saves and restores a run: its complete state, written atomically
+    and read back so that a resumed run continues exactly."""
 
-    def __init__(self, config: TrainConfig, distributed: Distributed | None = None, train_dataset=None,
-                 val_dataset=None, pretrained: bool = True) -> None:
-        self.config = c = config
-        self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
-        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-        self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
-                                                    cuda=d.device.type == "cuda", load=load)
-        torch.set_num_threads(self.threads)
-        self.out = Path(c.run.out)
-        # The data: a seeded global order, micro-batches of it per process.
-        micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
-        if train_dataset is None:
-            train_dataset = build_dataset(c.data, c.data.train_split)
-        self._report_stationary(train_dataset, "training")
-        self.val_dataset = val_dataset
-        self.train_set = TrainingSamples(train_dataset, c.data, c.run.seed, train=True)
-        self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
-                                          seed=c.run.seed)
-        self.accumulation = self.sampler.accumulation
-        # One loader for the whole run (its workers persist; each epoch only re-seeds the sampler).
-        self.train_loader = make_loader(self.train_set, EpochIndices(self.sampler), workers=self.workers,
-                                        device=d.device)
-        # The networks and every learnt loss parameter, in one module.
-        torch.manual_seed(c.run.seed)  # the same initial weights in every process
-        # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
-        built = c if pretrained else dataclasses.replace(c, model=dataclasses.replace(c.model, pretrained=None))
-        self.objective = SynDistObjective(built).to(d.device)
-        torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
-        random.seed(c.run.seed + d.rank)
-        np.random.seed(c.run.seed + d.rank)
-        if c.run.channels_last:
-            self.objective = self.objective.to(memory_format=torch.channels_last)
-        self.model = self.objective
-        if d.enabled:
-            self.model = nn.parallel.DistributedDataParallel(self.objective)
-        if c.run.compile:
-            self.model = torch.compile(self.model)
-        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
-        self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
-        self.masking = None
-        if c.masking.use_masking and c.model.use_semantic_head:
-            self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
-        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
-        self.unread: list[dict] = []  # the steps whose numbers are still on the device (read_back)
-        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
-        self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
-        self.history: list[dict] = []
-        self.tensorboard = None
-        if c.run.tensorboard and d.is_main:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
-                                   "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
-            self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
-        self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
-        self.val_loader = self.validation_loader()  # before anything is written: a broken split stops here
-
-    # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything to continue exactly: weights (unwrapped), α and σ, optimiser with Lookahead's slow
         weights, scaler, masking, counters, random states and the configuration (the mask's sums count the
@@ -1462,68 +1469,35 @@ class Trainer:
             old.unlink()
         return path
 
-    # -- one update --------------------------------------------------------------------------------
-    def _autocast(self):
-        precision = self.config.run.precision
-        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
-        return torch.autocast(self.dist.device.type, dtype=dtype, enabled=dtype is not None)
 
-    def _all_finite(self, loss: torch.Tensor) -> bool:
-        """Whether the loss is finite in every process (one tiny all-reduce: a sync point)."""
-        flag = torch.isfinite(loss.detach()).float().reshape(1)
-        if self.dist.enabled:
-            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-        return bool(flag.item())
+# %% [markdown]
+# What a run says: `read_back` fetches the numbers of every step since the last read in one transfer, on
+# log steps; the log lines, the mask's shares per epoch, and the errors that stop a run with a message
+# naming the step (a non-finite loss, running out of memory) are written from them.
 
-    def train_step(self, micro_batches: Sequence[Mapping], read: bool = True) -> dict:
-        """One update from this process's micro-batches: forward, backward (gradients averaged over
-        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate.
+# %%
+#| export
+class _Logging:
+    """The part of :class:`Trainer` that tells what happens: the steps' numbers read back from the device on
+    log steps, the log file and the progress line, the dynamic mask's shares, and the errors that stop a run."""
 
-        Nothing is read back from the device, so that a GPU never waits for the host: the value checks of
-        the functions the step calls are off (``syndist.validation.value_checks``; ``run.debug_checks``
-        turns them on) and the loss's terms stay on the device until a step with ``read`` (the loop's log
-        steps) or :meth:`read_back` reads them, with those of every step before it, in one go. With
-        ``run.debug_checks`` or ``run.nan_policy=skip`` the loss's finiteness is read after each forward pass,
-        before its backward.
+    def _print(self, text: str) -> None:
+        if self.dist.is_main:
+            print(f"syndist train: {text}", file=sys.stderr, flush=True)
 
-        Returns:
-            ``lr`` and, with ``read``, the loss and its terms averaged over the micro-batches (floats);
-            ``{"skipped": 1.0}`` for an update the NaN policy skipped.
-        """
-        c = self.config
-        per_epoch = self.sampler.batches_per_epoch
-        lr = learning_rate(c, self.step, per_epoch)
-        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
-            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
-        self.objective.train()
-        check = c.run.debug_checks or c.run.nan_policy == "skip"
-        terms_of: list[dict[str, torch.Tensor]] = []  # each micro-batch's loss and terms, on the device
-        with value_checks(c.run.debug_checks):
-            for i, batch in enumerate(micro_batches):
-                batch = to_device(batch, self.dist.device, c.run.channels_last)
-                # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
-                index = self.dist.rank * self.accumulation + i
-                seed = c.run.seed * 1_000_003 + self.step * 1009 + index
-                generator = torch.Generator(self.dist.device).manual_seed(seed)
-                last = i == len(micro_batches) - 1
-                sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
-                with sync:
-                    with self._autocast():
-                        loss, terms = self.model(batch, masking=self.masking, generator=generator)
-                    if check and not self._all_finite(loss):
-                        return self._non_finite(terms)
-                    self.scaler.scale(loss / len(micro_batches)).backward()
-                terms_of.append({"loss": loss.detach(), **terms})
-            if c.optim.grad_clip_norm is not None:
-                self.scaler.unscale_(self.optimizer)
-                nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-            self.optimizer.zero_grad(set_to_none=True)
-        self.unread.append({"step": self.step, "lr": lr, "terms": terms_of})
-        self.step += 1
-        self.skipped = 0
-        return self.read_back()[-1] if read else {"lr": lr}
+    def _log(self, record: dict) -> None:
+        self.history.append(record)
+        if self.dist.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
+                file.write(json.dumps(record) + "\n")
+            if self.tensorboard is not None:
+                section = "eval" if "eval" in record else "mask" if "mask" in record else None
+                values = record[section] if section else record
+                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
+                for key, value in values.items():
+                    if isinstance(value, (int, float)) and key not in ("step", "epoch"):
+                        self.tensorboard.add_scalar(prefix + key, value, record["step"])
 
     def read_back(self) -> list[dict]:
         """Read the numbers of the steps not read yet back from the device, all in one transfer (a
@@ -1594,7 +1568,7 @@ class Trainer:
             remedies.append("run.precision=bf16 (activations in half the memory)")
         if not c.run.channels_last:
             remedies.append("run.channels_last=true")
-        remedies.append("smaller images (data.width, data.height) or a smaller encoder (model.depth)")
+        remedies.append("smaller images (data.width, data.height) or a smaller encoder (model.encoder_depth)")
         last = latest_checkpoint(self.out)
         kept = f"the last checkpoint, {last}, is kept" if last is not None else "no checkpoint was written yet"
         reason = str(error).strip().splitlines()[0][:160] if str(error).strip() else type(error).__name__
@@ -1605,55 +1579,6 @@ class Trainer:
             f"data.batch_size={batch}: {self.accumulation} micro-batch(es) per update{spread}); {kept} and "
             f"nothing was saved after it. Set (--set) {'; or '.join(remedies)}; then continue with "
             f"--resume auto. ({reason})")
-
-    def _evaluate(self, loader) -> dict:
-        """``evaluate_model`` on the validation loader (the distance measures where the data has ground
-        truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
-        the out-of-memory message of a step. The steps not read yet are read back first."""
-        self.read_back()
-        try:
-            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
-            result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
-            return result
-        except torch.cuda.OutOfMemoryError as error:
-            raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
-
-    # -- the loop ----------------------------------------------------------------------------------
-    def _print(self, text: str) -> None:
-        if self.dist.is_main:
-            print(f"syndist train: {text}", file=sys.stderr, flush=True)
-
-    def _log(self, record: dict) -> None:
-        self.history.append(record)
-        if self.dist.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
-                file.write(json.dumps(record) + "\n")
-            if self.tensorboard is not None:
-                section = "eval" if "eval" in record else "mask" if "mask" in record else None
-                values = record[section] if section else record
-                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
-                for key, value in values.items():
-                    if isinstance(value, (int, float)) and key not in ("step", "epoch"):
-                        self.tensorboard.add_scalar(prefix + key, value, record["step"])
-
-    def batches(self) -> Iterator[list[dict]]:
-        """This process's micro-batches of each update, epoch after epoch, from the current position, from
-        the one loader of the run (``train_loader``: the sampler is set to each epoch in turn)."""
-        while self.epoch < self.config.schedule.epochs:
-            self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
-            self.train_set.epoch = self.epoch
-            group = []
-            for batch in self.train_loader:
-                group.append(batch)
-                if len(group) == self.accumulation:
-                    yield group
-                    group = []
-            if self.masking is not None:
-                self._log_mask_epoch()
-                self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
-                self.masking.end_epoch()
-            self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def _count_mask(self, record: Mapping) -> None:
         """Add one update's share of pixels and images that μ removed to the running epoch's sums."""
@@ -1674,6 +1599,36 @@ class Trainer:
             "active": self.masking.active, "threshold": self.masking.threshold,
             "updates": self.mask_sums["steps"], "partial": partial}})
         self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}
+
+
+# %% [markdown]
+# The data side of the loop: `batches` cuts the seeded global order into each update's micro-batches,
+# epoch after epoch; the validation loader is built once, before anything is written, so that a broken
+# split stops the run at its start.
+
+# %%
+#| export
+class _Data:
+    """The part of :class:`Trainer` that feeds it: the micro-batches of each update in the global order,
+    the validation loader and the evaluation of the validation split."""
+
+    def batches(self) -> Iterator[list[dict]]:
+        """This process's micro-batches of each update, epoch after epoch, from the current position, from
+        the one loader of the run (``train_loader``: the sampler is set to each epoch in turn)."""
+        while self.epoch < self.config.schedule.epochs:
+            self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
+            self.train_set.epoch = self.epoch
+            group = []
+            for batch in self.train_loader:
+                group.append(batch)
+                if len(group) == self.accumulation:
+                    yield group
+                    group = []
+            if self.masking is not None:
+                self._log_mask_epoch()
+                self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
+                self.masking.end_epoch()
+            self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def validation_loader(self):
         """This process's share of the validation split (every ``world_size``-th sample; the metrics'
@@ -1702,6 +1657,157 @@ class Trainer:
             total = len(stationary) + len(dataset)
             self._print(f"{split}: left out {len(stationary)} of {total} pairs slower than "
                         f"{dataset.min_speed_kmh:g} km/h, standing still (data.min_speed_kmh)")
+
+    def _evaluate(self, loader) -> dict:
+        """``evaluate_model`` on the validation loader (the distance measures where the data has ground
+        truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
+        the out-of-memory message of a step. The steps not read yet are read back first."""
+        self.read_back()
+        try:
+            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
+            result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
+            return result
+        except torch.cuda.OutOfMemoryError as error:
+            raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
+
+
+# %% [markdown]
+# The `Trainer` itself: it builds the run (data, networks, optimiser, masking) and holds the step and the
+# loop; the three parts above give it its state, its log and its data.
+
+# %%
+#| export
+class Trainer(_Checkpointing, _Logging, _Data):
+    """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
+
+    ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
+    ends it; ``resume(path)`` first continues a checkpoint exactly. ``train_dataset`` and ``val_dataset``
+    replace the datasets that ``config.data`` describes (any dataset with the WoodScape reader's items).
+    ``pretrained=False`` builds the networks without ``model.pretrained``'s ImageNet weights, for a
+    checkpoint's to replace (``train`` resuming: the file is then not read).
+    The run folder ``run.out`` receives ``config.yaml``, ``log.jsonl`` (one JSON object per log line and
+    per evaluation) and ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
+    """
+
+    def __init__(self, config: TrainConfig, distributed: Distributed | None = None, train_dataset=None,
+                 val_dataset=None, pretrained: bool = True) -> None:
+        self.config = c = config
+        self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+        self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
+                                                    cuda=d.device.type == "cuda", load=load)
+        torch.set_num_threads(self.threads)
+        self.out = Path(c.run.out)
+        # The data: a seeded global order, micro-batches of it per process.
+        micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
+        if train_dataset is None:
+            train_dataset = build_dataset(c.data, c.data.train_split)
+        self._report_stationary(train_dataset, "training")
+        self.val_dataset = val_dataset
+        self.train_set = TrainingSamples(train_dataset, c.data, c.run.seed, train=True)
+        self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
+                                          seed=c.run.seed)
+        self.accumulation = self.sampler.accumulation
+        # One loader for the whole run (its workers persist; each epoch only re-seeds the sampler).
+        self.train_loader = make_loader(self.train_set, EpochIndices(self.sampler), workers=self.workers,
+                                        device=d.device)
+        # The networks and every learnt loss parameter, in one module.
+        torch.manual_seed(c.run.seed)  # the same initial weights in every process
+        # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
+        built = c if pretrained else dataclasses.replace(c, model=dataclasses.replace(c.model, pretrained=None))
+        self.objective = SynDistObjective(built).to(d.device)
+        torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
+        random.seed(c.run.seed + d.rank)
+        np.random.seed(c.run.seed + d.rank)
+        if c.run.channels_last:
+            self.objective = self.objective.to(memory_format=torch.channels_last)
+        self.model = self.objective
+        if d.enabled:
+            self.model = nn.parallel.DistributedDataParallel(self.objective)
+        if c.run.compile:
+            self.model = torch.compile(self.model)
+        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
+        self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
+        self.masking = None
+        if c.masking.use_masking and c.model.use_semantic_head:
+            self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
+        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.unread: list[dict] = []  # the steps whose numbers are still on the device (read_back)
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
+        self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
+        self.history: list[dict] = []
+        self.tensorboard = None
+        if c.run.tensorboard and d.is_main:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
+                                   "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
+            self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
+        self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
+        self.val_loader = self.validation_loader()  # before anything is written: a broken split stops here
+
+    def _autocast(self):
+        precision = self.config.run.precision
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+        return torch.autocast(self.dist.device.type, dtype=dtype, enabled=dtype is not None)
+
+    def _all_finite(self, loss: torch.Tensor) -> bool:
+        """Whether the loss is finite in every process (one tiny all-reduce: a sync point)."""
+        flag = torch.isfinite(loss.detach()).float().reshape(1)
+        if self.dist.enabled:
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        return bool(flag.item())
+
+    def train_step(self, micro_batches: Sequence[Mapping], read: bool = True) -> dict:
+        """One update from this process's micro-batches: forward, backward (gradients averaged over
+        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate.
+
+        Nothing is read back from the device, so that a GPU never waits for the host: the value checks of
+        the functions the step calls are off (``syndist.validation.value_checks``; ``run.debug_checks``
+        turns them on) and the loss's terms stay on the device until a step with ``read`` (the loop's log
+        steps) or :meth:`read_back` reads them, with those of every step before it, in one go. With
+        ``run.debug_checks`` or ``run.nan_policy=skip`` the loss's finiteness is read after each forward pass,
+        before its backward.
+
+        Returns:
+            ``lr`` and, with ``read``, the loss and its terms averaged over the micro-batches (floats);
+            ``{"skipped": 1.0}`` for an update the NaN policy skipped.
+        """
+        c = self.config
+        per_epoch = self.sampler.batches_per_epoch
+        lr = learning_rate(c, self.step, per_epoch)
+        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
+            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
+        self.objective.train()
+        check = c.run.debug_checks or c.run.nan_policy == "skip"
+        terms_of: list[dict[str, torch.Tensor]] = []  # each micro-batch's loss and terms, on the device
+        with value_checks(c.run.debug_checks):
+            for i, batch in enumerate(micro_batches):
+                batch = to_device(batch, self.dist.device, c.run.channels_last)
+                # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
+                index = self.dist.rank * self.accumulation + i
+                seed = c.run.seed * 1_000_003 + self.step * 1009 + index
+                generator = torch.Generator(self.dist.device).manual_seed(seed)
+                last = i == len(micro_batches) - 1
+                sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
+                with sync:
+                    with self._autocast():
+                        loss, terms = self.model(batch, masking=self.masking, generator=generator)
+                    if check and not self._all_finite(loss):
+                        return self._non_finite(terms)
+                    self.scaler.scale(loss / len(micro_batches)).backward()
+                terms_of.append({"loss": loss.detach(), **terms})
+            if c.optim.grad_clip_norm is not None:
+                self.scaler.unscale_(self.optimizer)
+                nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.unread.append({"step": self.step, "lr": lr, "terms": terms_of})
+        self.step += 1
+        self.skipped = 0
+        return self.read_back()[-1] if read else {"lr": lr}
 
     def fit(self) -> dict:
         """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end.
@@ -1944,6 +2050,90 @@ def per_image_monodepth2_metrics(pred: torch.Tensor, gts: Sequence[torch.Tensor 
 
 
 # %% [markdown]
+# Over a dataset the measures are summed image by image and divided once at the end, in every process of a
+# distributed run alike: the accumulators below keep the sums (and, for mIoU, the confusion matrix), add
+# them across the processes, and give the means. `DistanceAccumulator` measures by either protocol.
+
+# %%
+#| hide
+# chapter 09's measures, which the accumulators sum (in the package they are in the same module)
+from syndist.metrics import DISTANCE_METRICS, IoU, confusion_matrix, iou_from_confusion, per_image_distance_metrics
+
+# %%
+#| export metrics
+def _all_reduce(tensor: torch.Tensor) -> torch.Tensor:
+    """Sum a CPU tensor over the processes of a ``torch.distributed`` run (itself when there is none)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return tensor
+    moved = tensor.to("cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(moved)
+    return moved.cpu()
+
+
+class DistanceAccumulator:
+    """Sums per-image distance measures over a dataset; :meth:`compute` gives their means.
+
+    Args:
+        max_distance, median_scaling: as for :func:`distance_metrics`.
+        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
+            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
+            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
+            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
+    """
+
+    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
+        self.sums = torch.zeros(7, dtype=torch.float64)
+        self.images = 0
+        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
+               mask: torch.Tensor | None = None) -> None:
+        if self.protocol == "monodepth2":
+            if mask is not None:
+                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
+                                 "expected None")
+            gts = [None if g is None else g.detach().cpu() for g in gt]
+            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
+                                                           self.median_scaling)
+            self.skipped += sum(g is None for g in gts)
+        else:
+            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
+                                                         None if mask is None else mask.cpu(), self.median_scaling)
+        self.sums += values[counted].sum(dim=0)
+        self.images += int(counted.sum())
+
+    def compute(self) -> dict[str, float]:
+        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
+        protocol also ``skipped``, the frames that had no ground truth."""
+        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
+        total = _all_reduce(torch.cat([self.sums, counts]))
+        images = int(total[7])
+        mean = total[:7] / images if images else torch.full((7,), float("nan"))
+        out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
+        out["images"] = images
+        if self.protocol == "monodepth2":
+            out["skipped"] = int(total[8])
+        return out
+
+
+class ConfusionAccumulator:
+    """Sums the confusion matrix over a dataset; :meth:`compute` gives the :class:`IoU`."""
+
+    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
+        self.num_classes, self.ignore_index = num_classes, ignore_index
+        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.int64)
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
+        self.confusion += confusion_matrix(pred.detach(), gt.detach(), self.num_classes, self.ignore_index)
+
+    def compute(self) -> IoU:
+        return iou_from_confusion(_all_reduce(self.confusion.clone()))
+
+
+# %% [markdown]
 # On a 1242×375 ground truth, Garg's crop is the box that monodepth2's training script hard-codes for its
 # validation (rows 153 to 370, columns 44 to 1196):
 
@@ -1957,25 +2147,7 @@ check((int(crop_rows[0]), int(crop_rows[-1]), int(crop_columns[0]), int(crop_col
 print(f"{box.float().mean():.1%} of the pixels are inside the crop")
 
 # %%
-#| export
-def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], shown: int = 3) -> str:
-    """What keeps ``module.load_state_dict(weights)`` from loading strictly: the missing and unexpected keys
-    and the tensors of another shape, the first ``shown`` of each; ``""`` when the weights fit."""
-    from syndist.validation import format_shape
-
-    own = module.state_dict()
-    missing = [k for k in own if k not in weights]
-    unexpected = [k for k in weights if k not in own]
-    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})"
-              for k in own if k in weights and tuple(weights[k].shape) != tuple(own[k].shape)]
-    parts = []
-    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
-        if items:
-            more = f" and {len(items) - shown} more" if len(items) > shown else ""
-            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
-    return "; ".join(parts)
-
-
+#| export checkpoint
 def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
     """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
 
@@ -2008,6 +2180,25 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tu
     return model.to(device).eval(), config
 
 
+def trained_objective(checkpoint: str | Path, device: str | torch.device = "cpu") -> SynDistObjective | None:
+    """The whole training objective of a checkpoint (network, pose network, learnt loss parameters), built
+    without its ImageNet initialisation like :func:`load_model`, in eval mode; ``None`` for a checkpoint
+    whose weights are the distance network's alone."""
+    state = load_checkpoint(checkpoint)
+    config = config_from_dict(TrainConfig, state["config"])
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, pretrained=None))
+    objective = SynDistObjective(config)
+    if weights_mismatch(objective, state["objective"]):
+        return None
+    objective.load_state_dict(state["objective"])
+    return objective.to(device).eval()
+
+
+# %% [markdown]
+# Evaluating a checkpoint, and the baselines any network must beat.
+
+# %%
+#| export evaluation
 def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
     """Two predictions that need no network, fitted on ``dataset``'s ground truth (valid pixels ≤ the cap):
 
@@ -2105,20 +2296,6 @@ def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, 
     return results
 
 
-def trained_objective(checkpoint: str | Path, device: str | torch.device = "cpu") -> SynDistObjective | None:
-    """The whole training objective of a checkpoint (network, pose network, learnt loss parameters), built
-    without its ImageNet initialisation like :func:`load_model`, in eval mode; ``None`` for a checkpoint
-    whose weights are the distance network's alone."""
-    state = load_checkpoint(checkpoint)
-    config = config_from_dict(TrainConfig, state["config"])
-    config = dataclasses.replace(config, model=dataclasses.replace(config.model, pretrained=None))
-    objective = SynDistObjective(config)
-    if weights_mismatch(objective, state["objective"]):
-        return None
-    objective.load_state_dict(state["objective"])
-    return objective.to(device).eval()
-
-
 def evaluation_notes(results: Mapping[str, Mapping[str, float]]) -> list[str]:
     """What an evaluation could not measure, one sentence per method: the images without distance ground
     truth, and which measures stand in for the distance ones."""
@@ -2174,6 +2351,27 @@ def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "
             for name, prediction in fitted.items()}
 
 
+# %% [markdown]
+# Prediction: distance and segmentation maps of image files, as `syndist predict` writes them.
+
+# %%
+#| export predict
+"""Prediction with a trained checkpoint (appendices F and I): images, folders and recordings, to the
+distance and segmentation files that ``syndist predict`` writes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from syndist.checkpoint import load_model
+from syndist.woodscape import CLASS_COLOURS
+
+
 def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax: float = 40.0) -> np.ndarray:
     """``H×W`` numbers → ``H×W×3`` uint8 RGB through a matplotlib colour map."""
     import matplotlib
@@ -2184,7 +2382,7 @@ def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax
 
 SEMANTIC_COLOURS = CLASS_COLOURS
 """RGB colours of WoodScape's ten classes (void, road, lanemarks, curb, person, rider, vehicles, bicycle,
-motorcycle, traffic sign): ``syndist.scenes.CLASS_COLOURS`` (chapter 02's table), the same array."""
+motorcycle, traffic sign): ``syndist.woodscape.CLASS_COLOURS`` (chapter 02's table), the same array."""
 
 
 @torch.no_grad()
@@ -2204,7 +2402,7 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     import cv2
 
     from syndist.data import image_crop, image_tensor, read_image
-    from syndist.scenes import encode_range
+    from syndist.writers import encode_range
 
     model, config = load_model(checkpoint, device)
     out = Path(out)
@@ -2230,6 +2428,8 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
             cv2.imwrite(str(target), image[..., ::-1] if image.ndim == 3 else image)
             written.append(target)
     return written
+
+
 # %% [markdown]
 # ## 7 · Checks
 #
@@ -2237,7 +2437,10 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
 # with two each. The figure shows which sample each micro-batch of the first two updates holds.
 
 # %%
-from syndist.train import GlobalBatchSampler, choose_threads, config_from_dict, config_to_dict, load_config
+from syndist.pipeline import GlobalBatchSampler
+from syndist.train import choose_threads
+from syndist.config import config_to_dict
+from syndist.config import config_from_dict, load_config
 
 one = list(GlobalBatchSampler(24, batch_size=8, micro_batch_size=2, seed=1))
 two = [list(GlobalBatchSampler(24, 8, 2, rank=r, world_size=2, seed=1)) for r in range(2)]
@@ -2378,6 +2581,105 @@ print(f"one step: {reads[False]['syndist']} reads by syndist, {reads[False]['tor
       f"(its CPU step counters); with run.debug_checks: {reads[True]['syndist']} by syndist")
 check(reads[False]["syndist"] == 0, "a step that is not a log step reads nothing back")
 check(reads[True]["syndist"] > 0, "run.debug_checks reads the checks' values back")
+
+# %% [markdown]
+# ## 8 · Names that moved
+#
+# As the package grew, some of its functions moved into modules of their own (the OpenCV lens fit out of
+# `syndist.camera`, the renderer out of `syndist.scenes`, …). Code written against the old place keeps
+# working for one release: the old module answers the old name through a module-level `__getattr__`
+# ([PEP 562](https://peps.python.org/pep-0562/)) that imports it from its new module and issues a
+# `DeprecationWarning` saying where it went. Python calls that function only for a name the module does
+# not define, so nothing costs anything until an old name is used.
+
+# %%
+#| export moved
+"""Old names of syndist that moved to another module, still answered for one release with a warning."""
+
+from __future__ import annotations
+
+import importlib
+import warnings
+from collections.abc import Callable, Mapping
+
+
+def moved_names(module: str, names: Mapping[str, str]) -> Callable[[str], object]:
+    """A module-level ``__getattr__`` (PEP 562) for names of ``module`` that now live elsewhere.
+
+    Args:
+        module: the old module's name, e.g. ``"syndist.camera"``.
+        names: ``{old name: new module}``; the name is the same in the new module.
+
+    Returns:
+        A function to bind as ``__getattr__`` in the old module: it returns the object from its new
+        module with a ``DeprecationWarning`` naming both places, and raises ``AttributeError`` for any
+        other name, as a module without it would.
+    """
+    def __getattr__(name: str) -> object:
+        target = names.get(name)
+        if target is None:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        warnings.warn(f"{module}.{name} has moved to {target}.{name}; the old name is kept for one release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(target), name)
+    return __getattr__
+
+
+# %%
+import types
+import warnings as _warnings
+
+old = types.ModuleType("old_place")
+old.__getattr__ = moved_names("old_place", {"sqrt": "math"})
+with _warnings.catch_warnings(record=True) as caught:
+    _warnings.simplefilter("always")
+    root = old.sqrt(16.0)
+check(root == 4.0 and caught and "moved to math.sqrt" in str(caught[0].message),
+      "an old name answers, with a warning naming its new place")
+try:
+    old.cosine
+    check(False, "an unknown name raises AttributeError")
+except AttributeError as error:
+    check("has no attribute 'cosine'" in str(error), "an unknown name raises AttributeError")
+
+# %% [markdown]
+# The training module held, in earlier versions, the configuration, the objective, the data pipeline,
+# the checkpoints, the evaluation and the prediction, and answered for the names it imported from elsewhere;
+# each now lives in its own module, and `syndist.train` keeps the schedule, the processes and the `Trainer`.
+# The old names still answer there, with a warning naming the new place:
+
+# %%
+#| export train
+from syndist.moved import moved_names  # noqa: E402 (the old names answer last)
+
+__getattr__ = moved_names("syndist.train", {
+    **dict.fromkeys(("CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "load_model",
+                     "trained_objective"), "syndist.checkpoint"),
+    **dict.fromkeys(("ConfigError", "DataConfig", "FRAME_KEYS", "MTLConfig", "RunConfig", "apply_overrides",
+                     "config_from_dict", "load_config"), "syndist.config"),
+    **dict.fromkeys(("evaluate_baselines", "evaluate_checkpoint", "evaluation_notes", "format_table",
+                     "median_baselines", "median_scale", "recording_has_metric_scale", "use_median_scaling"),
+                    "syndist.evaluation"),
+    **dict.fromkeys(("invert_pose", "pose_from_axis_angle", "view_synthesis"), "syndist.geometry"),
+    **dict.fromkeys(("LossConfig", "PhotometricLoss", "distance_consistency_loss", "multiscale_smoothness_loss",
+                     "rescale_translation", "total_loss", "velocity_loss"), "syndist.losses"),
+    **dict.fromkeys(("MaskingConfig", "dynamic_mask", "moving_iou", "moving_object_mask", "segmentation_labels",
+                     "warp_labels"), "syndist.masking"),
+    **dict.fromkeys(("ConfusionAccumulator", "DistanceAccumulator", "FISHEYE_CAP", "KITTI_CAP", "MIN_DISTANCE"),
+                    "syndist.metrics"),
+    **dict.fromkeys(("range_from_sigmoid",), "syndist.models.decoders"),
+    **dict.fromkeys(("PoseNet",), "syndist.models.pose"),
+    **dict.fromkeys(("SynDistNet", "SynDistNetConfig", "shared_initialisation"), "syndist.models.syndistnet"),
+    **dict.fromkeys(("FixedWeighting", "UncertaintyWeighting", "semantic_loss"), "syndist.mtl"),
+    **dict.fromkeys(("camera_pose_from_vehicle", "init_output_distance", "planar_vehicle_motion"),
+                    "syndist.objective"),
+    **dict.fromkeys(("BatchCollator", "SyntheticPairs", "color_jitter", "loader_options", "synthetic_camera",
+                     "worker_init"), "syndist.pipeline"),
+    **dict.fromkeys(("predict_images",), "syndist.predict"),
+    **dict.fromkeys(("check_shape", "weights_mismatch"), "syndist.validation"),
+    **dict.fromkeys(("CLASS_COLOURS",), "syndist.woodscape"),
+})
+
 
 # %% [markdown]
 # ## Summary

@@ -44,18 +44,16 @@ from torch import nn
 
 from syndist.geometry import invert_pose
 from syndist.grading import check, compare
-from syndist.losses import (  # chapter 04 and appendix D
-    PARTITION_ALPHA_MAX,
-    AdaptiveRobustLoss,
+from syndist.losses import (  # chapter 04
     _one_way_consistency,
     automask,
     clip_loss,
     dssim,
-    general_loss,
     minimum_reprojection,
     rescale_translation,
     smoothness_loss,
 )
+from syndist.robust_loss import PARTITION_ALPHA_MAX, AdaptiveRobustLoss, general_loss  # appendix D
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size, check_tensor
 
 torch.manual_seed(0)
@@ -651,6 +649,22 @@ check(velocity_term is None and torch.allclose(scaled, translation, atol=1e-6, r
 kept, velocity_term = recover_scale(2.0 * translation, displacement, LossConfig(scale_recovery="velocity"))
 check(torch.equal(kept, 2.0 * translation) and velocity_term is not None, "the velocity switch keeps t̂ and returns the term")
 compare("its value", velocity_term, 0.6, atol=1e-6, rtol=0)
+
+# %% [markdown]
+# Barron's loss and its partition function, [appendix D](d_log_partition.py), make the module
+# `syndist.robust_loss`; `syndist.losses` imports the three names it uses from there (`general_loss`,
+# `log_partition`, `AdaptiveRobustLoss`). The other names of appendix D that `syndist.losses` held in earlier
+# versions still answer there, with a `DeprecationWarning` saying where they went
+# ([appendix F](f_training_machinery.py), §8).
+
+# %%
+#| export
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.losses", dict.fromkeys((
+    "general_loss_derivative", "PARTITION_KNOTS", "partition_coordinate", "partition_singular_part",
+    "integrate_log_partition", "partition_knots", "make_partition_table", "partition_table_source",
+    "partition_table"), "syndist.robust_loss"))
 
 # %% [markdown]
 # ## Summary

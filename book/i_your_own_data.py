@@ -27,7 +27,8 @@
 # 4. **predictions out**: what `syndist predict` writes for a camera of one's own, a point cloud per frame
 #    and a video of a video's predictions.
 #
-# They export into `syndist.camera` (1) and `syndist.deploy` (2–4); the tests of `tests/test_deploy.py`,
+# They export into `syndist.camera_opencv` (1), `syndist.recording` (2), `syndist.onnx_export` (3) and
+# `syndist.predict` (4); the tests of `tests/test_deploy.py`,
 # `tests/test_gps_track.py`, `tests/test_own_camera_roundtrip.py` and `tests/test_opencv_calibration.py`
 # exercise each error path.
 
@@ -39,6 +40,7 @@ import json  # noqa: F401
 import math  # noqa: F401
 import tempfile
 import warnings  # noqa: F401
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,11 +49,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from syndist.camera import FisheyeCamera, LensFitError, _opencv_matrices
-from syndist.deploy import FRAME_SUFFIXES, FRAMES, RecordingError, point_cloud, write_ply
+from syndist.camera import FisheyeCamera
+from syndist.camera_opencv import LensFitError, _opencv_matrices, fisheye_from_opencv
+from syndist.deploy import FRAMES, point_cloud, write_ply
 from syndist.grading import check, compare
-from syndist.scenes import write_png  # appendix B's writer
+from syndist.recording import FRAME_SUFFIXES, RecordingError
 from syndist.validation import check_size
+from syndist.writers import write_png  # appendix B's writer
 
 torch.manual_seed(0)
 scratch = tempfile.TemporaryDirectory(prefix="syndist_appendix_i_")  # removed when the kernel stops
@@ -66,7 +70,7 @@ folder = Path(scratch.name)
 # names the file and the key.
 
 # %%
-#| export camera
+#| export camera_opencv
 import cv2
 
 _OPENCV_KEYS = {"K": ("K", "camera_matrix", "cameraMatrix"), "D": ("D", "distortion_coefficients", "dist_coeffs"),
@@ -182,15 +186,15 @@ def write_opencv_fisheye(path, K, D, width: int, height: int, extrinsic=None) ->
     return path
 
 
-def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
-                             device=None, max_angle: float | None = None) -> "FisheyeCamera":  # noqa: UP037 (the class comes later in syndist.camera)
+def fisheye_from_opencv_file(path, max_error: float = 1.0, dtype: torch.dtype = torch.float32,
+                             device=None, max_angle: float | None = None) -> FisheyeCamera:
     """``FisheyeCamera.from_opencv_file(path)``: :func:`read_opencv_fisheye`, then
     :meth:`FisheyeCamera.from_opencv_fisheye` over the field of view ``max_angle`` (errors name the file)."""
     calibration = read_opencv_fisheye(path)
     try:
-        return cls.from_opencv_fisheye(calibration["K"], calibration["D"], calibration["width"],
-                                       calibration["height"], calibration["extrinsic"], max_error, dtype, device,
-                                       max_angle=max_angle)
+        return fisheye_from_opencv(calibration["K"], calibration["D"], calibration["width"],
+                                   calibration["height"], calibration["extrinsic"], max_error, dtype, device,
+                                   max_angle=max_angle)
     except LensFitError as error:
         raise LensFitError(f"{path}: {error}", error.report) from None
     except ValueError as error:  # what the file's values are refused for beyond the reader's checks
@@ -204,7 +208,7 @@ def fisheye_from_opencv_file(cls, path, max_error: float = 1.0, dtype: torch.dty
 # message that names the file and the key.
 
 # %%
-from syndist.camera import read_opencv_fisheye, write_opencv_fisheye
+from syndist.camera_opencv import read_opencv_fisheye, write_opencv_fisheye
 
 K_TYPICAL = np.array([[190.978, 0.0, 254.932], [0.0, 190.973, 256.897], [0.0, 0.0, 1.0]])
 D_TYPICAL = np.array([0.0034824, 0.00071503, -0.0020532, 0.00020294])
@@ -268,10 +272,11 @@ for path, words in [(folder / "pinhole.yaml", "pinhole"), (missing, "missing key
 # OpenCV's `VideoCapture`, whose frame rate must be stated, or from a folder of images in name order. They
 # are written by the writers of `syndist generate` ([appendix B](b_dataset_formats.py): `write_png`, here
 # with the frames in OpenCV's BGR order and a faster compression, and `write_json`), which raise an error
-# naming the path rather than returning `False` as `cv2.imwrite` does.
+# naming the path rather than returning `False` as `cv2.imwrite` does. Without a speed log,
+# `still_looking_pairs` lists the pairs whose images hardly differ, where the car probably stood.
 
 # %%
-#| export deploy
+#| export recording
 @dataclass(frozen=True)
 class SpeedLog:
     """A speed log: times (s, from the first frame) and speeds (km/h), increasing in time."""
@@ -473,12 +478,27 @@ def _folder_frames(folder: Path):
     return len(paths), frames()
 
 
+def still_looking_pairs(names: Sequence[str], differences: Sequence[float], fraction: float = 0.2) -> list[str]:
+    """The samples whose two images hardly differ: with no speed log, the pairs where the car probably stood.
+
+    A pair's difference is its mean absolute image difference (grey levels); a camera's sensor noise gives
+    every pair a floor, the smallest difference seen. A pair looks still when it is within ``fraction`` of
+    the way from that floor to the recording's median, and under half the median (so that in a recording
+    where the car never stops, the slowest pairs are not taken for standing ones).
+    """
+    if not differences:
+        return []
+    floor, median = float(np.min(differences)), float(np.median(differences))
+    threshold = min(floor + fraction * (median - floor), 0.5 * median)
+    return [name for name, difference in zip(names, differences) if difference <= threshold and difference < median]
+
+
 # %% [markdown]
 # The check: a speed log that stops, then drives, interpolated at 30 frames per second; and each mistake a
 # log can hold is refused with the file and its line.
 
 # %%
-from syndist.deploy import read_speed_log
+from syndist.recording import read_speed_log
 
 log_path = folder / "speed.csv"
 readings = [(0.0, 0.0), (0.1, 0.0), (0.2, 12.0), (0.35, 30.0), (0.5, 30.0)]
@@ -522,7 +542,7 @@ plt.show()
 # every 0.2 s, is at latitude $\varphi_0 + vt/R$; its speed at every frame must be 45 km/h.
 
 # %%
-from syndist.deploy import read_gps_track
+from syndist.recording import read_gps_track
 
 gps_path = folder / "gps.csv"
 fixes = [f"{t:.1f},{48.0 + math.degrees(12.5 * t / 6_371_008.8):.12f},11.5" for t in np.arange(0, 1.01, 0.2)]
@@ -557,12 +577,23 @@ compare("speed from a meridian track at 12.5 m/s (km/h)", torch.from_numpy(gps_s
 # `torch.save(model.state_dict(), path)` (`load_state_dict_file`).
 
 # %%
-#| export deploy
+#| export onnx_export
+"""SynDistNet in ONNX (chapter 11, appendix I): the attention and pixel-adaptive layers in standard operators,
+the export (``syndist export-onnx``), and the network of a training checkpoint or a state dict."""
+
+from __future__ import annotations
+
 import contextlib
 import io
 import logging
+import warnings
 from contextlib import contextmanager
 from functools import partial
+from pathlib import Path
+
+import torch
+
+from syndist.validation import check_size
 
 
 def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
@@ -581,9 +612,9 @@ def pixel_adaptive_conv2d_shifted(x: torch.Tensor, guide: torch.Tensor, weight: 
     Returns:
         B×O×H×W.
     """
-    from syndist.models.pac import _check_pac_inputs
+    from syndist.models.pac import check_pac_inputs
 
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    sigma = check_pac_inputs(x, guide, weight, bias, sigma)
     H, W = x.shape[-2:]
     k = weight.shape[-1]
     p = k // 2
@@ -712,7 +743,7 @@ def load_state_dict_file(path, config=None) -> torch.nn.Module:
     try:
         model.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as error:
-        from syndist.train import weights_mismatch  # the keys and shapes that differ, not torch's full list
+        from syndist.validation import weights_mismatch
 
         tensors = isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())
         what = weights_mismatch(model, state) if tensors else ""
@@ -741,7 +772,7 @@ def load_network(path, config=None):
     except Exception as error:  # noqa: BLE001 - a truncated zip, a pickle, a text file: one clear message
         raise ValueError(f"{path}: not a file written by torch.save ({type(error).__name__})") from None
     if isinstance(state, dict) and state.get("format") == "syndist-checkpoint":
-        from syndist.train import load_model
+        from syndist.checkpoint import load_model
 
         return load_model(path)
     return load_state_dict_file(path, config).eval(), None
@@ -753,7 +784,7 @@ def load_network(path, config=None):
 # the same outputs inside it as outside.
 
 # %%
-from syndist.deploy import exportable_layers, pixel_adaptive_conv2d_shifted
+from syndist.onnx_export import exportable_layers, pixel_adaptive_conv2d_shifted
 from syndist.models.attention import LocalSelfAttention
 from syndist.models.pac import PixelAdaptiveConv2d, pixel_adaptive_conv2d_reference
 from syndist.models.syndistnet import SynDistNet
@@ -798,7 +829,19 @@ for name in fast:
 # `calibration_data/calibration/NAME.json`.
 
 # %%
-#| export deploy
+#| export predict
+# Predictions for a camera of one's own (``syndist predict``): a point cloud per frame and a video of a video's
+# predictions, through the calibration cropped and resized like the network's input.
+import json
+from dataclasses import dataclass
+
+import cv2
+
+from syndist.camera import FisheyeCamera
+from syndist.deploy import FRAMES, point_cloud, write_ply
+from syndist.recording import RecordingError, _video_frames
+from syndist.writers import write_png
+
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 """File suffixes that ``syndist predict`` reads as a video."""
 
@@ -849,8 +892,8 @@ def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
 def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
     """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
     ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
-    from syndist.scenes import encode_range
-    from syndist.train import SEMANTIC_COLOURS, colourise
+    from syndist.predict import SEMANTIC_COLOURS, colourise
+    from syndist.writers import encode_range
 
     pictures = {}
     if "distance" in result:
@@ -916,8 +959,8 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
     """
     from tqdm import tqdm
 
+    from syndist.checkpoint import load_model
     from syndist.data import read_png
-    from syndist.train import load_model
 
     if (images is None) == (video is None):
         raise ValueError("images, video: expected exactly one of a list of images and a video file")
@@ -984,10 +1027,14 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
 # camera's rays times the predicted distance, and the video of the predictions has the input's frames.
 
 # %%
-from syndist.deploy import predict_recording
+from syndist.predict import predict_recording
 from syndist.models.syndistnet import SynDistNetConfig
-from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
-from syndist.train import TrainConfig, config_to_dict, load_model, save_checkpoint
+from syndist.world.renderer import World, render
+from syndist.world.rig import FRAME_INTERVAL
+from syndist.woodscape import woodscape_camera
+from syndist.config import TrainConfig, config_to_dict
+from syndist.checkpoint import save_checkpoint
+from syndist.checkpoint import load_model
 
 # a checkpoint in the trainer's format, holding an untrained distance-only network at 64×64
 config = TrainConfig(data=dataclasses.replace(TrainConfig().data, width=64, height=64, crop=False),
@@ -1044,6 +1091,26 @@ ax.set(title="the last frame of drive_predictions.mp4: the network's input and i
 ax.axis("off")
 plt.tight_layout()
 plt.show()
+
+# %% [markdown]
+# The point clouds of chapter 11 make the module `syndist.deploy`; the recording import, the ONNX export and the
+# predictions of this appendix make `syndist.recording`, `syndist.onnx_export` and `syndist.predict`. Names
+# that `syndist.deploy` held in earlier versions still answer there, with a `DeprecationWarning` saying where
+# they went ([appendix F](f_training_machinery.py), §8).
+
+# %%
+#| export deploy
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.deploy", {
+    **dict.fromkeys(("NOMINAL_SPEED_KMH", "FRAME_SUFFIXES", "RecordingError", "ImportSummary", "still_looking_pairs",
+                     "import_recording", "SpeedLog", "read_speed_log", "EARTH_RADIUS_M", "haversine_distance",
+                     "read_gps_track"), "syndist.recording"),
+    **dict.fromkeys(("pixel_adaptive_conv2d_shifted", "exportable_layers", "InferenceNetwork", "export_onnx",
+                     "load_state_dict_file", "load_network"), "syndist.onnx_export"),
+    **dict.fromkeys(("VIDEO_SUFFIXES", "read_camera_file", "prediction_camera", "network_input", "prediction_images",
+                     "PredictionSummary", "predict_recording"), "syndist.predict"),
+})
 
 # %% [markdown]
 # ## Summary

@@ -44,12 +44,28 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from syndist.ablation import (ABLATION_ROWS, METRICS, TABLE_REFERENCES, TABLES, AblationError,  # chapter 10
-                              AblationRow, _write_json, benchmark_config, evaluate_run, fit_baselines,
-                              lead_split, row_config, run_dynamics, run_one, select_rows, step_results)
+from syndist.ablation import (  # chapter 10
+    ABLATION_ROWS,
+    METRICS,
+    TABLE_REFERENCES,
+    TABLES,
+    AblationError,
+    AblationRow,
+    _write_json,
+    benchmark_config,
+    evaluate_run,
+    fit_baselines,
+    lead_split,
+    row_config,
+    run_dynamics,
+    run_one,
+    select_rows,
+    step_results,
+)
 from syndist.grading import check, compare
 from syndist.literate import find_root
-from syndist.scenes import generate_dataset
+from syndist.models.syndistnet import SynDistNet
+from syndist.writers import generate_dataset
 
 torch.manual_seed(0)
 ROOT = find_root()
@@ -237,7 +253,41 @@ compare("change", relative_change(2.7, 3.0, "rmse"), 10.0, atol=1e-9, rtol=0)
 check("+10.0 %" in table and "3.000 ± 1.414" in table, "the table shows the mean ± std and the change")
 
 # %% [markdown]
-# ## 2 · Running the rows
+# ## 2 · Rows that start from the same weights
+#
+# Two rows trained with the same seed should differ only in what the row switches. Their networks differ
+# (one has attention, the other not; one a semantic head), so a seed alone would draw different initial
+# weights wherever the construction order differs. `shared_initialisation` builds the fullest network of
+# the kind from the seed and copies every tensor whose name and shape a row's network shares;
+# `SynDistObjective` (chapter 09) calls it for every network it builds without ImageNet weights.
+
+# %%
+#| export models.syndistnet
+import dataclasses
+
+
+def shared_initialisation(network: SynDistNet, seed: int) -> None:
+    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
+
+    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
+    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
+    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
+    wherever their networks agree, and their paired difference measures the switched part, not two draws
+    of the initialisation. Parts only ``network`` has keep their own initialisation.
+    """
+    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
+                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        reference = SynDistNet(fullest).state_dict()
+    with torch.no_grad():
+        for name, value in network.state_dict().items():
+            if name in reference and reference[name].shape == value.shape:
+                value.copy_(reference[name])
+
+
+# %% [markdown]
+# ## 3 · Running the rows
 #
 # The ablation itself: the benchmark folder is the base configuration's `data.root`; each (row, seed) runs
 # in turn, or several at once with `jobs` (processes on a CPU, each with its share of the cores).
@@ -264,7 +314,7 @@ class AblationConfig:
 
 def load_base(ablation: AblationConfig):
     """The base ``TrainConfig`` of ``ablation``: its file, its overrides, then its ``minutes`` budget."""
-    from syndist.train import load_config
+    from syndist.config import load_config
 
     if ablation.minutes is not None and not ablation.minutes > 0:
         raise AblationError(f"minutes: expected > 0, got {ablation.minutes}")
@@ -280,7 +330,7 @@ def write_row_configs(ablation: AblationConfig, folder: str | Path,
     Every row is checked first, as ``run_ablation`` does; returns the files written."""
     import yaml
 
-    from syndist.train import config_to_dict
+    from syndist.config import config_to_dict
 
     base = load_base(ablation)
     chosen = select_rows(ablation.rows, rows)
@@ -303,7 +353,8 @@ def write_row_configs(ablation: AblationConfig, folder: str | Path,
 def _planned_steps(config) -> int:
     """The updates ``config``'s schedule trains, as the trainer counts them (``GlobalBatchSampler``: whole
     global batches of the training split per epoch)."""
-    from syndist.train import build_dataset, scheduled_steps
+    from syndist.pipeline import build_dataset
+    from syndist.train import scheduled_steps
 
     samples = len(build_dataset(config.data, config.data.train_split))
     return scheduled_steps(config.schedule, samples // config.data.batch_size)
@@ -322,7 +373,8 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
     Returns:
         ``{run folder: what was done}`` for every run folder without ``metrics.json``.
     """
-    from syndist.train import TrainConfig, config_from_dict, latest_checkpoint, load_checkpoint
+    from syndist.checkpoint import latest_checkpoint, load_checkpoint
+    from syndist.config import TrainConfig, config_from_dict
 
     out = Path(out)
     done = {}
@@ -348,7 +400,7 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
 
 
 def _provenance(ablation: AblationConfig, base) -> dict:
-    from syndist.train import config_to_dict
+    from syndist.config import config_to_dict
 
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
@@ -447,7 +499,7 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
 
 
 # %% [markdown]
-# ## 3 · Panels
+# ## 4 · Panels
 #
 # The panels: a few fixed test frames (the first of each camera and one behind the ego-speed car), the
 # image, the predicted distance on chapter 09's colour scale and the predicted semantics.
@@ -478,8 +530,9 @@ def write_panels(out: str | Path, name: str, seed: int, split: str = "test", cou
     """``out/panels/NAME_seedK.png``: image, distance and semantics of the fixed frames, for one run."""
     from matplotlib.figure import Figure  # no pyplot: works in worker processes and leaves notebooks alone
 
+    from syndist.checkpoint import latest_checkpoint, load_model
     from syndist.data import WoodScapeDataset
-    from syndist.train import colourise, latest_checkpoint, load_model
+    from syndist.predict import colourise
 
     run = run_folder(out, name, seed)
     checkpoint = latest_checkpoint(run)
@@ -515,7 +568,7 @@ def write_panels(out: str | Path, name: str, seed: int, split: str = "test", cou
     return path
 
 # %% [markdown]
-# ## 4 · A miniature ablation, interrupted and resumed
+# ## 5 · A miniature ablation, interrupted and resumed
 #
 # A miniature ablation runs here: two rows, one seed, four updates each on a tiny benchmark (one drive of
 # each split, the front camera, 64×32 images). It shows the folder the real one fills. Then an

@@ -20,7 +20,7 @@ data:
   batch_size: 20
   cameras: [FV, MVL, MVR, RV]
 model:
-  depth: 18
+  encoder_depth: 18
 loss:
   scale_recovery: rescale
 masking:

@@ -22,7 +22,7 @@ data:
   cameras: [FV, MVL, MVR, RV]
   workers: 0
 model:
-  depth: 18
+  encoder_depth: 18
 loss:
   scale_recovery: rescale
   clip: false

@@ -19,7 +19,7 @@ data:
   height: 192
   batch_size: 20
 model:
-  depth: 18
+  encoder_depth: 18
   # Initialisation: random (torchvision's scheme). The paper's family starts from ImageNet: download
   # torchvision's resnet18-f37072fd.pth (https://download.pytorch.org/models/) once and set
   # model.pretrained=/path/to/resnet18-f37072fd.pth; nothing is downloaded at run time, and checkpoints

@@ -27,7 +27,7 @@ data:
   batch_size: 4
   cameras: [FV, RV]          # what scripts/demo.sh renders
 model:
-  depth: 18
+  encoder_depth: 18
   num_scales: 1
 loss:
   robust: adaptive

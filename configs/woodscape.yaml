@@ -52,7 +52,7 @@ data:
   crop: true            # both cars' boxes by frame id (see the header)
   min_speed_kmh: 1.0    # pairs recorded standing still are left out
 model:
-  depth: 18
+  encoder_depth: 18
   pretrained: null      # random initialisation; the paper's family: ImageNet (see the header)
   use_attention: true
   use_semantic_guidance: true

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from syndist import scenes
+from syndist import writers
 from syndist.grading import check, compare, forbid
 
 MISS = 1e30
@@ -88,8 +88,8 @@ compare("first hit, t × |d| (m)", got[hit] * length[hit, 0], marched[hit], atol
 
 scratch = tempfile.TemporaryDirectory()  # removed when the kernel stops
 folder = Path(scratch.name)
-scenes.generate_dataset(scenes.GenerateConfig(out=folder, sequences=1, frames=3, width=48, height=32,
-                                              cameras=("FV",), supersample=1, speed_variation=0.2, seed=4))
+writers.generate_dataset(writers.GenerateConfig(out=folder, sequences=1, frames=3, width=48, height=32,
+                                                cameras=("FV",), supersample=1, speed_variation=0.2, seed=4))
 no_shortcuts = forbid("syndist.losses.displacement_from_speed", "syndist.data.WoodScapeDataset.displacement")
 for k in range(3):
     name = f"{k:05d}_FV.json"

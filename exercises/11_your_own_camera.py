@@ -27,7 +27,7 @@
 # 2. Write `fit_rho(theta, target, weight)`: the coefficients $k = (k_1, k_2, k_3, k_4)$ that minimise
 #    $\sum_p w_p\,(\rho(\theta_p) - t_p)^2$ — a weighted linear least-squares problem (no constant term:
 #    $\rho(0) = 0$). Return a float64 array of four numbers. `numpy.linalg.lstsq` is allowed, the library's
-#    `syndist.camera.fit_woodscape_to_opencv` is not.
+#    `syndist.camera_opencv.fit_woodscape_to_opencv` is not.
 #
 # While the check runs your functions, the package's fit (`fit_woodscape_to_opencv`, and the
 # `fisheye_from_opencv` built on it) and its inverse of $\theta_d$ refuse to be called.
@@ -60,8 +60,8 @@ def fit_rho(theta: np.ndarray, target: np.ndarray, weight: np.ndarray) -> np.nda
 D = (0.0034824, 0.00071503, -0.0020532, 0.00020294)
 rng = np.random.default_rng(0)
 r = np.sort(rng.uniform(0.0, 1.9, 2000))
-no_shortcuts = forbid("syndist.camera.fit_woodscape_to_opencv", "syndist.camera.fisheye_from_opencv",
-                      "syndist.camera._invert_increasing")  # refused while your functions run
+no_shortcuts = forbid("syndist.camera_opencv.fit_woodscape_to_opencv", "syndist.camera_opencv.fisheye_from_opencv",
+                      "syndist.camera_opencv._invert_increasing")  # refused while your functions run
 with no_shortcuts:
     theta = theta_of_radius(r.copy(), D)
 check(theta.shape == r.shape and theta.dtype == np.float64, "one float64 angle per radius")

@@ -27,18 +27,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from syndist.ablation import panel_frames  # noqa: E402
+from syndist.checkpoint import latest_checkpoint, load_checkpoint
+from syndist.config import TrainConfig, config_from_dict
 from syndist.data import collate  # noqa: E402
 from syndist.geometry import invert_pose, view_synthesis  # noqa: E402
 from syndist.losses import dssim  # noqa: E402
 from syndist.masking import dynamic_mask, moving_iou, segmentation_labels, warp_labels  # noqa: E402
-from syndist.train import (  # noqa: E402
-    SynDistObjective,
-    TrainConfig,
-    build_dataset,
-    config_from_dict,
-    latest_checkpoint,
-    load_checkpoint,
-)
+from syndist.objective import SynDistObjective
+from syndist.pipeline import build_dataset
 
 
 def mask_frame(run: Path, frame: str | None, split: str = "train") -> tuple[dict, dict]:

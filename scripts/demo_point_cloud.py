@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from syndist.checkpoint import latest_checkpoint, load_model
 from syndist.metrics import FISHEYE_CAP, distance_metrics
-from syndist.train import build_dataset, latest_checkpoint, load_model
+from syndist.pipeline import build_dataset
 
 
 def main() -> None:

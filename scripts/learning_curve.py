@@ -68,7 +68,8 @@ def draw_predictions(predictions: Path, data: Path, path: Path, count: int = 3) 
     import cv2
     import numpy as np
 
-    from syndist.data import WOODSCAPE_CROPS, crop_box
+    from syndist.data import crop_box
+    from syndist.woodscape import WOODSCAPE_CROPS
 
     names = sorted(p.name.replace("_distance_raw.png", "") for p in predictions.glob("*_distance_raw.png"))
     names = names[:: max(1, len(names) // count)][:count]

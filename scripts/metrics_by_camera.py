@@ -14,7 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-from syndist.train import evaluate_checkpoint, format_table, load_model
+from syndist.checkpoint import load_model
+from syndist.evaluation import evaluate_checkpoint, format_table
 
 
 def main(argv=None) -> int:

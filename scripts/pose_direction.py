@@ -17,9 +17,11 @@ from pathlib import Path
 
 import torch
 
+from syndist.checkpoint import load_checkpoint
+from syndist.config import TrainConfig, config_from_dict
 from syndist.data import WoodScapeDataset
 from syndist.geometry import invert_pose
-from syndist.train import SynDistObjective, TrainConfig, config_from_dict, load_checkpoint
+from syndist.objective import SynDistObjective
 
 
 def main(argv=None) -> int:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from syndist.scenes import GenerateConfig, generate_dataset
+from syndist.writers import GenerateConfig, generate_dataset
 
 BENCHMARK_PRESETS: dict[str, dict] = {
     "laptop": dict(sequences=40, val_sequences=2, test_sequences=8, frames=6, width=256, height=192,
@@ -166,8 +166,8 @@ def row_config(base, name: str, row: AblationRow, seed: int, out: str | Path):
         AblationError: an unknown network, a setting that is not a configuration key, or switches that
             contradict each other.
     """
+    from syndist.config import ConfigError, TrainConfig, apply_overrides, config_from_dict, config_to_dict
     from syndist.models.syndistnet import ablation_configs
-    from syndist.train import ConfigError, TrainConfig, apply_overrides, config_from_dict, config_to_dict
 
     networks = ablation_configs()
     if row.network not in networks:
@@ -249,7 +249,7 @@ def evaluate_run(checkpoint: str | Path, config, split: str = "test", lead: bool
     pinhole), Abs Rel on moving-object pixels and mIoU, as ``syndist evaluate`` computes them; with ``lead``,
     under ``"lead"`` the same on the split's drives behind a car at the ego speed (:func:`lead_split`),
     where the dynamic-object mask should matter most, when the dataset has such drives."""
-    from syndist.train import evaluate_checkpoint
+    from syndist.evaluation import evaluate_checkpoint
 
     layout = "kitti" if config.data.source == "kitti" else "synthetic"
     metrics = evaluate_checkpoint(checkpoint, data=config.data.root, layout=layout, split=split)["model"]
@@ -261,7 +261,8 @@ def evaluate_run(checkpoint: str | Path, config, split: str = "test", lead: bool
 
 def fit_baselines(config, split: str = "test") -> dict[str, dict]:
     """The constant and per-row-median baselines, fitted on the training split, evaluated on ``split``."""
-    from syndist.train import build_dataset, evaluate_baselines, evaluation_cap, make_loader
+    from syndist.evaluation import evaluate_baselines, evaluation_cap
+    from syndist.pipeline import build_dataset, make_loader
 
     loader = make_loader(build_dataset(config.data, split), batch_size=4)
     return evaluate_baselines(build_dataset(config.data, config.data.train_split), loader, evaluation_cap(config))
@@ -270,7 +271,8 @@ def fit_baselines(config, split: str = "test") -> dict[str, dict]:
 def run_one(base, name: str, row: AblationRow, seed: int, out: str | Path, split: str = "test") -> dict:
     """Train (or resume, or skip) one row and seed, evaluate it (:func:`evaluate_run`, with the lead-car
     drives), write its ``metrics.json``; returns it."""
-    from syndist.train import latest_checkpoint, train
+    from syndist.checkpoint import latest_checkpoint
+    from syndist.train import train
 
     run = run_folder(out, name, seed)
     done = run / "metrics.json"
@@ -591,7 +593,7 @@ def _flat_numbers(metrics: Mapping, prefix: str = "") -> Iterator[tuple[str, flo
             yield f"{prefix}{key}", value
 
 
-# %% book/j_ablation_machinery.py, cell 8
+# %% book/j_ablation_machinery.py, cell 10
 @dataclass(frozen=True)
 class AblationConfig:
     """What ``syndist ablate`` runs."""
@@ -611,7 +613,7 @@ class AblationConfig:
 
 def load_base(ablation: AblationConfig):
     """The base ``TrainConfig`` of ``ablation``: its file, its overrides, then its ``minutes`` budget."""
-    from syndist.train import load_config
+    from syndist.config import load_config
 
     if ablation.minutes is not None and not ablation.minutes > 0:
         raise AblationError(f"minutes: expected > 0, got {ablation.minutes}")
@@ -627,7 +629,7 @@ def write_row_configs(ablation: AblationConfig, folder: str | Path,
     Every row is checked first, as ``run_ablation`` does; returns the files written."""
     import yaml
 
-    from syndist.train import config_to_dict
+    from syndist.config import config_to_dict
 
     base = load_base(ablation)
     chosen = select_rows(ablation.rows, rows)
@@ -650,7 +652,8 @@ def write_row_configs(ablation: AblationConfig, folder: str | Path,
 def _planned_steps(config) -> int:
     """The updates ``config``'s schedule trains, as the trainer counts them (``GlobalBatchSampler``: whole
     global batches of the training split per epoch)."""
-    from syndist.train import build_dataset, scheduled_steps
+    from syndist.pipeline import build_dataset
+    from syndist.train import scheduled_steps
 
     samples = len(build_dataset(config.data, config.data.train_split))
     return scheduled_steps(config.schedule, samples // config.data.batch_size)
@@ -669,7 +672,8 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
     Returns:
         ``{run folder: what was done}`` for every run folder without ``metrics.json``.
     """
-    from syndist.train import TrainConfig, config_from_dict, latest_checkpoint, load_checkpoint
+    from syndist.checkpoint import latest_checkpoint, load_checkpoint
+    from syndist.config import TrainConfig, config_from_dict
 
     out = Path(out)
     done = {}
@@ -695,7 +699,7 @@ def evaluate_finished_runs(out: str | Path, split: str = "test") -> dict[str, st
 
 
 def _provenance(ablation: AblationConfig, base) -> dict:
-    from syndist.train import config_to_dict
+    from syndist.config import config_to_dict
 
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
@@ -793,7 +797,7 @@ def run_ablation(ablation: AblationConfig, rows: Mapping[str, AblationRow] | Non
     return write_results(out, rows=described)
 
 
-# %% book/j_ablation_machinery.py, cell 10
+# %% book/j_ablation_machinery.py, cell 12
 def panel_frames(root: str | Path, split: str = "test", count: int = 5) -> list[str]:
     """Names of ``count`` fixed frames of ``split``: the middle frame of the first lead-car drive's FV, then
     the first frame of each camera in turn."""
@@ -818,8 +822,9 @@ def write_panels(out: str | Path, name: str, seed: int, split: str = "test", cou
     """``out/panels/NAME_seedK.png``: image, distance and semantics of the fixed frames, for one run."""
     from matplotlib.figure import Figure  # no pyplot: works in worker processes and leaves notebooks alone
 
+    from syndist.checkpoint import latest_checkpoint, load_model
     from syndist.data import WoodScapeDataset
-    from syndist.train import colourise, latest_checkpoint, load_model
+    from syndist.predict import colourise
 
     run = run_folder(out, name, seed)
     checkpoint = latest_checkpoint(run)

@@ -2,11 +2,13 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/f_training_machinery.py, cell 13
+# %% book/f_training_machinery.py, cell 15
 """Checkpoints (appendix F): a run's state saved and loaded, its random states, its optimiser's state
-regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed.
+regrouped, the log truncated for an exact resume, the latest checkpoint found and stale ones removed, and
+the trained network (and objective) of a checkpoint loaded back.
 """
 
+import dataclasses
 import json
 import os
 import random
@@ -16,6 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+
+from syndist.config import ConfigError, TrainConfig, config_from_dict
+from syndist.models.syndistnet import SynDistNet
+from syndist.objective import SynDistObjective
+from syndist.validation import weights_mismatch
 
 CHECKPOINT_FORMAT = "syndist-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -171,3 +178,50 @@ def latest_checkpoint(run: str | Path) -> Path | None:
     """The newest ``checkpoints/step_*.pt`` of a run folder (by step), or ``None``."""
     found = sorted((Path(run) / "checkpoints").glob("step_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
     return found[-1] if found else None
+
+
+# %% book/f_training_machinery.py, cell 39
+def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
+    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
+
+    The network is built without its ImageNet initialisation: ``model.pretrained`` in the configuration
+    records what the run started from, and the checkpoint's own weights replace it, so the file it names is
+    never read again, and need not exist where the checkpoint is loaded.
+
+    Raises:
+        CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
+            configuration or its weights, or weights that do not fit its configuration (the missing and
+            unexpected keys and the tensors of another shape).
+    """
+    state = load_checkpoint(checkpoint)
+    kept = {"config": "the run's configuration", "objective": "the network's weights"}
+    missing = [f"{key!r} ({what})" for key, what in kept.items() if not isinstance(state.get(key), Mapping)]
+    if missing:
+        raise CheckpointError(f"{checkpoint}: no {' and no '.join(missing)}; not a checkpoint written by syndist "
+                              "train")
+    try:
+        config = config_from_dict(TrainConfig, state["config"])
+    except ConfigError as error:
+        raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
+    model = SynDistNet(dataclasses.replace(config.model, pretrained=None))
+    prefix = "network."
+    weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
+    mismatch = weights_mismatch(model, weights)
+    if mismatch:
+        raise CheckpointError(f"{checkpoint}: the weights do not fit the checkpoint's configuration: {mismatch}")
+    model.load_state_dict(weights)
+    return model.to(device).eval(), config
+
+
+def trained_objective(checkpoint: str | Path, device: str | torch.device = "cpu") -> SynDistObjective | None:
+    """The whole training objective of a checkpoint (network, pose network, learnt loss parameters), built
+    without its ImageNet initialisation like :func:`load_model`, in eval mode; ``None`` for a checkpoint
+    whose weights are the distance network's alone."""
+    state = load_checkpoint(checkpoint)
+    config = config_from_dict(TrainConfig, state["config"])
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, pretrained=None))
+    objective = SynDistObjective(config)
+    if weights_mismatch(objective, state["objective"]):
+        return None
+    objective.load_state_dict(state["objective"])
+    return objective.to(device).eval()

@@ -3,11 +3,12 @@
 Commands::
 
     syndist export [--check]          write syndist/ and exercises/ from the chapters (literate.py)
-    syndist generate --out DIR ...    render a synthetic fisheye dataset (syndist.scenes, chapter 02)
+    syndist generate --out DIR ...    render a synthetic fisheye dataset (syndist.writers, appendix B)
     syndist train --config FILE [--set K=V ...] --out RUN   train (syndist.train, chapter 09)
     syndist evaluate --checkpoint CKPT --data ROOT --layout woodscape|kitti|synthetic [--split S]
     syndist predict --checkpoint CKPT --input IMAGE|DIR|VIDEO --out DIR [--point-clouds]
-    syndist import / export-onnx      a recording as a dataset, the network as ONNX (syndist.deploy, chapter 11)
+    syndist import / export-onnx      a recording as a dataset, the network as ONNX (syndist.recording,
+                                      syndist.onnx_export: chapter 11, appendix I)
     syndist benchmark --out DIR / ablate --config FILE --out DIR   the paper's ablations (syndist.ablation, ch. 10)
         [--minutes M] [--write-configs DIR] [--report]
 
@@ -113,9 +114,9 @@ def _optional(module: str, chapter: str):
 
 
 def _generate_parser(sub: argparse._SubParsersAction, with_options: bool) -> None:
-    """The ``generate`` command; its options come from ``syndist.scenes.GenerateConfig``.
+    """The ``generate`` command; its options come from ``syndist.writers.GenerateConfig``.
 
-    The scenes module is imported only when ``generate`` is the command, so ``syndist export`` works even
+    The writers module is imported only when ``generate`` is the command, so ``syndist export`` works even
     while a chapter (and so its module) is half-written.
     """
     parser = sub.add_parser(
@@ -126,13 +127,13 @@ def _generate_parser(sub: argparse._SubParsersAction, with_options: bool) -> Non
     )
     if not with_options:
         return
-    config_type = _optional("syndist.scenes", "chapter 02").GenerateConfig
+    config_type = _optional("syndist.writers", "appendix B").GenerateConfig
     add_dataclass_arguments(parser, config_type)
     parser.set_defaults(func=_cmd_generate, config_type=config_type)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from syndist.scenes import generate_dataset
+    from syndist.writers import generate_dataset
 
     try:
         config = dataclass_from_args(args.config_type, args)
@@ -173,20 +174,23 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     train = _optional("syndist.train", "chapter 09")
+    from syndist.checkpoint import CheckpointError
+    from syndist.config import ConfigError, load_config
+    from syndist.evaluation import format_table
     overrides = list(args.overrides) + ([f"run.out={args.out}"] if args.out else [])
     try:
-        config = train.load_config(args.config, overrides)
-    except train.ConfigError as error:
+        config = load_config(args.config, overrides)
+    except ConfigError as error:
         print(f"syndist train: {_in_config_file(str(error), args.config, overrides)}", file=sys.stderr)
         return 2
     try:
         result = train.train(config, resume=args.resume)
-    except (train.CheckpointError, train.NonFiniteLossError, train.TrainingOutOfMemoryError, ValueError,
+    except (CheckpointError, train.NonFiniteLossError, train.TrainingOutOfMemoryError, ValueError,
             FileNotFoundError) as error:
         print(f"syndist train: {error}", file=sys.stderr)
         return 1
     if result.get("eval"):
-        print(train.format_table({"validation": result["eval"]}))
+        print(format_table({"validation": result["eval"]}))
     return 0
 
 
@@ -228,22 +232,23 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    train = _optional("syndist.train", "chapter 09")
+    evaluation = _optional("syndist.evaluation", "appendix F")
+    from syndist.checkpoint import CheckpointError
     try:
-        scaling = train.use_median_scaling(args.data, args.median_scaling)
+        scaling = evaluation.use_median_scaling(args.data, args.median_scaling)
         if scaling and args.median_scaling is None:
             print(f"syndist evaluate: {Path(args.data) / 'import.json'} says the recording has no metric "
                   "scale: every prediction is median-scaled (--no-median-scaling to turn it off)")
-        results = train.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
+        results = evaluation.evaluate_checkpoint(args.checkpoint, args.data, args.layout,
                                             None if args.split == "all" else args.split, args.baselines,
                                             args.batch_size, args.max_distance, args.device, args.baselines_data,
                                             median_scaling=scaling, protocol=args.protocol,
                                             depth_root=args.depth_root)
-    except (train.CheckpointError, ValueError) as error:
+    except (CheckpointError, ValueError) as error:
         print(f"syndist evaluate: {error}", file=sys.stderr)
         return 1
-    print(("median-scaled\n" if scaling else "") + train.format_table(results))
-    for note in train.evaluation_notes(results):
+    print(("median-scaled\n" if scaling else "") + evaluation.format_table(results))
+    for note in evaluation.evaluation_notes(results):
         print(f"syndist evaluate: {note}")
     skipped = results["model"].get("skipped")
     if skipped is not None:  # the monodepth2 protocol
@@ -257,12 +262,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _video_suffixes() -> tuple[str, ...]:
-    """The suffixes that ``predict`` reads as a video, ``syndist.deploy.VIDEO_SUFFIXES`` (chapter 11), imported
-    only when ``predict`` is the command; none while chapter 11's module is not built."""
+    """The suffixes that ``predict`` reads as a video, ``syndist.predict.VIDEO_SUFFIXES`` (appendix I), imported
+    only when ``predict`` is the command; none while appendix I's module is not built."""
     try:
-        from syndist.deploy import VIDEO_SUFFIXES
+        from syndist.predict import VIDEO_SUFFIXES
     except ModuleNotFoundError as error:
-        if error.name != "syndist.deploy":
+        if error.name != "syndist.predict":
             raise
         return ()
     return VIDEO_SUFFIXES
@@ -270,7 +275,7 @@ def _video_suffixes() -> tuple[str, ...]:
 
 def _predict_parser(sub: argparse._SubParsersAction, with_videos: bool) -> None:
     """The ``predict`` command; with ``with_videos`` (``predict`` is the command), its help lists the video
-    suffixes, which ``syndist.deploy`` holds (imported only then: it imports torch)."""
+    suffixes, which ``syndist.predict`` holds (imported only then: it imports torch)."""
     videos = _video_suffixes() if with_videos else ()
     parser = sub.add_parser(
         "predict", help="predict distance and semantics for images or a video; point clouds",
@@ -279,7 +284,7 @@ def _predict_parser(sub: argparse._SubParsersAction, with_videos: bool) -> None:
         "For a video (decoded by OpenCV's VideoCapture): a video of the predictions, the network's input, "
         "its distance and segmentation side by side (NAME_predictions.mp4, mp4v). With --point-clouds: a "
         "coloured PLY per image or frame, rays × predicted distance through the camera model, in the camera "
-        "or the vehicle frame (syndist.deploy, chapter 11).",
+        "or the vehicle frame (syndist.predict, chapter 11 and appendix I).",
     )
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by syndist train")
     parser.add_argument("--input", required=True, help="a PNG or JPEG image, a folder of them, or a video file" +
@@ -309,7 +314,8 @@ _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # a folder's images: PNG, or JPEG (
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    train = _optional("syndist.train", "chapter 09")
+    predict = _optional("syndist.predict", "appendix F")
+    from syndist.checkpoint import CheckpointError
     source = Path(args.input)
     is_video = source.suffix.lower() in _video_suffixes()
     inputs = [source] if is_video else sorted(p for p in source.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES) \
@@ -320,7 +326,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         return 1
     try:
         if is_video or args.point_clouds:
-            from syndist.deploy import RecordingError, predict_recording
+            from syndist.predict import predict_recording
+            from syndist.recording import RecordingError
 
             try:
                 summary = predict_recording(args.checkpoint, args.out, images=None if is_video else inputs,
@@ -332,8 +339,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
                 raise ValueError(str(error)) from None
             written = summary.files
         else:
-            written = train.predict_images(args.checkpoint, inputs, args.out, args.device, args.max_distance)
-    except (train.CheckpointError, ValueError) as error:
+            written = predict.predict_images(args.checkpoint, inputs, args.out, args.device, args.max_distance)
+    except (CheckpointError, ValueError) as error:
         print(f"syndist predict: {error}", file=sys.stderr)
         return 1
     print(f"syndist predict: wrote {len(written)} files to {args.out}")
@@ -341,7 +348,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _import_parser(sub: argparse._SubParsersAction) -> None:
-    """The ``import`` command: a recording to a WoodScape-layout dataset (syndist.deploy, chapter 11)."""
+    """The ``import`` command: a recording to a WoodScape-layout dataset (syndist.recording, chapter 11)."""
     parser = sub.add_parser(
         "import",
         help="import a fisheye video (or frames), an OpenCV calibration and a speed log as a WoodScape dataset",
@@ -377,7 +384,7 @@ def _import_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from syndist.deploy import RecordingError, import_recording
+    from syndist.recording import RecordingError, import_recording
 
     try:
         summary = import_recording(args.out, args.calibration, video=args.video, frames=args.frames,
@@ -394,8 +401,8 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> None:
-    """The ``export-onnx`` command (syndist.deploy, chapter 11); the network's options come from
-    ``SynDistNetConfig``, loaded only when this is the command."""
+    """The ``export-onnx`` command (syndist.onnx_export, chapter 11 and appendix I); the network's options come
+    from ``SynDistNetConfig``, loaded only when this is the command."""
     parser = sub.add_parser(
         "export-onnx",
         help="export the inference network (distance and semantics) to ONNX",
@@ -423,8 +430,8 @@ def _export_onnx_parser(sub: argparse._SubParsersAction, with_options: bool) -> 
 def _cmd_export_onnx(args: argparse.Namespace) -> int:
     import torch
 
-    from syndist.deploy import export_onnx, load_network
     from syndist.models.syndistnet import SynDistNet
+    from syndist.onnx_export import export_onnx, load_network
 
     try:
         config = dataclass_from_args(args.config_type, args)
@@ -514,7 +521,8 @@ def _ablate_parser(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     ablation = _optional("syndist.ablation", "chapter 10")
-    train = _optional("syndist.train", "chapter 09")
+    from syndist.checkpoint import CheckpointError
+    from syndist.config import ConfigError
     if args.list:
         for name, row in ablation.ABLATION_ROWS.items():
             print(f"{name:20s} {row.label}  [{', '.join(row.tables)}]")
@@ -527,7 +535,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         try:
             for run, done in ablation.evaluate_finished_runs(args.out, args.split).items():
                 print(f"syndist ablate: {run}: {done}", file=sys.stderr)
-        except (train.CheckpointError, ValueError) as error:
+        except (CheckpointError, ValueError) as error:
             print(f"syndist ablate: {error}", file=sys.stderr)
             return 2
         ablation.write_results(args.out)
@@ -542,7 +550,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
                 print(f"syndist ablate: wrote {path}")
             return 0
         ablation.run_ablation(config)
-    except (ablation.AblationError, train.ConfigError) as error:
+    except (ablation.AblationError, ConfigError) as error:
         print(f"syndist ablate: {error}", file=sys.stderr)
         return 2
     print((Path(args.out) / "results.md").read_text(encoding="utf-8"))

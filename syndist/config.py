@@ -12,6 +12,7 @@ import json
 import math
 import types
 import typing
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,6 +292,19 @@ def _convert(key: str, kind, value):
     raise ConfigError(f"{key}: cannot read a value of type {_type_name(kind)}")
 
 
+def _renamed_keys(config_type: type, data: Mapping, prefix: str) -> Mapping:
+    """``data`` with the old keys of ``config_type.RENAMED_FIELDS`` (``{old: new}``) read as the new ones,
+    each with a ``DeprecationWarning``; both names at once are a :class:`ConfigError`."""
+    for old, new in getattr(config_type, "RENAMED_FIELDS", {}).items():
+        if old in data:
+            if new in data:
+                raise ConfigError(f"{prefix}{old}: the old name of {prefix}{new}, given beside it; keep {prefix}{new}")
+            warnings.warn(f"{prefix}{old} is now {prefix}{new}; the old key is read for one release",
+                          DeprecationWarning, stacklevel=3)
+            data = {(new if key == old else key): value for key, value in data.items()}
+    return data
+
+
 def config_from_dict(config_type: type = None, data: Mapping | None = None, prefix: str = ""):
     """Build a (nested) configuration dataclass from a mapping; missing keys keep their defaults.
 
@@ -299,7 +313,7 @@ def config_from_dict(config_type: type = None, data: Mapping | None = None, pref
             message beginning with the dotted key (``optim.lr: expected a number, got 'fast'``).
     """
     config_type = config_type or TrainConfig
-    data = data or {}
+    data = _renamed_keys(config_type, data or {}, prefix)
     hints = typing.get_type_hints(config_type)
     names = [f.name for f in dataclasses.fields(config_type) if f.init]
     unknown = [k for k in data if k not in names]

@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/b_dataset_formats.py, cell 12
+# %% book/b_dataset_formats.py, cell 15
 """Readers for the WoodScape and KITTI raw layouts (real or synthetic), and a collate for mixed cameras
 (appendix B of the book).
 
@@ -29,25 +29,13 @@ import numpy as np
 import torch
 
 from syndist.camera import FisheyeCamera, PinholeCamera
-from syndist.scenes import NUM_CLASSES, WOODSCAPE_CAMERAS  # chapter 02's tables of the classes and cameras
-
-WOODSCAPE_SIZE = (1280, 966)
-WOODSCAPE_CROPS = {"FV": (114, 110, 1176, 610), "MVL": (343, 5, 1088, 411), "MVR": (185, 5, 915, 425),
-                   "RV": (186, 203, 1105, 630)}
-"""Per-camera crop boxes (left, top, right, bottom) on the 1280×966 originals that remove the ego
-vehicle's bumper and body: OmniDet's values for WoodScape's first car (``woodscape_loader.py`` in
-github.com/valeoai/WoodScape, ``cropped_coords["Car1"]``). They are scaled with the image size. The
-synthetic world's rig is this car's (``syndist.scenes.woodscape_camera``)."""
-WOODSCAPE_SECOND_CAR_CROPS = {"FV": (160, 272, 1030, 677), "MVL": (327, 7, 1096, 410),
-                              "MVR": (175, 4, 935, 404), "RV": (285, 187, 1000, 572)}
-"""The same boxes for WoodScape's second car (``cropped_coords["Car2"]`` of the same loader)."""
-WOODSCAPE_SECOND_CAR_FIRST_FRAME = 6054
-"""The first frame id recorded with the second car: the authors' loader takes ``Car1``'s boxes below it
-(``total_car1_images``), ``Car2``'s from it on."""
-WOODSCAPE_CAR_CROPS = {**WOODSCAPE_CROPS, **{f"{camera}@{WOODSCAPE_SECOND_CAR_FIRST_FRAME}": box
-                                             for camera, box in WOODSCAPE_SECOND_CAR_CROPS.items()}}
-"""Both cars' boxes by frame id, in the form ``data.crop`` takes: key ``CAM`` from frame 0, ``CAM@N`` from
-frame ``N`` on. What ``crop=True`` means for the real dataset."""
+from syndist.woodscape import (  # WoodScape's facts: chapter 02's classes and cameras, and the crops
+    NUM_CLASSES,
+    WOODSCAPE_CAMERAS,
+    WOODSCAPE_CAR_CROPS,
+    WOODSCAPE_CROPS,
+    WOODSCAPE_SIZE,
+)
 
 
 class DatasetError(ValueError):
@@ -215,7 +203,7 @@ def image_crop(name: str, width: int, height: int, crop: bool | Mapping,
     return None if box is None else crop_box(box, width, height)
 
 
-# %% book/b_dataset_formats.py, cell 13
+# %% book/b_dataset_formats.py, cell 16
 class WoodScapeDataset(torch.utils.data.Dataset):
     """Samples of a WoodScape-layout folder (the real dataset, or ``syndist generate --layout woodscape``).
 
@@ -448,7 +436,7 @@ def collate(items: Sequence[dict]) -> dict:
     return batch
 
 
-# %% book/b_dataset_formats.py, cell 15
+# %% book/b_dataset_formats.py, cell 18
 _OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af",
                 "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat",
                 "numsats", "posmode", "velmode", "orimode")
@@ -691,7 +679,7 @@ class KittiRawDataset(torch.utils.data.Dataset):
         return item
 
 
-# %% book/b_dataset_formats.py, cell 16
+# %% book/b_dataset_formats.py, cell 19
 EIGEN_BENCHMARK: dict[str, str] = {
     "2011_09_26/2011_09_26_drive_0002_sync": "69 54 42 57 30 27 12 36 33 15 39 9 51 60 21 24 45 18 48 6 63",
     "2011_09_26/2011_09_26_drive_0009_sync": (
@@ -752,3 +740,10 @@ EIGEN_BENCHMARK: dict[str, str] = {
 KITTI_SPLITS = {"eigen_benchmark": EIGEN_BENCHMARK}
 """The KITTI splits that come with the package: name → ``{DATE/DRIVE: "frame frame …"}``
 (:func:`kitti_split_lines`)."""
+
+
+# %% book/b_dataset_formats.py, cell 21
+from syndist.moved import moved_names
+
+__getattr__ = moved_names("syndist.data", dict.fromkeys(
+    ("WOODSCAPE_SECOND_CAR_CROPS", "WOODSCAPE_SECOND_CAR_FIRST_FRAME"), "syndist.woodscape"))

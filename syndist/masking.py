@@ -21,13 +21,13 @@ import numpy as np
 import torch
 
 from syndist.geometry import view_synthesis
+from syndist.validation import check_shape, check_tensor, value_checks_enabled
 
-# WoodScape's class table is chapter 02's (syndist.scenes): NUM_CLASSES ids, 0 void, 1 road, 2 lanemarks,
+# WoodScape's class table is chapter 02's (syndist.woodscape): NUM_CLASSES ids, 0 void, 1 road, 2 lanemarks,
 # 3 curb, 4 person, 5 rider, 6 vehicles, 7 bicycle, 8 motorcycle, 9 traffic_sign; DYNAMIC_CLASSES is the set
 # S_DC of potentially dynamic classes of the paper's Eq. 7, the ones that can move: person, rider, vehicles,
 # bicycle, motorcycle (4 to 8).
-from syndist.scenes import DYNAMIC_CLASSES, NUM_CLASSES
-from syndist.validation import check_shape, check_tensor, value_checks_enabled
+from syndist.woodscape import DYNAMIC_CLASSES, NUM_CLASSES
 
 
 def check_labels(name: str, labels, sizes: dict[str, int] | None = None) -> dict[str, int]:

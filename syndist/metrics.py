@@ -145,79 +145,7 @@ def mean_iou(pred: torch.Tensor, gt: torch.Tensor, num_classes: int, ignore_inde
     return iou_from_confusion(confusion_matrix(pred, gt, num_classes, ignore_index))
 
 
-def _all_reduce(tensor: torch.Tensor) -> torch.Tensor:
-    """Sum a CPU tensor over the processes of a ``torch.distributed`` run (itself when there is none)."""
-    if not (dist.is_available() and dist.is_initialized()):
-        return tensor
-    moved = tensor.to("cuda" if dist.get_backend() == "nccl" else "cpu")
-    dist.all_reduce(moved)
-    return moved.cpu()
-
-
-class DistanceAccumulator:
-    """Sums per-image distance measures over a dataset; :meth:`compute` gives their means.
-
-    Args:
-        max_distance, median_scaling: as for :func:`distance_metrics`.
-        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
-            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
-            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
-            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
-    """
-
-    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
-        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
-        self.sums = torch.zeros(7, dtype=torch.float64)
-        self.images = 0
-        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
-
-    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
-               mask: torch.Tensor | None = None) -> None:
-        if self.protocol == "monodepth2":
-            if mask is not None:
-                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
-                                 "expected None")
-            gts = [None if g is None else g.detach().cpu() for g in gt]
-            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
-                                                           self.median_scaling)
-            self.skipped += sum(g is None for g in gts)
-        else:
-            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
-                                                         None if mask is None else mask.cpu(), self.median_scaling)
-        self.sums += values[counted].sum(dim=0)
-        self.images += int(counted.sum())
-
-    def compute(self) -> dict[str, float]:
-        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
-        protocol also ``skipped``, the frames that had no ground truth."""
-        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
-        total = _all_reduce(torch.cat([self.sums, counts]))
-        images = int(total[7])
-        mean = total[:7] / images if images else torch.full((7,), float("nan"))
-        out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
-        out["images"] = images
-        if self.protocol == "monodepth2":
-            out["skipped"] = int(total[8])
-        return out
-
-
-class ConfusionAccumulator:
-    """Sums the confusion matrix over a dataset; :meth:`compute` gives the :class:`IoU`."""
-
-    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
-        self.num_classes, self.ignore_index = num_classes, ignore_index
-        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.int64)
-
-    def update(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
-        self.confusion += confusion_matrix(pred.detach(), gt.detach(), self.num_classes, self.ignore_index)
-
-    def compute(self) -> IoU:
-        return iou_from_confusion(_all_reduce(self.confusion.clone()))
-
-
-# %% book/f_training_machinery.py, cell 18
+# %% book/f_training_machinery.py, cell 33
 PROTOCOLS = ("resized", "monodepth2")
 """How the measures meet the ground truth. ``"resized"``: at the network's resolution, against ground truth
 resized to it, valid ``(1e-3, cap]`` (WoodScape, the synthetic world). ``"monodepth2"``: KITTI's protocol,
@@ -312,3 +240,76 @@ def per_image_monodepth2_metrics(pred: torch.Tensor, gts: Sequence[torch.Tensor 
         rows.append(_measures(p.clamp(MIN_DISTANCE, max_depth), d))
     values = torch.stack(rows) if rows else torch.zeros(0, 7, dtype=torch.float64)
     return values, ~values[:, 0].isnan()
+
+
+# %% book/f_training_machinery.py, cell 36
+def _all_reduce(tensor: torch.Tensor) -> torch.Tensor:
+    """Sum a CPU tensor over the processes of a ``torch.distributed`` run (itself when there is none)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return tensor
+    moved = tensor.to("cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(moved)
+    return moved.cpu()
+
+
+class DistanceAccumulator:
+    """Sums per-image distance measures over a dataset; :meth:`compute` gives their means.
+
+    Args:
+        max_distance, median_scaling: as for :func:`distance_metrics`.
+        protocol: one of :data:`PROTOCOLS`. With ``"resized"``, :meth:`update` takes ``gt`` as ``B×1×H×W`` at
+            the prediction's resolution (:func:`per_image_distance_metrics`); with ``"monodepth2"``, a sequence
+            of ``B`` full-resolution ground truths, ``1×Hᵢ×Wᵢ`` or ``None`` for a frame without one
+            (:func:`per_image_monodepth2_metrics`), and :meth:`compute` also counts those frames.
+    """
+
+    def __init__(self, max_distance: float, median_scaling: bool = False, protocol: str = "resized") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+        self.max_distance, self.median_scaling, self.protocol = max_distance, median_scaling, protocol
+        self.sums = torch.zeros(7, dtype=torch.float64)
+        self.images = 0
+        self.skipped = 0  # frames without ground truth ("monodepth2" protocol)
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor | Sequence[torch.Tensor | None],
+               mask: torch.Tensor | None = None) -> None:
+        if self.protocol == "monodepth2":
+            if mask is not None:
+                raise ValueError("mask: the 'monodepth2' protocol measures every valid pixel inside the crop; "
+                                 "expected None")
+            gts = [None if g is None else g.detach().cpu() for g in gt]
+            values, counted = per_image_monodepth2_metrics(pred.detach().cpu(), gts, self.max_distance,
+                                                           self.median_scaling)
+            self.skipped += sum(g is None for g in gts)
+        else:
+            values, counted = per_image_distance_metrics(pred.detach().cpu(), gt.detach().cpu(), self.max_distance,
+                                                         None if mask is None else mask.cpu(), self.median_scaling)
+        self.sums += values[counted].sum(dim=0)
+        self.images += int(counted.sum())
+
+    def compute(self) -> dict[str, float]:
+        """The means over every image seen (in every process of a distributed run); with the ``"monodepth2"``
+        protocol also ``skipped``, the frames that had no ground truth."""
+        counts = torch.tensor([float(self.images), float(self.skipped)], dtype=torch.float64)
+        total = _all_reduce(torch.cat([self.sums, counts]))
+        images = int(total[7])
+        mean = total[:7] / images if images else torch.full((7,), float("nan"))
+        out = {name: float(v) for name, v in zip(DISTANCE_METRICS, mean)}
+        out["images"] = images
+        if self.protocol == "monodepth2":
+            out["skipped"] = int(total[8])
+        return out
+
+
+class ConfusionAccumulator:
+    """Sums the confusion matrix over a dataset; :meth:`compute` gives the :class:`IoU`."""
+
+    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
+        self.num_classes, self.ignore_index = num_classes, ignore_index
+        self.confusion = torch.zeros(num_classes, num_classes, dtype=torch.int64)
+
+    def update(self, pred: torch.Tensor, gt: torch.Tensor) -> None:
+        self.confusion += confusion_matrix(pred.detach(), gt.detach(), self.num_classes, self.ignore_index)
+
+    def compute(self) -> IoU:
+        return iou_from_confusion(_all_reduce(self.confusion.clone()))

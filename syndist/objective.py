@@ -2,13 +2,11 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/09_training.py, cell 19
+# %% book/09_training.py, cell 17
 """The training step's loss (chapter 09): ``SynDistObjective``, which holds every trainable part of
-SynDistNet's training, the pose priors (the vehicle's frame, its planar motion) and the shared
-initialisation of an ablation's rows.
+SynDistNet's training, and the pose priors (the vehicle's frame, its planar motion).
 """
 
-import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -33,7 +31,7 @@ from syndist.masking import (
 )
 from syndist.models.decoders import range_from_sigmoid
 from syndist.models.pose import PoseNet
-from syndist.models.syndistnet import SynDistNet
+from syndist.models.syndistnet import SynDistNet, shared_initialisation
 from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss
 from syndist.validation import check_shape
 
@@ -110,30 +108,10 @@ def planar_vehicle_motion(axis_angle: torch.Tensor, translation: torch.Tensor,
     return torch.stack([zero, zero, theta], dim=1), -length[:, None] * chord
 
 
-def shared_initialisation(network: SynDistNet, seed: int) -> None:
-    """Give ``network`` the initial weights of the fullest network of its kind built from ``seed``.
-
-    The fullest network has every part an ablation row can switch on (self-attention, both heads, semantic
-    guidance, four scales). Every parameter and buffer of ``network`` whose name and shape it shares is
-    copied from it, so that two rows of an ablation trained with the same seed start from the same weights
-    wherever their networks agree, and their paired difference measures the switched part, not two draws
-    of the initialisation. Parts only ``network`` has keep their own initialisation.
-    """
-    fullest = dataclasses.replace(network.config, use_attention=True, use_semantic_head=True,
-                                  use_distance_head=True, use_semantic_guidance=True, num_scales=4, pretrained=None)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        reference = SynDistNet(fullest).state_dict()
-    with torch.no_grad():
-        for name, value in network.state_dict().items():
-            if name in reference and reference[name].shape == value.shape:
-                value.copy_(reference[name])
-
-
 class SynDistObjective(nn.Module):
     """Every trainable part of SynDistNet's training, and the loss of a batch (:meth:`forward`).
 
-    Holds the network (``depth``: ``SynDistNet``), the pose network, the photometric loss (with the
+    Holds the network (``network``: ``SynDistNet``), the pose network, the photometric loss (with the
     adaptive robust loss's α) and the multi-task weighting (with its σ), so that one optimiser, one
     ``DistributedDataParallel`` and one checkpoint cover them all.
     """
@@ -149,7 +127,7 @@ class SynDistObjective(nn.Module):
                 shared_initialisation(self.network, seed)
             torch.manual_seed(seed + 1)
             # ImageNet weights for the pose network's ResNet-18 when the encoder is a ResNet-18 from the same file
-            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.depth == 18 else None)
+            self.pose = PoseNet(pretrained=config.model.pretrained if config.model.encoder_depth == 18 else None)
         self.photometric = PhotometricLoss(config.loss)
         self.weighting = None
         self._vehicle_frame_checked = False  # pose_prior planar: the first batch's cameras are checked

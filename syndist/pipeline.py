@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/f_training_machinery.py, cell 11
+# %% book/f_training_machinery.py, cell 13
 """The data as the trainer reads it (appendix F): synthetic frame triples rendered on demand, the datasets of
 a run, colour jitter, the samples of an epoch, the global-batch sampler and the loader.
 """
@@ -20,7 +20,7 @@ def synthetic_camera(width: int, height: int, name: str = "FV", crop: bool | Map
     """A WoodScape camera of the synthetic world at the network's size, cropped like the WoodScape reader
     crops a ``syndist generate`` folder (``crop``: ``data.crop``; ``True`` is the first car's box)."""
     from syndist.data import image_crop
-    from syndist.scenes import woodscape_camera
+    from syndist.woodscape import woodscape_camera
 
     camera = woodscape_camera(name)
     box = image_crop(name, camera.width, camera.height, crop, "synthetic")
@@ -244,3 +244,18 @@ def make_loader(dataset, batch_sampler=None, batch_size: int = 1, workers: int =
     if batch_sampler is not None:
         return torch.utils.data.DataLoader(dataset, batch_sampler=batch_sampler, **kwargs)
     return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, **kwargs)
+
+
+# %% book/f_training_machinery.py, cell 18
+def to_device(batch: Mapping, device: torch.device, channels_last: bool = False) -> dict:
+    """Tensors and cameras of a batch on ``device`` (images channels-last when asked)."""
+    out = {}
+    for key, value in batch.items():
+        if isinstance(value, torch.Tensor):
+            value = value.to(device, non_blocking=True)
+            if channels_last and value.dim() == 4 and value.shape[1] == 3:
+                value = value.contiguous(memory_format=torch.channels_last)
+        elif hasattr(value, "to") and hasattr(value, "rays"):  # a camera, with its inverse table (BatchCollator)
+            value = value.to(device, non_blocking=True)
+        out[key] = value
+    return out

@@ -3,7 +3,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/09_training.py, cell 22
+# %% book/09_training.py, cell 20
 """Training SynDistNet (chapter 09 and appendix F): the optimiser and its schedule, the processes, the loop
 (``Trainer``), evaluation and prediction, on one process or several (``torchrun``).
 
@@ -35,14 +35,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-# The configuration, the training step's objective, the data pipeline and the checkpoints have modules of
-# their own (syndist.config, syndist.objective, syndist.pipeline, syndist.checkpoint). Every name they
-# define, and every name of another module that the training step uses, is importable from syndist.train as
-# well (the imports marked "re-exported"), for the code that imports it from here.
-from syndist.checkpoint import (  # noqa: F401 (re-exported)
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    CheckpointError,
+from syndist.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     random_states,
@@ -52,70 +45,14 @@ from syndist.checkpoint import (  # noqa: F401 (re-exported)
     set_random_states,
     truncate_log,
 )
-from syndist.config import (  # noqa: F401 (re-exported)
-    FRAME_KEYS,
-    ConfigError,
-    DataConfig,
-    MTLConfig,
-    OptimConfig,
-    RunConfig,
-    ScheduleConfig,
-    TrainConfig,
-    apply_overrides,
-    config_from_dict,
-    config_to_dict,
-    load_config,
-)
-from syndist.geometry import invert_pose, pose_from_axis_angle, view_synthesis  # noqa: F401 (re-exported)
-from syndist.losses import (  # noqa: F401 (re-exported)
-    LossConfig,
-    PhotometricLoss,
-    distance_consistency_loss,
-    multiscale_smoothness_loss,
-    rescale_translation,
-    total_loss,
-    velocity_loss,
-)
-from syndist.masking import (  # noqa: F401 (re-exported)
-    MaskingConfig,
-    MovingObjectMasking,
-    dynamic_mask,
-    moving_iou,
-    moving_object_mask,
-    segmentation_labels,
-    warp_labels,
-)
-from syndist.metrics import FISHEYE_CAP, KITTI_CAP, MIN_DISTANCE, ConfusionAccumulator, DistanceAccumulator
-from syndist.models.decoders import range_from_sigmoid  # noqa: F401 (re-exported)
-from syndist.models.pose import PoseNet  # noqa: F401 (re-exported)
-from syndist.models.syndistnet import (
-    SynDistNet,
-    SynDistNetConfig,  # noqa: F401 (re-exported)
-)
-from syndist.mtl import FixedWeighting, UncertaintyWeighting, semantic_loss  # noqa: F401 (re-exported)
-from syndist.objective import (  # noqa: F401 (re-exported)
-    SynDistObjective,
-    camera_pose_from_vehicle,
-    init_output_distance,
-    planar_vehicle_motion,
-    shared_initialisation,
-)
+from syndist.config import OptimConfig, ScheduleConfig, TrainConfig, config_to_dict
+from syndist.evaluation import evaluate_model, evaluation_cap, photometric_validation
+from syndist.masking import MovingObjectMasking
+from syndist.objective import SynDistObjective
 from syndist.optim import Ranger
-from syndist.pipeline import (  # noqa: F401 (re-exported)
-    BatchCollator,
-    EpochIndices,
-    GlobalBatchSampler,
-    SyntheticPairs,
-    TrainingSamples,
-    build_dataset,
-    color_jitter,
-    loader_options,
-    make_loader,
-    synthetic_camera,
-    worker_init,
-)
-from syndist.scenes import CLASS_COLOURS
-from syndist.validation import check_shape, value_checks
+from syndist.pipeline import EpochIndices, GlobalBatchSampler, TrainingSamples, build_dataset, make_loader, to_device
+from syndist.predict import SEMANTIC_COLOURS, colourise
+from syndist.validation import value_checks
 
 
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int, base: float | None = None) -> float:
@@ -172,7 +109,7 @@ def build_optimizer(config: OptimConfig, parameters):
     return kind(parameters, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=config.weight_decay)
 
 
-# %% book/f_training_machinery.py, cell 9
+# %% book/f_training_machinery.py, cell 11
 @dataclass(frozen=True)
 class Distributed:
     """This process's place in a ``torchrun`` job (or a job of one).
@@ -268,7 +205,7 @@ def choose_threads(threads: int | None = None, workers: int | None = None, local
     return threads, workers
 
 
-# %% book/f_training_machinery.py, cell 15
+# %% book/f_training_machinery.py, cell 17
 class NonFiniteLossError(FloatingPointError):
     """The loss was NaN or infinite; the message names the step and the terms."""
 
@@ -278,174 +215,7 @@ class TrainingOutOfMemoryError(RuntimeError):
     micro-batch size and what to change."""
 
 
-def to_device(batch: Mapping, device: torch.device, channels_last: bool = False) -> dict:
-    """Tensors and cameras of a batch on ``device`` (images channels-last when asked)."""
-    out = {}
-    for key, value in batch.items():
-        if isinstance(value, torch.Tensor):
-            value = value.to(device, non_blocking=True)
-            if channels_last and value.dim() == 4 and value.shape[1] == 3:
-                value = value.contiguous(memory_format=torch.channels_last)
-        elif hasattr(value, "to") and hasattr(value, "rays"):  # a camera, with its inverse table (BatchCollator)
-            value = value.to(device, non_blocking=True)
-        out[key] = value
-    return out
-
-
-def evaluation_cap(config: TrainConfig) -> float:
-    """The distance cap of the evaluation: the configuration's, else the paper's (40 m fisheye, 80 m KITTI)."""
-    if config.data.max_distance is not None:
-        return config.data.max_distance
-    return KITTI_CAP if config.data.source == "kitti" else FISHEYE_CAP
-
-
-@torch.no_grad()
-def median_scale(pred: torch.Tensor, gt: torch.Tensor, max_distance: float) -> torch.Tensor:
-    """``pred`` times ``median(gt) / median(pred)`` of each image, over its valid pixels (``gt`` in
-    ``(1e-3, max_distance]``): the usual evaluation of a network whose scale is unknown.
-
-    One factor per image, computed in the prediction's dtype and applied to the whole map, so that every
-    measure taken afterwards (the moving pixels' Abs Rel too) sees one scaled prediction. That is what
-    :func:`evaluate_model` needs; ``syndist.metrics.distance_metrics(median_scaling=True)`` instead scales
-    the pixels it measures by their own medians (of the ``mask``'s pixels when it has one), in float64.
-
-    Args:
-        pred, gt: ``B×1×H×W`` metres. An image without a valid pixel keeps its prediction.
-
-    Returns:
-        ``B×1×H×W``.
-    """
-    check_shape("pred", pred, "B×1×H×W")
-    check_shape("gt", gt, "B×1×H×W", {"B": pred.shape[0], "H": pred.shape[2], "W": pred.shape[3]})
-    valid = (gt > MIN_DISTANCE) & (gt <= max_distance)
-    factors = [gt[b][valid[b]].median() / pred[b][valid[b]].median() if valid[b].any() else pred.new_ones(())
-               for b in range(len(pred))]
-    return pred * torch.stack(factors).to(pred.dtype).view(-1, 1, 1, 1)
-
-
-def evaluate_model(model: SynDistNet, loader, max_distance: float, device: torch.device | str = "cpu",
-                   predict=None, median_scaling: bool = False, protocol: str | None = None) -> dict:
-    """Distance measures (and mIoU, and Abs Rel on moving pixels when the data has them) over ``loader``.
-
-    Args:
-        model: a ``SynDistNet`` (put in eval mode here, and back).
-        loader: batches with ``image``, ``distance_gt`` (the range ground truth: on KITTI, whose pinhole
-            network's range is depth, the reader's depth) and optionally ``semantic`` and ``moving``. A
-            batch without ground truth (the public WoodScape release has none) is measured for mIoU only,
-            and counted in ``images_without_distance_gt``.
-        max_distance: the cap, metres.
-        predict: instead of the model, a function ``batch → B×1×H×W`` distance (a baseline).
-        median_scaling: scale each image's prediction by ``median_scale`` first (every measure, the
-            moving pixels' included, then sees the same scaled prediction).
-        protocol: how the prediction meets the ground truth (``syndist.metrics.PROTOCOLS``).
-            ``"monodepth2"``, KITTI's: each prediction upsampled to its frame's ``depth_gt_full`` (the ground
-            truth at its own resolution, a list with ``None`` for a frame without one), Garg's crop,
-            ``1e-3 < gt < max_distance``, the median scaling at that resolution; frames without ground truth
-            are skipped and counted in ``skipped``. ``"resized"``: at the network's resolution. ``None``:
-            ``"monodepth2"`` for batches that carry ``depth_gt_full`` (the KITTI reader's), else ``"resized"``.
-
-    Returns:
-        A flat dict: ``abs_rel … a3``, ``images``, ``miou`` (with a semantic head), ``moving_abs_rel``; a
-        network without a distance head gets ``images`` and ``miou`` only, and so does a loader without any
-        ground truth, with ``images_without_distance_gt`` (also given when only some batches lack it; the
-        distance measures are then those of the others).
-    """
-    was_training = model.training if model is not None else False
-    if model is not None:
-        model.eval()
-    distance = DistanceAccumulator(max_distance)
-    moving = DistanceAccumulator(max_distance)
-    full = DistanceAccumulator(max_distance, median_scaling, protocol="monodepth2")  # KITTI's protocol
-    confusion = ConfusionAccumulator(model.config.num_classes) if model is not None and \
-        model.config.use_semantic_head else None
-    images = without_truth = 0
-    for batch in loader:
-        batch = to_device(batch, torch.device(device))
-        truth = batch.get("distance_gt")
-        full_resolution = protocol == "monodepth2" or (protocol is None and "depth_gt_full" in batch)
-        if full_resolution:
-            truth = batch.get("depth_gt_full")
-            if truth is None:
-                raise ValueError("protocol 'monodepth2': expected batches with depth_gt_full, each frame's ground "
-                                 "truth at its own resolution (the KITTI reader's)")
-        if predict is None:
-            out = model(batch["image"])
-            pred = out.get("distance")
-            if confusion is not None and "semantic" in batch:
-                confusion.update(out["semantic"].argmax(1), batch["semantic"])
-        else:
-            pred = predict(batch) if truth is not None else None
-        images += len(batch["image"])
-        if truth is None:  # no ground truth (the public WoodScape release): mIoU only
-            without_truth += len(batch["image"]) if (pred is not None or predict is not None) else 0
-            continue
-        if pred is None:  # segmentation only
-            continue
-        if full_resolution:
-            full.update(pred, truth)
-            continue
-        if median_scaling:
-            pred = median_scale(pred, truth, max_distance)
-        distance.update(pred, truth)
-        if "moving" in batch:
-            moving.update(pred, truth, batch["moving"].unsqueeze(1))
-    result = distance.compute() if distance.images else {"images": images}
-    if full.images or full.skipped:
-        result = full.compute()
-    if confusion is not None:
-        result["miou"] = confusion.compute().miou
-    if moving.images:
-        result["moving_abs_rel"] = moving.compute()["abs_rel"]
-    if without_truth:
-        result["images"] = images
-        result["images_without_distance_gt"] = without_truth
-    if model is not None:
-        model.train(was_training)
-    return result
-
-
-@torch.no_grad()
-def photometric_validation(objective: SynDistObjective, loader, device: torch.device | str = "cpu",
-                           seed: int = 0) -> dict:
-    """The training objective's photometric term over ``loader``, without gradients and with the networks in
-    eval mode: what validation measures where no distance ground truth exists (the public WoodScape
-    release). No dynamic mask (it depends on the training epoch); the auto-mask's tie-break noise is seeded
-    by ``seed`` and the batch, and the global random state is left as it was.
-
-    Args:
-        objective: a ``SynDistObjective`` (put in eval mode here, and back).
-        loader: batches with the frames, ``camera`` and ``displacement`` (the WoodScape reader's items).
-
-    Returns:
-        ``{"photometric": mean over images}`` (summed over the processes of a distributed run), or ``{}``
-        for a network without a distance head or batches without a previous frame.
-    """
-    from syndist.metrics import _all_reduce
-
-    if not objective.config.model.use_distance_head:
-        return {}
-    was_training = objective.training
-    objective.eval()
-    total = torch.zeros(2, dtype=torch.float64)
-    device = torch.device(device)
-    try:
-        with torch.random.fork_rng(devices=[]):  # a DataLoader draws its seed from the global generator
-            for index, batch in enumerate(loader):
-                if not all(key in batch for key in ("image_prev", "camera", "displacement")):
-                    return {}
-                if not objective.config.data.use_next_frame:
-                    batch = {k: v for k, v in batch.items() if k not in ("image_next", "displacement_next")}
-                batch = to_device(batch, device)
-                generator = torch.Generator(device).manual_seed(seed * 1_000_003 + index)
-                _, terms = objective(batch, masking=None, generator=generator)
-                count = len(batch["image"])
-                total += torch.tensor([float(terms["photometric"]) * count, count], dtype=torch.float64)
-    finally:
-        objective.train(was_training)
-    total = _all_reduce(total)
-    return {"photometric": float(total[0] / total[1])} if total[1] else {}
-
-
+# %% book/f_training_machinery.py, cell 22
 class TrainingPanels:
     """What TensorBoard's image panels show of one training step, kept while the step runs.
 
@@ -516,77 +286,11 @@ class TrainingPanels:
         return list(panels)
 
 
-class Trainer:
-    """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
+# %% book/f_training_machinery.py, cell 24
+class _Checkpointing:
+    """The part of :class:`Trainer` that saves and restores a run: its complete state, written atomically
+    and read back so that a resumed run continues exactly."""
 
-    ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
-    ends it; ``resume(path)`` first continues a checkpoint exactly. ``train_dataset`` and ``val_dataset``
-    replace the datasets that ``config.data`` describes (any dataset with the WoodScape reader's items).
-    ``pretrained=False`` builds the networks without ``model.pretrained``'s ImageNet weights, for a
-    checkpoint's to replace (``train`` resuming: the file is then not read).
-    The run folder ``run.out`` receives ``config.yaml``, ``log.jsonl`` (one JSON object per log line and
-    per evaluation) and ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
-    """
-
-    def __init__(self, config: TrainConfig, distributed: Distributed | None = None, train_dataset=None,
-                 val_dataset=None, pretrained: bool = True) -> None:
-        self.config = c = config
-        self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
-        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-        self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
-                                                    cuda=d.device.type == "cuda", load=load)
-        torch.set_num_threads(self.threads)
-        self.out = Path(c.run.out)
-        # The data: a seeded global order, micro-batches of it per process.
-        micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
-        if train_dataset is None:
-            train_dataset = build_dataset(c.data, c.data.train_split)
-        self._report_stationary(train_dataset, "training")
-        self.val_dataset = val_dataset
-        self.train_set = TrainingSamples(train_dataset, c.data, c.run.seed, train=True)
-        self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
-                                          seed=c.run.seed)
-        self.accumulation = self.sampler.accumulation
-        # One loader for the whole run (its workers persist; each epoch only re-seeds the sampler).
-        self.train_loader = make_loader(self.train_set, EpochIndices(self.sampler), workers=self.workers,
-                                        device=d.device)
-        # The networks and every learnt loss parameter, in one module.
-        torch.manual_seed(c.run.seed)  # the same initial weights in every process
-        # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
-        built = c if pretrained else dataclasses.replace(c, model=dataclasses.replace(c.model, pretrained=None))
-        self.objective = SynDistObjective(built).to(d.device)
-        torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
-        random.seed(c.run.seed + d.rank)
-        np.random.seed(c.run.seed + d.rank)
-        if c.run.channels_last:
-            self.objective = self.objective.to(memory_format=torch.channels_last)
-        self.model = self.objective
-        if d.enabled:
-            self.model = nn.parallel.DistributedDataParallel(self.objective)
-        if c.run.compile:
-            self.model = torch.compile(self.model)
-        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
-        self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
-        self.masking = None
-        if c.masking.use_masking and c.model.use_semantic_head:
-            self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
-        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
-        self.unread: list[dict] = []  # the steps whose numbers are still on the device (read_back)
-        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
-        self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
-        self.history: list[dict] = []
-        self.tensorboard = None
-        if c.run.tensorboard and d.is_main:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
-                                   "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
-            self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
-        self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
-        self.val_loader = self.validation_loader()  # before anything is written: a broken split stops here
-
-    # -- state -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything to continue exactly: weights (unwrapped), α and σ, optimiser with Lookahead's slow
         weights, scaler, masking, counters, random states and the configuration (the mask's sums count the
@@ -642,68 +346,29 @@ class Trainer:
             old.unlink()
         return path
 
-    # -- one update --------------------------------------------------------------------------------
-    def _autocast(self):
-        precision = self.config.run.precision
-        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
-        return torch.autocast(self.dist.device.type, dtype=dtype, enabled=dtype is not None)
 
-    def _all_finite(self, loss: torch.Tensor) -> bool:
-        """Whether the loss is finite in every process (one tiny all-reduce: a sync point)."""
-        flag = torch.isfinite(loss.detach()).float().reshape(1)
-        if self.dist.enabled:
-            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-        return bool(flag.item())
+# %% book/f_training_machinery.py, cell 26
+class _Logging:
+    """The part of :class:`Trainer` that tells what happens: the steps' numbers read back from the device on
+    log steps, the log file and the progress line, the dynamic mask's shares, and the errors that stop a run."""
 
-    def train_step(self, micro_batches: Sequence[Mapping], read: bool = True) -> dict:
-        """One update from this process's micro-batches: forward, backward (gradients averaged over
-        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate.
+    def _print(self, text: str) -> None:
+        if self.dist.is_main:
+            print(f"syndist train: {text}", file=sys.stderr, flush=True)
 
-        Nothing is read back from the device, so that a GPU never waits for the host: the value checks of
-        the functions the step calls are off (``syndist.validation.value_checks``; ``run.debug_checks``
-        turns them on) and the loss's terms stay on the device until a step with ``read`` (the loop's log
-        steps) or :meth:`read_back` reads them, with those of every step before it, in one go. With
-        ``run.debug_checks`` or ``run.nan_policy=skip`` the loss's finiteness is read after each forward pass,
-        before its backward.
-
-        Returns:
-            ``lr`` and, with ``read``, the loss and its terms averaged over the micro-batches (floats);
-            ``{"skipped": 1.0}`` for an update the NaN policy skipped.
-        """
-        c = self.config
-        per_epoch = self.sampler.batches_per_epoch
-        lr = learning_rate(c, self.step, per_epoch)
-        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
-            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
-        self.objective.train()
-        check = c.run.debug_checks or c.run.nan_policy == "skip"
-        terms_of: list[dict[str, torch.Tensor]] = []  # each micro-batch's loss and terms, on the device
-        with value_checks(c.run.debug_checks):
-            for i, batch in enumerate(micro_batches):
-                batch = to_device(batch, self.dist.device, c.run.channels_last)
-                # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
-                index = self.dist.rank * self.accumulation + i
-                seed = c.run.seed * 1_000_003 + self.step * 1009 + index
-                generator = torch.Generator(self.dist.device).manual_seed(seed)
-                last = i == len(micro_batches) - 1
-                sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
-                with sync:
-                    with self._autocast():
-                        loss, terms = self.model(batch, masking=self.masking, generator=generator)
-                    if check and not self._all_finite(loss):
-                        return self._non_finite(terms)
-                    self.scaler.scale(loss / len(micro_batches)).backward()
-                terms_of.append({"loss": loss.detach(), **terms})
-            if c.optim.grad_clip_norm is not None:
-                self.scaler.unscale_(self.optimizer)
-                nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-            self.optimizer.zero_grad(set_to_none=True)
-        self.unread.append({"step": self.step, "lr": lr, "terms": terms_of})
-        self.step += 1
-        self.skipped = 0
-        return self.read_back()[-1] if read else {"lr": lr}
+    def _log(self, record: dict) -> None:
+        self.history.append(record)
+        if self.dist.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
+                file.write(json.dumps(record) + "\n")
+            if self.tensorboard is not None:
+                section = "eval" if "eval" in record else "mask" if "mask" in record else None
+                values = record[section] if section else record
+                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
+                for key, value in values.items():
+                    if isinstance(value, (int, float)) and key not in ("step", "epoch"):
+                        self.tensorboard.add_scalar(prefix + key, value, record["step"])
 
     def read_back(self) -> list[dict]:
         """Read the numbers of the steps not read yet back from the device, all in one transfer (a
@@ -774,7 +439,7 @@ class Trainer:
             remedies.append("run.precision=bf16 (activations in half the memory)")
         if not c.run.channels_last:
             remedies.append("run.channels_last=true")
-        remedies.append("smaller images (data.width, data.height) or a smaller encoder (model.depth)")
+        remedies.append("smaller images (data.width, data.height) or a smaller encoder (model.encoder_depth)")
         last = latest_checkpoint(self.out)
         kept = f"the last checkpoint, {last}, is kept" if last is not None else "no checkpoint was written yet"
         reason = str(error).strip().splitlines()[0][:160] if str(error).strip() else type(error).__name__
@@ -785,55 +450,6 @@ class Trainer:
             f"data.batch_size={batch}: {self.accumulation} micro-batch(es) per update{spread}); {kept} and "
             f"nothing was saved after it. Set (--set) {'; or '.join(remedies)}; then continue with "
             f"--resume auto. ({reason})")
-
-    def _evaluate(self, loader) -> dict:
-        """``evaluate_model`` on the validation loader (the distance measures where the data has ground
-        truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
-        the out-of-memory message of a step. The steps not read yet are read back first."""
-        self.read_back()
-        try:
-            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
-            result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
-            return result
-        except torch.cuda.OutOfMemoryError as error:
-            raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
-
-    # -- the loop ----------------------------------------------------------------------------------
-    def _print(self, text: str) -> None:
-        if self.dist.is_main:
-            print(f"syndist train: {text}", file=sys.stderr, flush=True)
-
-    def _log(self, record: dict) -> None:
-        self.history.append(record)
-        if self.dist.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            with open(self.out / "log.jsonl", "a", encoding="utf-8") as file:
-                file.write(json.dumps(record) + "\n")
-            if self.tensorboard is not None:
-                section = "eval" if "eval" in record else "mask" if "mask" in record else None
-                values = record[section] if section else record
-                prefix = {"eval": "val/", "mask": "mask/", None: "train/"}[section]
-                for key, value in values.items():
-                    if isinstance(value, (int, float)) and key not in ("step", "epoch"):
-                        self.tensorboard.add_scalar(prefix + key, value, record["step"])
-
-    def batches(self) -> Iterator[list[dict]]:
-        """This process's micro-batches of each update, epoch after epoch, from the current position, from
-        the one loader of the run (``train_loader``: the sampler is set to each epoch in turn)."""
-        while self.epoch < self.config.schedule.epochs:
-            self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
-            self.train_set.epoch = self.epoch
-            group = []
-            for batch in self.train_loader:
-                group.append(batch)
-                if len(group) == self.accumulation:
-                    yield group
-                    group = []
-            if self.masking is not None:
-                self._log_mask_epoch()
-                self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
-                self.masking.end_epoch()
-            self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def _count_mask(self, record: Mapping) -> None:
         """Add one update's share of pixels and images that μ removed to the running epoch's sums."""
@@ -854,6 +470,30 @@ class Trainer:
             "active": self.masking.active, "threshold": self.masking.threshold,
             "updates": self.mask_sums["steps"], "partial": partial}})
         self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}
+
+
+# %% book/f_training_machinery.py, cell 28
+class _Data:
+    """The part of :class:`Trainer` that feeds it: the micro-batches of each update in the global order,
+    the validation loader and the evaluation of the validation split."""
+
+    def batches(self) -> Iterator[list[dict]]:
+        """This process's micro-batches of each update, epoch after epoch, from the current position, from
+        the one loader of the run (``train_loader``: the sampler is set to each epoch in turn)."""
+        while self.epoch < self.config.schedule.epochs:
+            self.sampler.set_epoch(self.epoch, self.batch_in_epoch)
+            self.train_set.epoch = self.epoch
+            group = []
+            for batch in self.train_loader:
+                group.append(batch)
+                if len(group) == self.accumulation:
+                    yield group
+                    group = []
+            if self.masking is not None:
+                self._log_mask_epoch()
+                self.masking.gather()  # every process's IoUs, so that all agree on the next threshold
+                self.masking.end_epoch()
+            self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def validation_loader(self):
         """This process's share of the validation split (every ``world_size``-th sample; the metrics'
@@ -882,6 +522,152 @@ class Trainer:
             total = len(stationary) + len(dataset)
             self._print(f"{split}: left out {len(stationary)} of {total} pairs slower than "
                         f"{dataset.min_speed_kmh:g} km/h, standing still (data.min_speed_kmh)")
+
+    def _evaluate(self, loader) -> dict:
+        """``evaluate_model`` on the validation loader (the distance measures where the data has ground
+        truth, mIoU) and ``photometric_validation`` (the objective's photometric term, ``photometric``), with
+        the out-of-memory message of a step. The steps not read yet are read back first."""
+        self.read_back()
+        try:
+            result = evaluate_model(self.objective.network, loader, evaluation_cap(self.config), self.dist.device)
+            result.update(photometric_validation(self.objective, loader, self.dist.device, self.config.run.seed))
+            return result
+        except torch.cuda.OutOfMemoryError as error:
+            raise self._out_of_memory("the evaluation", loader.batch_size, error) from error
+
+
+# %% book/f_training_machinery.py, cell 30
+class Trainer(_Checkpointing, _Logging, _Data):
+    """A training run: the objective, optimiser, data and state, on one process of a ``torchrun`` job.
+
+    ``Trainer(config).fit()`` trains until the schedule, ``schedule.max_steps`` or ``schedule.max_minutes``
+    ends it; ``resume(path)`` first continues a checkpoint exactly. ``train_dataset`` and ``val_dataset``
+    replace the datasets that ``config.data`` describes (any dataset with the WoodScape reader's items).
+    ``pretrained=False`` builds the networks without ``model.pretrained``'s ImageNet weights, for a
+    checkpoint's to replace (``train`` resuming: the file is then not read).
+    The run folder ``run.out`` receives ``config.yaml``, ``log.jsonl`` (one JSON object per log line and
+    per evaluation) and ``checkpoints/step_NNNNNNN.pt``; only rank 0 writes.
+    """
+
+    def __init__(self, config: TrainConfig, distributed: Distributed | None = None, train_dataset=None,
+                 val_dataset=None, pretrained: bool = True) -> None:
+        self.config = c = config
+        self.dist = d = distributed if distributed is not None else setup_distributed(c.run.device)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+        self.threads, self.workers = choose_threads(c.run.threads, c.data.workers, d.local_world_size,
+                                                    cuda=d.device.type == "cuda", load=load)
+        torch.set_num_threads(self.threads)
+        self.out = Path(c.run.out)
+        # The data: a seeded global order, micro-batches of it per process.
+        micro = c.data.micro_batch_size or c.data.batch_size // d.world_size
+        if train_dataset is None:
+            train_dataset = build_dataset(c.data, c.data.train_split)
+        self._report_stationary(train_dataset, "training")
+        self.val_dataset = val_dataset
+        self.train_set = TrainingSamples(train_dataset, c.data, c.run.seed, train=True)
+        self.sampler = GlobalBatchSampler(len(self.train_set), c.data.batch_size, micro, d.rank, d.world_size,
+                                          seed=c.run.seed)
+        self.accumulation = self.sampler.accumulation
+        # One loader for the whole run (its workers persist; each epoch only re-seeds the sampler).
+        self.train_loader = make_loader(self.train_set, EpochIndices(self.sampler), workers=self.workers,
+                                        device=d.device)
+        # The networks and every learnt loss parameter, in one module.
+        torch.manual_seed(c.run.seed)  # the same initial weights in every process
+        # model.pretrained initialises a new run; a resumed one takes every weight from its checkpoint
+        built = c if pretrained else dataclasses.replace(c, model=dataclasses.replace(c.model, pretrained=None))
+        self.objective = SynDistObjective(built).to(d.device)
+        torch.manual_seed(c.run.seed + d.rank)  # then a seed per process (nanoGPT's seed offset)
+        random.seed(c.run.seed + d.rank)
+        np.random.seed(c.run.seed + d.rank)
+        if c.run.channels_last:
+            self.objective = self.objective.to(memory_format=torch.channels_last)
+        self.model = self.objective
+        if d.enabled:
+            self.model = nn.parallel.DistributedDataParallel(self.objective)
+        if c.run.compile:
+            self.model = torch.compile(self.model)
+        self.optimizer = build_optimizer(c.optim, parameter_groups(self.objective, c.optim))
+        self.scaler = torch.amp.GradScaler(d.device.type, enabled=c.run.precision == "fp16")
+        self.masking = None
+        if c.masking.use_masking and c.model.use_semantic_head:
+            self.masking = MovingObjectMasking(epsilon=c.masking.epsilon, start_epoch=c.masking.start_epoch)
+        self.step, self.epoch, self.batch_in_epoch, self.skipped = 0, 0, 0, 0
+        self.unread: list[dict] = []  # the steps whose numbers are still on the device (read_back)
+        self.mask_sums = {"pixels": 0.0, "images": 0.0, "steps": 0}  # the running epoch's μ, summed per step
+        self.seconds_before, self._segment_start = 0.0, None  # training time of earlier runs; this run's start
+        self.history: list[dict] = []
+        self.tensorboard = None
+        if c.run.tensorboard and d.is_main:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise RuntimeError("run.tensorboard: the tensorboard package is not installed "
+                                   "(pip install 'syndist[tensorboard]'), or set run.tensorboard=false") from None
+            self.tensorboard = SummaryWriter(str(self.out / "tensorboard"))
+        self.panels = TrainingPanels(self.objective) if self.tensorboard is not None else None
+        self.val_loader = self.validation_loader()  # before anything is written: a broken split stops here
+
+    def _autocast(self):
+        precision = self.config.run.precision
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+        return torch.autocast(self.dist.device.type, dtype=dtype, enabled=dtype is not None)
+
+    def _all_finite(self, loss: torch.Tensor) -> bool:
+        """Whether the loss is finite in every process (one tiny all-reduce: a sync point)."""
+        flag = torch.isfinite(loss.detach()).float().reshape(1)
+        if self.dist.enabled:
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        return bool(flag.item())
+
+    def train_step(self, micro_batches: Sequence[Mapping], read: bool = True) -> dict:
+        """One update from this process's micro-batches: forward, backward (gradients averaged over
+        micro-batches and processes), clipping, the optimiser step at the scheduled learning rate.
+
+        Nothing is read back from the device, so that a GPU never waits for the host: the value checks of
+        the functions the step calls are off (``syndist.validation.value_checks``; ``run.debug_checks``
+        turns them on) and the loss's terms stay on the device until a step with ``read`` (the loop's log
+        steps) or :meth:`read_back` reads them, with those of every step before it, in one go. With
+        ``run.debug_checks`` or ``run.nan_policy=skip`` the loss's finiteness is read after each forward pass,
+        before its backward.
+
+        Returns:
+            ``lr`` and, with ``read``, the loss and its terms averaged over the micro-batches (floats);
+            ``{"skipped": 1.0}`` for an update the NaN policy skipped.
+        """
+        c = self.config
+        per_epoch = self.sampler.batches_per_epoch
+        lr = learning_rate(c, self.step, per_epoch)
+        for group in self.optimizer.param_groups:  # each group's own rate, on the one schedule
+            group["lr"] = learning_rate(c, self.step, per_epoch, group.get("base_lr"))
+        self.objective.train()
+        check = c.run.debug_checks or c.run.nan_policy == "skip"
+        terms_of: list[dict[str, torch.Tensor]] = []  # each micro-batch's loss and terms, on the device
+        with value_checks(c.run.debug_checks):
+            for i, batch in enumerate(micro_batches):
+                batch = to_device(batch, self.dist.device, c.run.channels_last)
+                # The auto-mask's tie-break noise, seeded by (seed, step, micro-batch of the global batch).
+                index = self.dist.rank * self.accumulation + i
+                seed = c.run.seed * 1_000_003 + self.step * 1009 + index
+                generator = torch.Generator(self.dist.device).manual_seed(seed)
+                last = i == len(micro_batches) - 1
+                sync = self.model.no_sync() if (self.dist.enabled and not last) else contextlib.nullcontext()
+                with sync:
+                    with self._autocast():
+                        loss, terms = self.model(batch, masking=self.masking, generator=generator)
+                    if check and not self._all_finite(loss):
+                        return self._non_finite(terms)
+                    self.scaler.scale(loss / len(micro_batches)).backward()
+                terms_of.append({"loss": loss.detach(), **terms})
+            if c.optim.grad_clip_norm is not None:
+                self.scaler.unscale_(self.optimizer)
+                nn.utils.clip_grad_norm_(self.objective.parameters(), c.optim.grad_clip_norm)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.unread.append({"step": self.step, "lr": lr, "terms": terms_of})
+        self.step += 1
+        self.skipped = 0
+        return self.read_back()[-1] if read else {"lr": lr}
 
     def fit(self) -> dict:
         """Train until the schedule or the budget ends; checkpoint and evaluate on the way and at the end.
@@ -985,276 +771,33 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> dict:
             dist.destroy_process_group()
 
 
-# %% book/f_training_machinery.py, cell 21
-def weights_mismatch(module: nn.Module, weights: Mapping[str, torch.Tensor], shown: int = 3) -> str:
-    """What keeps ``module.load_state_dict(weights)`` from loading strictly: the missing and unexpected keys
-    and the tensors of another shape, the first ``shown`` of each; ``""`` when the weights fit."""
-    from syndist.validation import format_shape
+# %% book/f_training_machinery.py, cell 58
+from syndist.moved import moved_names  # noqa: E402 (the old names answer last)
 
-    own = module.state_dict()
-    missing = [k for k in own if k not in weights]
-    unexpected = [k for k in weights if k not in own]
-    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})"
-              for k in own if k in weights and tuple(weights[k].shape) != tuple(own[k].shape)]
-    parts = []
-    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
-        if items:
-            more = f" and {len(items) - shown} more" if len(items) > shown else ""
-            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
-    return "; ".join(parts)
-
-
-def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[SynDistNet, TrainConfig]:
-    """The trained ``SynDistNet`` of a checkpoint (in eval mode), and the run's configuration.
-
-    The network is built without its ImageNet initialisation: ``model.pretrained`` in the configuration
-    records what the run started from, and the checkpoint's own weights replace it, so the file it names is
-    never read again, and need not exist where the checkpoint is loaded.
-
-    Raises:
-        CheckpointError: naming the file: what :func:`load_checkpoint` rejects, a checkpoint without its
-            configuration or its weights, or weights that do not fit its configuration (the missing and
-            unexpected keys and the tensors of another shape).
-    """
-    state = load_checkpoint(checkpoint)
-    kept = {"config": "the run's configuration", "objective": "the network's weights"}
-    missing = [f"{key!r} ({what})" for key, what in kept.items() if not isinstance(state.get(key), Mapping)]
-    if missing:
-        raise CheckpointError(f"{checkpoint}: no {' and no '.join(missing)}; not a checkpoint written by syndist "
-                              "train")
-    try:
-        config = config_from_dict(TrainConfig, state["config"])
-    except ConfigError as error:
-        raise CheckpointError(f"{checkpoint}: its configuration does not load: {error}") from None
-    model = SynDistNet(dataclasses.replace(config.model, pretrained=None))
-    prefix = "network."
-    weights = {k[len(prefix):]: v for k, v in state["objective"].items() if k.startswith(prefix)}
-    mismatch = weights_mismatch(model, weights)
-    if mismatch:
-        raise CheckpointError(f"{checkpoint}: the weights do not fit the checkpoint's configuration: {mismatch}")
-    model.load_state_dict(weights)
-    return model.to(device).eval(), config
-
-
-def median_baselines(dataset, max_distance: float) -> dict[str, torch.Tensor]:
-    """Two predictions that need no network, fitted on ``dataset``'s ground truth (valid pixels ≤ the cap):
-
-    - ``"constant"``: the median training distance, everywhere;
-    - ``"row_median"``: the median of each image row over the training images: a ground-plane prior,
-      since in a street the distance of a pixel depends mostly on its height in the image.
-
-    Returns:
-        ``{name: 1×1×H×W}`` maps, metres.
-    """
-    values = []
-    for i in range(len(dataset)):
-        gt = dataset[i].get("distance_gt")
-        if gt is None:
-            raise ValueError("dataset: expected samples with distance_gt to fit the baselines")
-        values.append(gt[0])
-    stack = torch.stack(values)  # N×H×W
-    valid = (stack > 1e-3) & (stack <= max_distance)
-    constant = stack[valid].median()
-    H, W = stack.shape[-2:]
-    rows = torch.stack([stack[:, r][valid[:, r]].median() if valid[:, r].any() else constant for r in range(H)])
-    return {"constant": torch.full((1, 1, H, W), float(constant)),
-            "row_median": rows.view(1, 1, H, 1).expand(1, 1, H, W).contiguous()}
-
-
-def format_table(rows: Mapping[str, Mapping[str, float]]) -> str:
-    """A metrics table in the paper's column order, one row per method."""
-    columns = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "miou", "moving_abs_rel", "photometric"]
-    columns = [c for c in columns if any(c in r for r in rows.values())]
-    width = max(len(name) for name in rows) + 2
-    lines = [" " * width + "".join(f"{c:>15s}" for c in columns)]
-    for name, r in rows.items():
-        lines.append(f"{name:<{width}s}" + "".join(f"{r[c]:15.4f}" if c in r else " " * 15 for c in columns))
-    return "\n".join(lines)
-
-
-def evaluate_checkpoint(checkpoint: str | Path, data: str | Path | None = None, layout: str = "synthetic",
-                        split: str | None = "val", baselines_split: str | None = None, batch_size: int = 4,
-                        max_distance: float | None = None, device: str = "cpu",
-                        baselines_data: str | Path | None = None,
-                        cameras: Sequence[str] | None = None, median_scaling: bool | None = None,
-                        protocol: str | None = None, depth_root: str | Path | None = None) -> dict[str, dict]:
-    """Evaluate a checkpoint on a dataset (and, with ``baselines_split``, the two median baselines fitted on
-    that split of the same folder, on the same pixels).
-
-    Args:
-        checkpoint: a checkpoint file. data: the dataset folder (``None`` with ``layout="synthetic"``: the
-            run's on-the-fly validation worlds). layout: ``"woodscape"``, ``"kitti"`` or ``"synthetic"`` (a
-            `syndist generate` folder in the WoodScape layout, or on the fly). split: a split name, or
-            ``None`` for every sample of the folder.
-        max_distance: the cap (default: the run's, 40 m fisheye and 80 m KITTI).
-        baselines_data: the folder whose ``baselines_split`` fits the baselines (default: ``data``).
-        cameras: evaluate (and fit the baselines on) these cameras only (default: the run's), e.g. ``("RV",)``
-            to see one camera of a rig that an average over all of them would hide.
-        median_scaling: scale every method's prediction per image by ``median_scale`` (for a network
-            trained without a metric scale); ``None``: on where the folder's ``import.json`` (written by
-            `syndist import`) says ``"metric_scale": false``, off otherwise.
-        protocol: ``"monodepth2"`` or ``"resized"`` (:func:`evaluate_model`); ``None``: ``"monodepth2"`` for
-            ``layout="kitti"`` (its reader gives each frame's full-resolution ground truth), ``"resized"``
-            otherwise. A KITTI split is read frame by frame (no neighbours): ``split="eigen_benchmark"``.
-        depth_root: KITTI: where ``data_depth_annotated.zip`` was unpacked (default: ``data``'s
-            ``data_depth_annotated/``, or ``data`` itself; ``KittiRawDataset``).
-
-    Every sample of the split is evaluated, pairs recorded standing still included (``data.min_speed_kmh``
-    leaves them out of training only). Where the split has no distance ground truth (the public WoodScape
-    release), the model's metrics are mIoU and the training objective's ``photometric`` term on the split
-    (:func:`photometric_validation`, for a checkpoint that holds the whole objective), with
-    ``images_without_distance_gt``; :func:`evaluation_notes` says what could not be measured.
-
-    Returns:
-        ``{method: metrics}``: ``"model"`` and, with baselines, ``"constant"`` and ``"row_median"``.
-    """
-    model, config = load_model(checkpoint, device)
-    source = {"synthetic": "synthetic", "woodscape": "woodscape", "kitti": "kitti"}[layout]
-    data_config = dataclasses.replace(config.data, source=source, root=None if data is None else str(data),
-                                      min_speed_kmh=0.0)
-    if cameras is not None:
-        data_config = dataclasses.replace(data_config, cameras=tuple(cameras))
-    if source == "kitti":
-        data_config = dataclasses.replace(data_config, depth_root=None if depth_root is None else str(depth_root))
-    cap = max_distance if max_distance is not None else evaluation_cap(dataclasses.replace(config, data=data_config))
-    dataset = build_dataset(data_config, split if split is not None else None, neighbours=source != "kitti")
-    loader = make_loader(dataset, batch_size=batch_size)
-    median_scaling = use_median_scaling(data, median_scaling)
-    results = {"model": evaluate_model(model, loader, cap, device, median_scaling=median_scaling, protocol=protocol)}
-    if results["model"].get("images_without_distance_gt") and config.model.use_distance_head:
-        objective = trained_objective(checkpoint, device)
-        if objective is not None:
-            results["model"].update(photometric_validation(objective, loader, device, config.run.seed))
-    if baselines_split is not None:
-        fit_config = data_config if baselines_data is None else \
-            dataclasses.replace(data_config, root=str(baselines_data))
-        fit_dataset = build_dataset(fit_config, baselines_split, neighbours=source != "kitti")
-        results.update(evaluate_baselines(fit_dataset, loader, cap, device, median_scaling, protocol))
-    return results
-
-
-def trained_objective(checkpoint: str | Path, device: str | torch.device = "cpu") -> SynDistObjective | None:
-    """The whole training objective of a checkpoint (network, pose network, learnt loss parameters), built
-    without its ImageNet initialisation like :func:`load_model`, in eval mode; ``None`` for a checkpoint
-    whose weights are the distance network's alone."""
-    state = load_checkpoint(checkpoint)
-    config = config_from_dict(TrainConfig, state["config"])
-    config = dataclasses.replace(config, model=dataclasses.replace(config.model, pretrained=None))
-    objective = SynDistObjective(config)
-    if weights_mismatch(objective, state["objective"]):
-        return None
-    objective.load_state_dict(state["objective"])
-    return objective.to(device).eval()
-
-
-def evaluation_notes(results: Mapping[str, Mapping[str, float]]) -> list[str]:
-    """What an evaluation could not measure, one sentence per method: the images without distance ground
-    truth, and which measures stand in for the distance ones."""
-    notes = []
-    for method, metrics in results.items():
-        missing = int(metrics.get("images_without_distance_gt", 0))
-        if not missing:
-            continue
-        images = int(metrics.get("images", missing))
-        if "abs_rel" in metrics:
-            notes.append(f"{method}: {missing} of {images} images have no distance ground truth (distance_gt); "
-                         "the distance measures are those of the others")
-            continue
-        measured = [name for name, present in (("mIoU", "miou" in metrics),
-                                               ("the photometric loss", "photometric" in metrics)) if present]
-        notes.append(f"{method}: none of the {images} images has distance ground truth (distance_gt; the public "
-                     "WoodScape release has none): no distance measure (Abs Rel, RMSE, δ)"
-                     + (f"; measured: {' and '.join(measured)}" if measured else ""))
-    return notes
-
-
-def use_median_scaling(data: str | Path | None, requested: bool | None = None) -> bool:
-    """``requested`` when given; otherwise whether ``data`` is a recording without a metric scale
-    (:func:`recording_has_metric_scale`), the one case a network's distances must be median-scaled."""
-    if requested is not None:
-        return requested
-    return data is not None and not recording_has_metric_scale(data)
-
-
-def recording_has_metric_scale(root: str | Path) -> bool:
-    """``False`` where ``root/import.json`` (`syndist import`) says the recording had no speed, else ``True``."""
-    path = Path(root) / "import.json"
-    if not path.is_file():
-        return True
-    try:
-        return bool(json.loads(path.read_text(encoding="utf-8")).get("metric_scale", True))
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON ({error})") from None
-
-
-def evaluate_baselines(fit_dataset, loader, max_distance: float, device: str = "cpu",
-                       median_scaling: bool = False, protocol: str | None = None) -> dict[str, dict]:
-    """The two ``median_baselines`` fitted on ``fit_dataset``, each evaluated over ``loader`` like a model
-    (``protocol`` as for :func:`evaluate_model`: on KITTI the maps are upsampled to each frame's ground truth).
-
-    Returns:
-        ``{"constant": metrics, "row_median": metrics}`` (``evaluate_model``'s measures).
-    """
-    fitted = median_baselines(fit_dataset, max_distance)
-    return {name: evaluate_model(None, loader, max_distance, device, median_scaling=median_scaling, protocol=protocol,
-                                 predict=lambda b, p=prediction: p.to(b["image"].device).expand(
-                                     len(b["image"]), -1, -1, -1))
-            for name, prediction in fitted.items()}
-
-
-def colourise(values: np.ndarray, cmap: str = "magma_r", vmin: float = 0.0, vmax: float = 40.0) -> np.ndarray:
-    """``H×W`` numbers → ``H×W×3`` uint8 RGB through a matplotlib colour map."""
-    import matplotlib
-
-    normalised = np.clip((values - vmin) / (vmax - vmin), 0, 1)
-    return (matplotlib.colormaps[cmap](normalised)[..., :3] * 255).astype(np.uint8)
-
-
-SEMANTIC_COLOURS = CLASS_COLOURS
-"""RGB colours of WoodScape's ten classes (void, road, lanemarks, curb, person, rider, vehicles, bicycle,
-motorcycle, traffic sign): ``syndist.scenes.CLASS_COLOURS`` (chapter 02's table), the same array."""
-
-
-@torch.no_grad()
-def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: str | Path, device: str = "cpu",
-                   max_distance: float = 40.0) -> list[Path]:
-    """Distance and segmentation of image files with a trained checkpoint.
-
-    Each image is resized to the run's network size, after the run's ego-vehicle crop when its name ends
-    in a camera (``00012_FV.png``; the box of its frame id, see ``syndist.data.sample_crop``) and the run
-    cropped; for ``NAME.png`` (or a JPEG, ``NAME.jpg``) the outputs are
-    ``NAME_distance.png`` (colourised, 0 to ``max_distance`` m), ``NAME_semantic.png`` (colours of
-    :data:`SEMANTIC_COLOURS`) and ``NAME_distance_raw.png`` (uint16, metres × 256, the datasets' encoding).
-
-    Returns:
-        The files written.
-    """
-    import cv2
-
-    from syndist.data import image_crop, image_tensor, read_image
-    from syndist.scenes import encode_range
-
-    model, config = load_model(checkpoint, device)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for path in map(Path, inputs):
-        array = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
-        box = image_crop(path.stem, array.shape[1], array.shape[0], config.data.crop, config.data.source)
-        if box is not None:  # a WoodScape camera's image: the ego-vehicle crop the network was trained with
-            left, top, width, height = box
-            array = array[top:top + height, left:left + width]
-        array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
-        result = model(image_tensor(array).unsqueeze(0).to(device))
-        files = {}
-        if "distance" in result:
-            distance = result["distance"][0].cpu()
-            files["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
-            files["distance_raw"] = encode_range(distance)
-        if "semantic" in result:
-            files["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
-        for suffix, image in files.items():
-            target = out / f"{path.stem}_{suffix}.png"
-            cv2.imwrite(str(target), image[..., ::-1] if image.ndim == 3 else image)
-            written.append(target)
-    return written
+__getattr__ = moved_names("syndist.train", {
+    **dict.fromkeys(("CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "load_model",
+                     "trained_objective"), "syndist.checkpoint"),
+    **dict.fromkeys(("ConfigError", "DataConfig", "FRAME_KEYS", "MTLConfig", "RunConfig", "apply_overrides",
+                     "config_from_dict", "load_config"), "syndist.config"),
+    **dict.fromkeys(("evaluate_baselines", "evaluate_checkpoint", "evaluation_notes", "format_table",
+                     "median_baselines", "median_scale", "recording_has_metric_scale", "use_median_scaling"),
+                    "syndist.evaluation"),
+    **dict.fromkeys(("invert_pose", "pose_from_axis_angle", "view_synthesis"), "syndist.geometry"),
+    **dict.fromkeys(("LossConfig", "PhotometricLoss", "distance_consistency_loss", "multiscale_smoothness_loss",
+                     "rescale_translation", "total_loss", "velocity_loss"), "syndist.losses"),
+    **dict.fromkeys(("MaskingConfig", "dynamic_mask", "moving_iou", "moving_object_mask", "segmentation_labels",
+                     "warp_labels"), "syndist.masking"),
+    **dict.fromkeys(("ConfusionAccumulator", "DistanceAccumulator", "FISHEYE_CAP", "KITTI_CAP", "MIN_DISTANCE"),
+                    "syndist.metrics"),
+    **dict.fromkeys(("range_from_sigmoid",), "syndist.models.decoders"),
+    **dict.fromkeys(("PoseNet",), "syndist.models.pose"),
+    **dict.fromkeys(("SynDistNet", "SynDistNetConfig", "shared_initialisation"), "syndist.models.syndistnet"),
+    **dict.fromkeys(("FixedWeighting", "UncertaintyWeighting", "semantic_loss"), "syndist.mtl"),
+    **dict.fromkeys(("camera_pose_from_vehicle", "init_output_distance", "planar_vehicle_motion"),
+                    "syndist.objective"),
+    **dict.fromkeys(("BatchCollator", "SyntheticPairs", "color_jitter", "loader_options", "synthetic_camera",
+                     "worker_init"), "syndist.pipeline"),
+    **dict.fromkeys(("predict_images",), "syndist.predict"),
+    **dict.fromkeys(("check_shape", "weights_mismatch"), "syndist.validation"),
+    **dict.fromkeys(("CLASS_COLOURS",), "syndist.woodscape"),
+})

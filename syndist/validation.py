@@ -2,7 +2,7 @@
 # Edit the chapter, then run `syndist export`; `syndist export --check` fails while they differ.
 
 
-# %% book/c_fast_camera.py, cell 19
+# %% book/c_fast_camera.py, cell 21
 """Input validation at the public boundary of syndist: one helper style, used by every module.
 
 Every check raises ``ValueError`` with a message that names the argument and gives what was expected
@@ -186,3 +186,30 @@ def check_size(name: str, value) -> int:
     if not integral or int(value) <= 0:
         raise ValueError(f"{name}: expected an integer > 0, got {value!r}")
     return int(value)
+
+
+def weights_mismatch(expected, weights: Mapping, shown: int = 3, optional=frozenset()) -> str:
+    """What keeps ``weights`` from loading strictly where ``expected`` is: ``""`` when they fit.
+
+    Args:
+        expected: a module, or the state dict it would load (``module.state_dict()``).
+        weights: the state dict offered, ``{key: tensor}``.
+        shown: how many keys of each kind the text names (the rest are counted).
+        optional: keys of ``expected`` that ``weights`` may lack.
+
+    Returns:
+        ``"missing keys: a, b; unexpected keys: c; other shapes: d 2×3 (expected 3×3)"``, the parts that
+        apply, for the message of an error that names the file the weights came from.
+    """
+    own = expected.state_dict() if hasattr(expected, "state_dict") else expected
+    missing = [k for k in own if k not in weights and k not in optional]
+    unexpected = [k for k in weights if k not in own]
+    shapes = [f"{k} {format_shape(weights[k].shape)} (expected {format_shape(own[k].shape)})" for k in own
+              if k in weights and isinstance(weights[k], torch.Tensor)
+              and tuple(weights[k].shape) != tuple(own[k].shape)]
+    parts = []
+    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
+    return "; ".join(parts)

@@ -8,7 +8,8 @@ import sys
 
 import torch
 
-from syndist.train import Trainer, load_config
+from syndist.config import load_config
+from syndist.train import Trainer
 
 
 def main() -> None:

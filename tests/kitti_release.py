@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from syndist.scenes import GenerateConfig, generate_dataset
+from syndist.writers import GenerateConfig, generate_dataset
 
 DATE = "2011_09_26"
 WIDTH, HEIGHT = 96, 48

@@ -40,8 +40,10 @@ from syndist.ablation import (
     write_csv,
 )
 from syndist.cli import main
-from syndist.scenes import generate_dataset
-from syndist.train import Trainer, load_config, to_device
+from syndist.config import load_config
+from syndist.pipeline import to_device
+from syndist.train import Trainer
+from syndist.writers import generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "ablation_laptop.yaml"

@@ -18,19 +18,19 @@ import pytest
 import torch
 
 from syndist import camera as camera_module
+from syndist import camera_opencv
 from syndist.camera import (
     THETA_CAP,
     FisheyeCamera,
     PinholeCamera,
     fisheye_project,
-    fisheye_project_autograd,
-    invert_rho,
     pose_from_quaternion,
     quaternion_from_rotation,
     rho,
     rotation_from_quaternion,
     theta_max_of,
 )
+from syndist.lens import fisheye_project_autograd, invert_rho
 from syndist.validation import check_finite, check_floating, check_positive, check_shape, check_size
 
 PIXEL_ATOL = 1e-2  # the course's bar: the camera matches the formulas to 1e-2 px
@@ -819,7 +819,7 @@ def test_mount_rotation_reproduces_the_real_front_camera():
 
 def test_every_synthetic_rig_is_the_one_of_the_camera_module():
     """The scenes' calibrations mount MVL, MVR and RV exactly where ``SYNTHETIC_MOUNTS`` says (one rig)."""
-    from syndist.scenes import WOODSCAPE_CALIBRATIONS, woodscape_camera
+    from syndist.woodscape import WOODSCAPE_CALIBRATIONS, woodscape_camera
 
     assert set(camera_module.SYNTHETIC_MOUNTS) == set(WOODSCAPE_CALIBRATIONS) - {"FV"}
     for name, (yaw, pitch, position) in camera_module.SYNTHETIC_MOUNTS.items():
@@ -903,7 +903,7 @@ def test_opencv_matrices_of_the_wrong_shape_are_named():
     ("notes.txt", "a calibration, I promise", "Only collections as YAML streams are supported"),
 ])
 def test_a_file_opencv_cannot_read_is_named(tmp_path, name, text, reason):
-    from syndist.camera import read_opencv_fisheye
+    from syndist.camera_opencv import read_opencv_fisheye
 
     path = tmp_path / name
     path.write_text(text, encoding="utf-8")
@@ -915,7 +915,7 @@ def test_a_file_opencv_cannot_read_is_named(tmp_path, name, text, reason):
 def test_a_storage_opencv_does_not_open_is_named(tmp_path, monkeypatch):
     """Older OpenCV versions return an unopened storage instead of raising (5.1 raises for every file tried
     above): the reader says the same."""
-    from syndist.camera import read_opencv_fisheye
+    from syndist.camera_opencv import read_opencv_fisheye
 
     class Unopened:
         def __init__(self, *args):
@@ -926,7 +926,7 @@ def test_a_storage_opencv_does_not_open_is_named(tmp_path, monkeypatch):
 
     path = tmp_path / "calibration.yaml"
     path.write_text("%YAML:1.0\n", encoding="utf-8")
-    monkeypatch.setattr(camera_module.cv2, "FileStorage", Unopened)
+    monkeypatch.setattr(camera_opencv.cv2, "FileStorage", Unopened)
     assert error_message(read_opencv_fisheye, path) == f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)"
 
 
@@ -964,7 +964,7 @@ def test_an_empty_selection_of_cameras_is_named():
      "K: expected positive focal lengths fx = K[0][0], fy = K[1][1], got -300.0, 300.0"),
 ])
 def test_opencv_calibration_values_are_named_with_file_and_key(tmp_path, change, message):
-    from syndist.camera import read_opencv_fisheye
+    from syndist.camera_opencv import read_opencv_fisheye
 
     values = {"K": "[300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]", "D": "[0.0, 0.0, 0.0, 0.0]",
               "image_width": "128", "image_height": "96", **change}
@@ -983,7 +983,7 @@ def test_a_number_that_is_not_one_is_named():
 
 
 def test_an_opencv_file_without_d_or_with_a_bad_extrinsic_is_named(tmp_path):
-    from syndist.camera import read_opencv_fisheye
+    from syndist.camera_opencv import read_opencv_fisheye
 
     head = ("%YAML:1.0\n---\nK: [300.0, 0.0, 63.5, 0.0, 300.0, 47.5, 0.0, 0.0, 1.0]\n"
             "image_width: 128\nimage_height: 96\n")

@@ -111,16 +111,16 @@ def test_a_command_whose_module_is_not_built_says_which_chapter_builds_it():
         cli._optional("syndist.no_such_module", "chapter 99")
 
 
-def test_predict_reads_the_video_suffixes_of_deploy(capsys):
-    """`predict --help` lists syndist.deploy.VIDEO_SUFFIXES (one list, chapter 11's), and building the
-    parser for another command imports neither syndist.deploy nor torch."""
-    from syndist.deploy import VIDEO_SUFFIXES
+def test_predict_reads_the_video_suffixes_of_predict(capsys):
+    """`predict --help` lists syndist.predict.VIDEO_SUFFIXES (one list, appendix I's), and building the
+    parser for another command imports neither syndist.predict nor torch."""
+    from syndist.predict import VIDEO_SUFFIXES
 
     with pytest.raises(SystemExit):
         cli.main(["predict", "--help"])
     assert f"video file ({', '.join(VIDEO_SUFFIXES)})" in " ".join(capsys.readouterr().out.split())
     assert cli._video_suffixes() is VIDEO_SUFFIXES
-    probe = "import sys; from syndist import cli; cli.build_parser('export'); print(sorted({'syndist.deploy', " \
+    probe = "import sys; from syndist import cli; cli.build_parser('export'); print(sorted({'syndist.predict', " \
         "'torch'} & set(sys.modules)))"
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
     assert result.stdout == "[]\n", result.stdout + result.stderr

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from syndist import cli
+from syndist.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from tests.train_helpers import tiny_dataset, tiny_overrides, tiny_weights
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -63,8 +64,9 @@ def test_train_evaluate_predict(tmp_path, capsys):
     # resized to the run's 64×32, through the checkpoint's network, rounded to 1/256 m
     import torch
 
-    from syndist.data import WOODSCAPE_CROPS, crop_box, image_tensor
-    from syndist.train import load_model
+    from syndist.checkpoint import load_model
+    from syndist.data import crop_box, image_tensor
+    from syndist.woodscape import WOODSCAPE_CROPS
 
     model, config = load_model(checkpoint)
     image = cv2.imread(str(tiny_dataset() / "rgb_images" / "00000_FV.png"), cv2.IMREAD_COLOR)[..., ::-1]  # RGB
@@ -133,7 +135,7 @@ def _both_commands_say(checkpoint, tmp_path, capsys, message):
 def test_weights_that_do_not_fit_the_configuration_are_named(weights, tmp_path, capsys):
     import torch
 
-    from syndist.train import save_checkpoint
+    from syndist.checkpoint import save_checkpoint
 
     config, weights = weights
     weights = dict(weights)
@@ -151,19 +153,18 @@ def test_weights_that_do_not_fit_the_configuration_are_named(weights, tmp_path, 
 def test_a_checkpoint_of_another_format_version_is_named(weights, tmp_path, capsys):
     import torch
 
-    from syndist import train
 
     config, weights = weights
     checkpoint = tmp_path / "future.pt"
-    torch.save({"format": train.CHECKPOINT_FORMAT, "version": train.CHECKPOINT_VERSION + 1, "config": config,
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION + 1, "config": config,
                 "objective": weights}, checkpoint)
     _both_commands_say(checkpoint, tmp_path, capsys,
-                       f"{checkpoint}: checkpoint format version {train.CHECKPOINT_VERSION + 1}, this syndist reads "
-                       f"version {train.CHECKPOINT_VERSION}")
+                       f"{checkpoint}: checkpoint format version {CHECKPOINT_VERSION + 1}, this syndist reads "
+                       f"version {CHECKPOINT_VERSION}")
 
 
 def test_a_checkpoint_without_its_configuration_is_named(weights, tmp_path, capsys):
-    from syndist.train import save_checkpoint
+    from syndist.checkpoint import save_checkpoint
 
     _, weights = weights
     checkpoint = save_checkpoint(tmp_path / "no_config.pt", {"objective": weights, "step": 3})

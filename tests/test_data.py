@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from syndist import data, scenes
+from syndist import data, writers
 from syndist.camera import FisheyeCamera
 
 SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
@@ -21,8 +21,8 @@ SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"
 def tiny(module_tmp) -> Path:
     """A small WoodScape-layout dataset: two drives, two samples each, two cameras, 64×48."""
     out = module_tmp / "woodscape"
-    scenes.generate_dataset(scenes.GenerateConfig(out=out, sequences=2, frames=2, width=64, height=48,
-                                                  cameras=("FV", "MVL"), supersample=1, seed=11))
+    writers.generate_dataset(writers.GenerateConfig(out=out, sequences=2, frames=2, width=64, height=48,
+                                                    cameras=("FV", "MVL"), supersample=1, seed=11))
     return out
 
 
@@ -124,8 +124,8 @@ def test_distance_gt_is_the_rendered_range_and_the_crop_follows_the_camera(tiny)
     assert torch.allclose(pb, pa - torch.tensor([[[left], [top]]], dtype=torch.float32), atol=1e-4)
     # round trip of the encoding
     world_range = torch.tensor([[[0.0, 1.0 / 256, 12.3456, 255.9]]])
-    assert torch.allclose(data.decode_range(scenes.encode_range(world_range)), world_range, atol=1 / 512)
-    assert scenes.encode_range(torch.tensor([[[300.0]]]))[0, 0] == 0  # does not fit: no value
+    assert torch.allclose(data.decode_range(writers.encode_range(world_range)), world_range, atol=1 / 512)
+    assert writers.encode_range(torch.tensor([[[300.0]]]))[0, 0] == 0  # does not fit: no value
 
 
 def test_displacement_from_speed_agrees_with_pose_gt(tiny):
@@ -263,8 +263,8 @@ def test_kitti_bad_inputs_are_named(tmp_path):
 
 
 def test_kitti_displacement_agrees_with_pose_gt(tmp_path):
-    out = scenes.generate_dataset(scenes.GenerateConfig(out=tmp_path / "k", layout="kitti", sequences=1, frames=3,
-                                                        width=64, height=24, supersample=1, seed=2))
+    out = writers.generate_dataset(writers.GenerateConfig(out=tmp_path / "k", layout="kitti", sequences=1, frames=3,
+                                                          width=64, height=24, supersample=1, seed=2))
     dataset = data.KittiRawDataset(out, split="train")
     assert len(dataset) == 3
     for i in range(len(dataset)):

@@ -1,4 +1,5 @@
-"""syndist.deploy: a synthetic recording imported and read back, point clouds against the world's geometry, ONNX."""
+"""syndist.recording, syndist.deploy, syndist.onnx_export and syndist.predict: a synthetic recording imported and
+read back, point clouds against the world's geometry, ONNX, predictions."""
 
 from __future__ import annotations
 
@@ -13,10 +14,18 @@ import numpy as np
 import pytest
 import torch
 
-from syndist.camera import write_opencv_fisheye
+from syndist.camera_opencv import write_opencv_fisheye
 from syndist.data import WoodScapeDataset
-from syndist.deploy import RecordingError, import_recording, read_gps_track, read_speed_log, still_looking_pairs
-from syndist.scenes import FRAME_INTERVAL, World, render, woodscape_camera
+from syndist.recording import (
+    RecordingError,
+    import_recording,
+    read_gps_track,
+    read_speed_log,
+    still_looking_pairs,
+)
+from syndist.woodscape import woodscape_camera
+from syndist.world.renderer import World, render
+from syndist.world.rig import FRAME_INTERVAL
 
 SIZE = (128, 96)
 FRAMES = 7
@@ -169,7 +178,7 @@ def test_ground_truth_point_cloud_matches_the_world(recording):
     """Road points lie on the vehicle frame's ground plane z = 0 (the street is flat), and every point, taken
     to the world frame, is where the ray cast from the camera's world position hit (its distance)."""
     from syndist.deploy import point_cloud
-    from syndist.scenes import LANEMARKS, ROAD
+    from syndist.woodscape import LANEMARKS, ROAD
 
     camera, frame, t = recording["camera"], recording["renders"][-1], recording["times"][-1]
     points, colours, valid = point_cloud(frame.range_map, camera, frame.image, frame="vehicle")
@@ -220,8 +229,8 @@ def test_write_ply_reads_back(tmp_path):
 
 # -- ONNX -----------------------------------------------------------------------------------------------------
 def test_shifted_pac_matches_the_unfold_reference():
-    from syndist.deploy import pixel_adaptive_conv2d_shifted
     from syndist.models.pac import pixel_adaptive_conv2d_reference
+    from syndist.onnx_export import pixel_adaptive_conv2d_shifted
 
     generator = torch.Generator().manual_seed(0)
     x, guide = torch.randn(2, 5, 9, 11, generator=generator), torch.randn(2, 4, 9, 11, generator=generator)
@@ -234,9 +243,9 @@ def test_shifted_pac_matches_the_unfold_reference():
 
 
 def test_exportable_layers_give_the_same_values_and_are_undone():
-    from syndist.deploy import exportable_layers
     from syndist.models.attention import LocalSelfAttention
     from syndist.models.syndistnet import SynDistNet
+    from syndist.onnx_export import exportable_layers
 
     torch.manual_seed(0)
     model = SynDistNet().eval()
@@ -256,8 +265,8 @@ def test_exportable_layers_give_the_same_values_and_are_undone():
 def test_onnx_export_runs_in_onnxruntime_to_the_same_outputs(tmp_path):
     pytest.importorskip("onnxscript", reason="the ONNX exporter needs onnxscript (pip install 'syndist[onnx]')")
     ort = pytest.importorskip("onnxruntime", reason="needs onnxruntime (pip install 'syndist[onnx]')")
-    from syndist.deploy import export_onnx
     from syndist.models.syndistnet import SynDistNet
+    from syndist.onnx_export import export_onnx
 
     torch.manual_seed(0)
     model = SynDistNet()
@@ -282,8 +291,8 @@ def test_onnx_export_runs_in_onnxruntime_to_the_same_outputs(tmp_path):
 
 
 def test_export_onnx_rejects_sizes_off_the_stride(tmp_path):
-    from syndist.deploy import export_onnx
     from syndist.models.syndistnet import SynDistNet
+    from syndist.onnx_export import export_onnx
 
     with pytest.raises(ValueError, match="width: expected a multiple of 32"):
         export_onnx(SynDistNet(), tmp_path / "m.onnx", width=100, height=64)
@@ -383,9 +392,9 @@ def test_a_folder_without_images_and_a_corrupt_frame_are_named(recording, tmp_pa
 
 def test_a_video_that_states_no_frame_rate_needs_fps(recording, tmp_path, monkeypatch):
     """A container without a frame rate (OpenCV reports 0): the import asks for ``fps`` instead of guessing."""
-    import syndist.deploy as deploy
+    import syndist.recording as recording_module
 
-    opened = deploy.cv2.VideoCapture
+    opened = recording_module.cv2.VideoCapture
 
     class WithoutRate:  # the recording's video as OpenCV opens a file whose header has no rate
         def __init__(self, path):
@@ -397,7 +406,7 @@ def test_a_video_that_states_no_frame_rate_needs_fps(recording, tmp_path, monkey
         def __getattr__(self, name):
             return getattr(self.capture, name)
 
-    monkeypatch.setattr(deploy.cv2, "VideoCapture", WithoutRate)
+    monkeypatch.setattr(recording_module.cv2, "VideoCapture", WithoutRate)
     video = recording["root"] / "drive.mp4"
     with pytest.raises(RecordingError, match=f"^{re.escape(str(video))}: the video states no frame rate; pass fps$"):
         import_recording(tmp_path / "out", recording["root"] / "calibration.yaml", video=video, progress=False)
@@ -451,8 +460,8 @@ def test_bad_speed_header_and_gps_tracks_are_named(tmp_path):
 
 
 def test_weights_files_that_are_not_a_networks_are_named(tmp_path):
-    from syndist.deploy import load_network, load_state_dict_file
     from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+    from syndist.onnx_export import load_network, load_state_dict_file
 
     with pytest.raises(FileNotFoundError, match=f"^{re.escape(str(tmp_path / 'none.pt'))}: no such weights file$"):
         load_state_dict_file(tmp_path / "none.pt")
@@ -470,7 +479,7 @@ def test_weights_files_that_are_not_a_networks_are_named(tmp_path):
     weights = tmp_path / "small.pt"
     torch.save(SynDistNet(small).state_dict(), weights)
     with pytest.raises(ValueError, match=rf"^{re.escape(str(weights))}: not a state dict of "
-                                         r"SynDistNet\(SynDistNetConfig\(depth=18, use_attention=True, .*\)\): "
+                                         r"SynDistNet\(SynDistNetConfig\(encoder_depth=18, use_attention=True, .*\)\): "
                                          r"missing keys: encoder\.layer3\.0\.conv2\.rel_rows, .* and \d+ more; "
                                          r"unexpected keys: encoder\.layer3\.0\.conv2\.weight, .* and 1 more$"):
         load_network(weights)  # a state dict: the default SynDistNetConfig builds the network
@@ -478,7 +487,8 @@ def test_weights_files_that_are_not_a_networks_are_named(tmp_path):
 
 
 def test_predict_recording_refuses_bad_arguments_and_an_unwritable_video(recording, tmp_path):
-    from syndist.deploy import point_cloud, predict_recording
+    from syndist.deploy import point_cloud
+    from syndist.predict import predict_recording
     from tests.train_helpers import tiny_checkpoint
 
     with pytest.raises(ValueError, match="^images, video: expected exactly one of a list of images and a video file$"):
@@ -505,8 +515,8 @@ def test_predict_recording_refuses_bad_arguments_and_an_unwritable_video(recordi
 
 
 def test_export_onnx_without_onnx_says_what_to_install(tmp_path, monkeypatch):
-    from syndist.deploy import export_onnx
     from syndist.models.syndistnet import SynDistNet
+    from syndist.onnx_export import export_onnx
 
     monkeypatch.setitem(sys.modules, "onnx", None)  # as if it were not installed: `import onnx` fails
     with pytest.raises(ImportError, match=r"^export_onnx needs the onnx package: pip install 'syndist\[onnx\]'$"):

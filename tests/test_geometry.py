@@ -31,7 +31,9 @@ from syndist.geometry import (
     view_synthesis,
     visible_in_source,
 )
-from syndist.scenes import FramePair, kitti_camera, sample_pair, woodscape_camera
+from syndist.scenes import FramePair, sample_pair
+from syndist.woodscape import woodscape_camera
+from syndist.world.rig import kitti_camera
 
 # WoodScape's front camera (chapter 01), its intrinsics scaled to a small image.
 WOODSCAPE_K = (339.749, -31.988, 48.275, -7.201)

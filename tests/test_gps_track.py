@@ -1,4 +1,4 @@
-"""syndist.deploy.read_gps_track and `syndist import --gps`: speed from a GPS track, against closed forms."""
+"""syndist.recording.read_gps_track and `syndist import --gps`: speed from a GPS track, against closed forms."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from syndist import cli
-from syndist.camera import write_opencv_fisheye
-from syndist.deploy import RecordingError, haversine_distance, read_gps_track
-from syndist.scenes import woodscape_camera
+from syndist.camera_opencv import write_opencv_fisheye
+from syndist.recording import RecordingError, haversine_distance, read_gps_track
+from syndist.woodscape import woodscape_camera
 
 R = 6_371_008.8  # the sphere's radius (m), as the code is documented to use
 

@@ -13,10 +13,13 @@ import torch
 
 import syndist
 from syndist import train
-from syndist.camera import FisheyeCamera, inverse_rho_table, shared_inverse_rho_table
+from syndist.camera import FisheyeCamera
+from syndist.config import load_config
+from syndist.lens import inverse_rho_table, shared_inverse_rho_table
 from syndist.masking import check_labels
 from syndist.mtl import semantic_loss
-from syndist.train import NonFiniteLossError, Trainer, load_config, loader_options
+from syndist.pipeline import BatchCollator, loader_options, to_device, worker_init
+from syndist.train import NonFiniteLossError, Trainer
 from syndist.validation import check_finite, check_positive, value_checks, value_checks_enabled
 from tests.train_helpers import tiny_overrides
 
@@ -185,7 +188,7 @@ def test_loader_options_pin_for_cuda_and_keep_workers():
         {"pin_memory": False, "persistent_workers": False}
     cuda = loader_options(4, torch.device("cuda"))
     assert cuda["pin_memory"] and cuda["persistent_workers"] and cuda["num_workers"] == 4
-    assert cuda["worker_init_fn"] is train.worker_init
+    assert cuda["worker_init_fn"] is worker_init
     assert not loader_options(2)["pin_memory"] and loader_options(2, "cuda:1")["pin_memory"]
 
 
@@ -211,7 +214,7 @@ def test_the_loader_is_built_once_and_keeps_the_data_order(tmp_path, monkeypatch
 
 # -- the camera's inverse table, solved by the loader --------------------------------------------------------
 def _rig() -> FisheyeCamera:
-    from syndist.scenes import woodscape_camera
+    from syndist.woodscape import woodscape_camera
 
     cameras = [woodscape_camera(name).resize(64, 32) for name in ("FV", "MVL", "MVR", "RV")]
     return FisheyeCamera.cat([cameras[i] for i in (2, 0, 0, 3, 1, 2)])
@@ -222,7 +225,7 @@ def test_a_shared_table_is_the_batchs_own_and_is_solved_once(monkeypatch):
     expected = inverse_rho_table(rig.k, rig.theta_max)
     cache = {}
     solved = []
-    monkeypatch.setattr(syndist.camera, "inverse_rho_table",
+    monkeypatch.setattr(syndist.lens, "inverse_rho_table",
                         lambda k, t: solved.append(len(k)) or inverse_rho_table(k, t))
     for _ in range(2):
         table = shared_inverse_rho_table(rig.k, rig.theta_max, cache)
@@ -236,9 +239,10 @@ def test_the_collated_camera_takes_its_table_to_the_device(monkeypatch):
     rig = _rig()
     expected = rig.rays()
     items = [{"camera": rig.select(i), "image": torch.zeros(3, 32, 64)} for i in range(len(rig))]
-    batch = train.BatchCollator()(items)
-    monkeypatch.setattr(syndist.camera, "inverse_rho_table", lambda *a: pytest.fail("solved again"))
-    moved = train.to_device(batch, torch.device("cpu"))["camera"]
+    batch = BatchCollator()(items)
+    for module in (syndist.camera, syndist.lens):  # the camera solves its own table, the cache through lens
+        monkeypatch.setattr(module, "inverse_rho_table", lambda *a: pytest.fail("solved again"))
+    moved = to_device(batch, torch.device("cpu"))["camera"]
     assert moved is not batch["camera"] and torch.equal(moved.rays(), expected)
     with pytest.raises(pytest.fail.Exception, match="solved again"):  # another dtype: the numbers change
         batch["camera"].to(dtype=torch.float64).rays()

@@ -14,7 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from syndist.train import Trainer, load_config, remove_stale_checkpoints, truncate_log
+from syndist.checkpoint import remove_stale_checkpoints, truncate_log
+from syndist.config import load_config
+from syndist.train import Trainer
 from tests.train_helpers import tiny_overrides
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
@@ -23,7 +25,8 @@ CHILD = textwrap.dedent('''
     import sys
     from pathlib import Path
     import torch
-    from syndist.train import load_config, train
+    from syndist.config import load_config
+    from syndist.train import train
 
     out, marker = Path(sys.argv[1]), Path(sys.argv[2])
     overrides = sys.argv[3:]

@@ -146,7 +146,7 @@ def test_train_evaluate_predict_through_the_cli(release, tmp_path, capsys):
     (to 1e-6 of the independent re-implementation, on the network's own predictions) and `syndist predict`
     reads the JPEGs."""
     from syndist import cli
-    from syndist.train import load_model
+    from syndist.checkpoint import load_model
 
     run = tmp_path / "run"
     assert cli.main(["train", "--config", str(ROOT / "configs" / "kitti.yaml"), "--set", f"data.root={release}",

@@ -1,5 +1,6 @@
-"""Tests of syndist.losses (chapter 04) against independent references: kornia's robust losses and SSIM,
-closed forms, Barron's printed formula where it is well conditioned, a second quadrature, exact scenes."""
+"""Tests of syndist.losses (chapter 04) and syndist.robust_loss (appendix D) against independent references:
+kornia's robust losses and SSIM, closed forms, Barron's printed formula where it is well conditioned, a second
+quadrature, exact scenes."""
 
 import math
 import re
@@ -13,11 +14,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from syndist import losses
+from syndist import losses, robust_loss
 from syndist.camera import FisheyeCamera, PinholeCamera
 from syndist.geometry import pose_from_axis_angle
 from syndist.losses import (
-    AdaptiveRobustLoss,
     LossConfig,
     PhotometricLoss,
     automask,
@@ -25,9 +25,6 @@ from syndist.losses import (
     config_help,
     distance_consistency_loss,
     dssim,
-    general_loss,
-    general_loss_derivative,
-    log_partition,
     minimum_reprojection,
     multiscale_smoothness_loss,
     rescale_translation,
@@ -36,6 +33,7 @@ from syndist.losses import (
     total_loss,
     velocity_loss,
 )
+from syndist.robust_loss import AdaptiveRobustLoss, general_loss, general_loss_derivative, log_partition
 
 # scipy.special.k1(1.0) = mpmath.besselk(1, 1) = 0.60190723019723457474 (20 digits)
 BESSEL_K1_OF_1 = 0.60190723019723457474
@@ -219,8 +217,8 @@ def test_log_partition_closed_forms():
 
 
 def test_stored_table_is_what_the_generator_computes():
-    torch.testing.assert_close(torch.tensor(losses._PARTITION_TABLE), torch.tensor(losses.make_partition_table()),
-                               atol=1e-12, rtol=0)
+    torch.testing.assert_close(torch.tensor(robust_loss._PARTITION_TABLE),
+                               torch.tensor(robust_loss.make_partition_table()), atol=1e-12, rtol=0)
 
 
 def test_the_regeneration_script_agrees_with_the_stored_table():
@@ -232,8 +230,8 @@ def test_the_regeneration_script_agrees_with_the_stored_table():
 
 def test_quadrature_is_converged():
     alpha = torch.tensor([0.0, 0.01, 0.7, 1.9, 1.999, 2.0 - 1e-5], dtype=torch.float64)
-    coarse, coarse_slope = losses.integrate_log_partition(alpha, step=0.02)
-    fine, fine_slope = losses.integrate_log_partition(alpha, step=0.005, upper=45.0)
+    coarse, coarse_slope = robust_loss.integrate_log_partition(alpha, step=0.02)
+    fine, fine_slope = robust_loss.integrate_log_partition(alpha, step=0.005, upper=45.0)
     torch.testing.assert_close(coarse, fine, atol=1e-12, rtol=0)
     torch.testing.assert_close(coarse_slope, fine_slope, atol=1e-8, rtol=1e-7)
     closed = torch.tensor([LOG_Z_CLOSED[0.0]], dtype=torch.float64)
@@ -245,7 +243,7 @@ def test_spline_between_knots_and_near_two():
                        2 - torch.logspace(-9, -2, 8, dtype=torch.float64)]).requires_grad_(True)
     spline = log_partition(alpha)
     (slope,) = torch.autograd.grad(spline.sum(), alpha)
-    direct, direct_slope = losses.integrate_log_partition(alpha.detach())
+    direct, direct_slope = robust_loss.integrate_log_partition(alpha.detach())
     torch.testing.assert_close(spline.detach(), direct, atol=1e-7, rtol=0)
     torch.testing.assert_close(slope, direct_slope, atol=2e-3, rtol=0)
     assert torch.isfinite(slope).all()
@@ -291,7 +289,7 @@ def test_adaptive_loss_is_the_negative_log_likelihood():
 
 
 def log_z_by_quadrature(alpha: float) -> float:
-    return float(losses.integrate_log_partition(torch.tensor([alpha], dtype=torch.float64))[0][0])
+    return float(robust_loss.integrate_log_partition(torch.tensor([alpha], dtype=torch.float64))[0][0])
 
 
 def test_adaptive_bounds_and_learnt_scale():
@@ -720,7 +718,8 @@ def test_scale_recovery_rescales_by_default_and_keeps_the_velocity_loss_as_an_op
 
 def test_rendered_pair_truth_minimises_the_loss_and_satisfies_odometry():
     from syndist.geometry import view_synthesis
-    from syndist.scenes import sample_pair, woodscape_camera
+    from syndist.scenes import sample_pair
+    from syndist.woodscape import woodscape_camera
 
     pair = sample_pair(woodscape_camera("FV", 128, 96), seed=1)
     assert float(velocity_loss(pair.T_prev_from_current[:, :3, 3], pair.displacement)) < 2e-3

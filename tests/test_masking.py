@@ -26,16 +26,11 @@ from syndist.masking import (
     segmentation_labels,
     warp_labels,
 )
-from syndist.scenes import (
-    CLASS_NAMES,
-    World,
-    kitti_camera,
-    render_pair,
-    sample_pair,
-    with_lead_vehicle,
-    woodscape_camera,
-)
-from syndist.scenes import DYNAMIC_CLASSES as SCENE_DYNAMIC_CLASSES
+from syndist.scenes import render_pair, sample_pair, with_lead_vehicle
+from syndist.woodscape import CLASS_NAMES, woodscape_camera
+from syndist.woodscape import DYNAMIC_CLASSES as SCENE_DYNAMIC_CLASSES
+from syndist.world.renderer import World
+from syndist.world.rig import kitti_camera
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

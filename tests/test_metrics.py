@@ -122,7 +122,7 @@ def test_bad_shapes_name_the_argument():
 def test_evaluate_model_median_scaling_against_loops():
     """``evaluate_model(median_scaling=True)``: every image's prediction scaled by median(gt) / median(pred)
     of its valid pixels, the moving pixels' Abs Rel measured on that same scaled prediction."""
-    from syndist.train import evaluate_model
+    from syndist.evaluation import evaluate_model
 
     pred, gt = _batch(3)
     moving = torch.zeros_like(gt, dtype=torch.bool)[:, 0]
@@ -228,7 +228,7 @@ def test_monodepth2_protocol_refusals_are_named():
 
 
 def test_evaluate_model_uses_the_full_resolution_truth_and_refuses_batches_without_it():
-    from syndist.train import evaluate_model
+    from syndist.evaluation import evaluate_model
 
     pred, gts = kitti_frames(2)
     truth = [None if g is None else torch.from_numpy(g)[None] for g in gts]

@@ -10,17 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from syndist.camera import (
+from syndist.camera import THETA_CAP, FisheyeCamera
+from syndist.camera_opencv import (
     OPENCV_MAX_ANGLE,
-    THETA_CAP,
-    FisheyeCamera,
     LensFitError,
     kannala_brandt_field_of_view,
     kannala_brandt_radius,
     read_opencv_fisheye,
     write_opencv_fisheye,
 )
-from syndist.scenes import woodscape_camera
+from syndist.woodscape import woodscape_camera
 
 # A typical 512×512 fisheye calibration (mild distortion), as cv2.fisheye.calibrate returns for such a lens:
 # its image circle of 190° is 2 × 312 px wide, its corners would be 115° off the axis.

@@ -15,8 +15,12 @@ import pytest
 import torch
 
 from syndist import cli
-from syndist.camera import FisheyeCamera, write_opencv_fisheye
-from syndist.scenes import FRAME_INTERVAL, LANEMARKS, ROAD, World, render, trace, woodscape_camera
+from syndist.camera import FisheyeCamera
+from syndist.camera_opencv import write_opencv_fisheye
+from syndist.woodscape import LANEMARKS, ROAD, woodscape_camera
+from syndist.world.raycast import trace
+from syndist.world.renderer import World, render
+from syndist.world.rig import FRAME_INTERVAL
 from tests.train_helpers import TINY
 
 pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.train]  # every test reads a run that trained
@@ -99,7 +103,7 @@ def test_import_train_predict_writes_a_point_cloud_per_frame(run):
 
 def _prediction(checkpoint, rgb: np.ndarray) -> torch.Tensor:
     """The trained network's distance for an RGB uint8 image, resized as the readers do (OpenCV, area)."""
-    from syndist.train import load_model
+    from syndist.checkpoint import load_model
 
     model, _ = load_model(checkpoint)
     small = cv2.resize(rgb, NETWORK, interpolation=cv2.INTER_AREA)
@@ -195,7 +199,7 @@ def test_export_onnx_takes_a_training_checkpoint(run, tmp_path):
     configuration (distance only, 64×32 by default), run by onnxruntime to the checkpoint's outputs."""
     pytest.importorskip("onnxscript", reason="the ONNX exporter needs onnxscript (pip install 'syndist[onnx]')")
     ort = pytest.importorskip("onnxruntime", reason="needs onnxruntime (pip install 'syndist[onnx]')")
-    from syndist.train import load_model
+    from syndist.checkpoint import load_model
 
     path = tmp_path / "model.onnx"
     assert cli.main(["export-onnx", "--checkpoint", str(run["checkpoint"]), "--out", str(path)]) == 0

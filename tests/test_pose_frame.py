@@ -13,16 +13,13 @@ import torch
 
 from syndist import objective as objective_module
 from syndist.camera import FisheyeCamera
+from syndist.config import ConfigError, load_config
 from syndist.geometry import pose_from_axis_angle
-from syndist.scenes import World, relative_pose, woodscape_camera
-from syndist.train import (
-    ConfigError,
-    SynDistObjective,
-    camera_pose_from_vehicle,
-    load_config,
-    planar_vehicle_motion,
-    synthetic_camera,
-)
+from syndist.objective import SynDistObjective, camera_pose_from_vehicle, planar_vehicle_motion
+from syndist.pipeline import synthetic_camera
+from syndist.scenes import relative_pose
+from syndist.woodscape import woodscape_camera
+from syndist.world.renderer import World
 from tests.train_helpers import TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -6,7 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from syndist import cli, deploy, train
+from syndist import cli, onnx_export, train
+from syndist.checkpoint import load_model
+from syndist.config import load_config
 from syndist.models.resnet import ResNet
 from tests.train_helpers import tiny_dataset, tiny_overrides
 
@@ -28,7 +30,7 @@ def test_pretrained_initialises_and_is_never_read_again(imagenet_file, tmp_path,
     path, state = imagenet_file
     run = tmp_path / "run"
     overrides = tiny_overrides(run, "schedule.max_steps=1", f"model.pretrained={path}")
-    trainer = train.Trainer(train.load_config(None, overrides))
+    trainer = train.Trainer(load_config(None, overrides))
     encoder, pose = trainer.objective.network.encoder, trainer.objective.pose.encoder
     assert torch.equal(encoder.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
     assert torch.equal(encoder.bn1.running_var, state["bn1.running_var"])
@@ -39,11 +41,11 @@ def test_pretrained_initialises_and_is_never_read_again(imagenet_file, tmp_path,
     assert cli.main(["train", "--set", *overrides]) == 0
     checkpoint = run / "checkpoints" / "step_0000001.pt"
     path.unlink()  # another machine: the ImageNet file is not there
-    model, config = train.load_model(checkpoint)
+    model, config = load_model(checkpoint)
     assert config.model.pretrained == str(path)  # the record of what the run started from
     saved = torch.load(checkpoint, weights_only=True)["objective"]
     assert all(torch.equal(v, saved[f"network.{k}"]) for k, v in model.state_dict().items())
-    assert deploy.load_network(checkpoint)[1] == config  # what `syndist export-onnx` loads
+    assert onnx_export.load_network(checkpoint)[1] == config  # what `syndist export-onnx` loads
     assert cli.main(["predict", "--checkpoint", str(checkpoint), "--input", str(tiny_dataset() / "rgb_images"),
                      "--out", str(tmp_path / "predictions")]) == 0
     assert cli.main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(tiny_dataset()), "--split", "test",

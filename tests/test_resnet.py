@@ -564,7 +564,7 @@ def test_a_wrong_checkpoint_is_refused(tmp_path, resnet18_state, states):
     with pytest.raises(ValueError) as error:
         ResNetEncoder(18, pretrained=path)
     assert str(error.value).startswith(expected), str(error.value)
-    assert "other shapes: layer1.0.conv1.weight (64, 64, 1, 1) (expected (64, 64, 3, 3))" in str(error.value)
+    assert "other shapes: layer1.0.conv1.weight 64×64×1×1 (expected 64×64×3×3)" in str(error.value)
     with pytest.raises(ValueError) as error:
         ResNetEncoder(18, attention=True, pretrained=path)
     assert str(error.value).startswith(expected), str(error.value)

@@ -94,7 +94,7 @@ def test_return_guidance():
 
 
 def test_resnet50_and_stacked_frames():
-    config = SynDistNetConfig(depth=50, use_attention=False, in_frames=2, num_scales=2, num_classes=4)
+    config = SynDistNetConfig(encoder_depth=50, use_attention=False, in_frames=2, num_scales=2, num_classes=4)
     net = SynDistNet(config).eval()
     with torch.no_grad():
         out = net(torch.rand(1, 6, 64, 64))
@@ -149,8 +149,8 @@ def test_ablation_rows():
         "segmentation_only": (True, True, False, False),
     }
     assert rows["syndistnet"] == SynDistNetConfig()
-    overridden = ablation_configs(depth=50, range_kind="depth").values()
-    assert all(c.depth == 50 and c.range_kind == "depth" for c in overridden)
+    overridden = ablation_configs(encoder_depth=50, range_kind="depth").values()
+    assert all(c.encoder_depth == 50 and c.range_kind == "depth" for c in overridden)
 
 
 def test_config_is_frozen_and_validated():
@@ -158,7 +158,7 @@ def test_config_is_frozen_and_validated():
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.use_attention = False
     assert all("help" in f.metadata for f in dataclasses.fields(SynDistNetConfig))
-    for bad, message in ((dict(depth=34), "^depth: expected 18 or 50, got 34$"),
+    for bad, message in ((dict(encoder_depth=34), "^encoder_depth: expected 18 or 50, got 34$"),
                          (dict(range_kind="disparity"),
                           r"^range_kind: expected one of \('distance', 'depth'\), got 'disparity'$"),
                          (dict(min_range=0.0), "^min_range, max_range: expected 0 < min_range < max_range, got 0.0, "),

@@ -10,7 +10,8 @@ import torch
 
 from syndist import geometry, losses
 from syndist import objective as objective_module
-from syndist.train import SynDistObjective, load_config
+from syndist.config import load_config
+from syndist.objective import SynDistObjective
 from tests.train_helpers import TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -73,8 +74,7 @@ def test_replacing_the_taught_functions_changes_the_step(monkeypatch):
 
 def test_a_checkpoint_of_an_earlier_version_loads_under_the_new_name(tmp_path):
     # Checkpoints written while the objective called its network `depth` hold "depth.*" weights.
-    from syndist.checkpoint import load_checkpoint, renamed_weights, save_checkpoint
-    from syndist.train import load_model
+    from syndist.checkpoint import load_checkpoint, load_model, renamed_weights, save_checkpoint
     from tests.train_helpers import tiny_weights
 
     config, weights = tiny_weights()

@@ -10,19 +10,13 @@ import pytest
 import torch
 
 from syndist import train
-from syndist.train import (
-    CheckpointError,
-    ConfigError,
-    GlobalBatchSampler,
-    NonFiniteLossError,
-    TrainConfig,
-    Trainer,
-    choose_threads,
-    learning_rate,
-    load_checkpoint,
-    load_config,
-    save_checkpoint,
-)
+from syndist.checkpoint import CHECKPOINT_VERSION, CheckpointError, load_checkpoint, load_model, save_checkpoint
+from syndist.config import ConfigError, TrainConfig, config_from_dict, load_config
+from syndist.evaluation import evaluate_model, median_baselines
+from syndist.losses import PhotometricLoss
+from syndist.objective import init_output_distance
+from syndist.pipeline import GlobalBatchSampler, SyntheticPairs
+from syndist.train import NonFiniteLossError, Trainer, choose_threads, learning_rate
 from tests.train_helpers import tiny_overrides
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -39,13 +33,13 @@ def test_defaults_are_the_papers():
 
 def test_yaml_file_and_overrides(tmp_path):
     path = tmp_path / "run.yaml"
-    path.write_text("optim:\n  lr: 3.0e-4\nmodel:\n  depth: 50\n  decoder_channels: [8, 16, 32, 64, 128]\n"
+    path.write_text("optim:\n  lr: 3.0e-4\nmodel:\n  encoder_depth: 50\n  decoder_channels: [8, 16, 32, 64, 128]\n"
                     "data:\n  cameras: [FV, RV]\n", encoding="utf-8")
     c = load_config(path, ["optim.lr=1e-3", "schedule.max_steps=7", "init_distance=2", "run.tensorboard=true"])
-    assert c.optim.lr == 1e-3 and c.model.depth == 50 and c.model.decoder_channels == (8, 16, 32, 64, 128)
+    assert c.optim.lr == 1e-3 and c.model.encoder_depth == 50 and c.model.decoder_channels == (8, 16, 32, 64, 128)
     assert c.data.cameras == ("FV", "RV") and c.schedule.max_steps == 7 and c.init_distance == 2.0
     assert c.run.tensorboard is True
-    again = train.config_from_dict(TrainConfig, json.loads(json.dumps(train.config_to_dict(c))))
+    again = config_from_dict(TrainConfig, json.loads(json.dumps(train.config_to_dict(c))))
     assert again == c
 
 
@@ -61,11 +55,11 @@ def test_json_file(tmp_path):
     (["optimiser.lr=1"], "optimiser: unknown key (expected one of data, model, loss, "),
     (["optim.lr=fast"], "optim.lr: expected a number, got 'fast'"),
     (["data.batch_size=2.5"], "data.batch_size: expected an integer, got 2.5"),
-    (["model.depth=true"], "model.depth: expected an integer, got True"),
+    (["model.encoder_depth=true"], "model.encoder_depth: expected an integer, got True"),
     (["model.use_attention=maybe"], "model.use_attention: expected true or false, got 'maybe'"),
     (["data.root=5"], "data.root: expected a string, got 5"),
     (["optim.name=sgd"], "optim.name: expected one of 'ranger', 'adam', 'radam', got 'sgd'"),
-    (["model.depth=34"], "model.depth: expected 18 or 50, got 34"),
+    (["model.encoder_depth=34"], "model.encoder_depth: expected 18 or 50, got 34"),
     (["loss.robust=l3"], "loss.robust: expected one of l1, fixed, adaptive, got 'l3'"),
     (["data.width=100"], "data.width: expected a multiple of 32, got 100"),
     (["optim.betas=[0.9]"], "optim.betas: expected a list of 2, got [0.9]"),
@@ -108,7 +102,7 @@ def test_a_field_of_a_type_the_reader_does_not_know_is_named():
         value: complex = 0j
 
     with pytest.raises(ConfigError, match="^odd.value: cannot read a value of type complex$"):
-        train.config_from_dict(Odd, {"value": 1}, prefix="odd.")
+        config_from_dict(Odd, {"value": 1}, prefix="odd.")
 
 
 def test_cuda_asked_for_without_cuda_is_named(monkeypatch):
@@ -120,12 +114,12 @@ def test_cuda_asked_for_without_cuda_is_named(monkeypatch):
 def test_evaluation_inputs_without_ground_truth_are_named():
     batch = {"image": torch.rand(1, 3, 32, 64)}
     # no ground truth (the public WoodScape release): nothing to measure the distance against, and said so
-    assert train.evaluate_model(None, [batch], 40.0, predict=lambda b: torch.ones(1, 1, 32, 64)) == {
+    assert evaluate_model(None, [batch], 40.0, predict=lambda b: torch.ones(1, 1, 32, 64)) == {
         "images": 1, "images_without_distance_gt": 1}
     with pytest.raises(ValueError, match="^dataset: expected samples with distance_gt to fit the baselines$"):
-        train.median_baselines([batch], 40.0)
+        median_baselines([batch], 40.0)
     with pytest.raises(ValueError, match="^count: expected ≥ 1 samples, got 0$"):
-        train.SyntheticPairs(0, 64, 32)
+        SyntheticPairs(0, 64, 32)
 
 
 def test_missing_config_file(tmp_path):
@@ -213,7 +207,7 @@ def test_init_output_distance_closed_form():
     for kind in ("distance", "depth"):
         model = SynDistNet(SynDistNetConfig(use_attention=False, use_semantic_head=False,
                                             use_semantic_guidance=False, range_kind=kind))
-        train.init_output_distance(model, 2.0)
+        init_output_distance(model, 2.0)
         for head in model.distance_decoder.heads:
             torch.nn.init.zeros_(head.weight)  # only the bias left: D is the closed form's 2 m everywhere
         out = model(torch.rand(1, 3, 64, 64))["distance"]
@@ -225,7 +219,7 @@ def test_checkpoint_round_trip_loads_with_weights_only(tmp_path):
     path = save_checkpoint(tmp_path / "a.pt", {"step": 3, "weights": {"w": torch.arange(4.0)}, "config": {"x": [1]}})
     assert torch.load(path, weights_only=True)["step"] == 3
     state = load_checkpoint(path)
-    assert torch.equal(state["weights"]["w"], torch.arange(4.0)) and state["version"] == train.CHECKPOINT_VERSION
+    assert torch.equal(state["weights"]["w"], torch.arange(4.0)) and state["version"] == CHECKPOINT_VERSION
     assert not list(tmp_path.glob(".*tmp"))
 
 
@@ -247,15 +241,15 @@ def test_a_checkpoint_whose_configuration_does_not_load_is_named(tmp_path):
     from tests.train_helpers import tiny_weights
 
     config, weights = tiny_weights()
-    broken = {**config, "model": {**config["model"], "depth": 34}}
+    broken = {**config, "model": {**config["model"], "encoder_depth": 34}}
     path = save_checkpoint(tmp_path / "depth34.pt", {"config": broken, "objective": weights})
     with pytest.raises(CheckpointError, match=f"^{re.escape(str(path))}: its configuration does not load: "
-                                              "model.depth: expected 18 or 50, got 34$"):
-        train.load_model(path)
+                                              "model.encoder_depth: expected 18 or 50, got 34$"):
+        load_model(path)
     without_weights = save_checkpoint(tmp_path / "no_weights.pt", {"config": config})
     with pytest.raises(CheckpointError, match=rf"^{re.escape(str(without_weights))}: no 'objective' \(the network's "
                                               r"weights\); not a checkpoint written by syndist train$"):
-        train.load_model(without_weights)
+        load_model(without_weights)
 
 
 def test_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
@@ -383,8 +377,8 @@ def test_dynamic_mask_reaches_the_photometric_loss(tmp_path, monkeypatch):
                        "masking.start_epoch=1")
     batch = next(trainer.batches())[0]
     masks = []
-    forward = train.PhotometricLoss.forward
-    monkeypatch.setattr(train.PhotometricLoss, "forward",
+    forward = PhotometricLoss.forward
+    monkeypatch.setattr(PhotometricLoss, "forward",
                         lambda self, *a, **k: masks.append(k.get("mask")) or forward(self, *a, **k))
     with torch.no_grad():
         head = trainer.objective.network.semantic_decoder.classifier

@@ -36,7 +36,8 @@ def test_two_processes_equal_one_with_the_doubled_batch(tmp_path):
     for key in a:
         torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=1e-5, msg=key)
     # and the parameters did move (two updates, not two copies of the initial weights)
-    from syndist.train import SynDistObjective, load_config
+    from syndist.config import load_config
+    from syndist.objective import SynDistObjective
 
     torch.manual_seed(0)
     fresh = dict(SynDistObjective(load_config(None, tiny_overrides(tmp_path / "x"))).named_parameters())

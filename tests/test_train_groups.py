@@ -11,17 +11,12 @@ import pytest
 import torch
 from train_helpers import tiny_overrides
 
+from syndist.checkpoint import regroup_optimizer_state
+from syndist.config import load_config
 from syndist.masking import DYNAMIC_CLASSES, MovingObjectMasking
 from syndist.mtl import optimal_sigma
-from syndist.train import (
-    SynDistObjective,
-    Trainer,
-    build_optimizer,
-    learning_rate,
-    load_config,
-    parameter_groups,
-    regroup_optimizer_state,
-)
+from syndist.objective import SynDistObjective
+from syndist.train import Trainer, build_optimizer, learning_rate, parameter_groups
 
 MTL = ["model.use_semantic_head=true", "loss.robust=adaptive", "loss.learn_scale=true"]
 
@@ -114,7 +109,8 @@ FIXED_LOSSES = {"distance": 0.1, "semantic": 3.0}  # optima σ ≈ 0.54 and 2.1,
 
 @functools.lru_cache(maxsize=1)
 def _cached_items(root: str) -> tuple:
-    from syndist.train import DataConfig, build_dataset
+    from syndist.config import DataConfig
+    from syndist.pipeline import build_dataset
 
     dataset = build_dataset(DataConfig(source="synthetic", root=root, width=64, height=32, cameras=("FV",)), "train")
     return tuple(dataset[i] for i in range(len(dataset)))

@@ -10,14 +10,10 @@ import pytest
 import torch
 
 from syndist import cli, train
-from syndist.train import (
-    SEMANTIC_COLOURS,
-    GlobalBatchSampler,
-    NonFiniteLossError,
-    Trainer,
-    TrainingOutOfMemoryError,
-    load_config,
-)
+from syndist.config import ConfigError, load_config
+from syndist.pipeline import GlobalBatchSampler
+from syndist.predict import SEMANTIC_COLOURS, colourise
+from syndist.train import NonFiniteLossError, Trainer, TrainingOutOfMemoryError
 from tests.train_helpers import tiny_overrides
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -71,7 +67,7 @@ def test_tensorboard_writes_scalars_and_image_panels(tmp_path):
     assert (panels["images/semantic"][0][1] == SEMANTIC_COLOURS[6]).all()
     assert (panels["images/dynamic_mask"][0][1] == 0).all()
     distance = panels["images/distance"][0][1].reshape(-1, 3).astype(float)
-    palette = (train.colourise(np.linspace(0, 40, 4096)).astype(float))  # 0 to the evaluation cap, 40 m
+    palette = (colourise(np.linspace(0, 40, 4096)).astype(float))  # 0 to the evaluation cap, 40 m
     nearest = np.abs(distance[:, None, :] - palette[None, ::8, :]).sum(-1).min(1)
     assert nearest.max() <= 12  # every pixel is a colour of the distance map's scale
 
@@ -104,7 +100,7 @@ def test_tensorboard_missing_is_a_clear_error(tmp_path, monkeypatch):
 
 
 def test_image_every_must_be_positive():
-    with pytest.raises(train.ConfigError, match="run.image_every: expected ≥ 1, got 0"):
+    with pytest.raises(ConfigError, match="run.image_every: expected ≥ 1, got 0"):
         load_config(None, ["run.image_every=0"])
 
 

@@ -15,7 +15,11 @@ import torch
 
 from syndist import cli, data, train
 from syndist import config as config_module
+from syndist.checkpoint import load_model
+from syndist.config import ConfigError, config_from_dict, load_config
+from syndist.evaluation import evaluate_model, evaluation_notes, photometric_validation
 from syndist.models.syndistnet import SynDistNet, SynDistNetConfig
+from syndist.pipeline import synthetic_camera
 from tests.train_helpers import tiny_dataset
 from tests.woodscape_release import CAMERAS, STATIONARY, TRAIN_IDS, VAL_IDS, write_release
 
@@ -85,13 +89,13 @@ def test_explicit_boxes_by_frame_id(release):
         assert torch.equal(dataset[dataset.names.index(name)]["image"],
                            full[full.names.index(name)]["image"][:, top:bottom, left:right])
     assert dataset[dataset.names.index("06054_FV")]["image"].shape[1:] == (966, 1280)  # FV: no box given
-    from syndist.scenes import woodscape_camera  # the on-the-fly synthetic source takes the same boxes
+    from syndist.woodscape import woodscape_camera  # the on-the-fly synthetic source takes the same boxes
 
     expected = woodscape_camera("FV").crop(0, 0, 640, 483).resize(64, 32)
-    assert torch.equal(train.synthetic_camera(64, 32, crop={"FV": (0, 0, 640, 483)}).k, expected.k)
-    config = train.load_config(None, ["data.crop={FV: [114, 110, 1176, 610], FV@6054: [160, 272, 1030, 677]}"])
+    assert torch.equal(synthetic_camera(64, 32, crop={"FV": (0, 0, 640, 483)}).k, expected.k)
+    config = load_config(None, ["data.crop={FV: [114, 110, 1176, 610], FV@6054: [160, 272, 1030, 677]}"])
     assert config.data.crop == {"FV": (114, 110, 1176, 610), "FV@6054": (160, 272, 1030, 677)}
-    assert train.config_from_dict(train.TrainConfig, train.config_to_dict(config)) == config
+    assert config_from_dict(train.TrainConfig, train.config_to_dict(config)) == config
 
 
 @pytest.mark.parametrize("crop, message", [
@@ -105,8 +109,8 @@ def test_explicit_boxes_by_frame_id(release):
     ({"RV": [0, 0, 1]}, "data.crop.RV: expected a list of 4, got [0, 0, 1]"),
 ])
 def test_a_bad_crop_box_is_refused_naming_its_key(crop, message):
-    with pytest.raises(train.ConfigError) as error:
-        train.load_config(None, [f"data.crop={json.dumps(crop)}"])
+    with pytest.raises(ConfigError) as error:
+        load_config(None, [f"data.crop={json.dumps(crop)}"])
     assert str(error.value) == message
 
 
@@ -116,7 +120,7 @@ def test_crop_settings_that_are_not_boxes():
         data.crop_boxes("FV")
     with pytest.raises(ValueError, match=r"^crop.FV: expected \[left, top, right, bottom\] inside the 1280×966"):
         data.crop_boxes({"FV": [0.5, 0, 100, 100]})  # whole pixels only
-    with pytest.raises(train.ConfigError, match=r"^x: expected a mapping, got \[1\]$"):
+    with pytest.raises(ConfigError, match=r"^x: expected a mapping, got \[1\]$"):
         config_module._convert("x", dict[str, int], [1])
     assert data.sample_crop(data.crop_boxes(True), "garage_FV.png") == CAR1["FV"]  # no frame id: frame 0
     assert data.sample_crop(data.crop_boxes(True), "06054_MVL") == (327, 7, 1096, 410)
@@ -155,8 +159,8 @@ def test_pairs_recorded_standing_still_are_left_out(release):
         data.WoodScapeDataset(release.root, split, cameras=CAMERAS, min_speed_kmh=1000.0)
     with pytest.raises(ValueError, match=r"^min_speed_kmh: expected a number ≥ 0, got -1$"):
         data.WoodScapeDataset(release.root, split, min_speed_kmh=-1)
-    with pytest.raises(train.ConfigError, match=r"^data.min_speed_kmh: expected a number ≥ 0, got -1.0$"):
-        train.load_config(None, ["data.min_speed_kmh=-1"])
+    with pytest.raises(ConfigError, match=r"^data.min_speed_kmh: expected a number ≥ 0, got -1.0$"):
+        load_config(None, ["data.min_speed_kmh=-1"])
 
 
 def _small_network() -> SynDistNet:
@@ -172,15 +176,15 @@ def test_evaluation_without_ground_truth_measures_what_it_can(release):
     synthetic = data.WoodScapeDataset(tiny_dataset(), "test", size=(64, 32))
     without = [data.collate([real[0], real[1]]), data.collate([real[2], real[3]])]
     with_truth = [data.collate([synthetic[0], synthetic[1]])]
-    alone = train.evaluate_model(model, without, 40.0)
+    alone = evaluate_model(model, without, 40.0)
     assert set(alone) == {"images", "images_without_distance_gt", "miou"}
     assert alone["images"] == alone["images_without_distance_gt"] == 4
-    truth_only = train.evaluate_model(model, with_truth, 40.0)
-    mixed = train.evaluate_model(model, with_truth + without, 40.0)
+    truth_only = evaluate_model(model, with_truth, 40.0)
+    mixed = evaluate_model(model, with_truth + without, 40.0)
     for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
         assert mixed[key] == pytest.approx(truth_only[key], rel=1e-6, abs=0)
     assert mixed["images"] == 6 and mixed["images_without_distance_gt"] == 4
-    notes = train.evaluation_notes({"model": alone, "mixed": mixed})
+    notes = evaluation_notes({"model": alone, "mixed": mixed})
     assert notes == ["model: none of the 4 images has distance ground truth (distance_gt; the public WoodScape "
                      "release has none): no distance measure (Abs Rel, RMSE, δ); measured: mIoU",
                      "mixed: 4 of 6 images have no distance ground truth (distance_gt); the distance measures are "
@@ -190,7 +194,7 @@ def test_evaluation_without_ground_truth_measures_what_it_can(release):
 def test_photometric_validation_leaves_the_run_as_it_was(release):
     """No gradient, the networks back in training mode with their batch-norm statistics untouched, and the
     global random state unchanged (a resumed run validates where the first did not)."""
-    config = train.load_config(None, run_overrides(release, "unused"))
+    config = load_config(None, run_overrides(release, "unused"))
     objective = train.SynDistObjective(config)
     objective.train()
     before = {k: v.clone() for k, v in objective.state_dict().items()}
@@ -198,12 +202,12 @@ def test_photometric_validation_leaves_the_run_as_it_was(release):
     loader = train.make_loader(real, batch_size=2)
     torch.manual_seed(123)
     state = torch.get_rng_state()
-    first = train.photometric_validation(objective, loader, seed=7)
+    first = photometric_validation(objective, loader, seed=7)
     assert torch.equal(torch.get_rng_state(), state)
     assert objective.training and all(p.grad is None for p in objective.parameters())
     assert all(torch.equal(v, before[k]) for k, v in objective.state_dict().items())
     assert set(first) == {"photometric"} and 0 < first["photometric"] < 1  # DSSIM and |Î − I| of [0, 1] images
-    assert train.photometric_validation(objective, loader, seed=7) == first  # seeded: the same every time
+    assert photometric_validation(objective, loader, seed=7) == first  # seeded: the same every time
 
 
 @pytest.mark.train
@@ -243,7 +247,7 @@ def test_train_resume_evaluate_predict_on_the_release(release, tmp_path, capsys)
     assert cli.main(["predict", "--checkpoint", str(checkpoint), "--input", str(release.root / "rgb_images"),
                      "--out", str(predictions)]) == 0
     # predict's input for 06054_RV is the dataset's: the second car's box, resized to the network's 64×32
-    net, _ = train.load_model(checkpoint)
+    net, _ = load_model(checkpoint)
     dataset = data.WoodScapeDataset(release.root, release.split("train"), cameras=("RV",), size=(64, 32))
     for name in ("06053_RV", "06054_RV"):
         with torch.no_grad():

@@ -20,7 +20,7 @@ _SCRATCH: list[tempfile.TemporaryDirectory] = []
 @functools.lru_cache(maxsize=1)
 def tiny_dataset() -> Path:
     """3 drives × 8 frames of the FV camera at 96×72 (train, val and test: 8 samples each)."""
-    from syndist.scenes import GenerateConfig, generate_dataset
+    from syndist.writers import GenerateConfig, generate_dataset
 
     scratch = tempfile.TemporaryDirectory(prefix="syndist_tiny_")  # removed when the process exits
     _SCRATCH.append(scratch)
@@ -40,18 +40,18 @@ def tiny_weights() -> tuple[dict, dict]:
     the objective's state dict holds them, under "network."). Seeded; built once per test process."""
     import torch
 
-    from syndist import train
+    from syndist.config import config_to_dict, load_config
     from syndist.models.syndistnet import SynDistNet
 
-    config = train.load_config(None, [*TINY, "run.out=unused"])
+    config = load_config(None, [*TINY, "run.out=unused"])
     torch.manual_seed(0)
     model = SynDistNet(config.model)
-    return train.config_to_dict(config), {f"network.{k}": v for k, v in model.state_dict().items()}
+    return config_to_dict(config), {f"network.{k}": v for k, v in model.state_dict().items()}
 
 
 def tiny_checkpoint(path: Path) -> Path:
-    """A checkpoint that predict and evaluate load (``syndist.train.load_model``), written without training."""
-    from syndist.train import save_checkpoint
+    """A checkpoint that predict and evaluate load (``syndist.checkpoint.load_model``), written without training."""
+    from syndist.checkpoint import save_checkpoint
 
     config, weights = tiny_weights()
     return save_checkpoint(path, {"config": config, "objective": weights})

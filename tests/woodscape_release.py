@@ -51,7 +51,8 @@ def _scaled(source: Path, target: Path, nearest: bool = True) -> None:
 
 def write_release(out: Path, seed: int = 5) -> Release:
     """Render the release-like folder into ``out/woodscape`` and the split files into ``out/omnidet/data``."""
-    from syndist.scenes import GenerateConfig, generate_dataset, woodscape_camera
+    from syndist.woodscape import woodscape_camera
+    from syndist.writers import GenerateConfig, generate_dataset
 
     ids = sorted(TRAIN_IDS + VAL_IDS)
     rendered = generate_dataset(GenerateConfig(out=out / "rendered", sequences=1, frames=len(ids), width=80,

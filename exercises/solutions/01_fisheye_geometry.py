@@ -84,9 +84,9 @@ def newton_inverse(r: torch.Tensor, k, steps: int = 5) -> torch.Tensor:
 # checks your derivative against autograd, and your inverse against a bisection that needs no derivative.
 
 # %%
-no_shortcuts = forbid("syndist.camera.fisheye_project", "syndist.camera.fisheye_project_autograd",
-                      "syndist.camera.FisheyeProjection.forward", "syndist.camera.rho_derivative",
-                      "syndist.camera.solve_rho", "syndist.camera.invert_rho")  # refused while your code runs
+no_shortcuts = forbid("syndist.lens.fisheye_project", "syndist.lens.fisheye_project_autograd",
+                      "syndist.lens.FisheyeProjection.forward", "syndist.lens.rho_derivative",
+                      "syndist.lens.solve_rho", "syndist.lens.invert_rho")  # refused while your code runs
 generator = torch.Generator().manual_seed(0)
 points = torch.randn(2, 3, 200, generator=generator, dtype=torch.float64) * 5
 points[0, :, 0] = torch.tensor([0.0, 0.0, 2.0])  # a point on the optical axis

@@ -26,10 +26,10 @@
 #
 # **2 · Charbonnier.** The Charbonnier (pseudo-Huber) loss at scale $c$ is $\sqrt{(x/c)^2 + 1} - 1$: quadratic
 # for $|x| \ll c$, linear beyond. Write `charbonnier(x, scale)`, then set `charbonnier_alpha` to the value of
-# $\alpha$ for which Barron's loss (`syndist.losses.general_loss(x, alpha, scale)` in the course) is the
+# $\alpha$ for which Barron's loss (`syndist.robust_loss.general_loss(x, alpha, scale)` in the course) is the
 # Charbonnier loss.
 #
-# Write both functions with torch operations: while the check runs them, `syndist.losses.general_loss` and
+# Write both functions with torch operations: while the check runs them, `syndist.robust_loss.general_loss` and
 # kornia's `cauchy_loss` and `charbonnier_loss` refuse to be called (outside the check, use `general_loss` as
 # you like to find $\alpha$).
 
@@ -56,7 +56,7 @@ def charbonnier(x: torch.Tensor, scale: float) -> torch.Tensor:
 
 # %% [markdown]
 # Which $\alpha$ makes Barron's loss the Charbonnier loss? (Compare the two formulas, or try a few values with
-# `syndist.losses.general_loss` and your `charbonnier`.)
+# `syndist.robust_loss.general_loss` and your `charbonnier`.)
 
 # %%
 ### BEGIN SOLUTION
@@ -79,7 +79,7 @@ def barron(x: torch.Tensor, alpha: float, scale: float) -> torch.Tensor:
 
 x = torch.linspace(-0.2, 0.2, 401, dtype=torch.float64)
 scale = 0.03
-with forbid("syndist.losses.general_loss", "syndist.losses._general_loss_fixed", "kornia.losses.cauchy_loss",
+with forbid("syndist.robust_loss.general_loss", "syndist.robust_loss._general_loss_fixed", "kornia.losses.cauchy_loss",
             "kornia.losses.charbonnier_loss"):  # refused while your functions run
     limit, yours = rho_alpha_to_zero(x, scale), charbonnier(x, scale)
 compare("your α → 0 limit vs kornia's Cauchy loss", limit,

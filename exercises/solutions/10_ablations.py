@@ -44,8 +44,8 @@ import math
 import numpy as np
 
 from syndist.ablation import AblationRow, row_config
+from syndist.config import TrainConfig, load_config
 from syndist.grading import check, compare
-from syndist.train import TrainConfig, load_config
 
 ### BEGIN SOLUTION
 ALPHA_15 = AblationRow(

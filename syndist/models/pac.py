@@ -41,10 +41,14 @@ def _as_sigma(sigma, like: torch.Tensor) -> torch.Tensor:
     return sigma.reshape(()).to(dtype=like.dtype, device=like.device)
 
 
-def _check_pac_inputs(
+def check_pac_inputs(
     x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, sigma
 ) -> torch.Tensor:
-    """Validate the arguments of a pixel-adaptive convolution; return ``sigma`` as a 0-dim tensor like ``x``."""
+    """Validate the arguments of a pixel-adaptive convolution; return ``sigma`` as a 0-dim tensor like ``x``.
+
+    For every implementation of the layer (the reference, the fast one, the exportable one of appendix I):
+    ``x`` B×C×H×W, ``guide`` B×D×H×W, ``weight`` O×C×k×k with k odd, ``bias`` O or None, ``sigma`` > 0.
+    """
     sizes = check_shape("x", x, "B×C×H×W")
     check_shape("guide", guide, "B×D×H×W", {name: sizes[name] for name in "BHW"})
     sizes = check_shape("weight", weight, "O×C×k×k", {"C": sizes["C"]})
@@ -102,7 +106,7 @@ def pixel_adaptive_conv2d_reference(
     Returns:
         ``B×O×H×W``.
     """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    sigma = check_pac_inputs(x, guide, weight, bias, sigma)
     B, C, H, W = x.shape
     O, _, k, _ = weight.shape
     columns = F.unfold(x, k, padding=k // 2).view(B, C, k * k, H, W)  # x_ab: k² copies of x
@@ -364,7 +368,7 @@ def _apply(function, x: torch.Tensor, guide: torch.Tensor, weight: torch.Tensor,
     Under autocast (mixed precision, any device) the layer computes in float32 with autocast off: squared
     feature distances and the exponential are not safe in half precision.
     """
-    sigma = _check_pac_inputs(x, guide, weight, bias, sigma)
+    sigma = check_pac_inputs(x, guide, weight, bias, sigma)
     device = x.device.type
     if torch.is_autocast_enabled(device):
         with torch.autocast(device, enabled=False):

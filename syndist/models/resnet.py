@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from syndist.models.attention import LocalSelfAttention
-from syndist.validation import check_shape, check_size
+from syndist.validation import check_shape, check_size, weights_mismatch
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -262,23 +262,6 @@ def _load_state_dict(source: str | Path | dict) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
-def _imagenet_mismatch(encoder: ResNetEncoder, state: dict[str, torch.Tensor], skipped: set[str],
-                       shown: int = 3) -> str:
-    """The keys of a torchvision state dict that keep it from loading into ``encoder`` (``skipped``: the
-    encoder's keys that the file is not expected to hold), the first ``shown`` of each kind; ``""`` if none."""
-    own = encoder.state_dict()
-    missing = [k for k in own if k not in state and k not in skipped and not k.endswith("num_batches_tracked")]
-    unexpected = [k for k in state if k not in own]
-    shapes = [f"{k} {tuple(state[k].shape)} (expected {tuple(own[k].shape)})" for k in own
-              if k in state and isinstance(state[k], torch.Tensor) and tuple(state[k].shape) != tuple(own[k].shape)]
-    parts = []
-    for what, items in (("missing keys", missing), ("unexpected keys", unexpected), ("other shapes", shapes)):
-        if items:
-            more = f" and {len(items) - shown} more" if len(items) > shown else ""
-            parts.append(f"{what}: {', '.join(items[:shown])}{more}")
-    return "; ".join(parts)
-
-
 def stem_for_frames(weight: torch.Tensor, in_frames: int) -> torch.Tensor:
     """ImageNet's stem kernel for ``in_frames`` stacked RGB frames: repeated along the inputs, divided by k.
 
@@ -318,7 +301,8 @@ def load_imagenet_into(encoder: ResNetEncoder, source: str | Path | dict) -> Non
     replaced = {name.removesuffix(".attention") + ".weight" for name in attention}
     own = {f"{name}.{p}" for name, m in attention.items() for p, _ in m.named_parameters()}
     if not isinstance(source, dict):  # a file: say which, and which keys, before loading anything
-        mismatch = _imagenet_mismatch(encoder, {k: v for k, v in state.items() if k not in replaced}, own)
+        optional = own | {k for k in encoder.state_dict() if k.endswith("num_batches_tracked")}
+        mismatch = weights_mismatch(encoder, {k: v for k, v in state.items() if k not in replaced}, optional=optional)
         if mismatch:
             raise ValueError(f"pretrained: {source}: not torchvision's ImageNet ResNet-{encoder.depth} (expected "
                              f"{IMAGENET_FILES[encoder.depth]} or the same keys): {mismatch}")

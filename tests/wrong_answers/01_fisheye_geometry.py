@@ -57,7 +57,7 @@ WRONG_ANSWERS = {
         return theta
         """
     },
-    "calls the package: syndist.camera.fisheye_project with k = (f, 0, 0, 0)": {
+    "calls the package: syndist.lens.fisheye_project with k = (f, 0, 0, 0)": {
         1: """
         from syndist.camera import fisheye_project
 
@@ -68,9 +68,9 @@ WRONG_ANSWERS = {
         return pixels
         """
     },
-    "calls the package: syndist.camera.rho_derivative": {
+    "calls the package: syndist.lens.rho_derivative": {
         2: """
-        from syndist.camera import rho_derivative as package_rho_derivative
+        from syndist.lens import rho_derivative as package_rho_derivative
 
         return package_rho_derivative(theta[None], torch.tensor([k], dtype=theta.dtype))[0]
         """

@@ -9,11 +9,11 @@ WRONG_ANSWERS = {
         "value = r * (1 + d1 * t2 + d2 * t2**2 + d3 * t2**3 + d4 * t2**4) - r\n"
         "return r - value / (1 + 3 * d1 * t2 + 5 * d2 * t2**2 + 7 * d3 * t2**3 + 9 * d4 * t2**4)\n")},
     "calls the package: the inverse of θ_d inside syndist.camera": {1: (
-        "from syndist.camera import _invert_increasing, _kannala_brandt_slope, kannala_brandt_radius\n\n"
+        "from syndist.camera_opencv import _invert_increasing, _kannala_brandt_slope, kannala_brandt_radius\n\n"
         "return _invert_increasing(lambda t: kannala_brandt_radius(t, D), lambda t: _kannala_brandt_slope(t, D),\n"
         "                          r, 2.2)\n")},
-    "calls the package: syndist.camera.fit_woodscape_to_opencv": {2: (
-        "from syndist.camera import fit_woodscape_to_opencv\n\n"
+    "calls the package: syndist.camera_opencv.fit_woodscape_to_opencv": {2: (
+        "from syndist.camera_opencv import fit_woodscape_to_opencv\n\n"
         "f = float(np.median(target / np.maximum(theta, 1e-9)))\n"
         "k, *_ = fit_woodscape_to_opencv([[f, 0, 255.5], [0, f, 255.5], [0, 0, 1]], D, 512, 512)\n"
         "return np.array(k)\n")},
