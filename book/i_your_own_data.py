@@ -53,6 +53,7 @@ from syndist.camera import FisheyeCamera
 from syndist.camera_opencv import LensFitError, _opencv_matrices, fisheye_from_opencv
 from syndist.deploy import FRAMES, point_cloud, write_ply
 from syndist.grading import check, compare
+from syndist.predict import _input_crop, network_input, prediction_images  # appendix F
 from syndist.recording import FRAME_SUFFIXES, RecordingError
 from syndist.validation import check_size
 from syndist.writers import write_png  # appendix B's writer
@@ -835,8 +836,6 @@ for name in fast:
 import json
 from dataclasses import dataclass
 
-import cv2
-
 from syndist.camera import FisheyeCamera
 from syndist.deploy import FRAMES, point_cloud, write_ply
 from syndist.recording import RecordingError, _video_frames
@@ -860,14 +859,6 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
     return FisheyeCamera.from_opencv_file(path, max_error=max_error)
 
 
-def _input_crop(name: str, config, width: int, height: int):
-    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or
-    None: the run's, ``syndist.data.image_crop`` of its ``data.crop`` and ``data.source``."""
-    from syndist.data import image_crop
-
-    return image_crop(name, width, height, config.data.crop, config.data.source)
-
-
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
     """The camera of the network's output for an image called ``name`` seen by ``camera``: the run's crop
     (see :func:`_input_crop`), then the resize to ``config.data.width``×``config.data.height``."""
@@ -875,34 +866,6 @@ def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera
     if box is not None:
         camera = camera.crop(*box)
     return camera.resize(config.data.width, config.data.height)
-
-
-def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
-    """H×W×3 uint8 RGB → the network's 1×3×h×w input, cropped and resized as ``predict_images`` does."""
-    from syndist.data import image_tensor
-
-    box = _input_crop(name, config, rgb.shape[1], rgb.shape[0])
-    if box is not None:
-        left, top, width, height = box
-        rgb = rgb[top:top + height, left:left + width]
-    rgb = cv2.resize(rgb, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
-    return image_tensor(np.ascontiguousarray(rgb)).unsqueeze(0)
-
-
-def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
-    """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
-    ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
-    from syndist.predict import SEMANTIC_COLOURS, colourise
-    from syndist.writers import encode_range
-
-    pictures = {}
-    if "distance" in result:
-        distance = result["distance"][0].cpu()
-        pictures["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
-        pictures["distance_raw"] = encode_range(distance)
-    if "semantic" in result:
-        pictures["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
-    return pictures
 
 
 def _camera_of(name: str, source: Path, calibration, cache: dict) -> FisheyeCamera:

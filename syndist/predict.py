@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -33,6 +34,41 @@ SEMANTIC_COLOURS = CLASS_COLOURS
 motorcycle, traffic sign): ``syndist.woodscape.CLASS_COLOURS`` (chapter 02's table), the same array."""
 
 
+def _input_crop(name: str, config, width: int, height: int):
+    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or
+    None: the run's, ``syndist.data.image_crop`` of its ``data.crop`` and ``data.source``."""
+    from syndist.data import image_crop
+
+    return image_crop(name, width, height, config.data.crop, config.data.source)
+
+
+def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
+    """H×W×3 uint8 RGB → the network's 1×3×h×w input, cropped and resized as ``predict_images`` does."""
+    from syndist.data import image_tensor
+
+    box = _input_crop(name, config, rgb.shape[1], rgb.shape[0])
+    if box is not None:
+        left, top, width, height = box
+        rgb = rgb[top:top + height, left:left + width]
+    rgb = cv2.resize(rgb, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
+    return image_tensor(np.ascontiguousarray(rgb)).unsqueeze(0)
+
+
+def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
+    """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
+    ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
+    from syndist.writers import encode_range
+
+    pictures = {}
+    if "distance" in result:
+        distance = result["distance"][0].cpu()
+        pictures["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
+        pictures["distance_raw"] = encode_range(distance)
+    if "semantic" in result:
+        pictures["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
+    return pictures
+
+
 @torch.no_grad()
 def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: str | Path, device: str = "cpu",
                    max_distance: float = 40.0) -> list[Path]:
@@ -47,31 +83,16 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
     Returns:
         The files written.
     """
-    import cv2
-
-    from syndist.data import image_crop, image_tensor, read_image
-    from syndist.writers import encode_range
+    from syndist.data import read_image
 
     model, config = load_model(checkpoint, device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for path in map(Path, inputs):
-        array = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
-        box = image_crop(path.stem, array.shape[1], array.shape[0], config.data.crop, config.data.source)
-        if box is not None:  # a WoodScape camera's image: the ego-vehicle crop the network was trained with
-            left, top, width, height = box
-            array = array[top:top + height, left:left + width]
-        array = cv2.resize(array, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
-        result = model(image_tensor(array).unsqueeze(0).to(device))
-        files = {}
-        if "distance" in result:
-            distance = result["distance"][0].cpu()
-            files["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
-            files["distance_raw"] = encode_range(distance)
-        if "semantic" in result:
-            files["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
-        for suffix, image in files.items():
+        rgb = read_image(path, cv2.IMREAD_COLOR)  # a PNG, or a JPEG (KITTI's monodepth2 copies)
+        result = model(network_input(rgb, path.stem, config).to(device))
+        for suffix, image in prediction_images(result, max_distance).items():
             target = out / f"{path.stem}_{suffix}.png"
             cv2.imwrite(str(target), image[..., ::-1] if image.ndim == 3 else image)
             written.append(target)
@@ -83,8 +104,6 @@ def predict_images(checkpoint: str | Path, inputs: Sequence[str | Path], out: st
 # predictions, through the calibration cropped and resized like the network's input.
 import json
 from dataclasses import dataclass
-
-import cv2
 
 from syndist.camera import FisheyeCamera
 from syndist.deploy import FRAMES, point_cloud, write_ply
@@ -109,14 +128,6 @@ def read_camera_file(path, max_error: float = 1.0) -> FisheyeCamera:
     return FisheyeCamera.from_opencv_file(path, max_error=max_error)
 
 
-def _input_crop(name: str, config, width: int, height: int):
-    """The crop (left, top, width, height) that ``predict_images`` applies to an image called ``name``, or
-    None: the run's, ``syndist.data.image_crop`` of its ``data.crop`` and ``data.source``."""
-    from syndist.data import image_crop
-
-    return image_crop(name, width, height, config.data.crop, config.data.source)
-
-
 def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera:
     """The camera of the network's output for an image called ``name`` seen by ``camera``: the run's crop
     (see :func:`_input_crop`), then the resize to ``config.data.width``×``config.data.height``."""
@@ -124,34 +135,6 @@ def prediction_camera(camera: FisheyeCamera, config, name: str) -> FisheyeCamera
     if box is not None:
         camera = camera.crop(*box)
     return camera.resize(config.data.width, config.data.height)
-
-
-def network_input(rgb: np.ndarray, name: str, config) -> torch.Tensor:
-    """H×W×3 uint8 RGB → the network's 1×3×h×w input, cropped and resized as ``predict_images`` does."""
-    from syndist.data import image_tensor
-
-    box = _input_crop(name, config, rgb.shape[1], rgb.shape[0])
-    if box is not None:
-        left, top, width, height = box
-        rgb = rgb[top:top + height, left:left + width]
-    rgb = cv2.resize(rgb, (config.data.width, config.data.height), interpolation=cv2.INTER_AREA)
-    return image_tensor(np.ascontiguousarray(rgb)).unsqueeze(0)
-
-
-def prediction_images(result: dict, max_distance: float) -> dict[str, np.ndarray]:
-    """The pictures of one prediction, as ``predict_images`` writes them: ``distance`` (H×W×3 RGB, 0 to
-    ``max_distance`` m), ``distance_raw`` (H×W uint16, metres × 256) and ``semantic`` (H×W×3 RGB)."""
-    from syndist.predict import SEMANTIC_COLOURS, colourise
-    from syndist.writers import encode_range
-
-    pictures = {}
-    if "distance" in result:
-        distance = result["distance"][0].cpu()
-        pictures["distance"] = colourise(distance[0].numpy(), vmax=max_distance)
-        pictures["distance_raw"] = encode_range(distance)
-    if "semantic" in result:
-        pictures["semantic"] = SEMANTIC_COLOURS[result["semantic"][0].argmax(0).cpu().numpy()]
-    return pictures
 
 
 def _camera_of(name: str, source: Path, calibration, cache: dict) -> FisheyeCamera:
