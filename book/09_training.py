@@ -293,7 +293,7 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
         mask: optional ``B×1×H×W`` bool, the pixels to measure (e.g. moving objects).
         median_scaling: multiply each prediction by ``median(gt) / median(pred)`` over its valid pixels
             (for scale-less methods), before clamping; in float64, the medians those of the pixels measured
-            (the ``mask``'s, with one). ``syndist.train.median_scale`` is the evaluation's other median
+            (the ``mask``'s, with one). ``syndist.evaluation.median_scale`` is the evaluation's other median
             scaling: one factor per image, from all its valid pixels, applied to the whole map first.
 
     Returns:
@@ -1102,13 +1102,13 @@ plt.show()
 # %%
 import json
 
+from syndist.evaluation import format_table
+
 demo = ROOT / "results" / "demo"
 metrics = json.loads((demo / "metrics.json").read_text())
 provenance = json.loads((demo / "provenance.json").read_text())
 print(f"{provenance['command']} at {provenance['commit'][:10]}: {provenance['steps']} steps in "
       f"{provenance['seconds'] / 60:.1f} min")
-from syndist.evaluation import format_table
-
 print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["constant"],
                     "per-row median": metrics["row_median"]}))
 check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three measured on the same images")

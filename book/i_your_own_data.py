@@ -763,7 +763,7 @@ def load_network(path, config=None):
 
     Raises:
         FileNotFoundError: no such file. ValueError: naming the file: unreadable, or weights of another
-            configuration. ``syndist.train.CheckpointError``: a training checkpoint of another format version.
+            configuration. ``syndist.checkpoint.CheckpointError``: a training checkpoint of another format version.
     """
     path = Path(path)
     if not path.is_file():
@@ -824,7 +824,7 @@ for name in fast:
 #
 # The camera of a prediction is the calibration's camera taken through what the network's input went
 # through: WoodScape's ego-vehicle crop when the run cropped and the image's name ends in a WoodScape
-# camera (as `syndist.train.predict_images` does), then the resize to the run's size (`FisheyeCamera.crop`
+# camera (as `syndist.predict.predict_images` does), then the resize to the run's size (`FisheyeCamera.crop`
 # and `.resize`). The calibration is a file (`--calibration`: OpenCV's FileStorage, or a WoodScape JSON),
 # or, for the images of a WoodScape-layout folder (what `syndist import` writes), each image's own
 # `calibration_data/calibration/NAME.json`.
@@ -901,7 +901,7 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
     """Predict every frame of a video or every image of a list; write point clouds and a video of it.
 
     Per image ``NAME.png``: ``NAME_distance.png``, ``NAME_distance_raw.png``, ``NAME_semantic.png`` (as
-    ``syndist.train.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
+    ``syndist.predict.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
     ``NAME.mp4``: with ``point_clouds``, ``NAME_{i:05d}.ply``; and the video ``NAME_predictions.mp4`` (or
     ``video_out``): the network's input, its distance (and segmentation) side by side, at the video's rate.
     A point cloud holds the pixels with a prediction inside the lens's field of view: ``rays × distance``

@@ -39,7 +39,7 @@ def per_image_distance_metrics(pred: torch.Tensor, gt: torch.Tensor, max_distanc
         mask: optional ``B×1×H×W`` bool, the pixels to measure (e.g. moving objects).
         median_scaling: multiply each prediction by ``median(gt) / median(pred)`` over its valid pixels
             (for scale-less methods), before clamping; in float64, the medians those of the pixels measured
-            (the ``mask``'s, with one). ``syndist.train.median_scale`` is the evaluation's other median
+            (the ``mask``'s, with one). ``syndist.evaluation.median_scale`` is the evaluation's other median
             scaling: one factor per image, from all its valid pixels, applied to the whole map first.
 
     Returns:

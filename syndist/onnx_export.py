@@ -187,7 +187,7 @@ def load_network(path, config=None):
 
     Raises:
         FileNotFoundError: no such file. ValueError: naming the file: unreadable, or weights of another
-            configuration. ``syndist.train.CheckpointError``: a training checkpoint of another format version.
+            configuration. ``syndist.checkpoint.CheckpointError``: a training checkpoint of another format version.
     """
     path = Path(path)
     if not path.is_file():

@@ -170,7 +170,7 @@ def predict_recording(checkpoint, out, images=None, video=None, calibration=None
     """Predict every frame of a video or every image of a list; write point clouds and a video of it.
 
     Per image ``NAME.png``: ``NAME_distance.png``, ``NAME_distance_raw.png``, ``NAME_semantic.png`` (as
-    ``syndist.train.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
+    ``syndist.predict.predict_images``) and, with ``point_clouds``, ``NAME.ply``. Per frame ``i`` of a video
     ``NAME.mp4``: with ``point_clouds``, ``NAME_{i:05d}.ply``; and the video ``NAME_predictions.mp4`` (or
     ``video_out``): the network's input, its distance (and segmentation) side by side, at the video's rate.
     A point cloud holds the pixels with a prediction inside the lens's field of view: ``rays × distance``
