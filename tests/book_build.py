@@ -8,11 +8,14 @@ number and line (as `syndist export` counts them: the `# %%` cells of the file f
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from syndist.literate import read_chapter_file
@@ -28,13 +31,76 @@ FAILED_CELL = re.compile(
 TRACEBACK_CHARS = 3000
 
 
+def _command(source: Path) -> list[str]:
+    jupyter_book = Path(sys.executable).with_name("jupyter-book")
+    return [str(jupyter_book), "build", "--all", str(source), "--path-output", str(source)]
+
+
+def _environment() -> dict[str, str]:
+    # A kernel started with MPLBACKEND=Agg (as scripts and notebook runners often set it) shows no figure.
+    return {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
+
+
 def build_book(source: Path, timeout: float = 1800) -> subprocess.CompletedProcess:
     """`jupyter-book build --all source` into `source/_build`, as `make book` does; its output captured."""
-    jupyter_book = Path(sys.executable).with_name("jupyter-book")
-    # A kernel started with MPLBACKEND=Agg (as scripts and notebook runners often set it) shows no figure.
-    env = {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
-    return subprocess.run([str(jupyter_book), "build", "--all", str(source), "--path-output", str(source)],
-                          capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run(_command(source), capture_output=True, text=True, timeout=timeout, env=_environment())
+
+
+class BackgroundBuild:
+    """The same build as :func:`build_book`, started now and read later, so that other work runs beside it.
+
+    The build is a process of its own (Sphinx and one kernel per chapter); most chapters run on one intra-op
+    thread, so on a two-core machine the rest of a test session runs on the other core meanwhile. Its output
+    goes to `log` (a pipe nobody reads would fill and stop the build).
+
+    Args:
+        source: the book's root (holding `_config.yml` and `_toc.yml`).
+        log: the file that receives the build's output.
+        timeout: seconds after which :meth:`wait` stops the build and reports it as failed.
+    """
+
+    def __init__(self, source: Path, log: Path, timeout: float = 1800):
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.log, self.timeout, self.started = log, timeout, time.monotonic()
+        with open(log, "w", encoding="utf-8") as out:
+            # A session of its own: stop() ends the kernels with the build.
+            self.process = subprocess.Popen(_command(source), stdout=out, stderr=subprocess.STDOUT, text=True,
+                                            env=_environment(), start_new_session=True)
+        self.seconds: float | None = None
+
+    def running(self) -> bool:
+        """Whether the build is still going (it does not wait)."""
+        if self.process.poll() is None:
+            return True
+        if self.seconds is None:
+            self.seconds = time.monotonic() - self.started
+        return False
+
+    def wait(self) -> subprocess.CompletedProcess:
+        """Wait for the build (at most what is left of `timeout`) and return it as :func:`build_book` does."""
+        left = self.timeout - (time.monotonic() - self.started)
+        try:
+            returncode = self.process.wait(timeout=max(left, 0.0))
+        except subprocess.TimeoutExpired:
+            self.stop()
+            returncode = -1
+        self.running()
+        output = self.log.read_text(encoding="utf-8", errors="replace")
+        if returncode == -1:
+            output += f"\nRuntimeError: the book build did not finish in {self.timeout:g} s\n"
+        return subprocess.CompletedProcess(self.process.args, returncode, output, "")
+
+    def stop(self) -> None:
+        """End the build and its kernels (a session that stops early leaves nothing running)."""
+        if self.process.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.process.pid, signal.SIGTERM)
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait()
 
 
 def _failed_cell(chapter: Path, source: str):

@@ -8,9 +8,59 @@ from pathlib import Path
 
 import pytest
 import torch
-from book_build import build_book, failure_message
+from book_build import BackgroundBuild, build_book, failure_message
 
 ROOT = Path(__file__).resolve().parents[1]
+BOOK_LOG = ROOT / "_build" / "book_build.log"
+_BOOK = pytest.StashKey[BackgroundBuild]()
+_THREADS = pytest.StashKey[int]()
+
+
+def _reads_the_book(item: pytest.Item) -> bool:
+    return "book_html" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests that read the built book go last, so that the build (started when collection ends) runs
+    beside every other test; each group keeps its order."""
+    items[:] = [i for i in items if not _reads_the_book(i)] + [i for i in items if _reads_the_book(i)]
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Start the book build in the background when a selected test reads it (`make test`; not `make unit`,
+    not `SYNDIST_BOOK_HTML`, not `--collect-only`)."""
+    if os.environ.get("SYNDIST_BOOK_HTML") or session.config.option.collectonly:
+        return
+    if any(_reads_the_book(item) for item in session.items):
+        session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """While the book builds, the tests run on one intra-op thread: the build's kernel holds the other core,
+    and two processes spinning two threads each on two cores make every operator wait for the scheduler.
+    The count the session had comes back once the build is done."""
+    build = item.config.stash.get(_BOOK, None)
+    if build is None:
+        return
+    if build.running():
+        if _THREADS not in item.config.stash:
+            item.config.stash[_THREADS] = torch.get_num_threads()
+        torch.set_num_threads(1)
+    elif _THREADS in item.config.stash:
+        torch.set_num_threads(item.config.stash[_THREADS])
+        del item.config.stash[_THREADS]
+
+
+def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
+    build = config.stash.get(_BOOK, None)
+    if build is not None and build.seconds is not None:
+        terminalreporter.write_line(f"book build: {build.seconds:.0f} s, beside the other tests ({BOOK_LOG})")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    build = config.stash.get(_BOOK, None)
+    if build is not None:
+        build.stop()
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +87,16 @@ def module_tmp(tmp_path_factory, request) -> Path:
 
 
 @pytest.fixture(scope="session")
-def book_html() -> Path:
+def book_html(request: pytest.FixtureRequest) -> Path:
     """The rendered book, built once per test session and shared by every test that reads it.
 
     The build executes every chapter (what `make book` does, into the same `_build/html`), failing on the
     first failing cell: it is the one run of the chapters in `make test`, and its failure names the chapter
     and the cell (tests/book_build.py). It takes minutes, so tests/test_book.py and tests/test_browser.py
-    read one build. `SYNDIST_BOOK_HTML=path/to/html` reads a book built beforehand instead (to rerun the page
-    checks without executing the chapters again).
+    read one build, which starts in the background as soon as the session knows its tests
+    (`pytest_collection_finish`) and runs beside the others; those that read it run last.
+    `SYNDIST_BOOK_HTML=path/to/html` reads a book built beforehand instead (to rerun the page checks without
+    executing the chapters again).
 
     Returns:
         The folder holding `index.html`.
@@ -54,7 +106,8 @@ def book_html() -> Path:
         html = Path(prebuilt).resolve()
         assert (html / "index.html").is_file(), f"SYNDIST_BOOK_HTML={prebuilt}: no index.html there"
         return html
-    result = build_book(ROOT)
+    build = request.config.stash.get(_BOOK, None)
+    result = build.wait() if build is not None else build_book(ROOT)
     if result.returncode != 0:
         pytest.fail(failure_message(result.stdout + result.stderr, ROOT), pytrace=False)
     return ROOT / "_build" / "html"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from book_build import build_book, failure_message
+from book_build import BackgroundBuild, build_book, failure_message
 
 from syndist.literate import chapter_files, read_chapter_file
 
@@ -103,13 +103,28 @@ def test_a_failed_build_names_the_chapter_and_the_cell(tmp_path):
     assert failure_message("Extension error: no such extension", root).startswith("the book does not build:\n")
 
 
-@pytest.mark.slow  # ten seconds or more: two kernels
-def test_a_failing_cell_fails_the_build_naming_its_chapter_and_cell(tmp_path):
+@pytest.mark.slow  # ten seconds or more: two kernels, twice
+@pytest.mark.parametrize("how", ["in the foreground", "in the background"])
+def test_a_failing_cell_fails_the_build_naming_its_chapter_and_cell(tmp_path, how):
     root = toy_book(tmp_path)
-    result = build_book(root, timeout=600)
+    if how == "in the foreground":
+        result = build_book(root, timeout=600)
+    else:  # as make test builds the book: beside the other tests, its output in a file
+        build = BackgroundBuild(root, tmp_path / "build.log", timeout=600)
+        result = build.wait()
+        assert not build.running() and build.seconds > 0
     assert result.returncode != 0, "a failing check cell did not fail the build"
     message = failure_message(result.stdout + result.stderr, root)
     assert message.startswith("book/01_bad.py, cell 3 (line 7) fails: AssertionError: ✗ x is two\n"), message
+
+
+def test_a_background_build_past_its_time_is_stopped_and_fails(tmp_path):
+    build = BackgroundBuild(toy_book(tmp_path), tmp_path / "build.log", timeout=0.5)
+    result = build.wait()
+    assert build.process.poll() is not None, "the build still runs after its time"
+    assert result.returncode != 0
+    assert result.stdout.endswith("RuntimeError: the book build did not finish in 0.5 s\n"), result.stdout[-300:]
+    assert failure_message(result.stdout, tmp_path).startswith("the book does not build:\n")
 
 
 @pytest.mark.slow
