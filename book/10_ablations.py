@@ -880,7 +880,8 @@ for key, step in decided.items():
     if "rmse" in step["changes"] and step["changes"]["rmse"]["n"] > 1:
         d = np.array([runs[step["row"]][s]["rmse"] - runs[step["reference"]][s]["rmse"]
                       for s in step["changes"]["rmse"]["per_seed"]])
-        T_975 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571}  # a printed table, n paired seeds
+        T_975 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}
+        # a printed table, by the number n of paired seeds (n − 1 degrees of freedom)
         if d.size in T_975:
             compare(f"{key} half-width", step["changes"]["rmse"]["half_width"],
                     T_975[d.size] * d.std(ddof=1) / np.sqrt(d.size), atol=0, rtol=1e-3)
@@ -929,6 +930,67 @@ for b in ("constant", "row_median"):
     if b in lead_baseline:
         print(f"lead-car drives, {b.replace('_', ' ')} baseline:",
               {k: round(lead_baseline[b][k], 3) for k in ("moving_abs_rel", "abs_rel", "rmse")})
+
+# %% [markdown]
+# Why do seeds disagree so much? RMSE squares the error, and nearly all of it comes from the far pixels:
+# facades and the end of the street, 10–40 m away. `scripts/ablation_far_field.py` (its command and commit
+# are printed below) runs each run's final checkpoint that was still on disk over the test split. For every
+# camera it takes the median of predicted ÷ true distance of those far pixels, in bands of the angle θ
+# between a pixel's ray and the optical axis. The front camera looks along the drive. A static point at
+# distance $d$, seen at angle $\theta$ from the direction of travel, moves by about
+# $t \sin\theta / d$ between two frames ($t$ the distance driven). Near the axis, at the focus of
+# expansion, a far point hardly moves, and the photometric loss says little about how far it is.
+
+# %%
+#| hide
+far_field = json.loads((RESULTS / "far_field.json").read_text())
+print("made by:", far_field["command"], "at commit", far_field["commit"])
+bands = [f"{lo:.0f}–{hi:.0f}°" for lo, hi in zip(far_field["angle_edges_deg"], far_field["angle_edges_deg"][1:])]
+print("front camera, far pixels (10–40 m): their share of the squared error, and their median predicted ÷ true "
+      "distance by θ")
+print(f"{'run':22s} {'RMSE':>5s} {'far share':>9s} " + " ".join(f"{b:>7s}" for b in bands))
+front = {}
+for key, per_camera in far_field["runs"].items():
+    name, seed = key.split("/")
+    ratios = [b["median_ratio"] for b in per_camera["FV"]["bands"]]
+    front[key] = ratios
+    print(f"{key:22s} {runs[name][seed.removeprefix('seed_')]['rmse']:5.2f} "
+          f"{per_camera['FV']['far_share_of_squared_error']:9.2f} " + " ".join(f"{r:7.2f}" if r is not None else "      –" for r in ratios))
+near_axis, off_axis = bands.index("20–40°"), bands.index("60–80°")
+check(all(r[near_axis] < r[off_axis] for r in front.values()),
+      "in every run, the front camera's far pixels 20–40° from the axis are predicted nearer, relative to the "
+      "truth, than those 60–80° from it")
+worst = max(front, key=lambda k: runs[k.split("/")[0]][k.split("/")[1].removeprefix("seed_")]["rmse"])
+print(f"highest test RMSE among these runs: {worst}; its front camera's 20–40° ratio "
+      f"{front[worst][near_axis]:.2f}, the others' {min(r[near_axis] for k, r in front.items() if k != worst):.2f}"
+      f"–{max(r[near_axis] for k, r in front.items() if k != worst):.2f}")
+
+# %%
+#| echo: false
+fig, ax = plt.subplots(figsize=(6.5, 3))
+centres = [(lo + hi) / 2 for lo, hi in zip(far_field["angle_edges_deg"], far_field["angle_edges_deg"][1:])]
+colours = {"syndistnet": "C3", "rl": "C0"}
+for key, ratios in front.items():
+    name = key.split("/")[0]
+    ax.plot(centres, [np.nan if r is None else r for r in ratios], marker="o", ms=3, lw=1,
+            color=colours.get(name, "0.6"), alpha=0.9 if name in colours else 0.5,
+            label=ABLATION_ROWS[name].label if name in colours and key.endswith(("_2", "_3")) else None)
+ax.axhline(1.0, color="k", lw=0.8, ls=":")
+ax.set(xlabel="θ, angle of the pixel's ray from the front camera's axis (°)", ylabel="predicted ÷ true",
+       title="front camera, true distance 10–40 m: one line per run (grey: the other rows)")
+ax.title.set_fontsize(9)
+handles, labels = ax.get_legend_handles_labels()
+unique = dict(zip(labels, handles))
+ax.legend(unique.values(), unique.keys(), fontsize=7)
+fig.tight_layout()
+plt.show()
+
+# %% [markdown]
+# Every network shortens the far field of the front camera toward its axis, and how much differs from
+# seed to seed far more than between rows. The run with the highest test RMSE is the one whose front
+# camera collapsed the far field most (printed above). Two things would shrink this spread: a resolution
+# at which a far point near the axis moves by more than a pixel between frames, and longer runs. Both cost compute this benchmark is
+# sized not to need. Until then the seeds, not the rows, set how small a difference the table can tell.
 
 # %% [markdown]
 # How to read these cells. A step whose interval excludes zero in the paper's direction *confirms* it on
