@@ -960,6 +960,13 @@ near_axis, off_axis = bands.index("20–40°"), bands.index("60–80°")
 check(all(r[near_axis] < r[off_axis] for r in front.values()),
       "in every run, the front camera's far pixels 20–40° from the axis are predicted nearer, relative to the "
       "truth, than those 60–80° from it")
+spread = {}
+for name in ("rl", "syndistnet"):
+    near = [r[near_axis] for k, r in front.items() if k.split("/")[0] == name]
+    spread[name] = max(near) - min(near)
+    print(f"{ABLATION_ROWS[name].label:28s} 20–40° ratio over {len(near)} seeds: {min(near):.2f}–{max(near):.2f}")
+check(spread["syndistnet"] > spread["rl"], "the front camera's far field near the axis spreads wider over "
+      "SynDistNet's seeds than over rl's")
 worst = max(front, key=lambda k: runs[k.split("/")[0]][k.split("/")[1].removeprefix("seed_")]["rmse"])
 print(f"highest test RMSE among these runs: {worst}; its front camera's 20–40° ratio "
       f"{front[worst][near_axis]:.2f}, the others' {min(r[near_axis] for k, r in front.items() if k != worst):.2f}"
@@ -986,11 +993,14 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# Every network shortens the far field of the front camera toward its axis, and how much differs from
-# seed to seed far more than between rows. The run with the highest test RMSE is the one whose front
-# camera collapsed the far field most (printed above). Two things would shrink this spread: a resolution
-# at which a far point near the axis moves by more than a pixel between frames, and longer runs. Both cost compute this benchmark is
-# sized not to need. Until then the seeds, not the rows, set how small a difference the table can tell.
+# Every network shortens the far field of the front camera toward its axis, relative to its edges, and far
+# pixels carry nearly all of the front camera's squared error (the "far share" column). How much the far
+# field shortens differs from seed to seed, and SynDistNet's seeds spread much wider there than rl's
+# (printed above); why the guided decoder leaves the far field freer these runs do not say. The run with the
+# highest test RMSE is the one whose front camera collapsed the far field most. Two things would shrink this
+# spread: a resolution at which a far point near the axis moves by more than a pixel between frames, and
+# longer runs; both cost more than the laptop recipe's budget (section 7 scales it up). Until then the seeds, not the rows,
+# set how small a difference the table can tell.
 
 # %% [markdown]
 # How to read these cells. A step whose interval excludes zero in the paper's direction *confirms* it on
@@ -1078,6 +1088,9 @@ plt.show()
 # - The rows share a base recipe that learns on a laptop: the course's own enablers (the output's start,
 #   Adam, the car's motion on a flat road, 128×64, 900 updates) stated apart from the paper's contributions
 #   that the rows switch; σ and α learn at their own rates, and the mask's work is logged per epoch.
+# - The seeds' spread is the far field's: far pixels carry nearly all of the front camera's squared error,
+#   and how much a run shortens them near the axis, where they barely move between frames, varies most
+#   from seed to seed (section 6).
 # - Compare directions and sizes, not absolute numbers: the paper's are on real fisheye video after 17
 #   epochs at 512×256, ours on a synthetic street after 900 updates at 128×64.
 #
