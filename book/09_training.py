@@ -430,8 +430,7 @@ compare("δ<1.25 against a loop", got["a1"], a1, atol=1e-12, rtol=1e-12)
 # A run is described by one frozen `TrainConfig`: sections for the data, the network (chapter 06's
 # `SynDistNetConfig`), the objective (chapter 04's `LossConfig`), the mask, the multi-task weighting, the
 # optimiser, the schedule and the run itself. Each field carries its reason in its `help`, and the defaults
-# are the paper's. Appendix F writes the dataclasses out field by field and reads them from YAML files with
-# `--set` overrides.
+# are the paper's. Appendix F writes the dataclasses out and reads them from YAML, with `--set` overrides.
 
 # %% [markdown]
 # The paper's run and the laptop's differ in a handful of fields; `configs/` holds both (and KITTI's). The
@@ -471,8 +470,7 @@ check(paper["optim.name"] == "ranger" and paper["optim.lr"] == 1e-4 and paper["d
 #
 # ## 4 · The training step
 #
-# One function, read top to bottom, turns a batch into a loss; the numbers are those of the comments in the
-# code.
+# One function, read top to bottom, turns a batch into a loss; the numbers are those of its comments.
 #
 # 1. Frames $t-1$ and $t$ (their colour-jittered copies) go through SynDistNet at once: distance $\hat D$
 #    and semantic logits for both.
@@ -1109,6 +1107,8 @@ metrics = json.loads((demo / "metrics.json").read_text())
 provenance = json.loads((demo / "provenance.json").read_text())
 print(f"{provenance['command']} at {provenance['commit'][:10]}: {provenance['steps']} steps in "
       f"{provenance['seconds'] / 60:.1f} min")
+rate = np.genfromtxt(demo / "learning_curve.csv", delimiter=",", names=True)["images_per_s"]  # since the start
+print(f"throughput: {rate[np.isfinite(rate)][-1]:.2f} training samples (frame and neighbours) a second at 128×64")
 print(format_table({"SynDistNet": metrics["model"], "constant median": metrics["constant"],
                     "per-row median": metrics["row_median"]}))
 check(metrics["model"]["images"] == metrics["row_median"]["images"], "all three measured on the same images")
@@ -1128,12 +1128,13 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
     plt.show()
 
 # %% [markdown]
-# How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s`
-# says it, and `provenance.json` the steps reached. SynDistNet beats both baselines on every distance
-# measure, over both cameras and on each camera alone, the per-row median included, which already knows
-# that the road's distance grows towards the horizon. One entry does not: on the front camera, Abs Rel on
-# moving objects is no better than the constant baseline's; a car driving ahead at the ego speed shows no
-# parallax (chapter 07), and the demo trains without the dynamic mask.
+# How far ten minutes go depends on how many steps the machine makes in them: the log's `images_per_s` says it
+# (printed above). `python bench/train_step.py` times the step on the machine at hand against its FLOP limit
+# there, and says how much of it is spent outside the networks. SynDistNet beats both baselines on every
+# distance measure, over both cameras and on each camera alone, the per-row median included, which already knows
+# that the road's distance grows towards the horizon. One entry does not: on the front camera, Abs Rel on moving
+# objects is no better than the constant baseline's; a car driving ahead at the ego speed shows no parallax
+# (chapter 07), and the demo trains without the dynamic mask.
 #
 # The rear camera learns because of the two choices of section 4: read as each camera's own motion, or as
 # the vehicle's with six free numbers, a ten-minute run left the rear camera's translations wrong (reversed,
@@ -1178,8 +1179,7 @@ for name, size in (("learning_curve.png", (10, 3.6)), ("predictions.png", (9, 4.
 # - `make demo` reads the pose as the car's motion on a flat road (`pose_prior: planar`): the course's
 #   addition, not the paper's, which fits the flat, no-slip synthetic drives exactly and real ones only
 #   approximately; with it the rear camera learns as well as the front.
-# - The training step goes from frames to update in six numbered parts; the tool around it (checkpoints,
-#   `torchrun`, the commands) is in appendix F.
+# - The training step goes from frames to update in six numbered parts; the tool around it is appendix F's.
 #
 # ## References
 #
