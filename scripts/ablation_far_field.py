@@ -61,10 +61,13 @@ def ratios_by_angle(pred: torch.Tensor, truth: torch.Tensor, theta: torch.Tensor
     return {"bands": bands, "far_share_of_squared_error": share}
 
 
-def run_far_field(run: Path, data: Path | None, split: str = "test") -> dict:
-    """``ratios_by_angle`` of one run's newest checkpoint, for each of its cameras on ``split``."""
+def run_far_field(run: Path, data: Path | None, split: str = "test") -> dict | None:
+    """``ratios_by_angle`` of one run's newest checkpoint, for each of its cameras on ``split``; None for a
+    network without a distance head (the segmentation-only row)."""
     checkpoint = latest_checkpoint(run)
     model, config = load_model(checkpoint)
+    if not config.model.use_distance_head:
+        return None
     model.eval()
     result = {"checkpoint": checkpoint.name}
     for camera in config.data.cameras:
@@ -96,8 +99,11 @@ def main(argv=None) -> int:
         if latest_checkpoint(run) is None:
             continue
         key = f"{run.parent.name}/{run.name}"
-        runs[key] = run_far_field(run, args.data, args.split)
-        front = runs[key].get("FV")
+        result = run_far_field(run, args.data, args.split)
+        if result is None:
+            continue
+        runs[key] = result
+        front = result.get("FV")
         if front:
             print(key, "FV far/true by θ band:", [None if b["median_ratio"] is None else round(b["median_ratio"], 2)
                                                  for b in front["bands"]], flush=True)
