@@ -913,7 +913,7 @@ print(f"SynDistNet's mean RMSE ÷ the per-row median's: {ratio:.2f}" if ratio el
 
 # %%
 #| hide
-lead_runs = {n: {s: m["lead"] for s, m in r.items() if "lead" in m} for n, r in runs.items()}
+lead_runs = {n: {s: m["lead"] for s, m in r.items() if "rmse" in m.get("lead", {})} for n, r in runs.items()}  # distance rows
 lead_baseline = results.get("baselines_lead", {})
 for key in ("moving_abs_rel", "abs_rel", "rmse"):
     for label, a, b in (("the mask, on the full network", "rl_attn_sem", "syndistnet"),
