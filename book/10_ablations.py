@@ -913,7 +913,8 @@ print(f"SynDistNet's mean RMSE ÷ the per-row median's: {ratio:.2f}" if ratio el
 
 # %%
 #| hide
-lead_runs = {n: {s: m["lead"] for s, m in r.items() if "rmse" in m.get("lead", {})} for n, r in runs.items()}  # distance rows
+lead_runs = {n: {s: m["lead"] for s, m in r.items() if "rmse" in m.get("lead", {})}  # the distance rows
+             for n, r in runs.items()}
 lead_baseline = results.get("baselines_lead", {})
 for key in ("moving_abs_rel", "abs_rel", "rmse"):
     for label, a, b in (("the mask, on the full network", "rl_attn_sem", "syndistnet"),
@@ -949,13 +950,13 @@ bands = [f"{lo:.0f}–{hi:.0f}°" for lo, hi in zip(far_field["angle_edges_deg"]
 print("front camera, far pixels (10–40 m): their share of the squared error, and their median predicted ÷ true "
       "distance by θ")
 print(f"{'run':22s} {'RMSE':>5s} {'far share':>9s} " + " ".join(f"{b:>7s}" for b in bands))
-front = {}
+front, rmse = {}, {}  # by run ("row/seed_K"): the front camera's ratios by band, the run's test RMSE
 for key, per_camera in far_field["runs"].items():
     name, seed = key.split("/")
-    ratios = [b["median_ratio"] for b in per_camera["FV"]["bands"]]
-    front[key] = ratios
-    print(f"{key:22s} {runs[name][seed.removeprefix('seed_')]['rmse']:5.2f} "
-          f"{per_camera['FV']['far_share_of_squared_error']:9.2f} " + " ".join(f"{r:7.2f}" if r is not None else "      –" for r in ratios))
+    front[key] = [b["median_ratio"] for b in per_camera["FV"]["bands"]]
+    rmse[key] = runs[name][seed.removeprefix("seed_")]["rmse"]
+    print(f"{key:22s} {rmse[key]:5.2f} {per_camera['FV']['far_share_of_squared_error']:9.2f} "
+          + " ".join(f"{r:7.2f}" if r is not None else "      –" for r in front[key]))
 near_axis, off_axis = bands.index("20–40°"), bands.index("60–80°")
 check(all(r[near_axis] < r[off_axis] for r in front.values()),
       "in every run, the front camera's far pixels 20–40° from the axis are predicted nearer, relative to the "
@@ -967,10 +968,10 @@ for name in ("rl", "syndistnet"):
     print(f"{ABLATION_ROWS[name].label:28s} 20–40° ratio over {len(near)} seeds: {min(near):.2f}–{max(near):.2f}")
 check(spread["syndistnet"] > spread["rl"], "the front camera's far field near the axis spreads wider over "
       "SynDistNet's seeds than over rl's")
-worst = max(front, key=lambda k: runs[k.split("/")[0]][k.split("/")[1].removeprefix("seed_")]["rmse"])
+worst = max(rmse, key=rmse.get)
+others = [r[near_axis] for k, r in front.items() if k != worst]
 print(f"highest test RMSE among these runs: {worst}; its front camera's 20–40° ratio "
-      f"{front[worst][near_axis]:.2f}, the others' {min(r[near_axis] for k, r in front.items() if k != worst):.2f}"
-      f"–{max(r[near_axis] for k, r in front.items() if k != worst):.2f}")
+      f"{front[worst][near_axis]:.2f}, the others' {min(others):.2f}–{max(others):.2f}")
 
 # %%
 #| echo: false
@@ -994,12 +995,12 @@ plt.show()
 
 # %% [markdown]
 # Every network shortens the far field of the front camera toward its axis, relative to its edges, and far
-# pixels carry nearly all of the front camera's squared error (the "far share" column). How much the far
-# field shortens differs from seed to seed, and SynDistNet's seeds spread much wider there than rl's
-# (printed above); why the guided decoder leaves the far field freer these runs do not say. The run with the
-# highest test RMSE is the one whose front camera collapsed the far field most. Two things would shrink this
-# spread: a resolution at which a far point near the axis moves by more than a pixel between frames, and
-# longer runs; both cost more than the laptop recipe's budget (section 7 scales it up). Until then the seeds, not the rows,
+# pixels carry nearly all of the front camera's squared error (the "far share" column). How much the far field
+# shortens differs from seed to seed, and SynDistNet's seeds spread much wider there than rl's (printed
+# above); why the guided decoder leaves the far field freer these runs do not say. The run with the highest
+# test RMSE is the one whose front camera collapsed the far field most. Two things would shrink this spread: a
+# resolution at which a far point near the axis moves by more than a pixel between frames, and longer runs;
+# both cost more than the laptop recipe's budget (section 7 scales it up). Until then the seeds, not the rows,
 # set how small a difference the table can tell.
 
 # %% [markdown]

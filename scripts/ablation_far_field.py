@@ -25,8 +25,7 @@ from pathlib import Path
 import torch
 
 from syndist.checkpoint import latest_checkpoint, load_model
-from syndist.data import collate
-from syndist.pipeline import build_dataset
+from syndist.pipeline import build_dataset, make_loader
 
 ANGLE_EDGES_DEG = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 FAR = (10.0, 40.0)
@@ -76,8 +75,7 @@ def run_far_field(run: Path, data: Path | None, split: str = "test") -> dict | N
         dataset = build_dataset(data_config, split, neighbours=False)
         preds, truths, thetas = [], [], []
         with torch.no_grad():
-            for start in range(0, len(dataset), 8):
-                batch = collate([dataset[i] for i in range(start, min(start + 8, len(dataset)))])
+            for batch in make_loader(dataset, batch_size=8):
                 preds.append(model(batch["image"])["distance"])
                 truths.append(batch["distance_gt"])
                 thetas.append(torch.arccos(batch["camera"].rays()[:, 2:3].clamp(-1, 1)))
