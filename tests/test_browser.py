@@ -1,14 +1,15 @@
 """The book as a reader sees it: every page opened in headless Chromium with the network unplugged.
 
-One Chromium, driven over the DevTools protocol, loads each page of `_toc.yml` from `file://` with every
-connection refused (a dead proxy, and no host name resolves), waits for its images and for MathJax, then
-reads the DOM and measures the laid-out page. On every page: every formula is typeset by the bundled
-MathJax (no raw `\\(`, `\\[` or TeX command left in the text, no MathJax error, no TeX printed as text,
-no display wider than the text column); every `<img>`, script and stylesheet resolves to a file of the
-build, the browser can show every image and nothing is asked of the network; no traceback, error output
-or uncaught script error is shown. Across the book: every page is reachable from `index.html` by links,
-and the appendices form the last part. A screenshot of each page (its top 8,000 pixels, at half scale)
-goes to `_build/screenshots/` for a person to look at.
+Headless Chromium, driven over the DevTools protocol (one browser per core, two at most, each page alone
+in its tab), loads each page of `_toc.yml` from `file://` with every connection refused (a dead proxy,
+and no host name resolves), waits for its images and for MathJax, then reads the DOM and measures the
+laid-out page. On every page: every formula is typeset by the bundled MathJax (no raw `\\(`, `\\[` or
+TeX command left in the text, no MathJax error, no TeX printed as text, no display wider than the text
+column); every `<img>`, script and stylesheet resolves to a file of the build, the browser can show every
+image and nothing is asked of the network; no traceback, error output or uncaught script error is shown.
+Across the book: every page is reachable from `index.html` by links, and the appendices form the last
+part. A screenshot of each page (its top 8,000 pixels, at half scale) goes to `_build/screenshots/` for a
+person to look at.
 
 The book is built once per test run (the `book_html` fixture of tests/conftest.py). Without Chromium
 (Debian: `apt-get install chromium`) the page checks are skipped, except under `CI=true`, where a missing
@@ -23,17 +24,20 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from queue import Empty, Queue
 from urllib.parse import unquote, urlsplit
 
 import pytest
 import websocket
 import yaml
-from bs4 import BeautifulSoup
+from bs4 import BeautifulSoup, SoupStrainer
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOTS = ROOT / "_build" / "screenshots"
@@ -207,27 +211,51 @@ def browser() -> str:
     return path
 
 
+def render_pages(browser: str, book_html: Path, pages: list[str], browsers: int) -> dict[str, RenderedPage]:
+    """Render `pages` in `browsers` Chromium processes side by side, each taking the next page from one
+    queue, the largest files first (so that no browser is left with a long chapter at the end); the
+    result keeps the order of `pages`. Each page still loads alone in its own tab: two browsers are two
+    readers, and what one measures does not depend on the other."""
+    queue = Queue()
+    for page in sorted(pages, key=lambda p: -(book_html / f"{p}.html").stat().st_size):
+        queue.put(page)
+    done: dict[str, RenderedPage] = {}
+
+    def work() -> None:
+        chromium = Chromium(browser)
+        try:
+            while True:
+                try:
+                    page = queue.get_nowait()
+                except Empty:
+                    return
+                shot = SCREENSHOTS / f"{page.replace('/', '_')}.png"
+                done[page] = chromium.render(page, book_html / f"{page}.html", shot)
+        finally:
+            chromium.close()
+
+    with ThreadPoolExecutor(max_workers=browsers) as pool:
+        for worker in [pool.submit(work) for _ in range(browsers)]:
+            worker.result()  # a browser that failed fails the fixture, with its error
+    return {page: done[page] for page in pages}
+
+
 @pytest.fixture(scope="module")
 def rendered(browser: str, book_html: Path) -> dict[str, RenderedPage]:
-    """Every toc page rendered once, keyed by its toc name (`book/01_fisheye_geometry`)."""
+    """Every toc page rendered once, keyed by its toc name (`book/01_fisheye_geometry`), in one Chromium
+    per core (two at most: MathJax typesets a page on one thread)."""
     shutil.rmtree(SCREENSHOTS, ignore_errors=True)
     SCREENSHOTS.mkdir(parents=True)
-    chromium = Chromium(browser)
-    try:
-        return {
-            page: chromium.render(page, book_html / f"{page}.html", SCREENSHOTS / f"{page.replace('/', '_')}.png")
-            for page in PAGES
-        }
-    finally:
-        chromium.close()
+    return render_pages(browser, book_html, PAGES, browsers=min(2, os.cpu_count() or 1))
+
+
+NOT_READ = frozenset({"script", "style", "pre", "code", "mjx-container", "textarea", "svg"})
 
 
 def reader_text(dom: BeautifulSoup) -> str:
     """The page's text as a reader reads it: without scripts, styles, code, outputs and typeset maths."""
-    dom = BeautifulSoup(str(dom.find(class_="bd-article") or dom.body), "html.parser")
-    for tag in dom.find_all(["script", "style", "pre", "code", "mjx-container", "textarea", "svg"]):
-        tag.decompose()
-    return dom.get_text(" ")
+    article = dom.find(class_="bd-article") or dom.body or dom
+    return " ".join(s for s in article.strings if not any(p.name in NOT_READ for p in s.parents))
 
 
 def local_target(page_file: Path, url: str) -> Path | None:
@@ -329,7 +357,8 @@ def test_no_error_is_shown(page: str, rendered: dict[str, RenderedPage]):
 
 def links(html_file: Path) -> set[Path]:
     """The local HTML files `html_file` links to (anchors and a meta refresh, as a reader can follow them)."""
-    dom = BeautifulSoup(html_file.read_text(encoding="utf-8"), "html.parser")
+    # Only the anchors and meta tags are kept: a chapter's page is megabytes of outputs.
+    dom = BeautifulSoup(html_file.read_text(encoding="utf-8"), "html.parser", parse_only=SoupStrainer(["a", "meta"]))
     urls = [a["href"] for a in dom.find_all("a", href=True)]
     for meta in dom.find_all("meta", attrs={"http-equiv": re.compile("refresh", re.I)}):
         if match := re.search(r"url=(\S+)", meta.get("content", ""), flags=re.I):
@@ -377,3 +406,39 @@ def test_the_appendices_are_a_part_of_their_own(book_html: Path):
     assert "Appendices" in captions, f"the sidebar shows no 'Appendices' part: {captions}"
     hrefs = " ".join(a["href"] for a in nav.find_all("a", href=True))
     assert all(Path(a).name + ".html" in hrefs for a in appendices), "the sidebar links every appendix"
+
+
+# --------------------------------------------------------------------------------------------------------
+# The checks' own tools, on pages written here
+
+
+def test_reader_text_keeps_the_prose_and_leaves_out_code_and_maths():
+    dom = BeautifulSoup(
+        '<body><div class="bd-article"><p>Distance <code>\\frac</code> is <b>metric</b>.</p><pre>\\[x\\]</pre>'
+        '<span class="math"><mjx-container>\\alpha</mjx-container></span><script>var a = "$$";</script>'
+        "<svg><text>\\theta</text></svg><p>Done.</p></div><p>sidebar</p></body>", "html.parser")
+    assert reader_text(dom).split() == ["Distance", "is", "metric", ".", "Done."]
+
+
+def test_links_follow_anchors_and_a_meta_refresh_to_local_pages(tmp_path):
+    for name in ("a", "b", "c"):
+        (tmp_path / f"{name}.html").write_text("<html></html>")
+    page = tmp_path / "index.html"
+    page.write_text('<html><head><meta http-equiv="Refresh" content="0; url=a.html"></head><body>'
+                    '<a href="b.html#part">b</a><a href="https://example.org/c.html">remote</a>'
+                    '<a href="missing.html">gone</a><a href="#top">top</a></body></html>')
+    assert links(page) == {tmp_path / "a.html", tmp_path / "b.html"}
+
+
+@pytest.mark.slow
+def test_pages_rendered_in_two_browsers_are_each_their_own(browser: str, tmp_path, monkeypatch):
+    """Two browsers side by side hand back every page, in the order asked, each with its own DOM."""
+    monkeypatch.setattr(sys.modules[__name__], "SCREENSHOTS", tmp_path / "shots")
+    (tmp_path / "shots").mkdir()
+    pages = [f"p{i}" for i in range(5)]
+    for i, page in enumerate(pages):
+        (tmp_path / f"{page}.html").write_text(f"<html><body><h1>page {i}</h1>{'<p>x</p>' * (i * 50)}</body></html>")
+    result = render_pages(browser, tmp_path, pages, browsers=2)
+    assert list(result) == pages
+    assert [r.dom.h1.get_text() for r in result.values()] == [f"page {i}" for i in range(5)]
+    assert all((tmp_path / "shots" / f"{page}.png").stat().st_size for page in pages)
