@@ -859,11 +859,13 @@ plt.show()
 #
 # Each step of section 3 is decided on its RMSE interval; the cell prints every step's paired change of
 # RMSE, Abs Rel and Abs Rel on moving objects with its 95 % interval, the number of paired seeds, the
-# verdict, and for an undecided step about how many seeds would decide it.
+# verdict, and for an undecided step about how many seeds would decide it, with the runs that lacks and
+# their cost at the median run's training time (a run trains on one core), then the compute spent so far.
 
 # %%
 #| hide
 decided = results["steps"]
+run_hours, missing = np.median(minutes) / 60, set()  # one run's median training time, on one core
 print(f"{'step':56s} {'n':>2s} {'Δ RMSE (m), 95 %':>20s} {'Δ Abs Rel':>17s} {'Δ Abs Rel moving':>17s}  verdict")
 for step in decided.values():
     c = step["changes"]
@@ -872,9 +874,18 @@ for step in decided.values():
         continue
     cells = [f"{c[k]['mean']:+.3f} ± {c[k]['half_width']:.3f}" if k in c else "–"
              for k in ("rmse", "abs_rel", "moving_abs_rel")]
-    extra = f" (about {step['seeds_needed']} seeds would decide it)" if step.get("seeds_needed") else ""
+    extra = ""
+    if step.get("seeds_needed"):  # the runs it lacks: seeds 0 … needed − 1 of both rows
+        lacking = {(r, s) for r in (step["reference"], step["row"]) for s in map(str, range(step["seeds_needed"]))
+                   if s not in runs.get(r, {})}
+        missing |= lacking
+        extra = (f" (about {step['seeds_needed']} seeds would decide it: {len(lacking)} more runs, "
+                 f"{len(lacking) * run_hours:.1f} core-hours)")
     print(f"{step['label']:56s} {c['rmse']['n']:2d} {cells[0]:>20s} {cells[1]:>17s} {cells[2]:>17s}  "
           f"{step['verdict']}{extra}")
+spent = sum(m["seconds"] for r in runs.values() for m in r.values()) / 3600
+print(f"compute so far: {sum(map(len, runs.values()))} runs, {spent:.1f} core-hours; every estimate above at once: "
+      f"{len(missing)} more runs (a run shared by two steps counted once), {len(missing) * run_hours:.0f} core-hours")
 # the intervals again, independently of results.json: Student's t from the per-seed differences
 for key, step in decided.items():
     if "rmse" in step["changes"] and step["changes"]["rmse"]["n"] > 1:
@@ -1085,7 +1096,7 @@ plt.show()
 # - Each contribution is decided by a paired comparison of two rows that differ by it alone, seed by seed,
 #   with a 95 % Student-t interval: it confirms or refutes the paper's direction when the interval excludes
 #   zero, is negligible when the interval is narrower than ±3 % of the row's RMSE, and is otherwise
-#   undecided, with the number of seeds that would decide it printed beside it.
+#   undecided, with the number of seeds that would decide it and the core-hours they cost printed beside it.
 # - The rows share a base recipe that learns on a laptop: the course's own enablers (the output's start,
 #   Adam, the car's motion on a flat road, 128×64, 900 updates) stated apart from the paper's contributions
 #   that the rows switch; σ and α learn at their own rates, and the mask's work is logged per epoch.
