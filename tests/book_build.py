@@ -36,9 +36,14 @@ def _command(source: Path) -> list[str]:
     return [str(jupyter_book), "build", "--all", str(source), "--path-output", str(source)]
 
 
-def _environment() -> dict[str, str]:
-    # A kernel started with MPLBACKEND=Agg (as scripts and notebook runners often set it) shows no figure.
-    return {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
+def _environment(threads: int | None = None) -> dict[str, str]:
+    """The build's environment: this one without MPLBACKEND (a kernel started with MPLBACKEND=Agg, as
+    scripts and notebook runners often set it, shows no figure), and with ``threads`` intra-op threads per
+    kernel when given (``OMP_NUM_THREADS``, which PyTorch and ``choose_threads`` read)."""
+    environment = {name: value for name, value in os.environ.items() if name != "MPLBACKEND"}
+    if threads is not None:
+        environment["OMP_NUM_THREADS"] = environment["MKL_NUM_THREADS"] = str(threads)
+    return environment
 
 
 def build_book(source: Path, timeout: float = 1800) -> subprocess.CompletedProcess:
@@ -49,23 +54,27 @@ def build_book(source: Path, timeout: float = 1800) -> subprocess.CompletedProce
 class BackgroundBuild:
     """The same build as :func:`build_book`, started now and read later, so that other work runs beside it.
 
-    The build is a process of its own (Sphinx and one kernel per chapter); most chapters run on one intra-op
-    thread, so on a two-core machine the rest of a test session runs on the other core meanwhile. Its output
-    goes to `log` (a pipe nobody reads would fill and stop the build).
+    The build is a process of its own (Sphinx and one kernel per chapter), its kernels on ``threads``
+    intra-op threads each, so on a two-core machine the rest of a test session runs on the other core
+    meanwhile: a kernel that spun two threads beside the tests would wait for a scheduler time slice at
+    every parallel operator (chapter 09's thirty training steps took 81 s that way, 16 s on one thread).
+    Its output goes to `log` (a pipe nobody reads would fill and stop the build).
 
     Args:
         source: the book's root (holding `_config.yml` and `_toc.yml`).
         log: the file that receives the build's output.
         timeout: seconds after which :meth:`wait` stops the build and reports it as failed.
+        threads: intra-op threads of each chapter's kernel (``OMP_NUM_THREADS``); None leaves PyTorch's
+            choice.
     """
 
-    def __init__(self, source: Path, log: Path, timeout: float = 1800):
+    def __init__(self, source: Path, log: Path, timeout: float = 1800, threads: int | None = 1):
         log.parent.mkdir(parents=True, exist_ok=True)
         self.log, self.timeout, self.started = log, timeout, time.monotonic()
         with open(log, "w", encoding="utf-8") as out:
             # A session of its own: stop() ends the kernels with the build.
             self.process = subprocess.Popen(_command(source), stdout=out, stderr=subprocess.STDOUT, text=True,
-                                            env=_environment(), start_new_session=True)
+                                            env=_environment(threads), start_new_session=True)
         self.seconds: float | None = None
 
     def running(self) -> bool:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from book_build import BackgroundBuild, build_book, failure_message
+from book_build import BackgroundBuild, _environment, build_book, failure_message
 
 from syndist.literate import chapter_files, read_chapter_file
 
@@ -116,6 +116,20 @@ def test_a_failing_cell_fails_the_build_naming_its_chapter_and_cell(tmp_path, ho
     assert result.returncode != 0, "a failing check cell did not fail the build"
     message = failure_message(result.stdout + result.stderr, root)
     assert message.startswith("book/01_bad.py, cell 3 (line 7) fails: AssertionError: ✗ x is two\n"), message
+
+
+@pytest.mark.slow  # a few seconds: one kernel
+def test_a_background_build_runs_its_kernels_on_one_thread(tmp_path, monkeypatch):
+    """Beside the other tests each kernel gets one intra-op thread, whatever the session's environment."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    root = toy_book(tmp_path)
+    (root / "book" / "01_bad.py").write_text(
+        "# %% [markdown]\n# # Threads\n\n# %%\nimport os\n\nimport torch\n\nfrom syndist.grading import check\n"
+        "check(torch.get_num_threads() == 1 and os.environ['OMP_NUM_THREADS'] == '1', 'one thread')\n",
+        encoding="utf-8")
+    result = BackgroundBuild(root, tmp_path / "build.log", timeout=600).wait()
+    assert result.returncode == 0, failure_message(result.stdout, root)
+    assert _environment()["OMP_NUM_THREADS"] == "2" and _environment(1)["MKL_NUM_THREADS"] == "1"
 
 
 def test_a_background_build_past_its_time_is_stopped_and_fails(tmp_path):
