@@ -9,11 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 from book_build import BackgroundBuild, build_book, failure_message
+from browser_pages import BACKGROUND_RENDER, BackgroundRender, find_browser
 
 ROOT = Path(__file__).resolve().parents[1]
 BOOK_LOG = ROOT / "_build" / "book_build.log"
 _BOOK = pytest.StashKey[BackgroundBuild]()
 _THREADS = pytest.StashKey[int]()
+_SELECTED = pytest.StashKey[list]()
 
 
 def _reads_the_book(item: pytest.Item) -> bool:
@@ -33,16 +35,35 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         return
     if any(_reads_the_book(item) for item in session.items):
         session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
+        session.config.stash[_SELECTED] = list(session.items)
+
+
+def _start_rendering(config: pytest.Config) -> None:
+    """Once the build has succeeded, render the pages for tests/test_browser.py in one Chromium on the core
+    the build leaves free, while the other tests still run (a session without those tests, or without
+    Chromium, renders nothing)."""
+    build = config.stash[_BOOK]
+    if BACKGROUND_RENDER in config.stash or build.process.returncode != 0:
+        return
+    if not any("rendered" in getattr(i, "fixturenames", ()) for i in config.stash[_SELECTED]):
+        return
+    browser = find_browser()
+    if browser is not None:
+        config.stash[BACKGROUND_RENDER] = BackgroundRender(browser, ROOT / "_build" / "html", browsers=1)
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
-    """While the book builds, the tests run on one intra-op thread: the build's kernel holds the other core,
-    and two processes spinning two threads each on two cores make every operator wait for the scheduler.
-    The count the session had comes back once the build is done."""
+    """While the book builds, and then while its pages render, the tests run on one intra-op thread: the
+    build's kernel (or Chromium) holds the other core, and two processes spinning two threads each on two
+    cores make every operator wait for the scheduler. The count the session had comes back once both are
+    done."""
     build = item.config.stash.get(_BOOK, None)
     if build is None:
         return
-    if build.running():
+    if not build.running():
+        _start_rendering(item.config)
+    render = item.config.stash.get(BACKGROUND_RENDER, None)
+    if build.running() or (render is not None and render.running()):
         if _THREADS not in item.config.stash:
             item.config.stash[_THREADS] = torch.get_num_threads()
         torch.set_num_threads(1)
@@ -55,12 +76,18 @@ def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
     build = config.stash.get(_BOOK, None)
     if build is not None and build.seconds is not None:
         terminalreporter.write_line(f"book build: {build.seconds:.0f} s, beside the other tests ({BOOK_LOG})")
+    render = config.stash.get(BACKGROUND_RENDER, None)
+    if render is not None and render.seconds is not None:
+        terminalreporter.write_line(f"book pages in Chromium: {render.seconds:.0f} s, beside the other tests")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     build = config.stash.get(_BOOK, None)
     if build is not None:
         build.stop()
+    render = config.stash.get(BACKGROUND_RENDER, None)
+    if render is not None:  # a session that ends early: let its browser close
+        render.wait(timeout=120)
 
 
 @pytest.fixture(scope="module")

@@ -1,203 +1,46 @@
 """The book as a reader sees it: every page opened in headless Chromium with the network unplugged.
 
-Headless Chromium, driven over the DevTools protocol (one browser per core, two at most, each page alone
-in its tab), loads each page of `_toc.yml` from `file://` with every connection refused (a dead proxy,
-and no host name resolves), waits for its images and for MathJax, then reads the DOM and measures the
-laid-out page. On every page: every formula is typeset by the bundled MathJax (no raw `\\(`, `\\[` or
-TeX command left in the text, no MathJax error, no TeX printed as text, no display wider than the text
-column); every `<img>`, script and stylesheet resolves to a file of the build, the browser can show every
-image and nothing is asked of the network; no traceback, error output or uncaught script error is shown.
-Across the book: every page is reachable from `index.html` by links, and the appendices form the last
-part. A screenshot of each page (its top 8,000 pixels, at half scale) goes to `_build/screenshots/` for a
-person to look at.
+Headless Chromium, driven over the DevTools protocol (tests/browser_pages.py; each page alone in its tab),
+loads each page of `_toc.yml` from `file://` with every connection refused (a dead proxy, and no host name
+resolves), waits for its images and for MathJax, then reads the DOM and measures the laid-out page. On every
+page: every formula is typeset by the bundled MathJax (no raw `\\(`, `\\[` or TeX command left in the text, no
+MathJax error, no TeX printed as text, no display wider than the text column); every `<img>`, script and
+stylesheet resolves to a file of the build, the browser can show every image and nothing is asked of the
+network; no traceback, error output or uncaught script error is shown. Across the book: every page is
+reachable from `index.html` by links, and the appendices form the last part. A screenshot of each page (its
+top 8,000 pixels, at half scale) goes to `_build/screenshots/` for a person to look at.
 
-The book is built once per test run (the `book_html` fixture of tests/conftest.py). Without Chromium
-(Debian: `apt-get install chromium`) the page checks are skipped, except under `CI=true`, where a missing
-browser fails.
+The book is built once per test run (the `book_html` fixture of tests/conftest.py), and its pages are rendered
+once: in one Chromium beside the tests still running when the build ends, or else by the `rendered` fixture,
+in one Chromium per core (two at most). Without Chromium (Debian: `apt-get install chromium`) the page checks
+are skipped, except under `CI=true`, where a missing browser fails.
 """
 
 from __future__ import annotations
 
-import base64
-import json
 import os
 import re
-import shutil
-import subprocess
-import sys
-import tempfile
-import time
-import urllib.request
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
-from queue import Empty, Queue
 from urllib.parse import unquote, urlsplit
 
 import pytest
-import websocket
-import yaml
+from browser_pages import (
+    BACKGROUND_RENDER,
+    PAGES,
+    ROOT,
+    WINDOW,
+    BackgroundRender,
+    RenderedPage,
+    find_browser,
+    render_all,
+    render_pages,
+    toc,
+)
 from bs4 import BeautifulSoup, SoupStrainer
 
-ROOT = Path(__file__).resolve().parents[1]
-SCREENSHOTS = ROOT / "_build" / "screenshots"
-BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
-WINDOW = (1280, 900)  # a laptop's browser window: the layout (and what overflows) is measured at this width
-SCREENSHOT_HEIGHT = 8_000  # CSS pixels from the top of each page, saved at half scale
-NO_NETWORK = [
-    "--proxy-server=127.0.0.1:9",  # every request goes to a port nothing listens on
-    "--host-resolver-rules=MAP * ~NOTFOUND",  # and no host name resolves
-]
 TEX_COMMAND = re.compile(
     r"\\(?:frac|theta|alpha|rho|mathbf|mathrm|begin|end|sum|sqrt|text|operatorname|hat|left|right)\b"
 )
-
-
-def toc() -> dict:
-    return yaml.safe_load((ROOT / "_toc.yml").read_text(encoding="utf-8"))
-
-
-def toc_pages() -> list[str]:
-    """Every page of the book, the root first, in reading order."""
-    pages = [toc()["root"]]
-    for part in toc().get("parts", []):
-        pages += [entry["file"] for entry in part["chapters"]]
-    return pages
-
-
-PAGES = toc_pages()
-
-
-def find_browser() -> str | None:
-    """Chromium's path: `$CHROMIUM` if set, else the first of the usual names on `PATH`."""
-    names = [os.environ["CHROMIUM"]] if os.environ.get("CHROMIUM") else BROWSERS
-    return next((path for name in names if (path := shutil.which(name))), None)
-
-
-@dataclass(frozen=True)
-class RenderedPage:
-    """One page after its scripts ran, as the browser holds it, and what happened while it loaded."""
-
-    page: str
-    file: Path
-    dom: BeautifulSoup  # the DOM as Chromium serialises it, MathJax's output included
-    overflowing: tuple[str, ...]  # display equations wider than their column, by their text
-    broken_images: tuple[str, ...]  # <img> the browser could not decode (src)
-    failed_requests: tuple[str, ...]  # URLs the page asked for and did not get
-    remote_requests: tuple[str, ...]  # http(s) URLs the page asked for (an offline reader has none)
-    exceptions: tuple[str, ...]  # uncaught script errors
-
-
-# Run in the page once it has loaded and MathJax has typeset: what only a laid-out page can tell.
-MEASURE = """(async () => {
-  if (window.MathJax && MathJax.startup && MathJax.startup.promise) { await MathJax.startup.promise; }
-  await document.fonts.ready;
-  const tex = (e) => (e.querySelector('mjx-assistive-mml') || e).textContent.slice(0, 120);
-  return JSON.stringify({
-    // The display's own box scrolls (MathJax sets overflow: auto on it) inside a column that clips.
-    overflowing: [...document.querySelectorAll('div.math')]
-      .filter((m) => [m, ...m.querySelectorAll('mjx-container')].some((e) => e.scrollWidth > e.clientWidth + 1))
-      .map(tex),
-    broken_images: [...document.images]
-      .filter((i) => !i.complete || i.naturalWidth === 0).map((i) => i.getAttribute('src')),
-    height: document.documentElement.scrollHeight,
-    html: document.documentElement.outerHTML,
-  });
-})()"""
-
-
-class Chromium:
-    """Headless Chromium driven over the DevTools protocol (one browser, one tab, page after page).
-
-    Started with every connection refused (`NO_NETWORK`); this process talks to it on the loopback port
-    Chromium writes to `DevToolsActivePort`, which the browser's proxy setting does not touch.
-    """
-
-    def __init__(self, path: str):
-        self.profile = tempfile.TemporaryDirectory(prefix="syndist-chromium-")
-        self.process = subprocess.Popen(
-            [
-                path, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars",
-                "--no-first-run", "--no-default-browser-check", f"--user-data-dir={self.profile.name}",
-                "--remote-debugging-port=0", "--remote-allow-origins=*", *NO_NETWORK,
-                f"--window-size={WINDOW[0]},{WINDOW[1]}", "about:blank",
-            ],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        port_file = Path(self.profile.name) / "DevToolsActivePort"
-        deadline = time.monotonic() + 60
-        while not (port_file.is_file() and port_file.read_text().strip()):
-            if self.process.poll() is not None or time.monotonic() > deadline:
-                self.close()
-                raise RuntimeError(f"Chromium ({path}) did not start its DevTools endpoint")
-            time.sleep(0.1)
-        port = port_file.read_text().split()[0]
-        no_proxy = urllib.request.build_opener(urllib.request.ProxyHandler({}))
-        targets = json.loads(no_proxy.open(f"http://127.0.0.1:{port}/json/list", timeout=30).read())
-        page = next(t for t in targets if t["type"] == "page")
-        self.socket = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=120, suppress_origin=True)
-        self.next_id = 0
-        self.events: list[dict] = []
-        for domain in ("Page", "Runtime", "Network"):
-            self.call(f"{domain}.enable")
-
-    def call(self, method: str, **params) -> dict:
-        """Send one DevTools command and return its result; events that arrive meanwhile are kept."""
-        self.next_id += 1
-        self.socket.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
-        while True:
-            message = json.loads(self.socket.recv())
-            if message.get("id") == self.next_id:
-                if "error" in message:
-                    raise RuntimeError(f"{method}: {message['error']}")
-                return message["result"]
-            self.events.append(message)
-
-    def wait_for(self, event: str, timeout: float = 120) -> None:
-        deadline = time.monotonic() + timeout
-        while not any(e.get("method") == event for e in self.events):
-            if time.monotonic() > deadline:
-                raise TimeoutError(event)
-            self.events.append(json.loads(self.socket.recv()))
-
-    def render(self, page: str, file: Path, screenshot: Path) -> RenderedPage:
-        """Load `file`, wait for its images and MathJax, measure it and save a screenshot."""
-        self.events.clear()
-        self.call("Page.navigate", url=file.as_uri())
-        self.wait_for("Page.loadEventFired")
-        measured = json.loads(self.call("Runtime.evaluate", expression=MEASURE, awaitPromise=True,
-                                        returnByValue=True)["result"]["value"])
-        # The top of the page at half scale (a whole chapter is tens of thousands of pixels tall).
-        height = min(measured["height"], SCREENSHOT_HEIGHT)
-        shot = self.call("Page.captureScreenshot", format="png", captureBeyondViewport=True,
-                         clip={"x": 0, "y": 0, "width": WINDOW[0], "height": height, "scale": 0.5})
-        screenshot.write_bytes(base64.b64decode(shot["data"]))
-        requested = {e["params"]["requestId"]: e["params"]["request"]["url"]
-                     for e in self.events if e.get("method") == "Network.requestWillBeSent"}
-        failed = [requested.get(e["params"]["requestId"], "?") for e in self.events
-                  if e.get("method") == "Network.loadingFailed"]
-        exceptions = [e["params"]["exceptionDetails"].get("exception", {}).get("description")
-                      or e["params"]["exceptionDetails"].get("text", "") for e in self.events
-                      if e.get("method") == "Runtime.exceptionThrown"]
-        return RenderedPage(
-            page=page, file=file,
-            dom=BeautifulSoup(measured["html"], "html.parser"),
-            overflowing=tuple(measured["overflowing"]),
-            broken_images=tuple(measured["broken_images"]),
-            failed_requests=tuple(failed),
-            remote_requests=tuple(u for u in requested.values() if urlsplit(u).scheme in {"http", "https"}),
-            exceptions=tuple(exceptions),
-        )
-
-    def close(self) -> None:
-        if getattr(self, "socket", None) is not None:
-            self.socket.close()
-        self.process.terminate()
-        try:
-            self.process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-        self.profile.cleanup()
 
 
 @pytest.fixture(scope="module")
@@ -211,42 +54,15 @@ def browser() -> str:
     return path
 
 
-def render_pages(browser: str, book_html: Path, pages: list[str], browsers: int) -> dict[str, RenderedPage]:
-    """Render `pages` in `browsers` Chromium processes side by side, each taking the next page from one
-    queue, the largest files first (so that no browser is left with a long chapter at the end); the
-    result keeps the order of `pages`. Each page still loads alone in its own tab: two browsers are two
-    readers, and what one measures does not depend on the other."""
-    queue = Queue()
-    for page in sorted(pages, key=lambda p: -(book_html / f"{p}.html").stat().st_size):
-        queue.put(page)
-    done: dict[str, RenderedPage] = {}
-
-    def work() -> None:
-        chromium = Chromium(browser)
-        try:
-            while True:
-                try:
-                    page = queue.get_nowait()
-                except Empty:
-                    return
-                shot = SCREENSHOTS / f"{page.replace('/', '_')}.png"
-                done[page] = chromium.render(page, book_html / f"{page}.html", shot)
-        finally:
-            chromium.close()
-
-    with ThreadPoolExecutor(max_workers=browsers) as pool:
-        for worker in [pool.submit(work) for _ in range(browsers)]:
-            worker.result()  # a browser that failed fails the fixture, with its error
-    return {page: done[page] for page in pages}
-
-
 @pytest.fixture(scope="module")
-def rendered(browser: str, book_html: Path) -> dict[str, RenderedPage]:
-    """Every toc page rendered once, keyed by its toc name (`book/01_fisheye_geometry`), in one Chromium
-    per core (two at most: MathJax typesets a page on one thread)."""
-    shutil.rmtree(SCREENSHOTS, ignore_errors=True)
-    SCREENSHOTS.mkdir(parents=True)
-    return render_pages(browser, book_html, PAGES, browsers=min(2, os.cpu_count() or 1))
+def rendered(request: pytest.FixtureRequest, browser: str, book_html: Path) -> dict[str, RenderedPage]:
+    """Every toc page rendered once, keyed by its toc name (`book/01_fisheye_geometry`): the rendering the
+    session started when the book was built (tests/conftest.py), or now, in one Chromium per core (two at
+    most: MathJax typesets a page on one thread)."""
+    started = request.config.stash.get(BACKGROUND_RENDER, None)
+    if started is not None and started.book_html == book_html.resolve():
+        return started.result()
+    return render_all(browser, book_html, browsers=min(2, os.cpu_count() or 1))
 
 
 NOT_READ = frozenset({"script", "style", "pre", "code", "mjx-container", "textarea", "svg"})
@@ -431,14 +247,27 @@ def test_links_follow_anchors_and_a_meta_refresh_to_local_pages(tmp_path):
 
 
 @pytest.mark.slow
-def test_pages_rendered_in_two_browsers_are_each_their_own(browser: str, tmp_path, monkeypatch):
+def test_pages_rendered_in_two_browsers_are_each_their_own(browser: str, tmp_path):
     """Two browsers side by side hand back every page, in the order asked, each with its own DOM."""
-    monkeypatch.setattr(sys.modules[__name__], "SCREENSHOTS", tmp_path / "shots")
     (tmp_path / "shots").mkdir()
     pages = [f"p{i}" for i in range(5)]
     for i, page in enumerate(pages):
         (tmp_path / f"{page}.html").write_text(f"<html><body><h1>page {i}</h1>{'<p>x</p>' * (i * 50)}</body></html>")
-    result = render_pages(browser, tmp_path, pages, browsers=2)
+    result = render_pages(browser, tmp_path, pages, browsers=2, screenshots=tmp_path / "shots")
     assert list(result) == pages
     assert [r.dom.h1.get_text() for r in result.values()] == [f"page {i}" for i in range(5)]
     assert all((tmp_path / "shots" / f"{page}.png").stat().st_size for page in pages)
+
+
+@pytest.mark.slow
+def test_pages_rendered_in_the_background_are_the_pages_rendered_now(browser: str, tmp_path):
+    """What the session's hooks start when the book is built gives what the fixture would render itself."""
+    for i in range(3):
+        (tmp_path / f"p{i}.html").write_text(f"<html><body><h1>page {i}</h1></body></html>")
+    pages = ["p0", "p1", "p2"]
+    started = BackgroundRender(browser, tmp_path, pages=pages, screenshots=tmp_path / "shots")
+    now = render_all(browser, tmp_path, 1, pages, tmp_path / "shots_now")
+    later = started.result()
+    assert not started.running() and started.seconds > 0
+    assert {p: r.dom.h1.get_text() for p, r in later.items()} == {p: r.dom.h1.get_text() for p, r in now.items()}
+    assert sorted(q.name for q in (tmp_path / "shots").iterdir()) == [f"{p}.png" for p in pages]
