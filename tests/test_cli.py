@@ -14,10 +14,13 @@ from syndist import cli
 
 
 @pytest.mark.parametrize("command", ["export", "generate", "train", "evaluate", "predict", "benchmark", "ablate"])
-def test_every_command_has_help(command):
-    result = subprocess.run([sys.executable, "-m", "syndist.cli", command, "--help"], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.startswith(f"usage: syndist {command}")
+def test_every_command_has_help(command, capsys):
+    """In this process (`python -m syndist.cli` itself is run by the next test): a second interpreter
+    importing torch costs two seconds a command."""
+    with pytest.raises(SystemExit) as exited:
+        cli.main([command, "--help"])
+    assert exited.value.code == 0, capsys.readouterr().err
+    assert capsys.readouterr().out.startswith(f"usage: syndist {command}")
 
 
 def test_top_level_help_lists_the_commands():

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from syndist import cli
 from syndist.camera_opencv import write_opencv_fisheye
 from syndist.data import WoodScapeDataset
 from syndist.recording import (
@@ -299,10 +300,11 @@ def test_export_onnx_rejects_sizes_off_the_stride(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["import", "export-onnx"])
-def test_new_commands_have_help(command):
-    result = subprocess.run([sys.executable, "-m", "syndist.cli", command, "--help"], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.startswith(f"usage: syndist {command}")
+def test_new_commands_have_help(command, capsys):
+    with pytest.raises(SystemExit) as exited:
+        cli.main([command, "--help"])
+    assert exited.value.code == 0, capsys.readouterr().err
+    assert capsys.readouterr().out.startswith(f"usage: syndist {command}")
 
 
 def test_import_without_speed_lists_the_pairs_that_look_still(recording, tmp_path):
