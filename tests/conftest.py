@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BOOK_LOG = ROOT / "_build" / "book_build.log"
 _BOOK = pytest.StashKey[BackgroundBuild]()
 _THREADS = pytest.StashKey[int]()
-_SELECTED = pytest.StashKey[list]()
+_RENDER_WANTED = pytest.StashKey[bool]()
 
 
 def _reads_the_book(item: pytest.Item) -> bool:
@@ -35,20 +35,18 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         return
     if any(_reads_the_book(item) for item in session.items):
         session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
-        session.config.stash[_SELECTED] = list(session.items)
+        session.config.stash[_RENDER_WANTED] = any("rendered" in getattr(i, "fixturenames", ()) for i in session.items)
 
 
 def _start_rendering(config: pytest.Config) -> None:
     """Once the build has succeeded, render the pages for tests/test_browser.py in one Chromium on the core
     the build leaves free, while the other tests still run (a session without those tests, or without
     Chromium, renders nothing)."""
-    build = config.stash[_BOOK]
-    if BACKGROUND_RENDER in config.stash or build.process.returncode != 0:
+    if not config.stash.get(_RENDER_WANTED, False):
         return
-    if not any("rendered" in getattr(i, "fixturenames", ()) for i in config.stash[_SELECTED]):
-        return
+    config.stash[_RENDER_WANTED] = False  # decided once, when the build has ended
     browser = find_browser()
-    if browser is not None:
+    if browser is not None and config.stash[_BOOK].process.returncode == 0:
         config.stash[BACKGROUND_RENDER] = BackgroundRender(browser, ROOT / "_build" / "html", browsers=1)
 
 

@@ -269,5 +269,6 @@ def test_pages_rendered_in_the_background_are_the_pages_rendered_now(browser: st
     now = render_all(browser, tmp_path, 1, pages, tmp_path / "shots_now")
     later = started.result()
     assert not started.running() and started.seconds > 0
-    assert {p: r.dom.h1.get_text() for p, r in later.items()} == {p: r.dom.h1.get_text() for p, r in now.items()}
+    assert {p: r.dom.h1.get_text() for p, r in later.items()} == {f"p{i}": f"page {i}" for i in range(3)}
+    assert {p: r.dom.h1.get_text() for p, r in now.items()} == {f"p{i}": f"page {i}" for i in range(3)}
     assert sorted(q.name for q in (tmp_path / "shots").iterdir()) == [f"{p}.png" for p in pages]
