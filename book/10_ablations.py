@@ -859,7 +859,7 @@ plt.show()
 #
 # Each step of section 3 is decided on its RMSE interval; the cell prints every step's paired change of
 # RMSE, Abs Rel and Abs Rel on moving objects with its 95 % interval, the number of paired seeds, the
-# verdict, and for an undecided step about how many seeds would decide it, with the runs that lacks and
+# verdict, and for an undecided step about how many seeds would decide it, with the runs it lacks and
 # their cost at the median run's training time (a run trains on one core), then the compute spent so far.
 
 # %%
