@@ -10,6 +10,7 @@ import pytest
 import torch
 from book_build import BackgroundBuild, build_book, failure_message
 from browser_pages import BACKGROUND_RENDER, BackgroundRender, find_browser
+from exercise_runs import EXERCISE_RUNS, ExerciseRuns, exercise_cases
 
 ROOT = Path(__file__).resolve().parents[1]
 BOOK_LOG = ROOT / "_build" / "book_build.log"
@@ -22,10 +23,19 @@ def _reads_the_book(item: pytest.Item) -> bool:
     return "book_html" in getattr(item, "fixturenames", ())
 
 
+def _runs_an_exercise(item: pytest.Item) -> bool:
+    return getattr(item, "originalname", None) == "test_exercise" and item.module.__name__.endswith("test_exercises")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The tests that read the built book go last, so that the build (started when collection ends) runs
-    beside every other test; each group keeps its order."""
-    items[:] = [i for i in items if not _reads_the_book(i)] + [i for i in items if _reads_the_book(i)]
+    beside every other test, and the exercises' notebook runs just before them, last to first: the helper
+    that runs them beside the other tests (tests/exercise_runs.py) starts from the first, so the two meet in
+    the middle. The other groups keep their order."""
+    book = [i for i in items if _reads_the_book(i)]
+    exercises = [i for i in items if _runs_an_exercise(i)]
+    rest = [i for i in items if not _reads_the_book(i) and not _runs_an_exercise(i)]
+    items[:] = rest + exercises[::-1] + book
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -36,6 +46,12 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if any(_reads_the_book(item) for item in session.items):
         session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
         session.config.stash[_RENDER_WANTED] = any("rendered" in getattr(i, "fixturenames", ()) for i in session.items)
+    selected = {item.callspec.id for item in session.items if _runs_an_exercise(item)}
+    if selected:
+        runs = ExerciseRuns([case for case in exercise_cases() if case.id in selected])
+        session.config.stash[EXERCISE_RUNS] = runs
+        if _BOOK not in session.config.stash:
+            runs.start()  # `make unit`: the second core is free now; `make test`: once the book is done
 
 
 def _start_rendering(config: pytest.Config) -> None:
@@ -50,18 +66,30 @@ def _start_rendering(config: pytest.Config) -> None:
         config.stash[BACKGROUND_RENDER] = BackgroundRender(browser, ROOT / "_build" / "html", browsers=1)
 
 
+def _background_running(config: pytest.Config) -> bool:
+    """Whether the book build, the pages' rendering or the exercises' helper holds the other core now; the
+    rendering starts when the build has ended, the exercises when both have."""
+    build = config.stash.get(_BOOK, None)
+    if build is not None and build.running():
+        return True
+    if build is not None:
+        _start_rendering(config)
+    render = config.stash.get(BACKGROUND_RENDER, None)
+    if render is not None and render.running():
+        return True
+    runs = config.stash.get(EXERCISE_RUNS, None)
+    if runs is None:
+        return False
+    runs.start()
+    return runs.running()
+
+
 def pytest_runtest_setup(item: pytest.Item) -> None:
-    """While the book builds, and then while its pages render, the tests run on one intra-op thread: the
-    build's kernel (or Chromium) holds the other core, and two processes spinning two threads each on two
-    cores make every operator wait for the scheduler. The count the session had comes back once both are
-    done."""
-    build = item.config.stash.get(_BOOK, None)
-    if build is None:
-        return
-    if not build.running():
-        _start_rendering(item.config)
-    render = item.config.stash.get(BACKGROUND_RENDER, None)
-    if build.running() or (render is not None and render.running()):
+    """While the book builds, while its pages render and while the exercises' helper runs notebooks, the
+    tests run on one intra-op thread: that work holds the other core, and two processes spinning two threads
+    each on two cores make every operator wait for the scheduler. The count the session had comes back once
+    all are done."""
+    if _background_running(item.config):
         if _THREADS not in item.config.stash:
             item.config.stash[_THREADS] = torch.get_num_threads()
         torch.set_num_threads(1)
@@ -77,6 +105,10 @@ def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
     render = config.stash.get(BACKGROUND_RENDER, None)
     if render is not None and render.seconds is not None:
         terminalreporter.write_line(f"book pages in Chromium: {render.seconds:.0f} s, beside the other tests")
+    runs = config.stash.get(EXERCISE_RUNS, None)
+    if runs is not None and runs.seconds is not None:
+        terminalreporter.write_line(f"exercises: {runs.helper_ran} of {len(runs.cases)} notebook runs in "
+                                    f"{runs.seconds:.0f} s beside the other tests, the rest in the tests")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
@@ -86,6 +118,9 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     render = config.stash.get(BACKGROUND_RENDER, None)
     if render is not None:  # a session that ends early: let its browser close
         render.wait(timeout=120)
+    runs = config.stash.get(EXERCISE_RUNS, None)
+    if runs is not None:
+        runs.stop()
 
 
 @pytest.fixture(scope="module")

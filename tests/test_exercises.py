@@ -21,9 +21,6 @@ before each: every notebook defines all it uses, and a kernel start costs more t
 
 from __future__ import annotations
 
-import copy
-import importlib.util
-import textwrap
 from collections.abc import Callable
 from pathlib import Path
 
@@ -31,18 +28,24 @@ import jupytext
 import nbclient
 import nbformat
 import pytest
-from jupyter_core.utils import run_sync
+from exercise_runs import (
+    BEGIN_SOLUTION,
+    CALLS_THE_PACKAGE,
+    EXERCISE_RUNS,
+    ROOT,
+    SOLUTIONS,
+    TEMPLATES,
+    WRONG_ANSWER_FOLDER,
+    Case,
+    ExerciseRuns,
+    Kernels,
+    assert_rejected,
+    exercise_cases,
+    load_wrong_answers,
+    replace_blocks,
+    run_case,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
-SOLUTIONS = sorted((ROOT / "exercises" / "solutions").glob("[0-9][0-9]_*.py"))
-TEMPLATES = sorted((ROOT / "exercises").glob("[0-9][0-9]_*.py"))
-WRONG_ANSWER_FOLDER = Path(__file__).resolve().parent / "wrong_answers"
-
-BEGIN_SOLUTION = "### BEGIN SOLUTION"
-END_SOLUTION = "### END SOLUTION"
-
-REFUSAL = "this exercise asks you to write it yourself"  # what syndist.grading.forbid says to a refused call
-CALLS_THE_PACKAGE = "calls the package"
 # Exercises whose answer no function of the package computes: nothing for their checks to forbid.
 NOTHING_TO_FORBID = {
     "00_introduction": "depth from distance and angle is one product; the package has no function for it",
@@ -50,150 +53,11 @@ NOTHING_TO_FORBID = {
 }
 
 
-def refused_by_forbid(description: str) -> bool:
-    """Whether a wrong answer takes a library's shortcut ("calls the package: …", "calls kornia: …")."""
-    return description.startswith((CALLS_THE_PACKAGE, "calls kornia"))
-
-
-def load_wrong_answers(path: Path) -> dict[str, dict[int, str]]:
-    """The ``WRONG_ANSWERS`` dict of a wrong-answer file (``{}`` when it defines none)."""
-    spec = importlib.util.spec_from_file_location(f"wrong_answers_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return dict(getattr(module, "WRONG_ANSWERS", {}))
-
-
-def replace_blocks(text: str, replacements: dict[int, str]) -> tuple[str, int]:
-    """The solution ``text`` with the numbered solution blocks replaced (marker lines included).
-
-    Args:
-        text: a solution file in py:percent format.
-        replacements: block number (1 = the first ``### BEGIN SOLUTION`` in the file) to code.
-
-    Returns:
-        The new text, and the line number (from 1) of the first replaced block's ``BEGIN`` marker.
-
-    Raises:
-        ValueError: a block number that the file does not have, or no replacement at all.
-    """
-    if not replacements:
-        raise ValueError("a wrong answer must replace at least one block")
-    lines = text.splitlines()
-    out: list[str] = []
-    block, inside, replacing, first_line = 0, False, False, None
-    for number, line in enumerate(lines, start=1):
-        stripped = line.strip()
-        if stripped.startswith(BEGIN_SOLUTION):
-            block, inside = block + 1, True
-            replacing = block in replacements
-            if replacing:
-                indent = line[: len(line) - len(line.lstrip())]
-                code = textwrap.dedent(replacements[block]).strip("\n")
-                out += [indent + row if row.strip() else "" for row in code.splitlines()]
-                first_line = number if first_line is None else first_line
-                continue
-        elif stripped.startswith(END_SOLUTION):
-            inside = False
-            if replacing:
-                replacing = False
-                continue
-        if not (inside and replacing):
-            out.append(line)
-    unknown = sorted(set(replacements) - set(range(1, block + 1)))
-    if unknown:
-        raise ValueError(f"blocks {unknown} do not exist: the solution has {block} solution block(s)")
-    return "\n".join(out) + "\n", first_line
-
-
-class Kernels:
-    """One kernel at a time, kept for the notebooks of one exercise.
-
-    ``run(key, notebook)`` executes ``notebook`` (its cells get their outputs, as with nbclient) in the kernel
-    kept for ``key``, started in a folder of its own, after ``%reset -f``; a new key shuts the previous
-    kernel down.
-    """
-
-    def __init__(self, folders: pytest.TempPathFactory):
-        self.folders, self.key, self.client = folders, None, None
-
-    def run(self, key: str, notebook: nbformat.NotebookNode) -> None:
-        if key != self.key:
-            self.close()
-            folder = self.folders.mktemp(key.replace(" ", "_"))
-            self.key = key
-            self.client = nbclient.NotebookClient(
-                notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(folder)}}
-            )
-        run = copy.copy(notebook)  # the same cell objects: their outputs land in ``notebook``
-        run.cells = [nbformat.v4.new_code_cell("%reset -f"), *notebook.cells]
-        self.client.nb = run
-        self.client.execute(cleanup_kc=False)
-
-    def close(self) -> None:
-        if self.client is not None and self.client.kc is not None:
-            self.client.kc.stop_channels()
-            run_sync(self.client.km.shutdown_kernel)(now=True)
-        self.key, self.client = None, None
-
-
 @pytest.fixture(scope="module")
 def kernels(tmp_path_factory: pytest.TempPathFactory):
-    pool = Kernels(tmp_path_factory)
+    pool = Kernels(tmp_path_factory.mktemp)
     yield pool
     pool.close()
-
-
-def failed_cell(notebook: nbformat.NotebookNode) -> int:
-    """Index among the code cells of the cell whose output holds the error."""
-    code_cells = [c for c in notebook.cells if c.cell_type == "code"]
-    return next(i for i, c in enumerate(code_cells) if any(o.get("output_type") == "error" for o in c.outputs))
-
-
-def code_cell_of_line(text: str, line: int) -> int:
-    """Index among the code cells of the cell holding ``line`` (from 1) of a py:percent ``text``."""
-    marker = "# %%"
-    before = text.splitlines()[: line - 1]
-    starts = [row for row in before if row.startswith(marker) and not row.startswith(f"{marker} [markdown]")]
-    return len(starts) - 1
-
-
-def assert_rejected(solution: Path, replacements: dict[int, str], run: Callable[[nbformat.NotebookNode], None],
-                    refused: bool = False) -> None:
-    """Run ``solution`` with ``replacements`` in place of its blocks (by ``run(notebook)``); it must fail its check.
-
-    With ``refused``, it must fail because the check's ``forbid`` refused a call: the error's message says
-    "this exercise asks you to write it yourself".
-
-    Raises:
-        AssertionError: the notebook ran through (the check let the answer pass), failed with anything but
-            an ``AssertionError`` (a typo, not the check), failed before the replaced block, or, with
-            ``refused``, failed without the refusal's message.
-    """
-    text, first_line = replace_blocks(solution.read_text(encoding="utf-8"), replacements)
-    notebook = jupytext.reads(text, fmt="py:percent")
-    try:
-        run(notebook)
-    except nbclient.exceptions.CellExecutionError as error:
-        assert error.ename == "AssertionError", f"failed with {error.ename}, not in the check: {error.evalue}"
-        replaced = code_cell_of_line(text, first_line)
-        assert failed_cell(notebook) >= replaced, "failed before the replaced block ran"
-        if refused:
-            assert REFUSAL in error.evalue, f"rejected, but not as a call the exercise forbids: {error.evalue}"
-    else:
-        raise AssertionError(f"{solution.name}: the check lets this wrong answer pass")
-
-
-def _cases() -> list:
-    """Every notebook to run, exercise by exercise: its solution, its template, its wrong answers."""
-    cases = []
-    for solution in SOLUTIONS:
-        cases.append(pytest.param(solution, "solution", None, id=f"{solution.stem}: solution"))
-        cases.append(pytest.param(solution, "template", None, id=f"{solution.stem}: template"))
-        wrong = WRONG_ANSWER_FOLDER / solution.name
-        for description, replacements in (load_wrong_answers(wrong) if wrong.is_file() else {}).items():
-            kind = "refused" if refused_by_forbid(description) else "wrong"
-            cases.append(pytest.param(solution, kind, replacements, id=f"{solution.stem}: {description}"))
-    return cases
 
 
 def test_every_solution_has_a_template():
@@ -223,27 +87,18 @@ def test_every_wrong_answer_file_has_an_exercise():
     assert not orphans, f"wrong answers for exercises that do not exist: {orphans}"
 
 
-@pytest.mark.parametrize(("solution", "kind", "replacements"), _cases())
-def test_exercise(solution: Path, kind: str, replacements: dict[int, str] | None, kernels: Kernels):
-    """The solution passes its check; the template and every wrong answer fail it."""
-    def run(notebook: nbformat.NotebookNode) -> None:
-        kernels.run(solution.stem, notebook)
+CASES = exercise_cases()
 
-    if kind == "solution":
-        run(jupytext.read(solution))
-    elif kind == "template":
-        template = ROOT / "exercises" / solution.name
-        notebook = jupytext.read(template)
-        with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
-            run(notebook)
-        # It must fail for the right reason: the learner's missing code, or the check rejecting it; not an
-        # import error or a typo in the exercise itself.
-        assert failure.value.ename in {"NotImplementedError", "AssertionError"}, failure.value
-        code_cells = [c for c in notebook.cells if c.cell_type == "code"]
-        first_todo = next(i for i, c in enumerate(code_cells) if "raise NotImplementedError" in c.source)
-        assert failed_cell(notebook) >= first_todo, "the template failed before the learner's first task"
+
+@pytest.mark.parametrize("case", CASES, ids=[case.id for case in CASES])
+def test_exercise(case: Case, kernels: Kernels, request: pytest.FixtureRequest):
+    """The solution passes its check; the template and every wrong answer fail it (``run_case``), run here or
+    by the session's helper beside the other tests (tests/exercise_runs.py)."""
+    runs = request.config.stash.get(EXERCISE_RUNS, None)
+    if runs is None:
+        run_case(case, kernels)
     else:
-        assert_rejected(solution, replacements, run, refused=kind == "refused")
+        runs.check(case, kernels)
 
 
 # The machinery itself, on a toy exercise: a check that cannot fail must be caught.
@@ -376,3 +231,38 @@ def test_kernel_forgets_the_previous_notebook(toy: Path, run_toy):
     with pytest.raises(nbclient.exceptions.CellExecutionError) as failure:
         run_toy(leftover)
     assert failure.value.ename == "NameError"
+
+
+def _toy_cases(toy: Path) -> list[Case]:
+    return [Case(toy, "wrong", {1: "return x + x * x"}, "toy: rejected"),
+            Case(toy, "wrong", {1: "return x + x"}, "toy: let through"),
+            Case(toy, "solution", None, "toy: solution")]
+
+
+def _check_toy_verdicts(runs: ExerciseRuns, cases: list[Case], kernels: Kernels) -> None:
+    runs.check(cases[0], kernels)  # the check rejects it: no error
+    with pytest.raises(AssertionError, match="lets this wrong answer pass"):
+        runs.check(cases[1], kernels)
+    runs.check(cases[2], kernels)
+
+
+def test_helper_runs_the_cases_and_reraises_their_failures(toy: Path, kernels: Kernels):
+    cases = _toy_cases(toy)
+    runs = ExerciseRuns(cases)
+    try:
+        runs.start()
+        runs.thread.join(timeout=300)
+        assert runs.helper_ran == len(cases) and not runs.pending
+        _check_toy_verdicts(runs, cases, kernels)  # each outcome the helper's, re-raised here
+    finally:
+        runs.stop()
+
+
+def test_a_case_the_helper_has_not_started_runs_in_the_test(toy: Path, kernels: Kernels):
+    cases = _toy_cases(toy)
+    runs = ExerciseRuns(cases)  # never started: every case is taken out of the queue and run here
+    try:
+        _check_toy_verdicts(runs, cases, kernels)
+        assert runs.helper_ran == 0 and not runs.pending and not runs.results
+    finally:
+        runs.stop()
