@@ -793,7 +793,9 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 # 5. **Threads.** The bands are shared among the caller's intra-op threads, each running its operators on
 #    one thread (`_share`): a thread takes the next band when it has finished its last, so one that another
 #    program keeps from its core takes fewer, and the threads wait for each other once per pass instead of
-#    once per operator (section 4 says why that matters).
+#    once per operator (section 4 says why that matters). On several threads a pass is cut into a multiple
+#    of the thread count of bands of near-equal size, and a pass that is one band (a coarse level's whole
+#    image) runs its few large matrix products on all the threads instead.
 #
 # The kernels $K$ and the guide's gradient stay on section 2's flat layout, a mirrored pair of taps sharing
 # one distance map, cut into pieces that the threads share in the same way. Two details are worth knowing.
@@ -855,9 +857,17 @@ def _share(work, items, threads: int) -> list:
     Each thread takes the next item when it has finished its last one, so a thread that another process
     keeps from its core simply takes fewer items; the threads wait for each other once, at the end, where an
     intra-op parallel operator waits at every operator (section 4). Every thread runs with one intra-op
-    thread and gradients off (the caller is a ``torch.autograd.Function``, whose passes run without them).
+    thread and gradients off (the caller is a ``torch.autograd.Function``, whose passes run without them),
+    except a lone item, which this thread computes with ``threads`` intra-op threads: it is a coarse level's
+    whole image, a few large matrix products that would otherwise keep the other cores idle.
     """
     items = list(items)
+    if len(items) == 1 and threads > 1:  # one item (a coarse level): its operators use the caller's threads
+        torch.set_num_threads(threads)
+        try:
+            return [work(items[0])]
+        finally:
+            torch.set_num_threads(1)
     threads = min(threads, len(items))
     if threads <= 1:
         return [work(item) for item in items]
@@ -927,16 +937,30 @@ def _padded_band(x_last: torch.Tensor, b0: int, b1: int, top: int, rows: int, p:
     return band
 
 
-def _row_chunks(B: int, H: int, row_floats: int, budget: int) -> list[tuple[int, int, int, int]]:
+def _row_chunks(B: int, H: int, row_floats: int, budget: int, threads: int = 1) -> list[tuple[int, int, int, int]]:
     """``(b0, b1, i0, rows)``: images ``b0:b1``, rows ``i0:i0 + rows``, about ``budget`` floats each.
 
-    Whole images are grouped while they fit; a larger image is cut into bands of rows.
+    Whole images are grouped while they fit; a larger image is cut into bands of rows. On several
+    ``threads`` a pass of more than one chunk is cut into a multiple of ``threads`` chunks of near-equal
+    size instead (at most one image or row each), so that no thread is left alone with the last, larger
+    chunk; on one thread the cut is the first one, so one thread's results do not depend on this rule.
     """
     if H * row_floats <= budget:
         per = max(1, budget // (H * row_floats))
-        return [(b, min(b + per, B), 0, H) for b in range(0, B, per)]
+        chunks = [(b, min(b + per, B), 0, H) for b in range(0, B, per)]
+        if threads <= 1 or len(chunks) == 1:
+            return chunks
+        n = min(B, -(-len(chunks) // threads) * threads)
+        cuts = [round(i * B / n) for i in range(n + 1)]
+        return [(cuts[i], cuts[i + 1], 0, H) for i in range(n)]
     rows = max(1, budget // row_floats)
-    return [(b, b + 1, i, min(rows, H - i)) for b in range(B) for i in range(0, H, rows)]
+    if threads <= 1:
+        return [(b, b + 1, i, min(rows, H - i)) for b in range(B) for i in range(0, H, rows)]
+    bands = -(-H // rows)  # bands per image, then more until the pass's count is a multiple of threads
+    while (B * bands) % threads and bands < H:
+        bands += 1
+    cuts = [round(i * H / bands) for i in range(bands + 1)]
+    return [(b, b + 1, cuts[i], cuts[i + 1] - cuts[i]) for b in range(B) for i in range(bands)]
 
 
 def _taps(k: int, row: int) -> dict[tuple[int, int], tuple[int, int]]:
@@ -1059,8 +1083,8 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
                 if bias is not None:
                     band.add_(bias)
 
-            _share(multiply, _row_chunks(B, H, Wp * kk * O, budget), threads)
-            _share(modulate, _row_chunks(B, H, W * kk * O, budget), threads)
+            _share(multiply, _row_chunks(B, H, Wp * kk * O, budget, threads), threads)
+            _share(modulate, _row_chunks(B, H, W * kk * O, budget, threads), threads)
         else:  # the modulated columns of a band of rows and one 1×1 convolution
             weight_columns = weight.permute(0, 2, 3, 1).reshape(O, kk * C).contiguous()  # o × (dy, dx, c)
 
@@ -1078,7 +1102,7 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
                 y = _pointwise(_as_image(cols, rows, W), weight_columns, bias)
                 out[b0:b1, i0 : i0 + rows] = y.permute(0, 2, 3, 1)
 
-            _share(columns, _row_chunks(B, H, W * kk * C, budget), threads)
+            _share(columns, _row_chunks(B, H, W * kk * C, budget, threads), threads)
         ctx.save_for_backward(x, guide, weight, sigma, distances, products)
         ctx.has_bias = bias is not None
         out = out.permute(0, 3, 1, 2)  # B×O×H×W, channels last
@@ -1159,7 +1183,7 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
                 grad_x[b0:b1, i0 : i0 + rows] = band_grad[:, :, p : p + W]
             return _pointwise_weight_grad(x_image, G_image, kk * O) if need_weight else None
 
-        partial = _share(band, _row_chunks(B, H, Wp * kk * O, budget), threads)
+        partial = _share(band, _row_chunks(B, H, Wp * kk * O, budget, threads), threads)
         grad_guide = grad_sigma = None
         if need_kappa:
             gamma = _scratch("gamma", distances.shape, distances).zero_()  # Σ κ of a pair's two taps, per position

@@ -235,6 +235,45 @@ def test_share_computes_every_item_once_on_the_threads_and_reraises():
         pac._share(failing, range(10), 2)
 
 
+def test_share_runs_a_lone_item_on_the_callers_threads_and_restores_one():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # as a PAC pass sets it
+        assert pac._share(lambda item: (item, torch.get_num_threads()), [7], 2) == [(7, 2)]
+        assert torch.get_num_threads() == 1
+        assert pac._share(lambda item: torch.get_num_threads(), [7], 1) == [1]
+    finally:
+        torch.set_num_threads(before)
+
+
+def _covered(chunks):
+    """Each (image, row) a chunk covers, with repetition."""
+    return sorted((b, i) for b0, b1, i0, rows in chunks for b in range(b0, b1) for i in range(i0, i0 + rows))
+
+
+@pytest.mark.parametrize(("B", "H", "row_floats", "budget"),
+                         [(1, 37, 10, 100), (3, 8, 5, 20), (2, 5, 3, 1), (5, 4, 2, 16), (4, 4, 2, 100), (1, 3, 4, 5)])
+def test_row_chunks_cover_every_row_once_in_balanced_chunks_on_threads(B, H, row_floats, budget):
+    everything = sorted((b, i) for b in range(B) for i in range(H))
+    # one thread: the first cut, by a loop over the rows (whole images grouped while they fit the budget)
+    one = pac._row_chunks(B, H, row_floats, budget)
+    assert _covered(one) == everything
+    if H * row_floats <= budget:
+        per = budget // (H * row_floats)
+        assert one == [(b, min(b + per, B), 0, H) for b in range(0, B, per)]
+    else:
+        assert all(b1 == b0 + 1 and rows * row_floats <= max(budget, row_floats) for b0, b1, _, rows in one)
+    for threads in (2, 3):
+        chunks = pac._row_chunks(B, H, row_floats, budget, threads)
+        assert _covered(chunks) == everything, threads
+        if len(one) == 1:
+            assert chunks == one  # a lone chunk stays one: its operators get the threads (_share)
+            continue
+        assert len(chunks) >= len(one) and (len(chunks) % threads == 0 or len(chunks) == B * H), (threads, chunks)
+        counts = [b1 - b0 if H * row_floats <= budget else rows for b0, b1, _, rows in chunks]
+        assert max(counts) - min(counts) <= 1, (threads, chunks)  # images, or rows, per chunk
+
+
 @pytest.mark.parametrize("with_bias", [True, False])
 @pytest.mark.parametrize("in_channels,out_channels", [(2, 2), (3, 1)])
 def test_gradcheck(with_bias, in_channels, out_channels):
