@@ -998,17 +998,18 @@ for gradients in (True, False):
 #
 # | network | 1 thread | 2 threads |
 # | --- | --- | --- |
-# | plain R18, both decoders | 1.46× | 1.02× |
-# | MTL baseline (attention, both decoders) | 1.47× | 1.22× |
-# | SynDistNet without attention | 1.72× | 1.25× |
-# | SynDistNet-R18 | 1.77× | 1.42× |
+# | plain R18, both decoders | 1.50× | 1.45× |
+# | MTL baseline (attention, both decoders) | 1.57× | 1.59× |
+# | SynDistNet without attention | 1.86× | 2.19× |
+# | SynDistNet-R18 | 2.00× | 2.30× |
 #
-# In that run SynDistNet-R18 took 1.21× the plain network with both decoders on one thread and 1.38× on
-# two (the forward pass alone: 1.33× and 1.31×); the two columns are separate measurements, so compare the
+# In that run SynDistNet-R18 took 1.33× the plain network with both decoders on one thread and 1.59× on
+# two (the forward pass alone: 1.29× and 1.60×); the two columns are separate measurements, so compare the
 # ratios within a column. The distance decoder alone, with guidance against without (`python bench/pac.py`,
-# one run on the same CPU), took 1.9× on one thread and 1.5× on two: its pixel-adaptive layers turn every
+# one run on the same CPU), took 1.9× on one thread and 2.5× on two: its pixel-adaptive layers turn every
 # matrix product into a 1×1 convolution and share bands of rows among the threads
-# ({doc}`appendix E <e_fast_layers>`, which also says what separates them from a convolution still).
+# ({doc}`appendix E <e_fast_layers>`, which also says what separates them from a convolution still), and
+# those bands gain less from the second core than `nn.Conv2d` does.
 # `python bench/inference.py` gives the forward-only latency, eager and compiled.
 
 # %% [markdown]

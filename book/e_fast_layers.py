@@ -1381,16 +1381,24 @@ check(pixel_adaptive_conv2d(x_last, *list(tensors.values())[1:]).is_contiguous(m
 #
 # One run of `python bench/pac.py --load both` on a 2-core AMD EPYC CPU (torch 2.13; the layer at batch 4,
 # 64 → 64 channels, 64×128, $k = 3$, channels-last, forward + backward) gave, against `F.conv2d` on one
-# thread, 4.6× for the offset loop and 2.5× for the pointwise layer (5.2× and 3.1× beside the competing
-# job), and on two threads 3.2× and 1.6× (3.7× and 1.7×); unfold took 13–16× throughout. SynDistNet-R18's
-# distance decoder at 512×256 with guidance took 1.9× the plain one on one thread and 1.5× on two, with and
-# without the competing job. Peak allocations in one step: unfold 337 MiB, the offset loop 72 MiB, the
-# pointwise layer 24 MiB (not counting its temporaries kept from call to call). What separates the
-# pointwise layer from a convolution is the fourth convolution, for the products behind $\kappa$ on the
-# fine levels, and the element-wise passes over $k^2$ numbers per pixel: the columns, the placed gradient
-# and the kernels, which a kernel fused with the matrix products (a compiler's, or a GPU's) would never
-# write to memory. A CPU with many idle cores would also run unfold's few large operators on all of them,
-# and the ratios shrink there.
+# thread, 5.4× for the offset loop and 2.6× for the pointwise layer (6.7× and 2.8× beside the competing
+# job), and on two threads 8.7× and 2.9× (3.7× and 1.7×); unfold took 11–23× throughout. SynDistNet-R18's
+# distance decoder at 512×256 with guidance took 1.9× the plain one on one thread and 2.5× on two (2.0×
+# and 2.7× beside the competing job). Peak allocations in one step: unfold 337 MiB, the offset loop
+# 72 MiB, the pointwise layer 24 MiB (not counting its temporaries kept from call to call). What separates
+# the pointwise layer from a convolution is the fourth convolution, for the products behind $\kappa$ on
+# the fine levels, and the element-wise passes over $k^2$ numbers per pixel: the columns, the placed
+# gradient and the kernels, which a kernel fused with the matrix products (a compiler's, or a GPU's) would
+# never write to memory. A CPU with many idle cores would also run unfold's few large operators on all of
+# them, and the ratios shrink there.
+#
+# On two threads the layer gains less than `nn.Conv2d` does. One reason is that its threads are Python
+# threads: a band issues a few dozen PyTorch calls of a fraction of a millisecond each, and every call
+# takes Python's interpreter lock to parse its arguments, build its views and return, so the two threads'
+# calls need not overlap. `python bench/threads.py` times one band's tap products alone, on two threads at
+# once and in two processes at once (each process has a lock of its own); on the machine above the two
+# threads took from 1.0× to 2.4× the time alone from run to run, the two processes 1.0× to 1.4×. Fewer,
+# longer calls per band, or bands driven from compiled code, would let the second core count for more.
 #
 # The cell below counts the operators of one forward and backward pass of each version with
 # `torch.profiler` (the count does not depend on the machine), and the figure puts them beside the memory
