@@ -38,6 +38,8 @@ NO_NETWORK = [
     "--proxy-server=127.0.0.1:9",  # every request goes to a port nothing listens on
     "--host-resolver-rules=MAP * ~NOTFOUND",  # and no host name resolves
 ]
+
+
 def toc() -> dict:
     return yaml.safe_load((ROOT / "_toc.yml").read_text(encoding="utf-8"))
 
