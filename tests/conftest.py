@@ -46,7 +46,7 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if any(_reads_the_book(item) for item in session.items):
         session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
         session.config.stash[_RENDER_WANTED] = any("rendered" in getattr(i, "fixturenames", ()) for i in session.items)
-    selected = {item.callspec.id for item in session.items if _runs_an_exercise(item)}
+    selected = {item.callspec.params["case"].id for item in session.items if _runs_an_exercise(item)}
     if selected:
         runs = ExerciseRuns([case for case in exercise_cases() if case.id in selected])
         session.config.stash[EXERCISE_RUNS] = runs

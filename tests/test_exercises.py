@@ -266,3 +266,16 @@ def test_a_case_the_helper_has_not_started_runs_in_the_test(toy: Path, kernels: 
         assert runs.helper_ran == 0 and not runs.pending and not runs.results
     finally:
         runs.stop()
+
+
+def test_the_session_hands_every_selected_case_to_the_helper(request: pytest.FixtureRequest):
+    """Each exercise case this session selected is in its helper's queue, ids with any characters included
+    (pytest escapes non-ASCII characters in its test ids, the cases' own ids keep them)."""
+    runs = request.config.stash.get(EXERCISE_RUNS, None)
+    selected = [item.callspec.params["case"].id for item in request.session.items
+                if getattr(item, "originalname", None) == "test_exercise"]
+    if not selected:
+        pytest.skip("this session runs no exercise case")
+    assert runs is not None, "exercise cases selected, but the session started no ExerciseRuns"
+    assert set(selected) == set(runs.cases), sorted(set(selected) ^ set(runs.cases))[:5]
+    assert any(not case_id.isascii() for case_id in selected)  # so the check above covers such ids
