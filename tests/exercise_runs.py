@@ -219,7 +219,7 @@ def run_case(case: Case, kernels: Kernels) -> None:
 
 class ExerciseRuns:
     """The cases ``cases``, run beside the other tests: a helper thread takes them from the front, a test
-    that needs one not yet started takes it out of the queue (:meth:`verdict`).
+    that needs one not yet started takes it out of the queue (:meth:`check`).
 
     Args:
         cases: the cases the session selected, in the helper's order.
@@ -236,6 +236,7 @@ class ExerciseRuns:
         self.environment = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         self.thread: threading.Thread | None = None
         self.helper_ran, self.seconds = 0, None  # cases the helper ran, and its time from start to end
+        self.finished = False  # the helper has stopped taking cases
 
     def _kernel_folder(self, name: str) -> Path:
         return Path(tempfile.mkdtemp(prefix=f"{name}-", dir=self.folder))
@@ -279,6 +280,9 @@ class ExerciseRuns:
         finally:
             kernels.close()
             self.seconds = time.monotonic() - started
+            with self.changed:  # a test waiting for a case the helper never finished stops waiting
+                self.finished = True
+                self.changed.notify_all()
 
     def check(self, case: Case, kernels: Kernels) -> None:
         """``run_case(case, …)``: run now in ``kernels`` when the helper has not taken it, else the helper's
@@ -287,7 +291,7 @@ class ExerciseRuns:
             run_case(case, kernels)
             return
         with self.changed:
-            self.changed.wait_for(lambda: case.id in self.results or not self.running())
+            self.changed.wait_for(lambda: case.id in self.results or self.finished)
             if case.id not in self.results:
                 raise RuntimeError(f"{case.id}: the helper thread ended without running it")
             outcome = self.results[case.id]

@@ -279,3 +279,16 @@ def test_the_session_hands_every_selected_case_to_the_helper(request: pytest.Fix
     assert runs is not None, "exercise cases selected, but the session started no ExerciseRuns"
     assert set(selected) == set(runs.cases), sorted(set(selected) ^ set(runs.cases))[:5]
     assert any(not case_id.isascii() for case_id in selected)  # so the check above covers such ids
+
+
+def test_a_case_the_helper_took_but_never_finished_is_an_error_not_a_wait(toy: Path, kernels: Kernels):
+    runs = ExerciseRuns(_toy_cases(toy))
+    try:
+        taken = runs._take()  # as a helper that then stopped (a crash outside run_case)
+        runs.pending.clear()
+        runs.start()  # a helper with nothing left to take: it ends at once
+        runs.thread.join(timeout=60)
+        with pytest.raises(RuntimeError, match="^toy: rejected: the helper thread ended without running it$"):
+            runs.check(taken, kernels)
+    finally:
+        runs.stop()
