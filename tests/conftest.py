@@ -10,7 +10,7 @@ import pytest
 import torch
 from book_build import BackgroundBuild, build_book, failure_message
 from browser_pages import BACKGROUND_RENDER, BackgroundRender, find_browser
-from exercise_runs import EXERCISE_RUNS, ExerciseRuns, exercise_cases
+from exercise_runs import EXERCISE_RUNS, ExerciseRuns
 
 ROOT = Path(__file__).resolve().parents[1]
 BOOK_LOG = ROOT / "_build" / "book_build.log"
@@ -46,9 +46,10 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if any(_reads_the_book(item) for item in session.items):
         session.config.stash[_BOOK] = BackgroundBuild(ROOT, BOOK_LOG)
         session.config.stash[_RENDER_WANTED] = any("rendered" in getattr(i, "fixturenames", ()) for i in session.items)
-    selected = {item.callspec.params["case"].id for item in session.items if _runs_an_exercise(item)}
-    if selected:
-        runs = ExerciseRuns([case for case in exercise_cases() if case.id in selected])
+    # the selected cases, in the order opposite to the tests' (pytest_collection_modifyitems)
+    cases = [item.callspec.params["case"] for item in reversed(session.items) if _runs_an_exercise(item)]
+    if cases:
+        runs = ExerciseRuns(cases)
         session.config.stash[EXERCISE_RUNS] = runs
         if _BOOK not in session.config.stash:
             runs.start()  # `make unit`: the second core is free now; `make test`: once the book is done

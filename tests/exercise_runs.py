@@ -248,8 +248,8 @@ class ExerciseRuns:
             self.thread.start()
 
     def running(self) -> bool:
-        """Whether the helper has started and still has cases to run (it does not wait)."""
-        return self.thread is not None and self.thread.is_alive()
+        """Whether the helper has started and not yet stopped taking cases (it does not wait)."""
+        return self.thread is not None and not self.finished
 
     def _take(self, wanted: str | None = None) -> Case | None:
         """The next case (``wanted``, or the first when None) out of the queue; None if it is not there."""

@@ -16,7 +16,9 @@ fail it.
   exercise has one, except those whose answer the package does not have (``NOTHING_TO_FORBID``).
 
 The notebooks of one exercise run one after another in one kernel, its namespace cleared (``%reset -f``)
-before each: every notebook defines all it uses, and a kernel start costs more than most exercises.
+before each: every notebook defines all it uses, and a kernel start costs more than most exercises. A session
+runs them beside its other tests (tests/exercise_runs.py): each case here re-raises the outcome of its run,
+wherever it ran.
 """
 
 from __future__ import annotations
@@ -269,8 +271,9 @@ def test_a_case_the_helper_has_not_started_runs_in_the_test(toy: Path, kernels: 
 
 
 def test_the_session_hands_every_selected_case_to_the_helper(request: pytest.FixtureRequest):
-    """Each exercise case this session selected is in its helper's queue, ids with any characters included
-    (pytest escapes non-ASCII characters in its test ids, the cases' own ids keep them)."""
+    """Each exercise case this session selected is in its helper's queue, by the cases' own ids (pytest
+    escapes the non-ASCII characters of its test ids, which some cases' ids have, so the two must not be
+    mixed)."""
     runs = request.config.stash.get(EXERCISE_RUNS, None)
     selected = [item.callspec.params["case"].id for item in request.session.items
                 if getattr(item, "originalname", None) == "test_exercise"]
