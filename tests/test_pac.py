@@ -252,7 +252,8 @@ def _covered(chunks):
 
 
 @pytest.mark.parametrize(("B", "H", "row_floats", "budget"),
-                         [(1, 37, 10, 100), (3, 8, 5, 20), (2, 5, 3, 1), (5, 4, 2, 16), (4, 4, 2, 100), (1, 3, 4, 5)])
+                         [(1, 37, 10, 100), (3, 8, 5, 20), (2, 5, 3, 1), (5, 4, 2, 16), (4, 4, 2, 100), (1, 3, 4, 5),
+                          (3, 2, 2, 8)])
 def test_row_chunks_cover_every_row_once_in_balanced_chunks_on_threads(B, H, row_floats, budget):
     everything = sorted((b, i) for b in range(B) for i in range(H))
     # one thread: the first cut, by a loop over the rows (whole images grouped while they fit the budget)
@@ -263,14 +264,16 @@ def test_row_chunks_cover_every_row_once_in_balanced_chunks_on_threads(B, H, row
         assert one == [(b, min(b + per, B), 0, H) for b in range(0, B, per)]
     else:
         assert all(b1 == b0 + 1 and rows * row_floats <= max(budget, row_floats) for b0, b1, _, rows in one)
-    for threads in (2, 3):
+    for threads in (2, 3, 4):  # 4 on three images: more threads than images
         chunks = pac._row_chunks(B, H, row_floats, budget, threads)
         assert _covered(chunks) == everything, threads
         if len(one) == 1:
             assert chunks == one  # a lone chunk stays one: its operators get the threads (_share)
             continue
-        assert len(chunks) >= len(one) and (len(chunks) % threads == 0 or len(chunks) == B * H), (threads, chunks)
-        counts = [b1 - b0 if H * row_floats <= budget else rows for b0, b1, _, rows in chunks]
+        whole_images = H * row_floats <= budget
+        finest = B if whole_images else B * H  # one image, or one row, a chunk
+        assert len(chunks) >= len(one) and (len(chunks) % threads == 0 or len(chunks) == finest), (threads, chunks)
+        counts = [b1 - b0 if whole_images else rows for b0, b1, _, rows in chunks]
         assert max(counts) - min(counts) <= 1, (threads, chunks)  # images, or rows, per chunk
 
 
