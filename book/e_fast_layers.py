@@ -798,10 +798,12 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 #    image) runs its few large matrix products on all the threads instead.
 #
 # The kernels $K$ and the guide's gradient stay on section 2's flat layout, a mirrored pair of taps sharing
-# one distance map, cut into pieces that the threads share in the same way. Two details are worth knowing.
+# one distance map, cut into pieces that the threads share in the same way. Three details are worth knowing.
 # An elementwise product of the overlapping windows by the kernels in one broadcast is slower than nine,
 # one per tap, and a reduction into a strided `out=` slower than one into a contiguous buffer followed by a
-# copy. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path
+# copy. The sums of $\kappa$ over a tap's $O$ channels, a last dimension as short as 16, are one
+# matrix-vector product with a vector of ones (`torch.mv`), faster than `torch.sum` over so short a
+# dimension. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path
 # built on its matrix product (BLAS) and every other convolution to oneDNN; a dilation of 2, which changes
 # nothing for a 1×1 kernel, keeps the layer's convolutions on oneDNN whatever the thread count
 # (`_pointwise`). The layer's output has its input's memory format, which is why `DistanceDecoder`
@@ -1149,6 +1151,7 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
         kappa = _scratch("kappa", (B, extended, kk), grad_out).zero_() if need_kappa else None
         weight_reversed = weight.flip(2, 3).permute(2, 3, 0, 1).reshape(kk * O, C).contiguous()  # (r', o) × c
         weight_reversed_t = weight_reversed.t().contiguous()
+        ones = grad_out.new_ones(O)  # sums over the O channels of each tap as one matrix-vector product
         grad_x = x.new_empty(B, H, W, C) if need_x else None
         x_last = x.permute(0, 2, 3, 1)
 
@@ -1176,8 +1179,9 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
                 else:
                     kept = torch.mul(products[b0:b1, p + i0 : p + i0 + rows].reshape(nb, M, k, k, O), G,
                                      out=_scratch("product", (nb, M, k, k, O), grad_out))
-                sums = torch.sum(kept, -1, out=_scratch("kappa band", (nb, M, k, k), grad_out))  # a strided
-                reversed_taps(kappa, b0, b1, first, M).copy_(sums)  # out= would make the reduction slow
+                sums = _scratch("kappa band", (nb, M, k, k), grad_out)  # Σ_o over O numbers per tap: a matrix
+                torch.mv(kept.view(-1, O), ones, out=sums.view(-1))  # times a vector, faster than torch.sum
+                reversed_taps(kappa, b0, b1, first, M).copy_(sums)  # out= strided would make it slow
             if need_x:
                 band_grad = _pointwise(G_image, weight_reversed_t).permute(0, 2, 3, 1)  # nb×rows×Wp×C
                 grad_x[b0:b1, i0 : i0 + rows] = band_grad[:, :, p : p + W]

@@ -746,6 +746,7 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
         kappa = _scratch("kappa", (B, extended, kk), grad_out).zero_() if need_kappa else None
         weight_reversed = weight.flip(2, 3).permute(2, 3, 0, 1).reshape(kk * O, C).contiguous()  # (r', o) × c
         weight_reversed_t = weight_reversed.t().contiguous()
+        ones = grad_out.new_ones(O)  # sums over the O channels of each tap as one matrix-vector product
         grad_x = x.new_empty(B, H, W, C) if need_x else None
         x_last = x.permute(0, 2, 3, 1)
 
@@ -773,8 +774,9 @@ class PixelAdaptiveConv2dPointwise(torch.autograd.Function):
                 else:
                     kept = torch.mul(products[b0:b1, p + i0 : p + i0 + rows].reshape(nb, M, k, k, O), G,
                                      out=_scratch("product", (nb, M, k, k, O), grad_out))
-                sums = torch.sum(kept, -1, out=_scratch("kappa band", (nb, M, k, k), grad_out))  # a strided
-                reversed_taps(kappa, b0, b1, first, M).copy_(sums)  # out= would make the reduction slow
+                sums = _scratch("kappa band", (nb, M, k, k), grad_out)  # Σ_o over O numbers per tap: a matrix
+                torch.mv(kept.view(-1, O), ones, out=sums.view(-1))  # times a vector, faster than torch.sum
+                reversed_taps(kappa, b0, b1, first, M).copy_(sums)  # out= strided would make it slow
             if need_x:
                 band_grad = _pointwise(G_image, weight_reversed_t).permute(0, 2, 3, 1)  # nb×rows×Wp×C
                 grad_x[b0:b1, i0 : i0 + rows] = band_grad[:, :, p : p + W]
