@@ -12,6 +12,15 @@ channels-last (``--contiguous`` for the default memory format), gradients of x, 
 decoder's widths), the encoder's features and the guidance as leaves that require gradients, as
 ``bench/network.py --parts`` times it; the last line gives guided ÷ plain.
 
+**Levels** (``--levels``). The decoder's five fusing layers one by one, at their own shapes (level ``l``:
+``c_l + c_enc(l−1)`` → ``c_l`` channels at ``W/2^l × H/2^l``, batch 1, a guide of ``c_l`` channels): the
+3×3 convolution and the PAC layer, forward alone (no gradients) and forward + backward (all five
+gradients), and the time the PAC layer spends inside its own 1×1 convolutions (three passes' worth where
+it keeps the products, four elsewhere), read from ``torch.profiler`` (``convolution_milliseconds``, three
+steps, quiet; printed on the quiet lines). What is left, PAC − its 1×1 convolutions, is the rest of the
+layer: the kernels, the element-wise passes over ``k²`` numbers per pixel, the guide's gradient and the
+Python around them.
+
 Time: median of ``--repeats`` forward + backward steps after a warm-up step, the variants' steps
 interleaved (conv, unfold, offsets, pointwise, conv, …) so that a change of load hits all alike, at each
 thread count of ``--threads`` (default: 1, then PyTorch's default), **quiet and beside a competing load**
@@ -150,6 +159,73 @@ def decoder_steps(width: int, height: int) -> dict[str, object]:
     return {name: (lambda name=name: run(name)) for name in decoders}
 
 
+def level_inputs(width: int, height: int, level: int) -> dict[str, torch.Tensor]:
+    """Leaves of the guided distance decoder's fusing layer at ``level`` (SynDistNet-R18), and the upstream."""
+    generator = torch.Generator().manual_seed(level)
+    encoder = ResNetEncoder(18).channels
+    C = DECODER_CHANNELS[level] + (encoder[level - 1] if level > 0 else 0)
+    O = D = DECODER_CHANNELS[level]
+    H, W = height // 2**level, width // 2**level
+    last = torch.channels_last
+    return {"x": torch.randn(1, C, H, W, generator=generator).contiguous(memory_format=last).requires_grad_(),
+            "guide": torch.randn(1, D, H, W, generator=generator).requires_grad_(),
+            "weight": (torch.randn(O, C, KERNEL, KERNEL, generator=generator) * 0.05).requires_grad_(),
+            "bias": torch.zeros(O, requires_grad=True),
+            "sigma": torch.tensor(4.0, requires_grad=True),
+            "upstream": torch.randn(1, O, H, W, generator=generator).contiguous(memory_format=last)}
+
+
+def convolution_milliseconds(function, leaves: dict[str, torch.Tensor], upstream: torch.Tensor,
+                             steps: int = 3) -> float:
+    """Milliseconds per forward + backward step spent in ``function``'s convolutions (the PAC layer's 1×1
+    convolutions run as ``aten::mkldnn_convolution`` and ``aten::convolution_backward``), from
+    ``torch.profiler``'s self CPU time over ``steps`` steps, on every thread that the profiler sees."""
+    step(function, leaves, upstream)
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        for _ in range(steps):
+            step(function, leaves, upstream)
+    names = ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::_convolution_depthwise2d")
+    total_us = sum(event.self_cpu_time_total for event in profiler.key_averages() if event.key in names)
+    return total_us / 1e3 / steps
+
+
+def print_levels(width: int, height: int, repeats: int, mode: str, threads: int) -> None:
+    """Per fusing layer of the guided decoder: conv and PAC, forward and forward + backward, the PAC's 1×1
+    convolutions alone, and the rest."""
+    totals: dict[str, float] = {}
+    label = f"{threads} thread{'s' if threads > 1 else ' '}"
+    for level in range(5):
+        leaves = level_inputs(width, height, level)
+        upstream = leaves.pop("upstream")
+        inside = convolution_milliseconds(pixel_adaptive_conv2d, leaves, upstream)
+
+        def forward(function, leaves=leaves):
+            with torch.no_grad():
+                function(**leaves)
+
+        steps = {"conv": lambda leaves=leaves, u=upstream: step(conv, leaves, u),
+                 "pac": lambda leaves=leaves, u=upstream: step(pixel_adaptive_conv2d, leaves, u),
+                 "conv forward": lambda: forward(conv), "pac forward": lambda: forward(pixel_adaptive_conv2d)}
+        for condition, seconds in quiet_and_loaded(steps, repeats, mode).items():
+            ms = {name: value * 1e3 for name, value in seconds.items()}
+            for name, value in ms.items():
+                totals[(condition, name)] = totals.get((condition, name), 0.0) + value
+            C, O, H, W = leaves["x"].shape[1], leaves["weight"].shape[0], *leaves["x"].shape[2:]
+            split = (f", of which its 1×1 convolutions {inside:5.1f} ms ({inside / ms['conv']:4.2f}× conv) and the "
+                     f"rest {ms['pac'] - inside:5.1f} ms") if condition == "quiet" else ""
+            print(f"level {level} ({C:3d}→{O:3d} ch, {W:3d}×{H:3d}), {label}, {condition:6s}: "
+                  f"forward conv {ms['conv forward']:5.1f} ms, PAC {ms['pac forward']:5.1f} ms "
+                  f"= {ms['pac forward'] / ms['conv forward']:4.2f}×; forward + backward conv {ms['conv']:5.1f} ms, "
+                  f"PAC {ms['pac']:5.1f} ms = {ms['pac'] / ms['conv']:4.2f}×{split}")
+        totals[("quiet", "1×1 convolutions")] = totals.get(("quiet", "1×1 convolutions"), 0.0) + inside
+    for condition in sorted({c for c, _ in totals}, reverse=True):
+        t = {name: value for (c, name), value in totals.items() if c == condition}
+        split = (f"; its 1×1 convolutions {t['1×1 convolutions']:6.1f} ms = {t['1×1 convolutions'] / t['conv']:4.2f}× "
+                 f"conv, the rest {t['pac'] - t['1×1 convolutions']:6.1f} ms") if condition == "quiet" else ""
+        print(f"all five levels, {label}, {condition:6s}: forward + backward conv {t['conv']:6.1f} ms, PAC "
+              f"{t['pac']:6.1f} ms = {t['pac'] / t['conv']:4.2f}×{split}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -159,6 +235,8 @@ def main() -> None:
                         help="time without and/or beside a competing 2-thread job")
     parser.add_argument("--contiguous", action="store_true", help="the layer's x in the default memory format")
     parser.add_argument("--no-decoder", action="store_true", help="time the layer only")
+    parser.add_argument("--levels", action="store_true",
+                        help="only the decoder's five fusing layers one by one, and the PAC's 1×1 convolutions")
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--height", type=int, default=256)
     parser.add_argument("--rss-child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
@@ -168,6 +246,14 @@ def main() -> None:
         rss_child(args.rss_child, channels_last)
         return
     default_threads = torch.get_num_threads()
+    if args.levels:
+        print(f"{load_average()} before the timing")
+        for threads in (int(t) or default_threads for t in args.threads.split(",")):
+            torch.set_num_threads(threads)
+            print_levels(args.width, args.height, args.repeats, args.load, threads)
+        print(f"{load_average()} after the timing")
+        torch.set_num_threads(default_threads)
+        return
     torch.manual_seed(0)
     leaves, upstream = make_inputs(channels_last=channels_last)
     with torch.no_grad():  # the PACs must agree before their costs are compared
