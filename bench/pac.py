@@ -17,7 +17,8 @@ decoder's widths), the encoder's features and the guidance as leaves that requir
 3×3 convolution and the PAC layer, forward alone (no gradients) and forward + backward (all five
 gradients), and the time the PAC layer spends inside its own 1×1 convolutions (three passes' worth where
 it keeps the products, four elsewhere), read from ``torch.profiler`` (``convolution_milliseconds``, three
-steps, quiet; printed on the quiet lines). What is left, PAC − its 1×1 convolutions, is the rest of the
+steps, quiet; printed on the quiet lines of one thread: on several, the profiler adds up the threads' CPU
+times, which is no longer a share of the wall-clock time). What is left, PAC − its 1×1 convolutions, is the rest of the
 layer: the kernels, the element-wise passes over ``k²`` numbers per pixel, the guide's gradient and the
 Python around them.
 
@@ -190,14 +191,17 @@ def convolution_milliseconds(function, leaves: dict[str, torch.Tensor], upstream
 
 
 def print_levels(width: int, height: int, repeats: int, mode: str, threads: int) -> None:
-    """Per fusing layer of the guided decoder: conv and PAC, forward and forward + backward, the PAC's 1×1
-    convolutions alone, and the rest."""
-    totals: dict[str, float] = {}
+    """Per fusing layer of the guided decoder: conv and PAC, forward and forward + backward; on one thread,
+    quiet, also the PAC's time inside its 1×1 convolutions and the rest."""
+    split = threads == 1 and mode != "loaded"
+    totals: dict[tuple[str, str], float] = {}
+    inside_total = 0.0
     label = f"{threads} thread{'s' if threads > 1 else ' '}"
     for level in range(5):
         leaves = level_inputs(width, height, level)
         upstream = leaves.pop("upstream")
-        inside = convolution_milliseconds(pixel_adaptive_conv2d, leaves, upstream)
+        inside = convolution_milliseconds(pixel_adaptive_conv2d, leaves, upstream) if split else 0.0
+        inside_total += inside
 
         def forward(function, leaves=leaves):
             with torch.no_grad():
@@ -211,19 +215,18 @@ def print_levels(width: int, height: int, repeats: int, mode: str, threads: int)
             for name, value in ms.items():
                 totals[(condition, name)] = totals.get((condition, name), 0.0) + value
             C, O, H, W = leaves["x"].shape[1], leaves["weight"].shape[0], *leaves["x"].shape[2:]
-            split = (f", of which its 1×1 convolutions {inside:5.1f} ms ({inside / ms['conv']:4.2f}× conv) and the "
-                     f"rest {ms['pac'] - inside:5.1f} ms") if condition == "quiet" else ""
+            rest = (f", of which its 1×1 convolutions {inside:5.1f} ms ({inside / ms['conv']:4.2f}× conv) and the "
+                    f"rest {ms['pac'] - inside:5.1f} ms") if split and condition == "quiet" else ""
             print(f"level {level} ({C:3d}→{O:3d} ch, {W:3d}×{H:3d}), {label}, {condition:6s}: "
                   f"forward conv {ms['conv forward']:5.1f} ms, PAC {ms['pac forward']:5.1f} ms "
                   f"= {ms['pac forward'] / ms['conv forward']:4.2f}×; forward + backward conv {ms['conv']:5.1f} ms, "
-                  f"PAC {ms['pac']:5.1f} ms = {ms['pac'] / ms['conv']:4.2f}×{split}")
-        totals[("quiet", "1×1 convolutions")] = totals.get(("quiet", "1×1 convolutions"), 0.0) + inside
+                  f"PAC {ms['pac']:5.1f} ms = {ms['pac'] / ms['conv']:4.2f}×{rest}")
     for condition in sorted({c for c, _ in totals}, reverse=True):
-        t = {name: value for (c, name), value in totals.items() if c == condition}
-        split = (f"; its 1×1 convolutions {t['1×1 convolutions']:6.1f} ms = {t['1×1 convolutions'] / t['conv']:4.2f}× "
-                 f"conv, the rest {t['pac'] - t['1×1 convolutions']:6.1f} ms") if condition == "quiet" else ""
-        print(f"all five levels, {label}, {condition:6s}: forward + backward conv {t['conv']:6.1f} ms, PAC "
-              f"{t['pac']:6.1f} ms = {t['pac'] / t['conv']:4.2f}×{split}")
+        conv_ms, pac_ms = totals[(condition, "conv")], totals[(condition, "pac")]
+        rest = (f"; its 1×1 convolutions {inside_total:6.1f} ms = {inside_total / conv_ms:4.2f}× conv, the rest "
+                f"{pac_ms - inside_total:6.1f} ms") if split and condition == "quiet" else ""
+        print(f"all five levels, {label}, {condition:6s}: forward + backward conv {conv_ms:6.1f} ms, PAC "
+              f"{pac_ms:6.1f} ms = {pac_ms / conv_ms:4.2f}×{rest}")
 
 
 def main() -> None:
