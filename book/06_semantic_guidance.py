@@ -998,18 +998,18 @@ for gradients in (True, False):
 #
 # | network | 1 thread | 2 threads |
 # | --- | --- | --- |
-# | plain R18, both decoders | 1.50× | 1.45× |
-# | MTL baseline (attention, both decoders) | 1.57× | 1.59× |
-# | SynDistNet without attention | 1.86× | 2.19× |
-# | SynDistNet-R18 | 2.00× | 2.30× |
+# | plain R18, both decoders | 1.46× | 1.40× |
+# | MTL baseline (attention, both decoders) | 1.57× | 1.60× |
+# | SynDistNet without attention | 1.84× | 2.02× |
+# | SynDistNet-R18 | 1.94× | 2.18× |
 #
-# In that run SynDistNet-R18 took 1.33× the plain network with both decoders on one thread and 1.59× on
-# two (the forward pass alone: 1.29× and 1.60×); the two columns are separate measurements, so compare the
+# In that run SynDistNet-R18 took 1.33× the plain network with both decoders on one thread and 1.55× on
+# two (the forward pass alone: 1.34× and 1.56×); the two columns are separate measurements, so compare the
 # ratios within a column. The distance decoder alone, with guidance against without (`python bench/pac.py`,
 # one run on the same CPU), took 1.9× on one thread and 2.5× on two: its pixel-adaptive layers turn every
 # matrix product into a 1×1 convolution and share bands of rows among the threads
-# ({doc}`appendix E <e_fast_layers>`, which also says what separates them from a convolution still), and
-# those bands gain less from the second core than `nn.Conv2d` does.
+# ({doc}`appendix E <e_fast_layers>`, which also says, level by level, what separates them from a
+# convolution still), and those bands gain less from the second core than `nn.Conv2d` does.
 # `python bench/inference.py` gives the forward-only latency, eager and compiled.
 
 # %% [markdown]

@@ -1385,16 +1385,36 @@ check(pixel_adaptive_conv2d(x_last, *list(tensors.values())[1:]).is_contiguous(m
 #
 # One run of `python bench/pac.py --load both` on a 2-core AMD EPYC CPU (torch 2.13; the layer at batch 4,
 # 64 → 64 channels, 64×128, $k = 3$, channels-last, forward + backward) gave, against `F.conv2d` on one
-# thread, 5.4× for the offset loop and 2.6× for the pointwise layer (6.7× and 2.8× beside the competing
-# job), and on two threads 8.7× and 2.9× (3.7× and 1.7×); unfold took 11–23× throughout. SynDistNet-R18's
-# distance decoder at 512×256 with guidance took 1.9× the plain one on one thread and 2.5× on two (2.0×
-# and 2.7× beside the competing job). Peak allocations in one step: unfold 337 MiB, the offset loop
-# 72 MiB, the pointwise layer 24 MiB (not counting its temporaries kept from call to call). What separates
-# the pointwise layer from a convolution is the fourth convolution, for the products behind $\kappa$ on
-# the fine levels, and the element-wise passes over $k^2$ numbers per pixel: the columns, the placed
-# gradient and the kernels, which a kernel fused with the matrix products (a compiler's, or a GPU's) would
-# never write to memory. A CPU with many idle cores would also run unfold's few large operators on all of
-# them, and the ratios shrink there.
+# thread, 5.0× for the offset loop and 2.2× for the pointwise layer (5.3× and 2.6× beside the competing
+# job), and on two threads 9.9× and 3.2× (3.0× and 1.3×); unfold took 11–22× throughout. SynDistNet-R18's
+# distance decoder at 512×256 with guidance took 1.9× the plain one on one thread and 2.5× on two (1.7×
+# and 2.8× beside the competing job). Peak allocations in one step: unfold 337 MiB, the offset loop
+# 72 MiB, the pointwise layer 24 MiB (not counting its temporaries kept from call to call). A CPU with many
+# idle cores would also run unfold's few large operators on all of them, and the ratios shrink there.
+#
+# **Level by level.** `python bench/pac.py --levels` times the decoder's five PAC layers alone, each at its
+# own shapes against its 3×3 convolution, and on one thread reads from `torch.profiler` the time each
+# spends inside its own 1×1 convolutions. One run on the CPU above (`--threads 1 --load quiet`, forward +
+# backward):
+#
+# | level | channels, size | PAC ÷ conv | its 1×1 convolutions ÷ conv | the rest ÷ conv |
+# | --- | --- | --- | --- | --- |
+# | 0 | 16 → 16, 512×256 | 5.8× | 1.9× | 3.8× |
+# | 1 | 96 → 32, 256×128 | 2.2× | 1.4× | 0.8× |
+# | 2 | 128 → 64, 128×64 | 1.9× | 1.3× | 0.7× |
+# | 3 | 256 → 128, 64×32 | 1.6× | 1.1× | 0.5× |
+# | 4 | 512 → 256, 32×16 | 1.5× | 0.9× | 0.6× |
+# | all five | | 2.4× | 1.3× | 1.1× |
+#
+# The matrix products are the smaller part of what separates the layer from a convolution: over the five
+# levels they cost 1.3× the convolutions (a fourth 1×1 convolution on the fine levels, for the products
+# behind $\kappa$, and thin ones at level 0), and on the coarse levels, where the products are kept, about
+# what `nn.Conv2d`'s three passes cost. The rest is the larger part: the kernels, the guide's gradient and,
+# above all, the element-wise passes over $k^2$ numbers per pixel (the columns, the placed gradient, the
+# products times it). Together they cost about as much again as the convolutions, and at level 0 four
+# times a convolution, where with 16 channels each of those operators works on rows of only 16 contiguous
+# numbers. A kernel fused with the matrix products would never write them to memory; that is what
+# oneDNN's convolution does for `nn.Conv2d`, and what a compiler's or a GPU's kernel would do for the PAC.
 #
 # On two threads the layer gains less than `nn.Conv2d` does. One reason is that its threads are Python
 # threads: a band issues a few dozen PyTorch calls of a fraction of a millisecond each, and every call
@@ -1453,7 +1473,9 @@ plt.show()
 #   where each tap reads, one convolution for the input's gradient, its weight gradient, and the products
 #   $W_r x$ (recomputed, or kept on the coarse levels) for $\kappa$. Bands stay in the cache, their
 #   temporaries are reused, and the threads share them, each on one intra-op thread. Its values and
-#   gradients equal the unfold PAC's and the offset loop's.
+#   gradients equal the unfold PAC's and the offset loop's. What it still costs over a convolution is
+#   mostly the element-wise passes over $k^2$ numbers per pixel, not the matrix products
+#   (`bench/pac.py --levels` splits the two, level by level).
 # - On a CPU busy with other work each parallel operator costs about a scheduler time slice: count
 #   operators, not only multiply-adds. `bench/attention.py`, `bench/pac.py` and `bench/network.py` print
 #   quiet and loaded figures side by side.
