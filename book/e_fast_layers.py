@@ -806,7 +806,7 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 # dimension. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path
 # built on its matrix product (BLAS) and every other convolution to oneDNN; a dilation of 2, which changes
 # nothing for a 1×1 kernel, keeps the layer's convolutions on oneDNN whatever the thread count
-# (`_pointwise`). The layer's output has its input's memory format, which is why `DistanceDecoder`
+# (`_pointwise`); chapter 05's attention computes its three 1×1 projections the same way. The layer's output has its input's memory format, which is why `DistanceDecoder`
 # (chapter 06) runs its ladder channels last.
 #
 # For its backward pass the layer keeps $x$ and the guide themselves, the weights, $\sigma$, the

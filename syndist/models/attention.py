@@ -258,7 +258,15 @@ class LocalSelfAttention(nn.Module):
     def _projections(self, x: torch.Tensor):
         check_shape("x", x, f"B×{self.in_channels}×H×W")
         rel = relative_embeddings(self.rel_rows, self.rel_cols, self.heads)
-        return self.query(x), self.key(x), self.value(x), rel
+        return self._project(x, self.query), self._project(x, self.key), self._project(x, self.value), rel
+
+    @staticmethod
+    def _project(x: torch.Tensor, projection: nn.Conv2d) -> torch.Tensor:
+        """``projection(x)``, the 1×1 convolution; on the CPU with a dilation of 2, which changes nothing for a
+        1×1 kernel but keeps a single-threaded convolution of a few images on oneDNN's kernels instead of a
+        slower path built on PyTorch's matrix product (appendix E)."""
+        dilation = 2 if x.device.type == "cpu" else 1
+        return F.conv2d(x, projection.weight, projection.bias, dilation=dilation)
 
     def uses_offsets(self, x: torch.Tensor) -> bool:
         """Whether ``forward(x)`` runs the offset loop (see ``implementation``)."""
