@@ -15,12 +15,12 @@ decoder's widths), the encoder's features and the guidance as leaves that requir
 **Levels** (``--levels``). The decoder's five fusing layers one by one, at their own shapes (level ``l``:
 ``c_l + c_enc(l−1)`` → ``c_l`` channels at ``W/2^l × H/2^l``, batch 1, a guide of ``c_l`` channels): the
 3×3 convolution and the PAC layer, forward alone (no gradients) and forward + backward (all five
-gradients), and the time the PAC layer spends inside its own 1×1 convolutions (three passes' worth where
-it keeps the products, four elsewhere), read from ``torch.profiler`` (``convolution_milliseconds``, three
-steps, quiet; printed on the quiet lines of one thread: on several, the profiler adds up the threads' CPU
-times, which is no longer a share of the wall-clock time). What is left, PAC − its 1×1 convolutions, is the rest of the
-layer: the kernels, the element-wise passes over ``k²`` numbers per pixel, the guide's gradient and the
-Python around them.
+gradients). On one thread, quiet, also the time the PAC layer spends inside its own 1×1 convolutions (three
+passes' worth where it keeps the products, four elsewhere), read from ``torch.profiler``
+(``convolution_milliseconds``, three steps; on several threads the profiler adds up the threads' CPU
+times, which is not a share of the wall-clock time, so it is left out there), and what is left, PAC − its
+1×1 convolutions: the kernels, the element-wise passes over ``k²`` numbers per pixel, the guide's
+gradient and the Python around them.
 
 Time: median of ``--repeats`` forward + backward steps after a warm-up step, the variants' steps
 interleaved (conv, unfold, offsets, pointwise, conv, …) so that a change of load hits all alike, at each
@@ -180,12 +180,12 @@ def convolution_milliseconds(function, leaves: dict[str, torch.Tensor], upstream
                              steps: int = 3) -> float:
     """Milliseconds per forward + backward step spent in ``function``'s convolutions (the PAC layer's 1×1
     convolutions run as ``aten::mkldnn_convolution`` and ``aten::convolution_backward``), from
-    ``torch.profiler``'s self CPU time over ``steps`` steps, on every thread that the profiler sees."""
+    ``torch.profiler``'s self CPU time over ``steps`` steps (a wall-clock share on one thread only)."""
     step(function, leaves, upstream)
     with profile(activities=[ProfilerActivity.CPU]) as profiler:
         for _ in range(steps):
             step(function, leaves, upstream)
-    names = ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::_convolution_depthwise2d")
+    names = ("aten::mkldnn_convolution", "aten::convolution_backward")
     total_us = sum(event.self_cpu_time_total for event in profiler.key_averages() if event.key in names)
     return total_us / 1e3 / steps
 
@@ -239,7 +239,7 @@ def main() -> None:
     parser.add_argument("--contiguous", action="store_true", help="the layer's x in the default memory format")
     parser.add_argument("--no-decoder", action="store_true", help="time the layer only")
     parser.add_argument("--levels", action="store_true",
-                        help="only the decoder's five fusing layers one by one, and the PAC's 1×1 convolutions")
+                        help="only the decoder's five PAC layers one by one against their 3×3 convolutions")
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--height", type=int, default=256)
     parser.add_argument("--rss-child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)

@@ -798,16 +798,17 @@ check(torch.get_num_threads() == threads_before, "the caller's intra-op thread c
 #    image) runs its few large matrix products on all the threads instead.
 #
 # The kernels $K$ and the guide's gradient stay on section 2's flat layout, a mirrored pair of taps sharing
-# one distance map, cut into pieces that the threads share in the same way. Three details are worth knowing.
-# An elementwise product of the overlapping windows by the kernels in one broadcast is slower than nine,
-# one per tap, and a reduction into a strided `out=` slower than one into a contiguous buffer followed by a
-# copy. The sums of $\kappa$ over a tap's $O$ channels, a last dimension as short as 16, are one
-# matrix-vector product with a vector of ones (`torch.mv`), faster than `torch.sum` over so short a
-# dimension. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a path
-# built on its matrix product (BLAS) and every other convolution to oneDNN; a dilation of 2, which changes
-# nothing for a 1×1 kernel, keeps the layer's convolutions on oneDNN whatever the thread count
-# (`_pointwise`); chapter 05's attention computes its three 1×1 projections the same way. The layer's output has its input's memory format, which is why `DistanceDecoder`
-# (chapter 06) runs its ladder channels last.
+# one distance map, cut into pieces that the threads share in the same way. Three details are worth
+# knowing. An elementwise product of the overlapping windows by the kernels in one broadcast is slower than
+# nine, one per tap, and a reduction into a strided `out=` slower than one into a contiguous buffer
+# followed by a copy. The sums of $\kappa$ over a tap's $O$ channels, a last dimension as short as 16, are
+# one matrix-vector product with a vector of ones (`torch.mv`), faster than `torch.sum` over so short a
+# dimension. And on the CPU PyTorch sends a single-threaded 1×1 convolution of fewer than 16 images to a
+# path built on its matrix product (BLAS) and every other convolution to oneDNN; a dilation of 2, which
+# changes nothing for a 1×1 kernel, keeps the layer's convolutions on oneDNN whatever the thread count
+# (`_pointwise`), and chapter 05's attention computes its three 1×1 projections the same way. The layer's
+# output has its input's memory format, which is why `DistanceDecoder` (chapter 06) runs its ladder
+# channels last.
 #
 # For its backward pass the layer keeps $x$ and the guide themselves, the weights, $\sigma$, the
 # $(k^2-1)/2$ distance maps and, on the coarse levels, the products.
